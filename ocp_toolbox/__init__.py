@@ -1,0 +1,56 @@
+"""ocp_toolbox: write an optimal-control problem once in CasADi, solve it with any backend by name.
+
+>>> import ocp_toolbox as ot
+>>> from problems import lipm
+>>> ocp = lipm.walking_ocp()
+>>> solver = ot.make_solver("lqr", ocp)
+>>> sol = solver.solve(ocp.initial_state)
+"""
+
+from .errors import (
+    BridgeError,
+    CheckpointError,
+    ConfigError,
+    InvalidInputError,
+    OCPToolboxError,
+    ProblemDefinitionError,
+    SolverOptionError,
+    UnknownSolverError,
+    UnsupportedProblemError,
+)
+from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
+from .registry import available_solvers, make_solver, register_solver, solver_class
+from .solver import Controller, RecedingHorizonController, Solution, Solver, safe_control
+from .status import Status
+from .torch_bridge import TorchFunction, to_torch
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "OCP",
+    "AffineModel",
+    "HorizonLayout",
+    "QuadraticCost",
+    "Status",
+    "Solution",
+    "Solver",
+    "Controller",
+    "RecedingHorizonController",
+    "safe_control",
+    "make_solver",
+    "available_solvers",
+    "register_solver",
+    "solver_class",
+    "to_torch",
+    "TorchFunction",
+    "OCPToolboxError",
+    "ProblemDefinitionError",
+    "UnknownSolverError",
+    "UnsupportedProblemError",
+    "SolverOptionError",
+    "InvalidInputError",
+    "CheckpointError",
+    "ConfigError",
+    "BridgeError",
+    "__version__",
+]

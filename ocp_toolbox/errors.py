@@ -1,0 +1,58 @@
+"""Typed errors of the toolbox.
+
+Every error raised on purpose by the toolbox derives from :class:`OCPToolboxError`,
+so callers can catch one base class; each message says what is wrong and how to fix it.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "OCPToolboxError",
+    "ProblemDefinitionError",
+    "UnknownSolverError",
+    "UnsupportedProblemError",
+    "SolverOptionError",
+    "InvalidInputError",
+    "CheckpointError",
+    "ConfigError",
+    "BridgeError",
+]
+
+
+class OCPToolboxError(Exception):
+    """Base class of every error the toolbox raises on purpose."""
+
+
+class ProblemDefinitionError(OCPToolboxError, ValueError):
+    """The optimal-control problem is malformed (dimensions, bounds, symbols, numbers)."""
+
+
+class UnknownSolverError(OCPToolboxError, KeyError):
+    """No backend is registered under the requested name."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class UnsupportedProblemError(OCPToolboxError, ValueError):
+    """A backend cannot take this problem (it lacks a structure the backend needs)."""
+
+
+class SolverOptionError(OCPToolboxError, ValueError):
+    """An option passed to a backend is unknown or has an invalid value."""
+
+
+class InvalidInputError(OCPToolboxError, ValueError):
+    """A start state, control or other runtime input has the wrong shape or non-finite values."""
+
+
+class CheckpointError(OCPToolboxError, ValueError):
+    """A checkpoint file is truncated, corrupt, from another version or for another problem."""
+
+
+class ConfigError(OCPToolboxError, ValueError):
+    """A benchmark or reproduction configuration is malformed."""
+
+
+class BridgeError(OCPToolboxError, ValueError):
+    """A CasADi function cannot be translated to PyTorch (e.g. an unsupported operation)."""

@@ -1,0 +1,733 @@
+"""The problem-definition layer: one optimal-control problem, written once in CasADi symbols.
+
+An :class:`OCP` holds the continuous-time model and the costs as CasADi expressions,
+compiles them to CasADi ``Function`` objects (the discrete step, the costs, the path
+constraints, the reset map between phases) and answers the structural questions the
+backends ask (affine dynamics, control-affine form, quadratic costs). Backends consume
+an OCP only through this interface, so one definition serves all of them.
+
+Time is organised in *phases* of ``N`` samples of length ``dt`` (for walking, one
+footstep). At the end of each phase the terminal cost is charged and the reset map
+``x+ = reset(x)`` moves the state into the frame of the next phase. A problem without
+phases is a single phase whose length is the horizon; its reset is the identity.
+
+Time-varying parameters (e.g. the reference trajectory) are tabulated per sample of the
+phase: ``parameter_values[i]`` for ``i = 0..N``; the running cost at sample ``i`` uses
+row ``i``, the terminal cost at the phase end uses row ``N``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .errors import InvalidInputError, ProblemDefinitionError, UnsupportedProblemError
+
+__all__ = [
+    "OCP",
+    "AffineModel",
+    "QuadraticCost",
+    "HorizonLayout",
+    "DISCRETIZATIONS",
+]
+
+DISCRETIZATIONS = ("euler", "rk4", "exact")
+
+
+@dataclass(frozen=True)
+class AffineModel:
+    """Affine map ``x+ = A x + B u + c`` (``B`` is ``(nx, 0)`` for a reset map)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    c: np.ndarray
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """A cost ``1/2 z^T H z + h(p)^T z + c0(p)`` in ``z`` (``[x; u]`` or ``x``).
+
+    ``hessian`` is constant; ``linear`` and ``constant`` are CasADi functions of the
+    parameter vector ``p``.
+    """
+
+    hessian: np.ndarray
+    linear: ca.Function
+    constant: ca.Function
+
+
+@dataclass(frozen=True)
+class HorizonLayout:
+    """Where the phases fall inside a horizon of ``H`` samples starting at ``start_sample``.
+
+    ``sample[j]`` is the phase sample index (``0..N-1``) of horizon step ``j``;
+    ``phase_end[j]`` says whether the transition out of step ``j`` ends a phase (the
+    terminal cost is charged on the state reached and, if ``j < H-1``, the reset applied).
+    """
+
+    start_sample: int
+    horizon: int
+    sample: np.ndarray
+    phase_end: np.ndarray
+
+    @property
+    def final_sample(self) -> int:
+        """Phase sample index of the state at the horizon's end (``N`` if it ends a phase)."""
+        return -1 if self.horizon == 0 else int(self.sample[-1]) + 1
+
+    @property
+    def ends_on_phase_end(self) -> bool:
+        """Whether the horizon's last transition ends a phase."""
+        return bool(self.horizon > 0 and self.phase_end[-1])
+
+
+def _as_sx(value: Any, what: str) -> ca.SX:
+    if isinstance(value, ca.SX):
+        return value
+    if isinstance(value, ca.MX):
+        raise ProblemDefinitionError(
+            f"{what} is a CasADi MX expression; the toolbox works on SX. "
+            "Declare the symbols with casadi.SX.sym(...) instead of casadi.MX.sym(...)."
+        )
+    try:
+        return ca.SX(ca.DM(np.asarray(value, dtype=float)))
+    except Exception as exc:  # pragma: no cover - casadi's own message is appended
+        raise ProblemDefinitionError(f"{what} must be a CasADi SX expression or numbers: {exc}") from exc
+
+
+def _symbol_vector(value: Any, what: str) -> ca.SX:
+    if not isinstance(value, ca.SX):
+        raise ProblemDefinitionError(
+            f"{what} must be a column of CasADi symbols, e.g. casadi.SX.sym('x', 4); got {type(value).__name__}."
+        )
+    if value.size2() != 1:
+        raise ProblemDefinitionError(f"{what} must be a column vector (n x 1); got shape {value.shape}.")
+    if not value.is_valid_input():
+        raise ProblemDefinitionError(f"{what} must consist of plain symbols (casadi.SX.sym), not expressions of them.")
+    return value
+
+
+def _finite_array(value: Any, what: str, shape: tuple[int, ...] | None = None, allow_inf: bool = False) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ProblemDefinitionError(f"{what} must be numeric; got {value!r}.") from exc
+    if shape is not None:
+        if arr.ndim == 0 and len(shape) == 1:
+            arr = np.full(shape, float(arr))
+        if arr.shape != shape:
+            raise ProblemDefinitionError(f"{what} must have shape {shape}; got {arr.shape}.")
+    if np.isnan(arr).any():
+        raise ProblemDefinitionError(f"{what} contains NaN; give finite numbers.")
+    if not allow_inf and np.isinf(arr).any():
+        raise ProblemDefinitionError(f"{what} contains inf; give finite numbers.")
+    return arr
+
+
+def _expm(M: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series (accurate to ~1e-15 here)."""
+    norm = np.linalg.norm(M, 1)
+    squarings = max(0, int(np.ceil(np.log2(norm))) + 4) if norm > 0 else 0
+    A = M / (2.0**squarings)
+    term = np.eye(M.shape[0])
+    result = term.copy()
+    for k in range(1, 30):
+        term = term @ A / k
+        result = result + term
+        if np.linalg.norm(term, 1) < 1e-18 * np.linalg.norm(result, 1):
+            break
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
+class OCP:
+    """An optimal-control problem in CasADi symbols, compiled for every backend.
+
+    Parameters
+    ----------
+    states, controls : casadi.SX
+        Column vectors of symbols, ``(nx, 1)`` and ``(nu, 1)``.
+    dynamics : casadi.SX
+        Continuous-time right-hand side ``xdot = f(x, u)``, ``(nx, 1)``.
+    dt : float
+        Sample time in seconds.
+    phase_duration : float
+        Duration of one phase in seconds; must be a whole number of samples.
+    running_cost : casadi.SX
+        Scalar cost *rate* ``l(x, u, p)``; the discrete stage cost is ``l * dt``.
+    terminal_cost : casadi.SX, optional
+        Scalar ``g(x, p)`` charged at every phase end (with ``p`` the row ``N``).
+    parameters : casadi.SX, optional
+        Column of time-varying parameter symbols (e.g. the reference).
+    parameter_values : array_like, optional
+        ``(N + 1, np)`` table of parameter values per phase sample (one row is broadcast).
+    control_bounds : tuple of array_like, optional
+        ``(lb, ub)`` box on the controls; ``-inf``/``inf`` for none.
+    path_constraints : casadi.SX, optional
+        Expression ``h(x, p)`` with ``path_bounds[0] <= h <= path_bounds[1]`` on every sample.
+    path_bounds : tuple of array_like, optional
+        Bounds of the path constraints.
+    diffusion : array_like, optional
+        ``(nx, nw)`` diffusion matrix ``Sigma`` of ``dx = f dt + Sigma dW``; zero if omitted.
+    reset : tuple or casadi.SX, optional
+        Map between phases: ``(S, s)`` for ``x+ = S x + s``, or an SX expression in ``states``.
+        ``None`` is the identity.
+    discretization : {"euler", "rk4", "exact"}
+        How the continuous dynamics become the discrete step; ``exact`` (zero-order hold)
+        needs affine dynamics.
+    initial_state, initial_spread : array_like, optional
+        Nominal start state and half-widths of the uniform box around it that starts are
+        sampled from (see :meth:`sample_initial_states`).
+    state_names, state_units, control_names, control_units : sequence of str, optional
+        Labels for plots and reports.
+    name : str
+        A short name of the problem.
+    """
+
+    def __init__(
+        self,
+        *,
+        states: ca.SX,
+        controls: ca.SX,
+        dynamics: ca.SX,
+        dt: float,
+        phase_duration: float,
+        running_cost: ca.SX,
+        terminal_cost: ca.SX | None = None,
+        parameters: ca.SX | None = None,
+        parameter_values: Any = None,
+        control_bounds: tuple[Any, Any] | None = None,
+        path_constraints: ca.SX | None = None,
+        path_bounds: tuple[Any, Any] | None = None,
+        diffusion: Any = None,
+        reset: Any = None,
+        discretization: str = "euler",
+        initial_state: Any = None,
+        initial_spread: Any = None,
+        state_names: Sequence[str] | None = None,
+        state_units: Sequence[str] | None = None,
+        control_names: Sequence[str] | None = None,
+        control_units: Sequence[str] | None = None,
+        name: str = "ocp",
+    ) -> None:
+        self.name = str(name)
+        self.x = _symbol_vector(states, "states")
+        self.u = _symbol_vector(controls, "controls")
+        self.nx, self.nu = self.x.size1(), self.u.size1()
+        if self.nx == 0:
+            raise ProblemDefinitionError("states is empty; declare at least one state symbol.")
+        if parameters is None:
+            parameters = ca.SX.sym("p", 0)
+        self.p = _symbol_vector(parameters, "parameters")
+        self.np = self.p.size1()
+        self._check_disjoint()
+
+        # Time grid.
+        self.dt = float(_finite_array(dt, "dt"))
+        if not self.dt > 0:
+            raise ProblemDefinitionError(f"dt must be positive; got {dt}.")
+        duration = float(_finite_array(phase_duration, "phase_duration"))
+        samples = duration / self.dt
+        self.N = int(round(samples))
+        if self.N < 1 or abs(samples - self.N) > 1e-9 * max(1.0, samples):
+            raise ProblemDefinitionError(
+                f"phase_duration {duration} s is not a whole number of samples of dt = {self.dt} s "
+                f"({samples:.6g} samples); choose dt so that phase_duration / dt is an integer, "
+                f"e.g. dt = {duration / max(1, round(samples)):.6g}."
+            )
+        self.phase_duration = duration
+
+        # Expressions.
+        self.dynamics_expr = self._expression(dynamics, "dynamics", (self.nx, 1), allowed=(self.x, self.u))
+        self.running_cost_expr = self._expression(
+            running_cost, "running_cost", (1, 1), allowed=(self.x, self.u, self.p)
+        )
+        terminal_cost = ca.SX(0) if terminal_cost is None else terminal_cost
+        self.terminal_cost_expr = self._expression(terminal_cost, "terminal_cost", (1, 1), allowed=(self.x, self.p))
+
+        # Parameters table.
+        if self.np == 0:
+            table = np.zeros((self.N + 1, 0))
+        else:
+            if parameter_values is None:
+                raise ProblemDefinitionError(
+                    f"parameters has {self.np} symbols but parameter_values is missing; "
+                    f"give a ({self.N + 1}, {self.np}) table (one row per phase sample, row N for the phase end)."
+                )
+            table = np.array(parameter_values, dtype=float)
+            if table.ndim == 1 and table.shape == (self.np,):
+                table = np.tile(table, (self.N + 1, 1))
+            if table.shape != (self.N + 1, self.np):
+                raise ProblemDefinitionError(
+                    f"parameter_values must have shape ({self.N + 1}, {self.np}) (phase samples 0..N by "
+                    f"parameters) or ({self.np},); got {table.shape}."
+                )
+        self.parameter_values = _finite_array(table, "parameter_values")
+        self.parameter_values.setflags(write=False)
+
+        # Bounds.
+        self.u_lb, self.u_ub = self._bounds(control_bounds, self.nu, "control_bounds")
+        if path_constraints is None:
+            if path_bounds is not None:
+                raise ProblemDefinitionError("path_bounds given without path_constraints; give both or neither.")
+            path_constraints = ca.SX(0, 1)
+        self.path_expr = self._expression(path_constraints, "path_constraints", None, allowed=(self.x, self.p))
+        if self.path_expr.size2() != 1:
+            raise ProblemDefinitionError(
+                f"path_constraints must be a column (nh x 1); got shape {self.path_expr.shape}."
+            )
+        self.nh = self.path_expr.size1()
+        if self.nh and path_bounds is None:
+            raise ProblemDefinitionError(
+                "path_constraints given without path_bounds; give (lb, ub), with -inf/inf for a free side."
+            )
+        self.h_lb, self.h_ub = self._bounds(path_bounds, self.nh, "path_bounds")
+
+        # Noise.
+        if diffusion is None:
+            diffusion = np.zeros((self.nx, 1))
+        sigma = _finite_array(diffusion, "diffusion")
+        if sigma.ndim == 1:
+            sigma = np.diag(sigma) if sigma.shape[0] == self.nx else sigma
+        if sigma.ndim != 2 or sigma.shape[0] != self.nx:
+            raise ProblemDefinitionError(
+                f"diffusion must be an (nx, nw) = ({self.nx}, nw) matrix or a length-{self.nx} diagonal; "
+                f"got shape {np.shape(diffusion)}."
+            )
+        self.diffusion = sigma
+        self.diffusion.setflags(write=False)
+        self.nw = sigma.shape[1]
+
+        # Discretization and compiled functions.
+        if discretization not in DISCRETIZATIONS:
+            raise ProblemDefinitionError(
+                f"unknown discretization {discretization!r}; use one of {', '.join(DISCRETIZATIONS)}."
+            )
+        self.discretization = discretization
+        x, u, p = self.x, self.u, self.p
+        self.continuous_dynamics = ca.Function("f", [x, u], [self.dynamics_expr], ["x", "u"], ["xdot"])
+        self.step = ca.Function("step", [x, u], [self._discrete_step()], ["x", "u"], ["x_next"])
+        self.running_cost = ca.Function("l", [x, u, p], [self.running_cost_expr], ["x", "u", "p"], ["l"])
+        self.stage_cost = ca.Function(
+            "stage_cost", [x, u, p], [self.dt * self.running_cost_expr], ["x", "u", "p"], ["cost"]
+        )
+        self.terminal_cost = ca.Function("g", [x, p], [self.terminal_cost_expr], ["x", "p"], ["g"])
+        self.path_constraints = ca.Function("h", [x, p], [self.path_expr], ["x", "p"], ["h"])
+        self.reset_expr = self._reset_expression(reset)
+        self.reset = ca.Function("reset", [x], [self.reset_expr], ["x"], ["x_reset"])
+
+        # Initial-state distribution.
+        self.initial_state = (
+            np.zeros(self.nx) if initial_state is None else _finite_array(initial_state, "initial_state", (self.nx,))
+        )
+        self.initial_spread = (
+            np.zeros(self.nx) if initial_spread is None else _finite_array(initial_spread, "initial_spread", (self.nx,))
+        )
+        if (self.initial_spread < 0).any():
+            raise ProblemDefinitionError("initial_spread holds half-widths and must be non-negative.")
+
+        self.state_names = self._labels(state_names, self.nx, "state_names", "x")
+        self.state_units = self._labels(state_units, self.nx, "state_units", "")
+        self.control_names = self._labels(control_names, self.nu, "control_names", "u")
+        self.control_units = self._labels(control_units, self.nu, "control_units", "")
+        self._fingerprint: str | None = None
+
+    # ------------------------------------------------------------------ validation helpers
+    def _check_disjoint(self) -> None:
+        names: dict[str, str] = {}
+        for what, vec in (("states", self.x), ("controls", self.u), ("parameters", self.p)):
+            for i in range(vec.size1()):
+                key = str(vec[i])
+                if key in names:
+                    raise ProblemDefinitionError(
+                        f"symbol {key!r} appears in {names[key]} and in {what}; each symbol must be declared once "
+                        "with a unique name."
+                    )
+                names[key] = what
+
+    def _expression(self, value: Any, what: str, shape: tuple[int, int] | None, allowed: tuple[ca.SX, ...]) -> ca.SX:
+        expr = _as_sx(value, what)
+        if shape is not None and expr.shape != shape:
+            if shape == (1, 1):
+                raise ProblemDefinitionError(f"{what} must be a scalar expression; got shape {expr.shape}.")
+            if expr.shape == (shape[1], shape[0]):
+                expr = expr.T
+            else:
+                raise ProblemDefinitionError(f"{what} must have shape {shape}; got {expr.shape}.")
+        probe = ca.Function("probe", list(allowed), [expr], {"allow_free": True})
+        if probe.has_free():
+            free = ", ".join(str(s) for s in probe.free_sx())
+            kinds = {id(self.x): "states", id(self.u): "controls", id(self.p): "parameters"}
+            allowed_names = " and ".join(kinds[id(a)] for a in allowed)
+            raise ProblemDefinitionError(
+                f"{what} uses symbol(s) [{free}] that are not among its allowed inputs ({allowed_names}); "
+                "declare them as states, controls or parameters, or replace them by numbers."
+            )
+        for i in range(expr.nnz()):
+            el = expr.nz[i]
+            if el.is_constant() and not np.isfinite(float(el)):
+                raise ProblemDefinitionError(
+                    f"{what} contains a non-finite constant ({float(el)}); use finite numbers."
+                )
+        return expr
+
+    def _bounds(self, bounds: Any, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+        if bounds is None:
+            return np.full(n, -np.inf), np.full(n, np.inf)
+        try:
+            lb, ub = bounds
+        except (TypeError, ValueError) as exc:
+            raise ProblemDefinitionError(f"{what} must be a pair (lb, ub); got {bounds!r}.") from exc
+        lb = _finite_array(lb, f"{what} lower bound", (n,), allow_inf=True)
+        ub = _finite_array(ub, f"{what} upper bound", (n,), allow_inf=True)
+        bad = np.flatnonzero(lb > ub)
+        if bad.size:
+            i = int(bad[0])
+            raise ProblemDefinitionError(
+                f"{what}: lower bound {lb[i]} exceeds upper bound {ub[i]} at index {i}; swap them or fix the values."
+            )
+        if (lb == np.inf).any() or (ub == -np.inf).any():
+            raise ProblemDefinitionError(f"{what}: a lower bound of +inf or an upper bound of -inf admits nothing.")
+        lb.setflags(write=False)
+        ub.setflags(write=False)
+        return lb, ub
+
+    @staticmethod
+    def _labels(labels: Sequence[str] | None, n: int, what: str, prefix: str) -> tuple[str, ...]:
+        if labels is None:
+            return tuple(f"{prefix}{i}" if prefix else "" for i in range(n))
+        labels = tuple(str(s) for s in labels)
+        if len(labels) != n:
+            raise ProblemDefinitionError(f"{what} must have {n} entries; got {len(labels)}.")
+        return labels
+
+    def _discrete_step(self) -> ca.SX:
+        x, u, dt, f = self.x, self.u, self.dt, self.dynamics_expr
+        if self.discretization == "euler":
+            return x + dt * f
+        if self.discretization == "rk4":
+            fun = ca.Function("f", [x, u], [f])
+            k1 = fun(x, u)
+            k2 = fun(x + dt / 2 * k1, u)
+            k3 = fun(x + dt / 2 * k2, u)
+            k4 = fun(x + dt * k3, u)
+            return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        # exact: zero-order hold of affine dynamics, through the augmented matrix exponential
+        if not self._is_affine(f, ca.vertcat(x, u)):
+            raise ProblemDefinitionError(
+                "discretization='exact' needs dynamics affine in states and controls; "
+                "use discretization='rk4' (or 'euler') for nonlinear dynamics."
+            )
+        A, B, c = self._affine_parts(f)
+        n, m = self.nx, self.nu
+        M = np.zeros((n + m + 1, n + m + 1))
+        M[:n, :n], M[:n, n : n + m], M[:n, -1] = A, B, c
+        E = _expm(M * dt)
+        Ad, Bd, cd = E[:n, :n], E[:n, n : n + m], E[:n, -1]
+        return ca.mtimes(ca.DM(Ad), x) + ca.mtimes(ca.DM(Bd), u) + ca.DM(cd)
+
+    def _reset_expression(self, reset: Any) -> ca.SX:
+        if reset is None:
+            return ca.SX(self.x)
+        if isinstance(reset, tuple) and len(reset) == 2:
+            S = _finite_array(reset[0], "reset matrix S", None)
+            s = _finite_array(reset[1], "reset offset s", (self.nx,))
+            if S.shape != (self.nx, self.nx):
+                raise ProblemDefinitionError(f"reset matrix S must be ({self.nx}, {self.nx}); got {S.shape}.")
+            return ca.mtimes(ca.DM(S), self.x) + ca.DM(s)
+        if isinstance(reset, ca.SX):
+            return self._expression(reset, "reset", (self.nx, 1), allowed=(self.x,))
+        raise ProblemDefinitionError(
+            "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the states."
+        )
+
+    # ------------------------------------------------------------------ structure
+    @staticmethod
+    def _is_affine(expr: ca.SX, wrt: ca.SX) -> bool:
+        if wrt.size1() == 0 or expr.nnz() == 0:
+            return True
+        return bool(ca.is_linear(expr, wrt)) or not ca.depends_on(ca.jacobian(expr, wrt), wrt)
+
+    def _affine_parts(self, expr: ca.SX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = ca.vertcat(self.x, self.u)
+        J = ca.Function("J", [self.x, self.u], [ca.jacobian(expr, z), expr])
+        jac, val = J(np.zeros(self.nx), np.zeros(self.nu))
+        jac = np.array(jac, dtype=float).reshape(expr.size1(), z.size1())
+        return jac[:, : self.nx], jac[:, self.nx :], np.array(val, dtype=float).reshape(-1)
+
+    @property
+    def has_affine_dynamics(self) -> bool:
+        """Whether the discrete step is affine in ``(x, u)``."""
+        return self._is_affine(self.step(self.x, self.u), ca.vertcat(self.x, self.u))
+
+    @property
+    def has_affine_reset(self) -> bool:
+        """Whether the reset map is affine in ``x``."""
+        return self._is_affine(self.reset_expr, self.x)
+
+    def is_linear(self) -> bool:
+        """Whether dynamics and reset are affine (a linear(-affine) problem)."""
+        return self.has_affine_dynamics and self.has_affine_reset
+
+    def affine_dynamics(self, who: str = "this backend") -> AffineModel:
+        """Matrices of the discrete step ``x+ = A x + B u + c``.
+
+        Raises
+        ------
+        UnsupportedProblemError
+            If the discrete step is not affine.
+        """
+        step = self.step(self.x, self.u)
+        if not self._is_affine(step, ca.vertcat(self.x, self.u)):
+            raise UnsupportedProblemError(
+                f"{who} needs linear (affine) dynamics, but the dynamics of {self.name!r} are nonlinear; "
+                "use a nonlinear backend such as 'ipopt-ms', or linearize the problem."
+            )
+        return AffineModel(*self._affine_parts(step))
+
+    def linearize(self, x: Any, u: Any) -> AffineModel:
+        """First-order model of the discrete step around ``(x, u)``: ``x+ ~ A x + B u + c``."""
+        x = self.check_state(x, "linearization state")
+        u = np.asarray(u, dtype=float).reshape(self.nu)
+        z = ca.vertcat(self.x, self.u)
+        step = self.step(self.x, self.u)
+        J = ca.Function("J", [self.x, self.u], [ca.jacobian(step, z), step])
+        jac, val = J(x, u)
+        jac = np.array(jac, dtype=float).reshape(self.nx, self.nx + self.nu)
+        A, B = jac[:, : self.nx], jac[:, self.nx :]
+        return AffineModel(A, B, np.array(val, dtype=float).reshape(-1) - A @ x - B @ u)
+
+    def affine_reset(self, who: str = "this backend") -> AffineModel:
+        """The reset as ``x+ = S x + s``, returned as ``AffineModel(S, B=(nx, 0), s)``."""
+        if not self.has_affine_reset:
+            raise UnsupportedProblemError(
+                f"{who} needs an affine reset map, but the reset of {self.name!r} is nonlinear; "
+                "use 'ipopt-ms', or give the reset as (S, s)."
+            )
+        return self.linearize_reset(np.zeros(self.nx))
+
+    def linearize_reset(self, x: Any) -> AffineModel:
+        """First-order model of the reset around ``x``: ``x+ ~ S x + s`` (exact for affine resets)."""
+        x = self.check_state(x, "linearization state")
+        J = ca.Function("J", [self.x], [ca.jacobian(self.reset_expr, self.x), self.reset_expr])
+        jac, val = J(x)
+        S = np.array(jac, dtype=float).reshape(self.nx, self.nx)
+        return AffineModel(S, np.zeros((self.nx, 0)), np.array(val, dtype=float).reshape(-1) - S @ x)
+
+    def control_affine(self, who: str = "this backend") -> tuple[ca.Function, ca.Function]:
+        """Continuous dynamics as ``xdot = f(x) + G(x) u``; returns CasADi functions ``f(x)`` and ``G(x)``."""
+        f = self.dynamics_expr
+        G = ca.jacobian(f, self.u)
+        if ca.depends_on(G, self.u):
+            raise UnsupportedProblemError(
+                f"{who} needs control-affine dynamics xdot = f(x) + G(x) u, but the dynamics of {self.name!r} "
+                "are nonlinear in the controls; use 'ipopt-ms'."
+            )
+        drift = ca.substitute(f, self.u, ca.DM.zeros(self.nu))
+        return (
+            ca.Function("drift", [self.x], [drift], ["x"], ["f"]),
+            ca.Function("G", [self.x], [G], ["x"], ["G"]),
+        )
+
+    def control_cost_matrix(self, who: str = "this backend") -> np.ndarray:
+        """``R`` such that the running cost is ``q(x, p) + u^T R u``, ``R`` symmetric positive definite."""
+        lu = ca.gradient(self.running_cost_expr, self.u)
+        H = ca.jacobian(lu, self.u)
+        zero_u = ca.substitute(lu, self.u, ca.DM.zeros(self.nu))
+        if ca.depends_on(H, ca.vertcat(self.x, self.u, self.p)) or ca.depends_on(
+            ca.vertcat(zero_u, ca.SX(1)), ca.vertcat(self.x, self.p)
+        ):
+            raise UnsupportedProblemError(
+                f"{who} needs a running cost of the form q(x, p) + u^T R u (quadratic in u, no x-u cross terms, "
+                f"no linear term in u), which {self.name!r} does not have."
+            )
+        linear = np.array(ca.evalf(zero_u), dtype=float).reshape(-1)
+        if np.abs(linear).max(initial=0.0) > 0:
+            raise UnsupportedProblemError(
+                f"{who} needs a running cost q(x, p) + u^T R u without a linear term in u; {self.name!r} has one."
+            )
+        R = 0.5 * np.array(ca.evalf(H), dtype=float).reshape(self.nu, self.nu)
+        if self.nu and np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0:
+            raise UnsupportedProblemError(
+                f"{who} needs a positive-definite control weight R; the running cost of {self.name!r} has "
+                f"R with eigenvalues {np.linalg.eigvalsh(R)}. Add a strictly positive u^T R u term."
+            )
+        return R
+
+    def _quadratic(self, expr: ca.SX, z: ca.SX, what: str, who: str, psd: bool) -> QuadraticCost:
+        grad = ca.gradient(expr, z)
+        H = ca.jacobian(grad, z)
+        if ca.depends_on(H, ca.vertcat(z, self.p)):
+            raise UnsupportedProblemError(
+                f"{who} needs a quadratic {what} with a constant Hessian; the {what} of {self.name!r} is not "
+                "quadratic (or its curvature depends on parameters). Use 'ipopt-ms'."
+            )
+        hessian = np.array(ca.evalf(H), dtype=float).reshape(z.size1(), z.size1())
+        hessian = 0.5 * (hessian + hessian.T)
+        if psd and z.size1() and np.linalg.eigvalsh(hessian).min() < -1e-10 * max(1.0, np.abs(hessian).max()):
+            raise UnsupportedProblemError(
+                f"{who} needs a convex {what} (positive semi-definite Hessian); the {what} of {self.name!r} has "
+                f"Hessian eigenvalues down to {np.linalg.eigvalsh(hessian).min():.3g}."
+            )
+        zero = ca.DM.zeros(z.size1())
+        linear = ca.Function("h", [self.p], [ca.substitute(grad, z, zero)], ["p"], ["h"])
+        constant = ca.Function("c0", [self.p], [ca.substitute(expr, z, zero)], ["p"], ["c0"])
+        return QuadraticCost(hessian, linear, constant)
+
+    def quadratic_running_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
+        """The running cost *rate* as ``1/2 z^T H z + h(p)^T z + c0(p)`` with ``z = [x; u]``."""
+        return self._quadratic(self.running_cost_expr, ca.vertcat(self.x, self.u), "running cost", who, psd)
+
+    def quadratic_terminal_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
+        """The terminal cost as ``1/2 x^T H x + h(p)^T x + c0(p)``."""
+        return self._quadratic(self.terminal_cost_expr, self.x, "terminal cost", who, psd)
+
+    def quadratic_expansion(self, x: Any, u: Any) -> tuple[QuadraticCost, QuadraticCost]:
+        """Second-order Taylor expansions of running and terminal cost around ``(x, u)``, in absolute coordinates.
+
+        Exact for quadratic costs. Returned in the same form as :meth:`quadratic_running_cost`.
+        """
+        xs = self.check_state(x, "expansion state")
+        us = np.asarray(u, dtype=float).reshape(self.nu)
+
+        def expand(expr: ca.SX, z: ca.SX, zbar: np.ndarray) -> QuadraticCost:
+            grad = ca.gradient(expr, z)
+            H = ca.jacobian(grad, z)
+            Hfun = ca.Function("H", [z, self.p], [H, grad, expr])
+
+            def parts(p: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+                Hv, gv, ev = Hfun(ca.DM(zbar), p)
+                lin = gv - ca.mtimes(Hv, ca.DM(zbar))
+                const = ev - ca.dot(gv, ca.DM(zbar)) + 0.5 * ca.dot(ca.DM(zbar), ca.mtimes(Hv, ca.DM(zbar)))
+                return Hv, lin, const
+
+            p = self.p
+            Hv, lin, const = parts(p)
+            hess = ca.Function("H", [p], [Hv])(self.parameter_values[0]) if self.np else ca.evalf(Hv)
+            hess = np.array(hess, dtype=float).reshape(z.size1(), z.size1())
+            return QuadraticCost(0.5 * (hess + hess.T), ca.Function("h", [p], [lin]), ca.Function("c0", [p], [const]))
+
+        z = ca.vertcat(self.x, self.u)
+        return (
+            expand(self.running_cost_expr, z, np.concatenate([xs, us])),
+            expand(self.terminal_cost_expr, self.x, xs),
+        )
+
+    # ------------------------------------------------------------------ time layout and evaluation
+    def horizon_layout(self, start_sample: int, horizon: int) -> HorizonLayout:
+        """Phase structure of a horizon of ``horizon`` steps starting at phase sample ``start_sample``."""
+        start = int(start_sample) % self.N
+        samples = (start + np.arange(int(horizon))) % self.N
+        return HorizonLayout(start, int(horizon), samples, samples == self.N - 1)
+
+    def parameter(self, sample: int) -> np.ndarray:
+        """Parameter vector at phase sample ``sample`` (``0..N``; ``N`` is the phase end)."""
+        return self.parameter_values[int(sample)]
+
+    def plan_cost(self, x0: Any, u: Any, start_sample: int = 0) -> tuple[np.ndarray, float]:
+        """Simulate a control sequence on the discrete model without noise and price it.
+
+        The cost is the running cost times ``dt`` at every step, plus the terminal cost at
+        every phase end and at the horizon's end (once where the two coincide); the reset is
+        applied at phase ends inside the horizon.
+
+        Returns
+        -------
+        x : ndarray, shape (H + 1, nx)
+            States; ``x[j]`` is after the reset where a phase starts at ``j``, ``x[H]`` before any reset.
+        cost : float
+        """
+        x0 = self.check_state(x0)
+        u = np.asarray(u, dtype=float).reshape(-1, self.nu)
+        layout = self.horizon_layout(start_sample, u.shape[0])
+        X = np.empty((u.shape[0] + 1, self.nx))
+        X[0] = x0
+        cost = 0.0
+        for j in range(u.shape[0]):
+            i = layout.sample[j]
+            cost += float(self.stage_cost(X[j], u[j], self.parameter(i)))
+            nxt = np.array(self.step(X[j], u[j])).reshape(-1)
+            if layout.phase_end[j]:
+                cost += float(self.terminal_cost(nxt, self.parameter(self.N)))
+                if j < u.shape[0] - 1:
+                    nxt = np.array(self.reset(nxt)).reshape(-1)
+            X[j + 1] = nxt
+        if u.shape[0] and not layout.ends_on_phase_end:
+            cost += float(self.terminal_cost(X[-1], self.parameter(layout.final_sample)))
+        return X, cost
+
+    def check_state(self, x: Any, what: str = "x0", batch: bool = False) -> np.ndarray:
+        """Validate a state: shape ``(nx,)`` (or ``(B, nx)`` with ``batch=True``), finite values.
+
+        Raises
+        ------
+        InvalidInputError
+            On a wrong shape or non-finite entries, saying which.
+        """
+        try:
+            arr = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"{what} must be numeric; got {type(x).__name__}.") from exc
+        ok = arr.shape == (self.nx,) or (batch and arr.ndim == 2 and arr.shape[1] == self.nx and arr.shape[0] > 0)
+        if not ok:
+            expected = f"({self.nx},)" + (f" or (B, {self.nx})" if batch else "")
+            raise InvalidInputError(
+                f"{what} must have shape {expected} for {self.name!r} (states {', '.join(self.state_names)}); "
+                f"got {arr.shape}."
+            )
+        if not np.isfinite(arr).all():
+            raise InvalidInputError(f"{what} contains NaN or inf; give a finite state.")
+        return arr
+
+    def sample_initial_states(self, n: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """``n`` start states drawn uniformly from ``initial_state +- initial_spread``."""
+        rng = np.random.default_rng(rng)
+        return self.initial_state + self.initial_spread * rng.uniform(-1.0, 1.0, size=(int(n), self.nx))
+
+    def fingerprint(self) -> str:
+        """A hash of everything that defines the problem (expressions, numbers, options).
+
+        Two OCPs with the same fingerprint pose the same problem; checkpoints store it.
+        """
+        if self._fingerprint is None:
+            h = hashlib.sha256()
+            for part in (
+                self.step(self.x, self.u),
+                self.running_cost_expr,
+                self.terminal_cost_expr,
+                self.path_expr,
+                self.reset_expr,
+            ):
+                h.update(str(part).encode())
+            for arr in (
+                self.parameter_values,
+                self.u_lb,
+                self.u_ub,
+                self.h_lb,
+                self.h_ub,
+                self.diffusion,
+                np.array([self.dt, self.N, self.nx, self.nu, self.np]),
+            ):
+                h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+            h.update(self.discretization.encode())
+            self._fingerprint = h.hexdigest()[:16]
+        return self._fingerprint
+
+    def describe(self) -> str:
+        """A short human-readable summary."""
+        box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(self.control_names, self.u_lb, self.u_ub))
+        path = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(self.h_lb, self.h_ub)) or "none"
+        return (
+            f"OCP {self.name!r}: nx={self.nx} ({', '.join(self.state_names)}), nu={self.nu}, "
+            f"dt={self.dt:g} s, phase of N={self.N} samples ({self.discretization}), "
+            f"controls {box}, path constraints {path}, noise channels {self.nw}"
+        )
+
+    def __repr__(self) -> str:
+        return f"<{self.describe()}>"

@@ -1,0 +1,254 @@
+"""The small surface every backend offers: ``Solver``, ``Solution`` and ``Controller``.
+
+A backend subclasses :class:`Solver`, gives it a ``name``, checks in
+:meth:`Solver.check_problem` that the OCP has the structure it needs, and implements
+``_solve_one``. Its feedback policy is a :class:`Controller`: ``ctrl.reset()`` before a
+rollout, then ``u = ctrl(x, k)`` with ``k`` the global sample index. Controllers that
+re-solve an OCP at every call can use :class:`RecedingHorizonController`, which keeps a
+warm start per rollout of a batch and never hands out a NaN control.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib.util
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .errors import SolverOptionError
+from .problem import OCP
+from .status import Status
+
+__all__ = ["Solution", "Solver", "Controller", "RecedingHorizonController", "check_options"]
+
+
+@dataclass
+class Solution:
+    """An open-loop plan.
+
+    Attributes
+    ----------
+    x : ndarray, shape (H + 1, nx)
+        Planned states (after the reset where a phase starts inside the horizon; the last
+        one before any reset).
+    u : ndarray, shape (H, nu)
+        Planned controls.
+    cost : float
+        The OCP's cost of the plan (see :meth:`OCP.plan_cost`).
+    status : Status
+    solve_time : float
+        Wall time of the solve in seconds.
+    stats : dict
+        Backend-specific figures (iterations, violation of softened constraints, ...).
+    warm_start : object
+        Opaque data a later solve can start from.
+
+    For a batch of start states, ``x``, ``u`` and ``cost`` carry a leading batch axis,
+    ``status`` is a tuple and ``success`` a boolean array.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    cost: Any
+    status: Any
+    solve_time: float
+    stats: dict[str, Any] = field(default_factory=dict)
+    warm_start: Any = None
+    start_sample: int = 0
+
+    @property
+    def success(self) -> Any:
+        """Whether the plan can be used (see :attr:`Status.success`)."""
+        if isinstance(self.status, tuple):
+            return np.array([s.success for s in self.status])
+        return self.status.success
+
+
+class Controller(abc.ABC):
+    """A feedback policy ``u = ctrl(x, k)``.
+
+    ``x`` is ``(nx,)`` or a batch ``(B, nx)``; ``k`` is the global sample index (phase
+    ``k // N``, sample ``k % N``). The answer has shape ``(nu,)`` or ``(B, nu)``. After a
+    call, :attr:`last_status` holds one :class:`Status` per row.
+    """
+
+    ocp: OCP
+    last_status: tuple[Status, ...] = ()
+
+    def reset(self) -> None:  # noqa: B027 - stateless controllers need nothing
+        """Forget any state kept between calls (warm starts, hidden states). Call before a rollout."""
+
+    @abc.abstractmethod
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        """Control for state(s) ``x`` at global sample ``k``."""
+
+
+def safe_control(ocp: OCP) -> np.ndarray:
+    """The documented fallback control when a solver fails: zero projected onto the control box."""
+    return np.clip(np.zeros(ocp.nu), ocp.u_lb, ocp.u_ub)
+
+
+class RecedingHorizonController(Controller):
+    """Receding-horizon feedback from any :class:`Solver`: re-solve from the measured state, apply the first control.
+
+    One warm start is kept per row of a batch. When a solve fails (status not usable, or a
+    non-finite control) the controller applies the next control of the last good plan if
+    there is one, else :func:`safe_control`, and reports ``Status.SAFE_FALLBACK``.
+    """
+
+    def __init__(self, solver: Solver) -> None:
+        self.solver = solver
+        self.ocp = solver.ocp
+        self.reset()
+
+    def reset(self) -> None:
+        """Drop warm starts and stored plans."""
+        self._warm: dict[int, Any] = {}
+        self._plans: dict[int, tuple[int, np.ndarray]] = {}
+        self.last_status = ()
+        self.last_solutions: list[Solution] = []
+
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        xs = np.asarray(x, dtype=float)
+        single = xs.ndim == 1
+        rows = xs.reshape(1, -1) if single else xs
+        out = np.empty((rows.shape[0], self.ocp.nu))
+        statuses = []
+        self.last_solutions = []
+        for b, row in enumerate(rows):
+            if not np.isfinite(row).all():
+                out[b], status = self._fallback(b, k), Status.INVALID_INPUT
+                statuses.append(status)
+                continue
+            sol = self.solver._solve_one(row, int(k) % self.ocp.N, self._warm.get(b))
+            self.last_solutions.append(sol)
+            u0 = sol.u[0] if sol.u.shape[0] else safe_control(self.ocp)
+            if sol.status.success and np.isfinite(u0).all():
+                out[b] = u0
+                self._warm[b] = sol.warm_start
+                self._plans[b] = (int(k), sol.u)
+                statuses.append(sol.status)
+            else:
+                out[b] = self._fallback(b, k)
+                self._warm.pop(b, None)
+                statuses.append(Status.SAFE_FALLBACK)
+        self.last_status = tuple(statuses)
+        return out[0] if single else out
+
+    def _fallback(self, b: int, k: int) -> np.ndarray:
+        plan = self._plans.get(b)
+        if plan is not None:
+            k_plan, u = plan
+            j = int(k) - k_plan
+            if 0 <= j < u.shape[0]:
+                return np.clip(u[j], self.ocp.u_lb, self.ocp.u_ub)
+        return safe_control(self.ocp)
+
+
+def check_options(who: str, given: Mapping[str, Any], known: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge ``given`` options into the ``known`` defaults, refusing unknown names.
+
+    Raises
+    ------
+    SolverOptionError
+        Naming the unknown option, the closest known one and the full list.
+    """
+    import difflib
+
+    unknown = [k for k in given if k not in known]
+    if unknown:
+        name = unknown[0]
+        close = difflib.get_close_matches(name, list(known), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise SolverOptionError(f"{who} has no option {name!r}.{hint} Its options are: {', '.join(sorted(known))}.")
+    merged = dict(known)
+    merged.update(given)
+    return merged
+
+
+class Solver(abc.ABC):
+    """Base class of every backend.
+
+    Subclasses set :attr:`name`, may set :attr:`requires` (importable module names of
+    optional dependencies), override :meth:`check_problem` and implement
+    :meth:`_solve_one`.
+
+    Parameters
+    ----------
+    ocp : OCP
+        The problem.
+    horizon : int, optional
+        Planning horizon in samples; default one phase (``ocp.N``).
+    """
+
+    name: ClassVar[str] = "solver"
+    requires: ClassVar[tuple[str, ...]] = ()
+    description: ClassVar[str] = ""
+
+    def __init__(self, ocp: OCP, horizon: int | None = None) -> None:
+        if not isinstance(ocp, OCP):
+            raise SolverOptionError(
+                f"{self.name} takes an ocp_toolbox.OCP as its problem; got {type(ocp).__name__}. "
+                "Build one with e.g. problems.lipm.walking_ocp()."
+            )
+        self.check_problem(ocp)
+        self.ocp = ocp
+        if horizon is None:
+            horizon = ocp.N
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise SolverOptionError(f"horizon must be a positive integer number of samples; got {horizon!r}.")
+        self.horizon = int(horizon)
+
+    @classmethod
+    def is_available(cls) -> bool:
+        """Whether the optional dependencies of this backend are installed."""
+        return all(importlib.util.find_spec(mod) is not None for mod in cls.requires)
+
+    @classmethod
+    def check_problem(cls, ocp: OCP) -> None:
+        """Raise :class:`UnsupportedProblemError` if this backend cannot take ``ocp``."""
+
+    @abc.abstractmethod
+    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        """Plan from one validated start state at phase sample ``start_sample``."""
+
+    def solve(self, x0: Any, start_sample: int = 0, warm_start: Any = None) -> Solution:
+        """Plan open loop over the horizon from ``x0`` at phase sample ``start_sample``.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,) or (B, nx)
+        start_sample : int
+            Phase sample index of ``x0`` (0 = phase start).
+        warm_start : object, optional
+            ``warm_start`` of an earlier :class:`Solution` (single start states only).
+
+        Returns
+        -------
+        Solution
+        """
+        x0 = self.ocp.check_state(x0, batch=True)
+        if x0.ndim == 1:
+            return self._solve_one(x0, int(start_sample) % self.ocp.N, warm_start)
+        t0 = time.perf_counter()
+        sols = [self._solve_one(row, int(start_sample) % self.ocp.N) for row in x0]
+        return Solution(
+            x=np.stack([s.x for s in sols]),
+            u=np.stack([s.u for s in sols]),
+            cost=np.array([s.cost for s in sols]),
+            status=tuple(s.status for s in sols),
+            solve_time=time.perf_counter() - t0,
+            stats={"per_start": [s.stats for s in sols]},
+            start_sample=int(start_sample) % self.ocp.N,
+        )
+
+    def controller(self) -> Controller:
+        """Receding-horizon feedback: re-solve at every call, apply the first control."""
+        return RecedingHorizonController(self)
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name!r} on {self.ocp.name!r}, horizon {self.horizon}>"

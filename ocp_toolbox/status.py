@@ -1,0 +1,51 @@
+"""One status table shared by every backend (in the spirit of acados and Drake's SolutionResult)."""
+
+from __future__ import annotations
+
+import enum
+
+__all__ = ["Status"]
+
+
+class Status(enum.Enum):
+    """Outcome of a solve or of a controller call, the same for every backend.
+
+    ``success`` is true only for outcomes whose answer can be used as it is:
+    ``SOLVED``, ``SOLVED_INACCURATE`` (converged to a looser tolerance) and
+    ``SOFT_FALLBACK`` (the hard problem was infeasible; the answer minimises an exact
+    penalty of the constraint violation, which is reported beside it).
+    """
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved-inaccurate"
+    SOFT_FALLBACK = "soft-constraint fallback"
+    INFEASIBLE = "infeasible"
+    ITERATION_LIMIT = "iteration limit"
+    TIME_LIMIT = "time limit"
+    NUMERICAL_ERROR = "numerical error"
+    INVALID_INPUT = "invalid input"
+    SAFE_FALLBACK = "safe fallback"
+    NOT_SOLVED = "not solved"
+
+    @property
+    def success(self) -> bool:
+        """Whether the answer can be used as it is."""
+        return self in _USABLE
+
+    @property
+    def code(self) -> int:
+        """A small integer code, stable across runs, for compact arrays of statuses."""
+        return _CODES[self]
+
+    @classmethod
+    def from_code(cls, code: int) -> Status:
+        """Inverse of :attr:`code`."""
+        return _BY_CODE[int(code)]
+
+    def __str__(self) -> str:
+        return self.value
+
+
+_USABLE = frozenset({Status.SOLVED, Status.SOLVED_INACCURATE, Status.SOFT_FALLBACK})
+_CODES = {status: i for i, status in enumerate(Status)}
+_BY_CODE = {i: status for status, i in _CODES.items()}
