@@ -7,6 +7,7 @@
 >>> sol = solver.solve(ocp.initial_state)
 """
 
+from .controllers import ConstantController
 from .errors import (
     BridgeError,
     CheckpointError,
@@ -20,6 +21,8 @@ from .errors import (
 )
 from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
 from .registry import available_solvers, make_solver, register_solver, solver_class
+from .evaluation import evaluate, rollout_costs
+from .simulation import Trajectory, draw_noise, simulate
 from .solver import Controller, RecedingHorizonController, Solution, Solver, safe_control
 from .status import Status
 from .torch_bridge import TorchFunction, to_torch
@@ -42,6 +45,12 @@ __all__ = [
     "register_solver",
     "solver_class",
     "to_torch",
+    "simulate",
+    "evaluate",
+    "rollout_costs",
+    "Trajectory",
+    "draw_noise",
+    "ConstantController",
     "TorchFunction",
     "OCPToolboxError",
     "ProblemDefinitionError",

@@ -447,6 +447,24 @@ class OCP:
             "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the states."
         )
 
+    _TORCH_FUNCTIONS = ("step", "running_cost", "stage_cost", "terminal_cost", "path_constraints", "reset")
+
+    def torch_function(self, name: str) -> Any:
+        """One of the compiled CasADi functions as a batched torch callable (built once, cached).
+
+        Parameters
+        ----------
+        name : {"step", "running_cost", "stage_cost", "terminal_cost", "path_constraints", "reset"}
+        """
+        from .torch_bridge import to_torch
+
+        if name not in self._TORCH_FUNCTIONS:
+            raise ProblemDefinitionError(f"no function {name!r}; use one of {', '.join(self._TORCH_FUNCTIONS)}.")
+        cache = self.__dict__.setdefault("_torch_cache", {})
+        if name not in cache:
+            cache[name] = to_torch(getattr(self, name))
+        return cache[name]
+
     # ------------------------------------------------------------------ structure
     @staticmethod
     def _is_affine(expr: ca.SX, wrt: ca.SX) -> bool:

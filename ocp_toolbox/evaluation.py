@@ -1,0 +1,163 @@
+"""One evaluator for every backend: the same metrics, computed with the OCP's own functions."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .problem import OCP
+from .simulation import Trajectory
+from .status import Status
+
+__all__ = ["evaluate", "rollout_costs", "VIOLATION_TOLERANCE"]
+
+VIOLATION_TOLERANCE = 1e-9
+"""A bound is counted as violated when exceeded by more than this."""
+
+
+def _map(ocp: OCP, name: str, *args: np.ndarray) -> np.ndarray:
+    """Evaluate one of the OCP's functions on ``(n, ...)`` stacks of arguments (torch bridge, float64)."""
+    import torch
+
+    with torch.no_grad():
+        out = ocp.torch_function(name)(*(torch.from_numpy(np.ascontiguousarray(a, dtype=float)) for a in args))
+    return out.numpy().reshape(args[0].shape[0], -1)
+
+
+def rollout_costs(ocp: OCP, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """Cost of each rollout and of each of its phases.
+
+    Running cost times ``dt`` at every sample (with the parameter row of the sample's
+    phase position) plus the terminal cost at every phase end, on the states and applied
+    controls of the trajectory. Failed rollouts get NaN.
+
+    Returns
+    -------
+    total : ndarray, shape (B,)
+    per_phase : ndarray, shape (B, P)
+    """
+    B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
+    params = ocp.parameter_values[np.arange(K) % N]
+    ok = traj.success
+    stage = np.full((B, K), np.nan)
+    terminal = np.full((B, P), np.nan)
+    if ok.any():
+        xs = traj.x[ok, :K].reshape(-1, ocp.nx)
+        us = traj.u[ok].reshape(-1, ocp.nu)
+        ps = np.tile(params, (int(ok.sum()), 1))
+        stage[ok] = _map(ocp, "stage_cost", xs, us, ps).reshape(-1, K)
+        ends = traj.phase_end[ok].reshape(-1, ocp.nx)
+        pN = np.tile(ocp.parameter(N), (ends.shape[0], 1))
+        terminal[ok] = _map(ocp, "terminal_cost", ends, pN).reshape(-1, P)
+    per_phase = stage.reshape(B, P, N).sum(axis=2) + terminal
+    return per_phase.sum(axis=1), per_phase
+
+
+def _violation(values: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    """Amount by which ``values (..., n)`` leave ``[lb, ub]``, per entry (0 inside)."""
+    with np.errstate(invalid="ignore"):
+        return np.maximum(np.maximum(lb - values, values - ub), 0.0)
+
+
+def _stat(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(np.mean(values)) if values.size else None
+
+
+def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
+    """Metrics of a set of rollouts, identical for every backend; plain, JSON-serialisable data.
+
+    Parameters
+    ----------
+    ocp : OCP
+        The problem the trajectory was simulated on.
+    traj : Trajectory
+        From :func:`ocp_toolbox.simulate`.
+
+    Returns
+    -------
+    dict
+        ``cost_mean`` (over successful rollouts; None if none), ``cost_std``, ``cost`` (per
+        rollout, None where failed), ``cost_per_phase_mean``, ``success_rate``,
+        ``max_control_violation`` / ``control_violation_count`` (of the requested controls
+        against the box), ``max_state_violation`` / ``state_violation_count`` /
+        ``state_violation_phase_rate`` (path constraints on every state and phase end;
+        violations are over successful rollouts, failures show in ``success_rate``),
+        ``phase_start_mean`` / ``phase_start_std`` / ``phase_end_mean`` / ``phase_end_std``
+        (per state, over the phases of successful rollouts), ``call_time_median`` /
+        ``_p95`` / ``_p99`` / ``_max`` / ``_mean`` (seconds), ``statuses`` and
+        ``fallback_rate`` (share of calls answered by a fallback or failure rather than a solve).
+    """
+    B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
+    ok = traj.success
+    total, per_phase = rollout_costs(ocp, traj)
+
+    # Control box, on what the controller asked for (the applied controls are clipped).
+    u_viol = _violation(traj.u_requested, ocp.u_lb, ocp.u_ub)
+    u_viol = np.where(np.isfinite(u_viol), u_viol, 0.0).max(axis=-1) * ok[:, None]
+
+    # Path constraints on every visited state (after the start) and every pre-reset phase end.
+    h_viol_samples = np.zeros((B, K))
+    h_viol_ends = np.zeros((B, P))
+    if ocp.nh:
+        params = ocp.parameter_values[np.arange(1, K + 1) % N]
+        xs = traj.x[:, 1:].reshape(-1, ocp.nx)
+        finite = np.isfinite(xs).all(axis=1)
+        h = np.full((xs.shape[0], ocp.nh), np.nan)
+        h[finite] = _map(ocp, "path_constraints", xs[finite], np.tile(params, (B, 1))[finite])
+        h_viol_samples = np.nan_to_num(_violation(h, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, K))
+        ends = traj.phase_end.reshape(-1, ocp.nx)
+        finite = np.isfinite(ends).all(axis=1)
+        he = np.full((ends.shape[0], ocp.nh), np.nan)
+        he[finite] = _map(ocp, "path_constraints", ends[finite], np.tile(ocp.parameter(N), (int(finite.sum()), 1)))
+        h_viol_ends = np.nan_to_num(_violation(he, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, P))
+    # Violations are reported for completed rollouts; a diverged one is counted in success_rate.
+    h_viol_samples *= ok[:, None]
+    h_viol_ends *= ok[:, None]
+    phase_viol = np.maximum(h_viol_samples.reshape(B, P, N).max(axis=2), h_viol_ends)
+    completed = np.isfinite(traj.phase_end).all(axis=2) & ok[:, None]
+
+    times = traj.call_time[traj.call_time > 0]
+    pct = (lambda q: float(np.percentile(times, q))) if times.size else (lambda q: None)
+    starts = traj.phase_start[ok].reshape(-1, ocp.nx)
+    ends = traj.phase_end[ok].reshape(-1, ocp.nx)
+    statuses = traj.statuses()
+    n_calls = sum(statuses.values())
+    plain = statuses.get(str(Status.SOLVED), 0) + statuses.get(str(Status.SOLVED_INACCURATE), 0)
+
+    def per_state(values: np.ndarray, fn: Any) -> list[float] | None:
+        return [float(v) for v in fn(values, axis=0)] if values.shape[0] else None
+
+    return {
+        "controller": traj.controller_name,
+        "n_rollouts": int(B),
+        "n_phases": int(P),
+        "noise_scale": float(traj.noise_scale),
+        "seed": traj.seed,
+        "success_rate": float(ok.mean()),
+        "cost_mean": _stat(total[ok]),
+        "cost_std": float(np.std(total[ok])) if ok.any() else None,
+        "cost": [float(c) if np.isfinite(c) else None for c in total],
+        "cost_per_phase_mean": [_stat(per_phase[ok, p]) for p in range(P)],
+        "max_control_violation": float(u_viol.max(initial=0.0)),
+        "control_violation_count": int((u_viol > VIOLATION_TOLERANCE).sum()),
+        "max_state_violation": float(max(h_viol_samples.max(initial=0.0), h_viol_ends.max(initial=0.0))),
+        "state_violation_count": int((h_viol_samples > VIOLATION_TOLERANCE).sum()),
+        "state_violation_phase_rate": float((phase_viol[completed] > VIOLATION_TOLERANCE).mean())
+        if completed.any()
+        else 0.0,
+        "state_names": list(ocp.state_names),
+        "phase_start_mean": per_state(starts, np.mean),
+        "phase_start_std": per_state(starts, np.std),
+        "phase_end_mean": per_state(ends, np.mean),
+        "phase_end_std": per_state(ends, np.std),
+        "call_time_median": pct(50),
+        "call_time_p95": pct(95),
+        "call_time_p99": pct(99),
+        "call_time_max": float(times.max()) if times.size else None,
+        "call_time_mean": float(times.mean()) if times.size else None,
+        "statuses": statuses,
+        "fallback_rate": float(1.0 - plain / n_calls) if n_calls else 0.0,
+        "failures": sorted({f for f in traj.failure if f}),
+    }

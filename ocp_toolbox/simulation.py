@@ -1,0 +1,326 @@
+"""One closed-loop simulator for every backend.
+
+:func:`simulate` drives any :class:`~ocp_toolbox.solver.Controller` through phases of an
+OCP: the OCP's own discrete model plus Euler-Maruyama noise from its diffusion, the reset
+map at each phase end, one start state or a batch. The noise of rollout ``b`` comes from
+``(seed, b)`` alone, so two controllers simulated with the same seed face the same draws,
+and the first rollouts of a large batch are those of a small one.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import InvalidInputError
+from .problem import OCP
+from .solver import Controller
+from .status import Status
+
+__all__ = ["Trajectory", "simulate", "draw_noise"]
+
+
+@dataclass
+class Trajectory:
+    """Batched closed-loop rollouts (``B`` rollouts, ``P`` phases of ``N`` samples, ``K = P N``).
+
+    Attributes
+    ----------
+    x : ndarray, shape (B, K + 1, nx)
+        States in the problem's frame: ``x[:, k]`` is in the frame of phase ``k // N``
+        (after the reset at phase starts, so ``x[:, K]`` is the start of the next phase).
+    u : ndarray, shape (B, K, nu)
+        Controls as applied (clipped to the control box when ``clip_controls``).
+    u_requested : ndarray, shape (B, K, nu)
+        Controls as the controller returned them.
+    success : ndarray of bool, shape (B,)
+        Rollout completed: no controller failure, no divergence.
+    call_time : ndarray, shape (K,)
+        Wall time of each controller call in seconds (for per-rollout calls, the mean over rollouts).
+    phase_start, phase_end : ndarray, shape (B, P, nx)
+        State at each phase's first sample, and at its end before the reset.
+    frame_offset : ndarray, shape (B, P + 1, nx)
+        Accumulated ``x_before_reset - x_after_reset``: for a translation reset (a footstep),
+        the origin of phase ``p``'s frame in the world frame. ``world = x + frame_offset``.
+    status : ndarray of int, shape (B, K)
+        :attr:`Status.code` of each controller call (see :meth:`statuses`).
+    failed_at : ndarray of int, shape (B,)
+        Sample index where a rollout failed, -1 if it did not.
+    failure : list of str or None
+        Why each rollout failed.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    u_requested: np.ndarray
+    success: np.ndarray
+    call_time: np.ndarray
+    phase_start: np.ndarray
+    phase_end: np.ndarray
+    frame_offset: np.ndarray
+    status: np.ndarray
+    failed_at: np.ndarray
+    failure: list[str | None]
+    n_phases: int
+    phase_length: int
+    dt: float
+    noise_scale: float
+    seed: int | None
+    controller_name: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        """Number of rollouts ``B``."""
+        return self.x.shape[0]
+
+    @property
+    def n_samples(self) -> int:
+        """Number of control samples ``K``."""
+        return self.u.shape[1]
+
+    def world_states(self) -> np.ndarray:
+        """States in the world frame, ``x + frame_offset`` of each sample's phase, ``(B, K + 1, nx)``."""
+        phase = np.minimum(np.arange(self.x.shape[1]) // self.phase_length, self.frame_offset.shape[1] - 1)
+        return self.x + self.frame_offset[:, phase]
+
+    def statuses(self) -> dict[str, int]:
+        """How many controller calls ended in each :class:`Status`."""
+        codes, counts = np.unique(self.status, return_counts=True)
+        return {str(Status.from_code(c)): int(n) for c, n in zip(codes, counts) if c >= 0}
+
+
+def draw_noise(seed: int | None, batch: int, n_samples: int, n_channels: int) -> np.ndarray:
+    """Standard normal draws ``(batch, n_samples, n_channels)``; rollout ``b`` uses the stream ``(seed, b)``."""
+    if seed is None:
+        rng = np.random.default_rng()
+        return rng.standard_normal((batch, n_samples, n_channels))
+    return np.stack(
+        [np.random.default_rng([int(seed), b]).standard_normal((n_samples, n_channels)) for b in range(batch)]
+    )
+
+
+def _model(ocp: OCP) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """Batched numpy versions of the OCP's discrete step and reset."""
+    if ocp.has_affine_dynamics:
+        m = ocp.affine_dynamics()
+        At, Bt, c = m.A.T.copy(), m.B.T.copy(), m.c
+
+        def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+            return x @ At + u @ Bt + c
+
+    else:
+        stepper = ocp.step
+
+        def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+            return np.array(stepper.map(x.shape[0])(x.T, u.T)).T
+
+    if ocp.has_affine_reset:
+        r = ocp.affine_reset()
+        St, s = r.A.T.copy(), r.c
+
+        def reset(x: np.ndarray) -> np.ndarray:
+            return x @ St + s
+
+    else:
+        resetter = ocp.reset
+
+        def reset(x: np.ndarray) -> np.ndarray:
+            return np.array(resetter.map(x.shape[0])(x.T)).T
+
+    return step, reset
+
+
+def simulate(
+    ocp: OCP,
+    controller: Controller,
+    x0: Any,
+    n_phases: int = 1,
+    noise_scale: float = 0.0,
+    seed: int | None = 0,
+    *,
+    noise: np.ndarray | None = None,
+    clip_controls: bool = True,
+    divergence_bound: float = 100.0,
+    batched: bool = True,
+    progress: bool = False,
+) -> Trajectory:
+    """Run ``controller`` in closed loop on ``ocp``.
+
+    Parameters
+    ----------
+    ocp : OCP
+    controller : Controller
+        Called as ``controller(x, k)`` with ``x`` the batch ``(B, nx)`` (or one state per
+        call with ``batched=False``) and ``k`` the global sample index; ``reset()`` first.
+    x0 : array_like, shape (nx,) or (B, nx)
+        Start state(s), at the start of phase 0.
+    n_phases : int
+        Number of phases to simulate.
+    noise_scale : float
+        Multiplies the OCP's diffusion (0: the noiseless system).
+    seed : int or None
+        Seed of the noise; rollout ``b`` draws from the stream ``(seed, b)``.
+    noise : ndarray, shape (B, K, nw), optional
+        Standard normal draws to use instead of ``seed`` (scaled by ``sqrt(dt)`` here).
+    clip_controls : bool
+        Apply controls clipped to the OCP's control box (a CoP cannot leave the foot); the
+        requested controls are kept in ``u_requested``.
+    divergence_bound : float
+        A rollout whose state leaves ``|x_i| <= divergence_bound`` is marked failed and stopped.
+    batched : bool
+        One controller call per sample on the whole batch (default), or a deep copy of the
+        controller per rollout called on single states (isolates failures and per-rollout state;
+        ``call_time`` is then the mean single-state call time).
+    progress : bool
+        Show a progress bar over samples.
+
+    Returns
+    -------
+    Trajectory
+    """
+    if not isinstance(ocp, OCP):
+        raise InvalidInputError(f"simulate expects an ocp_toolbox.OCP; got {type(ocp).__name__}.")
+    if not callable(controller):
+        raise InvalidInputError(
+            f"controller must be callable as controller(x, k); got {type(controller).__name__}. "
+            "Use e.g. ot.make_solver('lqr', ocp).controller()."
+        )
+    X0 = ocp.check_state(x0, batch=True)
+    X0 = X0.reshape(1, -1) if X0.ndim == 1 else X0
+    if isinstance(n_phases, bool) or not isinstance(n_phases, (int, np.integer)) or n_phases < 1:
+        raise InvalidInputError(f"n_phases must be a positive integer; got {n_phases!r}.")
+    if not np.isfinite(noise_scale) or noise_scale < 0:
+        raise InvalidInputError(f"noise_scale must be a non-negative number; got {noise_scale!r}.")
+    B, nx, nu, N = X0.shape[0], ocp.nx, ocp.nu, ocp.N
+    P = int(n_phases)
+    K = P * N
+    sigma = ocp.diffusion * float(noise_scale) * np.sqrt(ocp.dt)
+    if noise is not None:
+        noise = np.asarray(noise, dtype=float)
+        if noise.shape != (B, K, ocp.nw):
+            raise InvalidInputError(f"noise must have shape (B, K, nw) = {(B, K, ocp.nw)}; got {noise.shape}.")
+    elif noise_scale > 0 and np.any(sigma):
+        noise = draw_noise(seed, B, K, ocp.nw)
+    step, reset = _model(ocp)
+
+    x = np.full((B, K + 1, nx), np.nan)
+    u_app = np.full((B, K, nu), np.nan)
+    u_req = np.full((B, K, nu), np.nan)
+    status = np.full((B, K), -1, dtype=np.int16)
+    call_time = np.zeros(K)
+    phase_start = np.full((B, P, nx), np.nan)
+    phase_end = np.full((B, P, nx), np.nan)
+    offset = np.zeros((B, P + 1, nx))
+    failed_at = np.full(B, -1)
+    failure: list[str | None] = [None] * B
+    active = np.ones(B, dtype=bool)
+
+    controllers = [copy.deepcopy(controller) for _ in range(B)] if not batched else [controller]
+    for c in controllers:
+        if hasattr(c, "reset"):
+            c.reset()
+
+    def fail(rows: np.ndarray, k: int, why: str) -> None:
+        for b in np.flatnonzero(rows):
+            if active[b]:
+                active[b] = False
+                failed_at[b] = k
+                failure[b] = why
+
+    current = X0.copy()
+    x[:, 0] = current
+    iterator: Any = range(K)
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(iterator, desc=f"simulate {type(controller).__name__}", unit="sample", leave=False)
+    solved = Status.SOLVED.code
+    for k in iterator:
+        if not active.any():
+            break
+        if k % N == 0:
+            phase_start[active, k // N] = current[active]
+        # Failed rows keep their last finite state, so batched controllers keep row identities.
+        if batched:
+            t0 = time.perf_counter()
+            try:
+                out = np.asarray(controller(current, k), dtype=float)
+            except Exception as exc:  # a faulty controller fails its rollouts, not the run
+                call_time[k] = time.perf_counter() - t0
+                fail(active.copy(), k, f"controller raised {type(exc).__name__}: {exc}")
+                break
+            call_time[k] = time.perf_counter() - t0
+            if out.shape != (B, nu):
+                fail(active.copy(), k, f"controller returned shape {out.shape}, expected {(B, nu)}")
+                break
+            codes = getattr(controller, "last_status", ())
+            status[:, k] = [s.code for s in codes] if len(codes) == B else solved
+        else:
+            out = np.full((B, nu), np.nan)
+            times = []
+            for b in np.flatnonzero(active):
+                t0 = time.perf_counter()
+                try:
+                    ub = np.asarray(controllers[b](current[b], k), dtype=float)
+                except Exception as exc:
+                    times.append(time.perf_counter() - t0)
+                    fail(np.eye(B, dtype=bool)[b], k, f"controller raised {type(exc).__name__}: {exc}")
+                    continue
+                times.append(time.perf_counter() - t0)
+                if ub.shape != (nu,):
+                    fail(np.eye(B, dtype=bool)[b], k, f"controller returned shape {ub.shape}, expected {(nu,)}")
+                    continue
+                out[b] = ub
+                codes = getattr(controllers[b], "last_status", ())
+                status[b, k] = codes[0].code if len(codes) == 1 else solved
+            call_time[k] = float(np.mean(times)) if times else 0.0
+        bad = active & ~np.isfinite(out).all(axis=1)
+        fail(bad, k, "controller returned a non-finite control")
+        if not active.any():
+            break
+        u_req[active, k] = out[active]
+        applied = np.clip(out, ocp.u_lb, ocp.u_ub) if clip_controls else out
+        u_app[active, k] = applied[active]
+        nxt = current.copy()
+        rows = np.flatnonzero(active)
+        moved = step(current[rows], applied[rows])
+        if noise is not None:
+            moved = moved + noise[rows, k] @ sigma.T
+        if (k + 1) % N == 0:
+            p = k // N
+            phase_end[rows, p] = moved
+            after = reset(moved)
+            offset[rows, p + 1] = offset[rows, p] + (moved - after)
+            moved = after
+        nxt[rows] = moved
+        diverged = np.zeros(B, dtype=bool)
+        diverged[rows] = ~(np.abs(moved) <= divergence_bound).all(axis=1)
+        x[rows, k + 1] = moved
+        fail(diverged, k + 1, f"state left |x| <= {divergence_bound:g} (diverged)")
+        current = np.where(active[:, None], nxt, current)
+
+    return Trajectory(
+        x=x,
+        u=u_app,
+        u_requested=u_req,
+        success=active.copy(),
+        call_time=call_time,
+        phase_start=phase_start,
+        phase_end=phase_end,
+        frame_offset=offset,
+        status=status,
+        failed_at=failed_at,
+        failure=failure,
+        n_phases=P,
+        phase_length=N,
+        dt=ocp.dt,
+        noise_scale=float(noise_scale),
+        seed=seed,
+        controller_name=getattr(controller, "name", type(controller).__name__),
+    )
