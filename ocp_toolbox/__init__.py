@@ -19,9 +19,9 @@ from .errors import (
     UnknownSolverError,
     UnsupportedProblemError,
 )
+from .evaluation import evaluate, rollout_costs
 from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
 from .registry import available_solvers, make_solver, register_solver, solver_class
-from .evaluation import evaluate, rollout_costs
 from .simulation import Trajectory, draw_noise, simulate
 from .solver import Controller, RecedingHorizonController, Solution, Solver, safe_control
 from .status import Status

@@ -369,11 +369,10 @@ class OCP:
                 f"{what} uses symbol(s) [{free}] that are not among its allowed inputs ({allowed_names}); "
                 "declare them as states, controls or parameters, or replace them by numbers."
             )
-        for i in range(expr.nnz()):
-            el = expr.nz[i]
-            if el.is_constant() and not np.isfinite(float(el)):
+        for k in range(probe.n_instructions()):
+            if probe.instruction_id(k) == ca.OP_CONST and not np.isfinite(probe.instruction_constant(k)):
                 raise ProblemDefinitionError(
-                    f"{what} contains a non-finite constant ({float(el)}); use finite numbers."
+                    f"{what} contains a non-finite constant ({probe.instruction_constant(k)}); use finite numbers."
                 )
         return expr
 

@@ -7,7 +7,7 @@ import importlib
 from importlib.metadata import entry_points
 from typing import Any
 
-from .errors import OCPToolboxError, UnknownSolverError
+from .errors import SolverOptionError, UnknownSolverError
 from .problem import OCP
 from .solver import Solver
 
@@ -114,10 +114,9 @@ def make_solver(name: str, ocp: OCP, **options: Any) -> Solver:
     cls = solver_class(name)
     try:
         return cls(ocp, **options)
-    except OCPToolboxError:
-        raise
     except TypeError as exc:
-        # A wrong keyword reaching a backend's signature: say it in the toolbox's own terms.
-        from .errors import SolverOptionError
-
-        raise SolverOptionError(f"{name}: {exc}") from exc
+        # Only a wrong keyword at the backend's signature is the caller's option error; other
+        # TypeErrors are bugs and propagate unchanged.
+        if "unexpected keyword argument" not in str(exc):
+            raise
+        raise SolverOptionError(f"{name}: {exc}; see help(ot.solver_class({name!r})) for its options.") from exc

@@ -39,18 +39,27 @@ class LinearQuadraticData:
         ``x+ = S x + s`` (in ``A`` and ``c``).
     running, terminal : QuadraticCost
         Running cost *rate* in ``[x; u]`` and terminal cost in ``x``.
-    path_jacobian : casadi.Function
-        ``p -> dh/dx`` (``(nh, nx)``), constant in ``x``.
-    path_offset : casadi.Function
-        ``p -> h(0, p)``.
+    running_linear, running_constant : ndarray
+        Per phase sample ``i = 0..N``: linear term ``(N + 1, nx + nu)`` and constant ``(N + 1,)``
+        of the running cost rate.
+    terminal_linear, terminal_constant : ndarray
+        The same for the terminal cost, ``(N + 1, nx)`` and ``(N + 1,)``.
+    path_jacobian : ndarray, shape (N + 1, nh, nx)
+        ``dh/dx`` per phase sample (constant in ``x``).
+    path_offset : ndarray, shape (N + 1, nh)
+        ``h(0, p)`` per phase sample.
     """
 
     dynamics: AffineModel
     reset: AffineModel
     running: QuadraticCost
     terminal: QuadraticCost
-    path_jacobian: ca.Function
-    path_offset: ca.Function
+    running_linear: np.ndarray
+    running_constant: np.ndarray
+    terminal_linear: np.ndarray
+    terminal_constant: np.ndarray
+    path_jacobian: np.ndarray
+    path_offset: np.ndarray
 
 
 def linear_quadratic_data(ocp: OCP, who: str) -> LinearQuadraticData:
@@ -73,9 +82,24 @@ def linear_quadratic_data(ocp: OCP, who: str) -> LinearQuadraticData:
             f"h(x, p) of {ocp.name!r} is nonlinear in x; use 'ipopt-ms' for nonlinear constraints."
         )
     zero = ca.DM.zeros(ocp.nx)
-    path_jacobian = ca.Function("dh_dx", [ocp.p], [ca.substitute(jac, ocp.x, zero)])
-    path_offset = ca.Function("h0", [ocp.p], [ca.substitute(ocp.path_expr, ocp.x, zero)])
-    return LinearQuadraticData(dynamics, reset, running, terminal, path_jacobian, path_offset)
+    path = ca.Function(
+        "h_affine", [ocp.p], [ca.substitute(jac, ocp.x, zero), ca.substitute(ocp.path_expr, ocp.x, zero)]
+    )
+    rows = range(ocp.N + 1)
+    params = [ocp.parameter(i) for i in rows]
+    paths = [path(p) for p in params]
+    return LinearQuadraticData(
+        dynamics=dynamics,
+        reset=reset,
+        running=running,
+        terminal=terminal,
+        running_linear=np.array([np.array(running.linear(p), dtype=float).reshape(-1) for p in params]),
+        running_constant=np.array([float(running.constant(p)) for p in params]),
+        terminal_linear=np.array([np.array(terminal.linear(p), dtype=float).reshape(-1) for p in params]),
+        terminal_constant=np.array([float(terminal.constant(p)) for p in params]),
+        path_jacobian=np.array([np.array(J, dtype=float).reshape(ocp.nh, ocp.nx) for J, _ in paths]),
+        path_offset=np.array([np.array(h0, dtype=float).reshape(ocp.nh) for _, h0 in paths]),
+    )
 
 
 @dataclass(frozen=True)
@@ -174,12 +198,12 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
     Hn = data.terminal.hessian
 
     def running(i: int) -> tuple[np.ndarray, float]:
-        p = ocp.parameter(i)
-        return dt * np.array(data.running.linear(p)).reshape(-1), dt * float(data.running.constant(p))
+        return dt * data.running_linear[i], dt * float(data.running_constant[i])
 
     def terminal(i: int) -> tuple[np.ndarray, float]:
-        p = ocp.parameter(i)
-        return np.array(data.terminal.linear(p)).reshape(-1), float(data.terminal.constant(p))
+        return data.terminal_linear[i], float(data.terminal_constant[i])
+
+    keep = np.isfinite(ocp.h_lb) | np.isfinite(ocp.h_ub)
 
     M = np.zeros((d, d))
     T = np.zeros((nx, d))
@@ -203,11 +227,8 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
         states.append(T)
         if ocp.nh:
             i_next = int(layout.sample[j + 1]) if j + 1 < H else layout.final_sample
-            p = ocp.parameter(i_next)
-            J = np.array(data.path_jacobian(p), dtype=float).reshape(ocp.nh, nx)
-            h0 = np.array(data.path_offset(p), dtype=float).reshape(-1)
-            G = J @ T
-            keep = np.isfinite(ocp.h_lb) | np.isfinite(ocp.h_ub)
+            G = data.path_jacobian[i_next] @ T
+            h0 = data.path_offset[i_next]
             rows_C.append(G[keep, nx : nx + n])
             rows_x.append(G[keep, :nx])
             rows_l.append((ocp.h_lb - h0 - G[:, -1])[keep])

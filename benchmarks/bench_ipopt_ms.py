@@ -1,0 +1,100 @@
+"""Closed-loop timing of the ``ipopt-ms`` backend on the LIPM walking problem.
+
+Runs the receding-horizon controller (horizon 60 by default, crossing one phase reset)
+for 140 steps (4 footsteps) from the nominal start, noiseless, once started cold at every
+call and once warm started from the shifted previous plan (primal and dual), and prints
+the wall time per control call (median, p95, max) and IPOPT's iteration counts. The NLPs
+of every phase offset are built before the clock starts (their build time is printed).
+
+The loop is a plain one (``x+ = step(x, u)``, the reset at each phase end), independent of
+the toolbox's shared simulator. Timings on a shared machine are noisy: repeat a run before
+reading much into a difference of a few tenths of a millisecond.
+
+Usage::
+
+    python benchmarks/bench_ipopt_ms.py [--horizon 60] [--steps 140] [--v-min 1.0] [--cop-limit 0.075]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import ocp_toolbox as ot
+from problems import lipm
+
+
+def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int, warm: bool) -> dict[str, np.ndarray]:
+    """Run the receding-horizon controller for ``steps`` samples with a plain loop.
+
+    Returns
+    -------
+    dict
+        ``time`` (s per call), ``iterations``, ``status`` (strings), ``x`` (states) and ``u``.
+    """
+    ocp = solver.ocp
+    ctrl = solver.controller(warm_start=warm)
+    ctrl.reset()
+    x = np.array(x0, dtype=float)
+    times, iters, statuses, xs, us = [], [], [], [x.copy()], []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        u = ctrl(x, k)
+        times.append(time.perf_counter() - t0)
+        sols = ctrl.last_solutions
+        iters.append(sols[0].stats.get("iterations", -1) if sols else -1)
+        statuses.append(str(ctrl.last_status[0]))
+        x = np.array(ocp.step(x, u)).reshape(-1)
+        if k % ocp.N == ocp.N - 1:
+            x = np.array(ocp.reset(x)).reshape(-1)
+        xs.append(x.copy())
+        us.append(np.asarray(u, dtype=float).copy())
+    return {
+        "time": np.array(times),
+        "iterations": np.array(iters),
+        "status": np.array(statuses),
+        "x": np.array(xs),
+        "u": np.array(us),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the benchmark table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--horizon", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=140)
+    parser.add_argument("--cop-limit", type=float, default=0.075, help="CoP box half-width (inf for none)")
+    parser.add_argument("--v-min", type=float, default=None, help="velocity constraint (default none)")
+    parser.add_argument("--repeats", type=int, default=1, help="run each mode this many times, report all calls")
+    args = parser.parse_args(argv)
+
+    ocp = lipm.walking_ocp(cop_limit=args.cop_limit, v_min=args.v_min)
+    solver = ot.make_solver("ipopt-ms", ocp, horizon=args.horizon)
+    t0 = time.perf_counter()
+    layouts = solver.prepare()
+    build = time.perf_counter() - t0
+    print(
+        f"ipopt-ms on {ocp.name}: horizon {args.horizon}, {args.steps} steps, CoP box +-{args.cop_limit:g}, "
+        f"v_min {args.v_min}, linear-quadratic={solver.linear_quadratic}"
+    )
+    print(f"built {layouts} layouts (cold + warm NLP each) in {build:.2f} s")
+    print(f"{'mode':<6} {'median ms':>10} {'p95 ms':>8} {'max ms':>8} {'iter median':>12} {'iter max':>9} statuses")
+    for warm in (False, True):
+        runs = [closed_loop(solver, ocp.initial_state, args.steps, warm) for _ in range(args.repeats)]
+        t = np.concatenate([r["time"] for r in runs]) * 1e3
+        it = np.concatenate([r["iterations"] for r in runs])
+        st = np.concatenate([r["status"] for r in runs])
+        names, counts = np.unique(st, return_counts=True)
+        summary = ", ".join(f"{n}: {c}" for n, c in zip(names, counts))
+        print(
+            f"{'warm' if warm else 'cold':<6} {np.median(t):>10.2f} {np.percentile(t, 95):>8.2f} {t.max():>8.2f} "
+            f"{np.median(it):>12.0f} {it.max():>9d} {summary}"
+        )
+    print("(wall time per controller call, including the solution's simulation; shared CPU: timings are noisy)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,290 @@
+"""Training of the deep FBSDE policy: sampled stochastic rollouts of one phase, two losses.
+
+Forward and value processes (DESIGN.md section 4), on the OCP's discrete model::
+
+    x_{k+1} = F(x_k, u_k) + s Sigma dW_k,          dW_k ~ N(0, dt I)
+    u_k     = clip(-1/2 R^{-1} G(x_k)^T Vx_k, lb, ub)
+    y_{k+1} = y_k - l~(x_k, u_k) dt + Vx_k^T s Sigma dW_k,    y_0 = V(x_0)
+
+with ``s`` the training noise level and ``l~`` the running cost plus the adaptively
+weighted path-constraint penalty. Losses:
+
+``loss="cost"`` (default)
+    ``E[J] + value_weight * E|y_N - g~(x_N)|^2`` with ``J`` the realised cost of the rollout,
+    differentiated through the simulated dynamics. The first term drives the policy to the
+    optimum directly; the second keeps ``y`` (hence ``V(x0)``) a consistent value estimate.
+``loss="paper"``
+    The seed paper's ``E|g~(x_N) - y_N|^2 + lambda1 E|reset(x_N) - x_0|^2 + lambda2 |theta|^2``
+    (periodicity read through the reset map).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ocp_toolbox.problem import OCP
+
+from .model import TorchProblem
+from .network import FBSDENetwork
+
+__all__ = ["Rollout", "rollout", "train_network", "calibrate"]
+
+
+@dataclass
+class Rollout:
+    """Tensors of one batch of simulated phases."""
+
+    x: torch.Tensor  # (B, N + 1, nx)
+    u: torch.Tensor  # (B, N, nu)
+    Vx: torch.Tensor  # (B, N, nx)
+    y0: torch.Tensor  # (B,)
+    yN: torch.Tensor  # (B,)
+    cost: torch.Tensor  # (B,) realised cost incl. penalty and terminal cost
+    plain_cost: torch.Tensor  # (B,) realised OCP cost (no penalty)
+    terminal: torch.Tensor  # (B,) terminal cost incl. terminal penalty
+    worst_violation: torch.Tensor  # (B,) largest path-constraint violation over the phase
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def rollout(
+    net: FBSDENetwork,
+    prob: TorchProblem,
+    x0: torch.Tensor,
+    dW: torch.Tensor | None,
+    noise_level: float,
+    penalty_weight: float = 0.0,
+    margin: float = 0.0,
+    detach_value: bool = False,
+) -> Rollout:
+    """Simulate one phase from ``x0`` with the network's policy (differentiable).
+
+    Only the forward process is sequential; the running costs, the penalty and the value
+    process are evaluated afterwards on the stacked trajectory (the same sums, fewer ops).
+
+    Parameters
+    ----------
+    net : FBSDENetwork
+    prob : TorchProblem
+    x0 : Tensor, shape (B, nx)
+    dW : Tensor, shape (B, N, nw), optional
+        Brownian increments (``N(0, dt)``); ``None`` for a noiseless rollout.
+    noise_level : float
+        Multiplies the OCP's diffusion.
+    penalty_weight, margin : float
+        Weight of the squared path-constraint violation (added to the running cost rate and,
+        times ``dt``, to the terminal cost) and the tightening of the bounds it is measured against.
+    detach_value : bool
+        Build ``y_N`` from detached states and value gradients, so that a loss on it trains only ``V(x0)``.
+    """
+    N, dt = prob.N, prob.dt
+    x = x0
+    state = net.initial_hidden(x0)
+    noise = None
+    if dW is not None and noise_level:
+        noise = prob.noise(dW, noise_level)  # (B, N, nx)
+    xs, us, vxs = [x], [], []
+    for k in range(N):
+        Vx, state = net.step(x, k, state)
+        u = prob.control(x, Vx)
+        x = prob.step(x, u)
+        if noise is not None:
+            x = x + noise[:, k]
+        xs.append(x)
+        us.append(u)
+        vxs.append(Vx)
+    X = torch.stack(xs, 1)
+    U = torch.stack(us, 1)
+    V = torch.stack(vxs, 1)
+    rates = torch.stack([prob.running_cost(X[:, k], U[:, k], k) for k in range(N)], 1)  # (B, N)
+    plain = rates.sum(1) * dt
+    g = prob.terminal_cost(X[:, N])
+    plain = plain + g
+    worst = torch.zeros_like(g)
+    if prob.has_path:
+        sqs, ws = zip(*(prob.violation(X[:, k], k, margin) for k in range(N + 1)))
+        sq = torch.stack(sqs, 1)
+        worst = torch.stack(ws, 1).amax(1)
+        if penalty_weight:
+            rates = rates + penalty_weight * sq[:, :N]
+            g = g + penalty_weight * sq[:, N] * dt
+    J = rates.sum(1) * dt + g
+    y0 = net.value(x0)
+    if detach_value:
+        yN = y0 - (J - g).detach()
+        if noise is not None:
+            yN = yN + (V.detach() * noise).sum((1, 2))
+        gN = g.detach()
+    else:
+        yN = y0 - (J - g)
+        if noise is not None:
+            yN = yN + (V * noise).sum((1, 2))
+        gN = g
+    return Rollout(X, U, V, y0, yN, J, plain, gN, worst)
+
+
+def calibrate(net: FBSDENetwork, ocp: OCP, prob: TorchProblem, batch: int, noise_level: float, rng: Any) -> None:
+    """Set the network's input normalisation and value scale from a pilot rollout of the untrained policy.
+
+    Generic: state mean and spread over all samples of a noisy phase from sampled starts
+    (spread floored so constant states do not blow up), and the value offset/scale from the
+    spread of the pilot's terminal-plus-running costs.
+    """
+    x0 = prob.tensor(ocp.sample_initial_states(batch, rng))
+    gen = torch.Generator(device=prob.device).manual_seed(int(rng.integers(2**31)))
+    dW = torch.randn(batch, prob.N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device) * math.sqrt(prob.dt)
+    with torch.no_grad():
+        r = rollout(net, prob, x0, dW, noise_level)
+        X = r.x.reshape(-1, prob.nx)
+        mean = X.mean(0)
+        std = X.std(0)
+        floor = 1e-3 * torch.clamp(std.max(), min=1.0)
+        std = torch.where(std > floor, std, torch.ones_like(std))
+        net.x_mean.copy_(mean)
+        net.x_scale.copy_(std)
+        cost = r.plain_cost[torch.isfinite(r.plain_cost)]
+        scale = float(cost.median()) if cost.numel() else 1.0
+        scale = scale if math.isfinite(scale) and scale > 0 else 1.0
+        # The pilot policy is poor, so its cost overstates the value: start the offset at a fraction of it.
+        net.value_offset.fill_(0.0)
+        net.value_scale.fill_(scale)
+
+
+def _lr_factor(it: int, iterations: int, schedule: str, min_factor: float) -> float:
+    if schedule == "constant" or iterations <= 1:
+        return 1.0
+    frac = it / (iterations - 1)
+    return min_factor + (1.0 - min_factor) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+def train_network(
+    net: FBSDENetwork,
+    ocp: OCP,
+    prob: TorchProblem,
+    opts: dict[str, Any],
+    *,
+    iterations: int,
+    batch_size: int,
+    seed: int,
+    progress: bool = True,
+    callback: Callable[[int, dict[str, float]], None] | None = None,
+) -> dict[str, list[float]]:
+    """Train ``net`` in place; returns the history (one entry per logged iteration).
+
+    ``opts`` holds the solver options (loss, weights, learning rate, penalty schedule, ...).
+    """
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator(device=prob.device).manual_seed(int(seed))
+    noise_level = float(opts["train_noise"])
+    loss_kind = opts["loss"]
+    lam1 = opts["periodicity_weight"]
+    if lam1 is None:
+        lam1 = 1.0 if loss_kind == "paper" else 0.0
+    lam2 = float(opts["weight_decay"])
+    vw = float(opts["value_weight"])
+    margin = float(opts["constraint_margin"])
+    penalty = float(opts["penalty_weight"]) if prob.has_path else 0.0
+    spread = float(opts["spread_scale"])
+    base = np.asarray(ocp.initial_state, dtype=float)
+
+    params = list(net.parameters())
+    optim = torch.optim.Adam(params, lr=float(opts["lr"]))
+    history: dict[str, list[float]] = {
+        k: []
+        for k in (
+            "iteration",
+            "loss",
+            "cost",
+            "value_mismatch",
+            "periodicity",
+            "violation",
+            "penalty_weight",
+            "lr",
+            "time",
+        )
+    }
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=iterations, desc=f"fbsde[{loss_kind}]", unit="it", leave=False)
+    t0 = time.perf_counter()
+    log_every = max(1, int(opts["log_every"]))
+    viol_acc: list[float] = []
+    N = prob.N
+    try:
+        for it in range(iterations):
+            factor = _lr_factor(it, iterations, opts["lr_schedule"], float(opts["lr_min_factor"]))
+            for group in optim.param_groups:
+                group["lr"] = float(opts["lr"]) * factor
+            starts = ocp.sample_initial_states(batch_size, rng)
+            if spread != 1.0:
+                starts = base + spread * (starts - base)
+            x0 = prob.tensor(starts)
+            dW = torch.randn(batch_size, N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device)
+            dW = dW * math.sqrt(prob.dt)
+            r = rollout(net, prob, x0, dW, noise_level, penalty, margin, opts["value_grad"] == "value")
+            mismatch = ((r.yN - r.terminal) ** 2).mean()
+            period = ((prob.reset(r.x[:, -1]) - x0) ** 2).sum(-1).mean()
+            if loss_kind == "paper":
+                loss = mismatch + lam1 * period
+            else:
+                loss = r.cost.mean() + vw * mismatch + (lam1 * period if lam1 else 0.0)
+            if lam2:
+                loss = loss + lam2 * sum((p**2).sum() for p in params)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            if opts["grad_clip"]:
+                torch.nn.utils.clip_grad_norm_(params, float(opts["grad_clip"]))
+            optim.step()
+
+            worst = float(r.worst_violation.mean()) if prob.has_path else 0.0
+            viol_acc.append(worst)
+            if prob.has_path and opts["penalty_adapt"] and (it + 1) % int(opts["penalty_every"]) == 0:
+                if float(np.mean(viol_acc)) > float(opts["penalty_tol"]):
+                    penalty = min(penalty * float(opts["penalty_growth"]), float(opts["penalty_max"]))
+                viol_acc = []
+            if it % log_every == 0 or it == iterations - 1:
+                row = {
+                    "iteration": it,
+                    "loss": float(loss.detach()),
+                    "cost": float(r.plain_cost.detach().mean()),
+                    "value_mismatch": float(mismatch),
+                    "periodicity": float(period),
+                    "violation": worst,
+                    "penalty_weight": penalty,
+                    "lr": float(opts["lr"]) * factor,
+                    "time": time.perf_counter() - t0,
+                }
+                for key, value in row.items():
+                    history[key].append(value)
+                if callback is not None:
+                    callback(it, row)
+                if bar is not None:
+                    post = {
+                        "loss": f"{row['loss']:.4g}",
+                        "J": f"{row['cost']:.4g}",
+                        "|y-g|2": f"{row['value_mismatch']:.3g}",
+                    }
+                    if loss_kind == "paper" or lam1:
+                        post["period"] = f"{row['period'] if 'period' in row else row['periodicity']:.3g}"
+                    if prob.has_path:
+                        post["viol"] = f"{worst:.3g}"
+                        post["w"] = f"{penalty:.3g}"
+                    bar.set_postfix(post, refresh=False)
+            if bar is not None:
+                bar.update(1)
+            if not math.isfinite(float(loss.detach())):
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    history["final_penalty_weight"] = [penalty]
+    history["wall_time"] = [time.perf_counter() - t0]
+    return history

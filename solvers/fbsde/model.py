@@ -1,0 +1,195 @@
+"""The OCP as the FBSDE learner sees it: batched torch callables built from the problem's CasADi functions.
+
+Everything comes from the :class:`~ocp_toolbox.problem.OCP`: the discrete step, running
+and terminal costs, path constraints, reset map and control-affine split go through the
+CasADi->torch bridge. Where the OCP reports the structure (affine step, quadratic costs,
+constant control matrix) the same quantities are evaluated as a few matrix products built
+from the OCP's own matrices (``evaluation="auto"``), which is several times faster for
+training; ``evaluation="bridge"`` forces the bridge everywhere. Both give the same numbers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import torch
+
+from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.problem import OCP
+from ocp_toolbox.torch_bridge import to_torch
+
+__all__ = ["TorchProblem", "check_fbsde_problem", "control_map"]
+
+_WHO = "fbsde"
+
+
+def control_map(ocp: OCP) -> tuple[ca.Function, bool]:
+    """``M(x) = -1/2 R^{-1} G(x)^T`` as a CasADi function, and whether it is constant.
+
+    The running cost is ``q(x, p) + u^T R u`` (no 1/2), so the unconstrained Hamiltonian
+    minimiser is ``u = M(x) Vx``; with diagonal ``R`` clipping it to the box is the exact
+    box-constrained minimiser.
+    """
+    _, G = ocp.control_affine(_WHO)
+    R = ocp.control_cost_matrix(_WHO)
+    Rinv = np.linalg.inv(0.5 * (R + R.T))
+    Gx = G(ocp.x)
+    M = -0.5 * ca.mtimes(ca.DM(Rinv), Gx.T)
+    fun = ca.Function("control_map", [ocp.x], [M], ["x"], ["M"])
+    return fun, not bool(ca.depends_on(M, ocp.x))
+
+
+def check_fbsde_problem(ocp: OCP) -> None:
+    """Refuse problems the FBSDE learner cannot take, saying which condition fails.
+
+    Raises
+    ------
+    UnsupportedProblemError
+        If the dynamics are not control-affine, the running cost is not ``q(x, p) + u^T R u``,
+        or the control channels ``G(x)`` are not in the range of the diffusion ``Sigma``.
+    """
+    _, G = ocp.control_affine(_WHO)
+    ocp.control_cost_matrix(_WHO)
+    sigma = np.asarray(ocp.diffusion, dtype=float)
+    probes = [ocp.initial_state] + list(ocp.sample_initial_states(4, 0))
+    proj = sigma @ np.linalg.pinv(sigma) if np.abs(sigma).max(initial=0.0) > 0 else np.zeros((ocp.nx, ocp.nx))
+    for x in probes:
+        Gx = np.array(G(x), dtype=float).reshape(ocp.nx, ocp.nu)
+        resid = Gx - proj @ Gx
+        scale = max(1.0, float(np.abs(Gx).max(initial=0.0)))
+        if np.abs(resid).max(initial=0.0) > 1e-9 * scale:
+            raise UnsupportedProblemError(
+                f"{_WHO} needs the control channels G(x) in the range of the diffusion Sigma (the deep FBSDE "
+                f"requires G = Sigma Gamma), but for {ocp.name!r} they are not"
+                + (" (the diffusion is zero)" if not proj.any() else "")
+                + "; give the OCP noise in the actuated channels (e.g. a positive noise_scale)."
+            )
+
+
+class TorchProblem:
+    """Batched, differentiable evaluation of one OCP's pieces for the learner and the torch controller.
+
+    Parameters
+    ----------
+    ocp : OCP
+    dtype : torch.dtype
+    device : torch.device or str
+    evaluation : {"auto", "bridge"}
+        ``auto`` uses matrix forms where the OCP reports the structure; ``bridge`` always the bridge.
+    """
+
+    def __init__(self, ocp: OCP, dtype: torch.dtype, device: Any, evaluation: str = "auto") -> None:
+        if evaluation not in ("auto", "bridge"):
+            raise SolverOptionError(f"{_WHO}: evaluation must be 'auto' or 'bridge'; got {evaluation!r}.")
+        self.ocp = ocp
+        self.dtype, self.device = dtype, torch.device(device)
+        self.nx, self.nu, self.N, self.dt = ocp.nx, ocp.nu, ocp.N, ocp.dt
+        t = self.tensor
+        self.params = t(ocp.parameter_values)  # (N + 1, np)
+        self.u_lb, self.u_ub = t(ocp.u_lb), t(ocp.u_ub)
+        self.bounded = bool(np.isfinite(ocp.u_lb).any() or np.isfinite(ocp.u_ub).any())
+        self.sigma = t(ocp.diffusion)  # (nx, nw)
+        self.nw = ocp.nw
+
+        M, self.constant_control_map = control_map(ocp)
+        if self.constant_control_map:
+            self.M = t(np.array(ca.evalf(M(ca.DM.zeros(ocp.nx))), dtype=float).reshape(ocp.nu, ocp.nx))
+        else:
+            self._M = to_torch(M)
+
+        fast = evaluation == "auto"
+        self.affine_step = fast and ocp.has_affine_dynamics
+        if self.affine_step:
+            model = ocp.affine_dynamics(_WHO)
+            self.A, self.B, self.c = t(model.A), t(model.B), t(model.c)
+        else:
+            self._step = to_torch(ocp.step)
+
+        self.quadratic_costs = False
+        if fast:
+            try:
+                run = ocp.quadratic_running_cost(_WHO, psd=False)
+                term = ocp.quadratic_terminal_cost(_WHO, psd=False)
+            except UnsupportedProblemError:
+                pass
+            else:
+                P = ocp.parameter_values
+                self.quadratic_costs = True
+                self.H_run = t(run.hessian)
+                self.h_run = t(np.array([np.array(run.linear(P[i])).reshape(-1) for i in range(ocp.N + 1)]))
+                self.c_run = t(np.array([float(run.constant(P[i])) for i in range(ocp.N + 1)]))
+                self.H_term = t(term.hessian)
+                self.h_term = t(np.array(term.linear(P[ocp.N])).reshape(-1))
+                self.c_term = float(term.constant(P[ocp.N]))
+        if not self.quadratic_costs:
+            self._running = to_torch(ocp.running_cost)
+            self._terminal = to_torch(ocp.terminal_cost)
+
+        self.has_path = ocp.nh > 0
+        if self.has_path:
+            self._path = to_torch(ocp.path_constraints)
+            self.h_lb, self.h_ub = ocp.h_lb, ocp.h_ub
+        self._reset = to_torch(ocp.reset)
+
+    def tensor(self, value: Any) -> torch.Tensor:
+        """``value`` as a tensor of this problem's dtype and device."""
+        return torch.as_tensor(np.array(value, dtype=float), dtype=self.dtype, device=self.device)
+
+    # ------------------------------------------------------------------ pieces
+    def control(self, x: torch.Tensor, Vx: torch.Tensor) -> torch.Tensor:
+        """Box-saturated Hamiltonian minimiser ``clip(-1/2 R^{-1} G(x)^T Vx, lb, ub)``."""
+        if self.constant_control_map:
+            u = Vx @ self.M.T
+        else:
+            u = (self._M(x) @ Vx.unsqueeze(-1)).squeeze(-1)
+        return torch.clamp(u, self.u_lb, self.u_ub) if self.bounded else u
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Discrete step ``F(x, u)`` (noiseless)."""
+        if self.affine_step:
+            return torch.addmm(self.c, x, self.A.T) + u @ self.B.T
+        return self._step(x, u)
+
+    def running_cost(self, x: torch.Tensor, u: torch.Tensor, k: int) -> torch.Tensor:
+        """Running cost rate ``l(x, u, p_k)``, shape ``(B,)``."""
+        if self.quadratic_costs:
+            z = torch.cat([x, u], dim=-1)
+            return 0.5 * ((z @ self.H_run) * z).sum(-1) + z @ self.h_run[k] + self.c_run[k]
+        return self._running(x, u, self.params[k]).squeeze(-1)
+
+    def terminal_cost(self, x: torch.Tensor) -> torch.Tensor:
+        """Terminal cost ``g(x, p_N)``, shape ``(B,)``."""
+        if self.quadratic_costs:
+            return 0.5 * ((x @ self.H_term) * x).sum(-1) + x @ self.h_term + self.c_term
+        return self._terminal(x, self.params[self.N]).squeeze(-1)
+
+    def violation(self, x: torch.Tensor, k: int, margin: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Path-constraint violation at sample ``k`` (``k = N`` for the phase end).
+
+        Returns
+        -------
+        squared : Tensor, shape (B,)
+            Sum of squared violations of the bounds tightened by ``margin`` (the penalty).
+        worst : Tensor, shape (B,)
+            Largest violation of the untightened bounds (for monitoring).
+        """
+        h = self._path(x, self.params[k])
+        sq = torch.zeros_like(h[..., 0])
+        worst = torch.zeros_like(h[..., 0])
+        for i in range(h.shape[-1]):
+            for bound, sign in ((self.h_lb[i], 1.0), (self.h_ub[i], -1.0)):
+                if np.isfinite(bound):
+                    gap = sign * (bound - h[..., i])
+                    sq = sq + torch.relu(gap + margin) ** 2
+                    worst = torch.maximum(worst, torch.relu(gap))
+        return sq, worst
+
+    def reset(self, x: torch.Tensor) -> torch.Tensor:
+        """Reset map between phases."""
+        return self._reset(x)
+
+    def noise(self, dW: torch.Tensor, scale: float) -> torch.Tensor:
+        """``scale * Sigma dW`` for ``dW`` of shape ``(B, nw)``."""
+        return scale * (dW @ self.sigma.T)

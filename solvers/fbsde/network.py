@@ -1,0 +1,136 @@
+"""The FBSDE network: an LSTM over the samples of one phase, started from the phase's initial state.
+
+Per the seed paper (section IV), both the initial value ``y_0 = V(x_0; phi)`` and the
+LSTM's initial hidden state ``H_0(x_0)`` are functions of the sampled initial state. At
+sample ``k`` the cell reads the normalised state and the phase time, and a linear head
+gives the value gradient ``Vx_k``.
+
+The cell is written out (one fused matrix product over ``[z, tau, h]``, gate order
+``i, f, o, g``) rather than taken from ``torch.nn.LSTMCell`` so that the numpy fast path of
+the controller evaluates exactly the same arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["FBSDENetwork", "PARAMETER_SHAPES"]
+
+
+def PARAMETER_SHAPES(nx: int, hidden: int, value_hidden: int) -> dict[str, tuple[int, ...]]:  # noqa: N802
+    """Shapes of every array of a network's state (parameters and normalisation buffers)."""
+    H, Hv = hidden, value_hidden
+    return {
+        "x_mean": (nx,),
+        "x_scale": (nx,),
+        "value_offset": (1,),
+        "value_scale": (1,),
+        "init.weight": (2 * H, nx),
+        "init.bias": (2 * H,),
+        "cell.weight": (nx + 1 + H, 4 * H),
+        "cell.bias": (4 * H,),
+        "head.weight": (nx, H),
+        "head.bias": (nx,),
+        "value1.weight": (Hv, nx),
+        "value1.bias": (Hv,),
+        "value2.weight": (Hv, Hv),
+        "value2.bias": (Hv,),
+        "value3.weight": (1, Hv),
+        "value3.bias": (1,),
+    }
+
+
+class FBSDENetwork(nn.Module):
+    """``V(x0)``, ``H0(x0)`` and an LSTM cell giving ``Vx_k`` at every sample of a phase.
+
+    Parameters
+    ----------
+    nx : int
+        State dimension.
+    hidden : int
+        LSTM hidden size.
+    value_hidden : int
+        Width of the two hidden layers of the ``V(x0)`` network.
+    N : int
+        Samples per phase (for the time feature ``tau_k = 2 k / N - 1``).
+    """
+
+    def __init__(self, nx: int, hidden: int, value_hidden: int, N: int) -> None:
+        super().__init__()
+        self.nx, self.hidden, self.value_hidden, self.N = int(nx), int(hidden), int(value_hidden), int(N)
+        H = self.hidden
+        self.register_buffer("x_mean", torch.zeros(nx))
+        self.register_buffer("x_scale", torch.ones(nx))
+        self.register_buffer("value_offset", torch.zeros(1))
+        self.register_buffer("value_scale", torch.ones(1))
+        self.init = nn.Linear(nx, 2 * H)
+        self.cell = nn.Module()
+        bound = 1.0 / math.sqrt(H)
+        self.cell.weight = nn.Parameter(torch.empty(nx + 1 + H, 4 * H).uniform_(-bound, bound))
+        bias = torch.zeros(4 * H)
+        bias[H : 2 * H] = 1.0  # forget-gate bias 1: remember by default
+        self.cell.bias = nn.Parameter(bias)
+        self.head = nn.Linear(H, nx)
+        with torch.no_grad():
+            self.head.weight.mul_(0.1)
+            self.head.bias.zero_()
+        self.value1 = nn.Linear(nx, value_hidden)
+        self.value2 = nn.Linear(value_hidden, value_hidden)
+        self.value3 = nn.Linear(value_hidden, 1)
+
+    # ------------------------------------------------------------------ pieces
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / scale``."""
+        return (x - self.x_mean) / self.x_scale
+
+    def tau(self, k: int) -> float:
+        """Phase-time feature of sample ``k`` in ``[-1, 1)``."""
+        return 2.0 * (int(k) % self.N) / self.N - 1.0
+
+    def value(self, x0: torch.Tensor) -> torch.Tensor:
+        """``V(x0)``, shape ``(B,)``."""
+        z = self.normalise(x0)
+        a = torch.tanh(self.value1(z))
+        a = torch.tanh(self.value2(a))
+        return self.value3(a).squeeze(-1) * self.value_scale + self.value_offset
+
+    def initial_hidden(self, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``H0(x0) = (h, c)``: ``h = tanh(W z0 + b)[:H]``, ``c = (W z0 + b)[H:]``."""
+        a = self.init(self.normalise(x0))
+        H = self.hidden
+        return torch.tanh(a[..., :H]), a[..., H:]
+
+    def step(
+        self, x: torch.Tensor, k: int, state: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """One LSTM step at sample ``k``: returns ``Vx_k`` ``(B, nx)`` and the new ``(h, c)``."""
+        h, c = state
+        H = self.hidden
+        z = self.normalise(x)
+        tau = torch.full_like(z[..., :1], self.tau(k))
+        gates = torch.addmm(self.cell.bias, torch.cat([z, tau, h], dim=-1), self.cell.weight)
+        sig = torch.sigmoid(gates[..., : 3 * H])
+        g = torch.tanh(gates[..., 3 * H :])
+        c = sig[..., H : 2 * H] * c + sig[..., :H] * g
+        h = sig[..., 2 * H : 3 * H] * torch.tanh(c)
+        return self.head(h), (h, c)
+
+    # ------------------------------------------------------------------ numpy state
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every parameter and buffer as a float64 numpy array (checkpoint layout)."""
+        return {k: v.detach().cpu().to(torch.float64).numpy().copy() for k, v in self.state_dict().items()}
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Load arrays in the layout of :meth:`arrays` (shapes must match)."""
+        ref = self.state_dict()
+        state = {}
+        for key, value in ref.items():
+            arr = np.asarray(arrays[key])
+            if tuple(arr.shape) != tuple(value.shape):
+                raise ValueError(f"array {key!r} has shape {arr.shape}; expected {tuple(value.shape)}")
+            state[key] = torch.as_tensor(arr, dtype=value.dtype, device=value.device)
+        self.load_state_dict(state)

@@ -1,0 +1,730 @@
+"""Backend ``ipopt-ms``: CasADi/IPOPT multiple shooting, open loop and receding horizon.
+
+The general nonlinear backend and the exact optimum the others are measured against.
+Over a horizon of ``H`` samples the decisions are the controls ``u_0..u_{H-1}`` and the
+states ``x_1..x_H`` (``x_0`` is data); the OCP's discrete step links them as equality
+constraints, the reset map is applied where a phase ends inside the horizon, the terminal
+cost is charged at every phase end and at the horizon's end, the control box is a
+variable bound and the path constraints ``h(x, p)`` are hard inequality rows on
+``x_1..x_H``.
+
+Each NLP is a CasADi ``nlpsol`` built once per *layout* (where the phase ends fall inside
+the horizon, which depends on the start sample's offset in its phase) with the start state
+and the time-varying parameters as NLP parameters: a re-solve only passes numbers. Layouts
+are built lazily and cached (:meth:`IpoptMultipleShooting.prepare` builds them all up front).
+
+When the problem is linear-quadratic (affine dynamics and reset, quadratic costs, affine
+path constraints: checked on the NLP with CasADi) IPOPT is told that its Hessian and
+constraint Jacobians are constant, so it evaluates them once per solve.
+
+When the hard problem is infeasible from the current state, the path constraints are
+softened by non-negative slacks under an exact (L1) penalty and the problem re-solved;
+the answer carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation
+in ``stats``, so a closed loop keeps running and the caller can see what happened.
+"""
+
+from __future__ import annotations
+
+import difflib
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.problem import OCP, HorizonLayout
+from ocp_toolbox.solver import RecedingHorizonController, Solution, Solver, safe_control
+from ocp_toolbox.status import Status
+
+__all__ = ["IpoptMultipleShooting", "IpoptController", "IPOPT_STATUS", "ipopt_status"]
+
+#: IPOPT's return status (as CasADi reports it) -> the toolbox's status.
+IPOPT_STATUS: dict[str, Status] = {
+    "Solve_Succeeded": Status.SOLVED,
+    "Solved_To_Acceptable_Level": Status.SOLVED_INACCURATE,
+    "Infeasible_Problem_Detected": Status.INFEASIBLE,
+    "Search_Direction_Becomes_Too_Small": Status.NUMERICAL_ERROR,
+    "Diverging_Iterates": Status.NUMERICAL_ERROR,
+    "User_Requested_Stop": Status.NOT_SOLVED,
+    "Feasible_Point_Found": Status.NOT_SOLVED,
+    "Maximum_Iterations_Exceeded": Status.ITERATION_LIMIT,
+    "Restoration_Failed": Status.NUMERICAL_ERROR,
+    "Error_In_Step_Computation": Status.NUMERICAL_ERROR,
+    "Maximum_CpuTime_Exceeded": Status.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": Status.TIME_LIMIT,
+    "Not_Enough_Degrees_Of_Freedom": Status.NUMERICAL_ERROR,
+    "Invalid_Problem_Definition": Status.NUMERICAL_ERROR,
+    "Invalid_Option": Status.NOT_SOLVED,
+    "Invalid_Number_Detected": Status.NUMERICAL_ERROR,
+    "Unrecoverable_Exception": Status.NUMERICAL_ERROR,
+    "NonIpopt_Exception_Thrown": Status.NUMERICAL_ERROR,
+    "Insufficient_Memory": Status.NUMERICAL_ERROR,
+    "Internal_Error": Status.NUMERICAL_ERROR,
+}
+
+# IPOPT outcomes after which the hard problem is re-solved with softened path constraints:
+# detected (local) infeasibility, and a failed restoration phase (IPOPT could not regain feasibility).
+_SOFTEN_ON = frozenset({"Infeasible_Problem_Detected", "Restoration_Failed"})
+
+# The backend's own options (everything else is passed to IPOPT).
+_OWN_OPTIONS: dict[str, Any] = {
+    "soft_fallback": True,
+    "soft_penalty": 1e3,
+    "linear_quadratic": "auto",
+    "initial_guess": "terminal",
+}
+
+# Options of IPOPT set by default (the user's override them).
+_IPOPT_DEFAULTS: dict[str, Any] = {
+    "print_level": 0,
+    "sb": "yes",
+    "max_iter": 500,
+}
+# Added when IPOPT is started from a previous plan and its multipliers.
+_IPOPT_WARM: dict[str, Any] = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_bound_frac": 1e-6,
+    "warm_start_slack_bound_push": 1e-6,
+    "warm_start_slack_bound_frac": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-5,
+}
+# A few common IPOPT option names, only for "did you mean" hints in error messages.
+_COMMON_IPOPT = (
+    "tol",
+    "acceptable_tol",
+    "acceptable_iter",
+    "max_iter",
+    "max_wall_time",
+    "max_cpu_time",
+    "print_level",
+    "linear_solver",
+    "mu_init",
+    "mu_strategy",
+    "mehrotra_algorithm",
+    "hessian_constant",
+    "hessian_approximation",
+    "jac_c_constant",
+    "jac_d_constant",
+    "warm_start_init_point",
+    "bound_relax_factor",
+    "constr_viol_tol",
+    "nlp_scaling_method",
+    "sb",
+)
+
+
+def ipopt_status(return_status: str) -> Status:
+    """The toolbox status of an IPOPT return status (unknown strings map to ``NOT_SOLVED``)."""
+    return IPOPT_STATUS.get(str(return_status), Status.NOT_SOLVED)
+
+
+@dataclass
+class _WarmStart:
+    """What a later solve starts from: the plan (hard layout) and, if known, its multipliers."""
+
+    start_sample: int
+    horizon: int
+    w: np.ndarray  # (H, nu + nx) blocks [u_j, x_{j+1}]
+    lam_x: np.ndarray | None  # (H, nu + nx)
+    lam_g: np.ndarray | None  # (H, nx + nh)
+
+
+@dataclass
+class _Layout:
+    """One compiled NLP (hard, and soft on demand) for one arrangement of phase ends in the horizon."""
+
+    key: tuple[int, ...]
+    nlp: dict[str, ca.SX]
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    plan: ca.Function  # (U, P) -> (X, cost, h on x_1..x_H); P starts with x0
+    linear_quadratic: bool
+    solvers: dict[str, ca.Function]
+    soft: _SoftLayout | None = None
+
+
+@dataclass
+class _SoftLayout:
+    nlp: dict[str, ca.SX]
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    solver: ca.Function | None = None
+
+
+class IpoptMultipleShooting(Solver):
+    """Multiple shooting with IPOPT over a horizon that may cross phase resets.
+
+    Parameters
+    ----------
+    ocp : OCP
+        Any problem of the toolbox (nonlinear dynamics, costs, reset and path constraints allowed).
+    horizon : int, optional
+        Horizon in samples; default one phase (``ocp.N``).
+    soft_fallback : bool
+        Re-solve with the path constraints softened (L1 exact penalty on slacks) when IPOPT
+        reports the hard problem infeasible (or its restoration phase fails); the answer is
+        flagged :attr:`Status.SOFT_FALLBACK`. Default ``True``.
+    soft_penalty : float
+        Weight of the L1 penalty on the slack of each path constraint at each sample. It must
+        exceed the multipliers of the hard problem for the penalty to be exact (the soft
+        optimum equals the hard one whenever the hard problem is feasible). Default ``1e3``.
+    initial_guess : {"terminal", "hold"} or callable
+        Cold-start guess. ``"terminal"`` (default): states interpolated linearly from ``x0`` to
+        the minimiser of the terminal cost (searched from the origin; ``x0`` held if there is
+        none), controls at the safe control (zero projected onto the box). Holding ``x0`` would
+        start a swing-up at a stationary point of the NLP. ``"hold"``: ``x0`` at every sample.
+        A callable ``f(x0, start_sample) -> (X, U)`` with ``X`` ``(H, nx)`` (states
+        ``x_1..x_H``) and ``U`` ``(H, nu)`` gives its own guess.
+    linear_quadratic : {"auto", True, False}
+        Tell IPOPT that its Hessian and constraint Jacobians are constant (``hessian_constant``,
+        ``jac_c_constant``, ``jac_d_constant``). ``"auto"`` (default) checks it on the NLP.
+    ipopt_options : dict, optional
+        IPOPT options, e.g. ``{"tol": 1e-10, "max_iter": 100}``; the same may be given as
+        keywords. Quiet by default (``print_level 0``). Unknown names or invalid values
+        raise :class:`ocp_toolbox.SolverOptionError`.
+    **options
+        Further IPOPT options (a leading ``"ipopt."`` is accepted and dropped).
+
+    Notes
+    -----
+    ``sol.x`` and ``sol.cost`` are those of the returned controls simulated on the OCP's
+    discrete model (exactly :meth:`OCP.plan_cost`); ``stats["defect"]`` is the largest gap
+    between that simulation and IPOPT's own state iterate (the dynamics residual).
+    """
+
+    name = "ipopt-ms"
+    description = "CasADi/IPOPT multiple shooting, open loop and receding horizon (nonlinear, hard constraints)"
+
+    def __init__(
+        self,
+        ocp: OCP,
+        horizon: int | None = None,
+        *,
+        ipopt_options: dict[str, Any] | None = None,
+        **options: Any,
+    ) -> None:
+        super().__init__(ocp, horizon)
+        own = {k: options.pop(k) for k in list(options) if k in _OWN_OPTIONS}
+        opts = dict(_OWN_OPTIONS)
+        opts.update(own)
+        self.soft_fallback = bool(opts["soft_fallback"])
+        try:
+            self.soft_penalty = float(opts["soft_penalty"])
+        except (TypeError, ValueError) as exc:
+            raise SolverOptionError(
+                f"ipopt-ms: soft_penalty must be a positive number; got {opts['soft_penalty']!r}."
+            ) from exc
+        if not (np.isfinite(self.soft_penalty) and self.soft_penalty > 0):
+            raise SolverOptionError(f"ipopt-ms: soft_penalty must be a positive number; got {opts['soft_penalty']!r}.")
+        guess = opts["initial_guess"]
+        if not (callable(guess) or guess in ("terminal", "hold")):
+            raise SolverOptionError(
+                f"ipopt-ms: initial_guess must be 'terminal', 'hold' or a callable (x0, start_sample) -> (X, U); "
+                f"got {guess!r}."
+            )
+        self.initial_guess = guess
+        self._targets: dict[int, np.ndarray | None] = {}
+        if opts["linear_quadratic"] not in ("auto", True, False):
+            raise SolverOptionError(
+                f"ipopt-ms: linear_quadratic must be 'auto', True or False; got {opts['linear_quadratic']!r}."
+            )
+
+        user: dict[str, Any] = {}
+        if ipopt_options is not None:
+            if not isinstance(ipopt_options, dict):
+                raise SolverOptionError(
+                    f"ipopt-ms: ipopt_options must be a dict of IPOPT options; got {type(ipopt_options).__name__}."
+                )
+            user.update(ipopt_options)
+        user.update(options)
+        self.user_ipopt_options = {(k[6:] if str(k).startswith("ipopt.") else str(k)): v for k, v in user.items()}
+
+        ocp = self.ocp
+        self._nb = ocp.nu + ocp.nx  # variables per block [u_j, x_{j+1}]
+        self._ngb = ocp.nx + ocp.nh  # constraint rows per block [dynamics; path]
+        self._layouts: dict[tuple[int, ...], _Layout] = {}
+        self._params: dict[int, np.ndarray] = {}
+        self._guess_u = safe_control(ocp)
+
+        # Build the layout of sample 0 now: structure detection, option checks, first errors early.
+        first = self._layout_expressions(0)
+        if opts["linear_quadratic"] == "auto":
+            self.linear_quadratic = self._is_linear_quadratic(first["nlp"], first["n_eq"])
+        else:
+            self.linear_quadratic = bool(opts["linear_quadratic"])
+        base = dict(_IPOPT_DEFAULTS)
+        if self.linear_quadratic:
+            base.update(hessian_constant="yes", jac_c_constant="yes", jac_d_constant="yes")
+        self.ipopt_options_cold = {**base, **self.user_ipopt_options}
+        self.ipopt_options_warm = {**base, **_IPOPT_WARM, **self.user_ipopt_options}
+        self._check_ipopt_options(self.ipopt_options_warm)
+        self._check_ipopt_options(self.ipopt_options_cold)
+        self._add_layout(0, first)
+
+    # ------------------------------------------------------------------ options
+    @staticmethod
+    def _casadi_options(ipopt: dict[str, Any]) -> dict[str, Any]:
+        return {"ipopt": dict(ipopt), "print_time": False, "error_on_fail": False}
+
+    def _check_ipopt_options(self, ipopt: dict[str, Any]) -> None:
+        """Build and run IPOPT on a one-variable problem with these options; re-raise failures typed."""
+        z = ca.SX.sym("z")
+        probe_opts = {**ipopt, "print_level": 0, "sb": "yes"}
+        try:
+            probe = ca.nlpsol("ipopt_ms_probe", "ipopt", {"x": z, "f": (z - 1) ** 2}, self._casadi_options(probe_opts))
+        except RuntimeError as exc:
+            msg = str(exc)
+            bad = None
+            if "No such IPOPT option" in msg:
+                bad = msg.split("No such IPOPT option:")[-1].strip().split()[0]
+                close = difflib.get_close_matches(bad, _COMMON_IPOPT, n=1)
+                hint = f" Did you mean {close[0]!r}?" if close else ""
+                raise SolverOptionError(
+                    f"ipopt-ms: IPOPT has no option {bad!r}.{hint} The backend's own options are "
+                    f"{', '.join(sorted(_OWN_OPTIONS))}; every other keyword goes to IPOPT "
+                    "(see https://coin-or.github.io/Ipopt/OPTIONS.html for its option list)."
+                ) from exc
+            raise SolverOptionError(
+                "ipopt-ms: IPOPT refused the options "
+                f"{self.user_ipopt_options!r}: {msg.strip().splitlines()[-1]}. Check each value's type "
+                "(numbers for numeric options, 'yes'/'no' or a listed word for string options)."
+            ) from exc
+        probe(x0=0.0)
+        status = probe.stats().get("return_status", "")
+        if status == "Invalid_Option":
+            raise SolverOptionError(
+                f"ipopt-ms: IPOPT rejected a value among the options {self.user_ipopt_options!r} "
+                "(e.g. a linear_solver that this IPOPT build lacks, or a value out of range); "
+                "this CasADi build ships linear_solver='mumps'. Fix or drop that option."
+            )
+
+    # ------------------------------------------------------------------ NLP construction
+    def _layout_key(self, layout: HorizonLayout) -> tuple[int, ...]:
+        ends = tuple(int(j) for j in np.flatnonzero(layout.phase_end))
+        return ends
+
+    def _layout_expressions(self, start_sample: int) -> dict[str, Any]:
+        """Symbolic multiple-shooting NLP (hard constraints) for the layout of ``start_sample``."""
+        ocp, H = self.ocp, self.horizon
+        nx, nu, npar, nh = ocp.nx, ocp.nu, ocp.np, ocp.nh
+        layout = ocp.horizon_layout(start_sample, H)
+        x0 = ca.SX.sym("x0", nx)
+        Pst = ca.SX.sym("p_stage", npar, H)
+        pN = ca.SX.sym("p_end", npar)
+        pfin = ca.SX.sym("p_final", npar)
+        P = ca.vertcat(x0, ca.vec(Pst), pN, pfin)
+        U = ca.SX.sym("u", nu, H)
+        X = ca.SX.sym("x", nx, H)  # x_1..x_H
+        w = ca.vec(ca.vertcat(U, X))  # blocks [u_j; x_{j+1}]
+        f = ca.SX(0)
+        dyn, path, g_blocks = [], [], []
+        x_prev = x0
+        for j in range(H):
+            p_j = Pst[:, j]
+            f += ocp.stage_cost(x_prev, U[:, j], p_j)
+            nxt = ocp.step(x_prev, U[:, j])
+            if layout.phase_end[j]:
+                f += ocp.terminal_cost(nxt, pN)
+                if j < H - 1:
+                    nxt = ocp.reset(nxt)
+            d = nxt - X[:, j]
+            p_next = Pst[:, j + 1] if j + 1 < H else pfin
+            h = ocp.path_constraints(X[:, j], p_next)
+            dyn.append(d)
+            path.append(h)
+            g_blocks.append(ca.vertcat(d, h))
+            x_prev = X[:, j]
+        if not layout.ends_on_phase_end:
+            f += ocp.terminal_cost(X[:, H - 1], pfin)
+        g = ca.vertcat(*g_blocks)
+        lbx = np.tile(np.concatenate([ocp.u_lb, np.full(nx, -np.inf)]), H)
+        ubx = np.tile(np.concatenate([ocp.u_ub, np.full(nx, np.inf)]), H)
+        lbg = np.tile(np.concatenate([np.zeros(nx), ocp.h_lb]), H)
+        ubg = np.tile(np.concatenate([np.zeros(nx), ocp.h_ub]), H)
+
+        # The plan's own simulation and cost, exactly as OCP.plan_cost computes them.
+        Us = ca.SX.sym("U", nu, H)
+        xs = [x0]
+        cost = ca.SX(0)
+        hs = []
+        for j in range(H):
+            cost += ocp.stage_cost(xs[-1], Us[:, j], Pst[:, j])
+            nxt = ocp.step(xs[-1], Us[:, j])
+            if layout.phase_end[j]:
+                cost += ocp.terminal_cost(nxt, pN)
+                if j < H - 1:
+                    nxt = ocp.reset(nxt)
+            xs.append(nxt)
+            hs.append(ocp.path_constraints(nxt, Pst[:, j + 1] if j + 1 < H else pfin))
+        if not layout.ends_on_phase_end:
+            cost += ocp.terminal_cost(xs[-1], pfin)
+        plan = ca.Function("plan", [Us, P], [ca.horzcat(*xs), cost, ca.horzcat(*hs)])
+        return {
+            "layout": layout,
+            "key": self._layout_key(layout),
+            "nlp": {"x": w, "p": P, "f": f, "g": g},
+            "n_eq": nx,
+            "X": X,
+            "U": U,
+            "P": P,
+            "x0": x0,
+            "path": path,
+            "dyn": dyn,
+            "f": f,
+            "bounds": (lbx, ubx, lbg, ubg),
+            "plan": plan,
+        }
+
+    def _is_linear_quadratic(self, nlp: dict[str, ca.SX], n_eq: int) -> bool:
+        """Whether the Lagrangian's Hessian and the constraint Jacobian are constant in the decisions."""
+        w, g, f = nlp["x"], nlp["g"], nlp["f"]
+        lam = ca.SX.sym("lam", g.size1())
+        hess = ca.hessian(f + ca.dot(lam, g), w)[0]
+        jac = ca.jacobian(g, w)
+        return not ca.depends_on(hess, ca.vertcat(w, lam)) and not ca.depends_on(jac, w)
+
+    def _add_layout(self, start_sample: int, expr: dict[str, Any] | None = None) -> _Layout:
+        if expr is None:
+            expr = self._layout_expressions(start_sample)
+        lbx, ubx, lbg, ubg = expr["bounds"]
+        lay = _Layout(
+            key=expr["key"],
+            nlp=expr["nlp"],
+            lbx=lbx,
+            ubx=ubx,
+            lbg=lbg,
+            ubg=ubg,
+            plan=expr["plan"],
+            linear_quadratic=self.linear_quadratic,
+            solvers={},
+        )
+        lay.soft = self._soft_nlp(expr)
+        self._layouts[lay.key] = lay
+        return lay
+
+    def _soft_nlp(self, expr: dict[str, Any]) -> _SoftLayout | None:
+        """The NLP with each finite side of each path constraint relaxed by a non-negative slack (L1 penalty)."""
+        ocp, H = self.ocp, self.horizon
+        nh = ocp.nh
+        if nh == 0:
+            return None
+        lo = np.flatnonzero(np.isfinite(ocp.h_lb))
+        hi = np.flatnonzero(np.isfinite(ocp.h_ub))
+        if lo.size + hi.size == 0:
+            return None
+        nx, nu = ocp.nx, ocp.nu
+        S = ca.SX.sym("s", nh, H)
+        U, X = expr["U"], expr["X"]
+        w = ca.vec(ca.vertcat(U, X, S))
+        blocks = []
+        for j in range(H):
+            h = expr["path"][j]
+            rows = [expr["dyn"][j]]
+            rows += [h[int(i)] + S[int(i), j] for i in lo]
+            rows += [h[int(i)] - S[int(i), j] for i in hi]
+            blocks.append(ca.vertcat(*rows))
+        f = expr["f"] + self.soft_penalty * ca.sum1(ca.vec(S))
+        nsr = lo.size + hi.size
+        lbg_b = np.concatenate([np.zeros(nx), ocp.h_lb[lo], np.full(hi.size, -np.inf)])
+        ubg_b = np.concatenate([np.zeros(nx), np.full(lo.size, np.inf), ocp.h_ub[hi]])
+        assert lbg_b.size == nx + nsr
+        lbx = np.tile(np.concatenate([ocp.u_lb, np.full(nx, -np.inf), np.zeros(nh)]), H)
+        ubx = np.tile(np.concatenate([ocp.u_ub, np.full(nx, np.inf), np.full(nh, np.inf)]), H)
+        nlp = {"x": w, "p": expr["P"], "f": f, "g": ca.vertcat(*blocks)}
+        return _SoftLayout(nlp, lbx, ubx, np.tile(lbg_b, H), np.tile(ubg_b, H))
+
+    def _layout(self, start_sample: int) -> _Layout:
+        key = self._layout_key(self.ocp.horizon_layout(start_sample, self.horizon))
+        lay = self._layouts.get(key)
+        return lay if lay is not None else self._add_layout(start_sample)
+
+    def _solver(self, lay: _Layout, kind: str) -> ca.Function:
+        fn = lay.solvers.get(kind)
+        if fn is None:
+            ipopt = self.ipopt_options_warm if kind == "warm" else self.ipopt_options_cold
+            fn = ca.nlpsol(f"ipopt_ms_{kind}", "ipopt", lay.nlp, self._casadi_options(ipopt))
+            lay.solvers[kind] = fn
+        return fn
+
+    def _soft_solver(self, soft: _SoftLayout) -> ca.Function:
+        if soft.solver is None:
+            soft.solver = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, self._casadi_options(self.ipopt_options_cold))
+        return soft.solver
+
+    def prepare(self) -> int:
+        """Build the NLPs of every start offset (and their warm-start variants) up front.
+
+        Returns
+        -------
+        int
+            How many distinct layouts there are.
+        """
+        for i in range(self.ocp.N):
+            lay = self._layout(i)
+            self._solver(lay, "cold")
+            self._solver(lay, "warm")
+        return len(self._layouts)
+
+    def _parameters(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
+        tail = self._params.get(start_sample)
+        if tail is None:
+            ocp = self.ocp
+            layout = ocp.horizon_layout(start_sample, self.horizon)
+            rows = [ocp.parameter(int(i)) for i in layout.sample]
+            tail = np.concatenate(
+                [
+                    np.concatenate(rows) if rows else np.zeros(0),
+                    ocp.parameter(ocp.N),
+                    ocp.parameter(layout.final_sample),
+                ]
+            )
+            self._params[start_sample] = tail
+        return np.concatenate([x0, tail])
+
+    # ------------------------------------------------------------------ warm starts
+    def _terminal_target(self, sample: int) -> np.ndarray | None:
+        """Minimiser of the terminal cost with the parameter row ``sample`` (``None`` if there is none)."""
+        if sample in self._targets:
+            return self._targets[sample]
+        ocp = self.ocp
+        target = None
+        z = ca.SX.sym("z", ocp.nx)
+        g = ocp.terminal_cost(z, ocp.parameter(sample))
+        if ca.depends_on(g, z):
+            fn = ca.nlpsol("ipopt_ms_target", "ipopt", {"x": z, "f": g}, self._casadi_options(dict(_IPOPT_DEFAULTS)))
+            try:
+                res = fn(x0=np.zeros(ocp.nx))
+                if fn.stats().get("success", False):
+                    target = np.array(res["x"]).reshape(-1)
+            except RuntimeError:
+                target = None
+            if target is not None and not np.isfinite(target).all():
+                target = None
+        self._targets[sample] = target
+        return target
+
+    def _initial_guess(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
+        """Cold-start primal guess, blocks ``[u_j, x_{j+1}]`` flattened."""
+        ocp, H = self.ocp, self.horizon
+        U = np.tile(self._guess_u, (H, 1))
+        X = np.tile(x0, (H, 1))
+        if callable(self.initial_guess):
+            try:
+                Xg, Ug = self.initial_guess(x0, start_sample)
+                Xg = np.asarray(Xg, dtype=float).reshape(H, ocp.nx)
+                Ug = np.asarray(Ug, dtype=float).reshape(H, ocp.nu)
+            except (TypeError, ValueError) as exc:
+                raise SolverOptionError(
+                    f"ipopt-ms: initial_guess must return (X, U) of shapes ({H}, {ocp.nx}) and ({H}, {ocp.nu}): {exc}"
+                ) from exc
+            X, U = Xg, np.clip(Ug, ocp.u_lb, ocp.u_ub)
+        elif self.initial_guess == "terminal":
+            target = self._terminal_target(ocp.horizon_layout(start_sample, H).final_sample)
+            if target is not None:
+                s = (np.arange(1, H + 1) / H)[:, None]
+                X = (1.0 - s) * x0 + s * target
+        return np.concatenate([U, X], axis=1).reshape(-1)
+
+    def _shift(self, ws: _WarmStart, start_sample: int) -> _WarmStart | None:
+        """The warm start moved to ``start_sample`` (the plan shifted, its tail extended by the last control)."""
+        ocp, H, N = self.ocp, self.horizon, self.ocp.N
+        if ws.horizon != H or ws.w.shape != (H, self._nb):
+            return None
+        d = (int(start_sample) - ws.start_sample) % N
+        if d == 0:
+            return ws
+        if d >= H:
+            return None
+        w = ws.w.copy()
+        lam_x = None if ws.lam_x is None else ws.lam_x.copy()
+        lam_g = None if ws.lam_g is None else ws.lam_g.copy()
+        nu, nx = ocp.nu, ocp.nx
+        s = ws.start_sample
+        for _ in range(d):
+            ends = bool(ocp.horizon_layout(s, H).ends_on_phase_end)
+            w[:-1] = w[1:]
+            u_last = w[-1, :nu].copy()
+            x_prev = w[-1, nu:].copy()
+            if ends and H > 1:
+                x_prev = np.array(ocp.reset(x_prev)).reshape(-1)
+                w[-2, nu:] = x_prev
+            w[-1, :nu] = u_last
+            w[-1, nu:] = np.array(ocp.step(x_prev, u_last)).reshape(-1)
+            if lam_x is not None:
+                lam_x[:-1] = lam_x[1:]
+            if lam_g is not None:
+                lam_g[:-1] = lam_g[1:]
+            s = (s + 1) % N
+        return _WarmStart(int(start_sample), H, w, lam_x, lam_g)
+
+    # ------------------------------------------------------------------ solve
+    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        t0 = time.perf_counter()
+        ocp, H = self.ocp, self.horizon
+        start_sample = int(start_sample) % ocp.N
+        lay = self._layout(start_sample)
+        P = self._parameters(x0, start_sample)
+        ws = self._shift(warm_start, start_sample) if isinstance(warm_start, _WarmStart) else None
+
+        args: dict[str, Any] = {"p": P, "lbx": lay.lbx, "ubx": lay.ubx, "lbg": lay.lbg, "ubg": lay.ubg}
+        if ws is not None:
+            args["x0"] = ws.w.reshape(-1)
+            if ws.lam_x is not None and ws.lam_g is not None:
+                args["lam_x0"] = ws.lam_x.reshape(-1)
+                args["lam_g0"] = ws.lam_g.reshape(-1)
+                kind = "warm"
+            else:
+                kind = "cold"
+        else:
+            args["x0"] = self._initial_guess(x0, start_sample)
+            kind = "cold"
+        solver = self._solver(lay, kind)
+        t_ipopt = time.perf_counter()
+        try:
+            res = solver(**args)
+            t_ipopt = time.perf_counter() - t_ipopt
+            st = solver.stats()
+            ret = str(st.get("return_status", ""))
+        except RuntimeError as exc:  # an evaluation error inside IPOPT (e.g. NaN in a user function)
+            res, st, ret = None, {"error": str(exc)}, "NonIpopt_Exception_Thrown"
+            t_ipopt = time.perf_counter() - t_ipopt
+        status = ipopt_status(ret)
+        stats: dict[str, Any] = {
+            "iterations": int(st.get("iter_count", 0)),
+            "ipopt_status": ret,
+            "ipopt_time": t_ipopt,
+            "warm_started": ws is not None,
+            "dual_warm_started": kind == "warm",
+            "violation": 0.0,
+        }
+        w_opt = None if res is None else np.array(res["x"]).reshape(H, self._nb)
+        lam_x = None if res is None else np.array(res["lam_x"]).reshape(H, self._nb)
+        lam_g = None if res is None else np.array(res["lam_g"]).reshape(H, self._ngb)
+
+        if self.soft_fallback and ret in _SOFTEN_ON and lay.soft is not None:
+            hard = (ret, stats["iterations"])
+            guess = w_opt if ws is None else ws.w
+            soft = self._solve_soft(lay, P, x0, guess, start_sample)
+            if soft is not None:
+                w_soft, st_soft, ret_soft, slack = soft
+                stats.update(
+                    hard_status=hard[0],
+                    hard_iterations=hard[1],
+                    soft_status=ret_soft,
+                    soft_iterations=int(st_soft.get("iter_count", 0)),
+                    slack_sum=float(slack.sum()),
+                )
+                stats["iterations"] = hard[1] + stats["soft_iterations"]
+                if ipopt_status(ret_soft).success:
+                    status = Status.SOFT_FALLBACK
+                    w_opt, lam_x, lam_g = w_soft, None, None
+                else:
+                    status = ipopt_status(ret_soft)
+
+        if w_opt is None or not np.isfinite(w_opt).all():
+            status = Status.NUMERICAL_ERROR if status.success else status
+            X = np.full((H + 1, ocp.nx), np.nan)
+            X[0] = x0
+            U = np.full((H, ocp.nu), np.nan)
+            return Solution(X, U, np.nan, status, time.perf_counter() - t0, stats, None, start_sample)
+
+        U = np.clip(w_opt[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
+        Xp, cost, hv = lay.plan(U.T, P)
+        X = np.array(Xp).T
+        hv = np.array(hv).T.reshape(H, ocp.nh)
+        if ocp.nh:
+            viol = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0)
+            stats["violation"] = float(viol.max())
+            stats["violation_per_sample"] = viol.max(axis=1)
+        stats["defect"] = float(np.abs(X[1:] - w_opt[:, ocp.nu :]).max())
+        if status is Status.SOFT_FALLBACK:
+            stats["violation_sum"] = float(viol.sum()) if ocp.nh else 0.0
+        elif status.success and stats["violation"] > 1e-6 * (
+            1.0 + np.abs(ocp.h_lb[np.isfinite(ocp.h_lb)]).max(initial=0.0)
+        ):
+            # IPOPT reported convergence but the plan, simulated, breaks a hard constraint: not a success.
+            status = Status.NUMERICAL_ERROR
+        warm = _WarmStart(start_sample, H, w_opt.copy(), lam_x, lam_g)
+        return Solution(X, U, float(cost), status, time.perf_counter() - t0, stats, warm, start_sample)
+
+    def _solve_soft(
+        self, lay: _Layout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, lay_start: int
+    ) -> tuple[np.ndarray, dict[str, Any], str, np.ndarray] | None:
+        """Solve the softened problem; return the hard-layout plan, IPOPT stats, status and slacks."""
+        ocp, H = self.ocp, self.horizon
+        soft = lay.soft
+        assert soft is not None
+        if guess is None or not np.isfinite(guess).all():
+            guess = self._initial_guess(x0, int(lay_start)).reshape(H, self._nb)
+        # Slacks start at the guess's violation (plus a margin), so the start is feasible for the rows.
+        Xg = guess[:, ocp.nu :]
+        p_rows = P[ocp.nx :].reshape(-1, ocp.np) if ocp.np else np.zeros((H + 2, 0))
+        hv = np.array(
+            [
+                np.array(ocp.path_constraints(Xg[j], p_rows[j + 1] if j + 1 < H else p_rows[H + 1])).reshape(-1)
+                for j in range(H)
+            ]
+        ).reshape(H, ocp.nh)
+        s0 = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0) + 1e-3
+        s0 = np.where(np.isfinite(s0), s0, 1e-3)
+        w0 = np.concatenate([guess, s0], axis=1).reshape(-1)
+        solver = self._soft_solver(soft)
+        try:
+            res = solver(x0=w0, p=P, lbx=soft.lbx, ubx=soft.ubx, lbg=soft.lbg, ubg=soft.ubg)
+            st = solver.stats()
+        except RuntimeError:
+            return None
+        w = np.array(res["x"]).reshape(H, self._nb + ocp.nh)
+        return w[:, : self._nb].copy(), st, str(st.get("return_status", "")), w[:, self._nb :]
+
+    # ------------------------------------------------------------------ closed loop
+    def controller(self, warm_start: bool = True) -> IpoptController:
+        """Receding-horizon feedback: re-solve from the measured state at every call, apply the first control.
+
+        Parameters
+        ----------
+        warm_start : bool
+            Start each solve from the previous plan shifted by one sample, primal and dual
+            (default). ``False`` starts IPOPT cold at every call.
+
+        Returns
+        -------
+        IpoptController
+        """
+        return IpoptController(self, warm_start=warm_start)
+
+
+class IpoptController(RecedingHorizonController):
+    """Receding-horizon controller of :class:`IpoptMultipleShooting`.
+
+    At global sample ``k`` it plans from phase sample ``k % N`` (so it knows where each
+    phase ends inside the horizon), applies the first control and keeps the plan, shifted
+    by one sample with its multipliers, as the next call's warm start. A failed solve falls
+    back as :class:`ocp_toolbox.RecedingHorizonController` does (the last good plan's next
+    control, else the safe control) and reports ``Status.SAFE_FALLBACK``; a softened solve
+    is applied and reported as ``Status.SOFT_FALLBACK``.
+
+    Parameters
+    ----------
+    solver : IpoptMultipleShooting
+    warm_start : bool
+        Warm start from the shifted previous plan (default ``True``).
+    """
+
+    def __init__(self, solver: IpoptMultipleShooting, warm_start: bool = True) -> None:
+        self.warm_start = bool(warm_start)
+        super().__init__(solver)
+
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        out = super().__call__(x, k)
+        if not self.warm_start:
+            self._warm.clear()
+        return out

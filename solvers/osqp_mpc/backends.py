@@ -1,0 +1,351 @@
+"""QP solver adapters for the condensed MPC: one set-up instance per QP structure, vector updates per call.
+
+Every adapter solves the same formulation::
+
+    min_z 1/2 z^T P z + q^T z   s.t.  lb <= z <= ub,  l <= C z <= u
+
+``setup`` takes the matrices once (factorizations, workspaces); ``solve`` takes the
+vectors that change between calls (``q``, ``l``, ``u``) and an optional primal guess, and
+returns a :class:`QPResult`. Direct adapters (OSQP, DAQP, ProxQP) keep their workspace
+and warm start between calls; any other solver name goes through :mod:`qpsolvers`, which
+sets the problem up at every call (its interface offers nothing else).
+"""
+
+from __future__ import annotations
+
+import abc
+import contextlib
+import io
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.status import Status
+
+__all__ = ["QPResult", "QPBackend", "make_backend", "DIRECT_BACKENDS", "qp_solver_names"]
+
+
+@dataclass
+class QPResult:
+    """What a QP solve returned: primal solution (``None`` if there is none), status, iterations."""
+
+    z: np.ndarray | None
+    status: Status
+    iterations: int
+    raw_status: str
+
+
+class QPBackend(abc.ABC):
+    """A set-up QP of fixed matrices; per call only ``q``, ``l``, ``u`` and a warm start change.
+
+    Parameters
+    ----------
+    P : ndarray, shape (n, n)
+        Positive-definite Hessian.
+    q : ndarray, shape (n,)
+        Initial linear term.
+    lb, ub : ndarray, shape (n,)
+        Variable bounds (``-inf``/``inf`` for none).
+    C : ndarray, shape (m, n)
+        Constraint rows.
+    l, u : ndarray, shape (m,)
+        Initial row bounds.
+    eps : float
+        Tolerance of iterative solvers.
+    max_iter : int
+        Iteration limit.
+    options : dict
+        Extra solver settings, passed through.
+    """
+
+    name: str = ""
+
+    def __init__(
+        self,
+        P: np.ndarray,
+        q: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        C: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
+        eps: float,
+        max_iter: int,
+        options: dict[str, Any],
+    ) -> None:
+        self.n, self.m = P.shape[0], C.shape[0]
+        self.eps, self.max_iter, self.options = float(eps), int(max_iter), dict(options)
+        self.setup(P, q, lb, ub, C, l, u)
+
+    @abc.abstractmethod
+    def setup(
+        self, P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> None:
+        """Build the solver's workspace (called once)."""
+
+    @abc.abstractmethod
+    def solve(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, guess: np.ndarray | None = None) -> QPResult:
+        """Solve with new vectors; ``guess`` is a primal warm start (adapters may ignore it)."""
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level prints on stdout (OSQP prints a polishing note even when not verbose)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, io.UnsupportedOperation):
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+class OSQPBackend(QPBackend):
+    """OSQP through its own API: box rows ``I`` stacked on ``C``; ``update(q, l, u)``, warm start, no refactorization."""
+
+    name = "osqp"
+
+    def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102 - documented in the base class
+        import osqp
+        import scipy.sparse as sp
+
+        self._osqp = osqp
+        A = sp.vstack([sp.eye(self.n, format="csc"), sp.csc_matrix(C)], format="csc")
+        settings = {
+            "eps_abs": self.eps,
+            "eps_rel": self.eps,
+            "max_iter": self.max_iter,
+            "polishing": True,
+            "verbose": False,
+            "warm_starting": True,
+        }
+        settings.update(self.options)
+        self._prob = osqp.OSQP()
+        self._l = np.concatenate([lb, l])
+        self._u = np.concatenate([ub, u])
+        self._prob.setup(sp.triu(sp.csc_matrix(P), format="csc"), q, A, self._l, self._u, **settings)
+        self._ok = {osqp.SolverStatus.OSQP_SOLVED: Status.SOLVED}
+        self._inaccurate = {osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+        self._infeasible = {
+            osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+            osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+        }
+        self._iter_limit = {osqp.SolverStatus.OSQP_MAX_ITER_REACHED}
+        self._polish = bool(settings.get("polishing", settings.get("polish", False)))
+
+    def solve(self, q, l, u, guess=None):  # noqa: D102
+        if self.m:
+            self._l[self.n :] = l
+            self._u[self.n :] = u
+            self._prob.update(q=q, l=self._l, u=self._u)
+        else:
+            self._prob.update(q=q)
+        if guess is not None:
+            self._prob.warm_start(x=guess)
+        if self._polish:
+            with _quiet_stdout():
+                res = self._prob.solve(raise_error=False)
+        else:
+            res = self._prob.solve(raise_error=False)
+        code = self._osqp.SolverStatus(res.info.status_val)
+        if code in self._ok:
+            status = Status.SOLVED
+        elif code in self._inaccurate:
+            status = Status.SOLVED_INACCURATE
+        elif code in self._infeasible:
+            status = Status.INFEASIBLE
+        elif code in self._iter_limit:
+            status = Status.ITERATION_LIMIT
+        else:
+            status = Status.NUMERICAL_ERROR
+        z = res.x if status.success else None
+        return QPResult(z, status, int(res.info.iter), str(res.info.status))
+
+
+class DAQPBackend(QPBackend):
+    """DAQP's reusable ``Model``: dual active set, hot started from the working set of its last solve."""
+
+    name = "daqp"
+
+    def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102
+        import daqp
+
+        self._model = daqp.Model()
+        self._bu = np.ascontiguousarray(np.concatenate([ub, u]))
+        self._bl = np.ascontiguousarray(np.concatenate([lb, l]))
+        flag, _ = self._model.setup(
+            np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(C), self._bu, self._bl
+        )
+        if flag < 0:
+            raise SolverOptionError(
+                f"daqp could not set up the QP (exit flag {flag}); its Hessian must be positive definite."
+            )
+        settings = {"iter_limit": self.max_iter}
+        settings.update(self.options)
+        self._model.settings = settings
+
+    def solve(self, q, l, u, guess=None):  # noqa: D102
+        if self.m:
+            self._bu[self.n :] = u
+            self._bl[self.n :] = l
+            self._model.update(f=q, bupper=self._bu, blower=self._bl)
+        else:
+            self._model.update(f=q)
+        z, _, flag, info = self._model.solve()
+        if flag == 1 or flag == 2:
+            status = Status.SOLVED
+        elif flag == -1:
+            status = Status.INFEASIBLE
+        elif flag == -4:
+            status = Status.ITERATION_LIMIT
+        else:
+            status = Status.NUMERICAL_ERROR
+        return QPResult(z if status.success else None, status, int(info["iterations"]), f"exitflag {flag}")
+
+
+class ProxQPBackend(QPBackend):
+    """ProxSuite's dense ProxQP with its box-constraint mode, warm started from the last result."""
+
+    name = "proxqp"
+
+    def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102
+        from proxsuite import proxqp
+
+        self._proxqp = proxqp
+        self._qp = proxqp.dense.QP(self.n, 0, self.m, True)
+        self._qp.settings.eps_abs = self.eps
+        self._qp.settings.eps_rel = 0.0
+        self._qp.settings.max_iter = self.max_iter
+        self._qp.settings.verbose = False
+        self._qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+        for key, value in self.options.items():
+            setattr(self._qp.settings, key, value)
+        Cm = C if self.m else None
+        self._qp.init(P, q, None, None, Cm, l if self.m else None, u if self.m else None, lb, ub)
+        # ProxQP crashes when asked to warm start from a previous result it does not have yet:
+        # solve once here, then warm start every later solve from the last result.
+        self._qp.solve()
+        self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+    def solve(self, q, l, u, guess=None):  # noqa: D102
+        if self.m:
+            self._qp.update(g=q, l=l, u=u)
+        else:
+            self._qp.update(g=q)
+        self._qp.solve()
+        info = self._qp.results.info
+        out = self._proxqp.QPSolverOutput
+        if info.status == out.PROXQP_SOLVED:
+            status = Status.SOLVED
+        elif info.status == out.PROXQP_PRIMAL_INFEASIBLE or info.status == out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE:
+            status = Status.INFEASIBLE
+        elif info.status == out.PROXQP_MAX_ITER_REACHED:
+            status = Status.ITERATION_LIMIT
+        else:
+            status = Status.NUMERICAL_ERROR
+        z = self._qp.results.x.copy() if status.success else None
+        return QPResult(z, status, int(info.iter), str(info.status))
+
+
+class QPSolversBackend(QPBackend):
+    """Any solver of :mod:`qpsolvers` by name; rows with a finite side become ``G z <= h``.
+
+    qpsolvers sets the problem up at each call, so this adapter refactorizes every time;
+    it exists for breadth (every solver on the machine, one formulation), not for speed.
+    """
+
+    def __init__(self, solver: str, *args: Any, **kwargs: Any) -> None:
+        self.name = solver
+        super().__init__(*args, **kwargs)
+
+    def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102
+        self._P = np.ascontiguousarray(P)
+        self._lo = np.isfinite(l)
+        self._hi = np.isfinite(u)
+        self._G = np.vstack([C[self._hi], -C[self._lo]]) if self.m else None
+        if self._G is not None and self._G.shape[0] == 0:
+            self._G = None
+        box = np.isfinite(lb).any() or np.isfinite(ub).any()
+        self._lb = lb.copy() if box else None
+        self._ub = ub.copy() if box else None
+        self._kwargs = dict(self.options)
+
+    def solve(self, q, l, u, guess=None):  # noqa: D102
+        import qpsolvers
+
+        h = np.concatenate([u[self._hi], -l[self._lo]]) if self._G is not None else None
+        problem = qpsolvers.Problem(self._P, q, self._G, h, lb=self._lb, ub=self._ub)
+        try:
+            sol = qpsolvers.solve_problem(problem, solver=self.name, initvals=guess, **self._kwargs)
+        except Exception as exc:  # solver-specific failures are reported as a status, never raised mid-loop
+            return QPResult(None, Status.NUMERICAL_ERROR, 0, f"{type(exc).__name__}: {exc}")
+        if sol.found and sol.x is not None and np.isfinite(sol.x).all():
+            return QPResult(np.asarray(sol.x, dtype=float), Status.SOLVED, 0, "found")
+        return QPResult(None, Status.INFEASIBLE, 0, "not found")
+
+
+DIRECT_BACKENDS: dict[str, type[QPBackend]] = {
+    "osqp": OSQPBackend,
+    "daqp": DAQPBackend,
+    "proxqp": ProxQPBackend,
+}
+
+# Tolerance keyword per qpsolvers backend (so ``eps`` means the same thing everywhere).
+_QPSOLVERS_TOLERANCE = {
+    "osqp": ("eps_abs", "eps_rel"),
+    "proxqp": ("eps_abs",),
+    "piqp": ("eps_abs", "eps_rel"),
+    "clarabel": ("tol_gap_abs", "tol_gap_rel", "tol_feas"),
+    "scs": ("eps_abs", "eps_rel"),
+}
+
+
+def qp_solver_names() -> list[str]:
+    """QP solver names usable here: the direct adapters and every solver qpsolvers finds installed."""
+    try:
+        import qpsolvers
+
+        names = set(qpsolvers.available_solvers)
+    except ImportError:  # pragma: no cover - qpsolvers is a core dependency
+        names = set()
+    try:
+        import osqp  # noqa: F401
+
+        names.add("osqp")
+    except ImportError:  # pragma: no cover
+        pass
+    return sorted(names)
+
+
+def make_backend(
+    solver: str,
+    interface: str,
+    P: np.ndarray,
+    q: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    C: np.ndarray,
+    l: np.ndarray,
+    u: np.ndarray,
+    eps: float,
+    max_iter: int,
+    options: dict[str, Any],
+) -> QPBackend:
+    """Set up the adapter for ``solver`` (``interface`` ``"direct"`` where there is one, else ``"qpsolvers"``)."""
+    if interface != "qpsolvers" and solver in DIRECT_BACKENDS:
+        return DIRECT_BACKENDS[solver](P, q, lb, ub, C, l, u, eps, max_iter, options)
+    opts = {key: eps for key in _QPSOLVERS_TOLERANCE.get(solver, ())}
+    opts.update(options)
+    return QPSolversBackend(solver, P, q, lb, ub, C, l, u, eps, max_iter, opts)

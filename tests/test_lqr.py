@@ -1,0 +1,154 @@
+"""The ``lqr`` backend against a hand Riccati recursion, a batch least-squares solve and Monte Carlo."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import ocp_toolbox as ot
+from problems import lipm
+
+
+def double_integrator(Q=np.diag([1.0, 0.5]), R=0.2, Qf=np.diag([10.0, 3.0]), dt=0.1, T=2.0) -> ot.OCP:
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    return ot.OCP(
+        states=x,
+        controls=u,
+        dynamics=ca.vertcat(x[1], u),
+        dt=dt,
+        phase_duration=T,
+        running_cost=ca.bilin(ca.DM(Q), x, x) + R * u**2,
+        terminal_cost=ca.bilin(ca.DM(Qf), x, x),
+    )
+
+
+def test_against_hand_riccati():
+    Q, R, Qf, dt = np.diag([1.0, 0.5]), 0.2, np.diag([10.0, 3.0]), 0.1
+    ocp = double_integrator(Q, R, Qf, dt)
+    A = np.array([[1, dt], [0, 1]])
+    B = np.array([[0], [dt]])
+    # Textbook recursion for sum_k (x'Qx + u'Ru) dt + x_N' Qf x_N.
+    P = Qf.copy()
+    gains = []
+    for _ in range(ocp.N):
+        K = -np.linalg.solve(R * dt + B.T @ P @ B, B.T @ P @ A)
+        P = Q * dt + A.T @ P @ A + A.T @ P @ B @ K
+        gains.append(K)
+    gains.reverse()
+    solver = ot.make_solver("lqr", ocp)
+    K, k, values = solver.backward_pass(0, ocp.N)
+    np.testing.assert_allclose(K, np.stack(gains), rtol=1e-12)
+    np.testing.assert_allclose(k, 0, atol=1e-14)
+    np.testing.assert_allclose(values[0].P, 2 * P, rtol=1e-12)  # forms are 1/2 x'Px
+    x0 = np.array([1.0, -0.5])
+    sol = solver.solve(x0)
+    assert sol.status is ot.Status.SOLVED and sol.success
+    assert sol.cost == pytest.approx(x0 @ P @ x0, rel=1e-12)
+    assert solver.value(x0) == pytest.approx(x0 @ P @ x0, rel=1e-12)
+
+
+def condensed_unconstrained_optimum(ocp: ot.OCP, x0: np.ndarray, start: int, H: int) -> np.ndarray:
+    """Independent check: stack the plan's states as affine functions of all controls and minimise exactly."""
+    nx, nu = ocp.nx, ocp.nu
+    m, r = ocp.affine_dynamics(), ocp.affine_reset()
+    layout = ocp.horizon_layout(start, H)
+    # State j = Phi_j x0 + Gam_j U + off_j, built forward through the resets.
+    Phi, Gam, off = np.eye(nx), np.zeros((nx, H * nu)), np.zeros(nx)
+    rows = []  # (weight matrix, reference, Phi, Gam, off) of every quadratic state term
+    run, term = ocp.quadratic_running_cost(), ocp.quadratic_terminal_cost()
+    Hxx, Huu = run.hessian[:nx, :nx] * ocp.dt / 2, run.hessian[nx:, nx:] * ocp.dt / 2
+    Qf = term.hessian / 2
+    for j in range(H):
+        i = layout.sample[j]
+        rows.append((Hxx, ocp.parameter(i), Phi, Gam, off))
+        Gam_next = m.A @ Gam
+        Gam_next[:, j * nu : (j + 1) * nu] += m.B
+        Phi, Gam, off = m.A @ Phi, Gam_next, m.A @ off + m.c
+        if layout.phase_end[j]:
+            rows.append((Qf, ocp.parameter(ocp.N), Phi, Gam, off))
+            if j < H - 1:
+                Phi, Gam, off = r.A @ Phi, r.A @ Gam, r.A @ off + r.c
+    if not layout.ends_on_phase_end:
+        rows.append((Qf, ocp.parameter(layout.final_sample), Phi, Gam, off))
+    # Least squares: sum ||W^(1/2) (Phi x0 + Gam U + off - ref)||^2 + U' (I kron Huu) U.
+    lhs, rhs = [], []
+    for W, ref, Ph, Gm, of in rows:
+        Wh = np.linalg.cholesky(W).T
+        lhs.append(Wh @ Gm)
+        rhs.append(Wh @ (ref - Ph @ x0 - of))
+    lhs.append(np.kron(np.eye(H), np.linalg.cholesky(Huu).T))
+    rhs.append(np.zeros(H * nu))
+    U, *_ = np.linalg.lstsq(np.vstack(lhs), np.concatenate(rhs), rcond=None)
+    return U.reshape(H, nu)
+
+
+@pytest.mark.parametrize(("start", "horizon"), [(0, 35), (10, 60), (34, 60), (0, 80)])
+def test_lipm_across_resets_equals_batch_least_squares(start, horizon):
+    ocp = lipm.walking_ocp(cop_limit=np.inf)
+    x0 = ocp.initial_state + np.array([0.01, -0.02, 0.2, -0.15])
+    solver = ot.make_solver("lqr", ocp, horizon=horizon)
+    sol = solver.solve(x0, start_sample=start)
+    U = condensed_unconstrained_optimum(ocp, x0, start, horizon)
+    np.testing.assert_allclose(sol.u, U, rtol=1e-7, atol=1e-10)
+    _, cost = ocp.plan_cost(x0, U, start)
+    assert sol.cost == pytest.approx(cost, rel=1e-10)
+    assert solver.value(x0, start) == pytest.approx(cost, rel=1e-10)
+
+
+def test_value_with_noise_matches_monte_carlo():
+    """E[cost] of the shrinking-horizon LQR policy under noise = Riccati value + noise term."""
+    ocp = lipm.walking_ocp(cop_limit=np.inf)
+    solver = ot.make_solver("lqr", ocp, mode="shrinking")
+    x0 = np.tile(ocp.initial_state + np.array([0, 0, 0.1, -0.1]), (4000, 1))
+    traj = ot.simulate(ocp, solver.controller(), x0, n_phases=1, noise_scale=0.5, seed=3)
+    costs = ot.rollout_costs(ocp, traj)[0]
+    expected = solver.value(x0[0], noise_scale=0.5)
+    noiseless = solver.value(x0[0])
+    assert expected > noiseless * 1.5  # the noise term matters here
+    stderr = costs.std() / np.sqrt(costs.size)
+    assert abs(costs.mean() - expected) < 4 * stderr
+
+
+def test_controller_modes_and_batching():
+    ocp = lipm.walking_ocp(cop_limit=np.inf)
+    x = ocp.sample_initial_states(6, 0)
+    for mode in ("receding", "shrinking"):
+        ctrl = ot.make_solver("lqr", ocp, mode=mode).controller()
+        batch = ctrl(x, 3)
+        assert batch.shape == (6, 2) and ctrl.last_status == (ot.Status.SOLVED,) * 6
+        np.testing.assert_allclose(ctrl(x[2], 3), batch[2])
+    # Shrinking at sample 0 is the one-phase plan's first control.
+    solver = ot.make_solver("lqr", ocp, mode="shrinking")
+    np.testing.assert_allclose(solver.controller()(x[0], 0), solver.solve(x[0]).u[0], rtol=1e-12)
+
+
+def test_nonlinear_problem_linearized_at_the_operating_point():
+    from problems import pendulum
+
+    ocp = pendulum.swing_up_ocp()
+    solver = ot.make_solver("lqr", ocp)  # around upright, the origin
+    traj = ot.simulate(ocp, solver.controller(), np.array([0.2, 0.0]), n_phases=1)
+    assert traj.success[0] and abs(traj.x[0, -1, 0]) < 0.05
+
+
+def test_options_are_checked():
+    ocp = lipm.walking_ocp()
+    with pytest.raises(ot.SolverOptionError, match="mode"):
+        ot.make_solver("lqr", ocp, mode="sideways")
+    with pytest.raises(ot.SolverOptionError, match="Did you mean 'mode'"):
+        ot.make_solver("lqr", ocp, mdoe="receding")
+    with pytest.raises(ot.SolverOptionError, match="horizon"):
+        ot.make_solver("lqr", ocp, horizon=0)
+    with pytest.raises(ot.InvalidInputError, match="shape"):
+        ot.make_solver("lqr", ocp).solve(np.zeros(3))
+
+
+def test_batch_solve():
+    ocp = lipm.walking_ocp()
+    solver = ot.make_solver("lqr", ocp)
+    xs = ocp.sample_initial_states(3, 1)
+    sol = solver.solve(xs)
+    assert sol.x.shape == (3, 36, 4) and sol.u.shape == (3, 35, 2) and sol.cost.shape == (3,)
+    assert sol.success.tolist() == [True] * 3
+    np.testing.assert_allclose(sol.u[1], solver.solve(xs[1]).u)
