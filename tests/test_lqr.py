@@ -10,7 +10,7 @@ import ocp_toolbox as ot
 from problems import lipm
 
 
-def double_integrator(Q=np.diag([1.0, 0.5]), R=0.2, Qf=np.diag([10.0, 3.0]), dt=0.1, T=2.0) -> ot.OCP:
+def double_integrator(Q: np.ndarray, R: float, Qf: np.ndarray, dt: float, T: float = 2.0) -> ot.OCP:
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
     return ot.OCP(
         states=x,

@@ -128,9 +128,10 @@ class RaisesOnState(ot.Controller):
         self.ocp = ocp
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
-        if k == 5 and np.asarray(x)[2] > self.ocp.parameter(5)[2] + 0.05:
+        x = np.asarray(x)
+        if k == 5 and (x[..., 2] > self.ocp.parameter(5)[2] + 0.05).any():
             raise RuntimeError("solver exploded")
-        return np.zeros(2)
+        return np.zeros_like(x[..., :2])
 
 
 def test_raising_controller_fails_only_its_rollout_per_rollout_mode(ocp):
