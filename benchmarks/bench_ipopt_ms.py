@@ -32,17 +32,19 @@ def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int, warm: bool) -> di
     Returns
     -------
     dict
-        ``time`` (s per call), ``iterations``, ``status`` (strings), ``x`` (states) and ``u``.
+        ``time`` (wall s per call), ``cpu`` (process CPU s per call), ``iterations``, ``status`` (strings), ``x`` (states) and ``u``.
     """
     ocp = solver.ocp
     ctrl = solver.controller(warm_start=warm)
     ctrl.reset()
     x = np.array(x0, dtype=float)
-    times, iters, statuses, xs, us = [], [], [], [x.copy()], []
+    times, cpu, iters, statuses, xs, us = [], [], [], [], [x.copy()], []
     for k in range(steps):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         u = ctrl(x, k)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         sols = ctrl.last_solutions
         iters.append(sols[0].stats.get("iterations", -1) if sols else -1)
         statuses.append(str(ctrl.last_status[0]))
@@ -53,6 +55,7 @@ def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int, warm: bool) -> di
         us.append(np.asarray(u, dtype=float).copy())
     return {
         "time": np.array(times),
+        "cpu": np.array(cpu),
         "iterations": np.array(iters),
         "status": np.array(statuses),
         "x": np.array(xs),

@@ -102,15 +102,14 @@ def rollout(
     X = torch.stack(xs, 1)
     U = torch.stack(us, 1)
     V = torch.stack(vxs, 1)
-    rates = torch.stack([prob.running_cost(X[:, k], U[:, k], k) for k in range(N)], 1)  # (B, N)
+    rates = prob.running_cost(X[:, :N], U, slice(0, N))  # (B, N)
     plain = rates.sum(1) * dt
-    g = prob.terminal_cost(X[:, N])
+    g = prob.terminal_cost(x)
     plain = plain + g
     worst = torch.zeros_like(g)
     if prob.has_path:
-        sqs, ws = zip(*(prob.violation(X[:, k], k, margin) for k in range(N + 1)))
-        sq = torch.stack(sqs, 1)
-        worst = torch.stack(ws, 1).amax(1)
+        sq, ws = prob.violation(X, slice(0, N + 1), margin)
+        worst = ws.amax(1)
         if penalty_weight:
             rates = rates + penalty_weight * sq[:, :N]
             g = g + penalty_weight * sq[:, N] * dt

@@ -152,11 +152,15 @@ class TorchProblem:
             return torch.addmm(self.c, x, self.A.T) + u @ self.B.T
         return self._step(x, u)
 
-    def running_cost(self, x: torch.Tensor, u: torch.Tensor, k: int) -> torch.Tensor:
-        """Running cost rate ``l(x, u, p_k)``, shape ``(B,)``."""
+    def running_cost(self, x: torch.Tensor, u: torch.Tensor, k: Any) -> torch.Tensor:
+        """Running cost rate ``l(x, u, p_k)``.
+
+        ``k`` is a sample index (``x`` of shape ``(B, nx)``, result ``(B,)``) or a slice of
+        samples (``x`` of shape ``(B, K, nx)`` over those samples, result ``(B, K)``).
+        """
         if self.quadratic_costs:
             z = torch.cat([x, u], dim=-1)
-            return 0.5 * ((z @ self.H_run) * z).sum(-1) + z @ self.h_run[k] + self.c_run[k]
+            return 0.5 * ((z @ self.H_run) * z).sum(-1) + (z * self.h_run[k]).sum(-1) + self.c_run[k]
         return self._running(x, u, self.params[k]).squeeze(-1)
 
     def terminal_cost(self, x: torch.Tensor) -> torch.Tensor:
@@ -165,14 +169,14 @@ class TorchProblem:
             return 0.5 * ((x @ self.H_term) * x).sum(-1) + x @ self.h_term + self.c_term
         return self._terminal(x, self.params[self.N]).squeeze(-1)
 
-    def violation(self, x: torch.Tensor, k: int, margin: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
-        """Path-constraint violation at sample ``k`` (``k = N`` for the phase end).
+    def violation(self, x: torch.Tensor, k: Any, margin: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Path-constraint violation at sample(s) ``k`` (``N`` is the phase end; a slice for ``(B, K, nx)``).
 
         Returns
         -------
-        squared : Tensor, shape (B,)
+        squared : Tensor, shape (B,) or (B, K)
             Sum of squared violations of the bounds tightened by ``margin`` (the penalty).
-        worst : Tensor, shape (B,)
+        worst : Tensor, shape (B,) or (B, K)
             Largest violation of the untightened bounds (for monitoring).
         """
         h = self._path(x, self.params[k])

@@ -100,9 +100,8 @@ class FBSDENetwork(nn.Module):
 
     def initial_hidden(self, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``H0(x0) = (h, c)``: ``h = tanh(W z0 + b)[:H]``, ``c = (W z0 + b)[H:]``."""
-        a = self.init(self.normalise(x0))
-        H = self.hidden
-        return torch.tanh(a[..., :H]), a[..., H:]
+        h, c = self.init(self.normalise(x0)).chunk(2, dim=-1)
+        return torch.tanh(h), c
 
     def step(
         self, x: torch.Tensor, k: int, state: tuple[torch.Tensor, torch.Tensor]
@@ -113,10 +112,10 @@ class FBSDENetwork(nn.Module):
         z = self.normalise(x)
         tau = torch.full_like(z[..., :1], self.tau(k))
         gates = torch.addmm(self.cell.bias, torch.cat([z, tau, h], dim=-1), self.cell.weight)
-        sig = torch.sigmoid(gates[..., : 3 * H])
-        g = torch.tanh(gates[..., 3 * H :])
-        c = sig[..., H : 2 * H] * c + sig[..., :H] * g
-        h = sig[..., 2 * H : 3 * H] * torch.tanh(c)
+        sig, g = gates.split([3 * H, H], dim=-1)
+        i, f, o = torch.sigmoid(sig).chunk(3, dim=-1)
+        c = f * c + i * torch.tanh(g)
+        h = o * torch.tanh(c)
         return self.head(h), (h, c)
 
     # ------------------------------------------------------------------ numpy state
