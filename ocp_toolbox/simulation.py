@@ -209,17 +209,19 @@ def simulate(
         noise = draw_noise(seed, B, K, ocp.nw)
     step, reset = _model(ocp)
 
-    x = np.full((B, K + 1, nx), np.nan)
-    u_app = np.full((B, K, nu), np.nan)
-    u_req = np.full((B, K, nu), np.nan)
-    status = np.full((B, K), -1, dtype=np.int16)
+    # Time-major buffers: each sample writes one contiguous slab (transposed once at the end).
+    x = np.full((K + 1, B, nx), np.nan)
+    u_app = np.full((K, B, nu), np.nan)
+    u_req = np.full((K, B, nu), np.nan)
+    status = np.full((K, B), -1, dtype=np.int16)
     call_time = np.zeros(K)
-    phase_start = np.full((B, P, nx), np.nan)
-    phase_end = np.full((B, P, nx), np.nan)
-    offset = np.zeros((B, P + 1, nx))
+    phase_start = np.full((P, B, nx), np.nan)
+    phase_end = np.full((P, B, nx), np.nan)
+    offset = np.zeros((P + 1, B, nx))
     failed_at = np.full(B, -1)
     failure: list[str | None] = [None] * B
     active = np.ones(B, dtype=bool)
+    noise_t = None if noise is None else np.swapaxes(noise, 0, 1) @ sigma.T
 
     controllers = [copy.deepcopy(controller) for _ in range(B)] if not batched else [controller]
     for c in controllers:
@@ -227,25 +229,23 @@ def simulate(
             c.reset()
 
     def fail(rows: np.ndarray, k: int, why: str) -> None:
-        for b in np.flatnonzero(rows):
-            if active[b]:
-                active[b] = False
-                failed_at[b] = k
-                failure[b] = why
+        for b in np.flatnonzero(rows & active):
+            active[b] = False
+            failed_at[b] = k
+            failure[b] = why
 
     current = X0.copy()
-    x[:, 0] = current
+    x[0] = current
     iterator: Any = range(K)
     if progress:
         from tqdm.auto import tqdm
 
         iterator = tqdm(iterator, desc=f"simulate {type(controller).__name__}", unit="sample", leave=False)
     solved = Status.SOLVED.code
+    single = np.eye(B, dtype=bool) if not batched else None
     for k in iterator:
-        if not active.any():
-            break
         if k % N == 0:
-            phase_start[active, k // N] = current[active]
+            phase_start[k // N, active] = current[active]
         # Failed rows keep their last finite state, so batched controllers keep row identities.
         if batched:
             t0 = time.perf_counter()
@@ -253,14 +253,18 @@ def simulate(
                 out = np.asarray(controller(current, k), dtype=float)
             except Exception as exc:  # a faulty controller fails its rollouts, not the run
                 call_time[k] = time.perf_counter() - t0
-                fail(active.copy(), k, f"controller raised {type(exc).__name__}: {exc}")
+                fail(active, k, f"controller raised {type(exc).__name__}: {exc}")
                 break
             call_time[k] = time.perf_counter() - t0
             if out.shape != (B, nu):
-                fail(active.copy(), k, f"controller returned shape {out.shape}, expected {(B, nu)}")
+                fail(active, k, f"controller returned shape {out.shape}, expected {(B, nu)}")
                 break
             codes = getattr(controller, "last_status", ())
-            status[:, k] = [s.code for s in codes] if len(codes) == B else solved
+            if len(codes) == B:
+                first = codes[0]
+                status[k] = first.code if codes.count(first) == B else [c.code for c in codes]
+            else:
+                status[k] = solved
         else:
             out = np.full((B, nu), np.nan)
             times = []
@@ -270,51 +274,57 @@ def simulate(
                     ub = np.asarray(controllers[b](current[b], k), dtype=float)
                 except Exception as exc:
                     times.append(time.perf_counter() - t0)
-                    fail(np.eye(B, dtype=bool)[b], k, f"controller raised {type(exc).__name__}: {exc}")
+                    fail(single[b], k, f"controller raised {type(exc).__name__}: {exc}")
                     continue
                 times.append(time.perf_counter() - t0)
                 if ub.shape != (nu,):
-                    fail(np.eye(B, dtype=bool)[b], k, f"controller returned shape {ub.shape}, expected {(nu,)}")
+                    fail(single[b], k, f"controller returned shape {ub.shape}, expected {(nu,)}")
                     continue
                 out[b] = ub
                 codes = getattr(controllers[b], "last_status", ())
-                status[b, k] = codes[0].code if len(codes) == 1 else solved
+                status[k, b] = codes[0].code if len(codes) == 1 else solved
             call_time[k] = float(np.mean(times)) if times else 0.0
-        bad = active & ~np.isfinite(out).all(axis=1)
-        fail(bad, k, "controller returned a non-finite control")
+        finite = np.isfinite(out).all(axis=1)
+        if not finite.all():
+            fail(~finite, k, "controller returned a non-finite control")
         if not active.any():
             break
-        u_req[active, k] = out[active]
+        rows: Any = slice(None) if active.all() else np.flatnonzero(active)
         applied = np.clip(out, ocp.u_lb, ocp.u_ub) if clip_controls else out
-        u_app[active, k] = applied[active]
-        nxt = current.copy()
-        rows = np.flatnonzero(active)
+        u_req[k, rows] = out[rows]
+        u_app[k, rows] = applied[rows]
         moved = step(current[rows], applied[rows])
-        if noise is not None:
-            moved = moved + noise[rows, k] @ sigma.T
+        if noise_t is not None:
+            moved += noise_t[k, rows]
         if (k + 1) % N == 0:
             p = k // N
-            phase_end[rows, p] = moved
+            phase_end[p, rows] = moved
             after = reset(moved)
-            offset[rows, p + 1] = offset[rows, p] + (moved - after)
+            offset[p + 1, rows] = offset[p, rows] + (moved - after)
             moved = after
-        nxt[rows] = moved
-        diverged = np.zeros(B, dtype=bool)
-        diverged[rows] = ~(np.abs(moved) <= divergence_bound).all(axis=1)
-        x[rows, k + 1] = moved
-        fail(diverged, k + 1, f"state left |x| <= {divergence_bound:g} (diverged)")
-        current = np.where(active[:, None], nxt, current)
+        x[k + 1, rows] = moved
+        diverged = ~(np.abs(moved) <= divergence_bound).all(axis=1)
+        if diverged.any():
+            mask = np.zeros(B, dtype=bool)
+            mask[np.arange(B)[rows][diverged]] = True
+            fail(mask, k + 1, f"state left |x| <= {divergence_bound:g} (diverged)")
+        current[rows] = np.where(diverged[:, None], current[rows], moved)
+        if not active.any():
+            break
+
+    def batch_major(a: np.ndarray) -> np.ndarray:
+        return np.swapaxes(a, 0, 1)  # a view: copying ~100 MB here would cost more than the loop
 
     return Trajectory(
-        x=x,
-        u=u_app,
-        u_requested=u_req,
+        x=batch_major(x),
+        u=batch_major(u_app),
+        u_requested=batch_major(u_req),
         success=active.copy(),
         call_time=call_time,
-        phase_start=phase_start,
-        phase_end=phase_end,
-        frame_offset=offset,
-        status=status,
+        phase_start=batch_major(phase_start),
+        phase_end=batch_major(phase_end),
+        frame_offset=batch_major(offset),
+        status=batch_major(status),
         failed_at=failed_at,
         failure=failure,
         n_phases=P,

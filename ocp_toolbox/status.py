@@ -32,10 +32,8 @@ class Status(enum.Enum):
         """Whether the answer can be used as it is."""
         return self in _USABLE
 
-    @property
-    def code(self) -> int:
-        """A small integer code, stable across runs, for compact arrays of statuses."""
-        return _CODES[self]
+
+    code: int  # a small integer, stable across runs, for compact arrays of statuses (set below)
 
     @classmethod
     def from_code(cls, code: int) -> Status:
@@ -47,5 +45,6 @@ class Status(enum.Enum):
 
 
 _USABLE = frozenset({Status.SOLVED, Status.SOLVED_INACCURATE, Status.SOFT_FALLBACK})
-_CODES = {status: i for i, status in enumerate(Status)}
-_BY_CODE = {i: status for status, i in _CODES.items()}
+_BY_CODE = dict(enumerate(Status))
+for _i, _status in _BY_CODE.items():
+    _status.code = _i  # a plain attribute: read on every controller call of every rollout

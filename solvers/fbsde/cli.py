@@ -1,0 +1,187 @@
+"""Training entry point of the FBSDE backend (``ocp-toolbox train fbsde ...``).
+
+Examples
+--------
+Train the paper's default scenario and write a checkpoint::
+
+    python -m solvers.fbsde --problem lipm --seed 0 --out lipm.npz
+    python -m solvers.fbsde --problem lipm --kw cop_limit=0.15 --kw v_min=1.0 --out lipm_vmin.npz
+
+Re-make a shipped checkpoint (written to ``solvers/fbsde/checkpoints`` and recorded in its index)::
+
+    python -m solvers.fbsde --scenario lipm-box0.075 --ship
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import importlib
+import json
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from ocp_toolbox.errors import OCPToolboxError, SolverOptionError
+
+__all__ = ["train_cli", "build_parser", "SCENARIOS", "PROBLEMS", "make_problem"]
+
+#: Short problem names -> ``module:function``.
+PROBLEMS = {"lipm": "problems.lipm:walking_ocp", "pendulum": "problems.pendulum:swing_up_ocp"}
+
+#: The shipped scenarios: name -> (problem, keywords, extra solver options).
+SCENARIOS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
+    "lipm-box0.075": ("lipm", {}, {}),
+    "lipm-box0.15": ("lipm", {"cop_limit": 0.15}, {}),
+    "lipm-box0.075-vmin1": ("lipm", {"v_min": 1.0}, {}),
+    "lipm-box0.15-vmin1": ("lipm", {"cop_limit": 0.15, "v_min": 1.0}, {}),
+    "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {}),
+    "lipm-box0.075-paperloss": ("lipm", {}, {"loss": "paper"}),
+}
+_NOT_DEFAULT = {"lipm-box0.075-paperloss"}
+
+
+def _literal(text: str) -> Any:
+    low = text.strip().lower()
+    if low in ("inf", "+inf", "infinity"):
+        return float("inf")
+    if low == "-inf":
+        return float("-inf")
+    if low == "none":
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _pairs(items: Sequence[str], what: str) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SolverOptionError(f"{what} must be given as key=value; got {item!r}.")
+        out[key.strip()] = _literal(value)
+    return out
+
+
+def make_problem(problem: str, keywords: dict[str, Any]) -> Any:
+    """Build the OCP ``problem`` (a short name of :data:`PROBLEMS` or ``module:function``) with ``keywords``."""
+    target = PROBLEMS.get(problem, problem)
+    module_name, sep, attr = target.partition(":")
+    if not sep:
+        raise SolverOptionError(
+            f"unknown problem {problem!r}; use one of {', '.join(PROBLEMS)} or 'module:function' returning an OCP."
+        )
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise SolverOptionError(f"cannot load the problem factory {target!r}: {exc}") from exc
+    return factory(**keywords)
+
+
+def _call_text(problem: str, keywords: dict[str, Any]) -> str:
+    target = PROBLEMS.get(problem, problem)
+    module_name, _, attr = target.partition(":")
+    args = ", ".join(f"{k}={v!r}" if v != float("inf") else f"{k}=float('inf')" for k, v in keywords.items())
+    return f"{module_name.split('.')[-1]}.{attr}({args})"
+
+
+def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentParser:
+    """Arguments of :func:`train_cli`."""
+    p = argparse.ArgumentParser(prog=prog, description="Train the deep FBSDE policy for a problem and save a checkpoint.")
+    p.add_argument("--problem", default="lipm", help="problem: 'lipm', 'pendulum' or module:function (default lipm)")
+    p.add_argument("--kw", action="append", default=[], metavar="KEY=VALUE", help="keyword of the problem factory")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), help="a shipped scenario (sets problem and keywords)")
+    p.add_argument("--iterations", type=int, default=None, help="training iterations (default: the option, 600)")
+    p.add_argument("--batch-size", type=int, default=None, help="rollouts per iteration (default 256)")
+    p.add_argument("--seed", type=int, default=0, help="seed of weights, starts and noise (default 0)")
+    p.add_argument("--device", default=None, help="cpu or cuda (default cpu)")
+    p.add_argument("--dtype", default=None, choices=["float64", "float32"], help="training dtype (default float64)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads during training")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="any FBSDESolver option")
+    p.add_argument("--out", default=None, help="checkpoint path (.npz); default <scenario or problem>.npz")
+    p.add_argument("--ship", action="store_true", help="write into the package's checkpoints/ and record it in index.json")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p
+
+
+def _record(entry: dict[str, Any], directory: Path) -> None:
+    index_path = directory / "index.json"
+    index = {"checkpoints": []}
+    if index_path.is_file():
+        index = json.loads(index_path.read_text())
+    index["checkpoints"] = [e for e in index["checkpoints"] if e["scenario"] != entry["scenario"]] + [entry]
+    index["checkpoints"].sort(key=lambda e: e["scenario"])
+    index_path.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
+
+
+def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train fbsde") -> int:
+    """Train an FBSDE policy from the command line; returns the exit status.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments (default ``sys.argv[1:]``); see :func:`build_parser`.
+    prog : str
+        Program name shown in help and recorded in the checkpoint's command.
+    """
+    from .solver import CHECKPOINT_DIR, FBSDESolver
+
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(prog).parse_args(args_list)
+    try:
+        extra: dict[str, Any] = {}
+        if args.scenario:
+            problem, keywords, extra = SCENARIOS[args.scenario]
+            keywords = {**keywords, **_pairs(args.kw, "--kw")}
+        else:
+            problem, keywords = args.problem, _pairs(args.kw, "--kw")
+        options = {**extra, **_pairs(args.option, "--option")}
+        ocp = make_problem(problem, keywords)
+        solver = FBSDESolver(ocp, **options)
+        history = solver.train(
+            iterations=args.iterations,
+            batch_size=args.batch_size,
+            seed=args.seed,
+            device=args.device,
+            dtype=args.dtype,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
+        name = args.scenario or problem.replace(":", "_").replace(".", "_")
+        if args.ship:
+            out = CHECKPOINT_DIR / f"{name}.npz"
+        else:
+            out = Path(args.out or f"{name}.npz")
+        command = " ".join([prog] + [shlex.quote(a) for a in args_list])
+        path = solver.save(out, command=command, problem_call=_call_text(problem, keywords))
+        info = solver.training_info
+        print(
+            f"trained {info['iterations']} iterations in {info['wall_time_s']:.1f} s "
+            f"({info['device']}, {info['dtype']}, {info['torch_threads']} threads); final batch cost "
+            f"{history['cost'][-1]:.4f}; saved {path}"
+        )
+        if args.ship:
+            _record(
+                {
+                    "scenario": name,
+                    "file": path.name,
+                    "problem": _call_text(problem, keywords),
+                    "fingerprint": ocp.fingerprint(),
+                    "command": command,
+                    "seed": args.seed,
+                    "loss": solver.options["loss"],
+                    "default": name not in _NOT_DEFAULT,
+                    "iterations": info["iterations"],
+                    "wall_time_s": round(info["wall_time_s"], 1),
+                    "torch_threads": info["torch_threads"],
+                },
+                CHECKPOINT_DIR,
+            )
+    except OCPToolboxError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

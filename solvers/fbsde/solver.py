@@ -1,0 +1,422 @@
+"""Backend ``fbsde``: the deep FBSDE learner of the seed paper, as a :class:`~ocp_toolbox.solver.Solver`.
+
+See :mod:`solvers.fbsde` for the algorithm and the options.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ocp_toolbox.errors import CheckpointError, SolverOptionError
+from ocp_toolbox.problem import OCP
+from ocp_toolbox.solver import Solution, Solver, check_options
+from ocp_toolbox.status import Status
+
+from .checkpoint import read_checkpoint, read_meta, save_checkpoint
+from .controller import FBSDEController, NumpyPolicy
+from .learner import calibrate, train_network
+from .model import TorchProblem, check_fbsde_problem, control_map
+from .network import FBSDENetwork
+
+__all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+#: Every option of the backend, with its default. Architecture: ``hidden``, ``value_hidden``.
+DEFAULT_OPTIONS: dict[str, Any] = {
+    # network
+    "hidden": 32,
+    "value_hidden": 32,
+    # loss
+    "loss": "cost",  # "cost": E[J] + value_weight E|y_N - g|^2 ; "paper": the seed paper's loss
+    "value_weight": 0.1,
+    "value_grad": "value",  # "value": the value term trains V(x0) only; "full": also the policy
+    "periodicity_weight": None,  # lambda1; None: 1 for loss="paper", 0 for loss="cost"
+    "weight_decay": 0.0,  # lambda2 |theta|^2
+    # sampling
+    "train_noise": 0.1,  # multiplies the OCP's diffusion during training
+    "spread_scale": 1.0,  # scales the OCP's initial-state spread during training
+    # optimisation
+    "iterations": 600,
+    "batch_size": 256,
+    "lr": 1e-2,
+    "lr_schedule": "cosine",  # or "constant"
+    "lr_min_factor": 0.02,
+    "grad_clip": 1.0,  # global gradient-norm clip (0: none)
+    "dtype": "float64",
+    "device": "cpu",
+    "threads": None,  # torch.set_num_threads during training (None: leave as is)
+    "log_every": 10,
+    # state constraints (penalty added to the running cost, weight adapted)
+    "penalty_weight": 100.0,
+    "penalty_adapt": True,
+    "penalty_every": 25,
+    "penalty_tol": 1e-3,
+    "penalty_growth": 2.0,
+    "penalty_max": 1e5,
+    "constraint_margin": 0.0,
+    # evaluation of the OCP's pieces in torch
+    "evaluation": "auto",  # "auto": matrix forms where the OCP has the structure; "bridge": always the bridge
+}
+_LOSSES = ("cost", "paper")
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def _dtype_name(dtype: Any) -> str:
+    if isinstance(dtype, torch.dtype):
+        for name, value in _DTYPES.items():
+            if value == dtype:
+                return name
+    if isinstance(dtype, str) and dtype.replace("torch.", "") in _DTYPES:
+        return dtype.replace("torch.", "")
+    raise SolverOptionError(f"fbsde: dtype must be one of {', '.join(_DTYPES)} (or the torch dtypes); got {dtype!r}.")
+
+
+def _validate(opts: dict[str, Any]) -> dict[str, Any]:
+    if opts["loss"] not in _LOSSES:
+        raise SolverOptionError(f"fbsde: loss must be one of {', '.join(_LOSSES)}; got {opts['loss']!r}.")
+    if opts["value_grad"] not in ("value", "full"):
+        raise SolverOptionError(f"fbsde: value_grad must be 'value' or 'full'; got {opts['value_grad']!r}.")
+    if opts["lr_schedule"] not in ("cosine", "constant"):
+        raise SolverOptionError(f"fbsde: lr_schedule must be 'cosine' or 'constant'; got {opts['lr_schedule']!r}.")
+    if opts["evaluation"] not in ("auto", "bridge"):
+        raise SolverOptionError(f"fbsde: evaluation must be 'auto' or 'bridge'; got {opts['evaluation']!r}.")
+    for key in ("hidden", "value_hidden", "iterations", "batch_size", "penalty_every", "log_every"):
+        v = opts[key]
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise SolverOptionError(f"fbsde: {key} must be a positive integer; got {v!r}.")
+    for key in ("lr", "train_noise", "value_weight", "weight_decay", "grad_clip", "penalty_weight", "spread_scale"):
+        v = opts[key]
+        if not isinstance(v, (int, float, np.floating, np.integer)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+            raise SolverOptionError(f"fbsde: {key} must be a non-negative number; got {v!r}.")
+    if not opts["lr"] > 0:
+        raise SolverOptionError(f"fbsde: lr must be positive; got {opts['lr']!r}.")
+    opts["dtype"] = _dtype_name(opts["dtype"])
+    if str(opts["device"]).startswith("cuda") and not torch.cuda.is_available():
+        raise SolverOptionError(f"fbsde: device {opts['device']!r} requested but CUDA is not available here.")
+    return opts
+
+
+def shipped_checkpoints() -> list[dict[str, Any]]:
+    """Entries of the shipped-checkpoint index (``checkpoints/index.json``), each with its ``path``."""
+    index = CHECKPOINT_DIR / "index.json"
+    if not index.is_file():
+        return []
+    try:
+        entries = json.loads(index.read_text())["checkpoints"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"the shipped checkpoint index {str(index)!r} is corrupt ({exc}).") from exc
+    for entry in entries:
+        entry["path"] = str(CHECKPOINT_DIR / entry["file"])
+    return entries
+
+
+def find_pretrained(ocp: OCP, which: bool | str = True) -> Path:
+    """The shipped checkpoint for ``ocp``: the default-options one whose fingerprint matches.
+
+    Parameters
+    ----------
+    ocp : OCP
+    which : True or str
+        ``True``: the default checkpoint for this problem; a string: the shipped scenario of that name.
+
+    Raises
+    ------
+    CheckpointError
+        If none fits, listing the shipped scenarios and how to train one.
+    """
+    entries = shipped_checkpoints()
+    fp = ocp.fingerprint()
+    listing = "; ".join(f"{e['scenario']} ({e['problem']}, fingerprint {e['fingerprint']})" for e in entries) or "none"
+    if isinstance(which, str):
+        match = [e for e in entries if e["scenario"] == which]
+        if not match:
+            raise CheckpointError(f"fbsde: no shipped checkpoint named {which!r}. Shipped scenarios: {listing}.")
+        if match[0]["fingerprint"] != fp:
+            raise CheckpointError(
+                f"fbsde: the shipped checkpoint {which!r} is for {match[0]['problem']} (fingerprint "
+                f"{match[0]['fingerprint']}), not for this problem (fingerprint {fp})."
+            )
+        return Path(match[0]["path"])
+    match = [e for e in entries if e["fingerprint"] == fp]
+    match.sort(key=lambda e: not e.get("default", False))
+    if not match:
+        raise CheckpointError(
+            f"fbsde: no shipped checkpoint fits this problem (fingerprint {fp}: {ocp.describe()}). "
+            f"Shipped scenarios: {listing}. Train one with FBSDESolver.train or 'ocp-toolbox train fbsde'."
+        )
+    return Path(match[0]["path"])
+
+
+class FBSDESolver(Solver):
+    """Deep FBSDE learner: an LSTM feedback policy over one phase, trained on sampled stochastic rollouts.
+
+    Parameters
+    ----------
+    ocp : OCP
+        Control-affine, running cost ``q(x, p) + u^T R u``, control channels in the range of
+        the diffusion (else :class:`~ocp_toolbox.errors.UnsupportedProblemError`).
+    horizon : int, optional
+        Samples planned by :meth:`solve` (default one phase; longer horizons cross phase resets).
+    checkpoint : path-like, optional
+        Load weights and options from this checkpoint (it must be for this problem).
+    pretrained : bool or str
+        ``True``: load the shipped checkpoint that fits ``ocp``; a string: the shipped scenario of that name.
+    **options
+        See :data:`DEFAULT_OPTIONS`. Options given here override those of a loaded checkpoint,
+        except the architecture (``hidden``, ``value_hidden``), which a checkpoint fixes.
+
+    Raises
+    ------
+    CheckpointError
+        For a checkpoint that is missing, corrupt, or made for another problem.
+    """
+
+    name = "fbsde"
+    description = "deep FBSDE: LSTM feedback policy trained on sampled stochastic rollouts of one phase (PyTorch)"
+
+    def __init__(
+        self,
+        ocp: OCP,
+        horizon: int | None = None,
+        checkpoint: Any = None,
+        pretrained: bool | str = False,
+        **options: Any,
+    ) -> None:
+        super().__init__(ocp, horizon)
+        if checkpoint is not None and pretrained:
+            raise SolverOptionError("fbsde: give either checkpoint= or pretrained=, not both.")
+        self.training_info: dict[str, Any] = {}
+        self.history: dict[str, list[float]] = {}
+        self.trained = False
+        arrays = None
+        base = dict(DEFAULT_OPTIONS)
+        if pretrained:
+            checkpoint = find_pretrained(ocp, pretrained)
+        if checkpoint is not None:
+            arrays, meta = read_checkpoint(checkpoint)
+            if meta.get("fingerprint") != ocp.fingerprint():
+                raise CheckpointError(
+                    f"fbsde: checkpoint {str(checkpoint)!r} was trained for another problem "
+                    f"({meta.get('problem', '?')}, fingerprint {meta.get('fingerprint')}); this problem is "
+                    f"{ocp.describe()} (fingerprint {ocp.fingerprint()})."
+                )
+            saved = meta.get("options", {})
+            base.update({k: v for k, v in saved.items() if k in base})
+            for key in ("hidden", "value_hidden"):
+                if key in options and options[key] != base[key]:
+                    raise SolverOptionError(
+                        f"fbsde: option {key}={options[key]!r} contradicts the checkpoint's {base[key]!r}; "
+                        "the architecture comes from the checkpoint."
+                    )
+            self.training_info = dict(meta.get("training", {}))
+            self.checkpoint_path = str(checkpoint)
+        self.options = _validate(check_options(self.name, options, base))
+        self.network = FBSDENetwork(ocp.nx, self.options["hidden"], self.options["value_hidden"], ocp.N).to(
+            torch.float64
+        )
+        if arrays is not None:
+            try:
+                self.network.load_arrays(arrays)
+            except (KeyError, ValueError) as exc:
+                raise CheckpointError(f"fbsde: checkpoint {str(checkpoint)!r} does not fit the network ({exc}).") from exc
+            self.trained = bool(self.training_info.get("iterations", 1))
+        self._M_fun, self._M_constant = control_map(ocp)
+        self._policy_cache: NumpyPolicy | None = None
+        self._torch_cache: dict[Any, tuple[FBSDENetwork, TorchProblem]] = {}
+
+    check_problem = staticmethod(check_fbsde_problem)  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ training
+    def train(
+        self,
+        iterations: int | None = None,
+        batch_size: int | None = None,
+        seed: int = 0,
+        device: str | None = None,
+        dtype: Any = None,
+        progress: bool = True,
+        callback: Any = None,
+        **overrides: Any,
+    ) -> dict[str, list[float]]:
+        """Train the policy (continuing from the current weights if already trained).
+
+        Parameters
+        ----------
+        iterations, batch_size : int, optional
+            Default the options ``iterations`` (600) and ``batch_size`` (256).
+        seed : int
+            Seeds the initial weights (first training only), the sampled starts and the noise:
+            the same seed on the same device and dtype gives the same numbers.
+        device : {"cpu", "cuda"}, optional
+        dtype : {"float64", "float32"} or torch dtype, optional
+        progress : bool
+            Show a tqdm bar with the loss and its parts.
+        callback : callable, optional
+            ``callback(iteration, row)`` at every logged iteration.
+        **overrides
+            Any other option of :data:`DEFAULT_OPTIONS` for this training (kept in ``options``).
+
+        Returns
+        -------
+        dict of str to list of float
+            The history: ``iteration``, ``loss``, ``cost`` (mean realised OCP cost of the batch),
+            ``value_mismatch``, ``periodicity``, ``violation``, ``penalty_weight``, ``lr``, ``time``;
+            plus ``wall_time`` and ``final_penalty_weight``.
+        """
+        given = dict(overrides)
+        for key, value in (("iterations", iterations), ("batch_size", batch_size), ("device", device)):
+            if value is not None:
+                given[key] = value
+        if dtype is not None:
+            given["dtype"] = dtype
+        for key in ("hidden", "value_hidden"):
+            if key in given and given[key] != self.options[key]:
+                raise SolverOptionError(f"fbsde: {key} is fixed when the solver is built; make a new solver.")
+        opts = _validate(check_options(self.name, given, self.options))
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise SolverOptionError(f"fbsde: seed must be an integer; got {seed!r}.")
+        self.options = opts
+        tdtype, tdevice = _DTYPES[opts["dtype"]], torch.device(opts["device"])
+        old_threads = torch.get_num_threads()
+        if opts["threads"]:
+            torch.set_num_threads(int(opts["threads"]))
+        t0 = time.perf_counter()
+        try:
+            if not self.trained:
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(int(seed))
+                    net = FBSDENetwork(self.ocp.nx, opts["hidden"], opts["value_hidden"], self.ocp.N)
+            else:
+                net = copy.deepcopy(self.network)
+            net = net.to(device=tdevice, dtype=tdtype)
+            prob = TorchProblem(self.ocp, tdtype, tdevice, opts["evaluation"])
+            if not self.trained:
+                calibrate(net, self.ocp, prob, opts["batch_size"], opts["train_noise"], np.random.default_rng(seed + 1))
+            history = train_network(
+                net,
+                self.ocp,
+                prob,
+                opts,
+                iterations=int(opts["iterations"]),
+                batch_size=int(opts["batch_size"]),
+                seed=int(seed),
+                progress=progress,
+                callback=callback,
+            )
+        finally:
+            torch.set_num_threads(old_threads)
+        self.network = net.to(device="cpu", dtype=torch.float64)
+        self._policy_cache = None
+        self._torch_cache = {}
+        previous = int(self.training_info.get("iterations", 0)) if self.trained else 0
+        self.trained = True
+        self.history = history
+        self.training_info = {
+            "iterations": previous + int(opts["iterations"]),
+            "seed": int(seed),
+            "wall_time_s": time.perf_counter() - t0,
+            "device": str(tdevice),
+            "dtype": opts["dtype"],
+            "torch_threads": int(opts["threads"] or old_threads),
+            "final_cost": history["cost"][-1] if history["cost"] else float("nan"),
+            "final_penalty_weight": history["final_penalty_weight"][0],
+        }
+        return history
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: Any, **extra: Any) -> Path:
+        """Write weights, options, training information and the problem's fingerprint to ``path`` (``.npz``).
+
+        ``extra`` entries (e.g. ``command=...``) are stored in the training information.
+        """
+        info = dict(self.training_info)
+        info.update(extra)
+        meta = {
+            "fingerprint": self.ocp.fingerprint(),
+            "problem": self.ocp.describe(),
+            "problem_name": self.ocp.name,
+            "options": self.options,
+            "training": info,
+        }
+        return save_checkpoint(path, self.network.arrays(), meta)
+
+    @staticmethod
+    def checkpoint_info(path: Any) -> dict[str, Any]:
+        """The header of a checkpoint file (fingerprint, problem, options, training information)."""
+        return read_meta(path)
+
+    # ------------------------------------------------------------------ inference
+    def numpy_policy(self) -> NumpyPolicy:
+        """A fresh fused numpy evaluator of the current weights (its own buffers)."""
+        M = None
+        if self._M_constant:
+            M = np.array(self._M_fun(np.zeros(self.ocp.nx)), dtype=float).reshape(self.ocp.nu, self.ocp.nx)
+        return NumpyPolicy(
+            self.network.arrays(),
+            self.ocp.N,
+            M,
+            None if self._M_constant else self._M_fun,
+            np.asarray(self.ocp.u_lb, dtype=float),
+            np.asarray(self.ocp.u_ub, dtype=float),
+        )
+
+    def torch_policy(self, device: Any = "cpu") -> tuple[FBSDENetwork, TorchProblem]:
+        """The network and the torch view of the problem on ``device`` (float64), for batched evaluation."""
+        key = str(device)
+        if key not in self._torch_cache:
+            net = copy.deepcopy(self.network).to(device=torch.device(device), dtype=torch.float64).eval()
+            prob = TorchProblem(self.ocp, torch.float64, device, self.options["evaluation"])
+            self._torch_cache[key] = (net, prob)
+        return self._torch_cache[key]
+
+    def value(self, x0: Any) -> Any:
+        """The learned ``V(x0)`` (expected one-phase cost under the training noise), ``float`` or ``(B,)``."""
+        x = self.ocp.check_state(x0, batch=True)
+        with torch.no_grad():
+            v = self.network.value(torch.as_tensor(np.atleast_2d(x), dtype=torch.float64)).numpy()
+        return float(v[0]) if x.ndim == 1 else v
+
+    def controller(self, backend: str = "auto", device: str | None = None) -> FBSDEController:
+        """Stateful feedback policy (hidden state re-initialised at each phase start).
+
+        Parameters
+        ----------
+        backend : {"auto", "numpy", "torch"}
+            ``auto``: fused numpy for one state, torch for batches.
+        device : str, optional
+            Device of the torch path.
+        """
+        return FBSDEController(self, backend=backend, device=device)
+
+    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        """Open-loop plan: the noiseless rollout of the policy from ``x0`` over the horizon."""
+        t0 = time.perf_counter()
+        ocp = self.ocp
+        ctrl = self.controller(backend="numpy")
+        layout = ocp.horizon_layout(start_sample, self.horizon)
+        X = np.empty((self.horizon + 1, ocp.nx))
+        U = np.empty((self.horizon, ocp.nu))
+        X[0] = x0
+        status = Status.SOLVED if self.trained else Status.NOT_SOLVED
+        for j in range(self.horizon):
+            U[j] = ctrl(X[j], start_sample + j)
+            if ctrl.last_status[0] is not Status.SOLVED:
+                status = Status.NUMERICAL_ERROR
+            nxt = np.array(ocp.step(X[j], U[j])).reshape(-1)
+            if layout.phase_end[j] and j < self.horizon - 1:
+                nxt = np.array(ocp.reset(nxt)).reshape(-1)
+            X[j + 1] = nxt
+        if not np.isfinite(X).all():
+            status = Status.NUMERICAL_ERROR
+        _, cost = ocp.plan_cost(x0, U, start_sample)
+        stats = {"trained": self.trained, "value": self.value(x0)}
+        return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=start_sample)
