@@ -32,7 +32,8 @@ def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int, warm: bool) -> di
     Returns
     -------
     dict
-        ``time`` (wall s per call), ``cpu`` (process CPU s per call), ``iterations``, ``status`` (strings), ``x`` (states) and ``u``.
+        ``time`` (wall s per call), ``cpu`` (process CPU s per call), ``iterations``, ``status``
+        (strings), ``x`` (states) and ``u``.
     """
     ocp = solver.ocp
     ctrl = solver.controller(warm_start=warm)

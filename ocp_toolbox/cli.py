@@ -32,6 +32,19 @@ def _cmd_solvers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import DEFAULT_CONFIG, failed_cells, run_bench
+
+    if args.print_config:
+        print(DEFAULT_CONFIG, end="")
+        return 0
+    rows = run_bench(args.config, out=args.out, jobs=args.jobs, progress=not args.quiet)
+    print(f"wrote {args.out}/report.md, metrics.json, metrics.csv and figures ({len(rows)} cells)")
+    for line in failed_cells(rows):
+        print(f"failed cell: {line}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ocp-toolbox``; subcommands register themselves here."""
     parser = argparse.ArgumentParser(
@@ -40,6 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solvers", help="list the solver backends and whether they can be used here")
     p.set_defaults(func=_cmd_solvers)
+
+    p = sub.add_parser("bench", help="run the comparative benchmark (embedded default without --config)")
+    p.add_argument("--config", type=str, default=None, help="TOML config (see --print-config for the default)")
+    p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (same metrics as a serial run)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--print-config", action="store_true", help="print the embedded default config and exit")
+    p.set_defaults(func=_cmd_bench)
     return parser
 
 

@@ -26,6 +26,7 @@ in ``stats``, so a closed loop keeps running and the caller can see what happene
 from __future__ import annotations
 
 import difflib
+import re
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -91,6 +92,15 @@ _IPOPT_WARM: dict[str, Any] = {
     "warm_start_slack_bound_frac": 1e-6,
     "warm_start_mult_bound_push": 1e-6,
     "mu_init": 1e-5,
+    "mu_strategy": "adaptive",
+}
+# Added for linear-quadratic problems: constant derivatives, and MUMPS without its scaling passes.
+_IPOPT_LQ: dict[str, Any] = {
+    "hessian_constant": "yes",
+    "jac_c_constant": "yes",
+    "jac_d_constant": "yes",
+    "mumps_permuting_scaling": 0,
+    "mumps_scaling": 0,
 }
 # A few common IPOPT option names, only for "did you mean" hints in error messages.
 _COMMON_IPOPT = (
@@ -185,7 +195,8 @@ class IpoptMultipleShooting(Solver):
         ``x_1..x_H``) and ``U`` ``(H, nu)`` gives its own guess.
     linear_quadratic : {"auto", True, False}
         Tell IPOPT that its Hessian and constraint Jacobians are constant (``hessian_constant``,
-        ``jac_c_constant``, ``jac_d_constant``). ``"auto"`` (default) checks it on the NLP.
+        ``jac_c_constant``, ``jac_d_constant``) and switch off MUMPS's scaling passes.
+        ``"auto"`` (default) checks it on the NLP with CasADi.
     ipopt_options : dict, optional
         IPOPT options, e.g. ``{"tol": 1e-10, "max_iter": 100}``; the same may be given as
         keywords. Quiet by default (``print_level 0``). Unknown names or invalid values
@@ -195,6 +206,11 @@ class IpoptMultipleShooting(Solver):
 
     Notes
     -----
+    A solve given a warm start with multipliers (the controller's shifted plan) runs a second
+    ``nlpsol`` of the same NLP with IPOPT's warm-start options (``warm_start_init_point yes``,
+    small bound pushes, ``mu_init 1e-5``, adaptive barrier); options given by the user apply
+    to both. IPOPT options cannot be changed after construction: build another solver.
+
     ``sol.x`` and ``sol.cost`` are those of the returned controls simulated on the OCP's
     discrete model (exactly :meth:`OCP.plan_cost`); ``stats["defect"]`` is the largest gap
     between that simulation and IPOPT's own state iterate (the dynamics residual).
@@ -251,18 +267,23 @@ class IpoptMultipleShooting(Solver):
         self._nb = ocp.nu + ocp.nx  # variables per block [u_j, x_{j+1}]
         self._ngb = ocp.nx + ocp.nh  # constraint rows per block [dynamics; path]
         self._layouts: dict[tuple[int, ...], _Layout] = {}
+        self._by_start: dict[int, _Layout] = {}
+        self._ends: dict[int, bool] = {}
         self._params: dict[int, np.ndarray] = {}
         self._guess_u = safe_control(ocp)
+        finite = np.concatenate([ocp.h_lb[np.isfinite(ocp.h_lb)], ocp.h_ub[np.isfinite(ocp.h_ub)]])
+        # A returned plan may break a hard path constraint by at most this (IPOPT relaxes bounds by ~1e-8).
+        self._viol_tol = 1e-6 * (1.0 + float(np.abs(finite).max(initial=0.0)))
 
         # Build the layout of sample 0 now: structure detection, option checks, first errors early.
         first = self._layout_expressions(0)
         if opts["linear_quadratic"] == "auto":
-            self.linear_quadratic = self._is_linear_quadratic(first["nlp"], first["n_eq"])
+            self.linear_quadratic = self._is_linear_quadratic(first["nlp"])
         else:
             self.linear_quadratic = bool(opts["linear_quadratic"])
         base = dict(_IPOPT_DEFAULTS)
         if self.linear_quadratic:
-            base.update(hessian_constant="yes", jac_c_constant="yes", jac_d_constant="yes")
+            base.update(_IPOPT_LQ)
         self.ipopt_options_cold = {**base, **self.user_ipopt_options}
         self.ipopt_options_warm = {**base, **_IPOPT_WARM, **self.user_ipopt_options}
         self._check_ipopt_options(self.ipopt_options_warm)
@@ -274,37 +295,59 @@ class IpoptMultipleShooting(Solver):
     def _casadi_options(ipopt: dict[str, Any]) -> dict[str, Any]:
         return {"ipopt": dict(ipopt), "print_time": False, "error_on_fail": False}
 
-    def _check_ipopt_options(self, ipopt: dict[str, Any]) -> None:
-        """Build and run IPOPT on a one-variable problem with these options; re-raise failures typed."""
+    def _probe(self, ipopt: dict[str, Any]) -> tuple[str, str] | None:
+        """Build and run IPOPT on a one-variable problem; ``None`` if fine, else ``(kind, message)``."""
         z = ca.SX.sym("z")
-        probe_opts = {**ipopt, "print_level": 0, "sb": "yes"}
+        opts = self._casadi_options({**ipopt, "print_level": 0, "sb": "yes"})
         try:
-            probe = ca.nlpsol("ipopt_ms_probe", "ipopt", {"x": z, "f": (z - 1) ** 2}, self._casadi_options(probe_opts))
+            probe = ca.nlpsol("ipopt_ms_probe", "ipopt", {"x": z, "f": (z - 1) ** 2}, opts)
         except RuntimeError as exc:
             msg = str(exc)
-            bad = None
             if "No such IPOPT option" in msg:
-                bad = msg.split("No such IPOPT option:")[-1].strip().split()[0]
-                close = difflib.get_close_matches(bad, _COMMON_IPOPT, n=1)
-                hint = f" Did you mean {close[0]!r}?" if close else ""
-                raise SolverOptionError(
-                    f"ipopt-ms: IPOPT has no option {bad!r}.{hint} The backend's own options are "
-                    f"{', '.join(sorted(_OWN_OPTIONS))}; every other keyword goes to IPOPT "
-                    "(see https://coin-or.github.io/Ipopt/OPTIONS.html for its option list)."
-                ) from exc
-            raise SolverOptionError(
-                "ipopt-ms: IPOPT refused the options "
-                f"{self.user_ipopt_options!r}: {msg.strip().splitlines()[-1]}. Check each value's type "
-                "(numbers for numeric options, 'yes'/'no' or a listed word for string options)."
-            ) from exc
+                return "unknown", msg.split("No such IPOPT option:")[-1].strip().split()[0]
+            # Drop CasADi's source location ("…/ipopt_interface.cpp:343: ") from the last line.
+            return "value", re.sub(r"^.*?\.(?:cpp|hpp):\d+:\s*", "", msg.strip().splitlines()[-1])
         probe(x0=0.0)
-        status = probe.stats().get("return_status", "")
-        if status == "Invalid_Option":
+        if probe.stats().get("return_status", "") == "Invalid_Option":
+            return "value", "IPOPT answered Invalid_Option"
+        return None
+
+    def _check_ipopt_options(self, ipopt: dict[str, Any]) -> None:
+        """Check the options on a one-variable problem and raise :class:`SolverOptionError` naming the culprit."""
+        if str(ipopt.get("linear_solver", "mumps")).lower() == "pardiso":
             raise SolverOptionError(
-                f"ipopt-ms: IPOPT rejected a value among the options {self.user_ipopt_options!r} "
-                "(e.g. a linear_solver that this IPOPT build lacks, or a value out of range); "
-                "this CasADi build ships linear_solver='mumps'. Fix or drop that option."
+                "ipopt-ms: linear_solver='pardiso' makes IPOPT load an external Pardiso library and crashes the "
+                "process where it is missing; use 'mumps' (default, fastest here) or 'spral' (both ship with CasADi), "
+                "or an HSL solver such as 'ma27' if libhsl is installed."
             )
+        failure = self._probe(ipopt)
+        if failure is None:
+            return
+        kind, detail = failure
+        if kind == "unknown":
+            close = difflib.get_close_matches(detail, _COMMON_IPOPT + tuple(_OWN_OPTIONS), n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise SolverOptionError(
+                f"ipopt-ms: IPOPT has no option {detail!r}.{hint} The backend's own options are "
+                f"{', '.join(sorted(_OWN_OPTIONS))}; every other keyword goes to IPOPT "
+                "(see https://coin-or.github.io/Ipopt/OPTIONS.html for its option list)."
+            )
+        # Find the option to blame: the first user option that fails on its own.
+        base = {k: v for k, v in ipopt.items() if k not in self.user_ipopt_options}
+        for name, value in self.user_ipopt_options.items():
+            if self._probe({**base, name: value}) is not None:
+                extra = ""
+                if name == "linear_solver":
+                    extra = " This CasADi build ships 'mumps' (default) and 'spral'; HSL solvers need libhsl."
+                raise SolverOptionError(
+                    f"ipopt-ms: IPOPT rejected the value {value!r} of option {name!r} ({detail}).{extra} "
+                    "Give a number for a numeric option, one of the listed words for a string option, within "
+                    "the documented range (https://coin-or.github.io/Ipopt/OPTIONS.html)."
+                )
+        raise SolverOptionError(
+            f"ipopt-ms: IPOPT rejected the combination of options {self.user_ipopt_options!r} ({detail}); "
+            "drop them one at a time to find the conflict."
+        )
 
     # ------------------------------------------------------------------ NLP construction
     def _layout_key(self, layout: HorizonLayout) -> tuple[int, ...]:
@@ -314,7 +357,7 @@ class IpoptMultipleShooting(Solver):
     def _layout_expressions(self, start_sample: int) -> dict[str, Any]:
         """Symbolic multiple-shooting NLP (hard constraints) for the layout of ``start_sample``."""
         ocp, H = self.ocp, self.horizon
-        nx, nu, npar, nh = ocp.nx, ocp.nu, ocp.np, ocp.nh
+        nx, nu, npar = ocp.nx, ocp.nu, ocp.np
         layout = ocp.horizon_layout(start_sample, H)
         x0 = ca.SX.sym("x0", nx)
         Pst = ca.SX.sym("p_stage", npar, H)
@@ -371,7 +414,6 @@ class IpoptMultipleShooting(Solver):
             "layout": layout,
             "key": self._layout_key(layout),
             "nlp": {"x": w, "p": P, "f": f, "g": g},
-            "n_eq": nx,
             "X": X,
             "U": U,
             "P": P,
@@ -383,7 +425,7 @@ class IpoptMultipleShooting(Solver):
             "plan": plan,
         }
 
-    def _is_linear_quadratic(self, nlp: dict[str, ca.SX], n_eq: int) -> bool:
+    def _is_linear_quadratic(self, nlp: dict[str, ca.SX]) -> bool:
         """Whether the Lagrangian's Hessian and the constraint Jacobian are constant in the decisions."""
         w, g, f = nlp["x"], nlp["g"], nlp["f"]
         lam = ca.SX.sym("lam", g.size1())
@@ -420,7 +462,7 @@ class IpoptMultipleShooting(Solver):
         hi = np.flatnonzero(np.isfinite(ocp.h_ub))
         if lo.size + hi.size == 0:
             return None
-        nx, nu = ocp.nx, ocp.nu
+        nx = ocp.nx
         S = ca.SX.sym("s", nh, H)
         U, X = expr["U"], expr["X"]
         w = ca.vec(ca.vertcat(U, X, S))
@@ -442,9 +484,15 @@ class IpoptMultipleShooting(Solver):
         return _SoftLayout(nlp, lbx, ubx, np.tile(lbg_b, H), np.tile(ubg_b, H))
 
     def _layout(self, start_sample: int) -> _Layout:
-        key = self._layout_key(self.ocp.horizon_layout(start_sample, self.horizon))
-        lay = self._layouts.get(key)
-        return lay if lay is not None else self._add_layout(start_sample)
+        lay = self._by_start.get(start_sample)
+        if lay is None:
+            layout = self.ocp.horizon_layout(start_sample, self.horizon)
+            lay = self._layouts.get(self._layout_key(layout))
+            if lay is None:
+                lay = self._add_layout(start_sample)
+            self._by_start[start_sample] = lay
+            self._ends[start_sample] = layout.ends_on_phase_end
+        return lay
 
     def _solver(self, lay: _Layout, kind: str) -> ca.Function:
         fn = lay.solvers.get(kind)
@@ -546,10 +594,11 @@ class IpoptMultipleShooting(Solver):
         w = ws.w.copy()
         lam_x = None if ws.lam_x is None else ws.lam_x.copy()
         lam_g = None if ws.lam_g is None else ws.lam_g.copy()
-        nu, nx = ocp.nu, ocp.nx
+        nu = ocp.nu
         s = ws.start_sample
         for _ in range(d):
-            ends = bool(ocp.horizon_layout(s, H).ends_on_phase_end)
+            self._layout(s)
+            ends = self._ends[s]
             w[:-1] = w[1:]
             u_last = w[-1, :nu].copy()
             x_prev = w[-1, nu:].copy()
@@ -568,122 +617,164 @@ class IpoptMultipleShooting(Solver):
     # ------------------------------------------------------------------ solve
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
-        ocp, H = self.ocp, self.horizon
-        start_sample = int(start_sample) % ocp.N
+        H = self.horizon
+        start_sample = int(start_sample) % self.ocp.N
         lay = self._layout(start_sample)
         P = self._parameters(x0, start_sample)
         ws = self._shift(warm_start, start_sample) if isinstance(warm_start, _WarmStart) else None
 
         args: dict[str, Any] = {"p": P, "lbx": lay.lbx, "ubx": lay.ubx, "lbg": lay.lbg, "ubg": lay.ubg}
+        kind = "cold"
         if ws is not None:
             args["x0"] = ws.w.reshape(-1)
             if ws.lam_x is not None and ws.lam_g is not None:
                 args["lam_x0"] = ws.lam_x.reshape(-1)
                 args["lam_g0"] = ws.lam_g.reshape(-1)
                 kind = "warm"
-            else:
-                kind = "cold"
         else:
             args["x0"] = self._initial_guess(x0, start_sample)
-            kind = "cold"
-        solver = self._solver(lay, kind)
-        t_ipopt = time.perf_counter()
-        try:
-            res = solver(**args)
-            t_ipopt = time.perf_counter() - t_ipopt
-            st = solver.stats()
-            ret = str(st.get("return_status", ""))
-        except RuntimeError as exc:  # an evaluation error inside IPOPT (e.g. NaN in a user function)
-            res, st, ret = None, {"error": str(exc)}, "NonIpopt_Exception_Thrown"
-            t_ipopt = time.perf_counter() - t_ipopt
+        res, ret, iters, t_ipopt = self._call(self._solver(lay, kind), args)
         status = ipopt_status(ret)
         stats: dict[str, Any] = {
-            "iterations": int(st.get("iter_count", 0)),
+            "iterations": iters,
             "ipopt_status": ret,
             "ipopt_time": t_ipopt,
             "warm_started": ws is not None,
             "dual_warm_started": kind == "warm",
-            "violation": 0.0,
         }
-        w_opt = None if res is None else np.array(res["x"]).reshape(H, self._nb)
-        lam_x = None if res is None else np.array(res["lam_x"]).reshape(H, self._nb)
-        lam_g = None if res is None else np.array(res["lam_g"]).reshape(H, self._ngb)
+        w = lam_x = lam_g = None
+        if res is not None:
+            w = np.array(res["x"]).reshape(H, self._nb)
+            lam_x = np.array(res["lam_x"]).reshape(H, self._nb)
+            lam_g = np.array(res["lam_g"]).reshape(H, self._ngb)
 
         if self.soft_fallback and ret in _SOFTEN_ON and lay.soft is not None:
-            hard = (ret, stats["iterations"])
-            guess = w_opt if ws is None else ws.w
-            soft = self._solve_soft(lay, P, x0, guess, start_sample)
-            if soft is not None:
-                w_soft, st_soft, ret_soft, slack = soft
-                stats.update(
-                    hard_status=hard[0],
-                    hard_iterations=hard[1],
-                    soft_status=ret_soft,
-                    soft_iterations=int(st_soft.get("iter_count", 0)),
-                    slack_sum=float(slack.sum()),
-                )
-                stats["iterations"] = hard[1] + stats["soft_iterations"]
-                if ipopt_status(ret_soft).success:
-                    status = Status.SOFT_FALLBACK
-                    w_opt, lam_x, lam_g = w_soft, None, None
-                else:
-                    status = ipopt_status(ret_soft)
+            guess = ws.w if ws is not None else w
+            w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay, P, x0, guess, start_sample)
+            stats.update(
+                hard_status=ret,
+                hard_iterations=iters,
+                soft_status=ret_soft,
+                soft_iterations=it_soft,
+                iterations=iters + it_soft,
+                ipopt_time=t_ipopt + t_soft,
+            )
+            status = Status.SOFT_FALLBACK if ipopt_status(ret_soft).success else ipopt_status(ret_soft)
+            w, lam_x, lam_g = w_soft, None, None
+        return self._finish(x0, start_sample, lay, P, w, lam_x, lam_g, status, stats, t0)
 
-        if w_opt is None or not np.isfinite(w_opt).all():
+    def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
+        """Solve the softened problem directly (path constraints under the L1 exact penalty).
+
+        What :meth:`solve` falls back to when the hard problem is infeasible; from a start
+        where the hard problem is feasible (and ``soft_penalty`` exceeds its multipliers) the
+        two plans coincide and the reported violation is zero.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,)
+        start_sample : int
+
+        Returns
+        -------
+        Solution
+            Status :attr:`Status.SOFT_FALLBACK` when IPOPT converged; the violation in ``stats``.
+        """
+        t0 = time.perf_counter()
+        x0 = self.ocp.check_state(x0)
+        start_sample = int(start_sample) % self.ocp.N
+        lay = self._layout(start_sample)
+        if lay.soft is None:
+            raise SolverOptionError(
+                f"ipopt-ms: {self.ocp.name!r} has no path constraint with a finite bound, so there is nothing to "
+                "soften; use solve()."
+            )
+        P = self._parameters(x0, start_sample)
+        w, ret, iters, t_ipopt = self._solve_soft(lay, P, x0, None, start_sample)
+        status = Status.SOFT_FALLBACK if ipopt_status(ret).success else ipopt_status(ret)
+        stats = {"iterations": iters, "ipopt_status": ret, "soft_status": ret, "ipopt_time": t_ipopt}
+        return self._finish(x0, start_sample, lay, P, w, None, None, status, stats, t0)
+
+    @staticmethod
+    def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any] | None, str, int, float]:
+        """Run one ``nlpsol``; return its result (``None`` on an exception), IPOPT status, iterations, wall time."""
+        t = time.perf_counter()
+        try:
+            res = solver(**args)
+        except RuntimeError:  # an evaluation error inside IPOPT (e.g. NaN in a user function)
+            return None, "NonIpopt_Exception_Thrown", 0, time.perf_counter() - t
+        t = time.perf_counter() - t
+        st = solver.stats()
+        return res, str(st.get("return_status", "")), int(st.get("iter_count", 0)), t
+
+    def _finish(
+        self,
+        x0: np.ndarray,
+        start_sample: int,
+        lay: _Layout,
+        P: np.ndarray,
+        w: np.ndarray | None,
+        lam_x: np.ndarray | None,
+        lam_g: np.ndarray | None,
+        status: Status,
+        stats: dict[str, Any],
+        t0: float,
+    ) -> Solution:
+        """Simulate and price the plan's controls, check the hard constraints, pack the Solution."""
+        ocp, H = self.ocp, self.horizon
+        stats["violation"] = 0.0
+        if w is None or not np.isfinite(w).all():
             status = Status.NUMERICAL_ERROR if status.success else status
             X = np.full((H + 1, ocp.nx), np.nan)
             X[0] = x0
             U = np.full((H, ocp.nu), np.nan)
+            stats["violation"] = np.nan
             return Solution(X, U, np.nan, status, time.perf_counter() - t0, stats, None, start_sample)
-
-        U = np.clip(w_opt[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
+        U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
         Xp, cost, hv = lay.plan(U.T, P)
         X = np.array(Xp).T
-        hv = np.array(hv).T.reshape(H, ocp.nh)
+        stats["defect"] = float(np.abs(X[1:] - w[:, ocp.nu :]).max())
         if ocp.nh:
-            viol = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0)
+            hv = np.array(hv).T.reshape(H, ocp.nh)
+            viol_all = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0)
+            viol = viol_all.max(axis=1)
             stats["violation"] = float(viol.max())
-            stats["violation_per_sample"] = viol.max(axis=1)
-        stats["defect"] = float(np.abs(X[1:] - w_opt[:, ocp.nu :]).max())
-        if status is Status.SOFT_FALLBACK:
-            stats["violation_sum"] = float(viol.sum()) if ocp.nh else 0.0
-        elif status.success and stats["violation"] > 1e-6 * (
-            1.0 + np.abs(ocp.h_lb[np.isfinite(ocp.h_lb)]).max(initial=0.0)
-        ):
-            # IPOPT reported convergence but the plan, simulated, breaks a hard constraint: not a success.
-            status = Status.NUMERICAL_ERROR
-        warm = _WarmStart(start_sample, H, w_opt.copy(), lam_x, lam_g)
+            stats["violation_per_sample"] = viol
+            if status is Status.SOFT_FALLBACK:
+                stats["violation_sum"] = float(viol_all.sum())
+                stats["violated_samples"] = int(np.count_nonzero(viol > self._viol_tol))
+            elif status.success and stats["violation"] > self._viol_tol:
+                # IPOPT converged (perhaps only to its acceptable level) but the plan breaks a hard constraint.
+                status = Status.NUMERICAL_ERROR
+        warm = _WarmStart(start_sample, H, w.copy(), lam_x, lam_g)
         return Solution(X, U, float(cost), status, time.perf_counter() - t0, stats, warm, start_sample)
 
     def _solve_soft(
-        self, lay: _Layout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, lay_start: int
-    ) -> tuple[np.ndarray, dict[str, Any], str, np.ndarray] | None:
-        """Solve the softened problem; return the hard-layout plan, IPOPT stats, status and slacks."""
+        self, lay: _Layout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, start_sample: int
+    ) -> tuple[np.ndarray | None, str, int, float]:
+        """Solve the softened problem; return the plan in the hard layout, IPOPT status, iterations, wall time."""
         ocp, H = self.ocp, self.horizon
         soft = lay.soft
         assert soft is not None
         if guess is None or not np.isfinite(guess).all():
-            guess = self._initial_guess(x0, int(lay_start)).reshape(H, self._nb)
-        # Slacks start at the guess's violation (plus a margin), so the start is feasible for the rows.
+            guess = self._initial_guess(x0, start_sample).reshape(H, self._nb)
+        # Slacks start at the guess's violation plus a margin, so that IPOPT starts inside the softened rows.
         Xg = guess[:, ocp.nu :]
-        p_rows = P[ocp.nx :].reshape(-1, ocp.np) if ocp.np else np.zeros((H + 2, 0))
+        rows = P[ocp.nx :].reshape(H + 2, ocp.np) if ocp.np else np.zeros((H + 2, 0))
         hv = np.array(
             [
-                np.array(ocp.path_constraints(Xg[j], p_rows[j + 1] if j + 1 < H else p_rows[H + 1])).reshape(-1)
+                np.array(ocp.path_constraints(Xg[j], rows[j + 1] if j + 1 < H else rows[H + 1])).reshape(-1)
                 for j in range(H)
             ]
         ).reshape(H, ocp.nh)
         s0 = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0) + 1e-3
-        s0 = np.where(np.isfinite(s0), s0, 1e-3)
-        w0 = np.concatenate([guess, s0], axis=1).reshape(-1)
-        solver = self._soft_solver(soft)
-        try:
-            res = solver(x0=w0, p=P, lbx=soft.lbx, ubx=soft.ubx, lbg=soft.lbg, ubg=soft.ubg)
-            st = solver.stats()
-        except RuntimeError:
-            return None
+        w0 = np.concatenate([guess, np.where(np.isfinite(s0), s0, 1e-3)], axis=1).reshape(-1)
+        args = {"x0": w0, "p": P, "lbx": soft.lbx, "ubx": soft.ubx, "lbg": soft.lbg, "ubg": soft.ubg}
+        res, ret, iters, t = self._call(self._soft_solver(soft), args)
+        if res is None:
+            return None, ret, iters, t
         w = np.array(res["x"]).reshape(H, self._nb + ocp.nh)
-        return w[:, : self._nb].copy(), st, str(st.get("return_status", "")), w[:, self._nb :]
+        return w[:, : self._nb].copy(), ret, iters, t
 
     # ------------------------------------------------------------------ closed loop
     def controller(self, warm_start: bool = True) -> IpoptController:

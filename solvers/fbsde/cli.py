@@ -35,8 +35,8 @@ PROBLEMS = {"lipm": "problems.lipm:walking_ocp", "pendulum": "problems.pendulum:
 SCENARIOS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     "lipm-box0.075": ("lipm", {}, {}),
     "lipm-box0.15": ("lipm", {"cop_limit": 0.15}, {}),
-    "lipm-box0.075-vmin1": ("lipm", {"v_min": 1.0}, {}),
-    "lipm-box0.15-vmin1": ("lipm", {"cop_limit": 0.15, "v_min": 1.0}, {}),
+    "lipm-box0.075-vmin1": ("lipm", {"v_min": 1.0}, {"constraint_margin": 0.03}),
+    "lipm-box0.15-vmin1": ("lipm", {"cop_limit": 0.15, "v_min": 1.0}, {"constraint_margin": 0.03}),
     "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {}),
     "lipm-box0.075-paperloss": ("lipm", {}, {"loss": "paper"}),
 }

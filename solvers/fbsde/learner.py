@@ -243,7 +243,7 @@ def train_network(
                 torch.nn.utils.clip_grad_norm_(params, float(opts["grad_clip"]))
             optim.step()
 
-            worst = float(r.worst_violation.mean()) if prob.has_path else 0.0
+            worst = float(r.worst_violation.detach().mean()) if prob.has_path else 0.0
             viol_acc.append(worst)
             if prob.has_path and opts["penalty_adapt"] and (it + 1) % int(opts["penalty_every"]) == 0:
                 if float(np.mean(viol_acc)) > float(opts["penalty_tol"]):
@@ -254,8 +254,8 @@ def train_network(
                     "iteration": it,
                     "loss": float(loss.detach()),
                     "cost": float(r.plain_cost.detach().mean()),
-                    "value_mismatch": float(mismatch),
-                    "periodicity": float(period),
+                    "value_mismatch": float(mismatch.detach()),
+                    "periodicity": float(period.detach()),
                     "violation": worst,
                     "penalty_weight": penalty,
                     "lr": float(opts["lr"]) * factor,
@@ -272,7 +272,7 @@ def train_network(
                         "|y-g|2": f"{row['value_mismatch']:.3g}",
                     }
                     if loss_kind == "paper" or lam1:
-                        post["period"] = f"{row['period'] if 'period' in row else row['periodicity']:.3g}"
+                        post["period"] = f"{row['periodicity']:.3g}"
                     if prob.has_path:
                         post["viol"] = f"{worst:.3g}"
                         post["w"] = f"{penalty:.3g}"

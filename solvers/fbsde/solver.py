@@ -53,7 +53,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "grad_clip": 1.0,  # global gradient-norm clip (0: none)
     "dtype": "float64",
     "device": "cpu",
-    "threads": None,  # torch.set_num_threads during training (None: leave as is)
+    "threads": 1,  # torch.set_num_threads during training (None: leave as is); 1 is fastest for batch 256 on CPU
     "log_every": 10,
     # state constraints (penalty added to the running cost, weight adapted)
     "penalty_weight": 100.0,
@@ -61,7 +61,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "penalty_every": 25,
     "penalty_tol": 1e-3,
     "penalty_growth": 2.0,
-    "penalty_max": 1e5,
+    "penalty_max": 1e4,
     "constraint_margin": 0.0,
     # evaluation of the OCP's pieces in torch
     "evaluation": "auto",  # "auto": matrix forms where the OCP has the structure; "bridge": always the bridge

@@ -91,8 +91,10 @@ class CondensedMPC(Solver):
     max_iter : int
         Iteration limit of the QP solver.
     warm_start : bool
-        Warm start from the previous call's plan shifted by one step (solvers taking a
-        primal guess); DAQP and ProxQP keep their own warm start per offset.
+        Warm start. The direct adapters (OSQP, DAQP, ProxQP) start from their own last
+        solution of the same offset (one phase earlier; on a periodic gait a better guess
+        than the shifted previous plan); qpsolvers backends get the previous plan shifted by
+        one step as ``initvals``. ``False`` turns OSQP's warm starting off and passes no guess.
     soft_penalty : float
         Weight of the exact L1 penalty on row violations in the soft re-solve, per unit of
         ``h``. It must exceed the largest constraint multiplier for the soft QP to return
@@ -171,6 +173,9 @@ class CondensedMPC(Solver):
         return time.perf_counter() - t0
 
     def _backend(self, P: np.ndarray, q, lb, ub, C, l, u) -> QPBackend:
+        options = dict(self._solver_options)
+        if self.qp_solver == "osqp" and self.interface == "direct" and not self.options["warm_start"]:
+            options.setdefault("warm_starting", False)
         return make_backend(
             self.qp_solver,
             self.interface,
@@ -183,7 +188,7 @@ class CondensedMPC(Solver):
             u,
             self.options["eps"],
             self.options["max_iter"],
-            self._solver_options,
+            options,
         )
 
     def _offset(self, i: int) -> _Offset:
@@ -241,12 +246,12 @@ class CondensedMPC(Solver):
         if z is None:
             return None, np.inf
         U = np.asarray(z[: qp.n], dtype=float)
-        if not np.isfinite(U).all():
+        # Clip into the box; the clipping distance is NaN for NaN or infinite entries, so one test covers all.
+        V = np.maximum(U, qp.lb)
+        np.minimum(V, qp.ub, out=V)
+        if not np.abs(U - V).max() <= self.options["box_tolerance"]:
             return None, np.inf
-        tol = self.options["box_tolerance"]
-        if (U < qp.lb - tol).any() or (U > qp.ub + tol).any():
-            return None, np.inf
-        U = np.clip(U, qp.lb, qp.ub)
+        U = V
         if qp.m:
             r = qp.C @ U
             viol = max(0.0, float(np.max(off.l - r)), float(np.max(r - off.u)))
@@ -272,7 +277,7 @@ class CondensedMPC(Solver):
         off.soft_q[: off.qp.n] = off.q
         off.soft_l[: off.qp.m] = off.l
         off.soft_u[off.qp.m :] = off.u
-        sguess = None if guess is None else np.concatenate([guess, np.zeros(off.qp.m)])
+        sguess = None if guess is None or not soft.takes_guess else np.concatenate([guess, np.zeros(off.qp.m)])
         sres = soft.solve(off.soft_q, off.soft_l, off.soft_u, sguess)
         U, viol = self._accept(off, sres.z)
         stats.update(
@@ -306,7 +311,8 @@ class CondensedMPC(Solver):
         t0 = time.perf_counter()
         i = int(start_sample) % self.ocp.N
         off = self._offset(i)
-        U, status, stats = self._solve_qp(off, x0, self._shifted_guess(warm_start, i))
+        guess = self._shifted_guess(warm_start, i) if off.hard.takes_guess else None
+        U, status, stats = self._solve_qp(off, x0, guess)
         stats["qp_solver"] = self.qp_solver
         if U is None:
             U = np.tile(safe_control(self.ocp), self.horizon)
@@ -343,7 +349,7 @@ class CondensedMPCController(Controller):
         self._nu = solver.ocp.nu
         self._nx = solver.ocp.nx
         self._N = solver.ocp.N
-        self._guess = bool(solver.options["warm_start"]) and solver.qp_solver not in ("daqp", "proxqp")
+        self._guess = bool(solver.options["warm_start"])
         self._safe = safe_control(solver.ocp)
         self.reset()
 
@@ -360,7 +366,7 @@ class CondensedMPCController(Controller):
             off = solver._offset(k % self._N)
         plan = self._plans.get(b)
         guess = None
-        if self._guess and plan is not None and plan[0] == k - 1:
+        if self._guess and off.hard.takes_guess and plan is not None and plan[0] == k - 1:
             U = plan[1]
             guess = np.concatenate([U[self._nu :], U[-self._nu :]])
         U, status, stats = solver._solve_qp(off, x, guess)

@@ -64,6 +64,8 @@ class QPBackend(abc.ABC):
     """
 
     name: str = ""
+    takes_guess: bool = False
+    """Whether :meth:`solve` uses a primal guess (others warm start from their own last solve)."""
 
     def __init__(
         self,
@@ -113,7 +115,11 @@ def _quiet_stdout() -> Iterator[None]:
 
 
 class OSQPBackend(QPBackend):
-    """OSQP through its own API: box rows ``I`` stacked on ``C``; ``update(q, l, u)``, warm start, no refactorization."""
+    """OSQP through its own API: box rows ``I`` stacked on ``C``; ``update(q, l, u)``, warm start, no refactorization.
+
+    Each offset's instance warm starts from its own last solution (the same phase offset a
+    phase earlier), which on a periodic gait is closer than the shifted previous plan.
+    """
 
     name = "osqp"
 
@@ -268,6 +274,7 @@ class QPSolversBackend(QPBackend):
 
     def __init__(self, solver: str, *args: Any, **kwargs: Any) -> None:
         self.name = solver
+        self.takes_guess = True
         super().__init__(*args, **kwargs)
 
     def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102

@@ -1,0 +1,570 @@
+"""Comparative benchmark: problems x solvers x scenarios x seeds, from a TOML config.
+
+Every cell builds its OCP, makes the solver by name, simulates the controller with the
+shared simulator and scores it with the shared evaluator; the suite itself knows no backend
+by name (the default config lists options per name as data). Results are written whole or
+not at all: everything goes to a hidden temporary folder beside ``out`` that replaces
+``out`` in one rename at the end.
+
+Config keys (all optional; see :data:`DEFAULT_CONFIG`)::
+
+    [run]        seeds, rollouts, n_phases, latency_phases, speed_baseline, divergence_bound
+    [problems.NAME]   factory = "lipm" | "pendulum" | "module:function", options = {...}
+    [solvers]    names = "all" | [..];  [solvers.options.NAME] = backend options
+    [[scenarios]]     name, noise_scale, n_phases, rollouts, problem_options = {...},
+                      start = "spread" | "nominal", problems = [..], solvers = [..]
+    [[sweeps]]        name, parameter = "noise_scale", values = [..], plus scenario keys
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, OCPToolboxError
+from .evaluation import evaluate
+from .problem import OCP
+from .registry import available_solvers, make_solver
+from .simulation import simulate
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["DEFAULT_CONFIG", "BenchConfig", "Cell", "load_config", "run_bench", "problem_factory"]
+
+DEFAULT_CONFIG = """\
+# Embedded default of `ocp-toolbox bench`: the paper's LIPM with every available backend.
+[run]
+seeds = [0]
+rollouts = 8             # start states per cell (nominal start, velocity +-0.3 m/s)
+n_phases = 10            # footsteps per rollout
+latency_phases = 4       # footsteps of the single-rollout run that times the controller call
+speed_baseline = "cvxpy-mpc"
+
+[problems.lipm]
+factory = "lipm"
+options = {}
+
+[solvers]
+names = "all"
+
+[solvers.options.osqp-mpc]
+horizon = 60
+
+[solvers.options.ipopt-ms]
+horizon = 60
+
+[solvers.options.cvxpy-mpc]
+horizon = 60
+
+[solvers.options.fbsde]
+pretrained = true
+
+[[scenarios]]
+name = "noiseless"
+noise_scale = 0.0
+
+[[scenarios]]
+name = "noise 0.1"
+noise_scale = 0.1
+
+[[scenarios]]
+name = "noise 0.1, v_min 1.0"
+noise_scale = 0.1
+problem_options = { v_min = 1.0 }
+
+[[sweeps]]
+name = "robustness"
+parameter = "noise_scale"
+values = [0.0, 0.05, 0.1, 0.2, 0.3]
+rollouts = 8
+n_phases = 10
+"""
+
+PROBLEM_FACTORIES = {"lipm": "problems.lipm:walking_ocp", "pendulum": "problems.pendulum:swing_up_ocp"}
+
+_RUN_KEYS = {"seeds", "rollouts", "n_phases", "latency_phases", "speed_baseline", "divergence_bound"}
+_SCENARIO_KEYS = {"name", "noise_scale", "n_phases", "rollouts", "problem_options", "start", "problems", "solvers"}
+_SWEEP_KEYS = _SCENARIO_KEYS | {"parameter", "values"}
+
+
+def problem_factory(name: str) -> Callable[..., OCP]:
+    """The OCP factory for a config's ``factory`` entry (a short name or ``module:function``)."""
+    import importlib
+
+    target = PROBLEM_FACTORIES.get(name, name)
+    if ":" not in target:
+        raise ConfigError(
+            f"unknown problem factory {name!r}; use one of {', '.join(PROBLEM_FACTORIES)} or 'module:function'."
+        )
+    module, _, attr = target.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"problem factory {target!r} cannot be imported: {exc}") from exc
+
+
+@dataclass
+class Cell:
+    """One benchmark cell: a problem, a solver (with options), a scenario and a seed."""
+
+    problem: str
+    factory: str
+    problem_options: dict[str, Any]
+    solver: str
+    solver_options: dict[str, Any]
+    scenario: str
+    noise_scale: float
+    n_phases: int
+    rollouts: int
+    start: str
+    seed: int
+    latency_phases: int
+    divergence_bound: float
+    sweep: str | None = None
+
+    @property
+    def key(self) -> str:
+        return f"{self.problem} | {self.scenario} | {self.solver} | seed {self.seed}"
+
+
+@dataclass
+class BenchConfig:
+    """A parsed benchmark configuration: the cells to run and the run-wide settings."""
+
+    cells: list[Cell]
+    speed_baseline: str | None
+    source: str = field(repr=False, default="")
+
+
+def _line_of(text: str, key: str) -> int | None:
+    needle = key.split(".")[-1]
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped.startswith(needle) or stripped.startswith(f'"{needle}"') or f"[{needle}" in stripped:
+            return number
+    return None
+
+
+def _error(text: str, key: str, message: str) -> ConfigError:
+    line = _line_of(text, key)
+    where = f" (line {line})" if line else ""
+    return ConfigError(f"config key {key!r}{where}: {message}")
+
+
+def _check_keys(text: str, table: dict[str, Any], allowed: set[str], where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            import difflib
+
+            close = difflib.get_close_matches(key, sorted(allowed), n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise _error(text, f"{where}.{key}", f"unknown key.{hint} Allowed: {', '.join(sorted(allowed))}.")
+
+
+def _positive_int(text: str, value: Any, key: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise _error(text, key, f"must be a positive integer; got {value!r}.")
+    return value
+
+
+def load_config(source: str | Path | None = None) -> BenchConfig:
+    """Parse a TOML benchmark config (a path, TOML text, or ``None`` for :data:`DEFAULT_CONFIG`).
+
+    Raises
+    ------
+    ConfigError
+        On a TOML syntax error or an unknown / ill-typed key, naming the key and its line.
+    """
+    if source is None:
+        text = DEFAULT_CONFIG
+    elif isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist.")
+        text = path.read_text()
+    else:
+        text = str(source)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config is not valid TOML: {exc}") from exc
+    _check_keys(text, raw, {"run", "problems", "solvers", "scenarios", "sweeps"}, "config")
+    run = raw.get("run", {})
+    _check_keys(text, run, _RUN_KEYS, "run")
+    seeds = run.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
+        raise _error(text, "run.seeds", f"must be a non-empty list of non-negative integers; got {seeds!r}.")
+    default_rollouts = _positive_int(text, run.get("rollouts", 8), "run.rollouts")
+    default_phases = _positive_int(text, run.get("n_phases", 10), "run.n_phases")
+    latency = _positive_int(text, run.get("latency_phases", 2), "run.latency_phases")
+    bound = run.get("divergence_bound", 100.0)
+    if not isinstance(bound, (int, float)) or not bound > 0:
+        raise _error(text, "run.divergence_bound", f"must be a positive number; got {bound!r}.")
+    baseline = run.get("speed_baseline")
+
+    problems = raw.get("problems", {"lipm": {"factory": "lipm"}})
+    if not isinstance(problems, dict) or not problems:
+        raise _error(text, "problems", "must be a table of [problems.NAME] entries.")
+    for name, spec in problems.items():
+        if not isinstance(spec, dict):
+            raise _error(text, f"problems.{name}", "must be a table with 'factory' and 'options'.")
+        _check_keys(text, spec, {"factory", "options"}, f"problems.{name}")
+        problem_factory(spec.get("factory", name))
+        if not isinstance(spec.get("options", {}), dict):
+            raise _error(text, f"problems.{name}.options", "must be a table of keyword arguments.")
+
+    solvers = raw.get("solvers", {})
+    _check_keys(text, solvers, {"names", "options"}, "solvers")
+    names = solvers.get("names", "all")
+    here = available_solvers()
+    if names == "all":
+        names = here
+    elif not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise _error(text, "solvers.names", f'must be "all" or a list of solver names; got {names!r}.')
+    else:
+        missing = [n for n in names if n not in here]
+        if missing:
+            raise _error(text, "solvers.names", f"solver(s) {missing} not available here; available: {here}.")
+    options = solvers.get("options", {})
+    if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
+        raise _error(text, "solvers.options", "must hold one table of options per solver name.")
+
+    scenarios: list[tuple[dict[str, Any], str | None]] = []
+    for i, sc in enumerate(raw.get("scenarios", [])):
+        _check_keys(text, sc, _SCENARIO_KEYS, f"scenarios[{i}]")
+        scenarios.append((sc, None))
+    for i, sw in enumerate(raw.get("sweeps", [])):
+        _check_keys(text, sw, _SWEEP_KEYS, f"sweeps[{i}]")
+        parameter, values = sw.get("parameter"), sw.get("values")
+        if parameter != "noise_scale":
+            raise _error(text, f"sweeps[{i}].parameter", f"only 'noise_scale' can be swept; got {parameter!r}.")
+        if not isinstance(values, list) or not values:
+            raise _error(text, f"sweeps[{i}].values", "must be a non-empty list of numbers.")
+        base = {k: v for k, v in sw.items() if k not in ("parameter", "values", "name")}
+        for value in values:
+            scenarios.append(
+                (
+                    {**base, "name": f"{sw.get('name', 'sweep')} {parameter}={value:g}", parameter: value},
+                    sw.get("name", "sweep"),
+                )
+            )
+    if not scenarios:
+        scenarios = [({"name": "noiseless", "noise_scale": 0.0}, None)]
+
+    cells: list[Cell] = []
+    for sc, sweep in scenarios:
+        noise = sc.get("noise_scale", 0.0)
+        if not isinstance(noise, (int, float)) or isinstance(noise, bool) or noise < 0 or not math.isfinite(noise):
+            raise _error(text, "noise_scale", f"must be a non-negative number; got {noise!r}.")
+        start = sc.get("start", "spread")
+        if start not in ("spread", "nominal"):
+            raise _error(text, "start", f"must be 'spread' or 'nominal'; got {start!r}.")
+        for pname in sc.get("problems", list(problems)):
+            if pname not in problems:
+                raise _error(text, "problems", f"scenario {sc.get('name')!r} names unknown problem {pname!r}.")
+            spec = problems[pname]
+            for sname in sc.get("solvers", names):
+                if sname not in names:
+                    continue
+                for seed in seeds:
+                    cells.append(
+                        Cell(
+                            problem=pname,
+                            factory=spec.get("factory", pname),
+                            problem_options={**spec.get("options", {}), **sc.get("problem_options", {})},
+                            solver=sname,
+                            solver_options=dict(options.get(sname, {})),
+                            scenario=str(sc.get("name", f"noise {noise:g}")),
+                            noise_scale=float(noise),
+                            n_phases=_positive_int(text, sc.get("n_phases", default_phases), "n_phases"),
+                            rollouts=_positive_int(text, sc.get("rollouts", default_rollouts), "rollouts"),
+                            start=start,
+                            seed=int(seed),
+                            latency_phases=latency,
+                            divergence_bound=float(bound),
+                            sweep=sweep,
+                        )
+                    )
+    return BenchConfig(cells, baseline if baseline in names else None, text)
+
+
+# ---------------------------------------------------------------------------------------- cells
+_TIMING_KEYS = ("call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean")
+
+
+def run_cell(cell: Cell) -> dict[str, Any]:
+    """Run one cell; never raises: a failure is returned as a row with its error."""
+    row: dict[str, Any] = {k: v for k, v in asdict(cell).items() if k not in ("problem_options", "solver_options")}
+    row["problem_options"] = json.dumps(cell.problem_options, sort_keys=True)
+    row["solver_options"] = json.dumps(cell.solver_options, sort_keys=True)
+    t0 = time.perf_counter()
+    try:
+        ocp = problem_factory(cell.factory)(**cell.problem_options)
+        solver = make_solver(cell.solver, ocp, **cell.solver_options)
+        if cell.start == "nominal":
+            x0 = np.tile(ocp.initial_state, (cell.rollouts, 1))
+        else:
+            x0 = ocp.sample_initial_states(cell.rollouts, cell.seed)
+        ctrl = solver.controller()
+        traj = simulate(
+            ocp, ctrl, x0, cell.n_phases, cell.noise_scale, cell.seed, divergence_bound=cell.divergence_bound
+        )
+        metrics = evaluate(ocp, traj)
+        # Latency: one rollout alone, so each call computes one control (batched calls would amortise).
+        lat = simulate(
+            ocp,
+            solver.controller(),
+            x0[0],
+            min(cell.n_phases, cell.latency_phases),
+            cell.noise_scale,
+            cell.seed,
+            divergence_bound=cell.divergence_bound,
+        )
+        times = lat.call_time[lat.call_time > 0]
+        for key, q in zip(_TIMING_KEYS[:3], (50, 95, 99)):
+            metrics[key] = float(np.percentile(times, q)) if times.size else None
+        metrics["call_time_max"] = float(times.max()) if times.size else None
+        metrics["call_time_mean"] = float(times.mean()) if times.size else None
+        metrics["call_times"] = times.tolist()
+        row.update({k: v for k, v in metrics.items() if k not in ("cost", "state_names")})
+        row["error"] = None
+    except Exception as exc:  # a failed cell is reported, the run goes on
+        kind = "" if isinstance(exc, OCPToolboxError) else f" ({traceback.format_exc(limit=3).splitlines()[-1]})"
+        row["error"] = f"{type(exc).__name__}: {exc}{kind}"
+    row["wall_time"] = time.perf_counter() - t0
+    return row
+
+
+def _run_cells(cells: list[Cell], jobs: int, progress: bool) -> list[dict[str, Any]]:
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(cells), desc="bench", unit="cell")
+    rows: list[dict[str, Any] | None] = [None] * len(cells)
+    try:
+        if jobs <= 1:
+            for i, cell in enumerate(cells):
+                if bar is not None:
+                    bar.set_postfix_str(cell.key[:60])
+                rows[i] = run_cell(cell)
+                if bar is not None:
+                    bar.update()
+        else:
+            import multiprocessing
+
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = {pool.submit(run_cell, cell): i for i, cell in enumerate(cells)}
+                from concurrent.futures import as_completed
+
+                for fut in as_completed(futures):
+                    rows[futures[fut]] = fut.result()
+                    if bar is not None:
+                        bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+    return [r for r in rows if r is not None]
+
+
+# ---------------------------------------------------------------------------------------- outputs
+_CSV_FIELDS = (
+    "problem", "scenario", "solver", "seed", "noise_scale", "n_phases", "rollouts", "start", "sweep",
+    "problem_options", "solver_options", "success_rate", "cost_mean", "cost_std", "max_state_violation",
+    "state_violation_count", "state_violation_phase_rate", "max_control_violation", "control_violation_count",
+    "fallback_rate", *_TIMING_KEYS, "wall_time", "error",
+)  # fmt: skip
+
+
+def _fmt(value: Any, spec: str = ".4g") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return format(value, spec) if isinstance(value, (int, float)) else str(value)
+
+
+def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) -> str:
+    lines = [
+        "# Benchmark report",
+        "",
+        f"{len(rows)} cells in {seconds:.1f} s. Cost: mean closed-loop cost over successful rollouts; "
+        "ratio to the best solver of the scenario. Time per control call: one rollout alone, so every call "
+        f"computes one control (median and p99). Speed ratio: {baseline or 'no baseline'} time / solver time.",
+        "",
+    ]
+    scenarios: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows:
+        if row.get("sweep"):
+            continue
+        scenarios.setdefault((row["problem"], row["scenario"]), []).append(row)
+    for (problem, scenario), group in scenarios.items():
+        good = [r["cost_mean"] for r in group if r.get("cost_mean") is not None and r.get("success_rate")]
+        best = min(good) if good else None
+        base = next((r for r in group if r["solver"] == baseline and r.get("call_time_median")), None)
+        first = group[0]
+        lines += [
+            f"## {problem}: {scenario}",
+            "",
+            f"noise scale {first['noise_scale']:g}, {first['rollouts']} rollouts x {first['n_phases']} phases, "
+            f"problem options {first['problem_options']}",
+            "",
+            "| solver | cost | / best | success | max state viol. | max box viol. | fallback | median [us] "
+            "| p99 [us] | speed vs baseline |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for r in sorted(group, key=lambda r: (r["solver"], r["seed"])):
+            name = r["solver"] + (f" (seed {r['seed']})" if len({g["seed"] for g in group}) > 1 else "")
+            if r.get("error"):
+                lines.append(f"| {name} | failed: {r['error'][:160]} | | | | | | | | |")
+                continue
+            ratio = r["cost_mean"] / best if best and r.get("cost_mean") is not None else None
+            med, p99 = r.get("call_time_median"), r.get("call_time_p99")
+            speed = base["call_time_median"] / med if base and med else None
+            lines.append(
+                f"| {name} | {_fmt(r.get('cost_mean'))} | {_fmt(ratio, '.3f')} | {_fmt(r['success_rate'], '.0%')} "
+                f"| {_fmt(r['max_state_violation'], '.3g')} | {_fmt(r['max_control_violation'], '.3g')} "
+                f"| {_fmt(r['fallback_rate'], '.1%')} | {_fmt(med and med * 1e6, '.1f')} "
+                f"| {_fmt(p99 and p99 * 1e6, '.1f')} | {_fmt(speed, '.1f')} |"
+            )
+        lines.append("")
+    sweeps = [r for r in rows if r.get("sweep")]
+    if sweeps:
+        lines += ["## Robustness: success rate against simulated noise scale", ""]
+        levels = sorted({r["noise_scale"] for r in sweeps})
+        lines += ["| solver | " + " | ".join(f"{v:g}" for v in levels) + " |", "| --- |" + " --- |" * len(levels)]
+        for solver in sorted({r["solver"] for r in sweeps}):
+            cells = []
+            for v in levels:
+                rs = [r for r in sweeps if r["solver"] == solver and r["noise_scale"] == v]
+                ok = [r["success_rate"] for r in rs if not r.get("error")]
+                cells.append(_fmt(float(np.mean(ok)), ".0%") if ok else "failed")
+            lines.append(f"| {solver} | " + " | ".join(cells) + " |")
+        lines += ["", "![robustness](robustness.png)", ""]
+    lines += ["![call times](call_times.png)", ""]
+    return "\n".join(lines)
+
+
+def _figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
+    from matplotlib.figure import Figure
+
+    from .plotting import call_time_distribution
+
+    written = []
+    sweeps = [r for r in rows if r.get("sweep") and not r.get("error")]
+    if sweeps:
+        fig = Figure(figsize=(6, 4), layout="constrained")
+        ax = fig.subplots()
+        for solver in sorted({r["solver"] for r in sweeps}):
+            levels = sorted({r["noise_scale"] for r in sweeps if r["solver"] == solver})
+            rate = [
+                np.mean([r["success_rate"] for r in sweeps if r["solver"] == solver and r["noise_scale"] == v])
+                for v in levels
+            ]
+            ax.plot(levels, rate, marker="o", label=solver)
+        ax.set_xlabel("simulated noise scale")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.05, 1.05)
+        ax.legend(loc="best")
+        fig.savefig(folder / "robustness.png", dpi=110)
+        written.append("robustness.png")
+    timed = [r for r in rows if not r.get("sweep") and r.get("call_times")]
+    if timed:
+        first_scenario = timed[0]["scenario"]
+        times = {r["solver"]: np.array(r["call_times"]) for r in timed if r["scenario"] == first_scenario}
+        call_time_distribution(times, budget=None).savefig(folder / "call_times.png", dpi=110)
+        written.append("call_times.png")
+    return written
+
+
+def _write_outputs(rows: list[dict[str, Any]], config: BenchConfig, seconds: float, folder: Path) -> None:
+    meta = {
+        "seconds": seconds,
+        "speed_baseline": config.speed_baseline,
+        "python": sys.version.split()[0],
+        "config": config.source,
+    }
+    (folder / "metrics.json").write_text(json.dumps({"meta": meta, "cells": rows}, indent=1, default=float))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(_CSV_FIELDS), extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in _CSV_FIELDS})
+    (folder / "metrics.csv").write_text(buf.getvalue())
+    _figures(rows, folder)
+    (folder / "report.md").write_text(_report(rows, config.speed_baseline, seconds))
+
+
+def atomic_folder(out: Path, fill: Callable[[Path], None]) -> None:
+    """Create ``out`` whole or not at all: ``fill`` writes into a hidden temporary folder that then replaces ``out``."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        tmp.chmod(0o755)  # mkdtemp's 0700 would otherwise stick to the published folder
+        fill(tmp)
+        old = None
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.rename(out, old / "previous")
+        os.rename(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def run_bench(
+    config: str | Path | BenchConfig | None = None,
+    out: str | Path = "bench-out",
+    jobs: int = 1,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run a benchmark and write ``metrics.json``, ``metrics.csv``, ``report.md`` and figures to ``out``.
+
+    Parameters
+    ----------
+    config : path, TOML text, BenchConfig or None
+        ``None`` runs :data:`DEFAULT_CONFIG`.
+    out : path
+        Output folder; replaced whole at the end (an interrupted run leaves the old one).
+    jobs : int
+        Worker processes; the metrics are those of a serial run (timings aside).
+    progress : bool
+        Show a progress bar over cells.
+
+    Returns
+    -------
+    list of dict
+        One row per cell (as in ``metrics.json``).
+    """
+    cfg = config if isinstance(config, BenchConfig) else load_config(config)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs must be a positive integer; got {jobs!r}.")
+    t0 = time.perf_counter()
+    rows = _run_cells(cfg.cells, jobs, progress)
+    seconds = time.perf_counter() - t0
+    atomic_folder(Path(out), lambda folder: _write_outputs(rows, cfg, seconds, folder))
+    return rows
+
+
+def failed_cells(rows: Iterable[dict[str, Any]]) -> list[str]:
+    """Keys of the cells that failed, with their errors."""
+    return [f"{r['problem']} | {r['scenario']} | {r['solver']}: {r['error']}" for r in rows if r.get("error")]

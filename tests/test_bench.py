@@ -1,0 +1,139 @@
+"""The benchmark suite: config parsing, cells, outputs written whole, serial = parallel."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+import ocp_toolbox as ot
+from ocp_toolbox.bench import DEFAULT_CONFIG, atomic_folder, load_config, run_bench
+
+SMALL = """
+[run]
+seeds = [0, 1]
+rollouts = 3
+n_phases = 2
+latency_phases = 1
+
+[problems.lipm]
+factory = "lipm"
+
+[problems.wide]
+factory = "lipm"
+options = { cop_limit = 0.15 }
+
+[solvers]
+names = ["lqr"]
+
+[solvers.options.lqr]
+mode = "shrinking"
+
+[[scenarios]]
+name = "noisy"
+noise_scale = 0.1
+
+[[sweeps]]
+name = "robustness"
+parameter = "noise_scale"
+values = [0.0, 0.2]
+problems = ["lipm"]
+"""
+
+TIMING = {"wall_time", "call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean",
+          "call_times"}  # fmt: skip
+
+
+def test_small_config_end_to_end_json_matches_csv(tmp_path):
+    out = tmp_path / "run"
+    rows = run_bench(SMALL, out=out, progress=False)
+    assert len(rows) == 2 * 2 + 2 * 2  # (2 problems x 1 scenario + 1 problem x 2 sweep values) x 2 seeds
+    assert all(r["error"] is None for r in rows)
+    files = {p.name for p in out.iterdir()}
+    assert {"metrics.json", "metrics.csv", "report.md", "robustness.png", "call_times.png"} <= files
+    data = json.loads((out / "metrics.json").read_text())
+    with open(out / "metrics.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == len(data["cells"])
+    for cell, line in zip(data["cells"], table):
+        for key in ("problem", "scenario", "solver"):
+            assert line[key] == cell[key]
+        for key in ("cost_mean", "success_rate", "max_state_violation", "max_control_violation", "noise_scale"):
+            assert float(line[key]) == pytest.approx(cell[key], rel=1e-12)
+    report = (out / "report.md").read_text()
+    assert "## lipm: noisy" in report and "## wide: noisy" in report and "Robustness" in report
+
+
+def test_failed_cell_is_reported_and_others_complete(tmp_path):
+    config = SMALL.replace('mode = "shrinking"', 'mode = "sideways"').replace('names = ["lqr"]', 'names = ["lqr"]')
+    rows = run_bench(config, out=tmp_path / "bad", progress=False)
+    assert all("SolverOptionError" in r["error"] for r in rows)
+    good = SMALL + '\n[[scenarios]]\nname = "nonlinear"\nproblems = ["lipm"]\nproblem_options = { g = -1.0 }\n'
+    rows = run_bench(good, out=tmp_path / "mixed", progress=False)
+    failed = [r for r in rows if r["error"]]
+    assert failed and all(r["scenario"] == "nonlinear" and "oscillator" in r["error"] for r in failed)
+    assert len(rows) - len(failed) == 8 and all(r["success_rate"] is not None for r in rows if not r["error"])
+    assert "failed: ProblemDefinitionError" in (tmp_path / "mixed" / "report.md").read_text()
+
+
+def test_serial_and_parallel_give_identical_metrics(tmp_path):
+    serial = run_bench(SMALL, out=tmp_path / "s", jobs=1, progress=False)
+    parallel = run_bench(SMALL, out=tmp_path / "p", jobs=2, progress=False)
+    strip = [{k: v for k, v in r.items() if k not in TIMING} for r in serial]
+    assert strip == [{k: v for k, v in r.items() if k not in TIMING} for r in parallel]
+
+
+def test_interrupted_run_leaves_no_partial_files(tmp_path):
+    out = tmp_path / "out"
+    run_bench(SMALL, out=out, progress=False)
+    before = sorted(p.name for p in out.iterdir())
+
+    def interrupted(folder: Path) -> None:
+        (folder / "metrics.json").write_text("{half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_folder(out, interrupted)
+    assert sorted(p.name for p in out.iterdir()) == before  # the previous run is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no temporary folder left
+    with pytest.raises(KeyboardInterrupt):
+        atomic_folder(tmp_path / "fresh", interrupted)
+    assert not (tmp_path / "fresh").exists()
+
+
+def test_rerun_replaces_a_run_cleanly(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "stale.txt").write_text("old")
+    run_bench(SMALL, out=out, progress=False)
+    assert not (out / "stale.txt").exists() and (out / "report.md").exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "pattern"),
+    [
+        ("[run]\nseeds = [0]\nrolouts = 3\n", r"'run.rolouts' \(line 3\).*Did you mean 'rollouts'"),
+        ("[run]\nseeds = 'zero'\n", r"'run.seeds' \(line 2\)"),
+        ("[run]\nn_phases = -1\n", r"'run.n_phases' \(line 2\).*positive integer"),
+        ("[solvers]\nnames = ['no-such-solver']\n", r"'solvers.names' \(line 2\).*not available"),
+        ("[problems.x]\nfactory = 'nowhere'\n", "unknown problem factory"),
+        ("[[scenarios]]\nname = 'a'\nnoise = 0.1\n", r"'scenarios\[0\].noise' \(line 3\).*noise_scale"),
+        ("[[scenarios]]\nname = 'a'\nnoise_scale = -1\n", r"'noise_scale' \(line 3\)"),
+        ("[[sweeps]]\nparameter = 'cop_limit'\nvalues = [1]\n", r"'sweeps\[0\].parameter' \(line 2\)"),
+        ("[run\nseeds = [0]\n", "not valid TOML.*line 1"),
+        ("[bogus]\n", r"'config.bogus' \(line 1\)"),
+    ],
+)
+def test_malformed_config_names_key_and_line(text, pattern):
+    with pytest.raises(ot.ConfigError, match=pattern):
+        load_config(text)
+
+
+def test_default_config_parses_and_missing_file():
+    cfg = load_config(None)
+    assert cfg.cells and {c.solver for c in cfg.cells} == set(ot.available_solvers())
+    assert load_config(DEFAULT_CONFIG).cells == cfg.cells
+    with pytest.raises(ot.ConfigError, match="does not exist"):
+        load_config(Path("/nonexistent/bench.toml"))
