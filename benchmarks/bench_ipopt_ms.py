@@ -13,6 +13,7 @@ reading much into a difference of a few tenths of a millisecond.
 Usage::
 
     python benchmarks/bench_ipopt_ms.py [--horizon 60] [--steps 140] [--v-min 1.0] [--cop-limit 0.075]
+                                        [--dv -0.3] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=140)
     parser.add_argument("--cop-limit", type=float, default=0.075, help="CoP box half-width (inf for none)")
     parser.add_argument("--v-min", type=float, default=None, help="velocity constraint (default none)")
+    parser.add_argument("--dv", type=float, default=0.0, help="offset of both start velocities from the nominal")
     parser.add_argument("--repeats", type=int, default=1, help="run each mode this many times, report all calls")
     args = parser.parse_args(argv)
 
@@ -83,20 +85,30 @@ def main(argv: list[str] | None = None) -> int:
         f"ipopt-ms on {ocp.name}: horizon {args.horizon}, {args.steps} steps, CoP box +-{args.cop_limit:g}, "
         f"v_min {args.v_min}, linear-quadratic={solver.linear_quadratic}"
     )
+    x0 = ocp.initial_state.copy()
+    x0[2:4] += args.dv
+    print(f"start {np.round(x0, 4).tolist()}")
     print(f"built {layouts} layouts (cold + warm NLP each) in {build:.2f} s")
-    print(f"{'mode':<6} {'median ms':>10} {'p95 ms':>8} {'max ms':>8} {'iter median':>12} {'iter max':>9} statuses")
+    print(
+        f"{'mode':<6} {'median ms':>10} {'p95 ms':>8} {'max ms':>8} {'cpu med ms':>11} {'iter median':>12} "
+        f"{'iter mean':>10} {'iter max':>9} statuses"
+    )
     for warm in (False, True):
-        runs = [closed_loop(solver, ocp.initial_state, args.steps, warm) for _ in range(args.repeats)]
+        runs = [closed_loop(solver, x0, args.steps, warm) for _ in range(args.repeats)]
         t = np.concatenate([r["time"] for r in runs]) * 1e3
+        cpu = np.concatenate([r["cpu"] for r in runs]) * 1e3
         it = np.concatenate([r["iterations"] for r in runs])
         st = np.concatenate([r["status"] for r in runs])
         names, counts = np.unique(st, return_counts=True)
         summary = ", ".join(f"{n}: {c}" for n, c in zip(names, counts))
         print(
             f"{'warm' if warm else 'cold':<6} {np.median(t):>10.2f} {np.percentile(t, 95):>8.2f} {t.max():>8.2f} "
-            f"{np.median(it):>12.0f} {it.max():>9d} {summary}"
+            f"{np.median(cpu):>11.2f} {np.median(it):>12.0f} {it.mean():>10.2f} {it.max():>9d} {summary}"
         )
-    print("(wall time per controller call, including the solution's simulation; shared CPU: timings are noisy)")
+    print(
+        "(wall and process-CPU time per controller call, including the shift and the plan's simulation; "
+        "on a shared machine wall times are noisy, the CPU column less so)"
+    )
     return 0
 
 

@@ -137,7 +137,8 @@ class NumpyPolicy:
         if self.M_fun is not None:
             out = np.asarray(self.M_fun(x), dtype=float).reshape(self.nu, self.nx) @ out
         if self.bounded:
-            np.clip(out, self.lb, self.ub, out=out)
+            np.minimum(out, self.ub, out=out)
+            np.maximum(out, self.lb, out=out)
         return out
 
     def step(self, x: np.ndarray, k: int) -> np.ndarray:
@@ -161,7 +162,8 @@ class NumpyPolicy:
             Ms = np.stack([np.asarray(self.M_fun(row), dtype=float).reshape(self.nu, self.nx) for row in x])
             out = np.einsum("bij,bj->bi", Ms, out)
         if self.bounded:
-            np.clip(out, self.lb, self.ub, out=out)
+            np.minimum(out, self.ub, out=out)
+            np.maximum(out, self.lb, out=out)
         return out
 
 
@@ -198,7 +200,8 @@ class FBSDEController(Controller):
         self._net = None
         self._prob = None
         self._safe = safe_control(self.ocp)
-        self._ok = {1: (Status.SOLVED,)}
+        self._ok1 = (Status.SOLVED,)
+        self._ok = {1: self._ok1}
         self.reset()
 
     def reset(self) -> None:
@@ -241,6 +244,21 @@ class FBSDEController(Controller):
         """Control for ``x`` ``(nx,)`` or ``(B, nx)`` at global sample ``k``."""
         xs = x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=np.float64)
         k = int(k)
+        if xs.ndim == 1 and self.backend != "torch":
+            # The hot path: one state, fused numpy.
+            pol = self.policy
+            if pol.rows != 1:
+                pol.allocate(1)
+            i = k % self.N
+            if i == 0 or not pol.started:
+                pol.start(xs[None, :])
+            u = pol.step1(xs, i).copy()
+            if u.sum() * 0.0 != 0.0:  # NaN or inf anywhere
+                u[:] = self._safe
+                self.last_status = (Status.SAFE_FALLBACK,)
+            else:
+                self.last_status = self._ok1
+            return u
         rows = 1 if xs.ndim == 1 else xs.shape[0]
         if self.backend == "torch" or (self.backend == "auto" and rows > 1):
             u = self._call_torch(xs if xs.ndim == 2 else xs[None, :], k)

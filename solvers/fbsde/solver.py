@@ -289,7 +289,7 @@ class FBSDESolver(Solver):
         old_threads = torch.get_num_threads()
         if opts["threads"]:
             torch.set_num_threads(int(opts["threads"]))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             if not self.trained:
                 with torch.random.fork_rng(devices=[]):
@@ -324,6 +324,7 @@ class FBSDESolver(Solver):
             "iterations": previous + int(opts["iterations"]),
             "seed": int(seed),
             "wall_time_s": time.perf_counter() - t0,
+            "cpu_time_s": time.process_time() - c0,
             "device": str(tdevice),
             "dtype": opts["dtype"],
             "torch_threads": int(opts["threads"] or old_threads),
