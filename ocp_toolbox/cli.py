@@ -45,6 +45,26 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import reproduce
+
+    reproduce(args.out, retrain=args.retrain, iterations=args.iterations, seed=args.seed, progress=not args.quiet)
+    print(f"wrote {args.out}/summary.md, numbers.json and the figures")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .registry import solver_class
+
+    cls = solver_class(args.solver)
+    train_cli = getattr(cls, "train_cli", None)
+    if train_cli is None:
+        from .errors import SolverOptionError
+
+        raise SolverOptionError(f"solver {args.solver!r} has nothing to train; only learned backends (e.g. fbsde) do.")
+    return int(train_cli(args.args, prog=f"ocp-toolbox train {args.solver}") or 0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ocp-toolbox``; subcommands register themselves here."""
     parser = argparse.ArgumentParser(
@@ -61,6 +81,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--print-config", action="store_true", help="print the embedded default config and exit")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("reproduce", help="rebuild the seed paper's experiments (Figs. 2, 4, 5, 6) and summary.md")
+    p.add_argument("--out", type=str, default="reproduce-out", help="output folder, replaced whole at the end")
+    p.add_argument("--retrain", action="store_true", help="train the policies afresh instead of the shipped ones")
+    p.add_argument("--iterations", type=int, default=None, help="training iterations with --retrain")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise (and of training)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("train", help="train a learned backend, e.g. 'ocp-toolbox train fbsde --help'")
+    p.add_argument("solver", help="name of a learned backend (fbsde)")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="the backend's own training arguments")
+    p.set_defaults(func=_cmd_train)
     return parser
 
 
