@@ -27,7 +27,6 @@ import numpy as np
 import torch
 
 import ocp_toolbox as ot
-from problems import lipm
 from solvers.fbsde import SCENARIOS, FBSDESolver, find_pretrained
 from solvers.fbsde.cli import make_problem
 from solvers.lqr import LQRSolver
@@ -113,7 +112,9 @@ def start_states(ocp: ot.OCP, n: int = 64) -> np.ndarray:
     x0 = np.tile(ocp.initial_state, (n, 1))
     for i in range(ocp.nx):
         if ocp.initial_spread[i] > 0:
-            x0[:, i] = np.linspace(ocp.initial_state[i] - ocp.initial_spread[i], ocp.initial_state[i] + ocp.initial_spread[i], n)
+            x0[:, i] = np.linspace(
+                ocp.initial_state[i] - ocp.initial_spread[i], ocp.initial_state[i] + ocp.initial_spread[i], n
+            )
     return x0
 
 
@@ -169,7 +170,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out: dict[str, Any] = {}
-    print(f"torch {torch.__version__}, {args.threads} thread(s); load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(
+        f"torch {torch.__version__}, {args.threads} thread(s); "
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+    )
 
     trained: dict[str, FBSDESolver] = {}
     print("\n(6) training time from scratch (iterations, wall time)")
@@ -184,8 +188,14 @@ def main() -> None:
         else:
             info = load(scenario, trained).training_info
             src = "recorded in the shipped checkpoint"
-        print(f"  {scenario:26s} {info['iterations']:5d} it  {info['wall_time_s']:6.1f} s  ({src}, {info['torch_threads']} thread)")
-        out.setdefault("training", {})[scenario] = {"iterations": info["iterations"], "wall_time_s": info["wall_time_s"]}
+        print(
+            f"  {scenario:26s} {info['iterations']:5d} it  {info['wall_time_s']:6.1f} s wall"
+            f"  ({src}, {info['torch_threads']} thread)"
+        )
+        out.setdefault("training", {})[scenario] = {
+            "iterations": info["iterations"],
+            "wall_time_s": info["wall_time_s"],
+        }
 
     print("\n(1)/(8) one-step start/end velocity map, noiseless, 64 starts over v0 +- 0.3 (x axis; y identical)")
     for scenario in ("lipm-box0.075", "lipm-box0.15", "lipm-box0.075-paperloss"):
@@ -230,7 +240,8 @@ def main() -> None:
         frac = float((v.min(axis=(1, 2)) < 1.0).mean())
         worst_u = float(np.maximum(1.0 - v, 0).max())
         print(
-            f"  {con_s:26s} constrained: success {ev['success_rate']:.0f}, worst violation {ev['max_state_violation']:.4f}"
+            f"  {con_s:26s} constrained: success {ev['success_rate']:.0f}, "
+            f"worst violation {ev['max_state_violation']:.4f}"
             f" m/s;  unconstrained policy: violates in {frac * 100:.0f}% of phases (worst {worst_u:.3f} m/s)"
         )
         out.setdefault("velocity_constraint", {})[con_s] = {
@@ -240,7 +251,11 @@ def main() -> None:
         }
 
     print(f"\n(4)/(8) closed-loop cost, 40 phases, noise 0.1, {args.mpc_rollouts} rollouts on the same noise draws")
-    for scenario, base in (("lipm-box0.075", None), ("lipm-box0.15", None), ("lipm-box0.075-paperloss", "lipm-box0.075")):
+    for scenario, base in (
+        ("lipm-box0.075", None),
+        ("lipm-box0.15", None),
+        ("lipm-box0.075-paperloss", "lipm-box0.075"),
+    ):
         ocp = _ocp(scenario)
         n = args.mpc_rollouts
         ev = ot.evaluate(ocp, walking(ocp, load(scenario, trained).controller(), n, 40, 0.1, args.seed))
@@ -249,7 +264,11 @@ def main() -> None:
             name, mpc = mpc_controller(ocp)
             t0 = time.perf_counter()
             ev_m = ot.evaluate(ocp, walking(ocp, mpc, n, 40, 0.1, args.seed))
-            out.setdefault("mpc", {})[key] = {"name": name, "cost_mean": ev_m["cost_mean"], "time": time.perf_counter() - t0}
+            out.setdefault("mpc", {})[key] = {
+                "name": name,
+                "cost_mean": ev_m["cost_mean"],
+                "time": time.perf_counter() - t0,
+            }
         m = out["mpc"][key]
         ratio = ev["cost_mean"] / m["cost_mean"]
         print(
@@ -265,7 +284,10 @@ def main() -> None:
     v_fb = fb.value(X0)
     v_lqr = LQRSolver(ocp).value(X0, 0, noise_scale=fb.options["train_noise"])
     rel = np.abs(v_fb / v_lqr - 1)
-    print(f"  max relative error {rel.max() * 100:.3f}%  mean {rel.mean() * 100:.3f}%  (Riccati values {v_lqr.min():.3f}..{v_lqr.max():.3f})")
+    print(
+        f"  max relative error {rel.max() * 100:.3f}%  mean {rel.mean() * 100:.3f}%  "
+        f"(Riccati values {v_lqr.min():.3f}..{v_lqr.max():.3f})"
+    )
     out["value"] = {"max_rel_error": float(rel.max()), "mean_rel_error": float(rel.mean())}
 
     print("\n(7) controller call time")

@@ -6,6 +6,10 @@ call and once warm started from the shifted previous plan (primal and dual), and
 the wall time per control call (median, p95, max) and IPOPT's iteration counts. The NLPs
 of every phase offset are built before the clock starts (their build time is printed).
 
+The objects alive after set-up are frozen out of Python's garbage collector (``gc.freeze``):
+with torch imported a full collection takes ~70 ms and would land in some call at random;
+``--no-gc-freeze`` keeps that in.
+
 The loop is a plain one (``x+ = step(x, u)``, the reset at each phase end), independent of
 the toolbox's shared simulator. Timings on a shared machine are noisy: repeat a run before
 reading much into a difference of a few tenths of a millisecond.
@@ -19,6 +23,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import gc
 import time
 
 import numpy as np
@@ -74,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--v-min", type=float, default=None, help="velocity constraint (default none)")
     parser.add_argument("--dv", type=float, default=0.0, help="offset of both start velocities from the nominal")
     parser.add_argument("--repeats", type=int, default=1, help="run each mode this many times, report all calls")
+    parser.add_argument(
+        "--no-gc-freeze", action="store_true", help="leave Python's garbage collector as it is (see the module notes)"
+    )
     args = parser.parse_args(argv)
 
     ocp = lipm.walking_ocp(cop_limit=args.cop_limit, v_min=args.v_min)
@@ -89,6 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     x0[2:4] += args.dv
     print(f"start {np.round(x0, 4).tolist()}")
     print(f"built {layouts} layouts (cold + warm NLP each) in {build:.2f} s")
+    if not args.no_gc_freeze:
+        # torch (imported by ocp_toolbox) brings ~170k objects: a full collection costs ~70 ms, a spike that has
+        # nothing to do with the solver. Freezing the objects that exist after set-up takes them out of collections.
+        gc.collect()
+        gc.freeze()
+        print("gc.freeze() after set-up (pass --no-gc-freeze to keep full collections inside the timings)")
     print(
         f"{'mode':<6} {'median ms':>10} {'p95 ms':>8} {'max ms':>8} {'cpu med ms':>11} {'iter median':>12} "
         f"{'iter mean':>10} {'iter max':>9} statuses"

@@ -25,9 +25,18 @@ from .registry import available_solvers, make_solver, register_solver, solver_cl
 from .simulation import Trajectory, draw_noise, simulate
 from .solver import Controller, RecedingHorizonController, Solution, Solver, safe_control
 from .status import Status
-from .torch_bridge import TorchFunction, to_torch
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # torch is imported only when the bridge is used: importing it eagerly puts ~170k objects
+    # under the garbage collector, whose full passes then land inside timed control calls.
+    if name in ("to_torch", "TorchFunction"):
+        from . import torch_bridge
+
+        return getattr(torch_bridge, name)
+    raise AttributeError(f"module 'ocp_toolbox' has no attribute {name!r}")
 
 __all__ = [
     "OCP",

@@ -86,11 +86,11 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
 # Added when IPOPT is started from a previous plan and its multipliers.
 _IPOPT_WARM: dict[str, Any] = {
     "warm_start_init_point": "yes",
-    "warm_start_bound_push": 1e-6,
-    "warm_start_bound_frac": 1e-6,
-    "warm_start_slack_bound_push": 1e-6,
-    "warm_start_slack_bound_frac": 1e-6,
-    "warm_start_mult_bound_push": 1e-6,
+    "warm_start_bound_push": 1e-8,
+    "warm_start_bound_frac": 1e-8,
+    "warm_start_slack_bound_push": 1e-8,
+    "warm_start_slack_bound_frac": 1e-8,
+    "warm_start_mult_bound_push": 1e-8,
     "mu_init": 1e-5,
     "mu_strategy": "adaptive",
 }
@@ -208,7 +208,7 @@ class IpoptMultipleShooting(Solver):
     -----
     A solve given a warm start with multipliers (the controller's shifted plan) runs a second
     ``nlpsol`` of the same NLP with IPOPT's warm-start options (``warm_start_init_point yes``,
-    small bound pushes, ``mu_init 1e-5``, adaptive barrier); options given by the user apply
+    bound pushes of 1e-8, ``mu_init 1e-5``, adaptive barrier); options given by the user apply
     to both. IPOPT options cannot be changed after construction: build another solver.
 
     ``sol.x`` and ``sol.cost`` are those of the returned controls simulated on the OCP's
@@ -508,7 +508,7 @@ class IpoptMultipleShooting(Solver):
         return soft.solver
 
     def prepare(self) -> int:
-        """Build the NLPs of every start offset (and their warm-start variants) up front.
+        """Build the NLPs of every start offset (and their warm-start variants, and cold-start targets) up front.
 
         Returns
         -------
@@ -519,6 +519,8 @@ class IpoptMultipleShooting(Solver):
             lay = self._layout(i)
             self._solver(lay, "cold")
             self._solver(lay, "warm")
+            if self.initial_guess == "terminal":
+                self._terminal_target(self.ocp.horizon_layout(i, self.horizon).final_sample)
         return len(self._layouts)
 
     def _parameters(self, x0: np.ndarray, start_sample: int) -> np.ndarray:

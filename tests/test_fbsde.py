@@ -63,7 +63,9 @@ def test_bridge_and_matrix_evaluation_agree(kw: dict) -> None:
         for ev in ("auto", "bridge")
     ]
     for name in ("x", "u", "cost", "plain_cost", "yN", "terminal", "worst_violation"):
-        np.testing.assert_allclose(getattr(runs[0], name).detach(), getattr(runs[1], name).detach(), rtol=1e-11, atol=1e-14)
+        np.testing.assert_allclose(
+            getattr(runs[0], name).detach(), getattr(runs[1], name).detach(), rtol=1e-11, atol=1e-14
+        )
 
 
 def test_same_seed_same_numbers(ocp: ot.OCP) -> None:

@@ -91,7 +91,9 @@ def _call_text(problem: str, keywords: dict[str, Any]) -> str:
 
 def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentParser:
     """Arguments of :func:`train_cli`."""
-    p = argparse.ArgumentParser(prog=prog, description="Train the deep FBSDE policy for a problem and save a checkpoint.")
+    p = argparse.ArgumentParser(
+        prog=prog, description="Train the deep FBSDE policy for a problem and save a checkpoint."
+    )
     p.add_argument("--problem", default="lipm", help="problem: 'lipm', 'pendulum' or module:function (default lipm)")
     p.add_argument("--kw", action="append", default=[], metavar="KEY=VALUE", help="keyword of the problem factory")
     p.add_argument("--scenario", choices=sorted(SCENARIOS), help="a shipped scenario (sets problem and keywords)")
@@ -103,7 +105,9 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     p.add_argument("--threads", type=int, default=None, help="torch threads during training")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="any FBSDESolver option")
     p.add_argument("--out", default=None, help="checkpoint path (.npz); default <scenario or problem>.npz")
-    p.add_argument("--ship", action="store_true", help="write into the package's checkpoints/ and record it in index.json")
+    p.add_argument(
+        "--ship", action="store_true", help="write into the package's checkpoints/ and record it in index.json"
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
 
@@ -142,14 +146,18 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
         options = {**extra, **_pairs(args.option, "--option")}
         ocp = make_problem(problem, keywords)
         solver = FBSDESolver(ocp, **options)
+        if args.threads is not None:
+            options_train = {"threads": args.threads}
+        else:
+            options_train = {}
         history = solver.train(
             iterations=args.iterations,
             batch_size=args.batch_size,
             seed=args.seed,
             device=args.device,
             dtype=args.dtype,
-            threads=args.threads,
             progress=not args.no_progress,
+            **options_train,
         )
         name = args.scenario or problem.replace(":", "_").replace(".", "_")
         if args.ship:

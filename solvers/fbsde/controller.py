@@ -5,12 +5,12 @@ first call after :meth:`FBSDEController.reset`, the LSTM's hidden state is initi
 from the state ``H0(x)``; every call then advances the cell by one sample and returns
 ``u = clip(-1/2 R^{-1} G(x)^T Vx, lb, ub)``.
 
-The numpy path folds the input normalisation, the phase-time feature and (for a constant
-control matrix) the value-gradient head and ``-1/2 R^{-1} G^T`` into the cell's weights,
-writes the sigmoid gates through ``sigmoid(a) = (1 + tanh(a / 2)) / 2`` so that one
-``tanh`` covers all four gates, and works in preallocated buffers: about a dozen numpy
-calls per sample. The torch path evaluates the network as it was trained. Both give the
-same numbers to float64 rounding.
+The numpy path folds the input normalisation, the phase-time feature, the biases and (for
+a constant control matrix) the value-gradient head and ``-1/2 R^{-1} G^T`` into two
+matrices, evaluates all four gates with one logistic call (``tanh(a) = 2 sigmoid(2a) - 1``
+for the cell gate) and works in preallocated buffers: about fifteen numpy calls per sample.
+The torch path evaluates the network as it was trained. Both give the same numbers to
+float64 rounding.
 """
 
 from __future__ import annotations
@@ -31,8 +31,20 @@ __all__ = ["FBSDEController", "NumpyPolicy"]
 _BACKENDS = ("auto", "numpy", "torch")
 
 
+try:  # one C ufunc for the logistic function; numpy's exp-based fallback otherwise
+    from scipy.special import expit as _expit
+except ImportError:  # pragma: no cover - scipy comes with qpsolvers
+    _expit = None
+
+
 class NumpyPolicy:
     """The trained policy as fused float64 numpy arrays, with buffers for a batch of ``B`` rows.
+
+    The work vector of each row is ``v = [x, tau_k, 1, h]``: one matrix product gives every
+    gate's pre-activation (normalisation, phase time and bias folded into the weights), one
+    logistic call gives all four gates (the cell gate as ``tanh(a) = 2 sigmoid(2a) - 1``),
+    and one more product gives the control (value-gradient head and ``-1/2 R^{-1} G^T``
+    folded together when ``G`` is constant).
 
     Parameters
     ----------
@@ -64,24 +76,27 @@ class NumpyPolicy:
         nx = mean.shape[0]
         H = W.shape[1] // 4
         self.nx, self.H = nx, H
-        half = np.ones(4 * H)
-        half[: 3 * H] = 0.5  # sigmoid(a) = (1 + tanh(a/2)) / 2
-        Wx = W[:nx] / scale[:, None]
-        wt = W[nx]
-        Wh = W[nx + 1 :]
-        self.W = np.ascontiguousarray(np.vstack([Wx, Wh]) * half)
-        taus = 2.0 * np.arange(self.N) / self.N - 1.0
-        self.bias = np.ascontiguousarray((b - (mean / scale) @ W[:nx] + taus[:, None] * wt) * half)  # (N, 4H)
+        self.nv = nx + 2 + H
+        # Rows of the fused gate matrix: x, tau, 1, h.
+        Wg = np.vstack([W[:nx] / scale[:, None], W[nx], b - (mean / scale) @ W[:nx], W[nx + 1 :]])
+        Wg[:, 3 * H :] *= 2.0  # cell gate: tanh(a) = 2 sigmoid(2 a) - 1
+        self.use_expit = _expit is not None
+        if not self.use_expit:
+            Wg = -Wg  # exp(-a) from one product
+        self.W = np.ascontiguousarray(Wg)
+        self.taus = [2.0 * i / self.N - 1.0 for i in range(self.N)]
         self.init_W = np.ascontiguousarray((a["init.weight"] / scale).T)  # (nx, 2H)
         self.init_b = a["init.bias"] - (mean / scale) @ a["init.weight"].T
         head_W, head_b = a["head.weight"], a["head.bias"]
         self.M_fun = M_fun
         if M is not None:
-            self.out_W = np.ascontiguousarray(head_W.T @ M.T)  # (H, nu)
-            self.out_b = head_b @ M.T
+            oW, ob = head_W.T @ M.T, head_b @ M.T  # (H, nu), (nu,)
         else:
-            self.out_W = np.ascontiguousarray(head_W.T)  # (H, nx): Vx
-            self.out_b = head_b.copy()
+            oW, ob = head_W.T, head_b  # Vx
+        Wout = np.zeros((self.nv, oW.shape[1]))
+        Wout[nx + 1] = ob
+        Wout[nx + 2 :] = oW
+        self.Wout = np.ascontiguousarray(Wout)
         self.nu = int(u_lb.shape[0])
         self.lb, self.ub = np.asarray(u_lb, dtype=float), np.asarray(u_ub, dtype=float)
         self.bounded = bool(np.isfinite(self.lb).any() or np.isfinite(self.ub).any())
@@ -92,21 +107,20 @@ class NumpyPolicy:
         """(Re)allocate the buffers for ``rows`` states; forgets the hidden state."""
         H, nx = self.H, self.nx
         self.rows = int(rows)
-        self.v = np.zeros((rows, nx + H))  # [x, h]
+        self.v = np.zeros((rows, self.nv))
+        self.v[:, nx + 1] = 1.0
         self.x = self.v[:, :nx]
-        self.h = self.v[:, nx:]
+        self.h = self.v[:, nx + 2 :]
         self.c = np.zeros((rows, H))
         self.gates = np.zeros((rows, 4 * H))
         self.tmp = np.zeros((rows, H))
-        self.out = np.zeros((rows, self.out_W.shape[1]))
+        self.out = np.zeros((rows, self.Wout.shape[1]))
         self.i, self.f, self.o, self.g = (self.gates[:, j * H : (j + 1) * H] for j in range(4))
-        self.ifo = self.gates[:, : 3 * H]
         self.started = False
         # Views for the single-state path (1-D, no per-call reshapes).
         self.v1, self.x1, self.h1, self.c1 = self.v[0], self.x[0], self.h[0], self.c[0]
         self.gates1, self.tmp1, self.out1 = self.gates[0], self.tmp[0], self.out[0]
         self.i1, self.f1, self.o1, self.g1 = self.i[0], self.f[0], self.o[0], self.g[0]
-        self.ifo1 = self.ifo[0]
 
     def start(self, x: np.ndarray) -> None:
         """Initialise the hidden state from the phase's initial state(s) ``x`` ``(rows, nx)``."""
@@ -115,25 +129,32 @@ class NumpyPolicy:
         self.c[...] = a[:, self.H :]
         self.started = True
 
+    def _sigmoid(self, g: np.ndarray) -> None:
+        if self.use_expit:
+            _expit(g, out=g)
+        else:
+            np.exp(g, out=g)
+            g += 1.0
+            np.reciprocal(g, out=g)
+
     def step1(self, x: np.ndarray, k: int) -> np.ndarray:
         """One sample for a single state ``x`` ``(nx,)`` (buffers of 1 row); returns ``u`` ``(nu,)`` (a buffer)."""
-        self.x1[:] = x
+        v = self.v1
+        v[: self.nx] = x
+        v[self.nx] = self.taus[k]
         g = self.gates1
-        np.dot(self.v1, self.W, out=g)
-        g += self.bias[k]
-        np.tanh(g, out=g)
-        ifo = self.ifo1
-        ifo *= 0.5
-        ifo += 0.5
-        c, t = self.c1, self.tmp1
+        np.dot(v, self.W, out=g)
+        self._sigmoid(g)
+        gg, c, t = self.g1, self.c1, self.tmp1
+        gg *= 2.0
+        gg -= 1.0
         c *= self.f1
-        np.multiply(self.i1, self.g1, out=t)
+        np.multiply(self.i1, gg, out=t)
         c += t
         np.tanh(c, out=t)
         np.multiply(self.o1, t, out=self.h1)
         out = self.out1
-        np.dot(self.h1, self.out_W, out=out)
-        out += self.out_b
+        np.dot(v, self.Wout, out=out)
         if self.M_fun is not None:
             out = np.asarray(self.M_fun(x), dtype=float).reshape(self.nu, self.nx) @ out
         if self.bounded:
@@ -144,20 +165,19 @@ class NumpyPolicy:
     def step(self, x: np.ndarray, k: int) -> np.ndarray:
         """One sample for states ``x`` ``(rows, nx)``; returns ``u`` ``(rows, nu)`` (a buffer)."""
         self.x[...] = x
+        self.v[:, self.nx] = self.taus[k]
         g = self.gates
         np.dot(self.v, self.W, out=g)
-        g += self.bias[k]
-        np.tanh(g, out=g)
-        self.ifo *= 0.5
-        self.ifo += 0.5
+        self._sigmoid(g)
+        self.g *= 2.0
+        self.g -= 1.0
         self.c *= self.f
         np.multiply(self.i, self.g, out=self.tmp)
         self.c += self.tmp
         np.tanh(self.c, out=self.tmp)
         np.multiply(self.o, self.tmp, out=self.h)
         out = self.out
-        np.dot(self.h, self.out_W, out=out)
-        out += self.out_b
+        np.dot(self.v, self.Wout, out=out)
         if self.M_fun is not None:
             Ms = np.stack([np.asarray(self.M_fun(row), dtype=float).reshape(self.nu, self.nx) for row in x])
             out = np.einsum("bij,bj->bi", Ms, out)
@@ -190,7 +210,9 @@ class FBSDEController(Controller):
         from ocp_toolbox.errors import SolverOptionError
 
         if backend not in _BACKENDS:
-            raise SolverOptionError(f"fbsde: controller backend must be one of {', '.join(_BACKENDS)}; got {backend!r}.")
+            raise SolverOptionError(
+                f"fbsde: controller backend must be one of {', '.join(_BACKENDS)}; got {backend!r}."
+            )
         self.solver = solver
         self.ocp = solver.ocp
         self.N = self.ocp.N
@@ -201,6 +223,7 @@ class FBSDEController(Controller):
         self._prob = None
         self._safe = safe_control(self.ocp)
         self._ok1 = (Status.SOLVED,)
+        self._single_numpy = backend != "torch"
         self._ok = {1: self._ok1}
         self.reset()
 
@@ -242,23 +265,23 @@ class FBSDEController(Controller):
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
         """Control for ``x`` ``(nx,)`` or ``(B, nx)`` at global sample ``k``."""
-        xs = x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=np.float64)
-        k = int(k)
-        if xs.ndim == 1 and self.backend != "torch":
-            # The hot path: one state, fused numpy.
+        if type(x) is np.ndarray and x.ndim == 1 and self._single_numpy:
+            # The hot path: one state, fused numpy, no conversions.
             pol = self.policy
             if pol.rows != 1:
                 pol.allocate(1)
             i = k % self.N
             if i == 0 or not pol.started:
-                pol.start(xs[None, :])
-            u = pol.step1(xs, i).copy()
-            if u.sum() * 0.0 != 0.0:  # NaN or inf anywhere
-                u[:] = self._safe
+                pol.start(x[None, :])
+            out = pol.step1(x, i)
+            total = sum(out.tolist())
+            if total - total != 0.0:  # NaN or inf anywhere
                 self.last_status = (Status.SAFE_FALLBACK,)
-            else:
-                self.last_status = self._ok1
-            return u
+                return self._safe.copy()
+            self.last_status = self._ok1
+            return out.copy()
+        xs = np.asarray(x, dtype=np.float64)
+        k = int(k)
         rows = 1 if xs.ndim == 1 else xs.shape[0]
         if self.backend == "torch" or (self.backend == "auto" and rows > 1):
             u = self._call_torch(xs if xs.ndim == 2 else xs[None, :], k)

@@ -45,7 +45,7 @@ class Rollout:
     u: torch.Tensor  # (B, N, nu)
     Vx: torch.Tensor  # (B, N, nx)
     y0: torch.Tensor  # (B,)
-    yN: torch.Tensor  # (B,)
+    yN: torch.Tensor  # (B,)  # noqa: N815 - the FBSDE literature's name
     cost: torch.Tensor  # (B,) realised cost incl. penalty and terminal cost
     plain_cost: torch.Tensor  # (B,) realised OCP cost (no penalty)
     terminal: torch.Tensor  # (B,) terminal cost incl. terminal penalty

@@ -95,7 +95,12 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
             raise SolverOptionError(f"fbsde: {key} must be a positive integer; got {v!r}.")
     for key in ("lr", "train_noise", "value_weight", "weight_decay", "grad_clip", "penalty_weight", "spread_scale"):
         v = opts[key]
-        if not isinstance(v, (int, float, np.floating, np.integer)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+        if (
+            not isinstance(v, (int, float, np.floating, np.integer))
+            or isinstance(v, bool)
+            or not math.isfinite(v)
+            or v < 0
+        ):
             raise SolverOptionError(f"fbsde: {key} must be a non-negative number; got {v!r}.")
     if not opts["lr"] > 0:
         raise SolverOptionError(f"fbsde: lr must be positive; got {opts['lr']!r}.")
@@ -227,7 +232,9 @@ class FBSDESolver(Solver):
             try:
                 self.network.load_arrays(arrays)
             except (KeyError, ValueError) as exc:
-                raise CheckpointError(f"fbsde: checkpoint {str(checkpoint)!r} does not fit the network ({exc}).") from exc
+                raise CheckpointError(
+                    f"fbsde: checkpoint {str(checkpoint)!r} does not fit the network ({exc})."
+                ) from exc
             self.trained = bool(self.training_info.get("iterations", 1))
         self._M_fun, self._M_constant = control_map(ocp)
         self._policy_cache: NumpyPolicy | None = None

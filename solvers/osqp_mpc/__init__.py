@@ -44,7 +44,7 @@ _OPTIONS: dict[str, Any] = {
     "max_iter": 10000,
     "warm_start": True,
     "soft_penalty": 1e4,
-    "soft_quadratic": 1e-6,
+    "soft_quadratic": 1.0,
     "box_tolerance": 1e-6,
     "row_tolerance": 1e-4,
     "solver_options": None,
