@@ -57,7 +57,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .registry import solver_class
 
     cls = solver_class(args.solver)
+    # A learned backend exposes train_cli(argv, prog) on its class or in its package.
     train_cli = getattr(cls, "train_cli", None)
+    if train_cli is None and "." in cls.__module__:
+        import importlib
+
+        train_cli = getattr(importlib.import_module(cls.__module__.rsplit(".", 1)[0]), "train_cli", None)
     if train_cli is None:
         from .errors import SolverOptionError
 

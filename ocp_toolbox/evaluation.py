@@ -12,8 +12,9 @@ from .status import Status
 
 __all__ = ["evaluate", "rollout_costs", "VIOLATION_TOLERANCE"]
 
-VIOLATION_TOLERANCE = 1e-9
-"""A bound is counted as violated when exceeded by more than this."""
+VIOLATION_TOLERANCE = 1e-4
+"""A bound is *counted* as violated when exceeded by more than this (QP and NLP solvers meet their
+constraints to ~1e-5); the ``max_*`` figures are exact."""
 
 
 def _map(ocp: OCP, name: str, *args: np.ndarray) -> np.ndarray:

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.problem import OCP, AffineModel
-from ocp_toolbox.solver import Controller, Solution, Solver, check_options
+from ocp_toolbox.solver import Controller, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
 
 __all__ = ["LQRSolver", "LQRController", "QuadraticForm"]
@@ -141,9 +141,9 @@ class LQRSolver(Solver):
             try:
                 L = np.linalg.cholesky(0.5 * (Quu + Quu.T))
             except np.linalg.LinAlgError as exc:
-                raise SolverOptionError(
+                raise UnsupportedProblemError(
                     "lqr: the control Hessian of the Riccati recursion is not positive definite; "
-                    "the problem needs a positive-definite control cost (R > 0)."
+                    "the problem needs a positive-definite control cost (add u^T R u with R > 0 to the running cost)."
                 ) from exc
             sol = np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qux, qu])))
             K[j], kff[j] = -sol[:, :nx], -sol[:, nx]
@@ -217,5 +217,11 @@ class LQRController(Controller):
         i = int(k) % self.ocp.N
         xs = np.asarray(x, dtype=float)
         u = xs @ self.K[i].T + self.k[i]
-        self.last_status = self._solved * (1 if xs.ndim == 1 else xs.shape[0])
+        bad = ~np.isfinite(xs).all(axis=-1)
+        if bad.any():  # a non-finite state gets the documented safe control, flagged
+            u[bad] = safe_control(self.ocp)
+            rows = np.atleast_1d(bad)
+            self.last_status = tuple(Status.INVALID_INPUT if b else Status.SOLVED for b in rows)
+        else:
+            self.last_status = self._solved * (1 if xs.ndim == 1 else xs.shape[0])
         return u

@@ -26,7 +26,7 @@ from ocp_toolbox.status import Status
 if TYPE_CHECKING:  # pragma: no cover
     from .solver import FBSDESolver
 
-__all__ = ["FBSDEController", "NumpyPolicy"]
+__all__ = ["FBSDEController", "NumpyPolicy", "TorchBatchPolicy", "fused_arrays"]
 
 _BACKENDS = ("auto", "numpy", "torch")
 
@@ -36,15 +36,70 @@ try:  # one C ufunc for the logistic function; numpy's exp-based fallback otherw
 except ImportError:  # pragma: no cover - scipy comes with qpsolvers
     _expit = None
 
+try:  # the clip ufunc itself (np.clip adds a Python-level wrapper costing microseconds)
+    _clip = np._core.umath.clip  # type: ignore[attr-defined]
+except AttributeError:  # pragma: no cover - numpy < 2
+    _clip = None
+
+
+def fused_arrays(arrays: dict[str, np.ndarray], N: int, M: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Fold normalisation, phase time, biases, the affine skip and ``M`` into per-sample matrices.
+
+    The work vector is ``v = [x, 1, h]`` (``nv = nx + 1 + H``). Returns
+
+    ``gate`` ``(N, nv, 4H)``
+        Gate pre-activations ``v @ gate[k]`` in the order ``f, i, o, g`` (``g`` doubled for
+        ``tanh(a) = 2 sigmoid(2a) - 1`` is *not* applied: the cell gate is evaluated by tanh).
+    ``out`` ``(N, nv, nout)``
+        ``v_k' @ out[k]`` with ``v_k' = [x_k, 1, h_k]`` (after the cell update) gives ``u`` before
+        clipping (``nout = nu``) for a constant ``M``, else ``Vx`` (``nout = nx``).
+    ``init_W`` ``(nx, 2H)``, ``init_b`` ``(2H,)``
+        ``H0``: ``a = x @ init_W + init_b``, ``h = tanh(a[:H])``, ``c = a[H:]``.
+    """
+    a = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
+    mean, scale = a["x_mean"], a["x_scale"]
+    W, b = a["cell.weight"], a["cell.bias"]
+    nx = mean.shape[0]
+    H = W.shape[1] // 4
+    order = np.concatenate([np.arange(H, 2 * H), np.arange(0, H), np.arange(2 * H, 4 * H)])  # i,f,o,g -> f,i,o,g
+    Wx = (W[:nx] / scale[:, None])[:, order]
+    Wt = W[nx][order]
+    b0 = (b - (mean / scale) @ W[:nx])[order]
+    Wh = W[nx + 1 :][:, order]
+    nv = nx + 1 + H
+    gate = np.empty((N, nv, 4 * H))
+    for k in range(N):
+        tau = 2.0 * k / N - 1.0
+        gate[k, :nx] = Wx
+        gate[k, nx] = b0 + tau * Wt
+        gate[k, nx + 1 :] = Wh
+    head_W, head_b = a["head.weight"], a["head.bias"]  # (nx, H), (nx,)
+    if "skip_A" in a:
+        A = a["skip_A"] / scale[None, None, :]  # Vx += A_k (x - mean) / scale + b_k
+        c = a["skip_b"] - np.einsum("kij,j->ki", A, mean)
+    else:
+        A, c = np.zeros((N, nx, nx)), np.zeros((N, nx))
+    Mt = np.eye(nx) if M is None else np.asarray(M, dtype=float).T  # (nx, nout)
+    out = np.empty((N, nv, Mt.shape[1]))
+    for k in range(N):
+        out[k, :nx] = A[k].T @ Mt
+        out[k, nx] = (head_b + c[k]) @ Mt
+        out[k, nx + 1 :] = head_W.T @ Mt
+    init_W = (a["init.weight"] / scale).T
+    init_b = a["init.bias"] - (mean / scale) @ a["init.weight"].T
+    return {"gate": gate, "out": out, "init_W": np.ascontiguousarray(init_W), "init_b": init_b, "H": np.array(H)}
+
 
 class NumpyPolicy:
     """The trained policy as fused float64 numpy arrays, with buffers for a batch of ``B`` rows.
 
-    The work vector of each row is ``v = [x, tau_k, 1, h]``: one matrix product gives every
-    gate's pre-activation (normalisation, phase time and bias folded into the weights), one
-    logistic call gives all four gates (the cell gate as ``tanh(a) = 2 sigmoid(2a) - 1``),
-    and one more product gives the control (value-gradient head and ``-1/2 R^{-1} G^T``
-    folded together when ``G`` is constant).
+    Per sample ``k`` one matrix product ``[x, 1, h] @ gate[k]`` gives every gate's
+    pre-activation (normalisation, phase time and biases folded in, see
+    :func:`fused_arrays`), one logistic call the three sigmoid gates, one ``tanh`` the cell
+    gate; ``[f, i] * [c, g]`` is one product over a contiguous block and ``c`` one sum;
+    one more product ``[x, 1, h] @ out[k]`` gives the control (value-gradient head, affine
+    skip and ``-1/2 R^{-1} G^T`` folded together when ``G`` is constant), and one clip.
+    Batches are stored transposed (one column per state) so that every slice is contiguous.
 
     Parameters
     ----------
@@ -69,37 +124,24 @@ class NumpyPolicy:
         u_lb: np.ndarray,
         u_ub: np.ndarray,
     ) -> None:
-        a = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
         self.N = int(N)
-        mean, scale = a["x_mean"], a["x_scale"]
-        W, b = a["cell.weight"], a["cell.bias"]
-        nx = mean.shape[0]
-        H = W.shape[1] // 4
-        self.nx, self.H = nx, H
-        self.nv = nx + 2 + H
-        # Rows of the fused gate matrix: x, tau, 1, h.
-        Wg = np.vstack([W[:nx] / scale[:, None], W[nx], b - (mean / scale) @ W[:nx], W[nx + 1 :]])
-        Wg[:, 3 * H :] *= 2.0  # cell gate: tanh(a) = 2 sigmoid(2 a) - 1
+        fused = fused_arrays(arrays, self.N, M)
+        self.nx = int(fused["init_W"].shape[0])
+        self.H = H = int(fused["H"])
+        self.nv = self.nx + 1 + H
         self.use_expit = _expit is not None
-        if not self.use_expit:
-            Wg = -Wg  # exp(-a) from one product
-        self.W = np.ascontiguousarray(Wg)
-        self.taus = [2.0 * i / self.N - 1.0 for i in range(self.N)]
-        self.init_W = np.ascontiguousarray((a["init.weight"] / scale).T)  # (nx, 2H)
-        self.init_b = a["init.bias"] - (mean / scale) @ a["init.weight"].T
-        head_W, head_b = a["head.weight"], a["head.bias"]
+        # Single-state matrices (v @ W) and batch matrices (W^T @ V), both contiguous.
+        self.W = [np.ascontiguousarray(w) for w in fused["gate"]]
+        self.Wout = [np.ascontiguousarray(w) for w in fused["out"]]
+        self.WT = [np.ascontiguousarray(w.T) for w in fused["gate"]]
+        self.WoutT = [np.ascontiguousarray(w.T) for w in fused["out"]]
+        self.init_W, self.init_b = fused["init_W"], fused["init_b"]
         self.M_fun = M_fun
-        if M is not None:
-            oW, ob = head_W.T @ M.T, head_b @ M.T  # (H, nu), (nu,)
-        else:
-            oW, ob = head_W.T, head_b  # Vx
-        Wout = np.zeros((self.nv, oW.shape[1]))
-        Wout[nx + 1] = ob
-        Wout[nx + 2 :] = oW
-        self.Wout = np.ascontiguousarray(Wout)
+        self.nout = int(fused["out"].shape[2])
         self.nu = int(u_lb.shape[0])
         self.lb, self.ub = np.asarray(u_lb, dtype=float), np.asarray(u_ub, dtype=float)
         self.bounded = bool(np.isfinite(self.lb).any() or np.isfinite(self.ub).any())
+        self.lbT, self.ubT = self.lb[:, None], self.ub[:, None]
         self.rows = 0
         self.allocate(1)
 
@@ -107,84 +149,179 @@ class NumpyPolicy:
         """(Re)allocate the buffers for ``rows`` states; forgets the hidden state."""
         H, nx = self.H, self.nx
         self.rows = int(rows)
-        self.v = np.zeros((rows, self.nv))
-        self.v[:, nx + 1] = 1.0
-        self.x = self.v[:, :nx]
-        self.h = self.v[:, nx + 2 :]
-        self.c = np.zeros((rows, H))
-        self.gates = np.zeros((rows, 4 * H))
-        self.tmp = np.zeros((rows, H))
-        self.out = np.zeros((rows, self.Wout.shape[1]))
-        self.i, self.f, self.o, self.g = (self.gates[:, j * H : (j + 1) * H] for j in range(4))
+        # single state: v = [x, 1, h]; cg = [c, g]; gates = [f, i, o, g]
+        self.v1 = np.zeros(self.nv)
+        self.v1[nx] = 1.0
+        self.x1, self.h1 = self.v1[:nx], self.v1[nx + 1 :]
+        self.gates1 = np.zeros(4 * H)
+        self.sig1, self.fi1, self.o1, self.gpre1 = (
+            self.gates1[: 3 * H],
+            self.gates1[: 2 * H],
+            self.gates1[2 * H : 3 * H],
+            self.gates1[3 * H :],
+        )
+        self.cg1 = np.zeros(2 * H)
+        self.c1, self.g1 = self.cg1[:H], self.cg1[H:]
+        self.prod1 = np.zeros(2 * H)
+        self.p1a, self.p1b = self.prod1[:H], self.prod1[H:]
+        self.tmp1 = np.zeros(H)
+        self.out1 = np.zeros(self.nout)
+        # batch, transposed: V = [x; 1; h] (nv, rows)
+        self.V = np.zeros((self.nv, rows))
+        self.V[nx] = 1.0
+        self.XT, self.HT = self.V[:nx], self.V[nx + 1 :]
+        self.G = np.zeros((4 * H, rows))
+        self.CG = np.zeros((2 * H, rows))
+        self.CT, self.GT = self.CG[:H], self.CG[H:]
+        self.P = np.zeros((2 * H, rows))
+        self.T = np.zeros((H, rows))
+        self.OUT = np.zeros((self.nout, rows))
         self.started = False
-        # Views for the single-state path (1-D, no per-call reshapes).
-        self.v1, self.x1, self.h1, self.c1 = self.v[0], self.x[0], self.h[0], self.c[0]
-        self.gates1, self.tmp1, self.out1 = self.gates[0], self.tmp[0], self.out[0]
-        self.i1, self.f1, self.o1, self.g1 = self.i[0], self.f[0], self.o[0], self.g[0]
 
     def start(self, x: np.ndarray) -> None:
         """Initialise the hidden state from the phase's initial state(s) ``x`` ``(rows, nx)``."""
         a = x @ self.init_W + self.init_b
-        np.tanh(a[:, : self.H], out=self.h)
-        self.c[...] = a[:, self.H :]
+        H = self.H
+        if self.rows == 1 and x.shape[0] == 1:
+            np.tanh(a[0, :H], out=self.h1)
+            self.c1[...] = a[0, H:]
+        np.tanh(a[:, :H].T, out=self.HT)
+        self.CT[...] = a[:, H:].T
         self.started = True
 
     def _sigmoid(self, g: np.ndarray) -> None:
         if self.use_expit:
             _expit(g, out=g)
-        else:
+        else:  # pragma: no cover - scipy is a dependency of qpsolvers
+            np.negative(g, out=g)
             np.exp(g, out=g)
             g += 1.0
             np.reciprocal(g, out=g)
 
+    def _clip(self, out: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+        if _clip is not None:
+            _clip(out, lb, ub, out=out)
+        else:  # pragma: no cover
+            np.minimum(out, ub, out=out)
+            np.maximum(out, lb, out=out)
+
     def step1(self, x: np.ndarray, k: int) -> np.ndarray:
-        """One sample for a single state ``x`` ``(nx,)`` (buffers of 1 row); returns ``u`` ``(nu,)`` (a buffer)."""
+        """One sample ``k`` (in ``[0, N)``) for a single state ``x`` ``(nx,)``; returns ``u`` ``(nu,)`` (a buffer)."""
         v = self.v1
-        v[: self.nx] = x
-        v[self.nx] = self.taus[k]
+        self.x1[...] = x
         g = self.gates1
-        np.dot(v, self.W, out=g)
-        self._sigmoid(g)
-        gg, c, t = self.g1, self.c1, self.tmp1
-        gg *= 2.0
-        gg -= 1.0
-        c *= self.f1
-        np.multiply(self.i1, gg, out=t)
-        c += t
-        np.tanh(c, out=t)
-        np.multiply(self.o1, t, out=self.h1)
+        np.dot(v, self.W[k], out=g)
+        self._sigmoid(self.sig1)
+        np.tanh(self.gpre1, out=self.g1)
+        np.multiply(self.fi1, self.cg1, out=self.prod1)  # [f c, i g]
+        np.add(self.p1a, self.p1b, out=self.c1)
+        np.tanh(self.c1, out=self.tmp1)
+        np.multiply(self.o1, self.tmp1, out=self.h1)
         out = self.out1
-        np.dot(v, self.Wout, out=out)
+        np.dot(v, self.Wout[k], out=out)
         if self.M_fun is not None:
             out = np.asarray(self.M_fun(x), dtype=float).reshape(self.nu, self.nx) @ out
         if self.bounded:
-            np.minimum(out, self.ub, out=out)
-            np.maximum(out, self.lb, out=out)
+            self._clip(out, self.lb, self.ub)
         return out
 
     def step(self, x: np.ndarray, k: int) -> np.ndarray:
-        """One sample for states ``x`` ``(rows, nx)``; returns ``u`` ``(rows, nu)`` (a buffer)."""
-        self.x[...] = x
-        self.v[:, self.nx] = self.taus[k]
-        g = self.gates
-        np.dot(self.v, self.W, out=g)
-        self._sigmoid(g)
-        self.g *= 2.0
-        self.g -= 1.0
-        self.c *= self.f
-        np.multiply(self.i, self.g, out=self.tmp)
-        self.c += self.tmp
-        np.tanh(self.c, out=self.tmp)
-        np.multiply(self.o, self.tmp, out=self.h)
-        out = self.out
-        np.dot(self.v, self.Wout, out=out)
+        """One sample ``k`` for states ``x`` ``(rows, nx)``; returns ``u`` ``(rows, nu)`` (a view of a buffer)."""
+        H = self.H
+        self.XT[...] = x.T
+        G = self.G
+        np.dot(self.WT[k], self.V, out=G)
+        self._sigmoid(G[: 3 * H])
+        np.tanh(G[3 * H :], out=self.GT)
+        np.multiply(G[: 2 * H], self.CG, out=self.P)
+        np.add(self.P[:H], self.P[H:], out=self.CT)
+        np.tanh(self.CT, out=self.T)
+        np.multiply(G[2 * H : 3 * H], self.T, out=self.HT)
+        out = self.OUT
+        np.dot(self.WoutT[k], self.V, out=out)
         if self.M_fun is not None:
             Ms = np.stack([np.asarray(self.M_fun(row), dtype=float).reshape(self.nu, self.nx) for row in x])
-            out = np.einsum("bij,bj->bi", Ms, out)
+            u = np.einsum("bij,jb->bi", Ms, out)
+            if self.bounded:
+                self._clip(u, self.lb, self.ub)
+            return u
         if self.bounded:
-            np.minimum(out, self.ub, out=out)
-            np.maximum(out, self.lb, out=out)
-        return out
+            self._clip(out, self.lbT, self.ubT)
+        return out.T
+
+
+class TorchBatchPolicy:
+    """The fused policy of :class:`NumpyPolicy` in torch (float64, no autograd), for batches.
+
+    Same arithmetic as :meth:`NumpyPolicy.step` (transposed layout, one column per state,
+    preallocated tensors written with ``out=``); torch's vectorised logistic and ``tanh``
+    make it the faster path for large batches. Needs a constant control matrix.
+
+    Parameters
+    ----------
+    policy : NumpyPolicy
+        Source of the fused arrays and the box.
+    device : torch.device
+    """
+
+    def __init__(self, policy: NumpyPolicy, device: torch.device) -> None:
+        if policy.M_fun is not None:
+            raise ValueError("the fused torch path needs a constant control matrix")
+        kw = {"dtype": torch.float64, "device": device}
+        self.N, self.nx, self.H, self.nv = policy.N, policy.nx, policy.H, policy.nv
+        self.WT = torch.as_tensor(np.stack(policy.WT), **kw)
+        self.WoutT = torch.as_tensor(np.stack(policy.WoutT), **kw)
+        self.init_WT = torch.as_tensor(np.ascontiguousarray(policy.init_W.T), **kw)
+        self.init_b = torch.as_tensor(policy.init_b[:, None], **kw)
+        self.bounded = policy.bounded
+        self.lb = torch.as_tensor(policy.lbT, **kw)
+        self.ub = torch.as_tensor(policy.ubT, **kw)
+        self.kw = kw
+        self.rows = 0
+        self.started = False
+
+    def allocate(self, rows: int) -> None:
+        """(Re)allocate the buffers for ``rows`` states; forgets the hidden state."""
+        H, nx, kw = self.H, self.nx, self.kw
+        self.rows = int(rows)
+        self.V = torch.zeros(self.nv, rows, **kw)
+        self.V[nx] = 1.0
+        self.XT, self.HT = self.V[:nx], self.V[nx + 1 :]
+        self.G = torch.zeros(4 * H, rows, **kw)
+        self.CG = torch.zeros(2 * H, rows, **kw)
+        self.CT, self.GT = self.CG[:H], self.CG[H:]
+        self.P = torch.zeros(2 * H, rows, **kw)
+        self.T = torch.zeros(H, rows, **kw)
+        self.OUT = torch.zeros(self.WoutT.shape[1], rows, **kw)
+        self.started = False
+
+    def start(self, xT: torch.Tensor) -> None:
+        """Initialise the hidden state from the states ``xT`` ``(nx, rows)``."""
+        a = torch.addmm(self.init_b, self.init_WT, xT)
+        torch.tanh(a[: self.H], out=self.HT)
+        self.CT.copy_(a[self.H :])
+        self.started = True
+
+    def step(self, x: np.ndarray, k: int) -> np.ndarray:
+        """One sample ``k`` (in ``[0, N)``) for states ``x`` ``(rows, nx)``; returns ``u`` ``(rows, nu)``."""
+        H = self.H
+        with torch.no_grad():
+            self.XT.copy_(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64)).T)
+            if not self.started or k == 0:
+                self.start(self.XT)
+            G = self.G
+            torch.mm(self.WT[k], self.V, out=G)
+            torch.sigmoid(G[: 3 * H], out=G[: 3 * H])
+            torch.tanh(G[3 * H :], out=self.GT)
+            torch.mul(G[: 2 * H], self.CG, out=self.P)
+            torch.add(self.P[:H], self.P[H:], out=self.CT)
+            torch.tanh(self.CT, out=self.T)
+            torch.mul(G[2 * H : 3 * H], self.T, out=self.HT)
+            out = self.OUT
+            torch.mm(self.WoutT[k], self.V, out=out)
+            if self.bounded:
+                torch.clamp(out, self.lb, self.ub, out=out)
+            return out.T.numpy().copy()
 
 
 class FBSDEController(Controller):
@@ -221,6 +358,8 @@ class FBSDEController(Controller):
         self._torch_device = torch.device(device or "cpu")
         self._net = None
         self._prob = None
+        self._fused: TorchBatchPolicy | None = None
+        self._restart = True
         self._safe = safe_control(self.ocp)
         self._ok1 = (Status.SOLVED,)
         self._single_numpy = backend != "torch"
@@ -230,6 +369,7 @@ class FBSDEController(Controller):
     def reset(self) -> None:
         """Forget the hidden state; the next call starts a phase from its state."""
         self.policy.started = False
+        self._restart = True
         self._state: tuple[torch.Tensor, torch.Tensor] | None = None
         self.last_status = ()
 
@@ -240,6 +380,16 @@ class FBSDEController(Controller):
         return self._net, self._prob
 
     def _call_torch(self, xs: np.ndarray, k: int) -> np.ndarray:
+        if self._fused is None and self.policy.M_fun is None:
+            self._fused = TorchBatchPolicy(self.policy, self._torch_device)
+        if self._fused is not None:
+            fused = self._fused
+            if fused.rows != xs.shape[0]:
+                fused.allocate(xs.shape[0])
+            if self._restart:
+                fused.started = False
+                self._restart = False
+            return fused.step(xs, k % self.N)
         net, prob = self._torch()
         with torch.no_grad():
             x = torch.as_tensor(xs, dtype=prob.dtype, device=prob.device)

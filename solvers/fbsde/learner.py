@@ -34,7 +34,7 @@ from ocp_toolbox.problem import OCP
 from .model import TorchProblem
 from .network import FBSDENetwork
 
-__all__ = ["Rollout", "rollout", "train_network", "calibrate"]
+__all__ = ["Rollout", "rollout", "train_network", "calibrate", "fit_value"]
 
 
 @dataclass
@@ -287,3 +287,79 @@ def train_network(
     history["final_penalty_weight"] = [penalty]
     history["wall_time"] = [time.perf_counter() - t0]
     return history
+
+
+def fit_value(
+    net: FBSDENetwork,
+    ocp: OCP,
+    prob: TorchProblem,
+    opts: dict[str, Any],
+    *,
+    seed: int,
+) -> dict[str, float]:
+    """Final value fit: freeze the policy and regress ``V(x0)`` on the value-process target.
+
+    With the policy fixed, ``E|y_N - g~(x_N)|^2`` is minimised over ``V`` alone by
+    ``V(x0) = E[J - sum_k Vx_k^T s Sigma dW_k | x0] = E[J | x0]`` (the martingale sum has
+    mean zero and serves as a control variate that removes most of the noise's variance).
+    ``value_fit_samples`` noisy rollouts from sampled starts are simulated once (no
+    gradients); the value output is re-scaled to the targets' mean and spread, its last
+    layer restarted at zero, and the value network trained by Adam (``value_fit_lr``,
+    cosine decay, minibatches of ``batch_size``) for ``value_fit_iterations`` steps.
+
+    Returns
+    -------
+    dict
+        ``value_fit_rmse`` (root-mean-square residual against the targets after the fit,
+        noise included), ``value_fit_target_std`` and ``value_fit_time``.
+    """
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed + 7919)
+    gen = torch.Generator(device=prob.device).manual_seed(int(seed) + 7919)
+    n = int(opts["value_fit_samples"])
+    chunk = 2048
+    noise_level = float(opts["train_noise"])
+    spread = float(opts["spread_scale"])
+    base = np.asarray(ocp.initial_state, dtype=float)
+    margin = float(opts["constraint_margin"])
+    penalty = float(opts.get("_final_penalty", 0.0)) if prob.has_path else 0.0
+    xs, ts = [], []
+    with torch.no_grad():
+        done = 0
+        while done < n:
+            b = min(chunk, n - done)
+            starts = ocp.sample_initial_states(b, rng)
+            if spread != 1.0:
+                starts = base + spread * (starts - base)
+            x0 = prob.tensor(starts)
+            dW = torch.randn(b, prob.N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device)
+            r = rollout(net, prob, x0, dW * math.sqrt(prob.dt), noise_level, penalty, margin)
+            # y_N = g  <=>  y_0 = J - sum Vx^T noise  (= y_0 - y_N + g with the rollout's y_N).
+            target = r.y0 - r.yN + r.terminal
+            xs.append(x0)
+            ts.append(target)
+            done += b
+    X, T = torch.cat(xs), torch.cat(ts)
+    keep = torch.isfinite(T)
+    X, T = X[keep], T[keep]
+    params = [p for name, p in net.named_parameters() if name.startswith("value")]
+    with torch.no_grad():
+        net.value_offset.fill_(float(T.mean()))
+        net.value_scale.fill_(max(float(T.std()), 1e-6))
+        net.value3.weight.zero_()
+        net.value3.bias.zero_()
+    iters = int(opts["value_fit_iterations"])
+    lr = float(opts["value_fit_lr"])
+    optim = torch.optim.Adam(params, lr=lr)
+    mb = min(int(opts["batch_size"]) * 4, X.shape[0])
+    for it in range(iters):
+        for group in optim.param_groups:
+            group["lr"] = lr * _lr_factor(it, iters, "cosine", float(opts["lr_min_factor"]))
+        idx = torch.randint(0, X.shape[0], (mb,), generator=gen, device=prob.device)
+        loss = ((net.value(X[idx]) - T[idx]) ** 2).mean()
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+    with torch.no_grad():
+        rmse = float(((net.value(X) - T) ** 2).mean().sqrt())
+    return {"value_fit_rmse": rmse, "value_fit_target_std": float(T.std()), "value_fit_time": time.perf_counter() - t0}

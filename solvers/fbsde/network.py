@@ -5,6 +5,13 @@ LSTM's initial hidden state ``H_0(x_0)`` are functions of the sampled initial st
 sample ``k`` the cell reads the normalised state and the phase time, and a linear head
 gives the value gradient ``Vx_k``.
 
+With ``head="affine"`` (the default) the head also has a per-sample affine skip on the
+normalised state, ``Vx_k = W h_k + c + A_k z_k + b_k`` (``A_k`` of shape ``(N, nx, nx)``
+and ``b_k`` initialised at zero). For a linear-quadratic problem the optimal ``Vx_k`` is
+affine in ``x_k`` with a time-varying gain (the Riccati matrix), which the skip represents
+exactly; the LSTM then only learns the nonlinear part (box saturation, constraints).
+``head="lstm"`` is the paper-literal linear head on ``h_k`` alone.
+
 The cell is written out (one fused matrix product over ``[z, tau, h]``, gate order
 ``i, f, o, g``) rather than taken from ``torch.nn.LSTMCell`` so that the numpy fast path of
 the controller evaluates exactly the same arithmetic.
@@ -21,10 +28,15 @@ from torch import nn
 __all__ = ["FBSDENetwork", "PARAMETER_SHAPES"]
 
 
-def PARAMETER_SHAPES(nx: int, hidden: int, value_hidden: int) -> dict[str, tuple[int, ...]]:  # noqa: N802
+HEADS = ("affine", "lstm")
+
+
+def PARAMETER_SHAPES(  # noqa: N802
+    nx: int, hidden: int, value_hidden: int, N: int = 1, head: str = "lstm"
+) -> dict[str, tuple[int, ...]]:
     """Shapes of every array of a network's state (parameters and normalisation buffers)."""
     H, Hv = hidden, value_hidden
-    return {
+    shapes = {
         "x_mean": (nx,),
         "x_scale": (nx,),
         "value_offset": (1,),
@@ -42,6 +54,10 @@ def PARAMETER_SHAPES(nx: int, hidden: int, value_hidden: int) -> dict[str, tuple
         "value3.weight": (1, Hv),
         "value3.bias": (1,),
     }
+    if head == "affine":
+        shapes["skip_A"] = (N, nx, nx)
+        shapes["skip_b"] = (N, nx)
+    return shapes
 
 
 class FBSDENetwork(nn.Module):
@@ -57,11 +73,17 @@ class FBSDENetwork(nn.Module):
         Width of the two hidden layers of the ``V(x0)`` network.
     N : int
         Samples per phase (for the time feature ``tau_k = 2 k / N - 1``).
+    head : {"affine", "lstm"}
+        ``affine``: linear head on ``h_k`` plus a per-sample affine skip on the normalised
+        state; ``lstm``: the paper's linear head on ``h_k`` only.
     """
 
-    def __init__(self, nx: int, hidden: int, value_hidden: int, N: int) -> None:
+    def __init__(self, nx: int, hidden: int, value_hidden: int, N: int, head: str = "affine") -> None:
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {', '.join(HEADS)}; got {head!r}")
         self.nx, self.hidden, self.value_hidden, self.N = int(nx), int(hidden), int(value_hidden), int(N)
+        self.head_kind = head
         H = self.hidden
         self.register_buffer("x_mean", torch.zeros(nx))
         self.register_buffer("x_scale", torch.ones(nx))
@@ -78,6 +100,9 @@ class FBSDENetwork(nn.Module):
         with torch.no_grad():
             self.head.weight.mul_(0.1)
             self.head.bias.zero_()
+        if head == "affine":
+            self.skip_A = nn.Parameter(torch.zeros(self.N, nx, nx))
+            self.skip_b = nn.Parameter(torch.zeros(self.N, nx))
         self.value1 = nn.Linear(nx, value_hidden)
         self.value2 = nn.Linear(value_hidden, value_hidden)
         self.value3 = nn.Linear(value_hidden, 1)
@@ -116,7 +141,11 @@ class FBSDENetwork(nn.Module):
         i, f, o = torch.sigmoid(sig).chunk(3, dim=-1)
         c = f * c + i * torch.tanh(g)
         h = o * torch.tanh(c)
-        return self.head(h), (h, c)
+        Vx = self.head(h)
+        if self.head_kind == "affine":
+            i = int(k) % self.N
+            Vx = Vx + z @ self.skip_A[i].T + self.skip_b[i]
+        return Vx, (h, c)
 
     # ------------------------------------------------------------------ numpy state
     def arrays(self) -> dict[str, np.ndarray]:

@@ -22,9 +22,11 @@ from ocp_toolbox.status import Status
 
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .controller import FBSDEController, NumpyPolicy
-from .learner import calibrate, train_network
+from .learner import calibrate, fit_value, train_network
 from .model import TorchProblem, check_fbsde_problem, control_map
-from .network import FBSDENetwork
+from .network import HEADS, FBSDENetwork
+
+_ARCHITECTURE = ("hidden", "value_hidden", "head")
 
 __all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
 
@@ -35,6 +37,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     # network
     "hidden": 32,
     "value_hidden": 32,
+    "head": "affine",  # "affine": Vx_k = W h_k + c + A_k z_k + b_k (per-sample skip); "lstm": the paper's W h_k + c
     # loss
     "loss": "cost",  # "cost": E[J] + value_weight E|y_N - g|^2 ; "paper": the seed paper's loss
     "value_weight": 0.1,
@@ -55,6 +58,10 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "device": "cpu",
     "threads": 1,  # torch.set_num_threads during training (None: leave as is); 1 is fastest for batch 256 on CPU
     "log_every": 10,
+    # final value fit (policy frozen, V(x0) regressed on E[J | x0]; 0 iterations: none)
+    "value_fit_iterations": 1500,
+    "value_fit_samples": 8192,
+    "value_fit_lr": 3e-3,
     # state constraints (penalty added to the running cost, weight adapted)
     "penalty_weight": 100.0,
     "penalty_adapt": True,
@@ -87,13 +94,28 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
         raise SolverOptionError(f"fbsde: value_grad must be 'value' or 'full'; got {opts['value_grad']!r}.")
     if opts["lr_schedule"] not in ("cosine", "constant"):
         raise SolverOptionError(f"fbsde: lr_schedule must be 'cosine' or 'constant'; got {opts['lr_schedule']!r}.")
+    if opts["head"] not in HEADS:
+        raise SolverOptionError(f"fbsde: head must be one of {', '.join(HEADS)}; got {opts['head']!r}.")
     if opts["evaluation"] not in ("auto", "bridge"):
         raise SolverOptionError(f"fbsde: evaluation must be 'auto' or 'bridge'; got {opts['evaluation']!r}.")
-    for key in ("hidden", "value_hidden", "iterations", "batch_size", "penalty_every", "log_every"):
+    ints = ("hidden", "value_hidden", "iterations", "batch_size", "penalty_every", "log_every", "value_fit_samples")
+    for key in ints:
         v = opts[key]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise SolverOptionError(f"fbsde: {key} must be a positive integer; got {v!r}.")
-    for key in ("lr", "train_noise", "value_weight", "weight_decay", "grad_clip", "penalty_weight", "spread_scale"):
+    v = opts["value_fit_iterations"]
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+        raise SolverOptionError(f"fbsde: value_fit_iterations must be a non-negative integer; got {v!r}.")
+    for key in (
+        "lr",
+        "train_noise",
+        "value_weight",
+        "weight_decay",
+        "grad_clip",
+        "penalty_weight",
+        "spread_scale",
+        "value_fit_lr",
+    ):
         v = opts[key]
         if (
             not isinstance(v, (int, float, np.floating, np.integer))
@@ -102,8 +124,9 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
             or v < 0
         ):
             raise SolverOptionError(f"fbsde: {key} must be a non-negative number; got {v!r}.")
-    if not opts["lr"] > 0:
-        raise SolverOptionError(f"fbsde: lr must be positive; got {opts['lr']!r}.")
+    for key in ("lr", "value_fit_lr"):
+        if not opts[key] > 0:
+            raise SolverOptionError(f"fbsde: {key} must be positive; got {opts[key]!r}.")
     opts["dtype"] = _dtype_name(opts["dtype"])
     if str(opts["device"]).startswith("cuda") and not torch.cuda.is_available():
         raise SolverOptionError(f"fbsde: device {opts['device']!r} requested but CUDA is not available here.")
@@ -177,7 +200,7 @@ class FBSDESolver(Solver):
         ``True``: load the shipped checkpoint that fits ``ocp``; a string: the shipped scenario of that name.
     **options
         See :data:`DEFAULT_OPTIONS`. Options given here override those of a loaded checkpoint,
-        except the architecture (``hidden``, ``value_hidden``), which a checkpoint fixes.
+        except the architecture (``hidden``, ``value_hidden``, ``head``), which a checkpoint fixes.
 
     Raises
     ------
@@ -214,9 +237,10 @@ class FBSDESolver(Solver):
                     f"({meta.get('problem', '?')}, fingerprint {meta.get('fingerprint')}); this problem is "
                     f"{ocp.describe()} (fingerprint {ocp.fingerprint()})."
                 )
-            saved = meta.get("options", {})
+            saved = dict(meta.get("options", {}))
+            saved.setdefault("head", "lstm")  # checkpoints from before the option had the paper's head
             base.update({k: v for k, v in saved.items() if k in base})
-            for key in ("hidden", "value_hidden"):
+            for key in _ARCHITECTURE:
                 if key in options and options[key] != base[key]:
                     raise SolverOptionError(
                         f"fbsde: option {key}={options[key]!r} contradicts the checkpoint's {base[key]!r}; "
@@ -225,9 +249,9 @@ class FBSDESolver(Solver):
             self.training_info = dict(meta.get("training", {}))
             self.checkpoint_path = str(checkpoint)
         self.options = _validate(check_options(self.name, options, base))
-        self.network = FBSDENetwork(ocp.nx, self.options["hidden"], self.options["value_hidden"], ocp.N).to(
-            torch.float64
-        )
+        self.network = FBSDENetwork(
+            ocp.nx, self.options["hidden"], self.options["value_hidden"], ocp.N, self.options["head"]
+        ).to(torch.float64)
         if arrays is not None:
             try:
                 self.network.load_arrays(arrays)
@@ -285,7 +309,7 @@ class FBSDESolver(Solver):
                 given[key] = value
         if dtype is not None:
             given["dtype"] = dtype
-        for key in ("hidden", "value_hidden"):
+        for key in _ARCHITECTURE:
             if key in given and given[key] != self.options[key]:
                 raise SolverOptionError(f"fbsde: {key} is fixed when the solver is built; make a new solver.")
         opts = _validate(check_options(self.name, given, self.options))
@@ -301,7 +325,7 @@ class FBSDESolver(Solver):
             if not self.trained:
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(int(seed))
-                    net = FBSDENetwork(self.ocp.nx, opts["hidden"], opts["value_hidden"], self.ocp.N)
+                    net = FBSDENetwork(self.ocp.nx, opts["hidden"], opts["value_hidden"], self.ocp.N, opts["head"])
             else:
                 net = copy.deepcopy(self.network)
             net = net.to(device=tdevice, dtype=tdtype)
@@ -319,6 +343,10 @@ class FBSDESolver(Solver):
                 progress=progress,
                 callback=callback,
             )
+            fit: dict[str, float] = {}
+            if int(opts["value_fit_iterations"]) > 0:
+                fit_opts = {**opts, "_final_penalty": history["final_penalty_weight"][0]}
+                fit = fit_value(net, self.ocp, prob, fit_opts, seed=int(seed))
         finally:
             torch.set_num_threads(old_threads)
         self.network = net.to(device="cpu", dtype=torch.float64)
@@ -337,6 +365,7 @@ class FBSDESolver(Solver):
             "torch_threads": int(opts["threads"] or old_threads),
             "final_cost": history["cost"][-1] if history["cost"] else float("nan"),
             "final_penalty_weight": history["final_penalty_weight"][0],
+            **fit,
         }
         return history
 

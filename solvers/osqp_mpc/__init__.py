@@ -43,7 +43,7 @@ _OPTIONS: dict[str, Any] = {
     "eps": 1e-7,
     "max_iter": 10000,
     "warm_start": True,
-    "soft_penalty": 1e4,
+    "soft_penalty": 1e3,
     "soft_quadratic": 1.0,
     "box_tolerance": 1e-6,
     "row_tolerance": 1e-4,
@@ -98,7 +98,7 @@ class CondensedMPC(Solver):
     soft_penalty : float
         Weight of the exact L1 penalty on row violations in the soft re-solve, per unit of
         ``h``. It must exceed the largest constraint multiplier for the soft QP to return
-        the hard optimum whenever that exists.
+        the hard optimum whenever that exists; on the LIPM the multipliers stay near 10.
     soft_quadratic : float
         Small quadratic weight on the slacks (keeps dense solvers' Hessian positive definite).
     box_tolerance : float
@@ -290,6 +290,10 @@ class CondensedMPC(Solver):
         )
         if U is None:
             return None, sres.status if not sres.status.success else Status.NUMERICAL_ERROR, stats
+        if viol <= self.options["row_tolerance"]:
+            # The hard solve failed although the constraints can be met: the exact penalty's answer
+            # is the hard optimum, but reached the long way round.
+            return U, Status.SOLVED_INACCURATE, stats
         return U, Status.SOFT_FALLBACK, stats
 
     # ------------------------------------------------------------------ Solver API

@@ -1,0 +1,245 @@
+"""Tests of the ``osqp-mpc`` and ``cvxpy-mpc`` backends (condensed linear MPC and its cvxpy comparator)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import qpsolvers
+
+import ocp_toolbox as ot
+from problems import lipm, pendulum
+
+HAS_CVXPY = importlib.util.find_spec("cvxpy") is not None
+needs_cvxpy = pytest.mark.skipif(not HAS_CVXPY, reason="cvxpy is not installed")
+
+
+def closed_loop(ocp: ot.OCP, ctrl: ot.Controller, n_phases: int = 3, x0: np.ndarray | None = None):
+    """A plain noiseless closed loop: ``x+ = step(x, u)``, reset at phase ends. Returns states and controls."""
+    x = ocp.initial_state.copy() if x0 is None else np.array(x0, dtype=float)
+    ctrl.reset()
+    xs, us = [], []
+    for k in range(n_phases * ocp.N):
+        u = ctrl(x, k)
+        xs.append(x.copy())
+        us.append(u)
+        x = np.array(ocp.step(x, u)).reshape(-1)
+        if k % ocp.N == ocp.N - 1:
+            x = np.array(ocp.reset(x)).reshape(-1)
+    return np.array(xs), np.array(us)
+
+
+def start(ocp: ot.OCP, v: float) -> np.ndarray:
+    """The nominal start position with velocity ``v`` in both axes."""
+    x0 = ocp.initial_state.copy()
+    x0[2:] = v
+    return x0
+
+
+def on_orbit(ocp: ot.OCP, sample: int, dv: float) -> np.ndarray:
+    """The reference state at phase sample ``sample`` with both velocities shifted by ``dv``."""
+    return ocp.parameter(sample) + np.array([0.0, 0.0, dv, dv])
+
+
+@pytest.fixture(scope="module")
+def box_ocp() -> ot.OCP:
+    return lipm.walking_ocp()
+
+
+@pytest.fixture(scope="module")
+def vmin_ocp() -> ot.OCP:
+    return lipm.walking_ocp(v_min=1.0)
+
+
+# ---------------------------------------------------------------------- registry and errors
+def test_registered() -> None:
+    names = ot.available_solvers()
+    assert "osqp-mpc" in names
+    assert ("cvxpy-mpc" in names) == HAS_CVXPY
+
+
+@pytest.mark.parametrize("name", ["osqp-mpc", pytest.param("cvxpy-mpc", marks=needs_cvxpy)])
+def test_nonlinear_problem_is_refused_with_reason(name: str) -> None:
+    with pytest.raises(ot.UnsupportedProblemError, match="linear") as info:
+        ot.make_solver(name, pendulum.swing_up_ocp())
+    assert name in str(info.value) and "ipopt-ms" in str(info.value)
+
+
+def test_bad_options(box_ocp: ot.OCP) -> None:
+    with pytest.raises(ot.SolverOptionError, match="daqp"):
+        ot.make_solver("osqp-mpc", box_ocp, qp_solver="no-such-solver")
+    with pytest.raises(ot.SolverOptionError, match="qp_solver"):
+        ot.make_solver("osqp-mpc", box_ocp, qp_sovler="daqp")
+    with pytest.raises(ot.SolverOptionError, match="eps"):
+        ot.make_solver("osqp-mpc", box_ocp, eps=-1.0)
+
+
+# ---------------------------------------------------------------------- plan conventions and the LQR reference
+@pytest.mark.parametrize("horizon", [35, 60])
+def test_unconstrained_equals_lqr(horizon: int) -> None:
+    ocp = lipm.walking_ocp(cop_limit=float("inf"))
+    mpc = ot.make_solver("osqp-mpc", ocp, horizon=horizon)
+    lqr = ot.make_solver("lqr", ocp, horizon=horizon)
+    rng = np.random.default_rng(0)
+    for start_sample in (0, 1, 17, 25, 34):
+        x0 = ocp.initial_state + rng.uniform(-0.2, 0.2, size=4)
+        a, b = mpc.solve(x0, start_sample), lqr.solve(x0, start_sample)
+        assert a.status is ot.Status.SOLVED
+        np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+        np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+        assert a.cost == pytest.approx(b.cost, rel=1e-7)
+
+
+@pytest.mark.parametrize("qp_solver", ["osqp", "daqp"])
+def test_plan_matches_plan_cost(vmin_ocp: ot.OCP, qp_solver: str) -> None:
+    mpc = ot.make_solver("osqp-mpc", vmin_ocp, horizon=60, qp_solver=qp_solver)
+    for start_sample in (0, 20):
+        x0 = on_orbit(vmin_ocp, start_sample, 0.05)
+        sol = mpc.solve(x0, start_sample)
+        assert sol.status is ot.Status.SOLVED
+        X, cost = vmin_ocp.plan_cost(x0, sol.u, start_sample)
+        assert sol.x.shape == (61, 4) and sol.u.shape == (60, 2)
+        np.testing.assert_allclose(sol.x, X, atol=1e-10)
+        assert sol.cost == pytest.approx(cost, rel=1e-9)
+        assert (np.abs(sol.u) <= 0.075).all()
+        assert (sol.x[1:, 2:] >= 1.0 - 1e-6).all()
+
+
+# ---------------------------------------------------------------------- osqp-mpc against cvxpy-mpc (and ipopt-ms)
+@needs_cvxpy
+@pytest.mark.parametrize("scenario", ["box", "v_min"])
+def test_closed_loop_matches_cvxpy(scenario: str, box_ocp: ot.OCP, vmin_ocp: ot.OCP) -> None:
+    ocp = box_ocp if scenario == "box" else vmin_ocp
+    mpc = ot.make_solver("osqp-mpc", ocp, horizon=60)
+    cvx = ot.make_solver("cvxpy-mpc", ocp, horizon=60)
+    xs, us = closed_loop(ocp, mpc.controller())
+    ctrl = cvx.controller()
+    for k, x in enumerate(xs):
+        u = ctrl(x, k)
+        assert ctrl.last_status[0].success
+        np.testing.assert_allclose(u, us[k], atol=1e-4, err_msg=f"sample {k}")
+    assert (np.abs(us) <= 0.075 + 1e-12).all()
+    if scenario == "v_min":
+        assert (xs[:, 2:] >= 1.0 - 1e-6).all()
+
+
+def _ipopt_available() -> bool:
+    try:
+        import solvers.ipopt_ms  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _ipopt_available(), reason="the ipopt-ms backend (solvers/ipopt_ms.py) is not importable")
+@pytest.mark.parametrize("scenario", ["box", "v_min"])
+def test_closed_loop_matches_ipopt(scenario: str, box_ocp: ot.OCP, vmin_ocp: ot.OCP) -> None:
+    ocp = box_ocp if scenario == "box" else vmin_ocp
+    mpc = ot.make_solver("osqp-mpc", ocp, horizon=60, qp_solver="daqp")
+    ipopt = ot.make_solver("ipopt-ms", ocp, horizon=60)
+    xs, us = closed_loop(ocp, mpc.controller())
+    for k in range(0, len(xs), 7):  # every 7th state of the 3-phase loop keeps IPOPT's share short
+        sol = ipopt.solve(xs[k], k % ocp.N)
+        assert sol.success
+        np.testing.assert_allclose(sol.u[0], us[k], atol=1e-4, err_msg=f"sample {k}")
+
+
+# ---------------------------------------------------------------------- every QP solver, one formulation
+_SOLVERS = sorted(set(qpsolvers.available_solvers) | {"osqp"})
+_STATES = ((0, 0.05), (12, 0.1), (30, -0.05))  # (phase sample, velocity offset from the orbit)
+
+
+@pytest.fixture(scope="module")
+def osqp_reference(box_ocp: ot.OCP, vmin_ocp: ot.OCP) -> dict:
+    out = {}
+    for scenario, ocp in (("box", box_ocp), ("v_min", vmin_ocp)):
+        mpc = ot.make_solver("osqp-mpc", ocp, horizon=60)
+        for st, dv in _STATES:
+            sol = mpc.solve(on_orbit(ocp, st, dv), st)
+            out[scenario, st] = (sol.u, sol.cost)
+    return out
+
+
+@pytest.mark.parametrize("interface", ["direct", "qpsolvers"])
+@pytest.mark.parametrize("qp_solver", _SOLVERS)
+def test_qp_solvers_agree_with_osqp(
+    qp_solver: str, interface: str, osqp_reference: dict, box_ocp: ot.OCP, vmin_ocp: ot.OCP
+) -> None:
+    if interface == "direct" and qp_solver not in ("osqp", "daqp", "proxqp"):
+        pytest.skip(f"{qp_solver} has no direct adapter; it always goes through qpsolvers")
+    # First control to 1e-4 and cost to 1e-6 (relative); the whole plan only to 1e-3, since interior-point
+    # and first-order solvers stop short along nearly flat directions of a degenerate active set.
+    # SCS, a first-order conic solver, is looser by nature.
+    tol_u0, tol_plan, tol_cost = (1e-3, 1e-2, 1e-4) if qp_solver == "scs" else (1e-4, 1e-3, 1e-6)
+    for scenario, ocp in (("box", box_ocp), ("v_min", vmin_ocp)):
+        mpc = ot.make_solver("osqp-mpc", ocp, horizon=60, qp_solver=qp_solver, interface=interface)
+        for st, dv in _STATES:
+            sol = mpc.solve(on_orbit(ocp, st, dv), st)
+            assert sol.success, (scenario, st, sol.status, sol.stats)
+            ref_u, ref_cost = osqp_reference[scenario, st]
+            np.testing.assert_allclose(sol.u[0], ref_u[0], atol=tol_u0, err_msg=f"{scenario} {st}")
+            np.testing.assert_allclose(sol.u, ref_u, atol=tol_plan, err_msg=f"{scenario} {st}")
+            assert sol.cost == pytest.approx(ref_cost, rel=tol_cost)
+            assert (np.abs(sol.u) <= 0.075).all()
+
+
+# ---------------------------------------------------------------------- infeasibility
+@pytest.mark.parametrize("qp_solver", ["osqp", "daqp", "proxqp", "quadprog"])
+@pytest.mark.parametrize("horizon", [35, 60])
+def test_infeasible_start_gives_soft_fallback(vmin_ocp: ot.OCP, qp_solver: str, horizon: int) -> None:
+    mpc = ot.make_solver("osqp-mpc", vmin_ocp, horizon=horizon, qp_solver=qp_solver)
+    sol = mpc.solve(start(vmin_ocp, 1.368))
+    assert sol.status is ot.Status.SOFT_FALLBACK and sol.success
+    assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and np.isfinite(sol.cost)
+    assert (np.abs(sol.u) <= 0.075).all()
+    assert 0.05 < sol.stats["violation"] < 0.5
+    # The reported violation is the plan's own.
+    assert sol.stats["violation"] == pytest.approx(max(0.0, float((1.0 - sol.x[1:, 2:]).max())), abs=1e-6)
+    ctrl = mpc.controller()
+    u = ctrl(start(vmin_ocp, 1.368), 0)
+    assert ctrl.last_status == (ot.Status.SOFT_FALLBACK,)
+    assert np.isfinite(u).all() and (np.abs(u) <= 0.075).all()
+
+
+@pytest.mark.parametrize("v", [1.468, 1.568, 1.668])
+def test_feasible_starts_solve_hard(vmin_ocp: ot.OCP, v: float) -> None:
+    for qp_solver in ("osqp", "daqp"):
+        sol = ot.make_solver("osqp-mpc", vmin_ocp, qp_solver=qp_solver).solve(start(vmin_ocp, v))
+        assert sol.status is ot.Status.SOLVED, (qp_solver, sol.stats)
+        assert sol.stats["violation"] <= 1e-6
+
+
+@needs_cvxpy
+def test_cvxpy_soft_fallback_matches(vmin_ocp: ot.OCP) -> None:
+    x0 = start(vmin_ocp, 1.368)
+    a = ot.make_solver("osqp-mpc", vmin_ocp, qp_solver="daqp").solve(x0)
+    b = ot.make_solver("cvxpy-mpc", vmin_ocp).solve(x0)
+    assert a.status is b.status is ot.Status.SOFT_FALLBACK
+    np.testing.assert_allclose(a.u, b.u, atol=1e-4)
+    assert a.stats["violation"] == pytest.approx(b.stats["violation"], abs=1e-5)
+
+
+# ---------------------------------------------------------------------- controller details
+def test_controller_batch_and_invalid_rows(box_ocp: ot.OCP) -> None:
+    mpc = ot.make_solver("osqp-mpc", box_ocp, qp_solver="daqp")
+    ctrl = mpc.controller()
+    X = np.stack([box_ocp.initial_state, start(box_ocp, 1.4), np.full(4, np.nan)])
+    U = ctrl(X, 3)
+    assert U.shape == (3, 2) and np.isfinite(U).all()
+    assert ctrl.last_status[2] is ot.Status.INVALID_INPUT
+    np.testing.assert_allclose(U[0], mpc.solve(X[0], 3).u[0], atol=1e-9)
+    np.testing.assert_allclose(U[1], ctrl(X[1], 3), atol=1e-9)
+    with pytest.raises(ot.InvalidInputError):
+        ctrl(np.zeros(3), 0)
+
+
+def test_prepare_sets_up_every_offset(box_ocp: ot.OCP) -> None:
+    mpc = ot.make_solver("osqp-mpc", box_ocp, horizon=60, qp_solver="daqp")
+    assert mpc.prepare() > 0
+    assert sorted(mpc._offsets) == list(range(box_ocp.N))
+    # A control call only updates vectors: the prepared matrices are the ones used afterwards.
+    P = mpc._offsets[5].qp.P
+    ctrl = mpc.controller()
+    ctrl(box_ocp.initial_state, 5)
+    assert mpc._offsets[5].qp.P is P
