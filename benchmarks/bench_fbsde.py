@@ -229,23 +229,37 @@ def main() -> None:
             "cost_mean": ev["cost_mean"],
         }
 
-    print("\n(3) velocity constraint v >= 1.0: 64 consecutive phases, noise 0.1")
+    print(
+        "\n(3) velocity constraint v >= 1.0: 64 consecutive phases, noise 0.1 (1 rollout, and 4 rollouts), "
+        "beside osqp-mpc h=60 with the hard constraint on the same draws"
+    )
     for box_s, con_s in (("lipm-box0.075", "lipm-box0.075-vmin1"), ("lipm-box0.15", "lipm-box0.15-vmin1")):
         ocp_c = _ocp(con_s)
-        traj = walking(ocp_c, load(con_s, trained).controller(), 1, 64, 0.1, args.seed)
+        fb_c = load(con_s, trained)
+        traj = walking(ocp_c, fb_c.controller(), 1, 64, 0.1, args.seed)
         ev = ot.evaluate(ocp_c, traj)
+        ev4 = ot.evaluate(ocp_c, walking(ocp_c, fb_c.controller(), 4, 64, 0.1, args.seed))
+        name, mpc = mpc_controller(ocp_c)
+        ev_m = ot.evaluate(ocp_c, walking(ocp_c, mpc, 1, 64, 0.1, args.seed))
+        name, mpc = mpc_controller(ocp_c)
+        ev_m4 = ot.evaluate(ocp_c, walking(ocp_c, mpc, 4, 64, 0.1, args.seed))
         ocp_u = _ocp(box_s)
         traj_u = walking(ocp_u, load(box_s, trained).controller(), 1, 64, 0.1, args.seed)
         v = traj_u.x[0, :-1, 2:4].reshape(64, ocp_u.N, 2)
         frac = float((v.min(axis=(1, 2)) < 1.0).mean())
         worst_u = float(np.maximum(1.0 - v, 0).max())
         print(
-            f"  {con_s:26s} constrained: success {ev['success_rate']:.0f}, "
-            f"worst violation {ev['max_state_violation']:.4f}"
-            f" m/s;  unconstrained policy: violates in {frac * 100:.0f}% of phases (worst {worst_u:.3f} m/s)"
+            f"  {con_s:26s} constrained: success {ev['success_rate']:.0f}, worst violation "
+            f"{ev['max_state_violation']:.4f} m/s (4 rollouts {ev4['max_state_violation']:.4f}; {name} h=60 "
+            f"{ev_m['max_state_violation']:.4f}, 4 rollouts {ev_m4['max_state_violation']:.4f});  "
+            f"unconstrained policy: violates in {frac * 100:.0f}% of phases (worst {worst_u:.3f} m/s)"
         )
         out.setdefault("velocity_constraint", {})[con_s] = {
             "worst_violation": ev["max_state_violation"],
+            "worst_violation_4": ev4["max_state_violation"],
+            "mpc": name,
+            "mpc_worst_violation": ev_m["max_state_violation"],
+            "mpc_worst_violation_4": ev_m4["max_state_violation"],
             "unconstrained_violating_phase_fraction": frac,
             "unconstrained_worst": worst_u,
         }

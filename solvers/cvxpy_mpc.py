@@ -226,7 +226,9 @@ class CvxpyMPC(Solver):
     def _run(self, prob: _Problem) -> tuple[np.ndarray | None, Status, str]:
         cp = self._cp
         try:
-            prob.problem.solve(solver=self.cvx_solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs)
+            prob.problem.solve(
+                solver=self.cvx_solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs
+            )
         except cp.error.SolverError as exc:
             return None, Status.NUMERICAL_ERROR, f"SolverError: {exc}"
         status = prob.problem.status

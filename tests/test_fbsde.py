@@ -83,10 +83,18 @@ def test_paths_agree_and_reinitialise_at_phase_start(trained: FBSDESolver, ocp: 
     X = ocp.sample_initial_states(4, 2)
     torch_ctrl, numpy_ctrl = trained.controller(backend="torch"), trained.controller(backend="numpy")
     singles = [trained.controller() for _ in range(4)]
+    net, prob = trained.torch_policy()
     x = X.copy()
+    state = None
     for k in range(2 * ocp.N + 3):
         ut, un = torch_ctrl(x, k), numpy_ctrl(x, k)
         us = np.stack([singles[i](x[i], k) for i in range(4)])
+        with torch.no_grad():  # the network as trained (unfused) gives the same numbers
+            xt = torch.as_tensor(x)
+            if k % ocp.N == 0:
+                state = net.initial_hidden(xt)
+            Vx, state = net.step(xt, k, state)
+            np.testing.assert_allclose(prob.control(xt, Vx).numpy(), ut, rtol=0, atol=1e-12)
         np.testing.assert_allclose(un, ut, rtol=0, atol=1e-12)
         np.testing.assert_allclose(us, ut, rtol=0, atol=1e-12)
         assert torch_ctrl.last_status == (ot.Status.SOLVED,) * 4

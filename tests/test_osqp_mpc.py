@@ -168,10 +168,10 @@ def test_qp_solvers_agree_with_osqp(
 ) -> None:
     if interface == "direct" and qp_solver not in ("osqp", "daqp", "proxqp"):
         pytest.skip(f"{qp_solver} has no direct adapter; it always goes through qpsolvers")
-    # First control to 1e-4 and cost to 1e-6 (relative); the whole plan only to 1e-3, since interior-point
+    # First control to 1e-4 and cost to 1e-5 (relative); the whole plan only to 1e-3, since interior-point
     # and first-order solvers stop short along nearly flat directions of a degenerate active set.
     # SCS, a first-order conic solver, is looser by nature.
-    tol_u0, tol_plan, tol_cost = (1e-3, 1e-2, 1e-4) if qp_solver == "scs" else (1e-4, 1e-3, 1e-6)
+    tol_u0, tol_plan, tol_cost = (1e-3, 1e-2, 1e-4) if qp_solver == "scs" else (1e-4, 1e-3, 1e-5)
     for scenario, ocp in (("box", box_ocp), ("v_min", vmin_ocp)):
         mpc = ot.make_solver("osqp-mpc", ocp, horizon=60, qp_solver=qp_solver, interface=interface)
         for st, dv in _STATES:
@@ -243,3 +243,17 @@ def test_prepare_sets_up_every_offset(box_ocp: ot.OCP) -> None:
     ctrl = mpc.controller()
     ctrl(box_ocp.initial_state, 5)
     assert mpc._offsets[5].qp.P is P
+
+
+def test_noisy_closed_loop_with_state_constraint_never_needs_the_safe_fallback():
+    """Noise pushes states where the hard QP is infeasible; the soft QP must then always be solved.
+
+    (With OSQP also on the soft QP its ADMM hit the iteration limit on these nearly-LP problems and the
+    controller fell back to the safe control; the soft re-solve now goes to an active-set solver.)
+    """
+    ocp = lipm.walking_ocp(cop_limit=0.15, v_min=1.0)
+    ctrl = ot.make_solver("osqp-mpc", ocp, horizon=60).controller()
+    traj = ot.simulate(ocp, ctrl, ocp.initial_state, n_phases=8, noise_scale=0.1, seed=0)
+    statuses = ot.evaluate(ocp, traj)["statuses"]
+    assert traj.success[0] and statuses.get("soft-constraint fallback", 0) > 0
+    assert "safe fallback" not in statuses

@@ -153,6 +153,16 @@ def calibrate(net: FBSDENetwork, ocp: OCP, prob: TorchProblem, batch: int, noise
         # The pilot policy is poor, so its cost overstates the value: start the offset at a fraction of it.
         net.value_offset.fill_(0.0)
         net.value_scale.fill_(scale)
+    if net.head_kind == "affine":
+        # Output scale of Vx: the RMS terminal-cost gradient at the pilot's phase ends (per component).
+        xN = r.x[:, -1].detach().clone().requires_grad_(True)
+        (gx,) = torch.autograd.grad(prob.terminal_cost(xN).sum(), xN)
+        with torch.no_grad():
+            rms = gx.pow(2).mean(0).sqrt()
+            rms = torch.where(torch.isfinite(rms), rms, torch.zeros_like(rms))
+            top = float(rms.max())
+            vs = torch.where(rms > 1e-3 * top, rms, torch.full_like(rms, top)) if top > 0 else torch.ones_like(rms)
+            net.vx_scale.copy_(vs)
 
 
 def _lr_factor(it: int, iterations: int, schedule: str, min_factor: float) -> float:
@@ -191,6 +201,8 @@ def train_network(
     penalty = float(opts["penalty_weight"]) if prob.has_path else 0.0
     spread = float(opts["spread_scale"])
     base = np.asarray(ocp.initial_state, dtype=float)
+    n_near = int(round(float(opts["near_fraction"]) * batch_size))
+    near_scale = float(opts["near_scale"])
 
     params = list(net.parameters())
     optim = torch.optim.Adam(params, lr=float(opts["lr"]))
@@ -225,6 +237,8 @@ def train_network(
             starts = ocp.sample_initial_states(batch_size, rng)
             if spread != 1.0:
                 starts = base + spread * (starts - base)
+            if n_near:
+                starts[:n_near] = base + near_scale * (starts[:n_near] - base)
             x0 = prob.tensor(starts)
             dW = torch.randn(batch_size, N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device)
             dW = dW * math.sqrt(prob.dt)
@@ -361,5 +375,14 @@ def fit_value(
         loss.backward()
         optim.step()
     with torch.no_grad():
+        if opts.get("_lstsq", True):
+            # The last layer is linear in the features: finish with its exact least-squares fit.
+            z = net.normalise(X)
+            a = torch.tanh(net.value2(torch.tanh(net.value1(z))))
+            F = torch.cat([a, torch.ones_like(a[:, :1])], 1)
+            rhs = ((T - net.value_offset) / net.value_scale).unsqueeze(1)
+            sol = torch.linalg.lstsq(F, rhs).solution.squeeze(1)
+            net.value3.weight.copy_(sol[:-1].unsqueeze(0))
+            net.value3.bias.copy_(sol[-1:])
         rmse = float(((net.value(X) - T) ** 2).mean().sqrt())
     return {"value_fit_rmse": rmse, "value_fit_target_std": float(T.std()), "value_fit_time": time.perf_counter() - t0}

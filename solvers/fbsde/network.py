@@ -10,7 +10,9 @@ normalised state, ``Vx_k = W h_k + c + A_k z_k + b_k`` (``A_k`` of shape ``(N, n
 and ``b_k`` initialised at zero). For a linear-quadratic problem the optimal ``Vx_k`` is
 affine in ``x_k`` with a time-varying gain (the Riccati matrix), which the skip represents
 exactly; the LSTM then only learns the nonlinear part (box saturation, constraints).
-``head="lstm"`` is the paper-literal linear head on ``h_k`` alone.
+The skip's output is multiplied by a per-component scale ``vx_scale`` (a buffer set by the
+calibration from the terminal-cost gradient), so that its parameters work in units of
+order one. ``head="lstm"`` is the paper-literal linear head on ``h_k`` alone (unscaled).
 
 The cell is written out (one fused matrix product over ``[z, tau, h]``, gate order
 ``i, f, o, g``) rather than taken from ``torch.nn.LSTMCell`` so that the numpy fast path of
@@ -41,6 +43,7 @@ def PARAMETER_SHAPES(  # noqa: N802
         "x_scale": (nx,),
         "value_offset": (1,),
         "value_scale": (1,),
+        "vx_scale": (nx,),
         "init.weight": (2 * H, nx),
         "init.bias": (2 * H,),
         "cell.weight": (nx + 1 + H, 4 * H),
@@ -89,6 +92,7 @@ class FBSDENetwork(nn.Module):
         self.register_buffer("x_scale", torch.ones(nx))
         self.register_buffer("value_offset", torch.zeros(1))
         self.register_buffer("value_scale", torch.ones(1))
+        self.register_buffer("vx_scale", torch.ones(nx))
         self.init = nn.Linear(nx, 2 * H)
         self.cell = nn.Module()
         bound = 1.0 / math.sqrt(H)
@@ -144,7 +148,7 @@ class FBSDENetwork(nn.Module):
         Vx = self.head(h)
         if self.head_kind == "affine":
             i = int(k) % self.N
-            Vx = Vx + z @ self.skip_A[i].T + self.skip_b[i]
+            Vx = Vx + (z @ self.skip_A[i].T + self.skip_b[i]) * self.vx_scale
         return Vx, (h, c)
 
     # ------------------------------------------------------------------ numpy state
@@ -157,6 +161,8 @@ class FBSDENetwork(nn.Module):
         ref = self.state_dict()
         state = {}
         for key, value in ref.items():
+            if key == "vx_scale" and key not in arrays:  # checkpoints from before the buffer: unscaled
+                arrays = {**arrays, key: np.ones(tuple(value.shape))}
             arr = np.asarray(arrays[key])
             if tuple(arr.shape) != tuple(value.shape):
                 raise ValueError(f"array {key!r} has shape {arr.shape}; expected {tuple(value.shape)}")

@@ -47,6 +47,8 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     # sampling
     "train_noise": 0.1,  # multiplies the OCP's diffusion during training
     "spread_scale": 1.0,  # scales the OCP's initial-state spread during training
+    "near_fraction": 0.0,  # this fraction of every batch starts near the nominal state ...
+    "near_scale": 0.2,  # ... with its offset from the nominal start scaled by this factor
     # optimisation
     "iterations": 600,
     "batch_size": 256,
@@ -115,6 +117,8 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
         "penalty_weight",
         "spread_scale",
         "value_fit_lr",
+        "near_fraction",
+        "near_scale",
     ):
         v = opts[key]
         if (
@@ -124,6 +128,8 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
             or v < 0
         ):
             raise SolverOptionError(f"fbsde: {key} must be a non-negative number; got {v!r}.")
+    if opts["near_fraction"] > 1:
+        raise SolverOptionError(f"fbsde: near_fraction must be in [0, 1]; got {opts['near_fraction']!r}.")
     for key in ("lr", "value_fit_lr"):
         if not opts[key] > 0:
             raise SolverOptionError(f"fbsde: {key} must be positive; got {opts[key]!r}.")

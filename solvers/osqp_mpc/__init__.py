@@ -14,7 +14,7 @@ the set-up solver and warm starts it: no matrix is rebuilt and nothing is refact
 Infeasibility. When the hard QP has no solution (e.g. a velocity constraint that cannot
 be met from the measured state), the same solver re-solves a soft QP in which every row
 gets a slack ``s >= 0`` priced by the exact L1 penalty ``soft_penalty * sum(s)`` (plus a
-tiny ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
+small ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
 answer is flagged ``Status.SOFT_FALLBACK`` and the violation reported in
 ``Solution.stats``. The control box is never softened: every returned plan lies in it.
 """
@@ -45,6 +45,7 @@ _OPTIONS: dict[str, Any] = {
     "warm_start": True,
     "soft_penalty": 1e3,
     "soft_quadratic": 1.0,
+    "soft_qp_solver": "auto",
     "box_tolerance": 1e-6,
     "row_tolerance": 1e-4,
     "solver_options": None,
@@ -101,6 +102,10 @@ class CondensedMPC(Solver):
         the hard optimum whenever that exists; on the LIPM the multipliers stay near 10.
     soft_quadratic : float
         Small quadratic weight on the slacks (keeps dense solvers' Hessian positive definite).
+    soft_qp_solver : str
+        QP solver of the soft re-solve; ``"auto"`` (default) takes DAQP when the main solver is
+        OSQP and DAQP is installed (OSQP's ADMM often hits its iteration limit on the nearly-LP
+        exact-penalty QP), else the main solver.
     box_tolerance : float
         A QP answer further than this outside the control box counts as a failed solve;
         answers within it are clipped into the box.
@@ -123,6 +128,17 @@ class CondensedMPC(Solver):
                 f"{self.name}: qp_solver {solver!r} is not available here; choose one of {', '.join(names)} "
                 "(install more with pip install 'ocp-toolbox[qp]')."
             )
+        soft = opts["soft_qp_solver"]
+        if soft == "auto":
+            # OSQP's ADMM needs thousands of iterations (or fails) on the exact-penalty QP, whose slack
+            # costs make it nearly an LP; an active-set solver settles it in a few, so prefer DAQP there.
+            soft = "daqp" if solver == "osqp" and "daqp" in names else solver
+        if not isinstance(soft, str) or soft not in names:
+            raise SolverOptionError(
+                f"{self.name}: soft_qp_solver {soft!r} is not available here; choose one of {', '.join(names)} "
+                "or 'auto'."
+            )
+        self.soft_qp_solver: str = soft
         if opts["interface"] not in ("direct", "qpsolvers"):
             raise SolverOptionError(
                 f"{self.name}: interface must be 'direct' or 'qpsolvers'; got {opts['interface']!r}."
@@ -172,12 +188,13 @@ class CondensedMPC(Solver):
             self._offset(int(i) % self.ocp.N)
         return time.perf_counter() - t0
 
-    def _backend(self, P: np.ndarray, q, lb, ub, C, l, u) -> QPBackend:
-        options = dict(self._solver_options)
-        if self.qp_solver == "osqp" and self.interface == "direct" and not self.options["warm_start"]:
+    def _backend(self, P: np.ndarray, q, lb, ub, C, l, u, solver: str | None = None) -> QPBackend:
+        solver = solver or self.qp_solver
+        options = dict(self._solver_options) if solver == self.qp_solver else {}
+        if solver == "osqp" and self.interface == "direct" and not self.options["warm_start"]:
             options.setdefault("warm_starting", False)
         return make_backend(
-            self.qp_solver,
+            solver,
             self.interface,
             P,
             q,
@@ -227,7 +244,7 @@ class CondensedMPC(Solver):
             off.soft_u = np.concatenate([np.full(m, np.inf), off.u])
             lb = np.concatenate([qp.lb, np.zeros(m)])
             ub = np.concatenate([qp.ub, np.full(m, np.inf)])
-            off.soft = self._backend(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u)
+            off.soft = self._backend(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u, self.soft_qp_solver)
         return off.soft
 
     # ------------------------------------------------------------------ the hot path
@@ -285,6 +302,7 @@ class CondensedMPC(Solver):
                 "hard_status": res.status.value,
                 "soft_iterations": sres.iterations,
                 "soft_qp_status": sres.raw_status,
+                "soft_qp_solver": self.soft_qp_solver,
                 "violation": viol,
             }
         )

@@ -222,7 +222,13 @@ class DAQPBackend(QPBackend):
 
 
 class ProxQPBackend(QPBackend):
-    """ProxSuite's dense ProxQP with its box-constraint mode, warm started from the last result."""
+    """ProxSuite's dense ProxQP with its box-constraint mode.
+
+    Box-only QPs warm start from the last result (two or three iterations in a closed
+    loop). With inequality rows, warm starting from a far-away previous result was seen
+    to take thousands of iterations (tens of seconds) here, so those start cold; the
+    iteration limit is capped at 1000 (200 with rows) and a failure goes to the soft re-solve.
+    """
 
     name = "proxqp"
 
@@ -233,7 +239,7 @@ class ProxQPBackend(QPBackend):
         self._qp = proxqp.dense.QP(self.n, 0, self.m, True)
         self._qp.settings.eps_abs = self.eps
         self._qp.settings.eps_rel = 0.0
-        self._qp.settings.max_iter = self.max_iter
+        self._qp.settings.max_iter = min(self.max_iter, 1000 if not self.m else 200)
         self._qp.settings.verbose = False
         self._qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
         for key, value in self.options.items():
@@ -243,7 +249,8 @@ class ProxQPBackend(QPBackend):
         # ProxQP crashes when asked to warm start from a previous result it does not have yet:
         # solve once here, then warm start every later solve from the last result.
         self._qp.solve()
-        self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        if not self.m:
+            self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
     def solve(self, q, l, u, guess=None):  # noqa: D102
         if self.m:
