@@ -11,6 +11,7 @@ Config keys (all optional; see :data:`DEFAULT_CONFIG`)::
     [run]        seeds, rollouts, n_phases, latency_phases, speed_baseline, divergence_bound
     [problems.NAME]   factory = "lipm" | "pendulum" | "module:function", options = {...}
     [solvers]    names = "all" | [..];  [solvers.options.NAME] = backend options
+    [solvers.variants.LABEL]  solver = NAME, options = {...}  (a backend again, other options)
     [[scenarios]]     name, noise_scale, n_phases, rollouts, problem_options = {...},
                       start = "spread" | "nominal", problems = [..], solvers = [..]
     [[sweeps]]        name, parameter = "noise_scale", values = [..], plus scenario keys
@@ -77,6 +78,11 @@ horizon = 60
 [solvers.options.fbsde]
 pretrained = true
 
+# The same backend with another QP solver: its fastest configuration here.
+[solvers.variants."osqp-mpc (daqp)"]
+solver = "osqp-mpc"
+options = { horizon = 60, qp_solver = "daqp" }
+
 [[scenarios]]
 name = "noiseless"
 noise_scale = 0.0
@@ -128,7 +134,7 @@ class Cell:
     problem: str
     factory: str
     problem_options: dict[str, Any]
-    solver: str
+    solver: str  # the label in reports: the backend's name, or a variant's label
     solver_options: dict[str, Any]
     scenario: str
     noise_scale: float
@@ -139,6 +145,7 @@ class Cell:
     latency_phases: int
     divergence_bound: float
     sweep: str | None = None
+    backend: str = ""  # the registry name (defaults to ``solver``)
 
     @property
     def key(self) -> str:
@@ -232,7 +239,7 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
             raise _error(text, f"problems.{name}.options", "must be a table of keyword arguments.")
 
     solvers = raw.get("solvers", {})
-    _check_keys(text, solvers, {"names", "options"}, "solvers")
+    _check_keys(text, solvers, {"names", "options", "variants"}, "solvers")
     names = solvers.get("names", "all")
     here = available_solvers()
     if names == "all":
@@ -246,6 +253,17 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
     options = solvers.get("options", {})
     if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
         raise _error(text, "solvers.options", "must hold one table of options per solver name.")
+    entries = {name: (name, dict(options.get(name, {}))) for name in names}
+    for label, spec in solvers.get("variants", {}).items():
+        if not isinstance(spec, dict):
+            raise _error(text, f"solvers.variants.{label}", "must be a table with 'solver' and 'options'.")
+        _check_keys(text, spec, {"solver", "options"}, f"solvers.variants.{label}")
+        backend = spec.get("solver")
+        if backend not in here:
+            continue  # a variant of a backend that is not installed here is left out, like the backend
+        if not isinstance(spec.get("options", {}), dict):
+            raise _error(text, f"solvers.variants.{label}.options", "must be a table of backend options.")
+        entries[label] = (backend, dict(spec.get("options", {})))
 
     scenarios: list[tuple[dict[str, Any], str | None]] = []
     for i, sc in enumerate(raw.get("scenarios", [])):
@@ -281,9 +299,10 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
             if pname not in problems:
                 raise _error(text, "problems", f"scenario {sc.get('name')!r} names unknown problem {pname!r}.")
             spec = problems[pname]
-            for sname in sc.get("solvers", names):
-                if sname not in names:
+            for sname in sc.get("solvers", list(entries)):
+                if sname not in entries:
                     continue
+                backend, solver_options = entries[sname]
                 for seed in seeds:
                     cells.append(
                         Cell(
@@ -291,7 +310,8 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
                             factory=spec.get("factory", pname),
                             problem_options={**spec.get("options", {}), **sc.get("problem_options", {})},
                             solver=sname,
-                            solver_options=dict(options.get(sname, {})),
+                            backend=backend,
+                            solver_options=dict(solver_options),
                             scenario=str(sc.get("name", f"noise {noise:g}")),
                             noise_scale=float(noise),
                             n_phases=_positive_int(text, sc.get("n_phases", default_phases), "n_phases"),
@@ -303,7 +323,7 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
                             sweep=sweep,
                         )
                     )
-    return BenchConfig(cells, baseline if baseline in names else None, text)
+    return BenchConfig(cells, baseline if baseline in entries else None, text)
 
 
 # ---------------------------------------------------------------------------------------- cells
@@ -318,7 +338,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
         ocp = problem_factory(cell.factory)(**cell.problem_options)
-        solver = make_solver(cell.solver, ocp, **cell.solver_options)
+        solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
         if cell.start == "nominal":
             x0 = np.tile(ocp.initial_state, (cell.rollouts, 1))
         else:

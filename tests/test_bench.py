@@ -31,6 +31,10 @@ names = ["lqr"]
 [solvers.options.lqr]
 mode = "shrinking"
 
+[solvers.variants."lqr receding"]
+solver = "lqr"
+options = { mode = "receding", horizon = 60 }
+
 [[scenarios]]
 name = "noisy"
 noise_scale = 0.1
@@ -49,7 +53,9 @@ TIMING = {"wall_time", "call_time_median", "call_time_p95", "call_time_p99", "ca
 def test_small_config_end_to_end_json_matches_csv(tmp_path):
     out = tmp_path / "run"
     rows = run_bench(SMALL, out=out, progress=False)
-    assert len(rows) == 2 * 2 + 2 * 2  # (2 problems x 1 scenario + 1 problem x 2 sweep values) x 2 seeds
+    # (2 problems x 1 scenario + 1 problem x 2 sweep values) x 2 seeds x 2 solver variants
+    assert len(rows) == (2 * 2 + 2 * 2) * 2
+    assert {r["solver"] for r in rows} == {"lqr", "lqr receding"}
     assert all(r["error"] is None for r in rows)
     files = {p.name for p in out.iterdir()}
     assert {"metrics.json", "metrics.csv", "report.md", "robustness.png", "call_times.png"} <= files
@@ -69,12 +75,12 @@ def test_small_config_end_to_end_json_matches_csv(tmp_path):
 def test_failed_cell_is_reported_and_others_complete(tmp_path):
     config = SMALL.replace('mode = "shrinking"', 'mode = "sideways"').replace('names = ["lqr"]', 'names = ["lqr"]')
     rows = run_bench(config, out=tmp_path / "bad", progress=False)
-    assert all("SolverOptionError" in r["error"] for r in rows)
+    assert all("SolverOptionError" in r["error"] for r in rows if r["solver"] == "lqr")
     good = SMALL + '\n[[scenarios]]\nname = "nonlinear"\nproblems = ["lipm"]\nproblem_options = { g = -1.0 }\n'
     rows = run_bench(good, out=tmp_path / "mixed", progress=False)
     failed = [r for r in rows if r["error"]]
     assert failed and all(r["scenario"] == "nonlinear" and "oscillator" in r["error"] for r in failed)
-    assert len(rows) - len(failed) == 8 and all(r["success_rate"] is not None for r in rows if not r["error"])
+    assert len(rows) - len(failed) == 16 and all(r["success_rate"] is not None for r in rows if not r["error"])
     assert "failed: ProblemDefinitionError" in (tmp_path / "mixed" / "report.md").read_text()
 
 
@@ -133,7 +139,7 @@ def test_malformed_config_names_key_and_line(text, pattern):
 
 def test_default_config_parses_and_missing_file():
     cfg = load_config(None)
-    assert cfg.cells and {c.solver for c in cfg.cells} == set(ot.available_solvers())
+    assert cfg.cells and {c.backend for c in cfg.cells} == set(ot.available_solvers())
     assert load_config(DEFAULT_CONFIG).cells == cfg.cells
     with pytest.raises(ot.ConfigError, match="does not exist"):
         load_config(Path("/nonexistent/bench.toml"))
