@@ -24,6 +24,8 @@ from .status import Status
 
 __all__ = ["Trajectory", "simulate", "draw_noise"]
 
+_USABLE_CODES = np.array([s.code for s in Status if s.success])
+
 
 @dataclass
 class Trajectory:
@@ -148,6 +150,7 @@ def simulate(
     clip_controls: bool = True,
     divergence_bound: float = 100.0,
     batched: bool = True,
+    stop_on_failure: bool = False,
     progress: bool = False,
 ) -> Trajectory:
     """Run ``controller`` in closed loop on ``ocp``.
@@ -177,6 +180,10 @@ def simulate(
         One controller call per sample on the whole batch (default), or a deep copy of the
         controller per rollout called on single states (isolates failures and per-rollout state;
         ``call_time`` is then the mean single-state call time).
+    stop_on_failure : bool
+        End a rollout (as failed) when the controller reports a status that is not usable
+        (e.g. ``SAFE_FALLBACK`` after a failed solve); by default the closed loop goes on with
+        the controller's fallback control and the status is recorded.
     progress : bool
         Show a progress bar over samples.
 
@@ -287,6 +294,10 @@ def simulate(
         finite = np.isfinite(out).all(axis=1)
         if not finite.all():
             fail(~finite, k, "controller returned a non-finite control")
+        if stop_on_failure:
+            unusable = ~np.isin(status[k], _USABLE_CODES) & (status[k] >= 0)
+            for code in np.unique(status[k][unusable & active]):
+                fail(unusable & (status[k] == code), k, f"controller reported '{Status.from_code(code)}'")
         if not active.any():
             break
         rows: Any = slice(None) if active.all() else np.flatnonzero(active)

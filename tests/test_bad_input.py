@@ -223,3 +223,27 @@ def test_checkpoint_for_another_problem_or_version(checkpoint, tmp_path):
     np.savez(future, **payload)
     with pytest.raises(ot.CheckpointError, match="version"):
         ot.make_solver("fbsde", lipm.walking_ocp(), checkpoint=future)
+
+
+# ------------------------------------------------------------------ solver faults through ot.Status
+@needs("osqp-mpc")
+def test_qp_not_converged_is_reported_and_the_loop_goes_on_or_stops(ocp):
+    starved = ot.make_solver("osqp-mpc", lipm.walking_ocp(v_min=1.0), horizon=60, max_iter=1, eps=1e-9,
+                             soft_qp_solver="osqp")  # fmt: skip
+    sol = starved.solve(starved.ocp.initial_state)
+    assert not sol.status.success and np.isfinite(sol.u).all()
+    assert (np.abs(sol.u) <= 0.075 + 1e-12).all()
+    goes_on = ot.simulate(starved.ocp, starved.controller(), starved.ocp.initial_state, n_phases=1)
+    assert goes_on.success[0] and "safe fallback" in goes_on.statuses()
+    stops = ot.simulate(starved.ocp, starved.controller(), starved.ocp.initial_state, n_phases=1,
+                        stop_on_failure=True)  # fmt: skip
+    assert not stops.success[0] and stops.failed_at[0] == 0 and "safe fallback" in stops.failure[0]
+
+
+@needs("ipopt-ms")
+def test_ipopt_iteration_limit_is_reported_never_nan(ocp):
+    starved = ot.make_solver("ipopt-ms", ocp, max_iter=1)
+    sol = starved.solve(ocp.initial_state + np.array([0, 0, 0.3, -0.3]))
+    assert sol.status is ot.Status.ITERATION_LIMIT and not sol.success
+    traj = ot.simulate(ocp, starved.controller(), ocp.initial_state, n_phases=1)
+    assert np.isfinite(traj.u).all() and (np.abs(traj.u_requested) <= 0.075 + 1e-12).all()

@@ -11,7 +11,7 @@ from problems import lipm
 from solvers.fbsde import FBSDESolver, TorchProblem, shipped_checkpoints, train_cli
 from solvers.fbsde.learner import rollout
 
-TINY = {"iterations": 3, "batch_size": 8, "progress": False}
+TINY = {"iterations": 3, "batch_size": 8, "progress": False, "value_fit_iterations": 3, "value_fit_samples": 32}
 
 
 @pytest.fixture(scope="module")
@@ -164,6 +164,7 @@ def test_paper_loss_and_adaptive_penalty() -> None:
     fb = FBSDESolver(ocp, loss="paper", penalty_every=2, penalty_weight=10.0)
     hist = fb.train(seed=0, **{**TINY, "iterations": 4})
     assert hist["penalty_weight"][-1] > 10.0
+    assert fb.training_info["value_fit_rmse"] >= 0
     assert np.isfinite(hist["loss"]).all() and hist["violation"][0] > 0
 
 
@@ -183,6 +184,7 @@ def test_float32_and_nonlinear_problem() -> None:
 def test_train_cli_writes_checkpoint(tmp_path, capsys) -> None:
     out = tmp_path / "cli.npz"
     args = ["--kw", "cop_limit=0.15", "--iterations", "2", "--batch-size", "4", "--seed", "1", "--out", str(out)]
+    args += ["--option", "value_fit_iterations=2", "--option", "value_fit_samples=16"]
     assert train_cli([*args, "--no-progress"]) == 0
     fb = ot.make_solver("fbsde", lipm.walking_ocp(cop_limit=0.15), checkpoint=out)
     assert fb.training_info["seed"] == 1 and "--iterations 2" in fb.training_info["command"]

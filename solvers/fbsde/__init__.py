@@ -12,6 +12,27 @@ differentiated through the simulated dynamics; the value term trains ``V(x0)``),
 reaches the exact one-phase optimum to a fraction of a percent where the seed paper's
 literal loss (``loss="paper"``) does not; see ``benchmarks/bench_fbsde.py``.
 
+Default architecture ``head="affine"``: ``Vx_k = W h_k + c + s (A_k z_k + b_k)``, a
+per-sample affine skip on the normalised state beside the LSTM head (``A_k``, ``b_k``
+start at zero; ``head="lstm"`` is the paper-literal head). For a linear-quadratic problem
+the optimal ``Vx_k`` is affine in ``x_k`` (the Riccati gain), which an LSTM with tanh gates
+represents poorly: on the unconstrained LIPM the LSTM-only policy's expected noisy cost
+exceeded the Riccati value by about 0.05 per phase (noise cost 0.21 against 0.164, weak
+feedback), which is also the size of the closed-loop gap against MPC. With the skip at the
+scale of the terminal-cost gradient (``skip_scale="auto"``) the learned policy's expected
+cost is within 0.3-1.4% of the Riccati value at every tested start. With the CoP box
+that scaling destabilises training (box 0.075: mean one-phase cost 6.7x the optimum), so
+the default scale is 1 (``skip_scale=1``) and ``"auto"`` is used for the unconstrained
+scenario (and the box-0.15 ``v_min`` one, where it holds the constraint). Half of every
+batch (``near_fraction=0.5``) starts near the nominal state (offsets scaled by 0.2), which
+brought the box-0.075 one-phase cost from 1.049x to 1.001x the optimum.
+
+After the policy phase a value fit (``value_fit_iterations``) freezes the policy and
+regresses ``V(x0)`` on ``J - sum_k Vx_k^T s Sigma dW_k`` (minimising ``E|y_N - g(x_N)|^2``
+over ``V`` alone, i.e. ``V(x0) = E[J | x0]``), with the output re-scaled to the targets and
+the last layer finished by least squares: on the unconstrained problem this took the
+largest ``V(x0)`` error against the Riccati value (noise term included) from 54% to about 2%.
+
 >>> import ocp_toolbox as ot
 >>> from problems import lipm
 >>> fb = ot.make_solver("fbsde", lipm.walking_ocp(), pretrained=True)

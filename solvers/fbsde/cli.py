@@ -36,8 +36,12 @@ SCENARIOS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     "lipm-box0.075": ("lipm", {}, {}),
     "lipm-box0.15": ("lipm", {"cop_limit": 0.15}, {}),
     "lipm-box0.075-vmin1": ("lipm", {"v_min": 1.0}, {"constraint_margin": 0.03}),
-    "lipm-box0.15-vmin1": ("lipm", {"cop_limit": 0.15, "v_min": 1.0}, {"constraint_margin": 0.03}),
-    "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {}),
+    "lipm-box0.15-vmin1": (
+        "lipm",
+        {"cop_limit": 0.15, "v_min": 1.0},
+        {"constraint_margin": 0.05, "skip_scale": "auto"},
+    ),
+    "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {"skip_scale": "auto"}),
     "lipm-box0.075-paperloss": ("lipm", {}, {"loss": "paper"}),
 }
 _NOT_DEFAULT = {"lipm-box0.075-paperloss"}

@@ -276,8 +276,8 @@ class TorchBatchPolicy:
         self.init_WT = torch.as_tensor(np.ascontiguousarray(policy.init_W.T), **kw)
         self.init_b = torch.as_tensor(policy.init_b[:, None], **kw)
         self.bounded = policy.bounded
-        self.lb = torch.as_tensor(policy.lbT, **kw)
-        self.ub = torch.as_tensor(policy.ubT, **kw)
+        self.lb = torch.as_tensor(policy.lbT.copy(), **kw)
+        self.ub = torch.as_tensor(policy.ubT.copy(), **kw)
         self.kw = kw
         self.rows = 0
         self.started = False

@@ -128,12 +128,22 @@ def rollout(
     return Rollout(X, U, V, y0, yN, J, plain, gN, worst)
 
 
-def calibrate(net: FBSDENetwork, ocp: OCP, prob: TorchProblem, batch: int, noise_level: float, rng: Any) -> None:
+def calibrate(
+    net: FBSDENetwork,
+    ocp: OCP,
+    prob: TorchProblem,
+    batch: int,
+    noise_level: float,
+    rng: Any,
+    skip_scale: float | str = 1.0,
+) -> None:
     """Set the network's input normalisation and value scale from a pilot rollout of the untrained policy.
 
     Generic: state mean and spread over all samples of a noisy phase from sampled starts
     (spread floored so constant states do not blow up), and the value offset/scale from the
-    spread of the pilot's terminal-plus-running costs.
+    spread of the pilot's terminal-plus-running costs. For the affine head, the skip's output
+    scale ``vx_scale`` is ``skip_scale`` (a number), or with ``"auto"`` the RMS terminal-cost
+    gradient at the pilot's phase ends.
     """
     x0 = prob.tensor(ocp.sample_initial_states(batch, rng))
     gen = torch.Generator(device=prob.device).manual_seed(int(rng.integers(2**31)))
@@ -153,8 +163,8 @@ def calibrate(net: FBSDENetwork, ocp: OCP, prob: TorchProblem, batch: int, noise
         # The pilot policy is poor, so its cost overstates the value: start the offset at a fraction of it.
         net.value_offset.fill_(0.0)
         net.value_scale.fill_(scale)
-    if net.head_kind == "affine":
-        # Output scale of Vx: the RMS terminal-cost gradient at the pilot's phase ends (per component).
+    if net.head_kind == "affine" and skip_scale == "auto":
+        # Output scale of the skip: the RMS terminal-cost gradient at the pilot's phase ends (per component).
         xN = r.x[:, -1].detach().clone().requires_grad_(True)
         (gx,) = torch.autograd.grad(prob.terminal_cost(xN).sum(), xN)
         with torch.no_grad():
@@ -163,6 +173,8 @@ def calibrate(net: FBSDENetwork, ocp: OCP, prob: TorchProblem, batch: int, noise
             top = float(rms.max())
             vs = torch.where(rms > 1e-3 * top, rms, torch.full_like(rms, top)) if top > 0 else torch.ones_like(rms)
             net.vx_scale.copy_(vs)
+    elif net.head_kind == "affine":
+        net.vx_scale.fill_(float(skip_scale))
 
 
 def _lr_factor(it: int, iterations: int, schedule: str, min_factor: float) -> float:
@@ -376,12 +388,14 @@ def fit_value(
         optim.step()
     with torch.no_grad():
         if opts.get("_lstsq", True):
-            # The last layer is linear in the features: finish with its exact least-squares fit.
+            # The last layer is linear in the features: finish with its least-squares fit.
             z = net.normalise(X)
             a = torch.tanh(net.value2(torch.tanh(net.value1(z))))
             F = torch.cat([a, torch.ones_like(a[:, :1])], 1)
             rhs = ((T - net.value_offset) / net.value_scale).unsqueeze(1)
-            sol = torch.linalg.lstsq(F, rhs).solution.squeeze(1)
+            # A small ridge keeps it well posed (and deterministic) when there are few samples.
+            gram = F.T @ F + 1e-6 * F.shape[0] * torch.eye(F.shape[1], dtype=F.dtype, device=F.device)
+            sol = torch.linalg.solve(gram, F.T @ rhs).squeeze(1)
             net.value3.weight.copy_(sol[:-1].unsqueeze(0))
             net.value3.bias.copy_(sol[-1:])
         rmse = float(((net.value(X) - T) ** 2).mean().sqrt())

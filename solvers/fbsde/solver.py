@@ -37,7 +37,8 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     # network
     "hidden": 32,
     "value_hidden": 32,
-    "head": "affine",  # "affine": Vx_k = W h_k + c + A_k z_k + b_k (per-sample skip); "lstm": the paper's W h_k + c
+    "head": "affine",  # "affine": Vx_k = W h_k + c + s * (A_k z_k + b_k) (per-sample skip); "lstm": paper's W h_k + c
+    "skip_scale": 1.0,  # s, the affine skip's output scale: a number, or "auto" (RMS terminal-cost gradient)
     # loss
     "loss": "cost",  # "cost": E[J] + value_weight E|y_N - g|^2 ; "paper": the seed paper's loss
     "value_weight": 0.1,
@@ -47,7 +48,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     # sampling
     "train_noise": 0.1,  # multiplies the OCP's diffusion during training
     "spread_scale": 1.0,  # scales the OCP's initial-state spread during training
-    "near_fraction": 0.0,  # this fraction of every batch starts near the nominal state ...
+    "near_fraction": 0.5,  # this fraction of every batch starts near the nominal state ...
     "near_scale": 0.2,  # ... with its offset from the nominal start scaled by this factor
     # optimisation
     "iterations": 600,
@@ -61,9 +62,9 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "threads": 1,  # torch.set_num_threads during training (None: leave as is); 1 is fastest for batch 256 on CPU
     "log_every": 10,
     # final value fit (policy frozen, V(x0) regressed on E[J | x0]; 0 iterations: none)
-    "value_fit_iterations": 1500,
-    "value_fit_samples": 8192,
-    "value_fit_lr": 3e-3,
+    "value_fit_iterations": 2000,
+    "value_fit_samples": 16384,
+    "value_fit_lr": 1e-2,
     # state constraints (penalty added to the running cost, weight adapted)
     "penalty_weight": 100.0,
     "penalty_adapt": True,
@@ -98,6 +99,9 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
         raise SolverOptionError(f"fbsde: lr_schedule must be 'cosine' or 'constant'; got {opts['lr_schedule']!r}.")
     if opts["head"] not in HEADS:
         raise SolverOptionError(f"fbsde: head must be one of {', '.join(HEADS)}; got {opts['head']!r}.")
+    sk = opts["skip_scale"]
+    if sk != "auto" and (isinstance(sk, bool) or not isinstance(sk, (int, float)) or not sk > 0 or sk == math.inf):
+        raise SolverOptionError(f"fbsde: skip_scale must be 'auto' or a positive number; got {sk!r}.")
     if opts["evaluation"] not in ("auto", "bridge"):
         raise SolverOptionError(f"fbsde: evaluation must be 'auto' or 'bridge'; got {opts['evaluation']!r}.")
     ints = ("hidden", "value_hidden", "iterations", "batch_size", "penalty_every", "log_every", "value_fit_samples")
@@ -337,7 +341,15 @@ class FBSDESolver(Solver):
             net = net.to(device=tdevice, dtype=tdtype)
             prob = TorchProblem(self.ocp, tdtype, tdevice, opts["evaluation"])
             if not self.trained:
-                calibrate(net, self.ocp, prob, opts["batch_size"], opts["train_noise"], np.random.default_rng(seed + 1))
+                calibrate(
+                    net,
+                    self.ocp,
+                    prob,
+                    opts["batch_size"],
+                    opts["train_noise"],
+                    np.random.default_rng(seed + 1),
+                    opts["skip_scale"],
+                )
             history = train_network(
                 net,
                 self.ocp,
