@@ -20,6 +20,7 @@ Config keys (all optional; see :data:`DEFAULT_CONFIG`)::
 from __future__ import annotations
 
 import csv
+import gc
 import io
 import json
 import math
@@ -348,16 +349,23 @@ def run_cell(cell: Cell) -> dict[str, Any]:
             ocp, ctrl, x0, cell.n_phases, cell.noise_scale, cell.seed, divergence_bound=cell.divergence_bound
         )
         metrics = evaluate(ocp, traj)
-        # Latency: one rollout alone, so each call computes one control (batched calls would amortise).
-        lat = simulate(
-            ocp,
-            solver.controller(),
-            x0[0],
-            min(cell.n_phases, cell.latency_phases),
-            cell.noise_scale,
-            cell.seed,
-            divergence_bound=cell.divergence_bound,
-        )
+        # Latency: one rollout alone from the nominal start, so each call computes one control (batched
+        # calls would amortise), on the solver the main run has set up; the collector is frozen so that
+        # its full passes (tens of ms with torch loaded) do not land in whichever backend is timed.
+        gc.collect()
+        gc.freeze()
+        try:
+            lat = simulate(
+                ocp,
+                solver.controller(),
+                ocp.initial_state,
+                min(cell.n_phases, cell.latency_phases),
+                cell.noise_scale,
+                cell.seed,
+                divergence_bound=cell.divergence_bound,
+            )
+        finally:
+            gc.unfreeze()
         times = lat.call_time[lat.call_time > 0]
         for key, q in zip(_TIMING_KEYS[:3], (50, 95, 99)):
             metrics[key] = float(np.percentile(times, q)) if times.size else None
@@ -425,8 +433,9 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
         "# Benchmark report",
         "",
         f"{len(rows)} cells in {seconds:.1f} s. Cost: mean closed-loop cost over successful rollouts; "
-        "ratio to the best solver of the scenario. Time per control call: one rollout alone, so every call "
-        f"computes one control (median and p99). Speed ratio: {baseline or 'no baseline'} time / solver time.",
+        "ratio to the best solver of the scenario. Time per control call: one rollout alone from the nominal "
+        f"start, so every call computes one control (median and p99). "
+        f"Speed ratio: {baseline or 'no baseline'} time / solver time.",
         "",
     ]
     scenarios: dict[tuple[str, str], list[dict[str, Any]]] = {}
