@@ -207,33 +207,42 @@ class _Experiments:
 
     # ------------------------------------------------------------------ Fig. 6
     def fig6(self) -> None:
+        import gc
+
         from .plotting import call_time_distribution
 
         ocp, solver = self.policy(cop_limit=_MAP_BOX)
-        times = {}
         phases = 12  # 12 x 35 = 420 control computations, one state each
-        times[f"{POLICY} (policy)"] = simulate(
-            ocp, solver.controller(), ocp.initial_state, phases, PAPER_NOISE, self.seed
-        ).call_time
-        for name in (MPC, CVX):
-            if name not in self.here:
-                self.notes.append(f"{name} is not available here; Fig. 6 goes without it")
-                continue
-            ctrl = make_solver(name, ocp, horizon=60).controller()
-            times[f"{name} (H=60)"] = simulate(ocp, ctrl, ocp.initial_state, phases, PAPER_NOISE, self.seed).call_time
+        controllers = {f"{POLICY} (policy)": solver.controller()}
+        for label, name, kw in ((f"{MPC} (H=60)", MPC, {}), (f"{MPC} daqp (H=60)", MPC, {"qp_solver": "daqp"}),
+                                (f"{CVX} (H=60)", CVX, {})):  # fmt: skip
+            try:
+                controllers[label] = make_solver(name, ocp, horizon=60, **kw).controller()
+            except OCPToolboxError as exc:
+                self.notes.append(f"{label} is not available here ({exc}); Fig. 6 goes without it")
+        times = {}
+        for label, ctrl in controllers.items():
+            # One untimed pass sets up what the controller caches (per-offset QPs, compiled problems);
+            # the collector is frozen during the timed pass so its full sweeps land in no backend's share.
+            simulate(ocp, ctrl, ocp.initial_state, phases, PAPER_NOISE, self.seed)
+            gc.collect()
+            gc.freeze()
+            try:
+                times[label] = simulate(ocp, ctrl, ocp.initial_state, phases, PAPER_NOISE, self.seed).call_time
+            finally:
+                gc.unfreeze()
         self.figures["fig6_computation_time.png"] = call_time_distribution(times, budget=ocp.dt)
         pol = times[f"{POLICY} (policy)"]
         summary = {k: {"mean": float(v.mean()), "median": float(np.median(v)), "std": float(v.std()), "n": int(v.size)}
                    for k, v in times.items()}  # fmt: skip
         self.numbers["fig6"] = summary
-        for name in (CVX, MPC):
-            key = f"{name} (H=60)"
+        for key in (f"{CVX} (H=60)", f"{MPC} (H=60)", f"{MPC} daqp (H=60)"):
             if key in times:
                 other = times[key]
-                paper = "6.67x faster on average, less variance" if name == CVX else "(not in the paper)"
+                paper = "6.67x faster on average, less variance" if key.startswith(CVX) else "(not in the paper)"
                 self.claims.append(
                     (
-                        f"Fig. 6: policy vs {name} at horizon 60, 420 control computations",
+                        f"Fig. 6: policy vs {key}, 420 control computations",
                         paper,
                         f"mean {other.mean() * 1e6:.1f} us vs {pol.mean() * 1e6:.1f} us: "
                         f"{other.mean() / pol.mean():.1f}x faster (median ratio "
