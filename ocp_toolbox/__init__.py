@@ -38,6 +38,7 @@ def __getattr__(name: str):
         return getattr(torch_bridge, name)
     raise AttributeError(f"module 'ocp_toolbox' has no attribute {name!r}")
 
+
 __all__ = [
     "OCP",
     "AffineModel",

@@ -32,7 +32,6 @@ class Status(enum.Enum):
         """Whether the answer can be used as it is."""
         return self in _USABLE
 
-
     code: int  # a small integer, stable across runs, for compact arrays of statuses (set below)
 
     @classmethod
