@@ -211,9 +211,11 @@ class NumpyPolicy:
         """One sample ``k`` (in ``[0, N)``) for a single state ``x`` ``(nx,)``; returns ``u`` ``(nu,)`` (a buffer)."""
         v = self.v1
         self.x1[...] = x
-        g = self.gates1
-        np.dot(v, self.W[k], out=g)
-        self._sigmoid(self.sig1)
+        np.dot(v, self.W[k], out=self.gates1)
+        if self.use_expit:  # inlined: a method call is a noticeable share of a ~15 us step
+            _expit(self.sig1, out=self.sig1)
+        else:  # pragma: no cover
+            self._sigmoid(self.sig1)
         np.tanh(self.gpre1, out=self.g1)
         np.multiply(self.fi1, self.cg1, out=self.prod1)  # [f c, i g]
         np.add(self.p1a, self.p1b, out=self.c1)
@@ -224,7 +226,10 @@ class NumpyPolicy:
         if self.M_fun is not None:
             out = np.asarray(self.M_fun(x), dtype=float).reshape(self.nu, self.nx) @ out
         if self.bounded:
-            self._clip(out, self.lb, self.ub)
+            if _clip is not None:
+                _clip(out, self.lb, self.ub, out=out)
+            else:  # pragma: no cover
+                self._clip(out, self.lb, self.ub)
         return out
 
     def step(self, x: np.ndarray, k: int) -> np.ndarray:
