@@ -55,8 +55,8 @@ DEFAULT_CONFIG = """\
 # Embedded default of `ocp-toolbox bench`: the paper's LIPM with every available backend.
 [run]
 seeds = [0]
-rollouts = 8             # start states per cell (nominal start, velocity +-0.3 m/s)
-n_phases = 10            # footsteps per rollout
+rollouts = 6             # start states per cell (nominal start, velocity +-0.3 m/s)
+n_phases = 8             # footsteps per rollout
 latency_phases = 4       # footsteps of the single-rollout run that times the controller call
 speed_baseline = "cvxpy-mpc"
 
@@ -92,17 +92,19 @@ noise_scale = 0.0
 name = "noise 0.1"
 noise_scale = 0.1
 
+# From the nominal start: spread starts make the hard constraint infeasible in a third of the calls,
+# and the NLP/cvxpy backends then spend ~0.1 s a call detecting it (the run would take ~10 minutes).
 [[scenarios]]
 name = "noise 0.1, v_min 1.0"
 noise_scale = 0.1
 problem_options = { v_min = 1.0 }
+start = "nominal"
+rollouts = 4
 
 [[sweeps]]
 name = "robustness"
 parameter = "noise_scale"
 values = [0.0, 0.05, 0.1, 0.2, 0.3]
-rollouts = 8
-n_phases = 10
 """
 
 PROBLEM_FACTORIES = {"lipm": "problems.lipm:walking_ocp", "pendulum": "problems.pendulum:swing_up_ocp"}
@@ -433,7 +435,8 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
         "# Benchmark report",
         "",
         f"{len(rows)} cells in {seconds:.1f} s. Cost: mean closed-loop cost over successful rollouts; "
-        "ratio to the best solver of the scenario. Time per control call: one rollout alone from the nominal "
+        "ratio to the best solver of the scenario (among those with the least state-constraint violation). "
+        "Time per control call: one rollout alone from the nominal "
         f"start, so every call computes one control (median and p99). "
         f"Speed ratio: {baseline or 'no baseline'} time / solver time.",
         "",
@@ -444,7 +447,11 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
             continue
         scenarios.setdefault((row["problem"], row["scenario"]), []).append(row)
     for (problem, scenario), group in scenarios.items():
-        good = [r["cost_mean"] for r in group if r.get("cost_mean") is not None and r.get("success_rate")]
+        # The best cost among the solvers that respect the state constraints as well as any does: a solver
+        # blind to them (lqr) is not "best" by being cheaper.
+        ran = [r for r in group if r.get("cost_mean") is not None and r.get("success_rate")]
+        least = min((r["max_state_violation"] for r in ran), default=0.0)
+        good = [r["cost_mean"] for r in ran if r["max_state_violation"] <= least + 1e-3]
         best = min(good) if good else None
         base = next((r for r in group if r["solver"] == baseline and r.get("call_time_median")), None)
         first = group[0]
