@@ -422,8 +422,11 @@ class FBSDEController(Controller):
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
         """Control for ``x`` ``(nx,)`` or ``(B, nx)`` at global sample ``k``."""
-        if type(x) is np.ndarray and x.ndim == 1 and self._single_numpy:
-            # The hot path: one state, fused numpy, no conversions.
+        if type(x) is np.ndarray and self._single_numpy and (x.ndim == 1 or x.shape[0] == 1):
+            # The hot path: one state, fused numpy, no conversions (a batch of one takes it too).
+            if x.ndim == 2:
+                u = self(x[0], k)
+                return u[None, :]
             pol = self.policy
             if pol.rows != 1:
                 pol.allocate(1)
