@@ -169,41 +169,43 @@ class _Experiments:
     def fig5(self) -> None:
         from .plotting import constraint_band
 
-        runs, stats = {}, {}
-        for label, kw in (("constrained", {"v_min": 1.0}), ("unconstrained", {})):
-            _, solver = self.policy(cop_limit=_MAP_BOX, **kw)
-            judge = self.lipm.walking_ocp(cop_limit=_MAP_BOX, v_min=1.0)  # violations measured against v >= 1
-            traj = simulate(judge, solver.controller(), judge.initial_state, 64, PAPER_NOISE, self.seed)
-            runs[f"{label} policy"] = traj
-            stats[label] = evaluate(judge, traj)
-        self.figures["fig5_velocity_constraint.png"] = constraint_band(
-            self.lipm.walking_ocp(cop_limit=_MAP_BOX, v_min=1.0), runs
-        )
-        for label, m in stats.items():
-            self.numbers[f"fig5_{label}"] = {
-                "success": m["success_rate"],
-                "max_violation": m["max_state_violation"],
-                "phases_violating": m["state_violation_phase_rate"],
-            }
-        c, u = stats["constrained"], stats["unconstrained"]
-        self.claims.append(
-            (
-                "Fig. 5: constrained policy respects v >= 1 over 64 noisy steps",
-                "respected over all steps",
-                f"worst violation {c['max_state_violation']:.4f} m/s, "
-                f"phases violating {c['state_violation_phase_rate']:.0%}, completed {c['success_rate']:.0%}",
-                "fig5_velocity_constraint.png",
+        # Both boxes: the paper's figures clip the CoP at +-0.15 (the figure is drawn for that box);
+        # at its text's +-0.075 even MPC with the hard constraint cannot hold v >= 1 under this noise.
+        for box in (_WALK_BOX, _MAP_BOX):
+            judge = self.lipm.walking_ocp(cop_limit=box, v_min=1.0)  # violations measured against v >= 1
+            runs, stats = {}, {}
+            for label, kw in (("constrained", {"v_min": 1.0}), ("unconstrained", {})):
+                _, solver = self.policy(cop_limit=box, **kw)
+                traj = simulate(judge, solver.controller(), judge.initial_state, 64, PAPER_NOISE, self.seed)
+                runs[f"{label} policy"] = traj
+                stats[label] = evaluate(judge, traj)
+            name = f"fig5_velocity_constraint_box{box:g}.png"
+            self.figures[name] = constraint_band(judge, runs)
+            for label, m in stats.items():
+                self.numbers[f"fig5_box{box:g}_{label}"] = {
+                    "success": m["success_rate"],
+                    "max_violation": m["max_state_violation"],
+                    "phases_violating": m["state_violation_phase_rate"],
+                }
+            c, u = stats["constrained"], stats["unconstrained"]
+            self.claims.append(
+                (
+                    f"Fig. 5 (box +-{box:g}): constrained policy respects v >= 1 over 64 noisy steps",
+                    "respected over all steps",
+                    f"worst violation {c['max_state_violation']:.4f} m/s, "
+                    f"phases violating {c['state_violation_phase_rate']:.0%}, completed {c['success_rate']:.0%}",
+                    name,
+                )
             )
-        )
-        self.claims.append(
-            (
-                "Fig. 5: unconstrained policy: every instance goes beyond the boundary",
-                "every instance",
-                f"worst violation {u['max_state_violation']:.4f} m/s, "
-                f"phases violating {u['state_violation_phase_rate']:.0%}",
-                "fig5_velocity_constraint.png",
+            self.claims.append(
+                (
+                    f"Fig. 5 (box +-{box:g}): unconstrained policy: every instance goes beyond the boundary",
+                    "every instance",
+                    f"worst violation {u['max_state_violation']:.4f} m/s, "
+                    f"phases violating {u['state_violation_phase_rate']:.0%}",
+                    name,
+                )
             )
-        )
 
     # ------------------------------------------------------------------ Fig. 6
     def fig6(self) -> None:
