@@ -23,7 +23,7 @@ from .evaluation import evaluate, rollout_costs
 from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
 from .registry import available_solvers, make_solver, register_solver, solver_class
 from .simulation import Trajectory, draw_noise, simulate
-from .solver import Controller, RecedingHorizonController, Solution, Solver, safe_control
+from .solver import Controller, RecedingHorizonController, RowwiseController, Solution, Solver, safe_control
 from .status import Status
 
 __version__ = "0.1.0"
@@ -49,6 +49,7 @@ __all__ = [
     "Solver",
     "Controller",
     "RecedingHorizonController",
+    "RowwiseController",
     "safe_control",
     "make_solver",
     "available_solvers",

@@ -19,11 +19,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import SolverOptionError
+from .errors import InvalidInputError, SolverOptionError
 from .problem import OCP
 from .status import Status
 
-__all__ = ["Solution", "Solver", "Controller", "RecedingHorizonController", "check_options"]
+__all__ = ["Solution", "Solver", "Controller", "RowwiseController", "RecedingHorizonController", "check_options"]
 
 
 @dataclass
@@ -92,7 +92,49 @@ def safe_control(ocp: OCP) -> np.ndarray:
     return np.clip(np.zeros(ocp.nu), ocp.u_lb, ocp.u_ub)
 
 
-class RecedingHorizonController(Controller):
+class RowwiseController(Controller):
+    """A controller that answers each row of a batch on its own (one solve per state).
+
+    Subclasses implement :meth:`_row` (the control and status for one finite state, row
+    ``b`` of the batch, so per-row warm starts survive between calls) and :meth:`_fallback`
+    (the control for a row whose state is not finite, reported ``Status.INVALID_INPUT``).
+    """
+
+    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
+        raise NotImplementedError
+
+    def _fallback(self, b: int, k: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
+        xs = np.asarray(x, dtype=float)
+        k = int(k)
+        nx = self.ocp.nx
+        if xs.ndim == 1:
+            if xs.shape[0] != nx:
+                raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
+            if not np.isfinite(xs).all():
+                self.last_status = (Status.INVALID_INPUT,)
+                return self._fallback(0, k)
+            u, status = self._row(xs, k, 0)
+            self.last_status = (status,)
+            return u
+        if xs.ndim != 2 or xs.shape[1] != nx:
+            raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
+        out = np.empty((xs.shape[0], self.ocp.nu))
+        statuses = []
+        for b, row in enumerate(xs):
+            if not np.isfinite(row).all():
+                out[b], status = self._fallback(b, k), Status.INVALID_INPUT
+            else:
+                out[b], status = self._row(row, k, b)
+            statuses.append(status)
+        self.last_status = tuple(statuses)
+        return out
+
+
+class RecedingHorizonController(RowwiseController):
     """Receding-horizon feedback from any :class:`Solver`: re-solve from the measured state, apply the first control.
 
     One warm start is kept per row of a batch. When a solve fails (status not usable, or a
@@ -113,31 +155,19 @@ class RecedingHorizonController(Controller):
         self.last_solutions: list[Solution] = []
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
-        xs = np.asarray(x, dtype=float)
-        single = xs.ndim == 1
-        rows = xs.reshape(1, -1) if single else xs
-        out = np.empty((rows.shape[0], self.ocp.nu))
-        statuses = []
         self.last_solutions = []
-        for b, row in enumerate(rows):
-            if not np.isfinite(row).all():
-                out[b], status = self._fallback(b, k), Status.INVALID_INPUT
-                statuses.append(status)
-                continue
-            sol = self.solver._solve_one(row, int(k) % self.ocp.N, self._warm.get(b))
-            self.last_solutions.append(sol)
-            u0 = sol.u[0] if sol.u.shape[0] else safe_control(self.ocp)
-            if sol.status.success and np.isfinite(u0).all():
-                out[b] = u0
-                self._warm[b] = sol.warm_start
-                self._plans[b] = (int(k), sol.u)
-                statuses.append(sol.status)
-            else:
-                out[b] = self._fallback(b, k)
-                self._warm.pop(b, None)
-                statuses.append(Status.SAFE_FALLBACK)
-        self.last_status = tuple(statuses)
-        return out[0] if single else out
+        return super().__call__(x, k)
+
+    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
+        sol = self.solver._solve_one(x, k % self.ocp.N, self._warm.get(b))
+        self.last_solutions.append(sol)
+        u0 = sol.u[0] if sol.u.shape[0] else safe_control(self.ocp)
+        if sol.status.success and np.isfinite(u0).all():
+            self._warm[b] = sol.warm_start
+            self._plans[b] = (k, sol.u)
+            return np.array(u0, dtype=float), sol.status
+        self._warm.pop(b, None)
+        return self._fallback(b, k), Status.SAFE_FALLBACK
 
     def _fallback(self, b: int, k: int) -> np.ndarray:
         plan = self._plans.get(b)

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.errors import InvalidInputError, SolverOptionError
+from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.problem import OCP
-from ocp_toolbox.solver import Controller, Solution, Solver, check_options, safe_control
+from ocp_toolbox.solver import RowwiseController, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
 from solvers.osqp_mpc.condense import LinearQuadraticData, linear_quadratic_data
 
@@ -297,7 +297,7 @@ class CvxpyMPC(Solver):
         return CvxpyMPCController(self)
 
 
-class CvxpyMPCController(Controller):
+class CvxpyMPCController(RowwiseController):
     """Receding-horizon control on the compiled cvxpy problems (no plan pricing inside a call).
 
     A failed solve applies the next control of the row's last good plan, else the safe
@@ -326,22 +326,3 @@ class CvxpyMPCController(Controller):
         if plan is not None and 0 <= k - plan[0] < self.solver.horizon:
             return plan[1][k - plan[0]].copy()
         return safe_control(self.ocp)
-
-    def __call__(self, x: Any, k: int) -> np.ndarray:
-        """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
-        xs = np.asarray(x, dtype=float)
-        k = int(k)
-        single = xs.ndim == 1
-        rows = xs.reshape(1, -1) if single else xs
-        if rows.ndim != 2 or rows.shape[1] != self.ocp.nx:
-            raise InvalidInputError(f"x must have shape ({self.ocp.nx},) or (B, {self.ocp.nx}); got {xs.shape}.")
-        out = np.empty((rows.shape[0], self.ocp.nu))
-        statuses = []
-        for b, row in enumerate(rows):
-            if not np.isfinite(row).all():
-                out[b], status = self._fallback(b, k), Status.INVALID_INPUT
-            else:
-                out[b], status = self._row(row, k, b)
-            statuses.append(status)
-        self.last_status = tuple(statuses)
-        return out[0] if single else out

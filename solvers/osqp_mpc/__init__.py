@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.errors import InvalidInputError, SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.problem import OCP
-from ocp_toolbox.solver import Controller, Solution, Solver, check_options, safe_control
+from ocp_toolbox.solver import RowwiseController, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
 
 from .backends import QPBackend, QPResult, make_backend, qp_solver_names
@@ -357,7 +357,7 @@ class CondensedMPC(Solver):
         return CondensedMPCController(self)
 
 
-class CondensedMPCController(Controller):
+class CondensedMPCController(RowwiseController):
     """Receding-horizon control on the per-offset set-up QPs: update vectors, warm start, solve, apply ``u_0``.
 
     Each row of a batch keeps its previous plan, used as a shifted warm start and, when a
@@ -403,30 +403,8 @@ class CondensedMPCController(Controller):
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
         """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
-        xs = np.asarray(x, dtype=float)
-        k = int(k)
         self.last_stats = []
-        if xs.ndim == 1:
-            if xs.shape[0] != self._nx:
-                raise InvalidInputError(f"x must have shape ({self._nx},) or (B, {self._nx}); got {xs.shape}.")
-            if not np.isfinite(xs).all():
-                self.last_status = (Status.INVALID_INPUT,)
-                return self._fallback(0, k)
-            u, status = self._row(xs, k, 0)
-            self.last_status = (status,)
-            return u
-        if xs.ndim != 2 or xs.shape[1] != self._nx:
-            raise InvalidInputError(f"x must have shape ({self._nx},) or (B, {self._nx}); got {xs.shape}.")
-        out = np.empty((xs.shape[0], self._nu))
-        statuses = []
-        for b, row in enumerate(xs):
-            if not np.isfinite(row).all():
-                out[b], status = self._fallback(b, k), Status.INVALID_INPUT
-            else:
-                out[b], status = self._row(row, k, b)
-            statuses.append(status)
-        self.last_status = tuple(statuses)
-        return out
+        return super().__call__(x, k)
 
     def _fallback(self, b: int, k: int) -> np.ndarray:
         plan = self._plans.get(b)
