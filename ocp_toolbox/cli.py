@@ -16,9 +16,10 @@ def _cmd_solvers(args: argparse.Namespace) -> int:
 
     available = set(available_solvers())
     rows = []
-    for name in sorted(_targets()):
+    targets = _targets()  # reads the entry points once
+    for name in sorted(targets):
         try:
-            cls = _load(name, _targets()[name])
+            cls = _load(name, targets[name])
         except Exception as exc:  # a broken plug-in is shown, not fatal
             rows.append((name, "broken", str(exc)))
             continue
