@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import time
 import traceback
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -47,11 +46,11 @@ def _even_starts(ocp: Any, n: int = 64) -> np.ndarray:
 
 
 class _Experiments:
-    def __init__(self, retrain: bool, iterations: int | None, seed: int, log: Callable[[str], None]) -> None:
+    def __init__(self, retrain: bool, iterations: int | None, seed: int) -> None:
         from problems import lipm
 
         self.lipm = lipm
-        self.retrain, self.iterations, self.seed, self.log = retrain, iterations, seed, log
+        self.retrain, self.iterations, self.seed = retrain, iterations, seed
         self.here = set(available_solvers())
         self.figures: dict[str, Any] = {}
         self.claims: list[tuple[str, str, str, str]] = []
@@ -303,7 +302,7 @@ def reproduce(
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
-    ex = _Experiments(retrain, iterations, seed, print)
+    ex = _Experiments(retrain, iterations, seed)
     steps = [("Fig. 2", ex.fig2), ("Fig. 4", ex.fig4), ("Fig. 5", ex.fig5), ("Fig. 6", ex.fig6)]
     for label, step in tqdm(steps, desc="reproduce", unit="figure", disable=not progress):
         try:
