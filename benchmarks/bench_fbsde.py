@@ -198,7 +198,7 @@ def main() -> None:
         }
 
     print("\n(1)/(8) one-step start/end velocity map, noiseless, 64 starts over v0 +- 0.3 (x axis; y identical)")
-    for scenario in ("lipm-box0.075", "lipm-box0.15", "lipm-box0.075-paperloss"):
+    for scenario in ("lipm-box0.075", "lipm-box0.15", "lipm-box0.075-paperloss", "lipm-box0.075-zeroinit"):
         m = velocity_map(load(scenario, trained), _ocp(scenario))
         out.setdefault("velocity_map", {})[scenario] = m
         print(
@@ -206,6 +206,19 @@ def main() -> None:
             f"{m['fbsde_end_mean']:.4f} (opt {m['opt_end_mean']:.4f}, v0 {m['v0']:.4f})  mean cost "
             f"{m['fbsde_cost_mean']:.4f} (opt {m['opt_cost_mean']:.4f}, ratio {m['cost_ratio']:.4f})"
         )
+    for scenario in ("lipm-box0.075", "lipm-box0.15"):
+        # The Riccati start alone (the LQ feedback, clipped to the box): what training starts from.
+        ocp = _ocp(scenario)
+        X0 = start_states(ocp)
+        lq = ot.simulate(ocp, LQRSolver(ocp, mode="shrinking").controller(), X0, n_phases=1, noise_scale=0.0)
+        ev = ot.evaluate(ocp, lq)
+        v_end = lq.phase_end[:, 0, 2]
+        ref = out["velocity_map"][scenario]
+        print(
+            f"  {'clipped LQR, ' + scenario[5:]:26s} end std {v_end.std():.4f}  end mean {v_end.mean():.4f}  "
+            f"mean cost {ev['cost_mean']:.4f} (ratio {ev['cost_mean'] / ref['opt_cost_mean']:.4f})  [reference]"
+        )
+        out["velocity_map"][scenario]["clipped_lqr_cost_ratio"] = ev["cost_mean"] / ref["opt_cost_mean"]
 
     print("\n(2) walking: 100 rollouts x 40 phases, noise 0.1, from the nominal start")
     for scenario in ("lipm-box0.075", "lipm-box0.15"):
@@ -269,6 +282,7 @@ def main() -> None:
         ("lipm-box0.075", None),
         ("lipm-box0.15", None),
         ("lipm-box0.075-paperloss", "lipm-box0.075"),
+        ("lipm-box0.075-zeroinit", "lipm-box0.075"),
     ):
         ocp = _ocp(scenario)
         n = args.mpc_rollouts
@@ -290,6 +304,14 @@ def main() -> None:
             f"{m['cost_mean']:.3f}  ratio {ratio:.4f}"
         )
         out.setdefault("closed_loop", {})[scenario] = {"fbsde": ev["cost_mean"], "mpc": m["cost_mean"], "ratio": ratio}
+        if base is None:
+            lq = LQRSolver(ocp, mode="shrinking").controller()
+            ev_l = ot.evaluate(ocp, walking(ocp, lq, n, 40, 0.1, args.seed))
+            print(
+                f"  {'clipped LQR, ' + scenario[5:]:26s} cost {ev_l['cost_mean']:.3f}  ratio "
+                f"{ev_l['cost_mean'] / m['cost_mean']:.4f}  [reference: the Riccati start alone]"
+            )
+            out["closed_loop"][scenario]["clipped_lqr"] = ev_l["cost_mean"]
 
     print("\n(5) unconstrained LQ variant: V(x0) against the Riccati value (with the training-noise term), 32 starts")
     fb = load("lipm-unconstrained", trained)
@@ -304,33 +326,55 @@ def main() -> None:
     )
     out["value"] = {"max_rel_error": float(rel.max()), "mean_rel_error": float(rel.mean())}
 
-    print("\n(7) controller call time")
+    print("\n(7) controller call time (single state: consecutive calls along a noiseless walk, 40 phases)")
     fb = load("lipm-box0.075", trained)
     ocp = fb.ocp
-    ctrl = fb.controller()
-    x = ocp.initial_state.copy()
-    times = []
-    for k in range(35 * 40):
+
+    def single_times(ctrl: ot.Controller, phases: int = 40) -> np.ndarray:
+        x = ocp.initial_state.copy()
+        times = []
+        for k in range(ocp.N * phases):
+            t0 = time.perf_counter()
+            u = ctrl(x, k)
+            times.append(time.perf_counter() - t0)
+            x = np.asarray(ocp.step(x, u)).reshape(-1) if k % ocp.N != ocp.N - 1 else ocp.initial_state.copy()
+        return np.array(times) * 1e6
+
+    single: dict[str, Any] = {}
+    default_ctrl = fb.controller()
+    paths = [(f"default ({default_ctrl.single_path})", default_ctrl), ("numpy", fb.controller(backend="numpy"))]
+    for label, ctrl in paths:
+        t1 = single_times(ctrl)
+        single[label] = {"median_us": float(np.median(t1)), "p99_us": float(np.percentile(t1, 99))}
+        print(f"  batch 1, {label:20s} median {np.median(t1):7.2f} us, p99 {np.percentile(t1, 99):7.2f} us")
+    fun = fb.policy_function()
+    s0 = np.zeros(fun.size1_in(1))
+    ts = []
+    for k in range(200):
         t0 = time.perf_counter()
-        u = ctrl(x, k)
-        times.append(time.perf_counter() - t0)
-        x = np.asarray(ocp.step(x, u)).reshape(-1) if k % 35 != 34 else ocp.initial_state.copy()
-    t1 = np.array(times) * 1e6
+        fun(ocp.initial_state, s0, k % ocp.N, 0.0)
+        ts.append(time.perf_counter() - t0)
+    single["casadi_function_call"] = {"median_us": float(np.median(ts) * 1e6)}
+    print(f"  batch 1, CasADi Function called from Python: median {np.median(ts) * 1e6:.1f} us (for embedding/codegen)")
     X = np.tile(ocp.initial_state, (1024, 1)) + 0.01 * np.random.default_rng(0).standard_normal((1024, 4))
     res = {}
-    for backend in ("torch", "numpy"):
-        c = fb.controller(backend=backend)
+    threads = torch.get_num_threads()
+    variants = [("torch", "float64", threads), ("torch", "float32", threads), ("numpy", "float64", threads)]
+    if (os.cpu_count() or 1) > 1 and threads == 1:
+        variants += [("torch", "float64", 2), ("torch", "float32", 2)]
+    for backend, dtype, n_threads in variants:
+        torch.set_num_threads(n_threads)
+        c = fb.controller(backend=backend, batch_dtype=dtype)
         ts = []
         for k in range(35 * 4):
             t0 = time.perf_counter()
             c(X, k)
             ts.append(time.perf_counter() - t0)
-        res[backend] = float(np.median(ts) * 1e3)
-    print(
-        f"  batch 1 (fused numpy): median {np.median(t1):.2f} us, p99 {np.percentile(t1, 99):.2f} us  |  batch 1024: "
-        f"torch {res['torch']:.3f} ms, numpy {res['numpy']:.3f} ms (median)"
-    )
-    out["call_time"] = {"batch1_median_us": float(np.median(t1)), "batch1024_ms": res}
+        label = f"{backend} {dtype}, {n_threads} thread(s)" if backend == "torch" else "numpy float64"
+        res[label] = float(np.median(ts) * 1e3)
+    torch.set_num_threads(threads)
+    print("  batch 1024 (median of 140 calls): " + ";  ".join(f"{k} {v:.3f} ms" for k, v in res.items()))
+    out["call_time"] = {"batch1": single, "batch1024_ms": res}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)

@@ -11,37 +11,17 @@ is LQR around ``operating_point``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.problem import OCP, AffineModel
+from ocp_toolbox.riccati import LQApproximation, QuadraticForm
 from ocp_toolbox.solver import Controller, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
 
 __all__ = ["LQRSolver", "LQRController", "QuadraticForm"]
-
-
-@dataclass
-class QuadraticForm:
-    """``1/2 x^T P x + q^T x + r``."""
-
-    P: np.ndarray
-    q: np.ndarray
-    r: float
-
-    def __call__(self, x: np.ndarray) -> Any:
-        return 0.5 * np.einsum("...i,ij,...j->...", x, self.P, x) + x @ self.q + self.r
-
-    def __add__(self, other: QuadraticForm) -> QuadraticForm:
-        return QuadraticForm(self.P + other.P, self.q + other.q, self.r + other.r)
-
-    def compose(self, M: np.ndarray, m: np.ndarray) -> QuadraticForm:
-        """The form of ``y -> self(M y + m)``."""
-        Pm = self.P @ m
-        return QuadraticForm(M.T @ self.P @ M, M.T @ (Pm + self.q), self.r + 0.5 * m @ Pm + self.q @ m)
 
 
 _OPTIONS = {"mode": "receding", "operating_point": None}
@@ -83,22 +63,9 @@ class LQRSolver(Solver):
             raise SolverOptionError("lqr: operating_point must be a pair (x, u) of arrays.") from exc
         if u_op.shape != (ocp.nu,):
             raise SolverOptionError(f"lqr: operating_point u must have shape ({ocp.nu},); got {u_op.shape}.")
-        self.model: AffineModel = ocp.linearize(x_op, u_op)
-        self.reset_model = ocp.linearize_reset(x_op)
-        running, terminal = ocp.quadratic_expansion(x_op, u_op)
-        nx = ocp.nx
-        self._H = running.hessian * ocp.dt
-        self._h = np.array([np.array(running.linear(ocp.parameter(i))).reshape(-1) for i in range(ocp.N + 1)]) * ocp.dt
-        self._c = np.array([float(running.constant(ocp.parameter(i))) for i in range(ocp.N + 1)]) * ocp.dt
-        self._terminal = [
-            QuadraticForm(
-                terminal.hessian,
-                np.array(terminal.linear(ocp.parameter(i))).reshape(nx),
-                float(terminal.constant(ocp.parameter(i))),
-            )
-            for i in range(ocp.N + 1)
-        ]
-        self._gain_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, list[QuadraticForm]]] = {}
+        self.lq = LQApproximation(ocp, x_op, u_op, who=self.name)
+        self.model: AffineModel = self.lq.model
+        self.reset_model: AffineModel = self.lq.reset_model
 
     # ---------------------------------------------------------------- Riccati
     def backward_pass(self, start_sample: int, horizon: int) -> tuple[np.ndarray, np.ndarray, list[QuadraticForm]]:
@@ -111,49 +78,7 @@ class LQRSolver(Solver):
         values : list of QuadraticForm, length H + 1
             ``values[j]`` prices the state at step ``j`` (after any reset) to the horizon's end.
         """
-        key = (int(start_sample) % self.ocp.N, int(horizon))
-        if key in self._gain_cache:
-            return self._gain_cache[key]
-        ocp, A, B, c = self.ocp, self.model.A, self.model.B, self.model.c
-        S, s = self.reset_model.A, self.reset_model.c
-        nx, nu, N = ocp.nx, ocp.nu, ocp.N
-        layout = ocp.horizon_layout(*key)
-        H = key[1]
-        zero = QuadraticForm(np.zeros((nx, nx)), np.zeros(nx), 0.0)
-        V = zero if layout.ends_on_phase_end else self._terminal[layout.final_sample]
-        K = np.zeros((H, nu, nx))
-        kff = np.zeros((H, nu))
-        values: list[QuadraticForm] = [V]
-        Hxx, Hux, Huu = self._H[:nx, :nx], self._H[nx:, :nx], self._H[nx:, nx:]
-        for j in range(H - 1, -1, -1):
-            i = int(layout.sample[j])
-            if layout.phase_end[j]:
-                W = self._terminal[N] + (V.compose(S, s) if j < H - 1 else V)
-            else:
-                W = V
-            Pc = W.P @ c + W.q
-            Qxx = Hxx + A.T @ W.P @ A
-            Qux = Hux + B.T @ W.P @ A
-            Quu = Huu + B.T @ W.P @ B
-            qx = self._h[i, :nx] + A.T @ Pc
-            qu = self._h[i, nx:] + B.T @ Pc
-            r = self._c[i] + W.r + 0.5 * c @ W.P @ c + W.q @ c
-            try:
-                L = np.linalg.cholesky(0.5 * (Quu + Quu.T))
-            except np.linalg.LinAlgError as exc:
-                raise UnsupportedProblemError(
-                    "lqr: the control Hessian of the Riccati recursion is not positive definite; "
-                    "the problem needs a positive-definite control cost (add u^T R u with R > 0 to the running cost)."
-                ) from exc
-            sol = np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qux, qu])))
-            K[j], kff[j] = -sol[:, :nx], -sol[:, nx]
-            P = Qxx + Qux.T @ K[j]
-            V = QuadraticForm(0.5 * (P + P.T), qx + Qux.T @ kff[j], r + 0.5 * qu @ kff[j])
-            values.append(V)
-        values.reverse()
-        result = (K, kff, values)
-        self._gain_cache[key] = result
-        return result
+        return self.lq.backward_pass(start_sample, horizon)
 
     def value(self, x0: Any, start_sample: int = 0, noise_scale: float = 0.0) -> Any:
         """Optimal expected cost-to-go of the horizon from ``x0`` (``(nx,)`` or ``(B, nx)``).
@@ -162,19 +87,7 @@ class LQRSolver(Solver):
         ``dW ~ N(0, dt I)``, adds ``1/2 tr(W_j Sigma Sigma^T) dt noise_scale^2`` per step,
         where ``W_j`` is the Hessian of the cost-to-go after step ``j`` (exact for linear-quadratic problems).
         """
-        x0 = self.ocp.check_state(x0, batch=True)
-        _, _, values = self.backward_pass(start_sample, self.horizon)
-        total = values[0](x0)
-        if noise_scale:
-            layout = self.ocp.horizon_layout(start_sample, self.horizon)
-            cov = self.ocp.diffusion @ self.ocp.diffusion.T * self.ocp.dt * float(noise_scale) ** 2
-            S = self.reset_model.A
-            for j in range(self.horizon):
-                P_next = values[j + 1].P
-                if layout.phase_end[j]:
-                    P_next = self._terminal[self.ocp.N].P + (S.T @ P_next @ S if j < self.horizon - 1 else P_next)
-                total = total + 0.5 * np.trace(P_next @ cov)
-        return total
+        return self.lq.value(x0, start_sample, self.horizon, noise_scale)
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()

@@ -189,3 +189,112 @@ def test_train_cli_writes_checkpoint(tmp_path, capsys) -> None:
     fb = ot.make_solver("fbsde", lipm.walking_ocp(cop_limit=0.15), checkpoint=out)
     assert fb.training_info["seed"] == 1 and "--iterations 2" in fb.training_info["command"]
     assert train_cli(["--option", "loss=bad", "--iterations", "1", "--out", str(out)]) == 2
+
+
+def test_riccati_start_is_the_lqr_policy() -> None:
+    """With the LSTM head silenced, the Riccati-started skip is exactly the LQR feedback (no box here)."""
+    ocp = lipm.walking_ocp(cop_limit=float("inf"))
+    fb = FBSDESolver(ocp, lr=1e-12, value_fit_iterations=0)
+    assert fb.options["skip_init"] == "auto"
+    fb.train(seed=0, iterations=1, batch_size=8, progress=False)
+    with torch.no_grad():
+        fb.network.head.weight.zero_()
+        fb.network.head.bias.zero_()
+    from solvers.fbsde.export import compiled_policy
+
+    policy = fb.numpy_policy()  # fused from the current weights
+    compiled = compiled_policy(fb.numpy_policy())  # None without a C compiler
+    lqr = ot.make_solver("lqr", ocp, mode="shrinking").controller()
+    x = ocp.sample_initial_states(1, 4)[0]
+    for k in range(ocp.N):
+        if k == 0:
+            policy.start(x[None, :])
+        u = policy.step1(x, k).copy()
+        np.testing.assert_allclose(u, lqr(x, k), rtol=1e-9, atol=1e-9)
+        if compiled is not None:  # unbounded controls: the kernel's clip must pass them through
+            np.testing.assert_allclose(compiled.step1(x, k, k == 0), u, rtol=0, atol=1e-12)
+        x = np.asarray(ocp.step(x, u)).ravel()
+    zero = FBSDESolver(ocp, skip_init="zero", lr=1e-12, value_fit_iterations=0)
+    zero.train(seed=0, iterations=1, batch_size=8, progress=False)
+    assert np.abs(zero.network.skip_A.detach().numpy()).max() < 1e-9
+
+
+def test_riccati_start_refused_where_it_does_not_apply() -> None:
+    from problems.pendulum import swing_up_ocp
+
+    with pytest.raises(ot.UnsupportedProblemError, match="skip_init='zero'"):
+        FBSDESolver(swing_up_ocp(), skip_init="riccati")
+    with pytest.raises(ot.SolverOptionError, match="skip_init"):
+        FBSDESolver(lipm.walking_ocp(), skip_init="lqr")
+    FBSDESolver(swing_up_ocp()).train(seed=0, **TINY)  # "auto" falls back to the zero start
+
+
+def test_casadi_function_matches_the_numpy_path(trained: FBSDESolver, ocp: ot.OCP) -> None:
+    import casadi as ca
+
+    fun = trained.policy_function()
+    assert fun.name_in() == ["x", "s", "k", "restart"] and fun.name_out() == ["u", "s_next"]
+    policy = trained.numpy_policy()
+    x = ocp.sample_initial_states(1, 9)[0]
+    s = np.zeros(fun.size1_in(1))
+    for k in range(ocp.N + 5):
+        i = k % ocp.N
+        if i == 0:
+            policy.start(x[None, :])
+        u_np = policy.step1(x, i).copy()
+        u_ca, s = fun(x, s, i, float(i == 0))
+        np.testing.assert_allclose(np.asarray(u_ca).ravel(), u_np, rtol=0, atol=1e-12)
+        x = np.asarray(ocp.step(x, u_np)).ravel()
+        if i == ocp.N - 1:
+            x = np.asarray(ocp.reset(x)).ravel()
+    # Usable inside a CasADi graph: its Jacobian matches finite differences.
+    xs = ca.MX.sym("x", ocp.nx)
+    J = ca.Function("J", [xs], [ca.jacobian(fun(xs, np.zeros(fun.size1_in(1)), 3, 1.0)[0], xs)])
+    x0 = ocp.initial_state + 0.01
+    fd = np.column_stack(
+        [
+            (np.asarray(fun(x0 + e, 0, 3, 1.0)[0]) - np.asarray(fun(x0 - e, 0, 3, 1.0)[0])).ravel() / 2e-6
+            for e in 1e-6 * np.eye(ocp.nx)
+        ]
+    )
+    np.testing.assert_allclose(np.asarray(J(x0)), fd, rtol=1e-5, atol=1e-7)
+
+
+def test_compiled_path_and_fallback(trained: FBSDESolver, ocp: ot.OCP, monkeypatch, tmp_path) -> None:
+    import copy
+
+    from solvers.fbsde import export
+
+    if export.compiler() is None:
+        with pytest.raises(ot.SolverOptionError, match="backend='numpy'"):
+            trained.controller(backend="compiled")
+        assert trained.controller().single_path == "numpy"
+        return
+    ctrl, ref = trained.controller(), trained.controller(backend="numpy")
+    assert ctrl.single_path == "compiled" and ref.single_path == "numpy"
+    x = ocp.sample_initial_states(1, 11)[0]
+    for k in range(6):
+        np.testing.assert_allclose(ctrl(x, k), ref(x, k), rtol=0, atol=1e-12)
+    twin = copy.deepcopy(ctrl)  # simulate(batched=False) copies controllers: the copy needs its own buffers
+    a, b = ctrl(x, 6), twin(x, 6)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(ref(x, 6), a, rtol=0, atol=1e-12)
+    twin(x + 0.1, 7)
+    np.testing.assert_allclose(ctrl(x, 7), ref(x, 7), rtol=0, atol=1e-12)
+    # Without a compiler: "auto" keeps the numpy path, "compiled" says what to do.
+    fresh = FBSDESolver(ocp, checkpoint=trained.save(tmp_path / "policy.npz"))
+    monkeypatch.setattr(export, "compiler", lambda: None)
+    assert fresh.controller().single_path == "numpy"
+    with pytest.raises(ot.SolverOptionError, match="backend='numpy'"):
+        fresh.controller(backend="compiled")
+
+
+def test_float32_batch_path_agrees(trained: FBSDESolver, ocp: ot.OCP) -> None:
+    X = ocp.sample_initial_states(16, 3)
+    c64, c32 = trained.controller(backend="torch"), trained.controller(backend="torch", batch_dtype="float32")
+    for k in range(4):
+        u64, u32 = c64(X, k), c32(X, k)
+        assert u32.dtype == np.float64
+        np.testing.assert_allclose(u32, u64, rtol=0, atol=1e-5 * max(1.0, np.abs(u64).max()))
+    with pytest.raises(ot.SolverOptionError, match="batch_dtype"):
+        trained.controller(batch_dtype="float16")

@@ -13,25 +13,39 @@ reaches the exact one-phase optimum to a fraction of a percent where the seed pa
 literal loss (``loss="paper"``) does not; see ``benchmarks/bench_fbsde.py``.
 
 Default architecture ``head="affine"``: ``Vx_k = W h_k + c + s (A_k z_k + b_k)``, a
-per-sample affine skip on the normalised state beside the LSTM head (``A_k``, ``b_k``
-start at zero; ``head="lstm"`` is the paper-literal head). For a linear-quadratic problem
-the optimal ``Vx_k`` is affine in ``x_k`` (the Riccati gain), which an LSTM with tanh gates
-represents poorly: on the unconstrained LIPM the LSTM-only policy's expected noisy cost
-exceeded the Riccati value by about 0.05 per phase (noise cost 0.21 against 0.164, weak
-feedback), which is also the size of the closed-loop gap against MPC. With the skip at the
-scale of the terminal-cost gradient (``skip_scale="auto"``) the learned policy's expected
-cost is within 0.3-1.4% of the Riccati value at every tested start. With the CoP box
-that scaling destabilises training (box 0.075: mean one-phase cost 6.7x the optimum), so
-the default scale is 1 (``skip_scale=1``) and ``"auto"`` is used for the unconstrained
-scenario (and the box-0.15 ``v_min`` one, where it holds the constraint). Half of every
-batch (``near_fraction=0.5``) starts near the nominal state (offsets scaled by 0.2), which
-brought the box-0.075 one-phase cost from 1.049x to 1.001x the optimum.
+per-sample affine skip on the normalised state beside the LSTM head (``head="lstm"`` is the
+paper-literal head). For a linear-quadratic problem the optimal ``Vx_k`` is affine in
+``x_k`` (the Riccati gain), which an LSTM with tanh gates represents poorly.
+
+Default start ``skip_init="auto"``: where the problem is exactly linear-quadratic (affine
+dynamics and reset, quadratic costs, constant ``G``; the LIPM) the skip starts at the
+Riccati feedback of the unconstrained one-phase problem (:mod:`ocp_toolbox.riccati`), so
+training begins at the clipped LQ policy and the LSTM learns the corrections where the box
+or the state constraint binds; elsewhere (the pendulum) it starts at zero
+(``skip_init="zero"`` forces that). Measured on the CoP box +-0.075 (seed 0, 600
+iterations, ``python benchmarks/bench_fbsde.py``): from a zero start the closed-loop noisy
+cost was 1.52x that of ``osqp-mpc`` at horizon 60, because the learned near-nominal
+feedback gains stayed weak (the one-phase map from spread starts was within 0.1% of the
+optimum, but the small, noise-driven deviations are a small part of ``E[J]``); from the
+Riccati start it is at the MPC's cost. Larger skip scales (``skip_scale``) also
+strengthened the gains (ratio 1.13 at scale 30) but made training unstable where the box
+saturates (one-phase cost 1.54x the optimum at scale 30 with ``near_fraction=0.8``).
+Half of every batch (``near_fraction=0.5``) starts near the nominal state (offsets scaled by 0.2).
 
 After the policy phase a value fit (``value_fit_iterations``) freezes the policy and
 regresses ``V(x0)`` on ``J - sum_k Vx_k^T s Sigma dW_k`` (minimising ``E|y_N - g(x_N)|^2``
 over ``V`` alone, i.e. ``V(x0) = E[J | x0]``), with the output re-scaled to the targets and
-the last layer finished by least squares: on the unconstrained problem this took the
-largest ``V(x0)`` error against the Riccati value (noise term included) from 54% to about 2%.
+the last layer and the value network's quadratic skip (``z0^T Q z0 + q^T z0``) finished by
+least squares. On the unconstrained problem the largest ``V(x0)`` error against the Riccati
+value (noise term included, 32 starts) was 2.8% with the two tanh layers alone (4x the
+samples did not help: the fit, not the noise, limited it) and 1.1% with the quadratic skip.
+
+Controller paths (``fb.controller(backend=...)``): for one state, the policy step written
+as a CasADi ``Function`` (``fb.policy_function()``, usable inside other CasADi graphs and
+for code generation) compiled to C once and called through ``ctypes``
+(:mod:`solvers.fbsde.export`), or a fused numpy evaluation where no C compiler is found;
+for batches, a fused torch evaluation (float64, or float32 with ``batch_dtype``). Every path
+gives the numbers of the network as trained to float64 rounding (float32: about 1e-6).
 
 >>> import ocp_toolbox as ot
 >>> from problems import lipm

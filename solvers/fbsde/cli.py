@@ -18,6 +18,7 @@ import argparse
 import ast
 import importlib
 import json
+import os
 import shlex
 import sys
 from collections.abc import Sequence
@@ -36,15 +37,12 @@ SCENARIOS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     "lipm-box0.075": ("lipm", {}, {}),
     "lipm-box0.15": ("lipm", {"cop_limit": 0.15}, {}),
     "lipm-box0.075-vmin1": ("lipm", {"v_min": 1.0}, {"constraint_margin": 0.03}),
-    "lipm-box0.15-vmin1": (
-        "lipm",
-        {"cop_limit": 0.15, "v_min": 1.0},
-        {"constraint_margin": 0.05, "skip_scale": "auto"},
-    ),
-    "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {"skip_scale": "auto"}),
+    "lipm-box0.15-vmin1": ("lipm", {"cop_limit": 0.15, "v_min": 1.0}, {"constraint_margin": 0.07}),
+    "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {}),
     "lipm-box0.075-paperloss": ("lipm", {}, {"loss": "paper"}),
+    "lipm-box0.075-zeroinit": ("lipm", {}, {"skip_init": "zero"}),
 }
-_NOT_DEFAULT = {"lipm-box0.075-paperloss"}
+_NOT_DEFAULT = {"lipm-box0.075-paperloss", "lipm-box0.075-zeroinit"}
 
 
 def _literal(text: str) -> Any:
@@ -117,13 +115,23 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
 
 
 def _record(entry: dict[str, Any], directory: Path) -> None:
+    """Add or replace ``entry`` in ``directory/index.json``, under a lock and written atomically."""
     index_path = directory / "index.json"
-    index = {"checkpoints": []}
-    if index_path.is_file():
-        index = json.loads(index_path.read_text())
-    index["checkpoints"] = [e for e in index["checkpoints"] if e["scenario"] != entry["scenario"]] + [entry]
-    index["checkpoints"].sort(key=lambda e: e["scenario"])
-    index_path.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
+    with open(directory / ".index.lock", "w") as lock:
+        try:  # concurrent --ship runs must not lose each other's entries
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:  # pragma: no cover - not POSIX
+            pass
+        index = {"checkpoints": []}
+        if index_path.is_file():
+            index = json.loads(index_path.read_text())
+        index["checkpoints"] = [e for e in index["checkpoints"] if e["scenario"] != entry["scenario"]] + [entry]
+        index["checkpoints"].sort(key=lambda e: e["scenario"])
+        tmp = index_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, index_path)
 
 
 def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train fbsde") -> int:

@@ -34,7 +34,7 @@ from ocp_toolbox.problem import OCP
 from .model import TorchProblem
 from .network import FBSDENetwork
 
-__all__ = ["Rollout", "rollout", "train_network", "calibrate", "fit_value"]
+__all__ = ["Rollout", "rollout", "train_network", "calibrate", "fit_value", "riccati_skip"]
 
 
 @dataclass
@@ -175,6 +175,26 @@ def calibrate(
             net.vx_scale.copy_(vs)
     elif net.head_kind == "affine":
         net.vx_scale.fill_(float(skip_scale))
+
+
+def riccati_skip(net: FBSDENetwork, K: np.ndarray, kff: np.ndarray, M: np.ndarray) -> None:
+    """Start the affine skip at the linear-quadratic solution: unclipped ``u_k = K_k x + k_k``.
+
+    With the constant control map ``u = M Vx`` (``M = -1/2 R^{-1} G^T``) the skip is set to
+    the least-norm value gradient giving the Riccati control, ``Vx_k = M^+ (K_k x + k_k)``,
+    in the network's normalised coordinates (call after :func:`calibrate`). The LSTM head
+    then starts as a small correction, which training shapes where the box or the
+    constraints bind.
+    """
+    Mp = np.linalg.pinv(np.asarray(M, dtype=float))  # (nx, nu)
+    mean = net.x_mean.detach().cpu().numpy().astype(float)
+    scale = net.x_scale.detach().cpu().numpy().astype(float)
+    vs = net.vx_scale.detach().cpu().numpy().astype(float)
+    A = np.einsum("in,knj->kij", Mp, K) * scale[None, None, :] / vs[None, :, None]
+    b = (np.einsum("in,knj,j->ki", Mp, K, mean) + kff @ Mp.T) / vs[None, :]
+    with torch.no_grad():
+        net.skip_A.copy_(torch.as_tensor(A, dtype=net.skip_A.dtype, device=net.skip_A.device))
+        net.skip_b.copy_(torch.as_tensor(b, dtype=net.skip_b.dtype, device=net.skip_b.device))
 
 
 def _lr_factor(it: int, iterations: int, schedule: str, min_factor: float) -> float:
@@ -330,7 +350,7 @@ def fit_value(
     mean zero and serves as a control variate that removes most of the noise's variance).
     ``value_fit_samples`` noisy rollouts from sampled starts are simulated once (no
     gradients); the value output is re-scaled to the targets' mean and spread, its last
-    layer restarted at zero, and the value network trained by Adam (``value_fit_lr``,
+    layer and quadratic skip restarted at zero, and the value network trained by Adam (``value_fit_lr``,
     cosine decay, minibatches of ``batch_size``) for ``value_fit_iterations`` steps.
 
     Returns
@@ -374,6 +394,8 @@ def fit_value(
         net.value_scale.fill_(max(float(T.std()), 1e-6))
         net.value3.weight.zero_()
         net.value3.bias.zero_()
+        net.value_quad.zero_()
+        net.value_lin.zero_()
     iters = int(opts["value_fit_iterations"])
     lr = float(opts["value_fit_lr"])
     optim = torch.optim.Adam(params, lr=lr)
@@ -388,15 +410,23 @@ def fit_value(
         optim.step()
     with torch.no_grad():
         if opts.get("_lstsq", True):
-            # The last layer is linear in the features: finish with its least-squares fit.
+            # V is linear in its last layer and its quadratic skip: finish with their least-squares fit.
             z = net.normalise(X)
             a = torch.tanh(net.value2(torch.tanh(net.value1(z))))
-            F = torch.cat([a, torch.ones_like(a[:, :1])], 1)
+            iu = torch.triu_indices(z.shape[1], z.shape[1], device=z.device)
+            monomials = z[:, iu[0]] * z[:, iu[1]]
+            F = torch.cat([a, monomials, z, torch.ones_like(a[:, :1])], 1)
             rhs = ((T - net.value_offset) / net.value_scale).unsqueeze(1)
-            # A small ridge keeps it well posed (and deterministic) when there are few samples.
+            # A small ridge keeps it well posed (and deterministic) when there are few samples
+            # or constant inputs (states without spread).
             gram = F.T @ F + 1e-6 * F.shape[0] * torch.eye(F.shape[1], dtype=F.dtype, device=F.device)
             sol = torch.linalg.solve(gram, F.T @ rhs).squeeze(1)
-            net.value3.weight.copy_(sol[:-1].unsqueeze(0))
+            Hv, nq, nx = a.shape[1], monomials.shape[1], z.shape[1]
+            net.value3.weight.copy_(sol[:Hv].unsqueeze(0))
+            quad = torch.zeros(nx, nx, dtype=sol.dtype, device=sol.device)
+            quad[iu[0], iu[1]] = sol[Hv : Hv + nq]
+            net.value_quad.copy_(quad)
+            net.value_lin.copy_(sol[Hv + nq : Hv + nq + nx])
             net.value3.bias.copy_(sol[-1:])
         rmse = float(((net.value(X) - T) ** 2).mean().sqrt())
     return {"value_fit_rmse": rmse, "value_fit_target_std": float(T.std()), "value_fit_time": time.perf_counter() - t0}

@@ -14,6 +14,9 @@ The skip's output is multiplied by a per-component scale ``vx_scale`` (a buffer 
 calibration from the terminal-cost gradient), so that its parameters work in units of
 order one. ``head="lstm"`` is the paper-literal linear head on ``h_k`` alone (unscaled).
 
+``V(x0)`` is two tanh layers plus a quadratic skip ``z0^T Q z0 + q^T z0`` on the normalised
+initial state (``value_quad``, ``value_lin``, starting at zero).
+
 The cell is written out (one fused matrix product over ``[z, tau, h]``, gate order
 ``i, f, o, g``) rather than taken from ``torch.nn.LSTMCell`` so that the numpy fast path of
 the controller evaluates exactly the same arithmetic.
@@ -56,6 +59,8 @@ def PARAMETER_SHAPES(  # noqa: N802
         "value2.bias": (Hv,),
         "value3.weight": (1, Hv),
         "value3.bias": (1,),
+        "value_quad": (nx, nx),
+        "value_lin": (nx,),
     }
     if head == "affine":
         shapes["skip_A"] = (N, nx, nx)
@@ -110,6 +115,10 @@ class FBSDENetwork(nn.Module):
         self.value1 = nn.Linear(nx, value_hidden)
         self.value2 = nn.Linear(value_hidden, value_hidden)
         self.value3 = nn.Linear(value_hidden, 1)
+        # Quadratic skip of V(x0) (z^T Q z + q^T z, starting at zero): the value of a
+        # linear-quadratic problem is quadratic, which two tanh layers fit only to a few percent.
+        self.value_quad = nn.Parameter(torch.zeros(nx, nx))
+        self.value_lin = nn.Parameter(torch.zeros(nx))
 
     # ------------------------------------------------------------------ pieces
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
@@ -125,7 +134,8 @@ class FBSDENetwork(nn.Module):
         z = self.normalise(x0)
         a = torch.tanh(self.value1(z))
         a = torch.tanh(self.value2(a))
-        return self.value3(a).squeeze(-1) * self.value_scale + self.value_offset
+        quad = ((z @ self.value_quad) * z).sum(-1) + z @ self.value_lin
+        return (self.value3(a).squeeze(-1) + quad) * self.value_scale + self.value_offset
 
     def initial_hidden(self, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``H0(x0) = (h, c)``: ``h = tanh(W z0 + b)[:H]``, ``c = (W z0 + b)[H:]``."""
@@ -163,6 +173,8 @@ class FBSDENetwork(nn.Module):
         for key, value in ref.items():
             if key == "vx_scale" and key not in arrays:  # checkpoints from before the buffer: unscaled
                 arrays = {**arrays, key: np.ones(tuple(value.shape))}
+            if key in ("value_quad", "value_lin") and key not in arrays:  # from before the quadratic skip
+                arrays = {**arrays, key: np.zeros(tuple(value.shape))}
             arr = np.asarray(arrays[key])
             if tuple(arr.shape) != tuple(value.shape):
                 raise ValueError(f"array {key!r} has shape {arr.shape}; expected {tuple(value.shape)}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -15,14 +16,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from ocp_toolbox.errors import CheckpointError, SolverOptionError
+from ocp_toolbox.errors import CheckpointError, SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.problem import OCP
+from ocp_toolbox.riccati import LQApproximation
 from ocp_toolbox.solver import Solution, Solver, check_options
 from ocp_toolbox.status import Status
 
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .controller import FBSDEController, NumpyPolicy
-from .learner import calibrate, fit_value, train_network
+from .learner import calibrate, fit_value, riccati_skip, train_network
 from .model import TorchProblem, check_fbsde_problem, control_map
 from .network import HEADS, FBSDENetwork
 
@@ -39,6 +41,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "value_hidden": 32,
     "head": "affine",  # "affine": Vx_k = W h_k + c + s * (A_k z_k + b_k) (per-sample skip); "lstm": paper's W h_k + c
     "skip_scale": 1.0,  # s, the affine skip's output scale: a number, or "auto" (RMS terminal-cost gradient)
+    "skip_init": "auto",  # "riccati": skip starts at the LQ (Riccati) feedback; "zero"; "auto": riccati where exact
     # loss
     "loss": "cost",  # "cost": E[J] + value_weight E|y_N - g|^2 ; "paper": the seed paper's loss
     "value_weight": 0.1,
@@ -77,6 +80,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "evaluation": "auto",  # "auto": matrix forms where the OCP has the structure; "bridge": always the bridge
 }
 _LOSSES = ("cost", "paper")
+_SKIP_INITS = ("auto", "riccati", "zero")
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
@@ -102,6 +106,8 @@ def _validate(opts: dict[str, Any]) -> dict[str, Any]:
     sk = opts["skip_scale"]
     if sk != "auto" and (isinstance(sk, bool) or not isinstance(sk, (int, float)) or not sk > 0 or sk == math.inf):
         raise SolverOptionError(f"fbsde: skip_scale must be 'auto' or a positive number; got {sk!r}.")
+    if opts["skip_init"] not in _SKIP_INITS:
+        raise SolverOptionError(f"fbsde: skip_init must be one of {', '.join(_SKIP_INITS)}; got {opts['skip_init']!r}.")
     if opts["evaluation"] not in ("auto", "bridge"):
         raise SolverOptionError(f"fbsde: evaluation must be 'auto' or 'bridge'; got {opts['evaluation']!r}.")
     ints = ("hidden", "value_hidden", "iterations", "batch_size", "penalty_every", "log_every", "value_fit_samples")
@@ -271,8 +277,11 @@ class FBSDESolver(Solver):
                 ) from exc
             self.trained = bool(self.training_info.get("iterations", 1))
         self._M_fun, self._M_constant = control_map(ocp)
+        if self.options["skip_init"] == "riccati" and not self.trained:
+            self._riccati_gains(self.options)  # refuse an impossible Riccati start now, not at train()
         self._policy_cache: NumpyPolicy | None = None
         self._torch_cache: dict[Any, tuple[FBSDENetwork, TorchProblem]] = {}
+        self._compiled_cache: tuple[Any, str | None] | None = None
 
     check_problem = staticmethod(check_fbsde_problem)  # type: ignore[assignment]
 
@@ -350,6 +359,9 @@ class FBSDESolver(Solver):
                     np.random.default_rng(seed + 1),
                     opts["skip_scale"],
                 )
+                gains = self._riccati_gains(opts)
+                if gains is not None:
+                    riccati_skip(net, *gains)
             history = train_network(
                 net,
                 self.ocp,
@@ -370,6 +382,7 @@ class FBSDESolver(Solver):
         self.network = net.to(device="cpu", dtype=torch.float64)
         self._policy_cache = None
         self._torch_cache = {}
+        self._compiled_cache = None
         previous = int(self.training_info.get("iterations", 0)) if self.trained else 0
         self.trained = True
         self.history = history
@@ -386,6 +399,35 @@ class FBSDESolver(Solver):
             **fit,
         }
         return history
+
+    def _riccati_gains(self, opts: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(K, k, M)`` for :func:`riccati_skip`, or ``None`` where the skip starts at zero.
+
+        ``skip_init="riccati"`` needs the affine head, a constant control map and an exactly
+        linear-quadratic problem (affine dynamics and reset, quadratic costs), and says which
+        condition fails; ``"auto"`` uses the Riccati start exactly where those hold.
+        """
+        mode = opts["skip_init"]
+        if mode == "zero" or (mode == "auto" and opts["head"] != "affine"):
+            return None
+        try:
+            if opts["head"] != "affine":
+                raise UnsupportedProblemError("it needs head='affine' (the paper's head has no skip)")
+            if not self._M_constant:
+                raise UnsupportedProblemError("it needs a constant control matrix G (the control map depends on x)")
+            if not self.ocp.is_linear():
+                raise UnsupportedProblemError("it needs affine dynamics and reset")
+            self.ocp.quadratic_running_cost(self.name)
+            self.ocp.quadratic_terminal_cost(self.name)
+            K, kff, _ = LQApproximation(self.ocp, who=self.name).backward_pass(0, self.ocp.N)
+        except UnsupportedProblemError as exc:
+            if mode == "auto":
+                return None
+            raise UnsupportedProblemError(
+                f"fbsde: skip_init='riccati' cannot be used on this problem: {exc}. Use skip_init='zero'."
+            ) from exc
+        M = np.array(self._M_fun(np.zeros(self.ocp.nx)), dtype=float).reshape(self.ocp.nu, self.ocp.nx)
+        return K, kff, M
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Any, **extra: Any) -> Path:
@@ -424,6 +466,41 @@ class FBSDESolver(Solver):
             np.asarray(self.ocp.u_ub, dtype=float),
         )
 
+    def policy_function(self, name: str = "fbsde_policy") -> Any:
+        """The policy step as a CasADi ``Function`` ``(x, s, k, restart) -> (u, s_next)``.
+
+        ``s = [h; c]`` is the LSTM state (``2 * hidden``), ``k`` the sample within the phase,
+        and a non-zero ``restart`` re-initialises the state from ``x`` first (phase start).
+        Same numbers as the controller's other paths; usable inside other CasADi graphs and
+        for code generation (see :mod:`solvers.fbsde.export`).
+        """
+        from .export import policy_function
+
+        return policy_function(self.numpy_policy(), name)
+
+    def compiled_policy(self, required: bool = False) -> Any:
+        """The policy compiled to C through CasADi's code generator (cached per weights), or ``None``.
+
+        ``None`` where no C compiler is found or the build fails, unless ``required``, in
+        which case that raises :class:`~ocp_toolbox.errors.SolverOptionError` saying why.
+        """
+        from .export import compiled_policy
+
+        if self._compiled_cache is None:
+            try:
+                built = compiled_policy(self.numpy_policy())
+                self._compiled_cache = (built, None if built is not None else "no C compiler found (set $CC)")
+            except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+                self._compiled_cache = (None, str(exc))
+        built, why = self._compiled_cache
+        if built is None:
+            if required:
+                raise SolverOptionError(
+                    f"fbsde: the compiled controller path is unavailable ({why}); use backend='numpy'."
+                )
+            return None
+        return built.clone()
+
     def torch_policy(self, device: Any = "cpu") -> tuple[FBSDENetwork, TorchProblem]:
         """The network and the torch view of the problem on ``device`` (float64), for batched evaluation."""
         key = str(device)
@@ -440,17 +517,23 @@ class FBSDESolver(Solver):
             v = self.network.value(torch.as_tensor(np.atleast_2d(x), dtype=torch.float64)).numpy()
         return float(v[0]) if x.ndim == 1 else v
 
-    def controller(self, backend: str = "auto", device: str | None = None) -> FBSDEController:
+    def controller(
+        self, backend: str = "auto", device: str | None = None, batch_dtype: str = "float64"
+    ) -> FBSDEController:
         """Stateful feedback policy (hidden state re-initialised at each phase start).
 
         Parameters
         ----------
-        backend : {"auto", "numpy", "torch"}
-            ``auto``: fused numpy for one state, torch for batches.
+        backend : {"auto", "compiled", "numpy", "torch"}
+            ``auto``: the policy compiled to C for one state (fused numpy where no C compiler
+            is found), torch for batches. See :class:`~solvers.fbsde.controller.FBSDEController`.
         device : str, optional
             Device of the torch path.
+        batch_dtype : {"float64", "float32"}
+            Arithmetic of the batched torch path. ``float32`` is about twice as fast on CPU
+            and agrees with the float64 paths to about 1e-6 (relative to the control's scale).
         """
-        return FBSDEController(self, backend=backend, device=device)
+        return FBSDEController(self, backend=backend, device=device, batch_dtype=batch_dtype)
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         """Open-loop plan: the noiseless rollout of the policy from ``x0`` over the horizon."""
