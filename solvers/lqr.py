@@ -69,23 +69,16 @@ class LQRSolver(Solver):
 
     # ---------------------------------------------------------------- Riccati
     def backward_pass(self, start_sample: int, horizon: int) -> tuple[np.ndarray, np.ndarray, list[QuadraticForm]]:
-        """Gains ``u_j = K[j] x_j + k[j]`` and value forms ``V_j`` of the ``horizon``-step problem.
+        """Gains ``u_j = K[j] x_j + k[j]`` and value forms of the ``horizon``-step problem.
 
-        Returns
-        -------
-        K : ndarray, shape (H, nu, nx)
-        k : ndarray, shape (H, nu)
-        values : list of QuadraticForm, length H + 1
-            ``values[j]`` prices the state at step ``j`` (after any reset) to the horizon's end.
+        See :meth:`ocp_toolbox.riccati.LQApproximation.backward_pass`.
         """
         return self.lq.backward_pass(start_sample, horizon)
 
     def value(self, x0: Any, start_sample: int = 0, noise_scale: float = 0.0) -> Any:
         """Optimal expected cost-to-go of the horizon from ``x0`` (``(nx,)`` or ``(B, nx)``).
 
-        With ``noise_scale > 0`` the discrete noise ``Sigma * noise_scale * dW``,
-        ``dW ~ N(0, dt I)``, adds ``1/2 tr(W_j Sigma Sigma^T) dt noise_scale^2`` per step,
-        where ``W_j`` is the Hessian of the cost-to-go after step ``j`` (exact for linear-quadratic problems).
+        See :meth:`ocp_toolbox.riccati.LQApproximation.value` (noise term included for ``noise_scale > 0``).
         """
         return self.lq.value(x0, start_sample, self.horizon, noise_scale)
 

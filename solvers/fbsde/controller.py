@@ -23,6 +23,8 @@ import torch
 from ocp_toolbox.solver import Controller, safe_control
 from ocp_toolbox.status import Status
 
+from .model import TORCH_DTYPES
+
 if TYPE_CHECKING:  # pragma: no cover
     from .solver import FBSDESolver
 
@@ -381,10 +383,9 @@ class FBSDEController(Controller):
             raise SolverOptionError(
                 f"fbsde: controller backend must be one of {', '.join(_BACKENDS)}; got {backend!r}."
             )
-        dtypes = {"float64": torch.float64, "float32": torch.float32}
-        if batch_dtype not in dtypes:
+        if batch_dtype not in TORCH_DTYPES:
             raise SolverOptionError(f"fbsde: batch_dtype must be 'float64' or 'float32'; got {batch_dtype!r}.")
-        self._batch_dtype = dtypes[batch_dtype]
+        self._batch_dtype = TORCH_DTYPES[batch_dtype]
         self.solver = solver
         self.ocp = solver.ocp
         self.N = self.ocp.N

@@ -41,14 +41,33 @@ def _same_for_all_samples(a: np.ndarray) -> bool:
     return bool(np.array_equal(a, np.broadcast_to(a[:1], a.shape)))
 
 
-def _check_sample_structure(policy: Any, gate: np.ndarray, out: np.ndarray, tau_row: np.ndarray) -> None:
-    """Both exports rely on the samples differing only in the gates' time row and the head's affine skip."""
+def _sample_arrays(policy: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The fused per-sample arrays split into what the samples share and what they do not.
+
+    Both exports rely on the samples differing only in the gates' constant row (the phase
+    time, linear in ``k``) and in the head's ``[x; 1]`` rows (the per-sample affine skip).
+
+    Returns
+    -------
+    gate0 : ndarray, shape (nv, 4H)
+        The gate matrix of sample 0 (gates in the order f, i, o, g).
+    tau_row : ndarray, shape (4H,)
+        Change of the constant row per sample: ``gate[k] = gate0`` plus ``k * tau_row`` in that row.
+    head_h : ndarray, shape (H, nout)
+        The head's rows on ``h``, shared by every sample.
+    skip : ndarray, shape (N, nx + 1, nout)
+        The head's rows on ``[x; 1]``, per sample.
+    """
     nx = policy.nx
+    gate = np.stack(policy.W)  # (N, nv, 4H)
+    out = np.stack(policy.Wout)  # (N, nv, nout)
+    tau_row = gate[1, nx] - gate[0, nx] if policy.N > 1 else np.zeros(gate.shape[2])
     time_row_linear = np.allclose(np.diff(gate[:, nx], axis=0), tau_row, rtol=1e-12, atol=1e-12)
     if not (_same_for_all_samples(np.delete(gate, nx, axis=1)) and time_row_linear):
         raise ValueError("the fused gate matrices vary between samples beyond the time row")
     if not _same_for_all_samples(out[:, nx + 1 :]):
         raise ValueError("the fused head matrices vary between samples beyond the affine skip")
+    return gate[0], tau_row, out[0, nx + 1 :], out[:, : nx + 1]
 
 
 def policy_function(policy: Any, name: str = "fbsde_policy") -> ca.Function:
@@ -69,27 +88,21 @@ def policy_function(policy: Any, name: str = "fbsde_policy") -> ca.Function:
     a0 = ca.mtimes(ca.DM(policy.init_W.T), x) + ca.DM(policy.init_b)
     h = ca.if_else(restart, ca.tanh(a0[:H]), s[:H])
     c = ca.if_else(restart, a0[H:], s[H:])
-    # gate[k] differs between samples only in the constant row (phase time): split it off.
-    gate = np.stack(policy.W)  # (N, nv, 4H), gates in the order f, i, o, g
-    tau_row = gate[1, nx] - gate[0, nx] if N > 1 else np.zeros(4 * H)
-    base = gate[0].copy()
-    out = np.stack(policy.Wout)  # (N, nv, nout)
-    _check_sample_structure(policy, gate, out, tau_row)
+    gate0, tau_row, head_h, skip = _sample_arrays(policy)
     kk = ca.fmod(k, N)
     v = ca.vertcat(x, 1.0, h)
-    pre = ca.mtimes(ca.DM(base.T), v) + kk * ca.DM(tau_row)
+    pre = ca.mtimes(ca.DM(gate0.T), v) + kk * ca.DM(tau_row)
     sig = 1.0 / (1.0 + ca.exp(-pre[: 3 * H]))
     f, i, o = sig[:H], sig[H : 2 * H], sig[2 * H : 3 * H]
     g = ca.tanh(pre[3 * H :])
     c_next = f * c + i * g
     h_next = o * ca.tanh(c_next)
-    # out[k] differs between samples only in its [x; 1] rows (the per-sample affine skip): the
-    # LSTM rows are shared, and a one-hot of k picks sample k's skip among all of them.
-    nout = out.shape[2]
+    # Every sample's skip at once; a one-hot of k picks sample k's.
+    nout = skip.shape[2]
     xs1 = ca.vertcat(x, 1.0)
-    skips = ca.reshape(ca.mtimes(ca.DM(out[:, : nx + 1].transpose(0, 2, 1).reshape(N * nout, nx + 1)), xs1), nout, N)
+    skips = ca.reshape(ca.mtimes(ca.DM(skip.transpose(0, 2, 1).reshape(N * nout, nx + 1)), xs1), nout, N)
     onehot = ca.DM(np.arange(N, dtype=float)) == kk
-    u = ca.mtimes(ca.DM(out[0, nx + 1 :].T), h_next) + ca.mtimes(skips, onehot)
+    u = ca.mtimes(ca.DM(head_h.T), h_next) + ca.mtimes(skips, onehot)
     if policy.M_fun is not None:
         u = ca.mtimes(policy.M_fun(x), u)
     if policy.bounded:
@@ -184,12 +197,8 @@ def kernel_source(nx: int, H: int, N: int, nout: int) -> str:
 
 def kernel_weights(policy: Any) -> np.ndarray:
     """The policy's fused arrays packed in the kernel's layout (one contiguous float64 vector)."""
-    nx = policy.nx
-    gate = np.stack(policy.W)  # (N, nv, 4H)
-    out = np.stack(policy.Wout)  # (N, nv, nout)
-    tau_row = gate[1, nx] - gate[0, nx] if policy.N > 1 else np.zeros(gate.shape[2])
-    _check_sample_structure(policy, gate, out, tau_row)
-    parts = [policy.init_W, policy.init_b, gate[0], tau_row, out[0, nx + 1 :], out[:, : nx + 1], policy.lb, policy.ub]
+    gate0, tau_row, head_h, skip = _sample_arrays(policy)
+    parts = [policy.init_W, policy.init_b, gate0, tau_row, head_h, skip, policy.lb, policy.ub]
     return np.ascontiguousarray(np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts]))
 
 
@@ -296,6 +305,5 @@ def compiled_policy(policy: Any) -> CompiledPolicy | None:
     if cc is None or policy.M_fun is not None:
         return None
     weights = kernel_weights(policy)
-    nout = np.stack(policy.Wout).shape[2]
-    library = _build(kernel_source(policy.nx, policy.H, policy.N, nout), cc)
+    library = _build(kernel_source(policy.nx, policy.H, policy.N, policy.nout), cc)
     return CompiledPolicy(weights, library, policy.nx, policy.H, policy.nu)

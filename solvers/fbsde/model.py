@@ -20,7 +20,10 @@ from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.torch_bridge import to_torch
 
-__all__ = ["TorchProblem", "check_fbsde_problem", "control_map"]
+__all__ = ["TorchProblem", "check_fbsde_problem", "control_map", "TORCH_DTYPES"]
+
+#: The float types the backend trains and evaluates in, by option name.
+TORCH_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 _WHO = "fbsde"
 

@@ -25,7 +25,7 @@ from ocp_toolbox.status import Status
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .controller import FBSDEController, NumpyPolicy
 from .learner import calibrate, fit_value, riccati_skip, train_network
-from .model import TorchProblem, check_fbsde_problem, control_map
+from .model import TORCH_DTYPES, TorchProblem, check_fbsde_problem, control_map
 from .network import HEADS, FBSDENetwork
 
 _ARCHITECTURE = ("hidden", "value_hidden", "head")
@@ -81,17 +81,18 @@ DEFAULT_OPTIONS: dict[str, Any] = {
 }
 _LOSSES = ("cost", "paper")
 _SKIP_INITS = ("auto", "riccati", "zero")
-_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
 def _dtype_name(dtype: Any) -> str:
     if isinstance(dtype, torch.dtype):
-        for name, value in _DTYPES.items():
+        for name, value in TORCH_DTYPES.items():
             if value == dtype:
                 return name
-    if isinstance(dtype, str) and dtype.replace("torch.", "") in _DTYPES:
+    if isinstance(dtype, str) and dtype.replace("torch.", "") in TORCH_DTYPES:
         return dtype.replace("torch.", "")
-    raise SolverOptionError(f"fbsde: dtype must be one of {', '.join(_DTYPES)} (or the torch dtypes); got {dtype!r}.")
+    raise SolverOptionError(
+        f"fbsde: dtype must be one of {', '.join(TORCH_DTYPES)} (or the torch dtypes); got {dtype!r}."
+    )
 
 
 def _validate(opts: dict[str, Any]) -> dict[str, Any]:
@@ -335,7 +336,7 @@ class FBSDESolver(Solver):
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise SolverOptionError(f"fbsde: seed must be an integer; got {seed!r}.")
         self.options = opts
-        tdtype, tdevice = _DTYPES[opts["dtype"]], torch.device(opts["device"])
+        tdtype, tdevice = TORCH_DTYPES[opts["dtype"]], torch.device(opts["device"])
         old_threads = torch.get_num_threads()
         if opts["threads"]:
             torch.set_num_threads(int(opts["threads"]))
@@ -426,8 +427,13 @@ class FBSDESolver(Solver):
             raise UnsupportedProblemError(
                 f"fbsde: skip_init='riccati' cannot be used on this problem: {exc}. Use skip_init='zero'."
             ) from exc
-        M = np.array(self._M_fun(np.zeros(self.ocp.nx)), dtype=float).reshape(self.ocp.nu, self.ocp.nx)
-        return K, kff, M
+        return K, kff, self._constant_control_map()
+
+    def _constant_control_map(self) -> np.ndarray | None:
+        """``M = -1/2 R^{-1} G^T`` ``(nu, nx)`` where it does not depend on the state, else ``None``."""
+        if not self._M_constant:
+            return None
+        return np.array(self._M_fun(np.zeros(self.ocp.nx)), dtype=float).reshape(self.ocp.nu, self.ocp.nx)
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Any, **extra: Any) -> Path:
@@ -454,13 +460,10 @@ class FBSDESolver(Solver):
     # ------------------------------------------------------------------ inference
     def numpy_policy(self) -> NumpyPolicy:
         """A fresh fused numpy evaluator of the current weights (its own buffers)."""
-        M = None
-        if self._M_constant:
-            M = np.array(self._M_fun(np.zeros(self.ocp.nx)), dtype=float).reshape(self.ocp.nu, self.ocp.nx)
         return NumpyPolicy(
             self.network.arrays(),
             self.ocp.N,
-            M,
+            self._constant_control_map(),
             None if self._M_constant else self._M_fun,
             np.asarray(self.ocp.u_lb, dtype=float),
             np.asarray(self.ocp.u_ub, dtype=float),
