@@ -375,6 +375,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         metrics["call_time_mean"] = float(times.mean()) if times.size else None
         metrics["call_times"] = times.tolist()
         row.update({k: v for k, v in metrics.items() if k not in ("cost", "state_names")})
+        row["rollout_cost"] = metrics["cost"]
         row["error"] = None
     except Exception as exc:  # a failed cell is reported, the run goes on
         kind = "" if isinstance(exc, OCPToolboxError) else f" ({traceback.format_exc(limit=3).splitlines()[-1]})"
@@ -383,21 +384,17 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     return row
 
 
-def _run_cells(cells: list[Cell], jobs: int, progress: bool) -> list[dict[str, Any]]:
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+def _run_cells(cells: list[Cell], jobs: int, progress: bool | str | None) -> list[dict[str, Any]]:
+    from .progress import progress_bar  # progress: True always a bar, False none, None/"auto" only on a terminal
 
-        bar = tqdm(total=len(cells), desc="bench", unit="cell")
+    bar = progress_bar(total=len(cells), desc="bench", unit="cell", progress=progress)
     rows: list[dict[str, Any] | None] = [None] * len(cells)
     try:
         if jobs <= 1:
             for i, cell in enumerate(cells):
-                if bar is not None:
-                    bar.set_postfix_str(cell.key[:60])
+                bar.set_postfix_str(cell.key[:60])
                 rows[i] = run_cell(cell)
-                if bar is not None:
-                    bar.update()
+                bar.update()
         else:
             import multiprocessing
 
@@ -407,11 +404,9 @@ def _run_cells(cells: list[Cell], jobs: int, progress: bool) -> list[dict[str, A
 
                 for fut in as_completed(futures):
                     rows[futures[fut]] = fut.result()
-                    if bar is not None:
-                        bar.update()
+                    bar.update()
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     return [r for r in rows if r is not None]
 
 
@@ -447,12 +442,7 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
             continue
         scenarios.setdefault((row["problem"], row["scenario"]), []).append(row)
     for (problem, scenario), group in scenarios.items():
-        # The best cost among the solvers that respect the state constraints as well as any does: a solver
-        # blind to them (lqr) is not "best" by being cheaper.
-        ran = [r for r in group if r.get("cost_mean") is not None and r.get("success_rate")]
-        least = min((r["max_state_violation"] for r in ran), default=0.0)
-        good = [r["cost_mean"] for r in ran if r["max_state_violation"] <= least + 1e-3]
-        best = min(good) if good else None
+        ratios = cost_ratios(group)
         base = next((r for r in group if r["solver"] == baseline and r.get("call_time_median")), None)
         first = group[0]
         lines += [
@@ -461,20 +451,20 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
             f"noise scale {first['noise_scale']:g}, {first['rollouts']} rollouts x {first['n_phases']} phases, "
             f"problem options {first['problem_options']}",
             "",
-            "| solver | cost | / best | success | max state viol. | max box viol. | fallback | median [us] "
-            "| p99 [us] | speed vs baseline |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            "| solver | cost | / best | success | not succeeding | max state viol. | max box viol. | fallback "
+            "| median [us] | p99 [us] | speed vs baseline |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for r in sorted(group, key=lambda r: (r["solver"], r["seed"])):
             name = r["solver"] + (f" (seed {r['seed']})" if len({g["seed"] for g in group}) > 1 else "")
             if r.get("error"):
-                lines.append(f"| {name} | failed: {r['error'][:160]} | | | | | | | | |")
+                lines.append(f"| {name} | failed: {r['error'][:160]} | | | | | | | | | |")
                 continue
-            ratio = r["cost_mean"] / best if best and r.get("cost_mean") is not None else None
             med, p99 = r.get("call_time_median"), r.get("call_time_p99")
             speed = base["call_time_median"] / med if base and med else None
             lines.append(
-                f"| {name} | {_fmt(r.get('cost_mean'))} | {_fmt(ratio, '.3f')} | {_fmt(r['success_rate'], '.0%')} "
+                f"| {name} | {_fmt(r.get('cost_mean'))} | {_fmt(ratios.get(id(r)), '.3f')} "
+                f"| {_fmt(r['success_rate'], '.0%')} | {_why_not(r)} "
                 f"| {_fmt(r['max_state_violation'], '.3g')} | {_fmt(r['max_control_violation'], '.3g')} "
                 f"| {_fmt(r['fallback_rate'], '.1%')} | {_fmt(med and med * 1e6, '.1f')} "
                 f"| {_fmt(p99 and p99 * 1e6, '.1f')} | {_fmt(speed, '.1f')} |"
@@ -497,6 +487,43 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
     return "\n".join(lines)
 
 
+def cost_ratios(group: list[dict[str, Any]]) -> dict[int, float]:
+    """Cost of each row over the best row's, on the rollouts that succeed for every row compared.
+
+    Rows of one scenario share their start states and noise per seed, so their rollouts pair
+    up. Per seed, the rows with at least one successful rollout are compared on the rollouts
+    that succeed for all of them (a rollout that breaks a constraint or diverges does not
+    count, so a controller blind to a constraint is not "best" by being cheaper); the best is
+    the least mean cost there. Keys are ``id(row)``; rows without a ratio are left out.
+    """
+    ratios: dict[int, float] = {}
+    for seed in sorted({r["seed"] for r in group}):
+        rows = [r for r in group if r["seed"] == seed and not r.get("error") and any(r.get("rollout_success", []))]
+        if not rows:
+            continue
+        common = np.logical_and.reduce([np.array(r["rollout_success"], dtype=bool) for r in rows])
+        if not common.any():
+            continue
+        means = [float(np.mean(np.array(r["rollout_cost"], dtype=float)[common])) for r in rows]
+        best = min(means)
+        for r, m in zip(rows, means):
+            ratios[id(r)] = m / best if best > 0 else float("nan")
+    return ratios
+
+
+def _why_not(row: dict[str, Any]) -> str:
+    """How many rollouts did not succeed, by the first part they failed (see :mod:`ocp_toolbox.evaluation`)."""
+    parts = []
+    finite, bounded, met = (row.get(k, []) for k in ("rollout_finite", "rollout_bounded", "rollout_constraints_met"))
+    counts = {
+        "non-finite": sum(not f for f in finite),
+        "diverged": sum(f and not b for f, b in zip(finite, bounded)),
+        "constraint": sum(f and b and not m for f, b, m in zip(finite, bounded, met)),
+    }
+    parts = [f"{n} {what}" for what, n in counts.items() if n]
+    return ", ".join(parts) or "-"
+
+
 def _figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
     from matplotlib.figure import Figure
 
@@ -517,14 +544,23 @@ def _figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
         ax.set_xlabel("simulated noise scale")
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.05, 1.05)
+        ax.set_title("Robustness: success rate against noise")
         ax.legend(loc="best")
+        failed = sorted({r["solver"] for r in rows if r.get("sweep") and r.get("error")})
+        if failed:  # a backend whose cells failed is named on the figure, not silently left out
+            fig.text(0.01, 0.01, "failed cells (see report.md): " + ", ".join(failed), fontsize=8, color="tab:red")
         fig.savefig(folder / "robustness.png", dpi=110)
         written.append("robustness.png")
     timed = [r for r in rows if not r.get("sweep") and r.get("call_times")]
     if timed:
         first_scenario = timed[0]["scenario"]
         times = {r["solver"]: np.array(r["call_times"]) for r in timed if r["scenario"] == first_scenario}
-        call_time_distribution(times, budget=None).savefig(folder / "call_times.png", dpi=110)
+        fig = call_time_distribution(times, budget=None)
+        fig.axes[0].set_title(f"Time per control call ({first_scenario})")
+        failed = sorted({r["solver"] for r in rows if r["scenario"] == first_scenario and r.get("error")})
+        if failed:
+            fig.text(0.01, 0.01, "failed cells (see report.md): " + ", ".join(failed), fontsize=8, color="tab:red")
+        fig.savefig(folder / "call_times.png", dpi=110)
         written.append("call_times.png")
     return written
 

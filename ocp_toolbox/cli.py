@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from collections.abc import Sequence
 
 from .errors import OCPToolboxError
@@ -39,18 +40,32 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.print_config:
         print(DEFAULT_CONFIG, end="")
         return 0
-    rows = run_bench(args.config, out=args.out, jobs=args.jobs, progress=not args.quiet)
+    rows = run_bench(args.config, out=args.out, jobs=args.jobs, progress=False if args.quiet else None)
     print(f"wrote {args.out}/report.md, metrics.json, metrics.csv and figures ({len(rows)} cells)")
-    for line in failed_cells(rows):
+    failed = failed_cells(rows)
+    for line in failed:
         print(f"failed cell: {line}", file=sys.stderr)
+    if failed:
+        # The last line says what failed; the exit code says that something did.
+        print(f"ocp-toolbox bench: {len(failed)} of {len(rows)} cells failed (see {args.out}/report.md)", file=sys.stderr)
+        return 1
     return 0
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import reproduce
 
-    reproduce(args.out, retrain=args.retrain, iterations=args.iterations, seed=args.seed, progress=not args.quiet)
-    print(f"wrote {args.out}/summary.md, numbers.json and the figures")
+    numbers = reproduce(
+        args.out, retrain=args.retrain, iterations=args.iterations, seed=args.seed, progress=False if args.quiet else None
+    )
+    figures = sorted(p.name for p in Path(args.out).glob("*.png"))
+    print(f"wrote {args.out}/summary.md, numbers.json and {len(figures)} figures: {', '.join(figures) or 'none'}")
+    failures = numbers.get("failures", [])
+    if failures:
+        for line in failures:
+            print(f"failed: {line}", file=sys.stderr)
+        print(f"ocp-toolbox reproduce: {len(failures)} part(s) failed (see {args.out}/summary.md)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -84,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=str, default=None, help="TOML config (see --print-config for the default)")
     p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (same metrics as a serial run)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (by default one shows only on a terminal)")
     p.add_argument("--print-config", action="store_true", help="print the embedded default config and exit")
     p.set_defaults(func=_cmd_bench)
 
@@ -93,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retrain", action="store_true", help="train the policies afresh instead of the shipped ones")
     p.add_argument("--iterations", type=int, default=None, help="training iterations with --retrain")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise (and of training)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (by default one shows only on a terminal)")
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("train", help="train a learned backend, e.g. 'ocp-toolbox train fbsde --help'")

@@ -1,4 +1,19 @@
-"""One evaluator for every backend: the same metrics, computed with the OCP's own functions."""
+"""One evaluator for every backend: the same metrics, computed with the OCP's own functions.
+
+A rollout *succeeds* when it is
+
+- **finite**: the controller answered every call with finite numbers (it did not raise,
+  return a NaN or, with ``stop_on_failure``, report an unusable status), so it ran to the end
+  or until it diverged;
+- **bounded**: its state never left ``|x_i| <= divergence_bound`` (the simulator's bound);
+- **within the constraints**: on every simulated sample the path constraints hold, and the
+  controls the controller *requested* lie in the control box, each to within
+  :data:`VIOLATION_TOLERANCE` (a request the simulator had to clip is a violation).
+
+The three parts are reported beside ``success_rate`` (``finite_rate``, ``bounded_rate``,
+``constraints_met_rate``; per rollout in ``rollout_*``). Costs (``cost_mean``, ``cost_std``)
+are over successful rollouts only.
+"""
 
 from __future__ import annotations
 
@@ -14,15 +29,19 @@ __all__ = ["evaluate", "rollout_costs", "VIOLATION_TOLERANCE"]
 
 VIOLATION_TOLERANCE = 1e-4
 """A bound is *counted* as violated when exceeded by more than this (QP and NLP solvers meet their
-constraints to ~1e-5); the ``max_*`` figures are exact."""
+constraints to ~1e-5); the ``max_*`` figures are exact. A rollout with a larger violation does not succeed."""
 
 
 def _map(ocp: OCP, name: str, *args: np.ndarray) -> np.ndarray:
     """Evaluate one of the OCP's functions on ``(n, ...)`` stacks of arguments (torch bridge, float64)."""
     import torch
 
+    if args[0].shape[0] == 0:  # nothing to evaluate (e.g. no rollout reached a phase end)
+        return np.zeros((0, getattr(ocp, name).numel_out(0)))
     with torch.no_grad():
-        out = ocp.torch_function(name)(*(torch.from_numpy(np.ascontiguousarray(a, dtype=float)) for a in args))
+        # np.require copies read-only inputs (e.g. the OCP's frozen tables): torch.from_numpy needs writable memory.
+        tensors = (torch.from_numpy(np.require(a, dtype=float, requirements=("C", "W"))) for a in args)
+        out = ocp.torch_function(name)(*tensors)
     return out.numpy().reshape(args[0].shape[0], -1)
 
 
@@ -79,8 +98,12 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``cost_mean`` (over successful rollouts; None if none), ``cost_std``, ``cost`` (per
-        rollout, None where failed), ``cost_per_phase_mean``, ``success_rate``,
+        ``success_rate`` (see the module docstring for what succeeds) with its parts
+        ``finite_rate``, ``bounded_rate``, ``constraints_met_rate`` and the per-rollout
+        ``rollout_success``, ``rollout_finite``, ``rollout_bounded``, ``rollout_constraints_met``;
+        ``violation_tolerance``; ``cost_mean`` (over successful rollouts; None if none),
+        ``cost_std``, ``cost`` (per rollout that ran to the end, None otherwise),
+        ``cost_per_phase_mean``,
         ``max_control_violation`` / ``control_violation_count`` (of the requested controls
         against the box), ``max_state_violation`` / ``state_violation_count`` /
         ``state_violation_phase_rate`` (path constraints on every state and phase end;
@@ -91,12 +114,12 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
         ``fallback_rate`` (share of calls answered by a fallback or failure rather than a solve).
     """
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
-    ok = traj.success
+    ok = traj.success  # ran to the end: finite and bounded
     total, per_phase = rollout_costs(ocp, traj)
 
-    # Control box, on what the controller asked for (the applied controls are clipped).
-    u_viol = _violation(traj.u_requested, ocp.u_lb, ocp.u_ub)
-    u_viol = np.where(np.isfinite(u_viol), u_viol, 0.0).max(axis=-1) * ok[:, None]
+    # Control box, on what the controller asked for (the applied controls are clipped); NaN where not simulated.
+    u_viol_all = np.nan_to_num(_violation(traj.u_requested, ocp.u_lb, ocp.u_ub), nan=0.0, posinf=0.0).max(axis=-1)
+    u_viol = u_viol_all * ok[:, None]
 
     # Path constraints on every visited state (after the start) and every pre-reset phase end.
     h_viol_samples = np.zeros((B, K))
@@ -113,7 +136,17 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
         he = np.full((ends.shape[0], ocp.nh), np.nan)
         he[finite] = _map(ocp, "path_constraints", ends[finite], np.tile(ocp.parameter(N), (int(finite.sum()), 1)))
         h_viol_ends = np.nan_to_num(_violation(he, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, P))
-    # Violations are reported for completed rollouts; a diverged one is counted in success_rate.
+    # Success, part by part (see the module docstring); constraints are judged on the samples simulated.
+    diverged = traj.diverged if traj.diverged is not None else np.zeros(B, dtype=bool)
+    bounded = ~diverged
+    finite_rollout = ok | diverged
+    worst = np.maximum(
+        np.maximum(h_viol_samples.max(axis=1, initial=0.0), h_viol_ends.max(axis=1, initial=0.0)),
+        u_viol_all.max(axis=1, initial=0.0),
+    )
+    constraints_met = worst <= VIOLATION_TOLERANCE
+    success = finite_rollout & bounded & constraints_met
+    # The max_* and count figures are for completed rollouts; a diverged one is counted in success_rate.
     h_viol_samples *= ok[:, None]
     h_viol_ends *= ok[:, None]
     phase_viol = np.maximum(h_viol_samples.reshape(B, P, N).max(axis=2), h_viol_ends)
@@ -121,8 +154,8 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
 
     times = traj.call_time[traj.call_time > 0]
     pct = (lambda q: float(np.percentile(times, q))) if times.size else (lambda q: None)
-    starts = traj.phase_start[ok].reshape(-1, ocp.nx)
-    ends = traj.phase_end[ok].reshape(-1, ocp.nx)
+    starts = traj.phase_start[success].reshape(-1, ocp.nx)
+    ends = traj.phase_end[success].reshape(-1, ocp.nx)
     statuses = traj.statuses()
     n_calls = sum(statuses.values())
     plain = statuses.get(str(Status.SOLVED), 0) + statuses.get(str(Status.SOLVED_INACCURATE), 0)
@@ -136,11 +169,19 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
         "n_phases": int(P),
         "noise_scale": float(traj.noise_scale),
         "seed": traj.seed,
-        "success_rate": float(ok.mean()),
-        "cost_mean": _stat(total[ok]),
-        "cost_std": float(np.std(total[ok])) if ok.any() else None,
+        "success_rate": float(success.mean()),
+        "finite_rate": float(finite_rollout.mean()),
+        "bounded_rate": float(bounded.mean()),
+        "constraints_met_rate": float(constraints_met.mean()),
+        "violation_tolerance": VIOLATION_TOLERANCE,
+        "rollout_success": [bool(v) for v in success],
+        "rollout_finite": [bool(v) for v in finite_rollout],
+        "rollout_bounded": [bool(v) for v in bounded],
+        "rollout_constraints_met": [bool(v) for v in constraints_met],
+        "cost_mean": _stat(total[success]),
+        "cost_std": float(np.std(total[success])) if success.any() else None,
         "cost": [float(c) if np.isfinite(c) else None for c in total],
-        "cost_per_phase_mean": [_stat(per_phase[ok, p]) for p in range(P)],
+        "cost_per_phase_mean": [_stat(per_phase[success, p]) for p in range(P)],
         "max_control_violation": float(u_viol.max(initial=0.0)),
         "control_violation_count": int((u_viol > VIOLATION_TOLERANCE).sum()),
         "max_state_violation": float(max(h_viol_samples.max(initial=0.0), h_viol_ends.max(initial=0.0))),

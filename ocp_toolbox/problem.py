@@ -18,7 +18,6 @@ row ``i``, the terminal cost at the phase end uses row ``N``.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -27,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InvalidInputError, ProblemDefinitionError, UnsupportedProblemError
+from .identity import StableDigest
 
 __all__ = [
     "OCP",
@@ -708,32 +708,36 @@ class OCP:
         return self.initial_state + self.initial_spread * rng.uniform(-1.0, 1.0, size=(int(n), self.nx))
 
     def fingerprint(self) -> str:
-        """A hash of everything that defines the problem (expressions, numbers, options).
+        """An identity of everything that defines the problem (model, costs, constraints, numbers, options).
 
-        Two OCPs with the same fingerprint pose the same problem; checkpoints store it.
+        Two OCPs with the same fingerprint pose the same problem; checkpoints store it. It is
+        the same on every CPU and for every supported numpy and CasADi version: numbers are
+        rounded to a fixed relative precision and expressions are identified by their values
+        and derivatives at fixed probe points, not by raw float bytes or printed forms (see
+        :mod:`ocp_toolbox.identity`). Labels (names, units) and the initial-state
+        distribution are not part of it.
         """
         if self._fingerprint is None:
-            h = hashlib.sha256()
-            for part in (
-                self.step(self.x, self.u),
-                self.running_cost_expr,
-                self.terminal_cost_expr,
-                self.path_expr,
-                self.reset_expr,
+            d = StableDigest("ocp-fingerprint-v2")
+            d.text("sizes", f"{self.nx},{self.nu},{self.np},{self.nh},{self.nw},{self.N}")
+            d.text("discretization", self.discretization)
+            d.numbers("dt", self.dt)
+            for label, arr in (
+                ("parameter_values", self.parameter_values),
+                ("u_lb", self.u_lb),
+                ("u_ub", self.u_ub),
+                ("h_lb", self.h_lb),
+                ("h_ub", self.h_ub),
+                ("diffusion", self.diffusion),
             ):
-                h.update(str(part).encode())
-            for arr in (
-                self.parameter_values,
-                self.u_lb,
-                self.u_ub,
-                self.h_lb,
-                self.h_ub,
-                self.diffusion,
-                np.array([self.dt, self.N, self.nx, self.nu, self.np]),
-            ):
-                h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
-            h.update(self.discretization.encode())
-            self._fingerprint = h.hexdigest()[:16]
+                d.numbers(label, arr)
+            x, u, p = self.x, self.u, self.p
+            d.expression("step", self.step(x, u), (x, u))
+            d.expression("running_cost", self.running_cost_expr, (x, u, p))
+            d.expression("terminal_cost", self.terminal_cost_expr, (x, p))
+            d.expression("path_constraints", self.path_expr, (x, p))
+            d.expression("reset", self.reset_expr, (x,))
+            self._fingerprint = d.hexdigest()
         return self._fingerprint
 
     def describe(self) -> str:

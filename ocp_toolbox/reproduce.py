@@ -56,7 +56,13 @@ class _Experiments:
         self.claims: list[tuple[str, str, str, str]] = []
         self.numbers: dict[str, Any] = {}
         self.notes: list[str] = []
+        self.failures: list[str] = []
         self._policies: dict[str, Any] = {}
+
+    def fail(self, what: str) -> None:
+        """Record a part of the job that could not be done (a note in summary.md; the command exits non-zero)."""
+        self.failures.append(what)
+        self.notes.append(what)
 
     def policy(self, **kw: Any) -> Any:
         key = json.dumps(kw, sort_keys=True)
@@ -212,15 +218,20 @@ class _Experiments:
 
         from .plotting import call_time_distribution
 
-        ocp, solver = self.policy(cop_limit=_MAP_BOX)
+        ocp = self.lipm.walking_ocp(cop_limit=_MAP_BOX)
         phases = 12  # 12 x 35 = 420 control computations, one state each
-        controllers = {f"{POLICY} (policy)": solver.controller()}
+        controllers = {}
+        policy_label = f"{POLICY} (policy)"
+        try:  # without the policy the figure still times the other controllers
+            controllers[policy_label] = self.policy(cop_limit=_MAP_BOX)[1].controller()
+        except OCPToolboxError as exc:
+            self.fail(f"Fig. 6 goes without the {POLICY} policy: {type(exc).__name__}: {exc}")
         for label, name, kw in ((f"{MPC} (H=60)", MPC, {}), (f"{MPC} daqp (H=60)", MPC, {"qp_solver": "daqp"}),
                                 (f"{CVX} (H=60)", CVX, {})):  # fmt: skip
             try:
                 controllers[label] = make_solver(name, ocp, horizon=60, **kw).controller()
             except OCPToolboxError as exc:
-                self.notes.append(f"{label} is not available here ({exc}); Fig. 6 goes without it")
+                self.fail(f"Fig. 6 goes without {label}: {type(exc).__name__}: {exc}")
         times = {}
         for label, ctrl in controllers.items():
             # One untimed pass sets up what the controller caches (per-offset QPs, compiled problems);
@@ -232,11 +243,17 @@ class _Experiments:
                 times[label] = simulate(ocp, ctrl, ocp.initial_state, phases, PAPER_NOISE, self.seed).call_time
             finally:
                 gc.unfreeze()
-        self.figures["fig6_computation_time.png"] = call_time_distribution(times, budget=ocp.dt)
-        pol = times[f"{POLICY} (policy)"]
+        if not times:
+            raise RuntimeError("no controller could be timed")
+        fig = call_time_distribution(times, budget=ocp.dt)
+        fig.axes[0].set_title(f"Fig. 6: time per control call, {phases * ocp.N} calls each")
+        self.figures["fig6_computation_time.png"] = fig
         summary = {k: {"mean": float(v.mean()), "median": float(np.median(v)), "std": float(v.std()), "n": int(v.size)}
                    for k, v in times.items()}  # fmt: skip
         self.numbers["fig6"] = summary
+        if policy_label not in times:
+            return
+        pol = times[policy_label]
         for key in (f"{CVX} (H=60)", f"{MPC} (H=60)", f"{MPC} daqp (H=60)"):
             if key in times:
                 other = times[key]
@@ -279,7 +296,7 @@ def reproduce(
     retrain: bool = False,
     iterations: int | None = None,
     seed: int = 0,
-    progress: bool = True,
+    progress: bool | str | None = None,
 ) -> dict[str, Any]:
     """Run the paper's experiments and write figures, ``summary.md`` and ``numbers.json`` to ``out`` (atomically).
 
@@ -292,26 +309,30 @@ def reproduce(
         Training iterations with ``retrain`` (default: the backend's).
     seed : int
         Seed of the simulated noise (and of training).
-    progress : bool
+    progress : bool, "auto" or None
+        A bar over the figures: ``None``/``"auto"`` only on a terminal, ``True`` always, ``False`` never.
 
     Returns
     -------
     dict
-        The measured numbers.
+        The measured numbers (as in ``numbers.json``); a ``"failures"`` entry lists the parts
+        that could not be done (the figures that did not need them are still written).
     """
-    from tqdm.auto import tqdm
+    from .progress import progress_bar
 
     t0 = time.perf_counter()
     ex = _Experiments(retrain, iterations, seed)
     steps = [("Fig. 2", ex.fig2), ("Fig. 4", ex.fig4), ("Fig. 5", ex.fig5), ("Fig. 6", ex.fig6)]
-    for label, step in tqdm(steps, desc="reproduce", unit="figure", disable=not progress):
+    for label, step in progress_bar(steps, desc="reproduce", unit="figure", progress=progress):
         try:
             step()
         except OCPToolboxError as exc:
-            ex.notes.append(f"{label} could not be made: {type(exc).__name__}: {exc}")
+            ex.fail(f"{label} could not be made: {type(exc).__name__}: {exc}")
         except Exception as exc:  # report, go on with the other figures
-            ex.notes.append(f"{label} failed: {type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)!r})")
+            ex.fail(f"{label} failed: {type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)!r})")
     seconds = time.perf_counter() - t0
+    if ex.failures:
+        ex.numbers["failures"] = list(ex.failures)
 
     def fill(folder: Path) -> None:
         for name, fig in ex.figures.items():

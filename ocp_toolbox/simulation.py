@@ -19,6 +19,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .problem import OCP
+from .progress import ProgressOption, progress_bar
 from .solver import Controller
 from .status import Status
 
@@ -55,6 +56,10 @@ class Trajectory:
         Sample index where a rollout failed, -1 if it did not.
     failure : list of str or None
         Why each rollout failed.
+    diverged : ndarray of bool, shape (B,)
+        The rollout's state left ``|x_i| <= divergence_bound`` (it was stopped there).
+    divergence_bound : float
+        The bound the rollouts were held to.
     """
 
     x: np.ndarray
@@ -75,6 +80,8 @@ class Trajectory:
     seed: int | None
     controller_name: str = ""
     meta: dict[str, Any] = field(default_factory=dict)
+    diverged: np.ndarray | None = None
+    divergence_bound: float = float("inf")
 
     @property
     def batch_size(self) -> int:
@@ -151,7 +158,7 @@ def simulate(
     divergence_bound: float = 100.0,
     batched: bool = True,
     stop_on_failure: bool = False,
-    progress: bool = False,
+    progress: ProgressOption = False,
 ) -> Trajectory:
     """Run ``controller`` in closed loop on ``ocp``.
 
@@ -184,8 +191,10 @@ def simulate(
         End a rollout (as failed) when the controller reports a status that is not usable
         (e.g. ``SAFE_FALLBACK`` after a failed solve); by default the closed loop goes on with
         the controller's fallback control and the status is recorded.
-    progress : bool
-        Show a progress bar over samples.
+    progress : bool, "auto" or None
+        A progress bar over samples: ``False`` (default) none, ``True`` always, ``None``/``"auto"``
+        only when stderr is a terminal. Off by default because the benchmark and ``reproduce``
+        call this inside their own bars.
 
     Returns
     -------
@@ -228,6 +237,7 @@ def simulate(
     failed_at = np.full(B, -1)
     failure: list[str | None] = [None] * B
     active = np.ones(B, dtype=bool)
+    left_bound = np.zeros(B, dtype=bool)
     noise_t = None if noise is None else np.swapaxes(noise, 0, 1) @ sigma.T
 
     controllers = [copy.deepcopy(controller) for _ in range(B)] if not batched else [controller]
@@ -243,11 +253,9 @@ def simulate(
 
     current = X0.copy()
     x[0] = current
-    iterator: Any = range(K)
-    if progress:
-        from tqdm.auto import tqdm
-
-        iterator = tqdm(iterator, desc=f"simulate {type(controller).__name__}", unit="sample", leave=False)
+    iterator = progress_bar(
+        range(K), desc=f"simulate {type(controller).__name__}", unit="sample", leave=False, progress=progress
+    )
     solved = Status.SOLVED.code
     single = np.eye(B, dtype=bool) if not batched else None
     for k in iterator:
@@ -318,10 +326,12 @@ def simulate(
         if diverged.any():
             mask = np.zeros(B, dtype=bool)
             mask[np.arange(B)[rows][diverged]] = True
+            left_bound |= mask & active
             fail(mask, k + 1, f"state left |x| <= {divergence_bound:g} (diverged)")
         current[rows] = np.where(diverged[:, None], current[rows], moved)
         if not active.any():
             break
+    iterator.close()  # a loop left by break would leave a forced bar open
 
     def batch_major(a: np.ndarray) -> np.ndarray:
         return np.swapaxes(a, 0, 1)  # a view: copying ~100 MB here would cost more than the loop
@@ -344,4 +354,6 @@ def simulate(
         noise_scale=float(noise_scale),
         seed=seed,
         controller_name=getattr(controller, "name", type(controller).__name__),
+        diverged=left_bound,
+        divergence_bound=float(divergence_bound),
     )

@@ -10,6 +10,7 @@ between footsteps moves the state into the next foot's frame. See DESIGN.md sect
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,6 +34,11 @@ def _pair(value: Any, what: str) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ProblemDefinitionError(f"{what} must be finite; got {value!r}.")
     return arr
+
+
+def _elementwise(fun: Any, values: np.ndarray) -> np.ndarray:
+    """``fun`` applied to each entry in plain Python floats (the same bits on every CPU)."""
+    return np.array([fun(v) for v in values.reshape(-1).tolist()], dtype=float).reshape(values.shape)
 
 
 @dataclass(frozen=True)
@@ -63,8 +69,11 @@ class NominalOrbit:
         """State ``[cx, cy, vx, vy]`` at time(s) ``t`` (seconds from the step's start)."""
         t = np.asarray(t, dtype=float)[..., None]
         w = self.omega
-        c = self.c0 * np.cosh(w * t) + self.v0 / w * np.sinh(w * t)
-        v = self.c0 * w * np.sinh(w * t) + self.v0 * np.cosh(w * t)
+        # math's cosh/sinh, not numpy's: numpy's vector kernels differ in the last bit between
+        # CPUs, and the reference should be the same numbers on every machine.
+        cosh, sinh = _elementwise(math.cosh, w * t), _elementwise(math.sinh, w * t)
+        c = self.c0 * cosh + self.v0 / w * sinh
+        v = self.c0 * w * sinh + self.v0 * cosh
         return np.concatenate([c, v], axis=-1)
 
     @property
@@ -87,9 +96,9 @@ def _orbit(g: float, com_height: float, dt: float, step_time: float, step_length
     if not (dt > 0 and step_time > 0):
         raise ProblemDefinitionError(f"dt and step_time must be positive; got dt={dt}, step_time={step_time}.")
     L = _pair(step_length, "step_length")
-    w = float(np.sqrt(g / com_height))
+    w = math.sqrt(g / com_height)
     c0 = -L / 2
-    v0 = (L * w / 2) / np.tanh(w * step_time / 2)
+    v0 = (L * w / 2) / math.tanh(w * step_time / 2)
     n = int(round(step_time / dt))
     times = np.arange(n + 1) * dt
     orbit = NominalOrbit(w, float(step_time), c0, v0, times, np.zeros((n + 1, 4)))

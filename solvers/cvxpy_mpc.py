@@ -4,16 +4,26 @@ This is the seed paper's "CVX" comparator, made a fair one: the same horizon, co
 constraints and phase resets as ``osqp-mpc``, but in cvxpy's modelling layer, with
 
 - vectorised expressions (no Python loop over the horizon in the model);
-- ``cp.Parameter``s for the measured state and for the reference (as it enters the cost's
-  linear terms), so each problem is canonicalised once and re-solved with new parameter
+- ``cp.Parameter``s for the measured state and for the reference (as it enters the costs'
+  tracking targets), so each problem is canonicalised once and re-solved with new parameter
   values (DPP compliant);
+- costs in tracking form, ``1/2 |L^T z - t(p)|^2`` with ``L L^T`` the Hessian, so that the
+  objective's value is the plan's cost. Written as ``1/2 z^T H z + h(p)^T z`` without its
+  constant, the LIPM's objective is about -751 for a cost of 0.015, and every solver's
+  relative tolerance then refers to the wrong scale;
 - one problem per phase offset (the reset rows move with the offset), built lazily;
-- warm starts (``warm_start=True``: cvxpy hands OSQP only the changed vectors).
+- warm starts (``warm_start=True``: cvxpy re-uses the solver's set-up and updates its data);
+- an interior-point solver, CLARABEL (it ships with cvxpy), by default. OSQP's ADMM on this
+  sparse formulation stops at its iteration limit (10^4) at ``eps = 1e-7`` once a state
+  constraint is active (the point mass against the wall), whatever its rho, scaling or sigma.
 
 The formulation is the sparse one (states and controls as variables, dynamics as equality
 constraints), which is what a cvxpy user writes; the condensed formulation lives in
-``osqp-mpc``. On infeasible hard constraints a soft problem (slacks under the same exact L1
-penalty as ``osqp-mpc``) is solved and the answer flagged ``Status.SOFT_FALLBACK``.
+``osqp-mpc``. Only an ``optimal`` answer counts as solved: an inaccurate one
+(``optimal_inaccurate``, ``user_limit``, ...) is re-solved with ``retry_solver``, and is
+reported as a failure if that fails too. On infeasible hard constraints a soft problem
+(slacks under the same exact L1 penalty as ``osqp-mpc``) is solved and the answer flagged
+``Status.SOFT_FALLBACK``.
 """
 
 from __future__ import annotations
@@ -33,7 +43,8 @@ from solvers.osqp_mpc.condense import LinearQuadraticData, linear_quadratic_data
 __all__ = ["CvxpyMPC", "CvxpyMPCController"]
 
 _OPTIONS: dict[str, Any] = {
-    "cvx_solver": "OSQP",
+    "cvx_solver": "CLARABEL",
+    "retry_solver": "CLARABEL",
     "eps": 1e-7,
     "max_iter": 10000,
     "warm_start": True,
@@ -53,12 +64,36 @@ _TOLERANCES = {
 }
 _ITERATIONS = {"OSQP": "max_iter", "PROXQP": "max_iter", "PIQP": "max_iter", "CLARABEL": "max_iter", "SCS": "max_iters"}
 
+# cvxpy's problem status -> the toolbox's. Inaccurate outcomes are unverified answers: never a success.
+_CVX_STATUS: dict[str, Status] = {
+    "optimal": Status.SOLVED,
+    "optimal_inaccurate": Status.NUMERICAL_ERROR,
+    "infeasible": Status.INFEASIBLE,
+    "infeasible_inaccurate": Status.INFEASIBLE,
+    "unbounded": Status.NUMERICAL_ERROR,  # the QP is strictly convex in the controls: numerics, not the model
+    "unbounded_inaccurate": Status.NUMERICAL_ERROR,
+    "user_limit": Status.ITERATION_LIMIT,
+    "solver_error": Status.NUMERICAL_ERROR,
+}
+
 
 def _factor(H: np.ndarray) -> np.ndarray:
     """``L`` with ``L L^T = H`` for a symmetric positive semi-definite ``H`` (columns of zero weight dropped)."""
     w, V = np.linalg.eigh(0.5 * (H + H.T))
     keep = w > 1e-12 * max(1.0, float(np.abs(w).max(initial=0.0)))
     return V[:, keep] * np.sqrt(w[keep])
+
+
+def _tracking(L: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Write ``1/2 |L^T z|^2 + h_i^T z`` as ``1/2 |L^T z - t_i|^2 + r_i^T z + const`` for each row ``h_i``.
+
+    Returns the targets ``t`` (rows ``t_i = -L^+ h_i``) and the remainders ``r = h + t L^T`` (the part of
+    ``h`` outside the range of ``L``), or ``None`` for the remainders when they all vanish (tracking costs).
+    """
+    t = -np.linalg.lstsq(L, h.T, rcond=None)[0].T if L.shape[1] else np.zeros((h.shape[0], 0))
+    rest = h + t @ L.T
+    scale = max(1.0, float(np.abs(h).max(initial=0.0)))
+    return t, (rest if np.abs(rest).max(initial=0.0) > 1e-12 * scale else None)
 
 
 @dataclass
@@ -82,12 +117,18 @@ class CvxpyMPC(Solver):
     horizon : int, optional
         Horizon in samples (default one phase).
     cvx_solver : str
-        cvxpy solver name (default ``"OSQP"``, the paper's comparison; ``"CLARABEL"``,
-        ``"PIQP"``, ``"PROXQP"``, ... where installed).
+        cvxpy solver name: ``"CLARABEL"`` (default; interior point, ships with cvxpy),
+        ``"OSQP"``, ``"PIQP"``, ``"PROXQP"``, ... where installed.
+    retry_solver : str or None
+        Solver that re-solves a problem the first one did not solve to ``optimal``
+        (inaccurate, iteration limit, solver error; not a certified infeasibility) before the
+        answer is given up or the soft problem is tried. Default ``"CLARABEL"``; ``None``, or
+        the same name as ``cvx_solver``, means no retry. ``stats["retry_cvx_status"]`` says
+        when one ran.
     eps : float
-        Solver tolerance (mapped onto the solver's own keywords).
+        Solver tolerance (mapped onto each solver's own keywords).
     max_iter : int
-        Iteration limit.
+        Iteration limit (of each solver).
     warm_start : bool
         cvxpy's ``warm_start`` (re-use the solver's set-up and last solution).
     soft_penalty, soft_quadratic : float
@@ -95,7 +136,7 @@ class CvxpyMPC(Solver):
     box_tolerance : float
         Answers further outside the control box are refused; closer ones are clipped into it.
     solver_options : dict, optional
-        Extra keywords for ``Problem.solve``.
+        Extra keywords for ``Problem.solve`` with ``cvx_solver`` (not passed to ``retry_solver``).
     """
 
     name = "cvxpy-mpc"
@@ -108,12 +149,20 @@ class CvxpyMPC(Solver):
 
         self._cp = cp
         opts = check_options(self.name, options, _OPTIONS)
-        solver = str(opts["cvx_solver"]).upper()
-        if solver not in cp.installed_solvers():
-            raise SolverOptionError(
-                f"{self.name}: cvx_solver {opts['cvx_solver']!r} is not installed for cvxpy; choose one of "
-                f"{', '.join(cp.installed_solvers())}."
-            )
+        names: dict[str, str | None] = {}
+        for key in ("cvx_solver", "retry_solver"):
+            value = opts[key]
+            if key == "retry_solver" and value is None:
+                names[key] = None
+                continue
+            if not isinstance(value, str) or value.upper() not in cp.installed_solvers():
+                none = " (or None for no retry)" if key == "retry_solver" else ""
+                raise SolverOptionError(
+                    f"{self.name}: {key} {value!r} is not installed for cvxpy; choose one of "
+                    f"{', '.join(cp.installed_solvers())}{none}."
+                )
+            names[key] = value.upper()
+        solver = str(names["cvx_solver"])
         for key in ("eps", "soft_penalty", "soft_quadratic", "box_tolerance"):
             value = opts[key]
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
@@ -121,29 +170,39 @@ class CvxpyMPC(Solver):
         extra = opts["solver_options"]
         if extra is not None and not isinstance(extra, dict):
             raise SolverOptionError(f"{self.name}: solver_options must be a dict of keywords; got {extra!r}.")
+        max_iter = opts["max_iter"]
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+            raise SolverOptionError(f"{self.name}: max_iter must be a positive integer; got {opts['max_iter']!r}.")
         self.options = opts
         self.cvx_solver = solver
-        kwargs: dict[str, Any] = {}
-        for key, value in _TOLERANCES.get(solver, {}).items():
-            kwargs[key] = float(opts["eps"]) if value is None else value
-        if solver in _ITERATIONS:
-            kwargs[_ITERATIONS[solver]] = int(opts["max_iter"])
-        kwargs.update(extra or {})
-        self._solve_kwargs = kwargs
+        # A retry with the solver itself would only repeat the answer.
+        self.retry_solver: str | None = names["retry_solver"] if names["retry_solver"] != solver else None
+        self._solve_kwargs = {name: self._kwargs(name) for name in (solver, self.retry_solver) if name is not None}
+        self._solve_kwargs[solver].update(extra or {})
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
+        # The costs in tracking form (see the class notes): factors, targets per phase sample, remainders.
         self._Lr = _factor(ocp.dt * self.data.running.hessian)
         self._Ln = _factor(self.data.terminal.hessian)
-        self._problems: dict[tuple[int, bool], _Problem] = {}
+        self._run_target, self._run_rest = _tracking(self._Lr, ocp.dt * self.data.running_linear)
+        self._term_target, self._term_rest = _tracking(self._Ln, self.data.terminal_linear)
+        self._problems: dict[tuple[int, bool, str], _Problem] = {}
 
     @classmethod
     def check_problem(cls, ocp: OCP) -> None:
         """Raise :class:`UnsupportedProblemError` unless ``ocp`` is affine with convex quadratic costs."""
         linear_quadratic_data(ocp, cls.name)
 
+    def _kwargs(self, solver: str) -> dict[str, Any]:
+        """``Problem.solve`` keywords of ``solver``: ``eps`` and ``max_iter`` under the solver's own names."""
+        kwargs: dict[str, Any] = {key: float(self.options["eps"]) for key in _TOLERANCES.get(solver, {})}
+        if solver in _ITERATIONS:
+            kwargs[_ITERATIONS[solver]] = int(self.options["max_iter"])
+        return kwargs
+
     # ------------------------------------------------------------------ model
     def _build(self, i: int, soft: bool) -> _Problem:
         cp, ocp, data, H = self._cp, self.ocp, self.data, self.horizon
-        nx, nu, N, dt = ocp.nx, ocp.nu, ocp.N, ocp.dt
+        nx, nu, N = ocp.nx, ocp.nu, ocp.N
         layout = ocp.horizon_layout(i, H)
         A, B, c = data.dynamics.A, data.dynamics.B, data.dynamics.c
         S, s = data.reset.A, data.reset.c
@@ -151,10 +210,10 @@ class CvxpyMPC(Solver):
         X = cp.Variable((H + 1, nx), name="x")
         U = cp.Variable((H, nu), name="u")
         x0 = cp.Parameter(nx, name="x0")
-        # The reference, as it enters the cost: linear terms of the running cost per step and of
+        # The reference, as it enters the cost: the tracking targets of the running cost per step and of
         # the terminal cost per terminal state (each a function of the reference row).
-        ref_run = cp.Parameter((H, nx + nu), name="reference_running")
-        ref_run.value = dt * data.running_linear[layout.sample]
+        ref_run = cp.Parameter((H, self._Lr.shape[1]), name="reference_running")
+        ref_run.value = self._run_target[layout.sample]
         term_rows = np.flatnonzero(layout.phase_end)
         term_samples = [N] * len(term_rows)
         Y = X[:-1] @ A.T + U @ B.T + np.broadcast_to(c, (H, nx))  # next states before any reset
@@ -163,8 +222,8 @@ class CvxpyMPC(Solver):
             terminal_states.append(X[H : H + 1])
             term_samples.append(layout.final_sample)
         T = cp.vstack(terminal_states) if len(terminal_states) > 1 else terminal_states[0]
-        ref_term = cp.Parameter((len(term_samples), nx), name="reference_terminal")
-        ref_term.value = data.terminal_linear[term_samples]
+        ref_term = cp.Parameter((len(term_samples), self._Ln.shape[1]), name="reference_terminal")
+        ref_term.value = self._term_target[term_samples]
 
         reset_rows = term_rows[term_rows < H - 1]
         plain_rows = np.setdiff1d(np.arange(H), reset_rows)
@@ -180,8 +239,16 @@ class CvxpyMPC(Solver):
                     constraints.append(U[:, idx] <= np.broadcast_to(hi[idx], (H, len(idx))))
 
         Z = cp.hstack([X[:-1], U])
-        objective = 0.5 * cp.sum_squares(Z @ self._Lr) + cp.sum(cp.multiply(ref_run, Z))
-        objective += 0.5 * cp.sum_squares(T @ self._Ln) + cp.sum(cp.multiply(ref_term, T))
+        # Tracking form: the objective's value is the plan's cost (less a constant that vanishes for
+        # tracking costs), so the solvers' relative tolerances are relative to the cost itself.
+        objective = 0.5 * cp.sum_squares(Z @ self._Lr - ref_run) + 0.5 * cp.sum_squares(T @ self._Ln - ref_term)
+        if self._run_rest is not None:
+            rest_run = cp.Parameter((H, nx + nu), name="linear_running", value=self._run_rest[layout.sample])
+            objective += cp.sum(cp.multiply(rest_run, Z))
+        if self._term_rest is not None:
+            rest_term = cp.Parameter((len(term_samples), nx), name="linear_terminal")
+            rest_term.value = self._term_rest[term_samples]
+            objective += cp.sum(cp.multiply(rest_term, T))
 
         if ocp.nh:
             samples = np.array([*layout.sample[1:], layout.final_sample])
@@ -206,8 +273,9 @@ class CvxpyMPC(Solver):
             raise SolverOptionError(f"{self.name}: the model is not DPP; it would be recompiled at every call.")
         return _Problem(problem, x0, X, U, soft)
 
-    def _get(self, i: int, soft: bool = False) -> _Problem:
-        key = (i, soft)
+    def _get(self, i: int, soft: bool = False, solver: str | None = None) -> _Problem:
+        # One compiled copy per solver: cvxpy would recompile a problem whose solver changes between calls.
+        key = (i, soft, solver or self.cvx_solver)
         prob = self._problems.get(key)
         if prob is None:
             prob = self._problems[key] = self._build(i, soft)
@@ -219,29 +287,21 @@ class CvxpyMPC(Solver):
         for i in range(self.ocp.N) if offsets is None else offsets:
             prob = self._get(int(i) % self.ocp.N)
             prob.x0.value = self.ocp.initial_state
-            self._run(prob)
+            self._run(prob, self.cvx_solver)
         return time.perf_counter() - t0
 
     # ------------------------------------------------------------------ solving
-    def _run(self, prob: _Problem) -> tuple[np.ndarray | None, Status, str]:
+    def _run(self, prob: _Problem, solver: str) -> tuple[np.ndarray | None, Status, str]:
+        """Solve one compiled problem with ``solver``; the controls (clipped into the box) or ``None``."""
         cp = self._cp
         try:
-            prob.problem.solve(
-                solver=self.cvx_solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs
-            )
+            prob.problem.solve(solver=solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs[solver])
         except cp.error.SolverError as exc:
             return None, Status.NUMERICAL_ERROR, f"SolverError: {exc}"
         status = prob.problem.status
-        if status == cp.OPTIMAL:
-            result = Status.SOLVED
-        elif status == cp.OPTIMAL_INACCURATE:
-            result = Status.SOLVED_INACCURATE
-        elif status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
-            result = Status.INFEASIBLE
-        elif status == cp.USER_LIMIT:
-            result = Status.ITERATION_LIMIT
-        else:
-            result = Status.NUMERICAL_ERROR
+        # Only a converged answer is used: cvxpy's inaccurate statuses (optimal_inaccurate, user_limit, ...)
+        # are unverified, so they are failures here (and a reason to retry), never a success.
+        result = _CVX_STATUS.get(status, Status.NUMERICAL_ERROR)
         if not result.success or prob.U.value is None:
             return None, result if not result.success else Status.NUMERICAL_ERROR, str(status)
         U = np.asarray(prob.U.value, dtype=float)
@@ -250,21 +310,34 @@ class CvxpyMPC(Solver):
             return None, Status.NUMERICAL_ERROR, f"{status} (answer outside the control box)"
         return V, result, str(status)
 
+    def _attempt(self, x0: np.ndarray, i: int, soft: bool, stats: dict[str, Any]) -> tuple[np.ndarray | None, Status]:
+        """The hard (or soft) problem with ``cvx_solver``, then with ``retry_solver`` unless certified infeasible."""
+        prefix = "soft_" if soft else ""
+        prob = self._get(i, soft)
+        prob.x0.value = x0
+        U, status, raw = self._run(prob, self.cvx_solver)
+        stats[prefix + "cvx_status"] = raw
+        # A certified infeasibility is not retried; an inaccurate one ("infeasible_inaccurate") is.
+        if U is not None or raw == "infeasible" or self.retry_solver is None:
+            return U, status
+        retry = self._get(i, soft, self.retry_solver)
+        retry.x0.value = x0
+        U, status, raw = self._run(retry, self.retry_solver)
+        stats[prefix + "retry_cvx_status"] = raw
+        stats[prefix + "retry_solver"] = self.retry_solver
+        return U, status
+
     def _solve_u(self, x0: np.ndarray, i: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
         """Controls ``(H, nu)`` from ``x0`` at phase offset ``i``: the hard problem, else the soft one."""
-        prob = self._get(i)
-        prob.x0.value = x0
-        U, status, raw = self._run(prob)
-        stats: dict[str, Any] = {"cvx_status": raw}
+        stats: dict[str, Any] = {}
+        U, status = self._attempt(x0, i, False, stats)
         if U is not None:
             stats["violation"] = 0.0
             return U, status, stats
         if not self.ocp.nh:
             return None, status, stats
-        soft = self._get(i, soft=True)
-        soft.x0.value = x0
-        U, sstatus, sraw = self._run(soft)
-        stats.update({"hard_status": status.value, "soft_cvx_status": sraw})
+        stats["hard_status"] = status.value
+        U, sstatus = self._attempt(x0, i, True, stats)
         if U is None:
             return None, sstatus, stats
         X, _ = self.ocp.plan_cost(x0, U, i)

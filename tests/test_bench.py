@@ -67,7 +67,10 @@ def test_small_config_end_to_end_json_matches_csv(tmp_path):
         for key in ("problem", "scenario", "solver"):
             assert line[key] == cell[key]
         for key in ("cost_mean", "success_rate", "max_state_violation", "max_control_violation", "noise_scale"):
-            assert float(line[key]) == pytest.approx(cell[key], rel=1e-12)
+            if cell[key] is None:  # no successful rollout: no cost
+                assert line[key] == ""
+            else:
+                assert float(line[key]) == pytest.approx(cell[key], rel=1e-12)
     report = (out / "report.md").read_text()
     assert "## lipm: noisy" in report and "## wide: noisy" in report and "Robustness" in report
 

@@ -150,9 +150,8 @@ def test_checkpoint_round_trip_and_errors(trained: FBSDESolver, ocp: ot.OCP, tmp
 
 
 def test_pretrained_lookup(ocp: ot.OCP) -> None:
-    entries = shipped_checkpoints()
-    if not any(e["fingerprint"] == ocp.fingerprint() for e in entries):
-        pytest.skip("no shipped checkpoint for the default scenario yet")
+    # A shipped default for the paper's problem must exist: a missing match is a failure, never a skip.
+    assert any(e["fingerprint"] == ocp.fingerprint() and e["default"] for e in shipped_checkpoints())
     fb = ot.make_solver("fbsde", ocp, pretrained=True)
     assert fb.trained and fb.options["loss"] == "cost"
     with pytest.raises(ot.CheckpointError, match="lipm-box0.075"):

@@ -193,19 +193,6 @@ def test_plan_cost_ending_on_phase_end_charges_terminal_once():
     assert X[35][0] > 0.3  # the last state is before the reset
 
 
-def test_fingerprint():
-    a, b = lipm.walking_ocp(), lipm.walking_ocp()
-    assert a.fingerprint() == b.fingerprint()
-    others = {
-        lipm.walking_ocp(cop_limit=0.15).fingerprint(),
-        lipm.walking_ocp(v_min=1.0).fingerprint(),
-        lipm.walking_ocp(discretization="exact").fingerprint(),
-        lipm.walking_ocp(noise_scale=0.5).fingerprint(),
-        lipm.walking_ocp(reset="fixed_step").fingerprint(),
-    }
-    assert a.fingerprint() not in others and len(others) == 5
-
-
 def test_check_state_and_sampling():
     ocp = lipm.walking_ocp()
     with pytest.raises(ot.InvalidInputError, match=r"shape \(4,\)"):

@@ -119,7 +119,8 @@ def test_nan_on_one_rollout_leaves_the_others_intact(ocp):
     np.testing.assert_array_equal(faulty.x[1, :41], clean.x[1, :41])
     assert np.isnan(faulty.x[1, 41:]).all()
     metrics = ot.evaluate(ocp, faulty)
-    assert metrics["success_rate"] == 0.75 and metrics["cost"][1] is None
+    assert metrics["rollout_finite"] == [True, False, True, True] and metrics["finite_rate"] == 0.75
+    assert not metrics["rollout_success"][1] and metrics["cost"][1] is None
     assert "controller returned a non-finite control" in metrics["failures"]
 
 
@@ -195,7 +196,13 @@ def test_evaluate_cost_equals_hand_sum():
         for p in range(2):
             total += 100 * np.sum((traj.phase_end[b, p] - ref[35]) ** 2)
         assert metrics["cost"][b] == pytest.approx(total, rel=1e-12)
-    assert metrics["cost_mean"] == pytest.approx(np.mean(metrics["cost"]), rel=1e-12)
+    # lqr is blind to v_min: rollouts that break it do not succeed, and cost_mean is over the successful ones.
+    kept = [c for c, ok in zip(metrics["cost"], metrics["rollout_success"]) if ok]
+    assert metrics["cost_mean"] == (pytest.approx(np.mean(kept), rel=1e-12) if kept else None)
+    free = lipm.walking_ocp(cop_limit=float("inf"))
+    m_free = ot.evaluate(free, ot.simulate(free, ot.make_solver("lqr", free).controller(), x0, n_phases=2, seed=1))
+    assert m_free["success_rate"] == 1.0
+    assert m_free["cost_mean"] == pytest.approx(np.mean(m_free["cost"]), rel=1e-12)
     # State constraint: the hand count of samples below v_min.
     v = np.concatenate([traj.x[:, 1:, 2:], traj.phase_end[:, :, 2:]], axis=1)
     assert metrics["max_state_violation"] == pytest.approx(max(0.0, (1.0 - v).max()), abs=1e-15)

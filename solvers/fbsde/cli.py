@@ -110,7 +110,9 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     p.add_argument(
         "--ship", action="store_true", help="write into the package's checkpoints/ and record it in index.json"
     )
-    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    bar = p.add_mutually_exclusive_group()
+    bar.add_argument("--progress", action="store_true", help="a tqdm bar even when stderr is no terminal")
+    bar.add_argument("--no-progress", action="store_true", help="no tqdm bar (default: one only on a terminal)")
     return p
 
 
@@ -168,7 +170,7 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
             seed=args.seed,
             device=args.device,
             dtype=args.dtype,
-            progress=not args.no_progress,
+            progress=True if args.progress else False if args.no_progress else None,
             **options_train,
         )
         name = args.scenario or problem.replace(":", "_").replace(".", "_")

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ocp_toolbox.problem import OCP
+from ocp_toolbox.progress import ProgressOption, progress_bar
 
 from .model import TorchProblem
 from .network import FBSDENetwork
@@ -213,12 +214,13 @@ def train_network(
     iterations: int,
     batch_size: int,
     seed: int,
-    progress: bool = True,
+    progress: ProgressOption = None,
     callback: Callable[[int, dict[str, float]], None] | None = None,
 ) -> dict[str, list[float]]:
     """Train ``net`` in place; returns the history (one entry per logged iteration).
 
     ``opts`` holds the solver options (loss, weights, learning rate, penalty schedule, ...).
+    ``progress`` as in :func:`ocp_toolbox.progress.progress_bar` (default: a bar only on a terminal).
     """
     rng = np.random.default_rng(seed)
     gen = torch.Generator(device=prob.device).manual_seed(int(seed))
@@ -252,11 +254,7 @@ def train_network(
             "time",
         )
     }
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=iterations, desc=f"fbsde[{loss_kind}]", unit="it", leave=False)
+    bar = progress_bar(total=iterations, desc=f"fbsde[{loss_kind}]", unit="it", leave=False, progress=progress)
     t0 = time.perf_counter()
     log_every = max(1, int(opts["log_every"]))
     viol_acc: list[float] = []
@@ -311,7 +309,7 @@ def train_network(
                     history[key].append(value)
                 if callback is not None:
                     callback(it, row)
-                if bar is not None:
+                if not bar.disable:
                     post = {
                         "loss": f"{row['loss']:.4g}",
                         "J": f"{row['cost']:.4g}",
@@ -323,13 +321,11 @@ def train_network(
                         post["viol"] = f"{worst:.3g}"
                         post["w"] = f"{penalty:.3g}"
                     bar.set_postfix(post, refresh=False)
-            if bar is not None:
-                bar.update(1)
+            bar.update(1)
             if not math.isfinite(float(loss.detach())):
                 break
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     history["final_penalty_weight"] = [penalty]
     history["wall_time"] = [time.perf_counter() - t0]
     return history

@@ -67,7 +67,9 @@ def check_fbsde_problem(ocp: OCP) -> None:
                 f"{_WHO} needs the control channels G(x) in the range of the diffusion Sigma (the deep FBSDE "
                 f"requires G = Sigma Gamma), but for {ocp.name!r} they are not"
                 + (" (the diffusion is zero)" if not proj.any() else "")
-                + "; give the OCP noise in the actuated channels (e.g. a positive noise_scale)."
+                + "; give the OCP noise in the actuated channels: OCP(..., diffusion=Sigma) with G(x) in the range "
+                "of Sigma (problems.lipm.walking_ocp and problems.pendulum.swing_up_ocp build it from a positive "
+                "noise_scale)."
             )
 
 

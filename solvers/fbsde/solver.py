@@ -18,6 +18,7 @@ import torch
 
 from ocp_toolbox.errors import CheckpointError, SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.problem import OCP
+from ocp_toolbox.progress import ProgressOption, show_progress
 from ocp_toolbox.riccati import LQApproximation
 from ocp_toolbox.solver import Solution, Solver, check_options
 from ocp_toolbox.status import Status
@@ -294,7 +295,7 @@ class FBSDESolver(Solver):
         seed: int = 0,
         device: str | None = None,
         dtype: Any = None,
-        progress: bool = True,
+        progress: ProgressOption = None,
         callback: Any = None,
         **overrides: Any,
     ) -> dict[str, list[float]]:
@@ -309,8 +310,9 @@ class FBSDESolver(Solver):
             the same seed on the same device and dtype gives the same numbers.
         device : {"cpu", "cuda"}, optional
         dtype : {"float64", "float32"} or torch dtype, optional
-        progress : bool
-            Show a tqdm bar with the loss and its parts.
+        progress : bool, "auto" or None
+            A tqdm bar with the loss and its parts: ``None``/``"auto"`` (default) only when stderr
+            is a terminal (nothing goes into a log file), ``True`` always, ``False`` never.
         callback : callable, optional
             ``callback(iteration, row)`` at every logged iteration.
         **overrides
@@ -335,6 +337,7 @@ class FBSDESolver(Solver):
         opts = _validate(check_options(self.name, given, self.options))
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise SolverOptionError(f"fbsde: seed must be an integer; got {seed!r}.")
+        show_progress(progress)  # a bad value fails here, not after the set-up
         self.options = opts
         tdtype, tdevice = TORCH_DTYPES[opts["dtype"]], torch.device(opts["device"])
         old_threads = torch.get_num_threads()

@@ -18,6 +18,7 @@ import contextlib
 import io
 import os
 import sys
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -281,16 +282,27 @@ class QPSolversBackend(QPBackend):
 
     def __init__(self, solver: str, *args: Any, **kwargs: Any) -> None:
         self.name = solver
-        self.takes_guess = True
+        # A guess only goes to solvers that use qpsolvers' initvals; the others drop it (HiGHS with a warning).
+        self.takes_guess = solver in _QPSOLVERS_WARM_START
         super().__init__(*args, **kwargs)
 
     def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102
+        import qpsolvers
+
         self._P = np.ascontiguousarray(P)
         self._lo = np.isfinite(l)
         self._hi = np.isfinite(u)
         self._G = np.vstack([C[self._hi], -C[self._lo]]) if self.m else None
         if self._G is not None and self._G.shape[0] == 0:
             self._G = None
+        if self.name in qpsolvers.sparse_solvers and self.name not in qpsolvers.dense_solvers:
+            # Sparse-only solvers (OSQP, SCS, HiGHS, Clarabel) take CSC matrices; handing them ndarrays makes
+            # qpsolvers convert at every call and warn (SparseConversionWarning). Convert once here instead.
+            import scipy.sparse as sp
+
+            self._P = sp.csc_matrix(self._P)
+            if self._G is not None:
+                self._G = sp.csc_matrix(self._G)
         box = np.isfinite(lb).any() or np.isfinite(ub).any()
         self._lb = lb.copy() if box else None
         self._ub = ub.copy() if box else None
@@ -301,10 +313,16 @@ class QPSolversBackend(QPBackend):
 
         h = np.concatenate([u[self._hi], -l[self._lo]]) if self._G is not None else None
         problem = qpsolvers.Problem(self._P, q, self._G, h, lb=self._lb, ub=self._ub)
-        try:
-            sol = qpsolvers.solve_problem(problem, solver=self.name, initvals=guess, **self._kwargs)
-        except Exception as exc:  # solver-specific failures are reported as a status, never raised mid-loop
-            return QPResult(None, Status.NUMERICAL_ERROR, 0, f"{type(exc).__name__}: {exc}")
+        with warnings.catch_warnings():
+            # qpsolvers also reports a solve that found no solution as a UserWarning; here that outcome is the
+            # returned status, so only those messages are dropped (every other warning passes through).
+            warnings.filterwarnings("ignore", _OUTCOME_WARNINGS, UserWarning, r"qpsolvers\.")
+            try:
+                sol = qpsolvers.solve_problem(
+                    problem, solver=self.name, initvals=guess if self.takes_guess else None, **self._kwargs
+                )
+            except Exception as exc:  # solver-specific failures are reported as a status, never raised mid-loop
+                return QPResult(None, Status.NUMERICAL_ERROR, 0, f"{type(exc).__name__}: {exc}")
         if sol.found and sol.x is not None and np.isfinite(sol.x).all():
             return QPResult(np.asarray(sol.x, dtype=float), Status.SOLVED, 0, "found")
         return QPResult(None, Status.INFEASIBLE, 0, "not found")
@@ -315,6 +333,20 @@ DIRECT_BACKENDS: dict[str, type[QPBackend]] = {
     "daqp": DAQPBackend,
     "proxqp": ProxQPBackend,
 }
+
+# Settings per qpsolvers backend that the toolbox fixes (the caller's solver_options still win).
+# OSQP >= 1.0 warns (PendingDeprecationWarning) when solve() is called without raise_error; False keeps
+# failures a status, as the direct adapter does, and qpsolvers passes it on to solve().
+_QPSOLVERS_DEFAULTS: dict[str, dict[str, Any]] = {"osqp": {"raise_error": False}}
+
+# qpsolvers backends that use initvals (as of qpsolvers 4.13; the others ignore it, some with a warning).
+_QPSOLVERS_WARM_START = frozenset({"osqp", "proxqp", "scs", "qpalm", "cvxopt", "kvxopt"})
+
+# Start of qpsolvers' warnings on a solve that found no solution (solution.found is False), per solver.
+_OUTCOME_WARNINGS = (
+    r"(OSQP exited|Clarabel\.rs terminated|SCS returned|ECOS returned|HPIPM exited|NPPro exited|qpOASES reached"
+    r"|quadprog raised) "
+)
 
 # Tolerance keyword per qpsolvers backend (so ``eps`` means the same thing everywhere).
 _QPSOLVERS_TOLERANCE = {
@@ -361,5 +393,6 @@ def make_backend(
     if interface != "qpsolvers" and solver in DIRECT_BACKENDS:
         return DIRECT_BACKENDS[solver](P, q, lb, ub, C, l, u, eps, max_iter, options)
     opts = {key: eps for key in _QPSOLVERS_TOLERANCE.get(solver, ())}
+    opts.update(_QPSOLVERS_DEFAULTS.get(solver, {}))
     opts.update(options)
     return QPSolversBackend(solver, P, q, lb, ub, C, l, u, eps, max_iter, opts)

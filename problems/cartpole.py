@@ -1,0 +1,194 @@
+"""Cart-pole: a nonlinear, control-affine problem (pole angle measured from upright).
+
+A cart of mass ``M`` on a rail carries a pole with its mass ``m`` at distance ``l`` from
+the pivot. State ``[p, theta, v, omega]``: cart position, pole angle from upright
+(positive leaning towards ``+p``), and their rates; control the horizontal force ``F`` on
+the cart, in a box. With ``D = M + m sin^2(theta)``::
+
+    p''     = (F + m sin(theta) (l omega^2 - g cos(theta))) / D
+    theta'' = (-F cos(theta) - m l omega^2 sin(theta) cos(theta) + (M + m) g sin(theta)) / (l D)
+
+which is affine in ``F``. Two problems, each one phase (the horizon) without reset:
+
+- :func:`stabilization_ocp`: the pole starts 0.3 rad from upright at rest and is to be
+  balanced upright with the cart back at the origin (spread +-0.1 in position and angle,
+  +-0.2 in the rates);
+- :func:`swing_up_ocp`: the pole starts hanging down (``theta = pi``) and is to be swung
+  up and balanced (spread +-0.1 in position and angle, +-0.1 in the rates).
+
+The angle enters the costs as ``1 - cos(theta)`` (zero upright, 2 hanging down), so no
+angle wrapping is needed. Noise enters the two velocity channels (``diag(0, 0, s, s)``),
+which contain the force's channel ``G(x) = [0, 0, 1/D, -cos(theta)/(l D)]``, as the
+``fbsde`` backend requires.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ocp_toolbox.problem import OCP
+
+__all__ = ["cartpole_dynamics", "stabilization_ocp", "swing_up_ocp"]
+
+
+def cartpole_dynamics(
+    x: ca.SX, u: ca.SX, g: float = 9.81, cart_mass: float = 1.0, pole_mass: float = 0.1, length: float = 0.5
+) -> ca.SX:
+    """Continuous-time cart-pole right-hand side ``xdot = f(x, u)``.
+
+    Parameters
+    ----------
+    x : casadi.SX
+        ``[p, theta, v, omega]`` with ``theta`` from upright.
+    u : casadi.SX
+        Force on the cart.
+    g, cart_mass, pole_mass, length : float
+        Gravity, cart mass ``M``, pole (point) mass ``m`` and its distance ``l`` from the pivot.
+
+    Returns
+    -------
+    casadi.SX
+        ``(4, 1)``.
+    """
+    theta, v, omega = x[1], x[2], x[3]
+    s, c = ca.sin(theta), ca.cos(theta)
+    m, M, ell = pole_mass, cart_mass, length
+    D = M + m * s**2
+    acc = (u[0] + m * s * (ell * omega**2 - g * c)) / D
+    alpha = (-u[0] * c - m * ell * omega**2 * s * c + (M + m) * g * s) / (ell * D)
+    return ca.vertcat(v, omega, acc, alpha)
+
+
+def _ocp(
+    name: str,
+    initial_state: Any,
+    initial_spread: Any,
+    weights: tuple[float, float, float, float, float],
+    terminal_weights: tuple[float, float, float, float],
+    force_limit: float,
+    duration: float,
+    dt: float,
+    noise_scale: float,
+    discretization: str,
+    physics: dict[str, float],
+) -> OCP:
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u", 1)
+    p, theta, v, omega = x[0], x[1], x[2], x[3]
+    wp, wt, wv, ww, wu = weights
+    running = wp * p**2 + wt * (1 - ca.cos(theta)) + wv * v**2 + ww * omega**2 + wu * u[0] ** 2
+    tp, tt, tv, tw = terminal_weights
+    terminal = tp * p**2 + tt * (1 - ca.cos(theta)) + tv * v**2 + tw * omega**2
+    return OCP(
+        states=x,
+        controls=u,
+        dynamics=cartpole_dynamics(x, u, **physics),
+        dt=dt,
+        phase_duration=duration,
+        running_cost=running,
+        terminal_cost=terminal,
+        control_bounds=([-force_limit], [force_limit]),
+        diffusion=np.diag([0.0, 0.0, float(noise_scale), float(noise_scale)]),
+        discretization=discretization,
+        initial_state=initial_state,
+        initial_spread=initial_spread,
+        state_names=("cart position", "pole angle from upright", "cart velocity", "pole angular velocity"),
+        state_units=("m", "rad", "m/s", "rad/s"),
+        control_names=("force",),
+        control_units=("N",),
+        name=name,
+    )
+
+
+def stabilization_ocp(
+    initial_angle: float = 0.3,
+    force_limit: float = 10.0,
+    duration: float = 2.0,
+    dt: float = 0.05,
+    noise_scale: float = 0.1,
+    discretization: str = "rk4",
+    g: float = 9.81,
+    cart_mass: float = 1.0,
+    pole_mass: float = 0.1,
+    length: float = 0.5,
+) -> OCP:
+    """Balance the pole upright from ``initial_angle`` and bring the cart back to the origin.
+
+    Parameters
+    ----------
+    initial_angle : float
+        Nominal start angle from upright in rad (cart at the origin, at rest).
+    force_limit : float
+        Box on the force in N.
+    duration, dt : float
+        Horizon (one phase) and sample time in s.
+    noise_scale : float
+        Diffusion ``diag(0, 0, noise_scale, noise_scale)`` on ``[p, theta, v, omega]``.
+    discretization : {"rk4", "euler"}
+    g, cart_mass, pole_mass, length : float
+        See :func:`cartpole_dynamics`.
+
+    Returns
+    -------
+    OCP
+    """
+    return _ocp(
+        "cartpole-stabilization",
+        [0.0, float(initial_angle), 0.0, 0.0],
+        [0.1, 0.1, 0.2, 0.2],
+        (1.0, 20.0, 0.1, 0.1, 0.01),
+        (10.0, 100.0, 1.0, 1.0),
+        force_limit,
+        duration,
+        dt,
+        noise_scale,
+        discretization,
+        {"g": g, "cart_mass": cart_mass, "pole_mass": pole_mass, "length": length},
+    )
+
+
+def swing_up_ocp(
+    force_limit: float = 10.0,
+    duration: float = 3.0,
+    dt: float = 0.05,
+    noise_scale: float = 0.1,
+    discretization: str = "rk4",
+    g: float = 9.81,
+    cart_mass: float = 1.0,
+    pole_mass: float = 0.1,
+    length: float = 0.5,
+) -> OCP:
+    """Swing the pole up from hanging down (``theta = pi``) and balance it with the cart near the origin.
+
+    Parameters
+    ----------
+    force_limit : float
+        Box on the force in N.
+    duration, dt : float
+        Horizon (one phase) and sample time in s.
+    noise_scale : float
+        Diffusion ``diag(0, 0, noise_scale, noise_scale)`` on ``[p, theta, v, omega]``.
+    discretization : {"rk4", "euler"}
+    g, cart_mass, pole_mass, length : float
+        See :func:`cartpole_dynamics`.
+
+    Returns
+    -------
+    OCP
+    """
+    return _ocp(
+        "cartpole-swing-up",
+        [0.0, np.pi, 0.0, 0.0],
+        [0.1, 0.1, 0.1, 0.1],
+        (1.0, 10.0, 0.1, 0.1, 0.01),
+        (10.0, 100.0, 1.0, 1.0),
+        force_limit,
+        duration,
+        dt,
+        noise_scale,
+        discretization,
+        {"g": g, "cart_mass": cart_mass, "pole_mass": pole_mass, "length": length},
+    )
