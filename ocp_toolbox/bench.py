@@ -607,7 +607,7 @@ def run_bench(
     config: str | Path | BenchConfig | None = None,
     out: str | Path = "bench-out",
     jobs: int = 1,
-    progress: bool = True,
+    progress: bool | str | None = None,
 ) -> list[dict[str, Any]]:
     """Run a benchmark and write ``metrics.json``, ``metrics.csv``, ``report.md`` and figures to ``out``.
 
@@ -619,8 +619,8 @@ def run_bench(
         Output folder; replaced whole at the end (an interrupted run leaves the old one).
     jobs : int
         Worker processes; the metrics are those of a serial run (timings aside).
-    progress : bool
-        Show a progress bar over cells.
+    progress : bool, "auto" or None
+        A bar over cells: ``None``/``"auto"`` only on a terminal, ``True`` always, ``False`` never.
 
     Returns
     -------

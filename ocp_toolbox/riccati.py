@@ -18,7 +18,29 @@ import numpy as np
 from .errors import UnsupportedProblemError
 from .problem import OCP, AffineModel
 
-__all__ = ["QuadraticForm", "LQApproximation"]
+__all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED"]
+
+#: Magnitude beyond which a number of the recursion (or of a state simulated under its policy) is taken
+#: as diverged. Far above any meaningful gain, cost or state, and far enough below the float range that
+#: the products formed from such numbers (``A^T P A``, ``K x``, ``x^T Q x``) cannot overflow.
+DIVERGED = 1e100
+
+
+class RiccatiDivergenceError(UnsupportedProblemError):
+    """The Riccati recursion diverged: its gains or value forms left the finite range (:data:`DIVERGED`).
+
+    This happens over long horizons when the linearization has an unstable mode that the controls
+    cannot reach. ``step`` is the horizon step at which the recursion stopped.
+    """
+
+    def __init__(self, message: str, step: int) -> None:
+        super().__init__(message)
+        self.step = step
+
+
+def _diverged(*arrays: Any) -> bool:
+    """Whether any entry is non-finite or beyond :data:`DIVERGED` in magnitude."""
+    return any(not np.all(np.abs(np.asarray(a, dtype=float)) <= DIVERGED) for a in arrays)
 
 
 @dataclass
@@ -90,6 +112,9 @@ class LQApproximation:
         ------
         UnsupportedProblemError
             If the control Hessian of the recursion is not positive definite.
+        RiccatiDivergenceError
+            If the gains or value forms leave the finite range (:data:`DIVERGED`); the recursion stops
+            there, before any product with such numbers is formed.
         """
         key = (int(start_sample) % self.ocp.N, int(horizon))
         if key in self._cache:
@@ -129,6 +154,14 @@ class LQApproximation:
             K[j], kff[j] = -sol[:, :nx], -sol[:, nx]
             P = Qxx + Qux.T @ K[j]
             V = QuadraticForm(0.5 * (P + P.T), qx + Qux.T @ kff[j], r + 0.5 * qu @ kff[j])
+            if _diverged(K[j], kff[j], V.P, V.q, V.r):
+                raise RiccatiDivergenceError(
+                    f"{self.who}: the Riccati recursion diverged {H - j} steps before the end of the "
+                    f"{H}-step horizon from phase sample {key[0]} (gains or cost-to-go beyond {DIVERGED:g}); "
+                    "the linearization has an unstable mode the controls cannot reach. Shorten the horizon "
+                    "or use 'ipopt-ms'.",
+                    step=j,
+                )
             values.append(V)
         values.reverse()
         result = (K, kff, values)

@@ -23,7 +23,15 @@ from .errors import InvalidInputError, SolverOptionError
 from .problem import OCP
 from .status import Status
 
-__all__ = ["Solution", "Solver", "Controller", "RowwiseController", "RecedingHorizonController", "check_options"]
+__all__ = [
+    "Solution",
+    "Solver",
+    "Controller",
+    "RowwiseController",
+    "RecedingHorizonController",
+    "check_options",
+    "check_finite",
+]
 
 
 @dataclass
@@ -87,6 +95,40 @@ class Controller(abc.ABC):
         """Control for state(s) ``x`` at global sample ``k``."""
 
 
+def check_finite(sol: Solution) -> Solution:
+    """Downgrade a single-start :class:`Solution` reporting success with a non-finite plan or cost.
+
+    A usable status (see :attr:`Status.success`) promises a plan that can be applied and
+    priced, so a NaN or inf in ``x``, ``u`` or ``cost`` turns it into
+    ``Status.NUMERICAL_ERROR``, with ``stats["note"]`` saying why and
+    ``stats["reported_status"]`` keeping the backend's own status. Every solution that
+    :meth:`Solver.solve` returns and that :class:`RecedingHorizonController` applies passes
+    through here, so no backend has to repeat the check.
+
+    Parameters
+    ----------
+    sol : Solution
+        One start state's solution (modified in place).
+
+    Returns
+    -------
+    Solution
+        ``sol`` itself.
+    """
+    if not sol.status.success:
+        return sol
+    bad = [
+        name
+        for name, value in (("plan states", sol.x), ("plan controls", sol.u), ("cost", sol.cost))
+        if not np.isfinite(np.asarray(value, dtype=float)).all()
+    ]
+    if bad:
+        sol.stats["reported_status"] = sol.status.value
+        sol.stats["note"] = f"the backend reported '{sol.status}' but its {' and '.join(bad)} are not finite"
+        sol.status = Status.NUMERICAL_ERROR
+    return sol
+
+
 def safe_control(ocp: OCP) -> np.ndarray:
     """The documented fallback control when a solver fails: zero projected onto the control box."""
     return np.clip(np.zeros(ocp.nu), ocp.u_lb, ocp.u_ub)
@@ -137,9 +179,10 @@ class RowwiseController(Controller):
 class RecedingHorizonController(RowwiseController):
     """Receding-horizon feedback from any :class:`Solver`: re-solve from the measured state, apply the first control.
 
-    One warm start is kept per row of a batch. When a solve fails (status not usable, or a
-    non-finite control) the controller applies the next control of the last good plan if
-    there is one, else :func:`safe_control`, and reports ``Status.SAFE_FALLBACK``.
+    One warm start is kept per row of a batch. Each solution passes :func:`check_finite`
+    first. When a solve fails (status not usable, or a non-finite control) the controller
+    applies the next control of the last good plan if there is one, else
+    :func:`safe_control`, and reports ``Status.SAFE_FALLBACK``.
     """
 
     def __init__(self, solver: Solver) -> None:
@@ -159,7 +202,7 @@ class RecedingHorizonController(RowwiseController):
         return super().__call__(x, k)
 
     def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        sol = self.solver._solve_one(x, k % self.ocp.N, self._warm.get(b))
+        sol = check_finite(self.solver._solve_one(x, k % self.ocp.N, self._warm.get(b)))
         self.last_solutions.append(sol)
         u0 = sol.u[0] if sol.u.shape[0] else safe_control(self.ocp)
         if sol.status.success and np.isfinite(u0).all():
@@ -260,12 +303,13 @@ class Solver(abc.ABC):
         Returns
         -------
         Solution
+            A success status always comes with a finite plan and cost (see :func:`check_finite`).
         """
         x0 = self.ocp.check_state(x0, batch=True)
         if x0.ndim == 1:
-            return self._solve_one(x0, int(start_sample) % self.ocp.N, warm_start)
+            return check_finite(self._solve_one(x0, int(start_sample) % self.ocp.N, warm_start))
         t0 = time.perf_counter()
-        sols = [self._solve_one(row, int(start_sample) % self.ocp.N) for row in x0]
+        sols = [check_finite(self._solve_one(row, int(start_sample) % self.ocp.N)) for row in x0]
         return Solution(
             x=np.stack([s.x for s in sols]),
             u=np.stack([s.u for s in sols]),

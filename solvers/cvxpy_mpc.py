@@ -45,7 +45,7 @@ __all__ = ["CvxpyMPC", "CvxpyMPCController"]
 _OPTIONS: dict[str, Any] = {
     "cvx_solver": "CLARABEL",
     "retry_solver": "CLARABEL",
-    "eps": 1e-7,
+    "eps": 1e-9,
     "max_iter": 10000,
     "warm_start": True,
     "soft_penalty": 1e3,
@@ -63,6 +63,9 @@ _TOLERANCES = {
     "SCS": {"eps_abs": None, "eps_rel": None},
 }
 _ITERATIONS = {"OSQP": "max_iter", "PROXQP": "max_iter", "PIQP": "max_iter", "CLARABEL": "max_iter", "SCS": "max_iters"}
+
+# Relative duality-gap keyword, tightened for the soft problem (see CvxpyMPC._kwargs).
+_GAP_RELATIVE = {"CLARABEL": "tol_gap_rel"}
 
 # cvxpy's problem status -> the toolbox's. Inaccurate outcomes are unverified answers: never a success.
 _CVX_STATUS: dict[str, Status] = {
@@ -126,7 +129,13 @@ class CvxpyMPC(Solver):
         the same name as ``cvx_solver``, means no retry. ``stats["retry_cvx_status"]`` says
         when one ran.
     eps : float
-        Solver tolerance (mapped onto each solver's own keywords).
+        Solver tolerance (mapped onto each solver's own keywords). Default ``1e-9``: an
+        interior-point gap of ``1e-7`` leaves slack in a nearly active state constraint, and a
+        position constraint reached through ``dt^2 / 2`` turns that slack into up to ``1e-3`` of
+        acceleration (the point mass at rest against the wall); at ``1e-9`` CLARABEL's first
+        control agrees with the exact optimum to ``3e-5`` there, in the same time. The soft
+        problem's relative duality gap is ``eps / soft_penalty`` (CLARABEL), because the penalty
+        dominates its objective.
     max_iter : int
         Iteration limit (of each solver).
     warm_start : bool
@@ -177,8 +186,12 @@ class CvxpyMPC(Solver):
         self.cvx_solver = solver
         # A retry with the solver itself would only repeat the answer.
         self.retry_solver: str | None = names["retry_solver"] if names["retry_solver"] != solver else None
-        self._solve_kwargs = {name: self._kwargs(name) for name in (solver, self.retry_solver) if name is not None}
-        self._solve_kwargs[solver].update(extra or {})
+        self._solve_kwargs = {
+            (name, soft): {**self._kwargs(name, soft), **(extra if name == solver and extra else {})}
+            for name in (solver, self.retry_solver)
+            if name is not None
+            for soft in (False, True)
+        }
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
         # The costs in tracking form (see the class notes): factors, targets per phase sample, remainders.
         self._Lr = _factor(ocp.dt * self.data.running.hessian)
@@ -192,9 +205,14 @@ class CvxpyMPC(Solver):
         """Raise :class:`UnsupportedProblemError` unless ``ocp`` is affine with convex quadratic costs."""
         linear_quadratic_data(ocp, cls.name)
 
-    def _kwargs(self, solver: str) -> dict[str, Any]:
+    def _kwargs(self, solver: str, soft: bool) -> dict[str, Any]:
         """``Problem.solve`` keywords of ``solver``: ``eps`` and ``max_iter`` under the solver's own names."""
-        kwargs: dict[str, Any] = {key: float(self.options["eps"]) for key in _TOLERANCES.get(solver, {})}
+        eps = float(self.options["eps"])
+        kwargs: dict[str, Any] = {key: eps for key in _TOLERANCES.get(solver, {})}
+        if soft and solver in _GAP_RELATIVE:
+            # The penalty dominates the soft objective (1e3 x violation against a cost of ~1 on the LIPM), so a
+            # relative gap of eps would be eps * soft_penalty in the cost's units; eps / soft_penalty keeps it ~eps.
+            kwargs[_GAP_RELATIVE[solver]] = eps / float(self.options["soft_penalty"])
         if solver in _ITERATIONS:
             kwargs[_ITERATIONS[solver]] = int(self.options["max_iter"])
         return kwargs
@@ -295,7 +313,9 @@ class CvxpyMPC(Solver):
         """Solve one compiled problem with ``solver``; the controls (clipped into the box) or ``None``."""
         cp = self._cp
         try:
-            prob.problem.solve(solver=solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs[solver])
+            prob.problem.solve(
+                solver=solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs[solver, prob.soft]
+            )
         except cp.error.SolverError as exc:
             return None, Status.NUMERICAL_ERROR, f"SolverError: {exc}"
         status = prob.problem.status

@@ -17,10 +17,12 @@ When the problem is linear-quadratic (affine dynamics and reset, quadratic costs
 path constraints: checked on the NLP with CasADi) IPOPT is told that its Hessian and
 constraint Jacobians are constant, so it evaluates them once per solve.
 
-When the hard problem is infeasible from the current state, the path constraints are
-softened by non-negative slacks under an exact (L1) penalty and the problem re-solved;
-the answer carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation
-in ``stats``, so a closed loop keeps running and the caller can see what happened.
+When the hard solve ends without a usable answer (infeasible from the current state, but
+also an iteration or time limit, a failed restoration, numerical trouble: anything except
+a user interrupt), the path constraints are softened by non-negative slacks under an
+exact (L1) penalty and the problem re-solved with its own iteration budget; the answer
+carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation in
+``stats``, so a closed loop keeps running and the caller can see what happened.
 """
 
 from __future__ import annotations
@@ -65,14 +67,19 @@ IPOPT_STATUS: dict[str, Status] = {
     "Internal_Error": Status.NUMERICAL_ERROR,
 }
 
-# IPOPT outcomes after which the hard problem is re-solved with softened path constraints:
-# detected (local) infeasibility, and a failed restoration phase (IPOPT could not regain feasibility).
-_SOFTEN_ON = frozenset({"Infeasible_Problem_Detected", "Restoration_Failed"})
+# The one IPOPT outcome without a usable answer after which the soft problem is *not* tried: the user
+# stopped the solve. Every other failure (infeasibility, iteration or time limits, a failed restoration,
+# numerical trouble) leaves the closed loop without a plan, which the soft problem may still give.
+_NO_SOFTEN = frozenset({"User_Requested_Stop"})
+
+# The soft solve's iteration limit when soft_max_iter is None: at least this, and at least the hard one's.
+_SOFT_MAX_ITER = 500
 
 # The backend's own options (everything else is passed to IPOPT).
 _OWN_OPTIONS: dict[str, Any] = {
     "soft_fallback": True,
     "soft_penalty": 1e3,
+    "soft_max_iter": None,
     "linear_quadratic": "auto",
     "initial_guess": "terminal",
 }
@@ -179,9 +186,14 @@ class IpoptMultipleShooting(Solver):
     horizon : int, optional
         Horizon in samples; default one phase (``ocp.N``).
     soft_fallback : bool
-        Re-solve with the path constraints softened (L1 exact penalty on slacks) when IPOPT
-        reports the hard problem infeasible (or its restoration phase fails); the answer is
-        flagged :attr:`Status.SOFT_FALLBACK`. Default ``True``.
+        Re-solve with the path constraints softened (L1 exact penalty on slacks) whenever the
+        hard solve gives no usable answer (infeasible, iteration or time limit, restoration
+        failure, numerical error; not after ``User_Requested_Stop``); the answer is flagged
+        :attr:`Status.SOFT_FALLBACK`. Default ``True``.
+    soft_max_iter : int, optional
+        IPOPT's ``max_iter`` for the soft solve, so that a small ``max_iter`` on the hard solve
+        does not also starve the fallback. Default ``None``: the larger of 500 and the hard
+        solve's ``max_iter``. Every other IPOPT option applies to both solves.
     soft_penalty : float
         Weight of the L1 penalty on the slack of each path constraint at each sample. It must
         exceed the multipliers of the hard problem for the penalty to be exact (the soft
@@ -232,6 +244,11 @@ class IpoptMultipleShooting(Solver):
         opts = dict(_OWN_OPTIONS)
         opts.update(own)
         self.soft_fallback = bool(opts["soft_fallback"])
+        soft_iter = opts["soft_max_iter"]
+        if soft_iter is not None and (
+            isinstance(soft_iter, bool) or not isinstance(soft_iter, (int, np.integer)) or soft_iter < 1
+        ):
+            raise SolverOptionError(f"ipopt-ms: soft_max_iter must be a positive integer or None; got {soft_iter!r}.")
         try:
             self.soft_penalty = float(opts["soft_penalty"])
         except (TypeError, ValueError) as exc:
@@ -288,6 +305,11 @@ class IpoptMultipleShooting(Solver):
         self.ipopt_options_warm = {**base, **_IPOPT_WARM, **self.user_ipopt_options}
         self._check_ipopt_options(self.ipopt_options_warm)
         self._check_ipopt_options(self.ipopt_options_cold)
+        if soft_iter is None:
+            hard_iter = self.ipopt_options_cold["max_iter"]
+            soft_iter = max(_SOFT_MAX_ITER, int(hard_iter)) if isinstance(hard_iter, (int, np.integer)) else None
+        self.soft_max_iter = _SOFT_MAX_ITER if soft_iter is None else int(soft_iter)
+        self.ipopt_options_soft = {**self.ipopt_options_cold, "max_iter": self.soft_max_iter}
         self._add_layout(0, first)
 
     # ------------------------------------------------------------------ options
@@ -504,7 +526,7 @@ class IpoptMultipleShooting(Solver):
 
     def _soft_solver(self, soft: _SoftLayout) -> ca.Function:
         if soft.solver is None:
-            soft.solver = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, self._casadi_options(self.ipopt_options_cold))
+            soft.solver = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, self._casadi_options(self.ipopt_options_soft))
         return soft.solver
 
     def prepare(self) -> int:
@@ -650,25 +672,29 @@ class IpoptMultipleShooting(Solver):
             lam_x = np.array(res["lam_x"]).reshape(H, self._nb)
             lam_g = np.array(res["lam_g"]).reshape(H, self._ngb)
 
-        if self.soft_fallback and ret in _SOFTEN_ON and lay.soft is not None:
-            guess = ws.w if ws is not None else w
-            w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay, P, x0, guess, start_sample)
-            stats.update(
-                hard_status=ret,
-                hard_iterations=iters,
-                soft_status=ret_soft,
-                soft_iterations=it_soft,
-                iterations=iters + it_soft,
-                ipopt_time=t_ipopt + t_soft,
-            )
-            status = Status.SOFT_FALLBACK if ipopt_status(ret_soft).success else ipopt_status(ret_soft)
-            w, lam_x, lam_g = w_soft, None, None
-        return self._finish(x0, start_sample, lay, P, w, lam_x, lam_g, status, stats, t0)
+        base = dict(stats)
+        hard = self._finish(x0, start_sample, lay, P, w, lam_x, lam_g, status, stats, t0)
+        if hard.success or not self.soft_fallback or lay.soft is None or ret in _NO_SOFTEN:
+            return hard
+        # No usable hard answer (its final status, after the plan's own constraint check): the soft problem.
+        guess = ws.w if ws is not None else w
+        w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay, P, x0, guess, start_sample)
+        base.update(
+            hard_status=ret,
+            hard_result=hard.status.value,
+            hard_iterations=iters,
+            soft_status=ret_soft,
+            soft_iterations=it_soft,
+            iterations=iters + it_soft,
+            ipopt_time=t_ipopt + t_soft,
+        )
+        status = Status.SOFT_FALLBACK if ipopt_status(ret_soft).success else ipopt_status(ret_soft)
+        return self._finish(x0, start_sample, lay, P, w_soft, None, None, status, base, t0)
 
     def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
         """Solve the softened problem directly (path constraints under the L1 exact penalty).
 
-        What :meth:`solve` falls back to when the hard problem is infeasible; from a start
+        What :meth:`solve` falls back to when the hard solve gives no usable answer; from a start
         where the hard problem is feasible (and ``soft_penalty`` exceeds its multipliers) the
         two plans coincide and the reported violation is zero.
 

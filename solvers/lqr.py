@@ -6,6 +6,13 @@ the horizon (terminal cost at each phase end, then the affine reset), and ignore
 inequality: control box and path constraints alike. For problems that are affine with
 quadratic costs (the LIPM) it is the exact unconstrained optimum; for nonlinear problems it
 is LQR around ``operating_point``.
+
+On a nonlinear problem the linear policy can drive the model far from the linearization
+(the cart-pole swing-up, from hanging down, reaches ``|x| ~ 1e288`` and then NaN within 22
+steps). The plan's forward simulation therefore stops when a state is non-finite or
+beyond :data:`~ocp_toolbox.riccati.DIVERGED`, and the solve is reported
+``Status.NUMERICAL_ERROR`` with the safe control as its plan. The same happens when the
+Riccati recursion itself diverges (:class:`~ocp_toolbox.riccati.RiccatiDivergenceError`).
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ import numpy as np
 
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.problem import OCP, AffineModel
-from ocp_toolbox.riccati import LQApproximation, QuadraticForm
+from ocp_toolbox.riccati import DIVERGED, LQApproximation, QuadraticForm, RiccatiDivergenceError
 from ocp_toolbox.solver import Controller, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
 
@@ -84,8 +91,11 @@ class LQRSolver(Solver):
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
-        K, kff, _ = self.backward_pass(start_sample, self.horizon)
         ocp = self.ocp
+        try:
+            K, kff, _ = self.backward_pass(start_sample, self.horizon)
+        except RiccatiDivergenceError as exc:
+            return self._failed(x0, start_sample, t0, str(exc), {"riccati_diverged_at": exc.step})
         layout = ocp.horizon_layout(start_sample, self.horizon)
         X = np.empty((self.horizon + 1, ocp.nx))
         U = np.empty((self.horizon, ocp.nu))
@@ -95,9 +105,24 @@ class LQRSolver(Solver):
             nxt = np.array(ocp.step(X[j], U[j])).reshape(-1)
             if layout.phase_end[j] and j < self.horizon - 1:
                 nxt = np.array(ocp.reset(nxt)).reshape(-1)
+            # Stop before a diverged state enters another product (K x would overflow, then give NaN).
+            if not np.all(np.abs(nxt) <= DIVERGED):
+                what = "not finite" if not np.isfinite(nxt).all() else f"beyond {DIVERGED:g}"
+                note = (
+                    f"the LQR policy diverged on the model of {ocp.name!r}: the state after step {j} is {what} "
+                    "(the linearization does not hold along the plan)"
+                )
+                return self._failed(x0, start_sample, t0, note, {"diverged_at": j})
             X[j + 1] = nxt
         _, cost = ocp.plan_cost(x0, U, start_sample)
         return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, start_sample=start_sample)
+
+    def _failed(self, x0: np.ndarray, start_sample: int, t0: float, why: str, stats: dict[str, Any]) -> Solution:
+        """A ``NUMERICAL_ERROR`` solution whose plan holds the safe control, priced on the model."""
+        U = np.tile(safe_control(self.ocp), (self.horizon, 1))
+        X, cost = self.ocp.plan_cost(x0, U, start_sample)
+        stats["note"] = f"{why}; the plan holds the safe control (zero projected onto the box)"
+        return Solution(X, U, cost, Status.NUMERICAL_ERROR, time.perf_counter() - t0, stats, start_sample=start_sample)
 
     def controller(self) -> LQRController:
         """Time-varying linear feedback (vectorised over a batch)."""
@@ -105,29 +130,59 @@ class LQRSolver(Solver):
 
 
 class LQRController(Controller):
-    """``u = K(k) x + k(k)``, gains precomputed for every phase sample."""
+    """``u = K(k) x + k(k)``, gains precomputed for every phase sample.
+
+    A phase sample whose gains do not exist (the Riccati recursion diverged there, see
+    :class:`~ocp_toolbox.riccati.RiccatiDivergenceError`) gets :func:`~ocp_toolbox.safe_control`
+    with ``Status.NUMERICAL_ERROR``; a state that is not finite, or beyond
+    :data:`~ocp_toolbox.riccati.DIVERGED`, gets it with ``Status.INVALID_INPUT``. The
+    controller never returns a NaN control.
+    """
 
     def __init__(self, solver: LQRSolver) -> None:
         self.ocp = solver.ocp
-        N = self.ocp.N
+        N, nx, nu = self.ocp.N, self.ocp.nx, self.ocp.nu
+        K, kff = np.zeros((N, nu, nx)), np.zeros((N, nu))
+        #: Whether phase sample ``i`` has gains (``False`` where the Riccati recursion diverged).
+        self.has_gains = np.ones(N, dtype=bool)
         if solver.mode == "shrinking":
-            K, kff, _ = solver.backward_pass(0, N)
+            first = 0  # the first phase sample whose remaining-phase problem has gains
+            while first < N:
+                try:
+                    Kt, kt, _ = solver.backward_pass(first, N - first)
+                except RiccatiDivergenceError as exc:
+                    first += exc.step + 1  # the tail after the divergence is a problem of its own
+                    continue
+                K[first:], kff[first:] = Kt, kt
+                break
+            self.has_gains[:first] = False
         else:
-            pairs = [solver.backward_pass(i, solver.horizon) for i in range(N)]
-            K = np.stack([p[0][0] for p in pairs])
-            kff = np.stack([p[1][0] for p in pairs])
+            for i in range(N):
+                try:
+                    Ki, ki, _ = solver.backward_pass(i, solver.horizon)
+                except RiccatiDivergenceError:
+                    self.has_gains[i] = False
+                    continue
+                K[i], kff[i] = Ki[0], ki[0]
         self.K, self.k = K, kff
+        self._safe = safe_control(self.ocp)
         self._solved = (Status.SOLVED,)
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
         i = int(k) % self.ocp.N
         xs = np.asarray(x, dtype=float)
-        u = xs @ self.K[i].T + self.k[i]
-        bad = ~np.isfinite(xs).all(axis=-1)
-        if bad.any():  # a non-finite state gets the documented safe control, flagged
-            u[bad] = safe_control(self.ocp)
-            rows = np.atleast_1d(bad)
-            self.last_status = tuple(Status.INVALID_INPUT if b else Status.SOLVED for b in rows)
-        else:
-            self.last_status = self._solved * (1 if xs.ndim == 1 else xs.shape[0])
-        return u
+        rows = 1 if xs.ndim == 1 else xs.shape[0]
+        if not self.has_gains[i]:
+            self.last_status = (Status.NUMERICAL_ERROR,) * rows
+            return self._safe.copy() if xs.ndim == 1 else np.tile(self._safe, (rows, 1))
+        # One comparison catches NaN, inf and diverged states alike, before they enter K x.
+        bad = ~(np.abs(xs) <= DIVERGED).all(axis=-1)
+        if not bad.any():
+            self.last_status = self._solved * rows
+            return xs @ self.K[i].T + self.k[i]
+        # Such a state gets the documented safe control, flagged.
+        bad = np.atleast_1d(bad)
+        u = np.where(bad[:, None], 0.0, np.atleast_2d(xs)) @ self.K[i].T + self.k[i]
+        u[bad] = self._safe
+        self.last_status = tuple(Status.INVALID_INPUT if b else Status.SOLVED for b in bad)
+        return u.reshape(-1) if xs.ndim == 1 else u

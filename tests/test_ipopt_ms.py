@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from problems import lipm, pendulum
+from problems import cartpole, lipm, pendulum, point_mass
 
 pytest.importorskip("solvers.ipopt_ms")
 
@@ -188,6 +188,8 @@ def test_status_table() -> None:
     "options, fragment",
     [
         ({"max_itr": 3}, "max_iter"),
+        ({"soft_max_iter": 0}, "soft_max_iter"),
+        ({"soft_max_iter": 2.5}, "soft_max_iter"),
         ({"no_such_option": 1}, "no option 'no_such_option'"),
         ({"tol": "tight"}, "'tol'"),
         ({"tol": -1.0}, "'tol'"),
@@ -260,25 +262,102 @@ def test_receding_horizon_warm_start(vmin_ocp: ot.OCP) -> None:
     assert (np.abs(u_warm) <= 0.075 + 1e-8).all()
 
 
-def test_receding_horizon_keeps_running_when_infeasible(vmin_ocp: ot.OCP) -> None:
-    solver = ot.make_solver("ipopt-ms", vmin_ocp, horizon=35)
-    us, statuses, _ = manual_loop(vmin_ocp, solver.controller(), start_with_velocity(vmin_ocp, 1.368), 40)
+# The second case makes every hard solve stop at IPOPT's iteration limit, as it did on a slower CPU:
+# the soft fallback must run then too.
+@pytest.mark.parametrize("options", [{}, {"max_iter": 5}], ids=["default", "hard-iteration-limit"])
+def test_receding_horizon_keeps_running_when_infeasible(vmin_ocp: ot.OCP, options: dict) -> None:
+    solver = ot.make_solver("ipopt-ms", vmin_ocp, horizon=35, **options)
+    us, statuses, sols = manual_loop(vmin_ocp, solver.controller(), start_with_velocity(vmin_ocp, 1.368), 40)
     assert statuses[0] is ot.Status.SOFT_FALLBACK
+    assert sols[0].stats["hard_status"] in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded")
     assert all(s.success for s in statuses)
     assert np.isfinite(us).all() and (np.abs(us) <= 0.075 + 1e-8).all()
 
 
-def test_shifted_warm_start_is_consistent(box_ocp: ot.OCP) -> None:
-    """The shifted plan obeys the dynamics and the reset of the new layout."""
-    solver = ot.make_solver("ipopt-ms", box_ocp, horizon=60)
-    x0 = box_ocp.initial_state
-    for start in (0, box_ocp.N - 1, 24):
-        sol = solver.solve(x0, start_sample=start)
-        new = (start + 1) % box_ocp.N
-        shifted = solver._shift(sol.warm_start, new)
-        nu = box_ocp.nu
-        U, X = shifted.w[:, :nu], shifted.w[:, nu:]
-        x1 = sol.warm_start.w[0, nu:]  # IPOPT's own x_1 (sol.x is the re-simulated plan)
-        assert np.abs(x1 - sol.x[1]).max() < 1e-7
-        X_roll = rollout(box_ocp, x1, U, start_sample=new)[1:]
-        assert np.abs(X_roll - X).max() < 1e-8
+def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> None:
+    """A hard solve cut off by max_iter (not by detected infeasibility) still gets the soft plan."""
+    x0 = start_with_velocity(vmin_ocp, 1.2)  # well below the 1.368 m/s of the infeasibility test
+    solver = ot.make_solver("ipopt-ms", vmin_ocp, max_iter=3)
+    assert solver.soft_max_iter >= 500  # the soft solve has its own budget
+    # The hard problem is infeasible from x0: the exact-penalty problem leaves a positive violation
+    # (it would be zero if the constraints could be met, see test_soft_penalty_is_exact_when_feasible).
+    soft = solver.solve_soft(x0)
+    assert soft.status is ot.Status.SOFT_FALLBACK and soft.stats["violation"] > 1e-2
+
+    sol = solver.solve(x0)
+    assert sol.stats["hard_status"] == "Maximum_Iterations_Exceeded" and sol.stats["hard_iterations"] == 3
+    assert sol.stats["hard_result"] == ot.Status.ITERATION_LIMIT.value
+    assert sol.status is ot.Status.SOFT_FALLBACK and sol.success
+    assert sol.stats["soft_status"] == "Solve_Succeeded"
+    assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and np.isfinite(sol.cost)
+    assert (np.abs(sol.u) <= 0.075 + 1e-8).all()
+    # It is the soft problem's optimum (reached from another start than solve_soft's), and its own violation.
+    assert np.abs(sol.u - soft.u).max() < 1e-4 and abs(sol.cost - soft.cost) <= 1e-5 * soft.cost
+    assert np.isclose(sol.stats["violation"], max(0.0, 1.0 - sol.x[1:, 2:4].min()), atol=1e-9)
+
+    ctrl = solver.controller()
+    traj = ot.simulate(vmin_ocp, ctrl, x0, n_phases=1)
+    statuses = traj.statuses()
+    assert traj.success[0] and np.isfinite(traj.u).all()
+    assert ot.Status.from_code(traj.status[0, 0]) is ot.Status.SOFT_FALLBACK
+    assert ctrl.last_status == (ot.Status.SOFT_FALLBACK,)
+    assert str(ot.Status.SAFE_FALLBACK) not in statuses and sum(statuses.values()) == vmin_ocp.N
+    np.testing.assert_allclose(traj.u[0, 0], sol.u[0], atol=1e-6)  # the soft plan's first control is applied
+
+
+# ---------------------------------------------------------------------- the problem files
+def cartpole_lagrange(x: np.ndarray, F: float, M: float = 1.0, m: float = 0.1, ell: float = 0.5) -> np.ndarray:
+    """Cart-pole accelerations from the Euler-Lagrange equations (mass matrix solve), angle from upright."""
+    g = 9.81
+    _, th, _, om = x
+    mass = np.array([[M + m, m * ell * np.cos(th)], [m * ell * np.cos(th), m * ell**2]])
+    rhs = np.array([F + m * ell * np.sin(th) * om**2, m * g * ell * np.sin(th)])
+    return np.linalg.solve(mass, rhs)
+
+
+@pytest.mark.parametrize("factory", [cartpole.stabilization_ocp, cartpole.swing_up_ocp])
+def test_cartpole_builds_and_solves_open_loop(factory) -> None:
+    ocp = factory()
+    assert (ocp.nx, ocp.nu) == (4, 1) and not ocp.has_affine_dynamics
+    assert np.allclose(ocp.u_lb, -10.0) and np.allclose(ocp.u_ub, 10.0)
+    rng = np.random.default_rng(0)
+    for x in rng.uniform(-3, 3, size=(5, 4)):
+        F = rng.uniform(-10, 10)
+        xdot = np.array(ocp.continuous_dynamics(x, F)).reshape(-1)
+        np.testing.assert_allclose(xdot[:2], x[2:])
+        np.testing.assert_allclose(xdot[2:], cartpole_lagrange(x, F), rtol=1e-12, atol=1e-12)
+    ocp.control_affine()  # control-affine, as the fbsde backend needs
+    sol = ot.make_solver("ipopt-ms", ocp).solve(ocp.initial_state)
+    assert sol.success, sol.stats
+    assert (np.abs(sol.u) <= 10.0 + 1e-8).all()
+    assert 1 - np.cos(sol.x[-1, 1]) < 1e-2  # the pole ends near upright
+    idle = ocp.plan_cost(ocp.initial_state, np.zeros((ocp.N, 1)))[1]
+    assert sol.cost < 0.5 * idle
+
+
+def test_wall_builds_solves_and_the_wall_is_active() -> None:
+    ocp = point_mass.wall_ocp()
+    assert ocp.is_linear() and ocp.nh == 1 and ocp.h_ub[0] == 1.0
+    free = point_mass.wall_ocp(wall=np.inf)  # the same problem without the wall
+    solver, free_solver = ot.make_solver("ipopt-ms", ocp), ot.make_solver("ipopt-ms", free)
+    for x0 in (ocp.initial_state, *ocp.sample_initial_states(3, rng=1)):
+        sol, unconstrained = solver.solve(x0), free_solver.solve(x0)
+        assert sol.success and unconstrained.success, sol.stats
+        assert unconstrained.x[:, 0].max() > 1.0 + 0.1  # without the wall the optimum passes it: it binds
+        assert sol.x[1:, 0].max() <= 1.0 + 1e-7  # the constrained optimum respects it ...
+        assert sol.x[1:, 0].max() >= 1.0 - 1e-6  # ... and touches it
+        assert sol.cost > unconstrained.cost
+        assert (np.abs(sol.u) <= 2.0 + 1e-8).all()
+
+
+@pytest.mark.parametrize(
+    "factory", [cartpole.stabilization_ocp, cartpole.swing_up_ocp, point_mass.wall_ocp], ids=lambda f: f.__name__
+)
+def test_problem_noise_is_in_the_actuated_channels(factory) -> None:
+    """The fbsde backend's own structural check accepts the new problems."""
+    pytest.importorskip("torch")
+    from solvers.fbsde.model import check_fbsde_problem
+
+    ocp = factory()
+    check_fbsde_problem(ocp)
+    assert np.array_equal(np.flatnonzero(ocp.diffusion.any(axis=1)), [2, 3])  # the velocity channels

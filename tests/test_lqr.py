@@ -152,3 +152,117 @@ def test_batch_solve():
     assert sol.x.shape == (3, 36, 4) and sol.u.shape == (3, 35, 2) and sol.cost.shape == (3,)
     assert sol.success.tolist() == [True] * 3
     np.testing.assert_allclose(sol.u[1], solver.solve(xs[1]).u)
+
+
+# ---------------------------------------------------------------------- divergence is a status, never NaN
+def test_swing_up_divergence_is_a_status_not_nan():
+    """From hanging down the upright LQR policy diverges on the nonlinear cart-pole: report it, compute no NaN."""
+    import warnings
+
+    from ocp_toolbox.riccati import DIVERGED
+    from problems import cartpole
+
+    ocp = cartpole.swing_up_ocp()
+    x0 = ocp.initial_state
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any RuntimeWarning (overflow, invalid value in matmul) fails the test
+        solver = ot.make_solver("lqr", ocp)
+        # Independently: the policy's own closed loop on the model leaves every meaningful range.
+        K, k, _ = solver.backward_pass(0, ocp.N)
+        x, peak, states = x0.copy(), 0.0, []
+        for j in range(ocp.N):
+            states.append(x)
+            x = np.array(ocp.step(x, K[j] @ x + k[j])).reshape(-1)
+            if not np.all(np.abs(x) < 1e6):
+                break
+            peak = max(peak, float(np.abs(x).max()))
+        assert not np.all(np.abs(x) < 1e6) and peak > 100.0  # it diverged within the horizon
+
+        sol = solver.solve(x0)
+        assert not sol.success and sol.status is ot.Status.NUMERICAL_ERROR
+        assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and np.isfinite(sol.cost)
+        np.testing.assert_array_equal(sol.u, np.tile(ot.safe_control(ocp), (ocp.N, 1)))
+        assert sol.stats["diverged_at"] >= len(states) - 1 and "diverged" in sol.stats["note"]
+
+        ctrl = solver.controller()
+        U = ctrl(np.array(states), 0)  # the diverging states, as a batch
+        assert np.isfinite(U).all()
+        u = ctrl(np.array([0.0, np.pi, 10 * DIVERGED, 0.0]), 0)  # a diverged state is refused, safely
+        np.testing.assert_array_equal(u, ot.safe_control(ocp))
+        assert ctrl.last_status == (ot.Status.INVALID_INPUT,)
+        traj = ot.simulate(ocp, ctrl, x0, n_phases=1, clip_controls=False)
+        assert not traj.success[0] and "diverged" in traj.failure[0]
+        ran = traj.failed_at[0]  # every call before the rollout left |x| <= 100 answered a finite control
+        assert ran > 0 and np.isfinite(traj.u_requested[0, :ran]).all()
+
+
+def unreachable_unstable_ocp(a: float = 20.0, dt: float = 0.05, duration: float = 1.0) -> ot.OCP:
+    """``x1' = a x1`` (unstable, not actuated) beside ``x2' = u``: the Riccati recursion grows like (1 + a dt)^2k."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    return ot.OCP(
+        states=x,
+        controls=u,
+        dynamics=ca.vertcat(a * x[0], u),
+        dt=dt,
+        phase_duration=duration,
+        running_cost=x[0] ** 2 + x[1] ** 2 + 0.1 * u**2,
+        terminal_cost=x[0] ** 2 + x[1] ** 2,
+    )
+
+
+def test_riccati_divergence_is_detected_where_it_happens():
+    import warnings
+
+    from ocp_toolbox.riccati import DIVERGED, RiccatiDivergenceError
+
+    ocp = unreachable_unstable_ocp()
+    H = 400  # long enough for (1 + a dt)^(2H) to pass 1e100
+    # The unactuated mode's Hessian of the cost-to-go, as a scalar recursion: p_H = 2, p_j = 2 dt + A^2 p_{j+1}.
+    A, p, expected = 1.0 + 20.0 * ocp.dt, 2.0, None
+    for j in range(H - 1, -1, -1):
+        p = 2.0 * ocp.dt + A**2 * p
+        if p > DIVERGED:
+            expected = j
+            break
+    assert expected is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        solver = ot.make_solver("lqr", ocp, horizon=H)
+        with pytest.raises(RiccatiDivergenceError, match="diverged") as info:
+            solver.backward_pass(0, H)
+        assert info.value.step == expected and isinstance(info.value, ot.OCPToolboxError)
+        sol = solver.solve(np.array([0.1, -0.2]))
+        assert sol.status is ot.Status.NUMERICAL_ERROR and np.isfinite(sol.u).all()
+        assert sol.stats["riccati_diverged_at"] == expected
+        ctrl = solver.controller()  # every phase sample's H-step problem diverges: no gains anywhere
+        assert not ctrl.has_gains.any()
+        u = ctrl(np.array([[0.1, -0.2], [0.0, 0.3]]), 5)
+        np.testing.assert_array_equal(u, np.zeros((2, 1)))
+        assert ctrl.last_status == (ot.Status.NUMERICAL_ERROR,) * 2
+        # The one-phase problem (20 steps) does not diverge: same system, gains everywhere.
+        short = ot.make_solver("lqr", ocp, mode="shrinking").controller()
+        assert short.has_gains.all()
+        assert np.isfinite(short(np.array([0.1, -0.2]), 3)).all() and short.last_status == (ot.Status.SOLVED,)
+
+
+def test_shrinking_controller_has_gains_only_after_a_divergence():
+    """Over one long phase the shrinking policy exists for the samples whose remaining phase is short enough."""
+    import warnings
+
+    from ocp_toolbox.riccati import RiccatiDivergenceError
+
+    ocp = unreachable_unstable_ocp(duration=20.0)  # 400 samples in the phase
+    solver = ot.make_solver("lqr", ocp, mode="shrinking")
+    with pytest.raises(RiccatiDivergenceError) as info:
+        solver.backward_pass(0, ocp.N)
+    first = info.value.step + 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ctrl = solver.controller()
+        assert not ctrl.has_gains[:first].any() and ctrl.has_gains[first:].all()
+        x = np.array([0.1, -0.2])
+        np.testing.assert_array_equal(ctrl(x, first - 1), [0.0])
+        assert ctrl.last_status == (ot.Status.NUMERICAL_ERROR,)
+        K, k, _ = solver.backward_pass(first + 7, ocp.N - first - 7)  # the remaining-phase problem itself
+        np.testing.assert_allclose(ctrl(x, first + 7), K[0] @ x + k[0], rtol=1e-12)
+        assert ctrl.last_status == (ot.Status.SOLVED,)

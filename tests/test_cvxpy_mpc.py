@@ -1,0 +1,147 @@
+"""``cvxpy-mpc`` against ``osqp-mpc`` (and ``ipopt-ms``) on every problem ``osqp-mpc`` takes, without cvxpy warnings."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import ocp_toolbox as ot
+from problems import lipm, point_mass
+
+pytest.importorskip("cvxpy")
+
+# First control to 1e-4 (absolute), cost to 1e-5 (relative): the agreement the comparator promises.
+TOL_U0, TOL_COST = 1e-4, 1e-5
+
+
+def with_velocity(ocp: ot.OCP, sample: int, v: float | None = None, dv: float = 0.0) -> np.ndarray:
+    """The reference state at phase sample ``sample``, its velocities set to ``v`` or shifted by ``dv``."""
+    x = ocp.parameter(sample).copy()
+    x[2:] = x[2:] + dv if v is None else v
+    return x
+
+
+def lipm_starts(ocp: ot.OCP) -> list[tuple[np.ndarray, int]]:
+    on_orbit = [(with_velocity(ocp, st, dv=dv), st) for st, dv in ((0, 0.05), (12, 0.1), (30, -0.05), (20, -0.2))]
+    return on_orbit + [(x, 0) for x in ocp.sample_initial_states(3, rng=7)]
+
+
+def vmin_starts(ocp: ot.OCP) -> list[tuple[np.ndarray, int]]:
+    # Starts from which v >= 1 can be met (checked below by osqp-mpc's hard solve).
+    return [(with_velocity(ocp, 0, v=v), 0) for v in (1.468, 1.568, 1.668)] + [
+        (with_velocity(ocp, st, dv=dv), st) for st, dv in ((12, 0.1), (25, 0.05))
+    ]
+
+
+def wall_starts(ocp: ot.OCP) -> list[tuple[np.ndarray, int]]:
+    return [(ocp.initial_state, 0), *((x, 0) for x in ocp.sample_initial_states(4, rng=3)), (ocp.initial_state, 25)]
+
+
+PROBLEMS = {
+    "lipm": (lambda: lipm.walking_ocp(), 60, lipm_starts),
+    "lipm-v_min": (lambda: lipm.walking_ocp(v_min=1.0), 60, vmin_starts),
+    "lipm-cop_0.15": (lambda: lipm.walking_ocp(cop_limit=0.15), 60, lipm_starts),
+    "point-mass-wall": (lambda: point_mass.wall_ocp(), None, wall_starts),
+}
+
+
+@pytest.mark.parametrize("problem", list(PROBLEMS))
+def test_cvxpy_agrees_with_osqp_mpc_without_warnings(problem: str) -> None:
+    factory, horizon, starts = PROBLEMS[problem]
+    ocp = factory()
+    reference = ot.make_solver("osqp-mpc", ocp, horizon=horizon)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a cvxpy warning ("Solution may be inaccurate", ...) fails the test
+        cvx = ot.make_solver("cvxpy-mpc", ocp, horizon=horizon)
+        for x0, st in starts(ocp):
+            ref = reference.solve(x0, st)
+            sol = cvx.solve(x0, st)
+            assert ref.status is ot.Status.SOLVED, (problem, st, ref.stats)  # a feasible start, solved hard
+            assert sol.status is ot.Status.SOLVED, (problem, st, sol.stats)  # converged, not merely "inaccurate"
+            np.testing.assert_allclose(sol.u[0], ref.u[0], atol=TOL_U0, err_msg=f"{problem} sample {st}")
+            assert sol.cost == pytest.approx(ref.cost, rel=TOL_COST)
+            assert (sol.u >= ocp.u_lb - 1e-9).all() and (sol.u <= ocp.u_ub + 1e-9).all()
+            if problem == "point-mass-wall":
+                assert sol.x[1:, 0].max() <= 1.0 + 1e-6  # the wall holds ...
+                assert sol.x[1:, 0].max() >= 1.0 - 1e-5  # ... and the plan runs into it
+            if problem == "lipm-v_min":
+                assert (sol.x[1:, 2:] >= 1.0 - 1e-6).all()
+
+
+def test_wall_closed_loop_never_needs_the_safe_fallback() -> None:
+    ocp = point_mass.wall_ocp()
+    ctrl = ot.make_solver("cvxpy-mpc", ocp).controller()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        traj = ot.simulate(ocp, ctrl, ocp.initial_state, n_phases=1, noise_scale=0.1, seed=1)
+    statuses = traj.statuses()
+    assert traj.success[0] and str(ot.Status.SAFE_FALLBACK) not in statuses, statuses
+    assert all(ot.Status.from_code(c).success for c in traj.status[0])
+    px = traj.x[0, :, 0]
+    assert px.max() > 1.0 - 1e-3  # the loop reaches the wall (noise may push it a little past)
+    # The applied controls are the optimum: check every 6th state against ipopt-ms, an independent backend.
+    ipopt = ot.make_solver("ipopt-ms", ocp, tol=1e-12, bound_relax_factor=0.0)
+    compared = 0
+    for k in range(0, ocp.N, 6):
+        ref = ipopt.solve(traj.x[0, k], k)
+        if ref.status is ot.Status.SOLVED:  # noise may have pushed the state through the wall: soft on both sides
+            np.testing.assert_allclose(traj.u[0, k], ref.u[0], atol=TOL_U0, err_msg=f"sample {k}")
+            compared += 1
+    assert compared >= 8
+
+
+def test_inaccurate_answers_are_never_a_success() -> None:
+    """OSQP starved of iterations: without a retry a failure, with the default retry (CLARABEL) the optimum."""
+    ocp = point_mass.wall_ocp()
+    ref = ot.make_solver("osqp-mpc", ocp).solve(ocp.initial_state)
+    with warnings.catch_warnings(record=True):  # OSQP's unconverged answers make cvxpy warn: expected here
+        warnings.simplefilter("always")
+        starved = ot.make_solver("cvxpy-mpc", ocp, cvx_solver="OSQP", max_iter=50, retry_solver=None)
+        sol = starved.solve(ocp.initial_state)
+        assert sol.stats["cvx_status"] != "optimal"
+        assert not sol.success and sol.status is not ot.Status.SOLVED_INACCURATE
+        ctrl = starved.controller()
+        ctrl(ocp.initial_state, 0)
+        assert ctrl.last_status == (ot.Status.SAFE_FALLBACK,)
+        retried = ot.make_solver("cvxpy-mpc", ocp, cvx_solver="OSQP", max_iter=50).solve(ocp.initial_state)
+    assert retried.stats["cvx_status"] != "optimal" and retried.stats["retry_cvx_status"] == "optimal"
+    assert retried.status is ot.Status.SOLVED and retried.stats["retry_solver"] == "CLARABEL"
+    np.testing.assert_allclose(retried.u[0], ref.u[0], atol=TOL_U0)
+    assert retried.cost == pytest.approx(ref.cost, rel=TOL_COST)
+
+
+def test_status_table_has_no_inaccurate_success() -> None:
+    from solvers.cvxpy_mpc import _CVX_STATUS
+
+    assert [name for name, status in _CVX_STATUS.items() if status.success] == ["optimal"]
+
+
+def test_objective_value_is_the_plan_cost() -> None:
+    """The tracking form makes the solver's objective the cost (so relative tolerances mean what they say)."""
+    ocp = lipm.walking_ocp()
+    cvx = ot.make_solver("cvxpy-mpc", ocp, horizon=60)
+    x0 = with_velocity(ocp, 0, dv=0.1)
+    sol = cvx.solve(x0)
+    _, cost = ocp.plan_cost(x0, sol.u)
+    assert cvx._get(0).problem.value == pytest.approx(cost, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "options, fragment",
+    [
+        ({"retry_solver": "NO_SUCH_SOLVER"}, "retry_solver"),
+        ({"cvx_solver": "NO_SUCH_SOLVER"}, "cvx_solver"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"retry_sovler": "OSQP"}, "retry_solver"),
+    ],
+)
+def test_bad_options(options: dict, fragment: str) -> None:
+    with pytest.raises(ot.SolverOptionError, match=fragment):
+        ot.make_solver("cvxpy-mpc", lipm.walking_ocp(), **options)
+
+
+def test_no_retry_with_the_same_solver() -> None:
+    assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp()).retry_solver is None  # CLARABEL, then CLARABEL: no
+    assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp(), cvx_solver="OSQP").retry_solver == "CLARABEL"
