@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 
 from .errors import OCPToolboxError
 
@@ -47,7 +47,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"failed cell: {line}", file=sys.stderr)
     if failed:
         # The last line says what failed; the exit code says that something did.
-        print(f"ocp-toolbox bench: {len(failed)} of {len(rows)} cells failed (see {args.out}/report.md)", file=sys.stderr)
+        print(
+            f"ocp-toolbox bench: {len(failed)} of {len(rows)} cells failed (see {args.out}/report.md)", file=sys.stderr
+        )
         return 1
     return 0
 
@@ -56,7 +58,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import reproduce
 
     numbers = reproduce(
-        args.out, retrain=args.retrain, iterations=args.iterations, seed=args.seed, progress=False if args.quiet else None
+        args.out,
+        retrain=args.retrain,
+        iterations=args.iterations,
+        seed=args.seed,
+        progress=False if args.quiet else None,
     )
     figures = sorted(p.name for p in Path(args.out).glob("*.png"))
     print(f"wrote {args.out}/summary.md, numbers.json and {len(figures)} figures: {', '.join(figures) or 'none'}")

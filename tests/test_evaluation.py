@@ -87,7 +87,9 @@ def test_success_parts_are_consistent_on_the_lipm():
     ocp = lipm.walking_ocp(v_min=1.0)
     x0 = ocp.sample_initial_states(6, 3)
     m = ot.evaluate(ocp, ot.simulate(ocp, ot.make_solver("lqr", ocp).controller(), x0, n_phases=2, seed=0))
-    expected = [f and b and c for f, b, c in zip(m["rollout_finite"], m["rollout_bounded"], m["rollout_constraints_met"])]
+    expected = [
+        f and b and c for f, b, c in zip(m["rollout_finite"], m["rollout_bounded"], m["rollout_constraints_met"])
+    ]
     assert m["rollout_success"] == expected
     assert m["success_rate"] == pytest.approx(np.mean(expected))
     # lqr ignores the CoP box and v_min, so its requests leave the box on this spread of starts.

@@ -10,6 +10,7 @@ import qpsolvers
 
 import ocp_toolbox as ot
 from problems import lipm, pendulum
+from solvers.osqp_mpc.backends import DIRECT_BACKENDS
 
 HAS_CVXPY = importlib.util.find_spec("cvxpy") is not None
 needs_cvxpy = pytest.mark.skipif(not HAS_CVXPY, reason="cvxpy is not installed")
@@ -161,13 +162,14 @@ def osqp_reference(box_ocp: ot.OCP, vmin_ocp: ot.OCP) -> dict:
     return out
 
 
-@pytest.mark.parametrize("interface", ["direct", "qpsolvers"])
-@pytest.mark.parametrize("qp_solver", _SOLVERS)
+# Every installed solver through qpsolvers, and the ones with a direct adapter also directly.
+_INTERFACES = [(s, "qpsolvers") for s in _SOLVERS] + [(s, "direct") for s in _SOLVERS if s in DIRECT_BACKENDS]
+
+
+@pytest.mark.parametrize(("qp_solver", "interface"), _INTERFACES)
 def test_qp_solvers_agree_with_osqp(
     qp_solver: str, interface: str, osqp_reference: dict, box_ocp: ot.OCP, vmin_ocp: ot.OCP
 ) -> None:
-    if interface == "direct" and qp_solver not in ("osqp", "daqp", "proxqp"):
-        pytest.skip(f"{qp_solver} has no direct adapter; it always goes through qpsolvers")
     # First control to 1e-4 and cost to 1e-5 (relative); the whole plan only to 1e-3, since interior-point
     # and first-order solvers stop short along nearly flat directions of a degenerate active set.
     # SCS, a first-order conic solver, is looser by nature.
