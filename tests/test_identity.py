@@ -167,7 +167,7 @@ def test_identity_does_not_depend_on_numpy_cpu_kernels() -> None:
     """The fingerprints computed with numpy's wide-vector kernels disabled equal those computed with them."""
     features = _dispatched_cpu_features()
     if not features:
-        pytest.skip("this CPU has no optional numpy kernels to disable; CI's second pass covers other CPUs")
+        pytest.skip("numpy has no optional kernels enabled here (none on this CPU, or NPY_DISABLE_CPU_FEATURES is set)")
     code = (
         "import json\nfrom problems import lipm, pendulum\n"
         f"print(json.dumps({{k: eval(v).fingerprint() for k, v in {_PROBLEMS!r}.items()}}))"
