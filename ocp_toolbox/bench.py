@@ -429,8 +429,11 @@ def _report(rows: list[dict[str, Any]], baseline: str | None, seconds: float) ->
     lines = [
         "# Benchmark report",
         "",
-        f"{len(rows)} cells in {seconds:.1f} s. Cost: mean closed-loop cost over successful rollouts; "
-        "ratio to the best solver of the scenario (among those with the least state-constraint violation). "
+        f"{len(rows)} cells in {seconds:.1f} s. A rollout succeeds when it stays finite, within the divergence "
+        "bound, and within every constraint (path constraints on the states, and the control box on what the "
+        "controller requested) to the evaluator's tolerance; 'not succeeding' says which part failed first. "
+        "Cost: mean closed-loop cost over the solver's successful rollouts. '/ best': mean cost over the best "
+        "solver's, both on the rollouts that succeed for every solver with any success (same starts and noise). "
         "Time per control call: one rollout alone from the nominal "
         f"start, so every call computes one control (median and p99). "
         f"Speed ratio: {baseline or 'no baseline'} time / solver time.",
