@@ -94,3 +94,18 @@ def test_success_parts_are_consistent_on_the_lipm():
     assert m["success_rate"] == pytest.approx(np.mean(expected))
     # lqr ignores the CoP box and v_min, so its requests leave the box on this spread of starts.
     assert m["max_control_violation"] > VIOLATION_TOLERANCE and m["success_rate"] < 1.0
+
+
+def test_evaluate_raises_no_warning_on_read_only_tables():
+    """The OCP's frozen tables reach torch without "The given NumPy array is not writable"."""
+    import warnings
+
+    from problems import lipm
+
+    ocp = lipm.walking_ocp(v_min=1.0)
+    assert not ocp.parameter_values.flags.writeable
+    traj = ot.simulate(ocp, ot.make_solver("lqr", ocp).controller(), ocp.sample_initial_states(3, 0), n_phases=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = ot.evaluate(ocp, traj)
+    assert m["n_rollouts"] == 3
