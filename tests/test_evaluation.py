@@ -96,16 +96,19 @@ def test_success_parts_are_consistent_on_the_lipm():
     assert m["max_control_violation"] > VIOLATION_TOLERANCE and m["success_rate"] < 1.0
 
 
-def test_evaluate_raises_no_warning_on_read_only_tables():
-    """The OCP's frozen tables reach torch without "The given NumPy array is not writable"."""
+@pytest.mark.parametrize("problem", ["lipm-vmin", "pendulum"])
+def test_evaluate_raises_no_warning_on_read_only_tables(problem: str):
+    """The OCP's frozen tables (also the empty one of a problem without parameters) reach torch without
+    "The given NumPy array is not writable"."""
     import warnings
 
-    from problems import lipm
+    from problems import lipm, pendulum
 
-    ocp = lipm.walking_ocp(v_min=1.0)
+    ocp = lipm.walking_ocp(v_min=1.0) if problem == "lipm-vmin" else pendulum.swing_up_ocp()
     assert not ocp.parameter_values.flags.writeable
-    traj = ot.simulate(ocp, ot.make_solver("lqr", ocp).controller(), ocp.sample_initial_states(3, 0), n_phases=2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        m = ot.evaluate(ocp, traj)
-    assert m["n_rollouts"] == 3
+    for x0 in (ocp.initial_state, ocp.sample_initial_states(3, 0)):
+        traj = ot.simulate(ocp, ot.make_solver("lqr", ocp).controller(), x0, n_phases=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            m = ot.evaluate(ocp, traj)
+        assert m["n_rollouts"] == traj.batch_size
