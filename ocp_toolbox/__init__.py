@@ -16,12 +16,22 @@ from .errors import (
     OCPToolboxError,
     ProblemDefinitionError,
     SolverOptionError,
+    UnknownProblemError,
     UnknownSolverError,
     UnsupportedProblemError,
 )
 from .evaluation import evaluate, rollout_costs
 from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
-from .registry import available_solvers, make_solver, register_solver, solver_class
+from .registry import (
+    available_problems,
+    available_solvers,
+    make_problem,
+    make_solver,
+    problem_factory,
+    register_problem,
+    register_solver,
+    solver_class,
+)
 from .simulation import Trajectory, draw_noise, simulate
 from .solver import Controller, RecedingHorizonController, RowwiseController, Solution, Solver, safe_control
 from .status import Status
@@ -55,6 +65,10 @@ __all__ = [
     "available_solvers",
     "register_solver",
     "solver_class",
+    "make_problem",
+    "available_problems",
+    "register_problem",
+    "problem_factory",
     "to_torch",
     "simulate",
     "evaluate",
@@ -66,6 +80,7 @@ __all__ = [
     "OCPToolboxError",
     "ProblemDefinitionError",
     "UnknownSolverError",
+    "UnknownProblemError",
     "UnsupportedProblemError",
     "SolverOptionError",
     "InvalidInputError",

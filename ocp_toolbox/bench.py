@@ -1,15 +1,17 @@
 """Comparative benchmark: problems x solvers x scenarios x seeds, from a TOML config.
 
-Every cell builds its OCP, makes the solver by name, simulates the controller with the
-shared simulator and scores it with the shared evaluator; the suite itself knows no backend
-by name (the default config lists options per name as data). Results are written whole or
-not at all: everything goes to a hidden temporary folder beside ``out`` that replaces
-``out`` in one rename at the end.
+Every cell builds its OCP by problem name, makes the solver by name, simulates the
+controller with the shared simulator and scores it with the shared evaluator; the suite
+itself knows no backend and no problem by name: configs list them as data. The default
+config (``ocp-toolbox bench`` without ``--config``) is the one a problem package registers
+as ``default`` in the ``ocp_toolbox.configs`` entry points (``ocp-toolbox bench
+--print-config`` shows it). Results are written whole or not at all: everything goes to a
+hidden temporary folder beside ``out`` that replaces ``out`` in one rename at the end.
 
-Config keys (all optional; see :data:`DEFAULT_CONFIG`)::
+Config keys (all optional; without ``[problems]``, the default config's problems)::
 
     [run]        seeds, rollouts, n_phases, latency_phases, speed_baseline, divergence_bound
-    [problems.NAME]   factory = "lipm" | "pendulum" | "module:function", options = {...}
+    [problems.NAME]   factory = a registered problem name | "module:function", options = {...}
     [solvers]    names = "all" | [..];  [solvers.options.NAME] = backend options
     [solvers.variants.LABEL]  solver = NAME, options = {...}  (a backend again, other options)
     [[scenarios]]     name, noise_scale, n_phases, rollouts, problem_options = {...},
@@ -38,10 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, OCPToolboxError
+from . import plugins
+from .errors import ConfigError, OCPToolboxError, UnknownProblemError
 from .evaluation import evaluate
-from .problem import OCP
-from .registry import available_solvers, make_solver
+from .registry import available_solvers, make_problem, make_solver, problem_factory
 from .simulation import simulate
 
 if sys.version_info >= (3, 11):
@@ -49,85 +51,43 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["DEFAULT_CONFIG", "BenchConfig", "Cell", "load_config", "run_bench", "problem_factory"]
+__all__ = ["BenchConfig", "Cell", "available_configs", "config_text", "load_config", "run_bench", "atomic_folder"]
 
-DEFAULT_CONFIG = """\
-# Embedded default of `ocp-toolbox bench`: the paper's LIPM with every available backend.
-[run]
-seeds = [0]
-rollouts = 6             # start states per cell (nominal start, velocity +-0.3 m/s)
-n_phases = 8             # footsteps per rollout
-latency_phases = 4       # footsteps of the single-rollout run that times the controller call
-speed_baseline = "cvxpy-mpc"
-
-[problems.lipm]
-factory = "lipm"
-options = {}
-
-[solvers]
-names = "all"
-
-[solvers.options.osqp-mpc]
-horizon = 60
-
-[solvers.options.ipopt-ms]
-horizon = 60
-
-[solvers.options.cvxpy-mpc]
-horizon = 60
-
-[solvers.options.fbsde]
-pretrained = true
-
-# The same backend with another QP solver: its fastest configuration here.
-[solvers.variants."osqp-mpc (daqp)"]
-solver = "osqp-mpc"
-options = { horizon = 60, qp_solver = "daqp" }
-
-[[scenarios]]
-name = "noiseless"
-noise_scale = 0.0
-
-[[scenarios]]
-name = "noise 0.1"
-noise_scale = 0.1
-
-# From the nominal start: spread starts make the hard constraint infeasible in a third of the calls,
-# and the NLP/cvxpy backends then spend ~0.1 s a call detecting it (the run would take ~10 minutes).
-[[scenarios]]
-name = "noise 0.1, v_min 1.0"
-noise_scale = 0.1
-problem_options = { v_min = 1.0 }
-start = "nominal"
-rollouts = 4
-
-[[sweeps]]
-name = "robustness"
-parameter = "noise_scale"
-values = [0.0, 0.05, 0.1, 0.2, 0.3]
-"""
-
-PROBLEM_FACTORIES = {"lipm": "problems.lipm:walking_ocp", "pendulum": "problems.pendulum:swing_up_ocp"}
+DEFAULT = "default"  # the registered config that runs without --config
 
 _RUN_KEYS = {"seeds", "rollouts", "n_phases", "latency_phases", "speed_baseline", "divergence_bound"}
 _SCENARIO_KEYS = {"name", "noise_scale", "n_phases", "rollouts", "problem_options", "start", "problems", "solvers"}
 _SWEEP_KEYS = _SCENARIO_KEYS | {"parameter", "values"}
 
 
-def problem_factory(name: str) -> Callable[..., OCP]:
-    """The OCP factory for a config's ``factory`` entry (a short name or ``module:function``)."""
-    import importlib
+def available_configs() -> list[str]:
+    """Names of the registered benchmark configs (entry points ``ocp_toolbox.configs``), sorted."""
+    return plugins.names(plugins.CONFIGS)
 
-    target = PROBLEM_FACTORIES.get(name, name)
-    if ":" not in target:
-        raise ConfigError(
-            f"unknown problem factory {name!r}; use one of {', '.join(PROBLEM_FACTORIES)} or 'module:function'."
-        )
-    module, _, attr = target.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"problem factory {target!r} cannot be imported: {exc}") from exc
+
+def config_text(source: str | Path | None = None) -> str:
+    """The TOML text of a config: ``None`` for the registered default, a registered name, a path, or TOML text.
+
+    Raises
+    ------
+    ConfigError
+        If the file does not exist, or no config is registered under the name.
+    """
+    if source is None:
+        if DEFAULT not in available_configs():
+            raise ConfigError(
+                f"no default benchmark config is registered (entry point {DEFAULT!r} of {plugins.CONFIGS!r}); "
+                "pass one with --config PATH, or install the package that provides it."
+            )
+        source = DEFAULT
+    if isinstance(source, str) and (source in available_configs() or plugins.is_reference(source)):
+        return plugins.read_text(plugins.find(plugins.CONFIGS, source, "config", ConfigError))
+    if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist.")
+        return path.read_text()
+    return str(source)
 
 
 @dataclass
@@ -195,23 +155,31 @@ def _positive_int(text: str, value: Any, key: str) -> int:
     return value
 
 
+def _default_problems(source: str | Path | None) -> dict[str, Any]:
+    """The problems of a config without ``[problems]``: those of the registered default config."""
+    hint = "add a [problems.NAME] table with factory = a registered problem name or 'package.module:function'"
+    if source is None or source == DEFAULT:
+        raise ConfigError(f"the default config has no [problems.NAME] table; {hint}.")
+    try:
+        default = tomllib.loads(config_text(None)).get("problems")
+    except (ConfigError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(
+            f"config has no [problems.NAME] table and the default config gives none ({exc}); {hint}."
+        ) from exc
+    if not isinstance(default, dict) or not default:
+        raise ConfigError(f"config has no [problems.NAME] table and the default config gives none; {hint}.")
+    return default
+
+
 def load_config(source: str | Path | None = None) -> BenchConfig:
-    """Parse a TOML benchmark config (a path, TOML text, or ``None`` for :data:`DEFAULT_CONFIG`).
+    """Parse a TOML benchmark config (see :func:`config_text`: ``None`` is the registered default).
 
     Raises
     ------
     ConfigError
         On a TOML syntax error or an unknown / ill-typed key, naming the key and its line.
     """
-    if source is None:
-        text = DEFAULT_CONFIG
-    elif isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
-        path = Path(source)
-        if not path.is_file():
-            raise ConfigError(f"config file {str(path)!r} does not exist.")
-        text = path.read_text()
-    else:
-        text = str(source)
+    text = config_text(source)
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -230,14 +198,18 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
         raise _error(text, "run.divergence_bound", f"must be a positive number; got {bound!r}.")
     baseline = run.get("speed_baseline")
 
-    problems = raw.get("problems", {"lipm": {"factory": "lipm"}})
+    problems = raw["problems"] if "problems" in raw else _default_problems(source)
     if not isinstance(problems, dict) or not problems:
         raise _error(text, "problems", "must be a table of [problems.NAME] entries.")
     for name, spec in problems.items():
         if not isinstance(spec, dict):
             raise _error(text, f"problems.{name}", "must be a table with 'factory' and 'options'.")
         _check_keys(text, spec, {"factory", "options"}, f"problems.{name}")
-        problem_factory(spec.get("factory", name))
+        factory = spec.get("factory", name)
+        try:
+            problem_factory(factory)
+        except UnknownProblemError as exc:
+            raise _error(text, f"problems.{name}.factory", f"unknown problem factory {factory!r}: {exc}") from exc
         if not isinstance(spec.get("options", {}), dict):
             raise _error(text, f"problems.{name}.options", "must be a table of keyword arguments.")
 
@@ -340,7 +312,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     row["solver_options"] = json.dumps(cell.solver_options, sort_keys=True)
     t0 = time.perf_counter()
     try:
-        ocp = problem_factory(cell.factory)(**cell.problem_options)
+        ocp = make_problem(cell.factory, **cell.problem_options)
         solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
         if cell.start == "nominal":
             x0 = np.tile(ocp.initial_state, (cell.rollouts, 1))
@@ -616,8 +588,8 @@ def run_bench(
 
     Parameters
     ----------
-    config : path, TOML text, BenchConfig or None
-        ``None`` runs :data:`DEFAULT_CONFIG`.
+    config : path, registered name, TOML text, BenchConfig or None
+        ``None`` runs the registered default config (see :func:`config_text`).
     out : path
         Output folder; replaced whole at the end (an interrupted run leaves the old one).
     jobs : int

@@ -34,11 +34,25 @@ def _cmd_solvers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_problems(args: argparse.Namespace) -> int:
+    from .registry import available_problems, problem_factory
+
+    rows = []
+    for name in available_problems():
+        factory = problem_factory(name)
+        doc = (factory.__doc__ or "").strip().splitlines()
+        rows.append((name, f"{factory.__module__}:{factory.__qualname__}", doc[0] if doc else ""))
+    widths = [max((len(r[k]) for r in rows), default=0) for k in (0, 1)]
+    for name, reference, text in rows:
+        print(f"{name:<{widths[0]}}  {reference:<{widths[1]}}  {text}".rstrip())
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import DEFAULT_CONFIG, failed_cells, run_bench
+    from .bench import config_text, failed_cells, run_bench
 
     if args.print_config:
-        print(DEFAULT_CONFIG, end="")
+        print(config_text(args.config), end="")
         return 0
     rows = run_bench(args.config, out=args.out, jobs=args.jobs, progress=False if args.quiet else None)
     print(f"wrote {args.out}/report.md, metrics.json, metrics.csv and figures ({len(rows)} cells)")
@@ -59,6 +73,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     numbers = reproduce(
         args.out,
+        paper=args.paper,
         retrain=args.retrain,
         iterations=args.iterations,
         seed=args.seed,
@@ -88,7 +103,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if train_cli is None:
         from .errors import SolverOptionError
 
-        raise SolverOptionError(f"solver {args.solver!r} has nothing to train; only learned backends (e.g. fbsde) do.")
+        raise SolverOptionError(
+            f"solver {args.solver!r} has nothing to train; only learned backends (those with train_cli) do."
+        )
     return int(train_cli(args.args, prog=f"ocp-toolbox train {args.solver}") or 0)
 
 
@@ -100,16 +117,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solvers", help="list the solver backends and whether they can be used here")
     p.set_defaults(func=_cmd_solvers)
+    p = sub.add_parser("problems", help="list the registered problems (names for make_problem and configs)")
+    p.set_defaults(func=_cmd_problems)
 
-    p = sub.add_parser("bench", help="run the comparative benchmark (embedded default without --config)")
-    p.add_argument("--config", type=str, default=None, help="TOML config (see --print-config for the default)")
+    p = sub.add_parser("bench", help="run the comparative benchmark (the registered default without --config)")
+    p.add_argument(
+        "--config",
+        type=str,
+        default=None,
+        help="TOML config file or registered name (see --print-config for the default)",
+    )
     p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (same metrics as a serial run)")
     p.add_argument("--quiet", action="store_true", help="no progress bar (by default one shows only on a terminal)")
-    p.add_argument("--print-config", action="store_true", help="print the embedded default config and exit")
+    p.add_argument(
+        "--print-config", action="store_true", help="print the config (default: the registered one) and exit"
+    )
     p.set_defaults(func=_cmd_bench)
 
-    p = sub.add_parser("reproduce", help="rebuild the seed paper's experiments (Figs. 2, 4, 5, 6) and summary.md")
+    p = sub.add_parser("reproduce", help="rebuild a registered paper's experiments (figures and summary.md)")
+    p.add_argument("--paper", type=str, default=None, help="which registered reproduction (default: the only one)")
     p.add_argument("--out", type=str, default="reproduce-out", help="output folder, replaced whole at the end")
     p.add_argument("--retrain", action="store_true", help="train the policies afresh instead of the shipped ones")
     p.add_argument("--iterations", type=int, default=None, help="training iterations with --retrain")
@@ -118,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("train", help="train a learned backend, e.g. 'ocp-toolbox train fbsde --help'")
-    p.add_argument("solver", help="name of a learned backend (fbsde)")
+    p.add_argument("solver", help="name of a learned backend")
     p.add_argument("args", nargs=argparse.REMAINDER, help="the backend's own training arguments")
     p.set_defaults(func=_cmd_train)
     return parser

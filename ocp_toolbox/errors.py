@@ -10,6 +10,7 @@ __all__ = [
     "OCPToolboxError",
     "ProblemDefinitionError",
     "UnknownSolverError",
+    "UnknownProblemError",
     "UnsupportedProblemError",
     "SolverOptionError",
     "InvalidInputError",
@@ -29,6 +30,13 @@ class ProblemDefinitionError(OCPToolboxError, ValueError):
 
 class UnknownSolverError(OCPToolboxError, KeyError):
     """No backend is registered under the requested name."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class UnknownProblemError(OCPToolboxError, KeyError):
+    """No problem factory is registered under the requested name (or a ``module:function`` cannot be loaded)."""
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0]) if self.args else ""

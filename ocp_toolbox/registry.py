@@ -1,32 +1,45 @@
-"""Solver registry: backends by name, built in or plugged in through the ``ocp_toolbox.solvers`` entry points."""
+"""Registry: solver backends and problems by name, plugged in through entry points.
+
+Backends come from the ``ocp_toolbox.solvers`` entry points, problems from the
+``ocp_toolbox.problems`` entry points (both declared in the ``pyproject.toml`` of whatever
+distribution provides them, loaded by :mod:`ocp_toolbox.plugins`), or are registered in
+process with :func:`register_solver` / :func:`register_problem`. Wherever a problem name is
+accepted, a ``module:function`` reference to a factory works too.
+"""
 
 from __future__ import annotations
 
 import difflib
-import importlib
-from importlib.metadata import entry_points
+import inspect
+from collections.abc import Callable
 from typing import Any
 
-from .errors import SolverOptionError, UnknownSolverError
+from . import plugins
+from .errors import ProblemDefinitionError, SolverOptionError, UnknownProblemError, UnknownSolverError
 from .problem import OCP
 from .solver import Solver
 
-__all__ = ["make_solver", "available_solvers", "register_solver", "solver_class", "ENTRY_POINT_GROUP"]
+__all__ = [
+    "make_solver",
+    "available_solvers",
+    "register_solver",
+    "solver_class",
+    "make_problem",
+    "available_problems",
+    "register_problem",
+    "problem_factory",
+    "ENTRY_POINT_GROUP",
+    "PROBLEM_GROUP",
+]
 
-ENTRY_POINT_GROUP = "ocp_toolbox.solvers"
+ENTRY_POINT_GROUP = plugins.SOLVERS
+PROBLEM_GROUP = plugins.PROBLEMS
 
-# The backends shipped with the toolbox; also declared as entry points in pyproject.toml.
-# Listed here too so that a source checkout without an installed distribution works.
-_BUILTIN = {
-    "lqr": "solvers.lqr:LQRSolver",
-    "ipopt-ms": "solvers.ipopt_ms:IpoptMultipleShooting",
-    "osqp-mpc": "solvers.osqp_mpc:CondensedMPC",
-    "cvxpy-mpc": "solvers.cvxpy_mpc:CvxpyMPC",
-    "fbsde": "solvers.fbsde:FBSDESolver",
-}
 _registered: dict[str, type[Solver]] = {}
+_registered_problems: dict[str, Callable[..., OCP]] = {}
 
 
+# ------------------------------------------------------------------------------------------ solvers
 def register_solver(cls: type[Solver], name: str | None = None) -> type[Solver]:
     """Register a :class:`Solver` subclass under ``name`` (default ``cls.name``); usable as a decorator."""
     if not (isinstance(cls, type) and issubclass(cls, Solver)):
@@ -36,25 +49,17 @@ def register_solver(cls: type[Solver], name: str | None = None) -> type[Solver]:
 
 
 def _targets() -> dict[str, str | type[Solver]]:
-    targets: dict[str, str | type[Solver]] = dict(_BUILTIN)
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        targets.setdefault(ep.name, ep.value)
+    """Every backend declared here: name -> entry-point reference, or the class registered in process."""
+    targets: dict[str, str | type[Solver]] = dict(plugins.registered(ENTRY_POINT_GROUP))
     targets.update(_registered)
     return targets
 
 
 def _load(name: str, target: str | type[Solver]) -> type[Solver] | None:
+    """The class behind ``target``; ``None`` when its module is not installed (an uninstalled plug-in)."""
     if not isinstance(target, str):
         return target
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        # The backend module itself is not there yet (or a plug-in was uninstalled): not available.
-        if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
-            return None
-        raise
-    return getattr(module, attr)
+    return plugins.load_reference(target, missing_ok=True)
 
 
 def solver_class(name: str) -> type[Solver]:
@@ -120,3 +125,108 @@ def make_solver(name: str, ocp: OCP, **options: Any) -> Solver:
         if "unexpected keyword argument" not in str(exc):
             raise
         raise SolverOptionError(f"{name}: {exc}; see help(ot.solver_class({name!r})) for its options.") from exc
+
+
+# ----------------------------------------------------------------------------------------- problems
+def register_problem(factory: Callable[..., OCP], name: str | None = None) -> Callable[..., OCP]:
+    """Register a problem factory (a callable returning an :class:`OCP`) under ``name`` (default its ``__name__``).
+
+    Usable as a decorator; a distribution declares its problems as ``ocp_toolbox.problems`` entry points instead.
+    """
+    if not callable(factory):
+        raise TypeError(f"register_problem expects a callable returning an OCP; got {factory!r}.")
+    _registered_problems[name or factory.__name__] = factory
+    return factory
+
+
+def _problem_targets() -> dict[str, str | Callable[..., OCP]]:
+    targets: dict[str, str | Callable[..., OCP]] = dict(plugins.registered(PROBLEM_GROUP))
+    targets.update(_registered_problems)
+    return targets
+
+
+def available_problems() -> list[str]:
+    """Names of the registered problems whose factories load here, sorted."""
+    names = []
+    for name, target in _problem_targets().items():
+        try:
+            factory = target if callable(target) else plugins.load_reference(target, missing_ok=True)
+        except Exception:  # a broken plug-in must not hide the others
+            continue
+        if callable(factory):
+            names.append(name)
+    return sorted(names)
+
+
+def problem_factory(name: str) -> Callable[..., OCP]:
+    """The factory registered as ``name``, or the one a ``module:function`` reference names.
+
+    Raises
+    ------
+    UnknownProblemError
+        For an unknown name (listing the names there are and suggesting the closest) or a
+        reference that cannot be loaded.
+    """
+    if name in _registered_problems:
+        factory = _registered_problems[name]
+    elif name in plugins.registered(PROBLEM_GROUP) or plugins.is_reference(name):
+        factory = plugins.find(PROBLEM_GROUP, name, "problem", UnknownProblemError)
+    else:
+        raise UnknownProblemError(plugins.unknown_name("problem", name, available_problems(), "'module:function'"))
+    if not callable(factory):
+        raise UnknownProblemError(
+            f"problem {name!r} names {type(factory).__name__} {factory!r}, not a factory; "
+            "use 'module:function' of a function returning an ocp_toolbox.OCP."
+        )
+    return factory
+
+
+def _check_keywords(name: str, factory: Callable[..., OCP], keywords: dict[str, Any]) -> None:
+    try:
+        parameters = inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no signature to check against: the call itself will tell
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    allowed = [k for k, p in parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    unknown = [k for k in keywords if k not in allowed]
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], allowed, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ProblemDefinitionError(
+            f"problem {name!r} has no keyword(s) {', '.join(map(repr, unknown))}.{hint} Its factory "
+            f"{getattr(factory, '__module__', '?')}.{getattr(factory, '__qualname__', '?')} takes: "
+            f"{', '.join(allowed) or 'no keywords'}."
+        )
+
+
+def make_problem(name: str, **keywords: Any) -> OCP:
+    """Build the problem ``name`` (see :func:`available_problems`) with its factory's keywords.
+
+    Parameters
+    ----------
+    name : str
+        A registered problem name, or ``module:function`` of a factory returning an OCP.
+    **keywords
+        The factory's keywords (``help(ot.problem_factory(name))`` lists them).
+
+    Returns
+    -------
+    OCP
+
+    Raises
+    ------
+    UnknownProblemError
+        For an unknown name or a reference that cannot be loaded.
+    ProblemDefinitionError
+        For a keyword the factory does not take (naming those it does), or a factory that
+        returns something other than an OCP.
+    """
+    factory = problem_factory(name)
+    _check_keywords(name, factory, keywords)
+    ocp = factory(**keywords)
+    if not isinstance(ocp, OCP):
+        raise ProblemDefinitionError(
+            f"problem {name!r} returned {type(ocp).__name__}, not an ocp_toolbox.OCP; its factory must return one."
+        )
+    return ocp

@@ -1,16 +1,12 @@
-"""``ocp-toolbox reproduce``: the seed paper's experiments as figures, with each claim beside the measured figure.
+"""``ocp-toolbox reproduce``: run a registered paper reproduction.
 
-Experiments (Dai et al., arXiv 2107.07931, section V), on the LIPM walking problem:
-
-- Fig. 2: start/end velocity map of one footstep, 64 start velocities, noiseless and noisy,
-  beside the exact one-step optimum;
-- Fig. 4: 20 steps of walking, noiseless and noisy (local frame and world frame), 40 steps checked;
-- Fig. 5: the velocity constraint ``v >= 1`` over 64 consecutive noisy steps, with and without;
-- Fig. 6: 420 control computations, the policy against the 60-sample MPC, cvxpy as the paper's CVX.
-
-The policy is the ``fbsde`` backend (its shipped checkpoints, or trained afresh with
-``--retrain``); the MPC is ``osqp-mpc`` and the CVX comparator ``cvxpy-mpc``, both at horizon 60.
-A backend that is not available here is reported as such in ``summary.md``; nothing is filled in.
+A problem package registers its paper's experiments as an ``ocp_toolbox.reproductions``
+entry point: a function ``reproduce(out, retrain=False, iterations=None, seed=0,
+progress=None) -> dict`` that writes figures, ``summary.md`` and ``numbers.json`` to ``out``
+and returns the numbers (a ``"failures"`` entry lists the parts that could not be done;
+the command then exits non-zero). :class:`Reproduction` is the bookkeeping such a function
+builds on: figures, claim rows, numbers, notes, failures, and an output folder written
+whole or not at all.
 """
 
 from __future__ import annotations
@@ -18,327 +14,160 @@ from __future__ import annotations
 import json
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from . import plugins
 from .bench import atomic_folder
-from .errors import OCPToolboxError
-from .evaluation import evaluate
-from .registry import available_solvers, make_solver
-from .simulation import simulate
+from .errors import ConfigError, OCPToolboxError
 
-__all__ = ["reproduce", "PAPER_NOISE", "POLICY", "MPC", "CVX"]
-
-POLICY, MPC, CVX = "fbsde", "osqp-mpc", "cvxpy-mpc"
-PAPER_NOISE = 0.1  # "noisy": the simulated noise scale (at the paper's scale 1 even optimal control diverges)
-_MAP_BOX, _WALK_BOX = 0.075, 0.15  # the paper's text, and its walking figure's clip
+__all__ = ["Reproduction", "available_reproductions", "reproduction", "reproduce"]
 
 
-def _even_starts(ocp: Any, n: int = 64) -> np.ndarray:
-    """``n`` start states with velocities spread evenly over the nominal +- spread, on both axes."""
-    spread = ocp.initial_spread[2:]
-    offsets = np.linspace(-1.0, 1.0, n)[:, None] * spread
-    x0 = np.tile(ocp.initial_state, (n, 1))
-    x0[:, 2:] += offsets
-    return x0
+class Reproduction:
+    """A paper's experiments: each step adds figures, claim rows and numbers; a failed step is noted, not fatal.
 
+    Subclasses define :meth:`steps` (``(label, callable)`` pairs) and :meth:`header` (the
+    lines above the claim table of ``summary.md``); :meth:`run` does the rest.
 
-class _Experiments:
-    def __init__(self, retrain: bool, iterations: int | None, seed: int) -> None:
-        from problems import lipm
+    Attributes
+    ----------
+    figures : dict of file name -> matplotlib Figure
+    claims : list of (paper's claim, paper's figure, measured here, figure file)
+    numbers : dict
+        Written to ``numbers.json``.
+    notes, failures : list of str
+        Notes end ``summary.md``; every failure is also a note.
+    """
 
-        self.lipm = lipm
-        self.retrain, self.iterations, self.seed = retrain, iterations, seed
-        self.here = set(available_solvers())
+    def __init__(self) -> None:
         self.figures: dict[str, Any] = {}
         self.claims: list[tuple[str, str, str, str]] = []
         self.numbers: dict[str, Any] = {}
         self.notes: list[str] = []
         self.failures: list[str] = []
-        self._policies: dict[str, Any] = {}
 
     def fail(self, what: str) -> None:
         """Record a part of the job that could not be done (a note in summary.md; the command exits non-zero)."""
         self.failures.append(what)
         self.notes.append(what)
 
-    def policy(self, **kw: Any) -> Any:
-        key = json.dumps(kw, sort_keys=True)
-        if key not in self._policies:
-            ocp = self.lipm.walking_ocp(**kw)
-            if self.retrain:
-                solver = make_solver(POLICY, ocp)
-                t0 = time.perf_counter()
-                solver.train(iterations=self.iterations, seed=self.seed)
-                self.notes.append(f"trained {POLICY} for walking_ocp({key}) in {time.perf_counter() - t0:.0f} s")
-            else:
-                solver = make_solver(POLICY, ocp, pretrained=True)
-            self._policies[key] = (ocp, solver)
-        return self._policies[key]
+    def steps(self) -> list[tuple[str, Callable[[], None]]]:
+        """The experiments in order, as ``(label, callable)``."""
+        raise NotImplementedError
 
-    def optimum_end_velocities(self, ocp: Any, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        for name in (MPC, "ipopt-ms"):
-            if name in self.here:
-                sol = make_solver(name, ocp, horizon=ocp.N).solve(x0)
-                return sol.x[:, -1, 2], np.asarray(sol.cost)
-        return None
+    def header(self, seconds: float) -> list[str]:
+        """Lines of ``summary.md`` above the claim table."""
+        return ["# Reproduction", "", f"Measured in {seconds:.0f} s.", ""]
 
-    # ------------------------------------------------------------------ Fig. 2
-    def fig2(self) -> None:
-        from .plotting import phase_map
+    def summary(self, seconds: float) -> str:
+        """``summary.md``: the header, one row per claim beside what was measured, then the notes."""
+        lines = self.header(seconds) + [
+            "| paper's claim | paper's figure | measured here | figure |",
+            "| --- | --- | --- | --- |",
+        ]
+        lines += [f"| {a} | {b} | {c} | [{d}]({d}) |" for a, b, c, d in self.claims]
+        if self.notes:
+            lines += ["", "Notes:", ""] + [f"- {n}" for n in self.notes]
+        lines += ["", "All numbers are also in `numbers.json`.", ""]
+        return "\n".join(lines)
 
-        for box in (_MAP_BOX, _WALK_BOX):
-            ocp, solver = self.policy(cop_limit=box)
-            x0 = _even_starts(ocp)
-            runs = {
-                "noiseless": simulate(ocp, solver.controller(), x0, 1, 0.0, self.seed),
-                f"noise {PAPER_NOISE:g}": simulate(ocp, solver.controller(), x0, 1, PAPER_NOISE, self.seed),
-            }
-            self.figures[f"fig2_start_end_map_box{box:g}.png"] = phase_map(ocp, runs)
-            end = runs["noiseless"].phase_end[:, 0, 2]
-            noisy = runs[f"noise {PAPER_NOISE:g}"].phase_end[:, 0, 2]
-            cost = evaluate(ocp, runs["noiseless"])["cost_mean"]
-            opt = self.optimum_end_velocities(ocp, x0)
-            measured = (
-                f"noiseless: end std {np.std(end):.4f}, mean {np.mean(end):.4f} (start std {np.std(x0[:, 2]):.3f})"
-            )
-            if opt is not None:
-                measured += (
-                    f"; exact one-step optimum: std {np.std(opt[0]):.4f}, mean {np.mean(opt[0]):.4f}; "
-                    f"policy cost {cost:.4g} = {cost / float(np.mean(opt[1])):.3f} x optimum"
-                )
-            self.numbers[f"fig2_box{box:g}"] = {
-                "end_std": float(np.std(end)),
-                "end_mean": float(np.mean(end)),
-                "noisy_end_std": float(np.std(noisy)),
-                "cost_mean": cost,
-                "optimum_end_std": None if opt is None else float(np.std(opt[0])),
-                "optimum_end_mean": None if opt is None else float(np.mean(opt[0])),
-                "optimum_cost_mean": None if opt is None else float(np.mean(opt[1])),
-            }
-            self.claims.append(
-                (
-                    f"Fig. 2 (box +-{box:g}): noiseless starts map to a very small interval near the nominal "
-                    f"velocity {ocp.initial_state[2]:.4f}",
-                    "qualitative (figure)",
-                    measured,
-                    f"fig2_start_end_map_box{box:g}.png",
-                )
-            )
-            self.claims.append(
-                (
-                    f"Fig. 2 (box +-{box:g}): with noise, also a small interval, larger than noiseless",
-                    "qualitative (figure)",
-                    f"noise {PAPER_NOISE:g}: end std {np.std(noisy):.4f}, mean {np.mean(noisy):.4f}",
-                    f"fig2_start_end_map_box{box:g}.png",
-                )
-            )
+    def run(self, out: str | Path, progress: bool | str | None = None) -> dict[str, Any]:
+        """Run every step, then write the figures, ``summary.md`` and ``numbers.json`` to ``out`` (atomically).
 
-    # ------------------------------------------------------------------ Fig. 4
-    def fig4(self) -> None:
-        from .plotting import phase_timeline, world_path
+        Parameters
+        ----------
+        out : path
+            Output folder; replaced whole at the end.
+        progress : bool, "auto" or None
+            A bar over the steps: ``None``/``"auto"`` only on a terminal, ``True`` always, ``False`` never.
 
-        ocp, solver = self.policy(cop_limit=_WALK_BOX)
-        for label, noise in (("noiseless", 0.0), ("noisy", PAPER_NOISE)):
-            traj = simulate(ocp, solver.controller(), ocp.initial_state, 40, noise, self.seed)
-            first20 = simulate(ocp, solver.controller(), ocp.initial_state, 20, noise, self.seed)
-            title = f"{POLICY}, {label} (noise {noise:g}), box +-{_WALK_BOX:g}"
-            self.figures[f"fig4_walking_{label}_local.png"] = phase_timeline(
-                ocp, first20, states=(0, 1, 2, 3), controls=(0, 1), title=title
-            )
-            self.figures[f"fig4_walking_{label}_world.png"] = world_path(ocp, first20, title=title)
-            many = simulate(ocp, solver.controller(), ocp.sample_initial_states(32, self.seed), 40, noise, self.seed)
-            m = evaluate(ocp, many)
-            starts = traj.phase_start[0, :, 2]
-            drift = float(np.abs(starts[-10:].mean() - starts[:10].mean())) if traj.success[0] else None
-            self.numbers[f"fig4_{label}"] = {
-                "success_40_steps": bool(traj.success[0]),
-                "success_rate_32x40": m["success_rate"],
-                "max_control_violation": m["max_control_violation"],
-                "start_velocity_drift_first_vs_last_10": drift,
-            }
-            self.claims.append(
-                (
-                    f"Fig. 4 ({label}): cyclic walking over 20 steps; 40 tested, no deterioration",
-                    "20 shown, 40 tested",
-                    f"nominal start, 40 steps: {'completed' if traj.success[0] else 'FAILED'}; 32 spread starts x 40 "
-                    f"steps: success {m['success_rate']:.0%}; |mean start velocity, last 10 - first 10 steps| = "
-                    f"{'-' if drift is None else f'{drift:.4f}'} m/s",
-                    f"fig4_walking_{label}_local.png",
-                )
-            )
+        Returns
+        -------
+        dict
+            The numbers; a ``"failures"`` entry lists what could not be done.
+        """
+        from .progress import progress_bar
 
-    # ------------------------------------------------------------------ Fig. 5
-    def fig5(self) -> None:
-        from .plotting import constraint_band
-
-        # Both boxes: the paper's figures clip the CoP at +-0.15 (the figure is drawn for that box);
-        # at its text's +-0.075 even MPC with the hard constraint cannot hold v >= 1 under this noise.
-        for box in (_WALK_BOX, _MAP_BOX):
-            judge = self.lipm.walking_ocp(cop_limit=box, v_min=1.0)  # violations measured against v >= 1
-            runs, stats = {}, {}
-            for label, kw in (("constrained", {"v_min": 1.0}), ("unconstrained", {})):
-                _, solver = self.policy(cop_limit=box, **kw)
-                traj = simulate(judge, solver.controller(), judge.initial_state, 64, PAPER_NOISE, self.seed)
-                runs[f"{label} policy"] = traj
-                stats[label] = evaluate(judge, traj)
-            name = f"fig5_velocity_constraint_box{box:g}.png"
-            self.figures[name] = constraint_band(judge, runs)
-            for label, m in stats.items():
-                self.numbers[f"fig5_box{box:g}_{label}"] = {
-                    "success": m["success_rate"],
-                    "max_violation": m["max_state_violation"],
-                    "phases_violating": m["state_violation_phase_rate"],
-                }
-            c, u = stats["constrained"], stats["unconstrained"]
-            self.claims.append(
-                (
-                    f"Fig. 5 (box +-{box:g}): constrained policy respects v >= 1 over 64 noisy steps",
-                    "respected over all steps",
-                    f"worst violation {c['max_state_violation']:.4f} m/s, "
-                    f"phases violating {c['state_violation_phase_rate']:.0%}, completed {c['success_rate']:.0%}",
-                    name,
-                )
-            )
-            self.claims.append(
-                (
-                    f"Fig. 5 (box +-{box:g}): unconstrained policy: every instance goes beyond the boundary",
-                    "every instance",
-                    f"worst violation {u['max_state_violation']:.4f} m/s, "
-                    f"phases violating {u['state_violation_phase_rate']:.0%}",
-                    name,
-                )
-            )
-
-    # ------------------------------------------------------------------ Fig. 6
-    def fig6(self) -> None:
-        import gc
-
-        from .plotting import call_time_distribution
-
-        ocp = self.lipm.walking_ocp(cop_limit=_MAP_BOX)
-        phases = 12  # 12 x 35 = 420 control computations, one state each
-        controllers = {}
-        policy_label = f"{POLICY} (policy)"
-        try:  # without the policy the figure still times the other controllers
-            controllers[policy_label] = self.policy(cop_limit=_MAP_BOX)[1].controller()
-        except OCPToolboxError as exc:
-            self.fail(f"Fig. 6 goes without the {POLICY} policy: {type(exc).__name__}: {exc}")
-        for label, name, kw in ((f"{MPC} (H=60)", MPC, {}), (f"{MPC} daqp (H=60)", MPC, {"qp_solver": "daqp"}),
-                                (f"{CVX} (H=60)", CVX, {})):  # fmt: skip
+        t0 = time.perf_counter()
+        for label, step in progress_bar(self.steps(), desc="reproduce", unit="figure", progress=progress):
             try:
-                controllers[label] = make_solver(name, ocp, horizon=60, **kw).controller()
+                step()
             except OCPToolboxError as exc:
-                self.fail(f"Fig. 6 goes without {label}: {type(exc).__name__}: {exc}")
-        times = {}
-        for label, ctrl in controllers.items():
-            # One untimed pass sets up what the controller caches (per-offset QPs, compiled problems);
-            # the collector is frozen during the timed pass so its full sweeps land in no backend's share.
-            simulate(ocp, ctrl, ocp.initial_state, phases, PAPER_NOISE, self.seed)
-            gc.collect()
-            gc.freeze()
-            try:
-                times[label] = simulate(ocp, ctrl, ocp.initial_state, phases, PAPER_NOISE, self.seed).call_time
-            finally:
-                gc.unfreeze()
-        if not times:
-            raise RuntimeError("no controller could be timed")
-        fig = call_time_distribution(times, budget=ocp.dt)
-        fig.axes[0].set_title(f"Fig. 6: time per control call, {phases * ocp.N} calls each")
-        self.figures["fig6_computation_time.png"] = fig
-        summary = {k: {"mean": float(v.mean()), "median": float(np.median(v)), "std": float(v.std()), "n": int(v.size)}
-                   for k, v in times.items()}  # fmt: skip
-        self.numbers["fig6"] = summary
-        if policy_label not in times:
-            return
-        pol = times[policy_label]
-        for key in (f"{CVX} (H=60)", f"{MPC} (H=60)", f"{MPC} daqp (H=60)"):
-            if key in times:
-                other = times[key]
-                paper = "6.67x faster on average, less variance" if key.startswith(CVX) else "(not in the paper)"
-                self.claims.append(
-                    (
-                        f"Fig. 6: policy vs {key}, 420 control computations",
-                        paper,
-                        f"mean {other.mean() * 1e6:.1f} us vs {pol.mean() * 1e6:.1f} us: "
-                        f"{other.mean() / pol.mean():.1f}x faster (median ratio "
-                        f"{np.median(other) / np.median(pol):.1f}x); std {other.std() * 1e6:.1f} us vs "
-                        f"{pol.std() * 1e6:.1f} us",
-                        "fig6_computation_time.png",
-                    )
-                )
+                self.fail(f"{label} could not be made: {type(exc).__name__}: {exc}")
+            except Exception as exc:  # report, go on with the other steps
+                self.fail(f"{label} failed: {type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)!r})")
+        seconds = time.perf_counter() - t0
+        if self.failures:
+            self.numbers["failures"] = list(self.failures)
+
+        def fill(folder: Path) -> None:
+            for name, fig in self.figures.items():
+                fig.savefig(folder / name, dpi=110)
+            (folder / "numbers.json").write_text(json.dumps(self.numbers, indent=1))
+            (folder / "summary.md").write_text(self.summary(seconds))
+
+        atomic_folder(Path(out), fill)
+        return self.numbers
 
 
-def _summary(ex: _Experiments, seconds: float, retrain: bool) -> str:
-    lines = [
-        "# Reproduction of Dai et al., 'Learning Locomotion Controllers for Walking Using Deep FBSDE'",
-        "",
-        f"Measured by `ocp-toolbox reproduce{' --retrain' if retrain else ''}` in {seconds:.0f} s. Noisy runs use "
-        f"simulated noise scale {PAPER_NOISE:g} (the OCP's diffusion diag(0, 0, 1, 1) times {PAPER_NOISE:g}). "
-        "Policy: the fbsde backend's "
-        + ("freshly trained" if retrain else "shipped")
-        + " checkpoints. Times are wall time per control call on this machine.",
-        "",
-        "| paper's claim | paper's figure | measured here | figure |",
-        "| --- | --- | --- | --- |",
-    ]
-    lines += [f"| {a} | {b} | {c} | [{d}]({d}) |" for a, b, c, d in ex.claims]
-    if ex.notes:
-        lines += ["", "Notes:", ""] + [f"- {n}" for n in ex.notes]
-    lines += ["", "All numbers are also in `numbers.json`.", ""]
-    return "\n".join(lines)
+def available_reproductions() -> list[str]:
+    """Names of the registered reproductions (entry points ``ocp_toolbox.reproductions``), sorted."""
+    return plugins.names(plugins.REPRODUCTIONS)
+
+
+def reproduction(paper: str | None = None) -> Callable[..., dict[str, Any]]:
+    """The ``reproduce`` function registered as ``paper`` (or a ``module:function``); the only one when ``None``.
+
+    Raises
+    ------
+    ConfigError
+        If none is registered, ``paper`` is unknown, or ``paper`` is ``None`` and several are.
+    """
+    names = available_reproductions()
+    if paper is None:
+        if len(names) != 1:
+            raise ConfigError(
+                f"{'no reproduction is registered' if not names else 'several reproductions are registered'} "
+                f"(entry points {plugins.REPRODUCTIONS!r}: {', '.join(names) or 'none'}); "
+                "choose one with --paper NAME, or install the package that provides one."
+            )
+        paper = names[0]
+    fn = plugins.find(plugins.REPRODUCTIONS, paper, "reproduction", ConfigError)
+    if not callable(fn):
+        raise ConfigError(f"reproduction {paper!r} is a {type(fn).__name__}, not a function; register reproduce().")
+    return fn
 
 
 def reproduce(
     out: str | Path = "reproduce-out",
+    paper: str | None = None,
     retrain: bool = False,
     iterations: int | None = None,
     seed: int = 0,
     progress: bool | str | None = None,
 ) -> dict[str, Any]:
-    """Run the paper's experiments and write figures, ``summary.md`` and ``numbers.json`` to ``out`` (atomically).
+    """Run the registered reproduction ``paper`` (the only one by default) into ``out``.
 
     Parameters
     ----------
     out : path
+        Output folder, replaced whole at the end.
+    paper : str, optional
+        A name from :func:`available_reproductions` or ``module:function``.
     retrain : bool
-        Train the policies from scratch (seed ``seed``) instead of loading the shipped checkpoints.
+        Train learned policies afresh instead of loading shipped checkpoints.
     iterations : int, optional
-        Training iterations with ``retrain`` (default: the backend's).
+        Training iterations with ``retrain``.
     seed : int
         Seed of the simulated noise (and of training).
     progress : bool, "auto" or None
-        A bar over the figures: ``None``/``"auto"`` only on a terminal, ``True`` always, ``False`` never.
+        A bar over the steps: ``None``/``"auto"`` only on a terminal.
 
     Returns
     -------
     dict
-        The measured numbers (as in ``numbers.json``); a ``"failures"`` entry lists the parts
-        that could not be done (the figures that did not need them are still written).
+        The measured numbers; a ``"failures"`` entry lists the parts that could not be done.
     """
-    from .progress import progress_bar
-
-    t0 = time.perf_counter()
-    ex = _Experiments(retrain, iterations, seed)
-    steps = [("Fig. 2", ex.fig2), ("Fig. 4", ex.fig4), ("Fig. 5", ex.fig5), ("Fig. 6", ex.fig6)]
-    for label, step in progress_bar(steps, desc="reproduce", unit="figure", progress=progress):
-        try:
-            step()
-        except OCPToolboxError as exc:
-            ex.fail(f"{label} could not be made: {type(exc).__name__}: {exc}")
-        except Exception as exc:  # report, go on with the other figures
-            ex.fail(f"{label} failed: {type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)!r})")
-    seconds = time.perf_counter() - t0
-    if ex.failures:
-        ex.numbers["failures"] = list(ex.failures)
-
-    def fill(folder: Path) -> None:
-        for name, fig in ex.figures.items():
-            fig.savefig(folder / name, dpi=110)
-        (folder / "numbers.json").write_text(json.dumps(ex.numbers, indent=1))
-        (folder / "summary.md").write_text(_summary(ex, seconds, retrain))
-
-    atomic_folder(Path(out), fill)
-    return ex.numbers
+    return reproduction(paper)(out, retrain=retrain, iterations=iterations, seed=seed, progress=progress)

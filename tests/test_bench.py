@@ -8,8 +8,14 @@ from pathlib import Path
 
 import pytest
 
+try:
+    import tomllib
+except ImportError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
 import ocp_toolbox as ot
-from ocp_toolbox.bench import DEFAULT_CONFIG, atomic_folder, load_config, run_bench
+from ocp_toolbox import plugins
+from ocp_toolbox.bench import atomic_folder, available_configs, config_text, load_config, run_bench
 
 SMALL = """
 [run]
@@ -143,6 +149,50 @@ def test_malformed_config_names_key_and_line(text, pattern):
 def test_default_config_parses_and_missing_file():
     cfg = load_config(None)
     assert cfg.cells and {c.backend for c in cfg.cells} == set(ot.available_solvers())
-    assert load_config(DEFAULT_CONFIG).cells == cfg.cells
+    assert load_config(config_text(None)).cells == cfg.cells
     with pytest.raises(ot.ConfigError, match="does not exist"):
         load_config(Path("/nonexistent/bench.toml"))
+
+
+def test_default_config_is_the_registered_package_data_file():
+    """No config is embedded in the core: ``default`` is an entry point naming a TOML file shipped as package data."""
+    assert "default" in available_configs()
+    reference = plugins.registered(plugins.CONFIGS)["default"]
+    package, _, filename = reference.partition(":")
+    from importlib import resources
+
+    text = resources.files(package).joinpath(filename).read_text()
+    assert config_text(None) == text == config_text("default") == config_text(reference)
+    # Its baseline and problems are data of the file, which the parsed config carries.
+    raw = tomllib.loads(text)
+    cfg = load_config(None)
+    baseline = raw["run"]["speed_baseline"]
+    assert cfg.speed_baseline == (baseline if baseline in ot.available_solvers() else None)
+    assert {c.problem for c in cfg.cells} == set(raw["problems"])
+    assert {c.factory for c in cfg.cells} == {spec["factory"] for spec in raw["problems"].values()}
+
+
+def test_print_config_prints_the_registered_default(capsys):
+    from ocp_toolbox.cli import main
+
+    assert main(["bench", "--print-config"]) == 0
+    assert capsys.readouterr().out == config_text(None)
+
+
+def test_a_config_without_problems_runs_the_default_configs_problems():
+    default = tomllib.loads(config_text(None))["problems"]
+    cfg = load_config("[run]\nrollouts = 1\n\n[solvers]\nnames = ['lqr']\n")
+    assert {c.problem for c in cfg.cells} == set(default)
+
+
+def test_problems_are_found_by_registered_name_or_module_function():
+    factory = ot.problem_factory("pendulum")
+    reference = f"{factory.__module__}:{factory.__qualname__}"
+    text = (
+        f"[problems.by_name]\nfactory = 'pendulum'\n\n[problems.by_reference]\nfactory = '{reference}'\n\n"
+        "[solvers]\nnames = ['lqr']\n"
+    )
+    cfg = load_config(text)
+    assert {c.problem: c.factory for c in cfg.cells} == {"by_name": "pendulum", "by_reference": reference}
+    with pytest.raises(ot.ConfigError, match=r"'problems.x.factory'.*unknown problem factory.*Did you mean 'pendulum'"):
+        load_config("[problems.x]\nfactory = 'pendulm'\n")

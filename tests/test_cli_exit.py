@@ -61,7 +61,7 @@ def test_bench_without_failures_exits_zero(tmp_path):
     not {"fbsde", "osqp-mpc"} <= set(ot.available_solvers()), reason="needs the fbsde and osqp-mpc backends"
 )
 def test_reproduce_without_the_policy_writes_fig6_and_exits_nonzero(tmp_path, capsys, monkeypatch):
-    from ocp_toolbox import reproduce as rep
+    from problems.lipm import reproduce as rep
 
     def no_policy(self, **kw):
         raise ot.CheckpointError("no shipped checkpoint fits this problem (simulated by the test)")

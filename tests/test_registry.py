@@ -30,6 +30,48 @@ def test_unknown_solver_lists_names_and_suggests():
 def test_entry_point_group_declares_the_builtin_backends():
     names = {ep.name for ep in entry_points(group="ocp_toolbox.solvers")}
     assert "lqr" in names
+    # The entry points are the only source: every available backend is declared there.
+    assert set(ot.available_solvers()) <= names
+
+
+def test_cli_lists_problems(capsys):
+    assert main(["problems"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in lines] == ot.available_problems()
+    factory = ot.problem_factory("lipm")
+    assert f"{factory.__module__}:{factory.__qualname__}" in next(line for line in lines if line.startswith("lipm "))
+
+
+def test_training_scenarios_are_registered_and_match_the_shipped_index():
+    """The scenarios moved beside their problem: each rebuilds the problem its shipped checkpoint was trained on."""
+    import json
+
+    from ocp_toolbox import plugins
+    from solvers.fbsde import CHECKPOINT_DIR, SCENARIOS
+    from solvers.fbsde.cli import _call_text, build_parser, scenarios
+
+    table = scenarios()
+    assert table == plugins.scenarios(solver="fbsde") and table
+    index = {e["scenario"]: e for e in json.loads((CHECKPOINT_DIR / "index.json").read_text())["checkpoints"]}
+    assert set(index) <= set(table)
+    for name, entry in index.items():
+        scenario = table[name]
+        ocp = ot.make_problem(scenario.problem, **scenario.problem_options)
+        assert ocp.fingerprint() == entry["fingerprint"], name
+        assert _call_text(scenario.problem, dict(scenario.problem_options)) == entry["problem"]
+        assert scenario.default == entry["default"]
+        assert SCENARIOS[name] == (scenario.problem, dict(scenario.problem_options), dict(scenario.solver_options))
+        # The recorded command still parses, and names this scenario.
+        argv = entry["command"].split()[3:]  # after "python -m solvers.fbsde"
+        assert build_parser().parse_args(argv).scenario == name
+
+
+def test_unknown_problem_in_the_training_command_is_a_typed_error(capsys):
+    from solvers.fbsde import train_cli
+
+    assert train_cli(["--problem", "lipmm", "--iterations", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "Did you mean 'lipm'?" in err and "UnknownProblemError" not in err
 
 
 def test_a_third_party_backend_plugs_in():

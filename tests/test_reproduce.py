@@ -1,13 +1,18 @@
-"""`ocp-toolbox reproduce` end to end (shipped checkpoints): every figure and claim row is written."""
+"""`ocp-toolbox reproduce` end to end (shipped checkpoints): every figure and claim row is written.
+
+The paper's experiments live beside its problem (``problems/lipm/reproduce.py``) and reach the
+core's command only through the ``ocp_toolbox.reproductions`` entry point.
+"""
 
 from __future__ import annotations
 
 import json
+from importlib.metadata import entry_points
 
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.reproduce import reproduce
+from ocp_toolbox import reproduce as core
 
 pytestmark = pytest.mark.skipif(
     not {"fbsde", "osqp-mpc"} <= set(ot.available_solvers()), reason="needs the fbsde and osqp-mpc backends"
@@ -16,7 +21,7 @@ pytestmark = pytest.mark.skipif(
 
 def test_reproduce_writes_every_figure_and_the_summary(tmp_path):
     out = tmp_path / "repro"
-    numbers = reproduce(out, progress=False)
+    numbers = core.reproduce(out, progress=False)  # the only registered reproduction
     files = {p.name for p in out.iterdir()}
     for name in (
         "fig2_start_end_map_box0.075.png",
@@ -36,3 +41,35 @@ def test_reproduce_writes_every_figure_and_the_summary(tmp_path):
     summary = (out / "summary.md").read_text()
     assert summary.count("| Fig. 2") == 4 and summary.count("| Fig. 5") == 4 and "6.67x" in summary
     assert "could not be made" not in summary and "failed" not in summary
+
+
+def test_the_reproduction_is_found_through_its_entry_point():
+    declared = {ep.name: ep.value for ep in entry_points(group="ocp_toolbox.reproductions")}
+    assert core.available_reproductions() == sorted(declared)
+    from problems.lipm import reproduce as lipm_reproduce
+
+    (name,) = declared  # one registered: the command needs no --paper
+    assert core.reproduction() is core.reproduction(name) is lipm_reproduce.reproduce
+    with pytest.raises(ot.ConfigError, match=rf"Did you mean {name!r}"):
+        core.reproduction(name + "x")
+
+
+def test_a_failed_step_is_noted_and_the_rest_is_written(tmp_path):
+    """The core's bookkeeping, without any problem: a step that raises is a failure, the others' output is kept."""
+
+    class Two(core.Reproduction):
+        def steps(self):
+            return [("good", self.good), ("bad", self.bad)]
+
+        def good(self):
+            self.numbers["good"] = 1
+            self.claims.append(("claim", "paper", "measured", "none.png"))
+
+        def bad(self):
+            raise ot.InvalidInputError("simulated")
+
+    numbers = Two().run(tmp_path / "out", progress=False)
+    assert numbers["good"] == 1 and numbers["failures"] == ["bad could not be made: InvalidInputError: simulated"]
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert "| claim | paper | measured | [none.png](none.png) |" in summary and "- bad could not be made" in summary
+    assert json.loads((tmp_path / "out" / "numbers.json").read_text()) == numbers

@@ -10,39 +10,58 @@ Train the paper's default scenario and write a checkpoint::
 Re-make a shipped checkpoint (written to ``solvers/fbsde/checkpoints`` and recorded in its index)::
 
     python -m solvers.fbsde --scenario lipm-box0.075 --ship
+
+Problems are found by name through :func:`ocp_toolbox.make_problem` (or as ``module:function``);
+scenarios through the ``ocp_toolbox.scenarios`` entry points (:func:`ocp_toolbox.plugins.scenarios`),
+which problem packages register: this module names neither.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
-import importlib
 import json
 import os
 import shlex
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ocp_toolbox import plugins
 from ocp_toolbox.errors import OCPToolboxError, SolverOptionError
+from ocp_toolbox.problem import OCP
+from ocp_toolbox.registry import available_problems, problem_factory
+from ocp_toolbox.registry import make_problem as _make_problem
 
-__all__ = ["train_cli", "build_parser", "SCENARIOS", "PROBLEMS", "make_problem"]
+__all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem"]
 
-#: Short problem names -> ``module:function``.
-PROBLEMS = {"lipm": "problems.lipm:walking_ocp", "pendulum": "problems.pendulum:swing_up_ocp"}
+_SOLVER = "fbsde"  # this backend's registry name: the scenarios it trains are those registered for it
 
-#: The shipped scenarios: name -> (problem, keywords, extra solver options).
-SCENARIOS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
-    "lipm-box0.075": ("lipm", {}, {}),
-    "lipm-box0.15": ("lipm", {"cop_limit": 0.15}, {}),
-    "lipm-box0.075-vmin1": ("lipm", {"v_min": 1.0}, {"constraint_margin": 0.03}),
-    "lipm-box0.15-vmin1": ("lipm", {"cop_limit": 0.15, "v_min": 1.0}, {"constraint_margin": 0.07}),
-    "lipm-unconstrained": ("lipm", {"cop_limit": float("inf")}, {}),
-    "lipm-box0.075-paperloss": ("lipm", {}, {"loss": "paper"}),
-    "lipm-box0.075-zeroinit": ("lipm", {}, {"skip_init": "zero"}),
-}
-_NOT_DEFAULT = {"lipm-box0.075-paperloss", "lipm-box0.075-zeroinit"}
+
+def scenarios() -> dict[str, plugins.Scenario]:
+    """The registered training scenarios of this backend, by name (entry points ``ocp_toolbox.scenarios``)."""
+    return plugins.scenarios(solver=_SOLVER)
+
+
+class _ScenarioTable(Mapping):
+    """``name -> (problem, problem keywords, solver options)`` of :func:`scenarios`, read when first used."""
+
+    def _table(self) -> dict[str, tuple[str, dict[str, Any], dict[str, Any]]]:
+        return {k: (s.problem, dict(s.problem_options), dict(s.solver_options)) for k, s in scenarios().items()}
+
+    def __getitem__(self, name: str) -> tuple[str, dict[str, Any], dict[str, Any]]:
+        return self._table()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._table())
+
+    def __len__(self) -> int:
+        return len(self._table())
+
+
+#: The registered scenarios as ``name -> (problem, keywords, extra solver options)``.
+SCENARIOS: Mapping[str, tuple[str, dict[str, Any], dict[str, Any]]] = _ScenarioTable()
 
 
 def _literal(text: str) -> Any:
@@ -69,26 +88,22 @@ def _pairs(items: Sequence[str], what: str) -> dict[str, Any]:
     return out
 
 
-def make_problem(problem: str, keywords: dict[str, Any]) -> Any:
-    """Build the OCP ``problem`` (a short name of :data:`PROBLEMS` or ``module:function``) with ``keywords``."""
-    target = PROBLEMS.get(problem, problem)
-    module_name, sep, attr = target.partition(":")
-    if not sep:
-        raise SolverOptionError(
-            f"unknown problem {problem!r}; use one of {', '.join(PROBLEMS)} or 'module:function' returning an OCP."
-        )
-    try:
-        factory = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
-        raise SolverOptionError(f"cannot load the problem factory {target!r}: {exc}") from exc
-    return factory(**keywords)
+def make_problem(problem: str, keywords: dict[str, Any]) -> OCP:
+    """:func:`ocp_toolbox.make_problem` with the keywords as a dict (a registered name or ``module:function``)."""
+    return _make_problem(problem, **keywords)
 
 
 def _call_text(problem: str, keywords: dict[str, Any]) -> str:
-    target = PROBLEMS.get(problem, problem)
-    module_name, _, attr = target.partition(":")
+    """How the checkpoint's problem was built, e.g. ``module.factory(key=value)`` (recorded in the index)."""
+    factory = problem_factory(problem)
     args = ", ".join(f"{k}={v!r}" if v != float("inf") else f"{k}=float('inf')" for k, v in keywords.items())
-    return f"{module_name.split('.')[-1]}.{attr}({args})"
+    return f"{factory.__module__.split('.')[-1]}.{factory.__qualname__}({args})"
+
+
+def _default_problem(table: Mapping[str, plugins.Scenario]) -> str | None:
+    """The problem every registered scenario trains (None when they train several, or there are none)."""
+    problems = {s.problem for s in table.values()}
+    return problems.pop() if len(problems) == 1 else None
 
 
 def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentParser:
@@ -96,9 +111,16 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     p = argparse.ArgumentParser(
         prog=prog, description="Train the deep FBSDE policy for a problem and save a checkpoint."
     )
-    p.add_argument("--problem", default="lipm", help="problem: 'lipm', 'pendulum' or module:function (default lipm)")
+    table = scenarios()
+    default = _default_problem(table)
+    p.add_argument(
+        "--problem",
+        default=None,
+        help=f"problem: {', '.join(map(repr, available_problems()))} or module:function "
+        f"(default {default or 'none: give one'}, the problem of the registered scenarios)",
+    )
     p.add_argument("--kw", action="append", default=[], metavar="KEY=VALUE", help="keyword of the problem factory")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), help="a shipped scenario (sets problem and keywords)")
+    p.add_argument("--scenario", choices=sorted(table), help="a shipped scenario (sets problem and keywords)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default: the option, 600)")
     p.add_argument("--batch-size", type=int, default=None, help="rollouts per iteration (default 256)")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, starts and noise (default 0)")
@@ -152,11 +174,18 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
     args = build_parser(prog).parse_args(args_list)
     try:
         extra: dict[str, Any] = {}
+        table = scenarios()
         if args.scenario:
-            problem, keywords, extra = SCENARIOS[args.scenario]
-            keywords = {**keywords, **_pairs(args.kw, "--kw")}
+            scenario = table[args.scenario]
+            problem, extra = scenario.problem, dict(scenario.solver_options)
+            keywords = {**scenario.problem_options, **_pairs(args.kw, "--kw")}
         else:
-            problem, keywords = args.problem, _pairs(args.kw, "--kw")
+            problem, keywords = args.problem or _default_problem(table), _pairs(args.kw, "--kw")
+            if problem is None:
+                raise SolverOptionError(
+                    f"no default problem (the registered scenarios train several, or none); give --problem NAME "
+                    f"(one of {', '.join(available_problems())}, or module:function) or --scenario NAME."
+                )
         options = {**extra, **_pairs(args.option, "--option")}
         ocp = make_problem(problem, keywords)
         solver = FBSDESolver(ocp, **options)
@@ -196,7 +225,7 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
                     "command": command,
                     "seed": args.seed,
                     "loss": solver.options["loss"],
-                    "default": name not in _NOT_DEFAULT,
+                    "default": table[args.scenario].default if args.scenario else True,
                     "iterations": info["iterations"],
                     "wall_time_s": round(info["wall_time_s"], 1),
                     "torch_threads": info["torch_threads"],
