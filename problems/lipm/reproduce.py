@@ -44,6 +44,11 @@ PAPER_NOISE = 0.1  # "noisy": the simulated noise scale (at the paper's scale 1 
 _MAP_BOX, _WALK_BOX = 0.075, 0.15  # the paper's text, and its walking figure's clip
 
 
+def _completed(metrics: dict[str, Any]) -> float:
+    """Share of rollouts that ran to the end (finite and bounded), whatever their constraint violations."""
+    return float(np.mean(np.logical_and(metrics["rollout_finite"], metrics["rollout_bounded"])))
+
+
 def _even_starts(ocp: Any, n: int = 64) -> np.ndarray:
     """``n`` start states with velocities spread evenly over the nominal +- spread, on both axes."""
     spread = ocp.initial_spread[2:]
@@ -188,7 +193,8 @@ class _Experiments(Reproduction):
             )
             for label, m in stats.items():
                 self.numbers[f"fig5_box{box:g}_{label}"] = {
-                    "success": m["success_rate"],
+                    "success": m["success_rate"],  # finite, bounded and v >= 1 held throughout
+                    "completed": _completed(m),  # ran 64 steps without diverging
                     "max_violation": m["max_state_violation"],
                     "phases_violating": m["state_violation_phase_rate"],
                 }
@@ -198,7 +204,8 @@ class _Experiments(Reproduction):
                     f"Fig. 5 (box +-{box:g}): constrained policy respects v >= 1 over 64 noisy steps",
                     "respected over all steps",
                     f"worst violation {c['max_state_violation']:.4f} m/s, "
-                    f"phases violating {c['state_violation_phase_rate']:.0%}, completed {c['success_rate']:.0%}",
+                    f"phases violating {c['state_violation_phase_rate']:.0%}, completed {_completed(c):.0%} "
+                    f"(within v >= 1 throughout: {c['success_rate']:.0%})",
                     name,
                 )
             )
