@@ -307,11 +307,16 @@ def main() -> None:
         if base is None:
             lq = LQRSolver(ocp, mode="shrinking").controller()
             ev_l = ot.evaluate(ocp, walking(ocp, lq, n, 40, 0.1, args.seed))
+            # The LQR requests CoPs outside the box (the simulator clips them), so evaluate counts its
+            # rollouts as violating and reports no cost_mean; the reference is the cost of the clipped loop.
+            costs = np.array([c for c in ev_l["cost"] if c is not None], dtype=float)
+            lq_cost = float(costs.mean()) if costs.size else float("nan")
             print(
-                f"  {'clipped LQR, ' + scenario[5:]:26s} cost {ev_l['cost_mean']:.3f}  ratio "
-                f"{ev_l['cost_mean'] / m['cost_mean']:.4f}  [reference: the Riccati start alone]"
+                f"  {'clipped LQR, ' + scenario[5:]:26s} cost {lq_cost:.3f}  ratio "
+                f"{lq_cost / m['cost_mean']:.4f}  [reference: the Riccati start alone, requests clipped; "
+                f"success {ev_l['success_rate']:.2f}]"
             )
-            out["closed_loop"][scenario]["clipped_lqr"] = ev_l["cost_mean"]
+            out["closed_loop"][scenario]["clipped_lqr"] = lq_cost
 
     print("\n(5) unconstrained LQ variant: V(x0) against the Riccati value (with the training-noise term), 32 starts")
     fb = load("lipm-unconstrained", trained)

@@ -13,6 +13,11 @@ A rollout *succeeds* when it is
 The three parts are reported beside ``success_rate`` (``finite_rate``, ``bounded_rate``,
 ``constraints_met_rate``; per rollout in ``rollout_*``). Costs (``cost_mean``, ``cost_std``)
 are over successful rollouts only.
+
+A rollout is priced by the horizon rule (:class:`~ocp_toolbox.HorizonLayout`) over its ``K``
+samples from sample 0: for a phased OCP the terminal cost at every phase end; for a
+time-invariant one (``phase_duration=None``) once, on the rollout's final state, with no
+cost between its blocks.
 """
 
 from __future__ import annotations
@@ -45,12 +50,30 @@ def _map(ocp: OCP, name: str, *args: np.ndarray) -> np.ndarray:
     return out.numpy().reshape(args[0].shape[0], -1)
 
 
-def rollout_costs(ocp: OCP, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
-    """Cost of each rollout and of each of its phases.
+def _table(ocp: OCP, parameter_values: Any) -> np.ndarray:
+    return ocp.parameter_values if parameter_values is None else ocp.check_parameter_values(parameter_values)
+
+
+def _state_rows(ocp: OCP, samples: np.ndarray) -> np.ndarray:
+    """Parameter rows of the simulated states at global samples ``samples`` (after any reset)."""
+    return np.zeros(samples.shape, dtype=int) if ocp.time_invariant else samples % ocp.N
+
+
+def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """Cost of each rollout and of each of its phases, by the horizon rule over the rollout.
 
     Running cost times ``dt`` at every sample (with the parameter row of the sample's
-    phase position) plus the terminal cost at every phase end, on the states and applied
-    controls of the trajectory. Failed rollouts get NaN.
+    phase position) plus the terminal cost at every phase end (a time-invariant OCP: once,
+    on the final state, counted in the last block), on the states and applied controls of
+    the trajectory. Failed rollouts get NaN.
+
+    Parameters
+    ----------
+    ocp : OCP
+    traj : Trajectory
+    parameter_values : array_like, optional
+        Parameter table to price with (default the OCP's own), e.g. the one a solver was
+        given with :meth:`~ocp_toolbox.Solver.set_parameter_values`.
 
     Returns
     -------
@@ -58,18 +81,28 @@ def rollout_costs(ocp: OCP, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     per_phase : ndarray, shape (B, P)
     """
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
-    params = ocp.parameter_values[np.arange(K) % N]
+    table = _table(ocp, parameter_values)
+    layout = ocp.horizon_layout(0, K)
+    params = table[layout.stage_row]
     ok = traj.success
+    rows = np.flatnonzero(ok)
     stage = np.full((B, K), np.nan)
-    terminal = np.full((B, P), np.nan)
+    terminal = np.zeros((B, P))
+    terminal[~ok] = np.nan
     if ok.any():
         xs = traj.x[ok, :K].reshape(-1, ocp.nx)
         us = traj.u[ok].reshape(-1, ocp.nu)
-        ps = np.tile(params, (int(ok.sum()), 1))
+        ps = np.tile(params, (rows.size, 1))
         stage[ok] = _map(ocp, "stage_cost", xs, us, ps).reshape(-1, K)
-        ends = traj.phase_end[ok].reshape(-1, ocp.nx)
-        pN = np.tile(ocp.parameter(N), (ends.shape[0], 1))
-        terminal[ok] = _map(ocp, "terminal_cost", ends, pN).reshape(-1, P)
+        charged = np.flatnonzero(layout.terminal_row >= 0)
+        if charged.size:  # at phase ends, on the state reached before the reset
+            phases = charged // N
+            ends = traj.phase_end[ok][:, phases].reshape(-1, ocp.nx)
+            pN = np.tile(table[layout.terminal_row[charged]], (rows.size, 1))
+            terminal[np.ix_(rows, phases)] = _map(ocp, "terminal_cost", ends, pN).reshape(-1, phases.size)
+        if layout.final_row >= 0:  # at the rollout's end (time-invariant problems)
+            pf = np.tile(table[layout.final_row], (rows.size, 1))
+            terminal[rows, P - 1] += _map(ocp, "terminal_cost", traj.x[ok, K], pf).reshape(-1)
     per_phase = stage.reshape(B, P, N).sum(axis=2) + terminal
     return per_phase.sum(axis=1), per_phase
 
@@ -85,7 +118,7 @@ def _stat(values: np.ndarray) -> float | None:
     return float(np.mean(values)) if values.size else None
 
 
-def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
+def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[str, Any]:
     """Metrics of a set of rollouts, identical for every backend; plain, JSON-serialisable data.
 
     Parameters
@@ -94,6 +127,8 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
         The problem the trajectory was simulated on.
     traj : Trajectory
         From :func:`ocp_toolbox.simulate`.
+    parameter_values : array_like, optional
+        Parameter table of the costs and path constraints (default the OCP's own).
 
     Returns
     -------
@@ -115,7 +150,8 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
     """
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
     ok = traj.success  # ran to the end: finite and bounded
-    total, per_phase = rollout_costs(ocp, traj)
+    table = _table(ocp, parameter_values)
+    total, per_phase = rollout_costs(ocp, traj, table)
 
     # Control box, on what the controller asked for (the applied controls are clipped); NaN where not simulated.
     u_viol_all = np.nan_to_num(_violation(traj.u_requested, ocp.u_lb, ocp.u_ub), nan=0.0, posinf=0.0).max(axis=-1)
@@ -125,7 +161,7 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
     h_viol_samples = np.zeros((B, K))
     h_viol_ends = np.zeros((B, P))
     if ocp.nh:
-        params = ocp.parameter_values[np.arange(1, K + 1) % N]
+        params = table[_state_rows(ocp, np.arange(1, K + 1))]
         xs = traj.x[:, 1:].reshape(-1, ocp.nx)
         finite = np.isfinite(xs).all(axis=1)
         h = np.full((xs.shape[0], ocp.nh), np.nan)
@@ -134,7 +170,7 @@ def evaluate(ocp: OCP, traj: Trajectory) -> dict[str, Any]:
         ends = traj.phase_end.reshape(-1, ocp.nx)
         finite = np.isfinite(ends).all(axis=1)
         he = np.full((ends.shape[0], ocp.nh), np.nan)
-        he[finite] = _map(ocp, "path_constraints", ends[finite], np.tile(ocp.parameter(N), (int(finite.sum()), 1)))
+        he[finite] = _map(ocp, "path_constraints", ends[finite], np.tile(table[ocp.end_row], (int(finite.sum()), 1)))
         h_viol_ends = np.nan_to_num(_violation(he, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, P))
     # Success, part by part (see the module docstring); constraints are judged on the samples simulated.
     diverged = traj.diverged if traj.diverged is not None else np.zeros(B, dtype=bool)

@@ -6,19 +6,26 @@ constraints, the reset map between phases) and answers the structural questions 
 backends ask (affine dynamics, control-affine form, quadratic costs). Backends consume
 an OCP only through this interface, so one definition serves all of them.
 
-Time is organised in *phases* of ``N`` samples of length ``dt`` (for walking, one
-footstep). At the end of each phase the terminal cost is charged and the reset map
-``x+ = reset(x)`` moves the state into the frame of the next phase. A problem without
-phases is a single phase whose length is the horizon; its reset is the identity.
+Time comes in one of two structures:
 
-Time-varying parameters (e.g. the reference trajectory) are tabulated per sample of the
-phase: ``parameter_values[i]`` for ``i = 0..N``; the running cost at sample ``i`` uses
-row ``i``, the terminal cost at the phase end uses row ``N``.
+- *phased* (``phase_duration=T``): phases of ``N = T / dt`` samples (for walking, one
+  footstep). At the end of each phase the terminal cost is charged and the reset map
+  ``x+ = reset(x)`` moves the state into the frame of the next phase. Time-varying
+  parameters (e.g. the reference trajectory) are tabulated per sample of the phase:
+  ``parameter_values[i]`` for ``i = 0..N``; the running cost at sample ``i`` uses row ``i``,
+  the terminal cost at the phase end uses row ``N``.
+- *time-invariant* (``phase_duration=None``, ``horizon=T``): no phases, no reset; the
+  terminal cost is charged only at a horizon's end, and the parameter table is one row.
+  ``N = T / dt`` is then only the default horizon (and the block :func:`ocp_toolbox.simulate`
+  counts in ``n_phases``).
+
+How a horizon is priced and simulated under either structure is stated once, in
+:class:`HorizonLayout` (from :meth:`OCP.horizon_layout`); every backend reads it there.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -63,27 +70,135 @@ class QuadraticCost:
 
 @dataclass(frozen=True)
 class HorizonLayout:
-    """Where the phases fall inside a horizon of ``H`` samples starting at ``start_sample``.
+    """The horizon rule: what happens at each step of a horizon of ``H`` samples from ``start_sample``.
 
-    ``sample[j]`` is the phase sample index (``0..N-1``) of horizon step ``j``;
-    ``phase_end[j]`` says whether the transition out of step ``j`` ends a phase (the
-    terminal cost is charged on the state reached and, if ``j < H-1``, the reset applied).
+    This is the one statement of how a horizon is simulated and priced; every backend (and
+    :meth:`OCP.plan_cost`, the Riccati recursion, the condensed QP, the NLP) reads it here,
+    either step by step through :meth:`walk` or from the arrays. At step ``j = 0..H-1``, from
+    the state ``x_j`` with the control ``u_j``:
+
+    1. the stage cost ``dt * l(x_j, u_j, p[stage_row[j]])`` is charged;
+    2. the discrete step gives the state reached, ``y = F(x_j, u_j)``;
+    3. where ``terminal_row[j] >= 0`` (a phase ends), the terminal cost ``g(y, p[terminal_row[j]])``
+       is charged on it;
+    4. where ``reset[j]`` (a phase ends before the horizon's last step), ``y = reset(y)``;
+    5. ``x_{j+1} = y``.
+
+    After the last step, where ``final_row >= 0``, the terminal cost ``g(x_H, p[final_row])`` is
+    charged on the horizon's final state (``final_row`` is ``-1`` where the last step ended a
+    phase: its terminal cost was charged in 3, once). ``p`` is the parameter table
+    (:attr:`OCP.parameter_values`, or a solver's own, see :meth:`ocp_toolbox.Solver.set_parameter_values`).
+
+    Attributes
+    ----------
+    start_sample : int
+        Phase sample of ``x_0`` (``0`` for a time-invariant OCP).
+    horizon : int
+        ``H``.
+    sample : ndarray of int, shape (H,)
+        Phase sample of step ``j`` (``0..N-1``; all ``0`` for a time-invariant OCP).
+    phase_end : ndarray of bool, shape (H,)
+        Whether the transition out of step ``j`` ends a phase (never, for a time-invariant OCP).
+    stage_row : ndarray of int, shape (H,)
+        Parameter row of the stage cost of step ``j``.
+    terminal_row : ndarray of int, shape (H,)
+        Parameter row of the terminal cost charged on the state reached by step ``j``, ``-1`` for none.
+    reset : ndarray of bool, shape (H,)
+        Whether the reset follows step ``j`` (after its terminal cost).
+    state_row : ndarray of int, shape (H + 1,)
+        Parameter row of the state ``x_j`` (after any reset), for the path constraints on it;
+        ``state_row[H]`` is that of the final state (``N`` where the horizon ends a phase).
+    final_row : int
+        Parameter row of the terminal cost on ``x_H``, ``-1`` for none.
     """
 
     start_sample: int
     horizon: int
     sample: np.ndarray
     phase_end: np.ndarray
+    stage_row: np.ndarray
+    terminal_row: np.ndarray
+    reset: np.ndarray
+    state_row: np.ndarray
+    final_row: int
 
     @property
     def final_sample(self) -> int:
-        """Phase sample index of the state at the horizon's end (``N`` if it ends a phase)."""
-        return -1 if self.horizon == 0 else int(self.sample[-1]) + 1
+        """Phase sample (parameter row) of the horizon's final state (``N`` if it ends a phase; -1 for ``H = 0``)."""
+        return -1 if self.horizon == 0 else int(self.state_row[-1])
 
     @property
     def ends_on_phase_end(self) -> bool:
         """Whether the horizon's last transition ends a phase."""
         return bool(self.horizon > 0 and self.phase_end[-1])
+
+    @property
+    def key(self) -> tuple[Any, ...]:
+        """The layout's structure (where terminal costs and resets fall): the key of a compiled problem's cache."""
+        return (
+            tuple(int(j) for j in np.flatnonzero(self.terminal_row >= 0)),
+            tuple(int(j) for j in np.flatnonzero(self.reset)),
+            self.final_row >= 0,
+        )
+
+    def walk(
+        self,
+        x0: Any,
+        control: Callable[[int, Any], Any],
+        step: Callable[[Any, Any], Any],
+        reset: Callable[[Any], Any],
+        stage: Callable[[int, Any, Any, int], Any] | None = None,
+        terminal: Callable[[int, Any, int], Any] | None = None,
+        link: Callable[[int, Any], Any] | None = None,
+        zero: Any = 0.0,
+    ) -> tuple[list[Any], Any]:
+        """Simulate and price one horizon by the rule, in whatever the callables compute with.
+
+        The same walk serves numbers (:meth:`OCP.plan_cost`), CasADi symbols (the NLP of
+        ``ipopt-ms``) and affine maps of the decisions (the condensed QP).
+
+        Parameters
+        ----------
+        x0 : object
+            The start state.
+        control : callable ``(j, x_j) -> u_j``
+        step : callable ``(x, u) -> y``
+            The discrete step.
+        reset : callable ``(y) -> y``
+            The reset map.
+        stage : callable ``(j, x_j, u_j, row) -> cost``, optional
+            The stage cost of step ``j`` with the parameter row ``row`` (``dt`` included).
+        terminal : callable ``(j, x, row) -> cost``, optional
+            The terminal cost: for ``j < H`` on the state reached by step ``j`` at a phase end
+            (before the reset), for ``j == H`` on the horizon's final state.
+        link : callable ``(j, y) -> x_{j+1}``, optional
+            The state the walk goes on from after step ``j`` (default ``y`` itself; multiple
+            shooting returns its decision variable and records the defect).
+        zero : object
+            Start value of the cost.
+
+        Returns
+        -------
+        states : list
+            ``x_0..x_H`` (after any reset and ``link``).
+        cost : object
+            ``zero`` plus every cost charged, in the order of the rule.
+        """
+        x, cost, states = x0, zero, [x0]
+        for j in range(self.horizon):
+            u = control(j, x)
+            if stage is not None:
+                cost = cost + stage(j, x, u, int(self.stage_row[j]))
+            y = step(x, u)
+            if terminal is not None and self.terminal_row[j] >= 0:
+                cost = cost + terminal(j, y, int(self.terminal_row[j]))
+            if self.reset[j]:
+                y = reset(y)
+            x = y if link is None else link(j, y)
+            states.append(x)
+        if terminal is not None and self.final_row >= 0:
+            cost = cost + terminal(self.horizon, x, int(self.final_row))
+        return states, cost
 
 
 def _as_sx(value: Any, what: str) -> ca.SX:
@@ -157,16 +272,27 @@ class OCP:
         Continuous-time right-hand side ``xdot = f(x, u)``, ``(nx, 1)``.
     dt : float
         Sample time in seconds.
-    phase_duration : float
-        Duration of one phase in seconds; must be a whole number of samples.
+    phase_duration : float or None
+        Duration of one phase in seconds; must be a whole number of samples (``N`` of them).
+        ``None`` makes the problem *time-invariant*: no phases, no reset, the terminal cost
+        only at a horizon's end, one row of parameters; ``horizon`` is then required.
+    horizon : float, optional
+        Time-invariant problems only (and required there): the default planning horizon in
+        seconds, a whole number of samples (``N`` of them). It is the horizon a solver gets
+        when built without ``horizon=``, and the block that :func:`ocp_toolbox.simulate`
+        counts in ``n_phases``. Phased problems take one phase as their default horizon and
+        refuse this keyword (give the solver ``horizon=`` in samples instead).
     running_cost : casadi.SX
         Scalar cost *rate* ``l(x, u, p)``; the discrete stage cost is ``l * dt``.
     terminal_cost : casadi.SX, optional
-        Scalar ``g(x, p)`` charged at every phase end (with ``p`` the row ``N``).
+        Scalar ``g(x, p)`` charged at every phase end (with ``p`` the row ``N``) and at a
+        horizon's end; for a time-invariant problem at a horizon's end only.
     parameters : casadi.SX, optional
-        Column of time-varying parameter symbols (e.g. the reference).
+        Column of (time-varying) parameter symbols (e.g. the reference).
     parameter_values : array_like, optional
-        ``(N + 1, np)`` table of parameter values per phase sample (one row is broadcast).
+        Phased: ``(N + 1, np)`` table of parameter values per phase sample (one ``(np,)`` row
+        is broadcast). Time-invariant: one row, ``(np,)`` (or ``(1, np)``); it is stored as
+        the one-row table ``(1, np)``. See :meth:`check_parameter_values`.
     control_bounds : tuple of array_like, optional
         ``(lb, ub)`` box on the controls; ``-inf``/``inf`` for none.
     path_constraints : casadi.SX, optional
@@ -197,7 +323,7 @@ class OCP:
         controls: ca.SX,
         dynamics: ca.SX,
         dt: float,
-        phase_duration: float,
+        phase_duration: float | None = None,
         running_cost: ca.SX,
         terminal_cost: ca.SX | None = None,
         parameters: ca.SX | None = None,
@@ -215,6 +341,7 @@ class OCP:
         control_names: Sequence[str] | None = None,
         control_units: Sequence[str] | None = None,
         name: str = "ocp",
+        horizon: float | None = None,
     ) -> None:
         self.name = str(name)
         self.x = _symbol_vector(states, "states")
@@ -232,16 +359,36 @@ class OCP:
         self.dt = float(_finite_array(dt, "dt"))
         if not self.dt > 0:
             raise ProblemDefinitionError(f"dt must be positive; got {dt}.")
-        duration = float(_finite_array(phase_duration, "phase_duration"))
+        if phase_duration is None and horizon is None:
+            raise ProblemDefinitionError(
+                "give phase_duration= (seconds per phase, for a problem with phases and resets such as walking) "
+                "or, for a time-invariant problem, phase_duration=None and horizon= (its default horizon in seconds)."
+            )
+        if phase_duration is not None and horizon is not None:
+            raise ProblemDefinitionError(
+                "horizon= is for time-invariant problems (phase_duration=None); a phased problem's default horizon is "
+                "one phase. Drop horizon= and give the solver horizon= in samples, or set phase_duration=None."
+            )
+        #: No phases: no reset, the terminal cost only at a horizon's end, one parameter row.
+        self.time_invariant = phase_duration is None
+        what = "horizon" if self.time_invariant else "phase_duration"
+        duration = float(_finite_array(horizon if self.time_invariant else phase_duration, what))
         samples = duration / self.dt
         self.N = int(round(samples))
         if self.N < 1 or abs(samples - self.N) > 1e-9 * max(1.0, samples):
             raise ProblemDefinitionError(
-                f"phase_duration {duration} s is not a whole number of samples of dt = {self.dt} s "
-                f"({samples:.6g} samples); choose dt so that phase_duration / dt is an integer, "
+                f"{what} {duration} s is not a whole number of samples of dt = {self.dt} s "
+                f"({samples:.6g} samples); choose dt so that {what} / dt is an integer, "
                 f"e.g. dt = {duration / max(1, round(samples)):.6g}."
             )
-        self.phase_duration = duration
+        self.phase_duration: float | None = None if self.time_invariant else duration
+        self.horizon_duration: float | None = duration if self.time_invariant else None
+        #: Distinct start offsets of a horizon (phase samples ``0..N-1``; one for a time-invariant problem).
+        self.n_offsets = 1 if self.time_invariant else self.N
+        #: Rows of the parameter table (``N + 1``, or one for a time-invariant problem).
+        self.n_rows = 1 if self.time_invariant else self.N + 1
+        #: Parameter row of the terminal cost at a phase end (``N``; ``0`` for a time-invariant problem).
+        self.end_row = 0 if self.time_invariant else self.N
 
         # Expressions.
         self.dynamics_expr = self._expression(dynamics, "dynamics", (self.nx, 1), allowed=(self.x, self.u))
@@ -251,25 +398,10 @@ class OCP:
         terminal_cost = ca.SX(0) if terminal_cost is None else terminal_cost
         self.terminal_cost_expr = self._expression(terminal_cost, "terminal_cost", (1, 1), allowed=(self.x, self.p))
 
-        # Parameters table.
-        if self.np == 0:
-            table = np.zeros((self.N + 1, 0))
-        else:
-            if parameter_values is None:
-                raise ProblemDefinitionError(
-                    f"parameters has {self.np} symbols but parameter_values is missing; "
-                    f"give a ({self.N + 1}, {self.np}) table (one row per phase sample, row N for the phase end)."
-                )
-            table = np.array(parameter_values, dtype=float)
-            if table.ndim == 1 and table.shape == (self.np,):
-                table = np.tile(table, (self.N + 1, 1))
-            if table.shape != (self.N + 1, self.np):
-                raise ProblemDefinitionError(
-                    f"parameter_values must have shape ({self.N + 1}, {self.np}) (phase samples 0..N by "
-                    f"parameters) or ({self.np},); got {table.shape}."
-                )
-        self.parameter_values = _finite_array(table, "parameter_values")
-        self.parameter_values.setflags(write=False)
+        # Parameters table (an unused table of a problem without parameters is ignored, as it always was).
+        self.parameter_values = self._parameter_table(
+            None if self.np == 0 else parameter_values, ProblemDefinitionError
+        )
 
         # Bounds.
         self.u_lb, self.u_ub = self._bounds(control_bounds, self.nu, "control_bounds")
@@ -339,6 +471,59 @@ class OCP:
         self._fingerprint: str | None = None
 
     # ------------------------------------------------------------------ validation helpers
+    def _table_shape_text(self) -> str:
+        if self.time_invariant:
+            return f"({self.np},) (one row: the problem is time-invariant) or (1, {self.np})"
+        return f"({self.N + 1}, {self.np}) (phase samples 0..N by parameters) or ({self.np},)"
+
+    def _parameter_table(self, value: Any, error: type[Exception]) -> np.ndarray:
+        """``value`` as the ``(n_rows, np)`` table, read-only; ``error`` says what is wrong and how to fix it."""
+        rows = self.n_rows
+        if self.np == 0:
+            table = np.zeros((rows, 0))
+            if value is not None and np.asarray(value, dtype=float).size:
+                raise error(f"{self.name!r} has no parameters, so its parameter table is empty; got {value!r}.")
+        else:
+            if value is None:
+                layout = "one row" if self.time_invariant else "one row per phase sample, row N for the phase end"
+                raise error(
+                    f"parameters has {self.np} symbols but parameter_values is missing; "
+                    f"give a ({rows}, {self.np}) table ({layout})."
+                )
+            try:
+                table = np.array(value, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise error(f"parameter_values must be numeric; got {value!r}.") from exc
+            if table.ndim == 1 and table.shape == (self.np,):
+                table = np.tile(table, (rows, 1))
+            if table.shape != (rows, self.np):
+                raise error(f"parameter_values must have shape {self._table_shape_text()}; got {table.shape}.")
+            if np.isnan(table).any():
+                raise error("parameter_values contains NaN; give finite numbers.")
+            if np.isinf(table).any():
+                raise error("parameter_values contains inf; give finite numbers.")
+        table.setflags(write=False)
+        return table
+
+    def check_parameter_values(self, table: Any) -> np.ndarray:
+        """Validate a parameter table for this problem; return it as a read-only ``(n_rows, np)`` array.
+
+        The shapes are those :class:`OCP` takes: ``(N + 1, np)`` per phase sample, or one
+        ``(np,)`` row broadcast to every sample; a time-invariant problem takes one row,
+        ``(np,)`` or ``(1, np)``.
+
+        Raises
+        ------
+        InvalidInputError
+            On a wrong shape or non-finite entries, saying which shape is expected.
+        """
+        return self._parameter_table(table, InvalidInputError)
+
+    def _time_structure(self) -> str:
+        if self.time_invariant:
+            return f"time-invariant, default horizon N={self.N} samples"
+        return f"phase of N={self.N} samples"
+
     def _check_disjoint(self) -> None:
         names: dict[str, str] = {}
         for what, vec in (("states", self.x), ("controls", self.u), ("parameters", self.p)):
@@ -605,11 +790,14 @@ class OCP:
         """The terminal cost as ``1/2 x^T H x + h(p)^T x + c0(p)``."""
         return self._quadratic(self.terminal_cost_expr, self.x, "terminal cost", who, psd)
 
-    def quadratic_expansion(self, x: Any, u: Any) -> tuple[QuadraticCost, QuadraticCost]:
+    def quadratic_expansion(self, x: Any, u: Any, parameter_values: Any = None) -> tuple[QuadraticCost, QuadraticCost]:
         """Second-order Taylor expansions of running and terminal cost around ``(x, u)``, in absolute coordinates.
 
-        Exact for quadratic costs. Returned in the same form as :meth:`quadratic_running_cost`.
+        Exact for quadratic costs. Returned in the same form as :meth:`quadratic_running_cost`;
+        a Hessian that depends on the parameters is taken at the first row of
+        ``parameter_values`` (default :attr:`parameter_values`).
         """
+        table = self.parameter_values if parameter_values is None else self.check_parameter_values(parameter_values)
         xs = self.check_state(x, "expansion state")
         us = np.asarray(u, dtype=float).reshape(self.nu)
 
@@ -626,7 +814,7 @@ class OCP:
 
             p = self.p
             Hv, lin, const = parts(p)
-            hess = ca.Function("H", [p], [Hv])(self.parameter_values[0]) if self.np else ca.evalf(Hv)
+            hess = ca.Function("H", [p], [Hv])(table[0]) if self.np else ca.evalf(Hv)
             hess = np.array(hess, dtype=float).reshape(z.size1(), z.size1())
             return QuadraticCost(0.5 * (hess + hess.T), ca.Function("h", [p], [lin]), ca.Function("c0", [p], [const]))
 
@@ -637,22 +825,83 @@ class OCP:
         )
 
     # ------------------------------------------------------------------ time layout and evaluation
+    @property
+    def default_horizon(self) -> int:
+        """Horizon in samples a solver gets by default: one phase, or ``horizon / dt`` for a time-invariant problem."""
+        return self.N
+
+    def phase_sample(self, k: int) -> int:
+        """The start offset fixing the layout of a horizon at global sample ``k``: ``k % N`` (0 if time-invariant)."""
+        return int(k) % self.n_offsets
+
+    def parameter_row(self, sample: int) -> int:
+        """Row of the parameter table used at phase sample ``sample`` (``0..N``; always ``0`` if time-invariant)."""
+        return 0 if self.time_invariant else int(sample)
+
     def horizon_layout(self, start_sample: int, horizon: int) -> HorizonLayout:
-        """Phase structure of a horizon of ``horizon`` steps starting at phase sample ``start_sample``."""
-        start = int(start_sample) % self.N
-        samples = (start + np.arange(int(horizon))) % self.N
-        return HorizonLayout(start, int(horizon), samples, samples == self.N - 1)
+        """The horizon rule (see :class:`HorizonLayout`) for ``horizon`` steps from phase sample ``start_sample``."""
+        H = int(horizon)
+        cache = self.__dict__.setdefault("_layout_cache", {})
+        key = (self.phase_sample(start_sample), H)
+        layout = cache.get(key)
+        if layout is not None:
+            return layout
+        steps = np.arange(H)
+        if self.time_invariant:
+            zeros = np.zeros(H, dtype=int)
+            never = np.zeros(H, dtype=bool)
+            arrays = {
+                "sample": zeros,
+                "phase_end": never,
+                "stage_row": zeros.copy(),
+                "terminal_row": np.full(H, -1),
+                "reset": never.copy(),
+                "state_row": np.zeros(H + 1, dtype=int),
+            }
+            final = 0 if H else -1
+        else:
+            start = key[0]
+            samples = (start + steps) % self.N
+            ends = samples == self.N - 1
+            arrays = {
+                "sample": samples,
+                "phase_end": ends,
+                "stage_row": samples.copy(),
+                "terminal_row": np.where(ends, self.N, -1),
+                "reset": ends & (steps < H - 1),
+                # x_{j+1} is after the reset (row 0) inside the horizon, the phase end (row N) at its end.
+                "state_row": np.concatenate([[start], samples[1:], [samples[-1] + 1]]) if H else np.array([start]),
+            }
+            final = -1 if H == 0 or ends[-1] else int(samples[-1]) + 1
+        for arr in arrays.values():
+            arr.setflags(write=False)
+        layout = HorizonLayout(start_sample=key[0], horizon=H, final_row=final, **arrays)
+        cache[key] = layout
+        return layout
 
     def parameter(self, sample: int) -> np.ndarray:
-        """Parameter vector at phase sample ``sample`` (``0..N``; ``N`` is the phase end)."""
-        return self.parameter_values[int(sample)]
+        """Parameter vector at phase sample ``sample`` (``0..N``; ``N`` is the phase end; one row if time-invariant)."""
+        return self.parameter_values[self.parameter_row(sample)]
 
-    def plan_cost(self, x0: Any, u: Any, start_sample: int = 0) -> tuple[np.ndarray, float]:
-        """Simulate a control sequence on the discrete model without noise and price it.
+    def plan_cost(
+        self, x0: Any, u: Any, start_sample: int = 0, parameter_values: Any = None
+    ) -> tuple[np.ndarray, float]:
+        """Simulate a control sequence on the discrete model without noise and price it, by the horizon rule.
 
         The cost is the running cost times ``dt`` at every step, plus the terminal cost at
         every phase end and at the horizon's end (once where the two coincide); the reset is
-        applied at phase ends inside the horizon.
+        applied at phase ends inside the horizon (see :class:`HorizonLayout`). A
+        time-invariant problem charges the terminal cost at the horizon's end only.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,)
+        u : array_like, shape (H, nu)
+        start_sample : int
+            Phase sample of ``x0``.
+        parameter_values : array_like, optional
+            Parameter table to price with (default :attr:`parameter_values`); see
+            :meth:`check_parameter_values`.
 
         Returns
         -------
@@ -662,22 +911,18 @@ class OCP:
         """
         x0 = self.check_state(x0)
         u = np.asarray(u, dtype=float).reshape(-1, self.nu)
+        P = self.parameter_values if parameter_values is None else self.check_parameter_values(parameter_values)
         layout = self.horizon_layout(start_sample, u.shape[0])
-        X = np.empty((u.shape[0] + 1, self.nx))
-        X[0] = x0
-        cost = 0.0
-        for j in range(u.shape[0]):
-            i = layout.sample[j]
-            cost += float(self.stage_cost(X[j], u[j], self.parameter(i)))
-            nxt = np.array(self.step(X[j], u[j])).reshape(-1)
-            if layout.phase_end[j]:
-                cost += float(self.terminal_cost(nxt, self.parameter(self.N)))
-                if j < u.shape[0] - 1:
-                    nxt = np.array(self.reset(nxt)).reshape(-1)
-            X[j + 1] = nxt
-        if u.shape[0] and not layout.ends_on_phase_end:
-            cost += float(self.terminal_cost(X[-1], self.parameter(layout.final_sample)))
-        return X, cost
+        stage, terminal, step, reset = self.stage_cost, self.terminal_cost, self.step, self.reset
+        states, cost = layout.walk(
+            x0,
+            control=lambda j, x: u[j],
+            step=lambda x, uj: np.array(step(x, uj)).reshape(-1),
+            reset=lambda x: np.array(reset(x)).reshape(-1),
+            stage=lambda j, x, uj, row: float(stage(x, uj, P[row])),
+            terminal=lambda j, x, row: float(terminal(x, P[row])),
+        )
+        return np.array(states).reshape(u.shape[0] + 1, self.nx), cost
 
     def check_state(self, x: Any, what: str = "x0", batch: bool = False) -> np.ndarray:
         """Validate a state: shape ``(nx,)`` (or ``(B, nx)`` with ``batch=True``), finite values.
@@ -720,6 +965,8 @@ class OCP:
         if self._fingerprint is None:
             d = StableDigest("ocp-fingerprint-v2")
             d.text("sizes", f"{self.nx},{self.nu},{self.np},{self.nh},{self.nw},{self.N}")
+            if self.time_invariant:  # only here, so that the identity of every phased problem is unchanged
+                d.text("time structure", "time-invariant")
             d.text("discretization", self.discretization)
             d.numbers("dt", self.dt)
             for label, arr in (
@@ -746,7 +993,7 @@ class OCP:
         path = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(self.h_lb, self.h_ub)) or "none"
         return (
             f"OCP {self.name!r}: nx={self.nx} ({', '.join(self.state_names)}), nu={self.nu}, "
-            f"dt={self.dt:g} s, phase of N={self.N} samples ({self.discretization}), "
+            f"dt={self.dt:g} s, {self._time_structure()} ({self.discretization}), "
             f"controls {box}, path constraints {path}, noise channels {self.nw}"
         )
 

@@ -3,8 +3,9 @@
 Shared by the ``lqr`` backend (the analytic reference) and by backends that start from
 the linear-quadratic solution (``fbsde`` initialises its affine head with these gains).
 It tracks the time-varying reference through the affine terms of the cost, crosses phase
-resets inside the horizon (terminal cost at each phase end, then the affine reset), and
-ignores every inequality. For problems that are affine with quadratic costs (the LIPM) it
+resets inside the horizon (the horizon rule of :class:`~ocp_toolbox.problem.HorizonLayout`,
+read backwards: terminal cost at each phase end, then the affine reset), and ignores every
+inequality. For problems that are affine with quadratic costs (the LIPM) it
 is the exact unconstrained optimum; for nonlinear problems it is LQR around an operating point.
 """
 
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .errors import UnsupportedProblemError
+from .lq import expansion_data
 from .problem import OCP, AffineModel
 
 __all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED"]
@@ -66,6 +68,9 @@ class QuadraticForm:
 class LQApproximation:
     """The OCP's discrete step, reset and costs to first and second order around ``(x_op, u_op)``.
 
+    The numbers come from :func:`ocp_toolbox.lq.expansion_data` (cached on the OCP); the
+    recursion reads the horizon rule from :meth:`OCP.horizon_layout`, in reverse.
+
     Parameters
     ----------
     ocp : OCP
@@ -74,27 +79,38 @@ class LQApproximation:
         dynamics with quadratic costs, where the approximation is exact.
     who : str
         Name used in error messages.
+    parameter_values : array_like, optional
+        Parameter table of the costs (default the OCP's own); see :meth:`set_parameter_values`.
     """
 
-    def __init__(self, ocp: OCP, x_op: Any = None, u_op: Any = None, who: str = "the Riccati recursion") -> None:
+    def __init__(
+        self,
+        ocp: OCP,
+        x_op: Any = None,
+        u_op: Any = None,
+        who: str = "the Riccati recursion",
+        parameter_values: Any = None,
+    ) -> None:
         self.ocp = ocp
         self.who = who
-        x_op = np.zeros(ocp.nx) if x_op is None else np.asarray(x_op, dtype=float)
-        u_op = np.zeros(ocp.nu) if u_op is None else np.asarray(u_op, dtype=float)
-        self.model: AffineModel = ocp.linearize(x_op, u_op)
-        self.reset_model: AffineModel = ocp.linearize_reset(x_op)
-        running, terminal = ocp.quadratic_expansion(x_op, u_op)
-        nx, N, dt = ocp.nx, ocp.N, ocp.dt
-        self._H = running.hessian * dt
-        self._h = np.array([np.array(running.linear(ocp.parameter(i))).reshape(-1) for i in range(N + 1)]) * dt
-        self._c = np.array([float(running.constant(ocp.parameter(i))) for i in range(N + 1)]) * dt
+        self._x_op = np.zeros(ocp.nx) if x_op is None else np.asarray(x_op, dtype=float)
+        self._u_op = np.zeros(ocp.nu) if u_op is None else np.asarray(u_op, dtype=float)
+        self.set_parameter_values(parameter_values)
+
+    def set_parameter_values(self, parameter_values: Any = None) -> None:
+        """Use another parameter table (default the OCP's own): the cost tables are re-evaluated, the gains dropped."""
+        ocp = self.ocp
+        data = expansion_data(ocp, self._x_op, self._u_op, parameter_values)
+        self.data = data
+        self.model: AffineModel = data.dynamics
+        self.reset_model: AffineModel = data.reset
+        dt = ocp.dt
+        self._H = data.running.hessian * dt
+        self._h = data.running_linear * dt
+        self._c = data.running_constant * dt
         self.terminal = [
-            QuadraticForm(
-                terminal.hessian,
-                np.array(terminal.linear(ocp.parameter(i))).reshape(nx),
-                float(terminal.constant(ocp.parameter(i))),
-            )
-            for i in range(N + 1)
+            QuadraticForm(data.terminal.hessian, data.terminal_linear[i], float(data.terminal_constant[i]))
+            for i in range(data.parameter_values.shape[0])
         ]
         self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, list[QuadraticForm]]] = {}
 
@@ -116,26 +132,26 @@ class LQApproximation:
             If the gains or value forms leave the finite range (:data:`DIVERGED`); the recursion stops
             there, before any product with such numbers is formed.
         """
-        key = (int(start_sample) % self.ocp.N, int(horizon))
+        key = (self.ocp.phase_sample(start_sample), int(horizon))
         if key in self._cache:
             return self._cache[key]
         ocp, A, B, c = self.ocp, self.model.A, self.model.B, self.model.c
         S, s = self.reset_model.A, self.reset_model.c
-        nx, nu, N = ocp.nx, ocp.nu, ocp.N
+        nx, nu = ocp.nx, ocp.nu
         layout = ocp.horizon_layout(*key)
         H = key[1]
         zero = QuadraticForm(np.zeros((nx, nx)), np.zeros(nx), 0.0)
-        V = zero if layout.ends_on_phase_end else self.terminal[layout.final_sample]
+        V = self.terminal[layout.final_row] if layout.final_row >= 0 else zero
         K = np.zeros((H, nu, nx))
         kff = np.zeros((H, nu))
         values: list[QuadraticForm] = [V]
         Hxx, Hux, Huu = self._H[:nx, :nx], self._H[nx:, :nx], self._H[nx:, nx:]
         for j in range(H - 1, -1, -1):
-            i = int(layout.sample[j])
-            if layout.phase_end[j]:
-                W = self.terminal[N] + (V.compose(S, s) if j < H - 1 else V)
-            else:
-                W = V
+            i = int(layout.stage_row[j])
+            # The rule in reverse: the reset after step j, then the terminal cost charged before it.
+            W = V.compose(S, s) if layout.reset[j] else V
+            if layout.terminal_row[j] >= 0:
+                W = self.terminal[int(layout.terminal_row[j])] + W
             Pc = W.P @ c + W.q
             Qxx = Hxx + A.T @ W.P @ A
             Qux = Hux + B.T @ W.P @ A
@@ -185,7 +201,9 @@ class LQApproximation:
             S = self.reset_model.A
             for j in range(horizon):
                 P_next = values[j + 1].P
-                if layout.phase_end[j]:
-                    P_next = self.terminal[ocp.N].P + (S.T @ P_next @ S if j < horizon - 1 else P_next)
+                if layout.reset[j]:
+                    P_next = S.T @ P_next @ S
+                if layout.terminal_row[j] >= 0:
+                    P_next = self.terminal[int(layout.terminal_row[j])].P + P_next
                 total = total + 0.5 * np.trace(P_next @ cov)
         return total

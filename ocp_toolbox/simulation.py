@@ -5,6 +5,10 @@ OCP: the OCP's own discrete model plus Euler-Maruyama noise from its diffusion, 
 map at each phase end, one start state or a batch. The noise of rollout ``b`` comes from
 ``(seed, b)`` alone, so two controllers simulated with the same seed face the same draws,
 and the first rollouts of a large batch are those of a small one.
+
+A time-invariant OCP (``phase_duration=None``) has no phases: ``n_phases`` then counts
+blocks of its default horizon (``ocp.N`` samples each) with no reset between them, and the
+``phase_*`` fields of the :class:`Trajectory` describe those blocks.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ _USABLE_CODES = np.array([s.code for s in Status if s.success])
 @dataclass
 class Trajectory:
     """Batched closed-loop rollouts (``B`` rollouts, ``P`` phases of ``N`` samples, ``K = P N``).
+
+    For a time-invariant OCP the "phases" are blocks of its default horizon (``N`` samples):
+    nothing is reset between them (``phase_end[:, p]`` equals ``phase_start[:, p + 1]``,
+    ``frame_offset`` stays zero).
 
     Attributes
     ----------
@@ -171,7 +179,9 @@ def simulate(
     x0 : array_like, shape (nx,) or (B, nx)
         Start state(s), at the start of phase 0.
     n_phases : int
-        Number of phases to simulate.
+        Number of phases to simulate. For a time-invariant OCP: number of blocks of its default
+        horizon (``ocp.N`` samples each, so ``K = n_phases * N`` samples), with no reset and no
+        terminal cost between blocks.
     noise_scale : float
         Multiplies the OCP's diffusion (0: the noiseless system).
     seed : int or None
@@ -318,9 +328,10 @@ def simulate(
         if (k + 1) % N == 0:
             p = k // N
             phase_end[p, rows] = moved
-            after = reset(moved)
-            offset[p + 1, rows] = offset[p, rows] + (moved - after)
-            moved = after
+            if not ocp.time_invariant:  # a block of a time-invariant problem ends without a reset
+                after = reset(moved)
+                offset[p + 1, rows] = offset[p, rows] + (moved - after)
+                moved = after
         x[k + 1, rows] = moved
         diverged = ~(np.abs(moved) <= divergence_bound).all(axis=1)
         if diverged.any():

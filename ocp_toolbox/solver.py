@@ -2,10 +2,12 @@
 
 A backend subclasses :class:`Solver`, gives it a ``name``, checks in
 :meth:`Solver.check_problem` that the OCP has the structure it needs, and implements
-``_solve_one``. Its feedback policy is a :class:`Controller`: ``ctrl.reset()`` before a
-rollout, then ``u = ctrl(x, k)`` with ``k`` the global sample index. Controllers that
-re-solve an OCP at every call can use :class:`RecedingHorizonController`, which keeps a
-warm start per rollout of a batch and never hands out a NaN control.
+``_solve_one``; a backend that can follow a new parameter table at run time
+(:meth:`Solver.set_parameter_values`) overrides the one hook ``_apply_parameter_values``.
+Its feedback policy is a :class:`Controller`: ``ctrl.reset()`` before a rollout, then
+``u = ctrl(x, k)`` with ``k`` the global sample index. Controllers that re-solve an OCP at
+every call can use :class:`RecedingHorizonController`, which keeps a warm start per rollout
+of a batch and never hands out a NaN control.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import InvalidInputError, SolverOptionError
+from .errors import InvalidInputError, SolverOptionError, UnsupportedProblemError
 from .problem import OCP
 from .status import Status
 
@@ -248,14 +250,30 @@ class Solver(abc.ABC):
 
     Subclasses set :attr:`name`, may set :attr:`requires` (importable module names of
     optional dependencies), override :meth:`check_problem` and implement
-    :meth:`_solve_one`.
+    :meth:`_solve_one`. Backends read the parameter table from :attr:`parameter_values`
+    (not from the OCP), and those that can change it without a rebuild override
+    :meth:`_apply_parameter_values`.
 
     Parameters
     ----------
     ocp : OCP
         The problem.
     horizon : int, optional
-        Planning horizon in samples; default one phase (``ocp.N``).
+        Planning horizon in samples; default :attr:`OCP.default_horizon` (one phase, or the
+        ``horizon`` of a time-invariant OCP).
+
+    Attributes
+    ----------
+    parameter_values : ndarray
+        The parameter table in effect (the OCP's own until :meth:`set_parameter_values`).
+    parameter_version : int
+        How many times the table was changed (controllers compare it to refresh what they precomputed).
+    build_count : int
+        How many problem objects the backend has compiled (QP solver set-ups for ``osqp-mpc``,
+        ``nlpsol`` instances for ``ipopt-ms``, cvxpy problems for ``cvxpy-mpc``; ``0`` for
+        backends that compile none). :meth:`set_parameter_values` compiles nothing, except where
+        the new table changes a problem's structure (a path Jacobian that depends on the
+        parameters), which the backend's notes say.
     """
 
     name: ClassVar[str] = "solver"
@@ -270,8 +288,11 @@ class Solver(abc.ABC):
             )
         self.check_problem(ocp)
         self.ocp = ocp
+        self.parameter_values: np.ndarray = ocp.parameter_values
+        self.parameter_version = 0
+        self.build_count = 0
         if horizon is None:
-            horizon = ocp.N
+            horizon = ocp.default_horizon
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise SolverOptionError(f"horizon must be a positive integer number of samples; got {horizon!r}.")
         self.horizon = int(horizon)
@@ -289,6 +310,55 @@ class Solver(abc.ABC):
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         """Plan from one validated start state at phase sample ``start_sample``."""
 
+    # ------------------------------------------------------------------ parameters at run time
+    def set_parameter_values(self, table: Any) -> None:
+        """Change the parameter table (e.g. the reference) of later solves and of this solver's controllers.
+
+        The shapes are those of ``OCP(parameter_values=...)`` (see
+        :meth:`OCP.check_parameter_values`). Nothing is rebuilt: backends that support it
+        (``lqr``, ``ipopt-ms``, ``osqp-mpc``, ``cvxpy-mpc``) only update the parameter
+        vectors of their compiled problems (``lqr`` recomputes its Riccati gains), and the
+        answers are those of a solver built on ``OCP(..., parameter_values=table)``.
+        Controllers made earlier follow the new table from their next call. The OCP itself
+        is not changed (its :meth:`~OCP.fingerprint` still names its own table), and
+        :meth:`OCP.plan_cost` and :func:`ocp_toolbox.evaluate` price with the OCP's table
+        unless given this one.
+
+        Raises
+        ------
+        InvalidInputError
+            If the table has the wrong shape or non-finite entries.
+        UnsupportedProblemError
+            If the backend cannot change its table at run time (saying what to do instead).
+        """
+        new = self.ocp.check_parameter_values(table)
+        old = self.parameter_values
+        self.parameter_values = new
+        try:
+            self._apply_parameter_values(new)
+        except BaseException:
+            self.parameter_values = old
+            raise
+        self.parameter_version += 1
+
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """Hook: bring what the backend precomputed from the parameters up to date with ``table``.
+
+        Called by :meth:`set_parameter_values` after validation, with :attr:`parameter_values`
+        already set to ``table``. The default refuses, so a backend that does not override it
+        never answers with a stale reference.
+        """
+        raise UnsupportedProblemError(
+            f"{self.name} cannot change its parameter table at run time; build a new solver on "
+            "OCP(..., parameter_values=table) instead."
+        )
+
+    @property
+    def parameters_changed(self) -> bool:
+        """Whether the table in effect differs from the OCP's own (then ``ocp.fingerprint()`` does not describe it)."""
+        own = self.ocp.parameter_values
+        return self.parameter_values is not own and not np.array_equal(self.parameter_values, own)
+
     def solve(self, x0: Any, start_sample: int = 0, warm_start: Any = None) -> Solution:
         """Plan open loop over the horizon from ``x0`` at phase sample ``start_sample``.
 
@@ -296,7 +366,7 @@ class Solver(abc.ABC):
         ----------
         x0 : array_like, shape (nx,) or (B, nx)
         start_sample : int
-            Phase sample index of ``x0`` (0 = phase start).
+            Phase sample index of ``x0`` (0 = phase start); irrelevant for a time-invariant OCP.
         warm_start : object, optional
             ``warm_start`` of an earlier :class:`Solution` (single start states only).
 

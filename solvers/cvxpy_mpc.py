@@ -24,6 +24,14 @@ constraints), which is what a cvxpy user writes; the condensed formulation lives
 reported as a failure if that fails too. On infeasible hard constraints a soft problem
 (slacks under the same exact L1 penalty as ``osqp-mpc``) is solved and the answer flagged
 ``Status.SOFT_FALLBACK``.
+
+The numbers come from the core's :func:`ocp_toolbox.lq.linear_quadratic_data` and the
+horizon's structure from :meth:`ocp_toolbox.OCP.horizon_layout`. Every way the reference
+enters a compiled problem is a ``cp.Parameter`` (the tracking targets, any remainder of the
+linear terms, a path-constraint offset that depends on the parameters), so
+:meth:`CvxpyMPC.set_parameter_values` only assigns new values to them: nothing is
+canonicalised again (unless the new table needs another structure, e.g. a path Jacobian
+that moves with the parameters, when the problems are built again).
 """
 
 from __future__ import annotations
@@ -35,10 +43,10 @@ from typing import Any
 import numpy as np
 
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.problem import OCP, HorizonLayout
 from ocp_toolbox.solver import RowwiseController, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
-from solvers.osqp_mpc.condense import LinearQuadraticData, linear_quadratic_data
 
 __all__ = ["CvxpyMPC", "CvxpyMPCController"]
 
@@ -101,13 +109,15 @@ def _tracking(L: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray | No
 
 @dataclass
 class _Problem:
-    """One compiled cvxpy problem (one phase offset, hard or soft)."""
+    """One compiled cvxpy problem (one phase offset, hard or soft) and the parameters the reference enters."""
 
     problem: Any
     x0: Any
     X: Any
     U: Any
     soft: bool
+    layout: HorizonLayout
+    references: dict[str, Any]
 
 
 class CvxpyMPC(Solver):
@@ -193,12 +203,46 @@ class CvxpyMPC(Solver):
             for soft in (False, True)
         }
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
-        # The costs in tracking form (see the class notes): factors, targets per phase sample, remainders.
+        # The costs in tracking form (see the class notes): factors, targets per parameter row, remainders.
         self._Lr = _factor(ocp.dt * self.data.running.hessian)
         self._Ln = _factor(self.data.terminal.hessian)
-        self._run_target, self._run_rest = _tracking(self._Lr, ocp.dt * self.data.running_linear)
-        self._term_target, self._term_rest = _tracking(self._Ln, self.data.terminal_linear)
+        self._targets()
         self._problems: dict[tuple[int, bool, str], _Problem] = {}
+
+    def _targets(self) -> None:
+        """Tracking targets and remainders of the costs for every parameter row of ``self.data``."""
+        self._run_target, self._run_rest = _tracking(self._Lr, self.ocp.dt * self.data.running_linear)
+        self._term_target, self._term_rest = _tracking(self._Ln, self.data.terminal_linear)
+
+    def _reference_values(self, layout: HorizonLayout) -> dict[str, np.ndarray | None]:
+        """The values of a problem's reference parameters under the current table (``None``: not a parameter)."""
+        term = [*layout.terminal_row[layout.terminal_row >= 0]]
+        if layout.final_row >= 0:
+            term.append(layout.final_row)
+        data = self.data
+        values: dict[str, np.ndarray | None] = {
+            "reference_running": self._run_target[layout.stage_row],
+            "reference_terminal": self._term_target[term],
+            "linear_running": None if self._run_rest is None else self._run_rest[layout.stage_row],
+            "linear_terminal": None if self._term_rest is None else self._term_rest[term],
+            "path_offset": None,
+        }
+        if self.ocp.nh and data.path_offset_varies:
+            values["path_offset"] = data.path_offset[layout.state_row[1:]]
+        return values
+
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """Assign the new reference to every compiled problem's parameters (rebuilt only if the structure moves)."""
+        self.data = linear_quadratic_data(self.ocp, self.name, table)
+        had = (self._run_rest is None, self._term_rest is None)
+        self._targets()
+        if self.data.path_jacobian_varies or had != (self._run_rest is None, self._term_rest is None):
+            self._problems = {}  # the new table changes the model's structure, not only its numbers
+            return
+        for prob in self._problems.values():
+            for name, value in self._reference_values(prob.layout).items():
+                if value is not None:
+                    prob.references[name].value = value
 
     @classmethod
     def check_problem(cls, ocp: OCP) -> None:
@@ -220,30 +264,33 @@ class CvxpyMPC(Solver):
     # ------------------------------------------------------------------ model
     def _build(self, i: int, soft: bool) -> _Problem:
         cp, ocp, data, H = self._cp, self.ocp, self.data, self.horizon
-        nx, nu, N = ocp.nx, ocp.nu, ocp.N
+        nx, nu = ocp.nx, ocp.nu
         layout = ocp.horizon_layout(i, H)
         A, B, c = data.dynamics.A, data.dynamics.B, data.dynamics.c
         S, s = data.reset.A, data.reset.c
+        values = self._reference_values(layout)
+        refs: dict[str, Any] = {}
+
+        def parameter(name: str, shape: tuple[int, ...]) -> Any:
+            refs[name] = cp.Parameter(shape, name=name, value=values[name])
+            return refs[name]
 
         X = cp.Variable((H + 1, nx), name="x")
         U = cp.Variable((H, nu), name="u")
         x0 = cp.Parameter(nx, name="x0")
         # The reference, as it enters the cost: the tracking targets of the running cost per step and of
-        # the terminal cost per terminal state (each a function of the reference row).
-        ref_run = cp.Parameter((H, self._Lr.shape[1]), name="reference_running")
-        ref_run.value = self._run_target[layout.sample]
-        term_rows = np.flatnonzero(layout.phase_end)
-        term_samples = [N] * len(term_rows)
+        # the terminal cost per terminal state (each a function of the reference row), in the horizon rule's
+        # order: the terminal costs at phase ends (on the states reached, before any reset), then the final one.
+        ref_run = parameter("reference_running", (H, self._Lr.shape[1]))
+        term_rows = np.flatnonzero(layout.terminal_row >= 0)
         Y = X[:-1] @ A.T + U @ B.T + np.broadcast_to(c, (H, nx))  # next states before any reset
         terminal_states = [Y[term_rows]] if len(term_rows) else []
-        if not layout.ends_on_phase_end:
+        if layout.final_row >= 0:
             terminal_states.append(X[H : H + 1])
-            term_samples.append(layout.final_sample)
         T = cp.vstack(terminal_states) if len(terminal_states) > 1 else terminal_states[0]
-        ref_term = cp.Parameter((len(term_samples), self._Ln.shape[1]), name="reference_terminal")
-        ref_term.value = self._term_target[term_samples]
+        ref_term = parameter("reference_terminal", (T.shape[0], self._Ln.shape[1]))
 
-        reset_rows = term_rows[term_rows < H - 1]
+        reset_rows = np.flatnonzero(layout.reset)
         plain_rows = np.setdiff1d(np.arange(H), reset_rows)
         constraints = [X[0] == x0, X[1:][plain_rows] == Y[plain_rows]]
         if len(reset_rows):
@@ -260,18 +307,15 @@ class CvxpyMPC(Solver):
         # Tracking form: the objective's value is the plan's cost (less a constant that vanishes for
         # tracking costs), so the solvers' relative tolerances are relative to the cost itself.
         objective = 0.5 * cp.sum_squares(Z @ self._Lr - ref_run) + 0.5 * cp.sum_squares(T @ self._Ln - ref_term)
-        if self._run_rest is not None:
-            rest_run = cp.Parameter((H, nx + nu), name="linear_running", value=self._run_rest[layout.sample])
-            objective += cp.sum(cp.multiply(rest_run, Z))
-        if self._term_rest is not None:
-            rest_term = cp.Parameter((len(term_samples), nx), name="linear_terminal")
-            rest_term.value = self._term_rest[term_samples]
-            objective += cp.sum(cp.multiply(rest_term, T))
+        if values["linear_running"] is not None:
+            objective += cp.sum(cp.multiply(parameter("linear_running", (H, nx + nu)), Z))
+        if values["linear_terminal"] is not None:
+            objective += cp.sum(cp.multiply(parameter("linear_terminal", (T.shape[0], nx)), T))
 
         if ocp.nh:
-            samples = np.array([*layout.sample[1:], layout.final_sample])
+            samples = layout.state_row[1:]
             J = data.path_jacobian[samples]
-            h0 = data.path_offset[samples]
+            h0 = data.path_offset[samples] if values["path_offset"] is None else parameter("path_offset", (H, ocp.nh))
             slack = cp.Variable((H, ocp.nh), nonneg=True, name="slack") if soft else None
             if np.allclose(J, J[:1]):
                 Hx = X[1:] @ J[0].T + h0
@@ -289,7 +333,8 @@ class CvxpyMPC(Solver):
         problem = cp.Problem(cp.Minimize(objective), constraints)
         if not problem.is_dcp(dpp=True):  # pragma: no cover - guards the model against edits
             raise SolverOptionError(f"{self.name}: the model is not DPP; it would be recompiled at every call.")
-        return _Problem(problem, x0, X, U, soft)
+        self.build_count += 1
+        return _Problem(problem, x0, X, U, soft, layout, refs)
 
     def _get(self, i: int, soft: bool = False, solver: str | None = None) -> _Problem:
         # One compiled copy per solver: cvxpy would recompile a problem whose solver changes between calls.
@@ -302,8 +347,8 @@ class CvxpyMPC(Solver):
     def prepare(self, offsets: Any = None) -> float:
         """Build and canonicalise the problems of ``offsets`` (default all ``N``) now; returns seconds spent."""
         t0 = time.perf_counter()
-        for i in range(self.ocp.N) if offsets is None else offsets:
-            prob = self._get(int(i) % self.ocp.N)
+        for i in range(self.ocp.n_offsets) if offsets is None else offsets:
+            prob = self._get(self.ocp.phase_sample(i))
             prob.x0.value = self.ocp.initial_state
             self._run(prob, self.cvx_solver)
         return time.perf_counter() - t0
@@ -360,29 +405,28 @@ class CvxpyMPC(Solver):
         U, sstatus = self._attempt(x0, i, True, stats)
         if U is None:
             return None, sstatus, stats
-        X, _ = self.ocp.plan_cost(x0, U, i)
+        X, _ = self.ocp.plan_cost(x0, U, i, self.parameter_values)
         stats["violation"] = self._violation(X, i)
         return U, Status.SOFT_FALLBACK, stats
 
     def _violation(self, X: np.ndarray, i: int) -> float:
         ocp = self.ocp
         layout = ocp.horizon_layout(i, self.horizon)
-        samples = [*layout.sample[1:], layout.final_sample]
         worst = 0.0
-        for j, smp in enumerate(samples):
-            h = np.array(ocp.path_constraints(X[j + 1], ocp.parameter(smp))).reshape(-1)
+        for j, row in enumerate(layout.state_row[1:]):
+            h = np.array(ocp.path_constraints(X[j + 1], self.parameter_values[row])).reshape(-1)
             worst = max(worst, float(np.max(ocp.h_lb - h, initial=0.0)), float(np.max(h - ocp.h_ub, initial=0.0)))
         return worst
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
-        i = int(start_sample) % self.ocp.N
+        i = self.ocp.phase_sample(start_sample)
         U, status, stats = self._solve_u(x0, i)
         stats["cvx_solver"] = self.cvx_solver
         if U is None:
             U = np.tile(safe_control(self.ocp), (self.horizon, 1))
             stats["note"] = "the solve failed; the plan holds the safe control (zero projected onto the box)"
-        X, cost = self.ocp.plan_cost(x0, U, i)
+        X, cost = self.ocp.plan_cost(x0, U, i, self.parameter_values)
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=i)
 
     def controller(self) -> CvxpyMPCController:
@@ -408,7 +452,7 @@ class CvxpyMPCController(RowwiseController):
         self.last_status = ()
 
     def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        U, status, _ = self.solver._solve_u(x, k % self.ocp.N)
+        U, status, _ = self.solver._solve_u(x, self.ocp.phase_sample(k))
         if U is not None:
             self._plans[b] = (k, U)
             return U[0].copy(), status

@@ -23,6 +23,12 @@ a user interrupt), the path constraints are softened by non-negative slacks unde
 exact (L1) penalty and the problem re-solved with its own iteration budget; the answer
 carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation in
 ``stats``, so a closed loop keeps running and the caller can see what happened.
+
+The NLP follows the horizon rule of :class:`ocp_toolbox.HorizonLayout` (walked with
+:meth:`~ocp_toolbox.HorizonLayout.walk`, linking each step to its decision variable); on a
+time-invariant OCP there is one layout. The parameter table enters only the NLP's parameter
+vector, so :meth:`IpoptMultipleShooting.set_parameter_values` compiles nothing: it changes the
+numbers passed at the next solve (and the cold-start targets, from one parameterised NLP).
 """
 
 from __future__ import annotations
@@ -184,7 +190,7 @@ class IpoptMultipleShooting(Solver):
     ocp : OCP
         Any problem of the toolbox (nonlinear dynamics, costs, reset and path constraints allowed).
     horizon : int, optional
-        Horizon in samples; default one phase (``ocp.N``).
+        Horizon in samples; default :attr:`OCP.default_horizon` (one phase).
     soft_fallback : bool
         Re-solve with the path constraints softened (L1 exact penalty on slacks) whenever the
         hard solve gives no usable answer (infeasible, iteration or time limit, restoration
@@ -265,6 +271,7 @@ class IpoptMultipleShooting(Solver):
             )
         self.initial_guess = guess
         self._targets: dict[int, np.ndarray | None] = {}
+        self._target_solver: tuple[ca.Function | None] | None = None
         if opts["linear_quadratic"] not in ("auto", True, False):
             raise SolverOptionError(
                 f"ipopt-ms: linear_quadratic must be 'auto', True or False; got {opts['linear_quadratic']!r}."
@@ -372,12 +379,22 @@ class IpoptMultipleShooting(Solver):
         )
 
     # ------------------------------------------------------------------ NLP construction
-    def _layout_key(self, layout: HorizonLayout) -> tuple[int, ...]:
-        ends = tuple(int(j) for j in np.flatnonzero(layout.phase_end))
-        return ends
+    @staticmethod
+    def _layout_key(layout: HorizonLayout) -> tuple[Any, ...]:
+        return layout.key
+
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """Only numbers change: the NLPs take the table through their parameter vector."""
+        self._params.clear()
+        self._targets.clear()
 
     def _layout_expressions(self, start_sample: int) -> dict[str, Any]:
-        """Symbolic multiple-shooting NLP (hard constraints) for the layout of ``start_sample``."""
+        """Symbolic multiple-shooting NLP (hard constraints) for the layout of ``start_sample``.
+
+        The NLP parameter is ``P = [x0; p(stage rows); p(end_row); p(final state's row)]``
+        (see :meth:`_parameters`): stage costs take their step's column, the terminal costs at
+        phase ends ``p_end``, the path constraints and terminal cost of the final state ``p_final``.
+        """
         ocp, H = self.ocp, self.horizon
         nx, nu, npar = ocp.nx, ocp.nu, ocp.np
         layout = ocp.horizon_layout(start_sample, H)
@@ -389,48 +406,40 @@ class IpoptMultipleShooting(Solver):
         U = ca.SX.sym("u", nu, H)
         X = ca.SX.sym("x", nx, H)  # x_1..x_H
         w = ca.vec(ca.vertcat(U, X))  # blocks [u_j; x_{j+1}]
-        f = ca.SX(0)
+
+        def state_parameter(j: int) -> ca.SX:
+            """Parameters of the state x_j (j = 1..H)."""
+            return Pst[:, j] if j < H else pfin
+
+        def stage(j: int, x: ca.SX, u: ca.SX, row: int) -> ca.SX:
+            return ocp.stage_cost(x, u, Pst[:, j])
+
+        def terminal(j: int, x: ca.SX, row: int) -> ca.SX:
+            return ocp.terminal_cost(x, pN if j < H else pfin)
+
         dyn, path, g_blocks = [], [], []
-        x_prev = x0
-        for j in range(H):
-            p_j = Pst[:, j]
-            f += ocp.stage_cost(x_prev, U[:, j], p_j)
-            nxt = ocp.step(x_prev, U[:, j])
-            if layout.phase_end[j]:
-                f += ocp.terminal_cost(nxt, pN)
-                if j < H - 1:
-                    nxt = ocp.reset(nxt)
-            d = nxt - X[:, j]
-            p_next = Pst[:, j + 1] if j + 1 < H else pfin
-            h = ocp.path_constraints(X[:, j], p_next)
+
+        def link(j: int, y: ca.SX) -> ca.SX:
+            # Multiple shooting: the walk goes on from the decision variable; the defect is a constraint.
+            d = y - X[:, j]
+            h = ocp.path_constraints(X[:, j], state_parameter(j + 1))
             dyn.append(d)
             path.append(h)
             g_blocks.append(ca.vertcat(d, h))
-            x_prev = X[:, j]
-        if not layout.ends_on_phase_end:
-            f += ocp.terminal_cost(X[:, H - 1], pfin)
+            return X[:, j]
+
+        _, f = layout.walk(x0, lambda j, x: U[:, j], ocp.step, ocp.reset, stage, terminal, link=link, zero=ca.SX(0))
         g = ca.vertcat(*g_blocks)
         lbx = np.tile(np.concatenate([ocp.u_lb, np.full(nx, -np.inf)]), H)
         ubx = np.tile(np.concatenate([ocp.u_ub, np.full(nx, np.inf)]), H)
         lbg = np.tile(np.concatenate([np.zeros(nx), ocp.h_lb]), H)
         ubg = np.tile(np.concatenate([np.zeros(nx), ocp.h_ub]), H)
 
-        # The plan's own simulation and cost, exactly as OCP.plan_cost computes them.
+        # The plan's own simulation and cost, exactly as OCP.plan_cost computes them (the same walk, single shooting).
         Us = ca.SX.sym("U", nu, H)
-        xs = [x0]
-        cost = ca.SX(0)
-        hs = []
-        for j in range(H):
-            cost += ocp.stage_cost(xs[-1], Us[:, j], Pst[:, j])
-            nxt = ocp.step(xs[-1], Us[:, j])
-            if layout.phase_end[j]:
-                cost += ocp.terminal_cost(nxt, pN)
-                if j < H - 1:
-                    nxt = ocp.reset(nxt)
-            xs.append(nxt)
-            hs.append(ocp.path_constraints(nxt, Pst[:, j + 1] if j + 1 < H else pfin))
-        if not layout.ends_on_phase_end:
-            cost += ocp.terminal_cost(xs[-1], pfin)
+
+        xs, cost = layout.walk(x0, lambda j, x: Us[:, j], ocp.step, ocp.reset, stage, terminal, zero=ca.SX(0))
+        hs = [ocp.path_constraints(xs[j + 1], state_parameter(j + 1)) for j in range(H)]
         plan = ca.Function("plan", [Us, P], [ca.horzcat(*xs), cost, ca.horzcat(*hs)])
         return {
             "layout": layout,
@@ -521,12 +530,14 @@ class IpoptMultipleShooting(Solver):
         if fn is None:
             ipopt = self.ipopt_options_warm if kind == "warm" else self.ipopt_options_cold
             fn = ca.nlpsol(f"ipopt_ms_{kind}", "ipopt", lay.nlp, self._casadi_options(ipopt))
+            self.build_count += 1
             lay.solvers[kind] = fn
         return fn
 
     def _soft_solver(self, soft: _SoftLayout) -> ca.Function:
         if soft.solver is None:
             soft.solver = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, self._casadi_options(self.ipopt_options_soft))
+            self.build_count += 1
         return soft.solver
 
     def prepare(self) -> int:
@@ -537,7 +548,7 @@ class IpoptMultipleShooting(Solver):
         int
             How many distinct layouts there are.
         """
-        for i in range(self.ocp.N):
+        for i in range(self.ocp.n_offsets):
             lay = self._layout(i)
             self._solver(lay, "cold")
             self._solver(lay, "warm")
@@ -548,39 +559,47 @@ class IpoptMultipleShooting(Solver):
     def _parameters(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
         tail = self._params.get(start_sample)
         if tail is None:
-            ocp = self.ocp
+            ocp, table = self.ocp, self.parameter_values
             layout = ocp.horizon_layout(start_sample, self.horizon)
-            rows = [ocp.parameter(int(i)) for i in layout.sample]
+            rows = [table[int(i)] for i in layout.stage_row]
             tail = np.concatenate(
                 [
                     np.concatenate(rows) if rows else np.zeros(0),
-                    ocp.parameter(ocp.N),
-                    ocp.parameter(layout.final_sample),
+                    table[ocp.end_row],
+                    table[int(layout.state_row[-1])],
                 ]
             )
             self._params[start_sample] = tail
         return np.concatenate([x0, tail])
 
     # ------------------------------------------------------------------ warm starts
-    def _terminal_target(self, sample: int) -> np.ndarray | None:
-        """Minimiser of the terminal cost with the parameter row ``sample`` (``None`` if there is none)."""
-        if sample in self._targets:
-            return self._targets[sample]
+    def _terminal_target(self, row: int) -> np.ndarray | None:
+        """Minimiser of the terminal cost with the parameter row ``row`` (``None`` if there is none)."""
+        if row in self._targets:
+            return self._targets[row]
         ocp = self.ocp
+        if self._target_solver is None:
+            # One NLP in (z; p), compiled once: a new parameter table only changes the numbers passed.
+            z = ca.SX.sym("z", ocp.nx)
+            g = ocp.terminal_cost(z, ocp.p)
+            fn = None
+            if ca.depends_on(g, z):
+                nlp = {"x": z, "p": ocp.p, "f": g}
+                fn = ca.nlpsol("ipopt_ms_target", "ipopt", nlp, self._casadi_options(dict(_IPOPT_DEFAULTS)))
+                self.build_count += 1
+            self._target_solver = (fn,)
+        (fn,) = self._target_solver
         target = None
-        z = ca.SX.sym("z", ocp.nx)
-        g = ocp.terminal_cost(z, ocp.parameter(sample))
-        if ca.depends_on(g, z):
-            fn = ca.nlpsol("ipopt_ms_target", "ipopt", {"x": z, "f": g}, self._casadi_options(dict(_IPOPT_DEFAULTS)))
+        if fn is not None:
             try:
-                res = fn(x0=np.zeros(ocp.nx))
+                res = fn(x0=np.zeros(ocp.nx), p=self.parameter_values[int(row)])
                 if fn.stats().get("success", False):
                     target = np.array(res["x"]).reshape(-1)
             except RuntimeError:
                 target = None
             if target is not None and not np.isfinite(target).all():
                 target = None
-        self._targets[sample] = target
+        self._targets[row] = target
         return target
 
     def _initial_guess(self, x0: np.ndarray, start_sample: int) -> np.ndarray:

@@ -13,6 +13,10 @@ steps). The plan's forward simulation therefore stops when a state is non-finite
 beyond :data:`~ocp_toolbox.riccati.DIVERGED`, and the solve is reported
 ``Status.NUMERICAL_ERROR`` with the safe control as its plan. The same happens when the
 Riccati recursion itself diverges (:class:`~ocp_toolbox.riccati.RiccatiDivergenceError`).
+
+On a time-invariant OCP (``phase_duration=None``) the receding-horizon gain is the same at
+every sample. :meth:`LQRSolver.set_parameter_values` re-evaluates the cost tables and
+recomputes the Riccati gains (of the solver and of its controllers, existing ones included).
 """
 
 from __future__ import annotations
@@ -50,6 +54,8 @@ class LQRSolver(Solver):
     operating_point : tuple (x, u), optional
         Where to linearize a nonlinear problem (default the origin); irrelevant for affine
         dynamics with quadratic costs.
+
+    ``mode="shrinking"`` needs phases; a time-invariant OCP takes ``receding`` only.
     """
 
     name = "lqr"
@@ -61,6 +67,11 @@ class LQRSolver(Solver):
         if opts["mode"] not in ("receding", "shrinking"):
             raise SolverOptionError(f"lqr: mode must be 'receding' or 'shrinking'; got {opts['mode']!r}.")
         self.mode = opts["mode"]
+        if self.mode == "shrinking" and ocp.time_invariant:
+            raise SolverOptionError(
+                f"lqr: mode='shrinking' applies the optimal policy of the rest of the current phase, but "
+                f"{ocp.name!r} is time-invariant (no phases); use mode='receding'."
+            )
         point = opts["operating_point"]
         if point is None:
             point = (np.zeros(ocp.nx), np.zeros(ocp.nu))
@@ -73,6 +84,10 @@ class LQRSolver(Solver):
         self.lq = LQApproximation(ocp, x_op, u_op, who=self.name)
         self.model: AffineModel = self.lq.model
         self.reset_model: AffineModel = self.lq.reset_model
+
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """New cost tables, Riccati caches dropped; controllers recompute their gains at their next call."""
+        self.lq.set_parameter_values(table)
 
     # ---------------------------------------------------------------- Riccati
     def backward_pass(self, start_sample: int, horizon: int) -> tuple[np.ndarray, np.ndarray, list[QuadraticForm]]:
@@ -97,30 +112,40 @@ class LQRSolver(Solver):
         except RiccatiDivergenceError as exc:
             return self._failed(x0, start_sample, t0, str(exc), {"riccati_diverged_at": exc.step})
         layout = ocp.horizon_layout(start_sample, self.horizon)
-        X = np.empty((self.horizon + 1, ocp.nx))
         U = np.empty((self.horizon, ocp.nu))
-        X[0] = x0
-        for j in range(self.horizon):
-            U[j] = K[j] @ X[j] + kff[j]
-            nxt = np.array(ocp.step(X[j], U[j])).reshape(-1)
-            if layout.phase_end[j] and j < self.horizon - 1:
-                nxt = np.array(ocp.reset(nxt)).reshape(-1)
+
+        def control(j: int, x: np.ndarray) -> np.ndarray:
+            U[j] = K[j] @ x + kff[j]
+            return U[j]
+
+        def link(j: int, x: np.ndarray) -> np.ndarray:
             # Stop before a diverged state enters another product (K x would overflow, then give NaN).
-            if not np.all(np.abs(nxt) <= DIVERGED):
-                what = "not finite" if not np.isfinite(nxt).all() else f"beyond {DIVERGED:g}"
-                note = (
-                    f"the LQR policy diverged on the model of {ocp.name!r}: the state after step {j} is {what} "
-                    "(the linearization does not hold along the plan)"
-                )
-                return self._failed(x0, start_sample, t0, note, {"diverged_at": j})
-            X[j + 1] = nxt
-        _, cost = ocp.plan_cost(x0, U, start_sample)
+            if not np.all(np.abs(x) <= DIVERGED):
+                raise _DivergedError(j, "not finite" if not np.isfinite(x).all() else f"beyond {DIVERGED:g}")
+            return x
+
+        try:
+            states, _ = layout.walk(
+                x0,
+                control,
+                step=lambda x, u: np.array(ocp.step(x, u)).reshape(-1),
+                reset=lambda x: np.array(ocp.reset(x)).reshape(-1),
+                link=link,
+            )
+        except _DivergedError as exc:
+            note = (
+                f"the LQR policy diverged on the model of {ocp.name!r}: the state after step {exc.step} is {exc.what} "
+                "(the linearization does not hold along the plan)"
+            )
+            return self._failed(x0, start_sample, t0, note, {"diverged_at": exc.step})
+        X = np.array(states)
+        _, cost = ocp.plan_cost(x0, U, start_sample, self.parameter_values)
         return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, start_sample=start_sample)
 
     def _failed(self, x0: np.ndarray, start_sample: int, t0: float, why: str, stats: dict[str, Any]) -> Solution:
         """A ``NUMERICAL_ERROR`` solution whose plan holds the safe control, priced on the model."""
         U = np.tile(safe_control(self.ocp), (self.horizon, 1))
-        X, cost = self.ocp.plan_cost(x0, U, start_sample)
+        X, cost = self.ocp.plan_cost(x0, U, start_sample, self.parameter_values)
         stats["note"] = f"{why}; the plan holds the safe control (zero projected onto the box)"
         return Solution(X, U, cost, Status.NUMERICAL_ERROR, time.perf_counter() - t0, stats, start_sample=start_sample)
 
@@ -129,19 +154,37 @@ class LQRSolver(Solver):
         return LQRController(self)
 
 
+class _DivergedError(Exception):
+    """The LQR plan's state left the finite range after step ``step``."""
+
+    def __init__(self, step: int, what: str) -> None:
+        super().__init__(step, what)
+        self.step, self.what = step, what
+
+
 class LQRController(Controller):
-    """``u = K(k) x + k(k)``, gains precomputed for every phase sample.
+    """``u = K(k) x + k(k)``, gains precomputed for every phase sample (one set for a time-invariant OCP).
 
     A phase sample whose gains do not exist (the Riccati recursion diverged there, see
     :class:`~ocp_toolbox.riccati.RiccatiDivergenceError`) gets :func:`~ocp_toolbox.safe_control`
     with ``Status.NUMERICAL_ERROR``; a state that is not finite, or beyond
     :data:`~ocp_toolbox.riccati.DIVERGED`, gets it with ``Status.INVALID_INPUT``. The
-    controller never returns a NaN control.
+    controller never returns a NaN control. After :meth:`LQRSolver.set_parameter_values`
+    the gains are recomputed at the next call.
     """
 
     def __init__(self, solver: LQRSolver) -> None:
+        self.solver = solver
         self.ocp = solver.ocp
-        N, nx, nu = self.ocp.N, self.ocp.nx, self.ocp.nu
+        self._period = self.ocp.n_offsets
+        self._safe = safe_control(self.ocp)
+        self._solved = (Status.SOLVED,)
+        self._gains()
+
+    def _gains(self) -> None:
+        solver = self.solver
+        self._version = solver.parameter_version
+        N, nx, nu = self._period, self.ocp.nx, self.ocp.nu
         K, kff = np.zeros((N, nu, nx)), np.zeros((N, nu))
         #: Whether phase sample ``i`` has gains (``False`` where the Riccati recursion diverged).
         self.has_gains = np.ones(N, dtype=bool)
@@ -165,11 +208,11 @@ class LQRController(Controller):
                     continue
                 K[i], kff[i] = Ki[0], ki[0]
         self.K, self.k = K, kff
-        self._safe = safe_control(self.ocp)
-        self._solved = (Status.SOLVED,)
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
-        i = int(k) % self.ocp.N
+        if self._version != self.solver.parameter_version:
+            self._gains()
+        i = int(k) % self._period
         xs = np.asarray(x, dtype=float)
         rows = 1 if xs.ndim == 1 else xs.shape[0]
         if not self.has_gains[i]:

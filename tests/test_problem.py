@@ -193,6 +193,41 @@ def test_plan_cost_ending_on_phase_end_charges_terminal_once():
     assert X[35][0] > 0.3  # the last state is before the reset
 
 
+@pytest.mark.parametrize(("start", "H"), [(0, 35), (30, 12), (34, 1), (10, 80), (5, 3)])
+def test_horizon_layout_states_the_rule(start, H):
+    """The layout's arrays from first principles: phase ends where the phase sample is N - 1."""
+    ocp = lipm.walking_ocp()
+    N = ocp.N
+    layout = ocp.horizon_layout(start, H)
+    samples = [(start + j) % N for j in range(H)]
+    ends = [i == N - 1 for i in samples]
+    assert layout.sample.tolist() == samples == layout.stage_row.tolist()
+    assert layout.terminal_row.tolist() == [N if e else -1 for e in ends]
+    assert layout.reset.tolist() == [e and j < H - 1 for j, e in enumerate(ends)]
+    assert layout.final_row == (-1 if ends[-1] else samples[-1] + 1)
+    # x_j's row: after a reset (phase start) 0; at the horizon's end the phase end N when it ends one.
+    assert layout.state_row.tolist() == [start, *samples[1:], samples[-1] + 1]
+    assert layout.final_sample == layout.state_row[-1] and layout.ends_on_phase_end == ends[-1]
+    # The walk applies it: record what it charges, with which row, in which order.
+    charged = []
+    layout.walk(
+        0.0,
+        control=lambda j, x: 0.0,
+        step=lambda x, u: x,
+        reset=lambda x: x,
+        stage=lambda j, x, u, row: charged.append(("stage", j, row)) or 0.0,
+        terminal=lambda j, x, row: charged.append(("terminal", j, row)) or 0.0,
+    )
+    expected = []
+    for j in range(H):
+        expected.append(("stage", j, samples[j]))
+        if ends[j]:
+            expected.append(("terminal", j, N))
+    if not ends[-1]:
+        expected.append(("terminal", H, samples[-1] + 1))
+    assert charged == expected
+
+
 def test_check_state_and_sampling():
     ocp = lipm.walking_ocp()
     with pytest.raises(ot.InvalidInputError, match=r"shape \(4,\)"):

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.lq import quadratic_cost_data
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.torch_bridge import to_torch
 
@@ -50,9 +51,17 @@ def check_fbsde_problem(ocp: OCP) -> None:
     Raises
     ------
     UnsupportedProblemError
-        If the dynamics are not control-affine, the running cost is not ``q(x, p) + u^T R u``,
-        or the control channels ``G(x)`` are not in the range of the diffusion ``Sigma``.
+        If the problem has no phases (time-invariant), the dynamics are not control-affine, the
+        running cost is not ``q(x, p) + u^T R u``, or the control channels ``G(x)`` are not in
+        the range of the diffusion ``Sigma``.
     """
+    if ocp.time_invariant:
+        raise UnsupportedProblemError(
+            f"{_WHO} learns a feedback policy over one phase (its LSTM runs over the phase's samples and restarts "
+            f"at each phase end), but {ocp.name!r} is time-invariant (phase_duration=None): a policy restarted every "
+            f"{ocp.N} samples would not be the receding-horizon policy of a problem without phases. Use 'lqr', "
+            "'ipopt-ms', 'osqp-mpc' or 'cvxpy-mpc', or pose the problem with phases: OCP(..., phase_duration=T)."
+        )
     _, G = ocp.control_affine(_WHO)
     ocp.control_cost_matrix(_WHO)
     sigma = np.asarray(ocp.diffusion, dtype=float)
@@ -115,19 +124,18 @@ class TorchProblem:
         self.quadratic_costs = False
         if fast:
             try:
-                run = ocp.quadratic_running_cost(_WHO, psd=False)
-                term = ocp.quadratic_terminal_cost(_WHO, psd=False)
+                costs = quadratic_cost_data(ocp, _WHO, psd=False)
             except UnsupportedProblemError:
                 pass
             else:
-                P = ocp.parameter_values
+                # The core's per-row tables (cached on the OCP); the terminal cost is that of the phase end.
                 self.quadratic_costs = True
-                self.H_run = t(run.hessian)
-                self.h_run = t(np.array([np.array(run.linear(P[i])).reshape(-1) for i in range(ocp.N + 1)]))
-                self.c_run = t(np.array([float(run.constant(P[i])) for i in range(ocp.N + 1)]))
-                self.H_term = t(term.hessian)
-                self.h_term = t(np.array(term.linear(P[ocp.N])).reshape(-1))
-                self.c_term = float(term.constant(P[ocp.N]))
+                self.H_run = t(costs.running.hessian)
+                self.h_run = t(costs.running_linear)
+                self.c_run = t(costs.running_constant)
+                self.H_term = t(costs.terminal.hessian)
+                self.h_term = t(costs.terminal_linear[ocp.end_row])
+                self.c_term = float(costs.terminal_constant[ocp.end_row])
         if not self.quadratic_costs:
             self._running = to_torch(ocp.running_cost)
             self._terminal = to_torch(ocp.terminal_cost)

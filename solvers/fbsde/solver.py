@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ocp_toolbox.errors import CheckpointError, SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.lq import quadratic_cost_data
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.progress import ProgressOption, show_progress
 from ocp_toolbox.riccati import LQApproximation
@@ -287,6 +288,14 @@ class FBSDESolver(Solver):
 
     check_problem = staticmethod(check_fbsde_problem)  # type: ignore[assignment]
 
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """Refused: the policy and its value were trained for the OCP's own table."""
+        raise UnsupportedProblemError(
+            "fbsde cannot change its parameter table at run time: the policy (and V(x0)) was trained for the "
+            "reference of the OCP it was built on, and would not track another. Build a solver per reference, "
+            "FBSDESolver(OCP(..., parameter_values=table)), and train it (or load a checkpoint made for it)."
+        )
+
     # ------------------------------------------------------------------ training
     def train(
         self,
@@ -421,8 +430,7 @@ class FBSDESolver(Solver):
                 raise UnsupportedProblemError("it needs a constant control matrix G (the control map depends on x)")
             if not self.ocp.is_linear():
                 raise UnsupportedProblemError("it needs affine dynamics and reset")
-            self.ocp.quadratic_running_cost(self.name)
-            self.ocp.quadratic_terminal_cost(self.name)
+            quadratic_cost_data(self.ocp, self.name)  # convex quadratic costs (cached on the OCP)
             K, kff, _ = LQApproximation(self.ocp, who=self.name).backward_pass(0, self.ocp.N)
         except UnsupportedProblemError as exc:
             if mode == "auto":
@@ -547,18 +555,23 @@ class FBSDESolver(Solver):
         ocp = self.ocp
         ctrl = self.controller(backend="numpy")
         layout = ocp.horizon_layout(start_sample, self.horizon)
-        X = np.empty((self.horizon + 1, ocp.nx))
         U = np.empty((self.horizon, ocp.nu))
-        X[0] = x0
         status = Status.SOLVED if self.trained else Status.NOT_SOLVED
-        for j in range(self.horizon):
-            U[j] = ctrl(X[j], start_sample + j)
+
+        def control(j: int, x: np.ndarray) -> np.ndarray:
+            nonlocal status
+            U[j] = ctrl(x, start_sample + j)
             if ctrl.last_status[0] is not Status.SOLVED:
                 status = Status.NUMERICAL_ERROR
-            nxt = np.array(ocp.step(X[j], U[j])).reshape(-1)
-            if layout.phase_end[j] and j < self.horizon - 1:
-                nxt = np.array(ocp.reset(nxt)).reshape(-1)
-            X[j + 1] = nxt
+            return U[j]
+
+        states, _ = layout.walk(
+            x0,
+            control,
+            step=lambda x, u: np.array(ocp.step(x, u)).reshape(-1),
+            reset=lambda x: np.array(ocp.reset(x)).reshape(-1),
+        )
+        X = np.array(states)
         if not np.isfinite(X).all():
             status = Status.NUMERICAL_ERROR
         _, cost = ocp.plan_cost(x0, U, start_sample)

@@ -17,6 +17,12 @@ gets a slack ``s >= 0`` priced by the exact L1 penalty ``soft_penalty * sum(s)``
 small ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
 answer is flagged ``Status.SOFT_FALLBACK`` and the violation reported in
 ``Solution.stats``. The control box is never softened: every returned plan lies in it.
+
+Parameters at run time. :meth:`CondensedMPC.set_parameter_values` re-condenses the
+prepared offsets with the new table and keeps their set-up QP solvers: the reference enters
+only ``q0`` and the row bounds, which are handed to the solver at every call anyway. (Only a
+path-constraint Jacobian that depends on the parameters changes a QP matrix; then the
+offsets are set up again.) A time-invariant OCP has one offset.
 """
 
 from __future__ import annotations
@@ -28,12 +34,13 @@ from typing import Any
 import numpy as np
 
 from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.solver import RowwiseController, Solution, Solver, check_options, safe_control
 from ocp_toolbox.status import Status
 
 from .backends import QPBackend, QPResult, make_backend, qp_solver_names
-from .condense import CondensedQP, LinearQuadraticData, condense, linear_quadratic_data
+from .condense import CondensedQP, condense
 
 __all__ = ["CondensedMPC", "CondensedMPCController", "CondensedQP", "condense", "linear_quadratic_data"]
 
@@ -170,10 +177,20 @@ class CondensedMPC(Solver):
         """Raise :class:`UnsupportedProblemError` unless ``ocp`` is affine with convex quadratic costs."""
         linear_quadratic_data(ocp, cls.name)
 
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """Re-condense the prepared offsets on ``table``; their QP solvers stay (only vectors change)."""
+        data = linear_quadratic_data(self.ocp, self.name, table)
+        if data.path_jacobian_varies:
+            self._offsets = {}  # the constraint matrix moves with the parameters: set the offsets up again
+        else:
+            for i, off in self._offsets.items():
+                off.qp = condense(self.ocp, data, i, self.horizon)
+        self.data = data
+
     # ------------------------------------------------------------------ set-up per offset
     def qp(self, start_sample: int) -> CondensedQP:
         """The condensed QP of phase offset ``start_sample`` (prepared on first use)."""
-        return self._offset(int(start_sample) % self.ocp.N).qp
+        return self._offset(self.ocp.phase_sample(start_sample)).qp
 
     def prepare(self, offsets: Any = None) -> float:
         """Set up the QP solvers of ``offsets`` (default all ``N``) now, outside any timed loop.
@@ -184,12 +201,13 @@ class CondensedMPC(Solver):
             Wall time spent, in seconds.
         """
         t0 = time.perf_counter()
-        for i in range(self.ocp.N) if offsets is None else offsets:
-            self._offset(int(i) % self.ocp.N)
+        for i in range(self.ocp.n_offsets) if offsets is None else offsets:
+            self._offset(self.ocp.phase_sample(i))
         return time.perf_counter() - t0
 
     def _backend(self, P: np.ndarray, q, lb, ub, C, l, u, solver: str | None = None) -> QPBackend:
         solver = solver or self.qp_solver
+        self.build_count += 1
         options = dict(self._solver_options) if solver == self.qp_solver else {}
         if solver == "osqp" and self.interface == "direct" and not self.options["warm_start"]:
             options.setdefault("warm_starting", False)
@@ -332,7 +350,7 @@ class CondensedMPC(Solver):
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
         i = int(start_sample) % self.ocp.N
-        off = self._offset(i)
+        off = self._offset(self.ocp.phase_sample(i))
         guess = self._shifted_guess(warm_start, i) if off.hard.takes_guess else None
         U, status, stats = self._solve_qp(off, x0, guess)
         stats["qp_solver"] = self.qp_solver
@@ -370,7 +388,7 @@ class CondensedMPCController(RowwiseController):
         self.ocp = solver.ocp
         self._nu = solver.ocp.nu
         self._nx = solver.ocp.nx
-        self._N = solver.ocp.N
+        self._period = solver.ocp.n_offsets
         self._guess = bool(solver.options["warm_start"])
         self._safe = safe_control(solver.ocp)
         self.reset()
@@ -383,9 +401,9 @@ class CondensedMPCController(RowwiseController):
 
     def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
         solver = self.solver
-        off = solver._offsets.get(k % self._N)
+        off = solver._offsets.get(k % self._period)
         if off is None:
-            off = solver._offset(k % self._N)
+            off = solver._offset(k % self._period)
         plan = self._plans.get(b)
         guess = None
         if self._guess and off.hard.takes_guess and plan is not None and plan[0] == k - 1:
