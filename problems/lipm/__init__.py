@@ -4,7 +4,8 @@ Per axis, in the frame of the stance foot: state ``[c, v]``, control the centre 
 pressure ``p``, ``c'' = w^2 (c - p)`` with ``w^2 = g / z``. The two axes are decoupled:
 ``x = [cx, cy, vx, vy]``, ``u = [px, py]``. Costs track the nominal periodic orbit (the
 closed-form orbit that starts at ``-L/2`` and ends at ``+L/2`` each step); the reset
-between footsteps moves the state into the next foot's frame. See DESIGN.md section 3.
+between footsteps moves the state into the next foot's frame. Where the paper is loose, the choices
+are those of docs/design.md ("The paper's problem").
 """
 
 from __future__ import annotations
