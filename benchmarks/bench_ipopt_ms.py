@@ -2,9 +2,10 @@
 
 Runs the receding-horizon controller (horizon 60 by default, crossing one phase reset)
 for 140 steps (4 footsteps) from the nominal start, noiseless, once started cold at every
-call and once warm started from the shifted previous plan (primal and dual), and prints
-the wall time per control call (median, p95, max) and IPOPT's iteration counts. The NLPs
-of every phase offset are built before the clock starts (their build time is printed).
+call (``warm_start=False``) and once warm started from the shifted previous plan (primal and
+dual, ``warm_start=True``), and prints the wall time per control call (median, p95, max) and
+IPOPT's iteration counts. The NLPs of every phase offset are built before the clock starts
+(``prepare()``; their build time is printed).
 
 The objects alive after set-up are frozen out of Python's garbage collector (``gc.freeze``):
 with torch imported a full collection takes ~70 ms and would land in some call at random;
@@ -32,7 +33,7 @@ import ocp_toolbox as ot
 from problems import lipm
 
 
-def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int, warm: bool) -> dict[str, np.ndarray]:
+def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int) -> dict[str, np.ndarray]:
     """Run the receding-horizon controller for ``steps`` samples with a plain loop.
 
     Returns
@@ -42,7 +43,7 @@ def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int, warm: bool) -> di
         (strings), ``x`` (states) and ``u``.
     """
     ocp = solver.ocp
-    ctrl = solver.controller(warm_start=warm)
+    ctrl = solver.controller()
     ctrl.reset()
     x = np.array(x0, dtype=float)
     times, cpu, iters, statuses, xs, us = [], [], [], [], [x.copy()], []
@@ -85,10 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     ocp = lipm.walking_ocp(cop_limit=args.cop_limit, v_min=args.v_min)
-    solver = ot.make_solver("ipopt-ms", ocp, horizon=args.horizon)
-    t0 = time.perf_counter()
-    layouts = solver.prepare()
-    build = time.perf_counter() - t0
+    # Warm starts are an option of the solver: one solver per mode, each prepared before the clock starts.
+    solvers = {warm: ot.make_solver("ipopt-ms", ocp, horizon=args.horizon, warm_start=warm) for warm in (False, True)}
+    solver = solvers[True]
+    build = {warm: s.prepare() for warm, s in solvers.items()}
     print(
         f"ipopt-ms on {ocp.name}: horizon {args.horizon}, {args.steps} steps, CoP box +-{args.cop_limit:g}, "
         f"v_min {args.v_min}, linear-quadratic={solver.linear_quadratic}"
@@ -96,7 +97,11 @@ def main(argv: list[str] | None = None) -> int:
     x0 = ocp.initial_state.copy()
     x0[2:4] += args.dv
     print(f"start {np.round(x0, 4).tolist()}")
-    print(f"built {layouts} layouts (cold + warm NLP each) in {build:.2f} s")
+    layouts = len({solver.ocp.horizon_layout(i, args.horizon).key for i in range(ocp.n_offsets)})
+    print(
+        f"{layouts} layouts; prepare() took {build[False]:.2f} s with warm_start=False, {build[True]:.2f} s with "
+        "warm_start=True (which also builds the warm-start NLPs)"
+    )
     if not args.no_gc_freeze:
         # torch (imported by ocp_toolbox) brings ~170k objects: a full collection costs ~70 ms, a spike that has
         # nothing to do with the solver. Freezing the objects that exist after set-up takes them out of collections.
@@ -108,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{'iter mean':>10} {'iter max':>9} statuses"
     )
     for warm in (False, True):
-        runs = [closed_loop(solver, x0, args.steps, warm) for _ in range(args.repeats)]
+        runs = [closed_loop(solvers[warm], x0, args.steps) for _ in range(args.repeats)]
         t = np.concatenate([r["time"] for r in runs]) * 1e3
         cpu = np.concatenate([r["cpu"] for r in runs]) * 1e3
         it = np.concatenate([r["iterations"] for r in runs])

@@ -6,7 +6,9 @@ start, every configuration driven through the same loop. Set-up (condensing, sol
 workspaces, cvxpy canonicalisation) is done for every phase offset before the timed loop
 (``prepare``) and reported apart. Each configuration runs ``--repeats`` loops; the table
 gives the median and p99 over all timed calls, and the ratio of ``cvxpy-mpc``'s median to
-each median. The first control of every call is checked against ``cvxpy-mpc``'s.
+each median. The first control of every call is checked against ``cvxpy-mpc``'s. The ``lqr``
+controller (precomputed gains, no constraints: a floor for the cost of a call through the
+same loop) is timed the same way and reported below the table.
 
 Usage::
 
@@ -69,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
         configs.append((f"osqp-mpc qp_solver={qp} ({interface})", "osqp-mpc", {"qp_solver": qp}))
     has_cvxpy = importlib.util.find_spec("cvxpy") is not None
     if has_cvxpy:
-        configs.append(("cvxpy-mpc (OSQP, parameterised, warm)", "cvxpy-mpc", {}))
+        configs.append(("cvxpy-mpc (CLARABEL, parameterised, warm)", "cvxpy-mpc", {}))
 
     rows = []
     reference = None
@@ -88,6 +90,12 @@ def main(argv: list[str] | None = None) -> None:
         if name == "cvxpy-mpc":
             reference = controls
         print(f"  done: {label}: median {np.median(t) * 1e6:.0f} us", flush=True)
+
+    lqr = ot.make_solver("lqr", ocp, horizon=args.horizon)
+    lqr.prepare()
+    lqr_ctrl = lqr.controller()
+    run_loop(ocp, lqr_ctrl, min(args.steps, ocp.N))
+    lqr_times = np.concatenate([run_loop(ocp, lqr_ctrl, args.steps)[0] for _ in range(args.repeats)])
 
     cvx_median = rows[-1][2] if has_cvxpy else None
     header = (
@@ -110,6 +118,10 @@ def main(argv: list[str] | None = None) -> None:
         )
     best = min(rows[:-1] if has_cvxpy else rows, key=lambda r: r[2])
     print()
+    print(
+        f"lqr controller (gains only, ignores the box): median {np.median(lqr_times) * 1e6:.1f} us, "
+        f"p99 {np.percentile(lqr_times, 99) * 1e6:.1f} us"
+    )
     print(f"fastest: {best[0]}: median {best[2] * 1e6:.1f} us (target <= 100 us)", end="")
     if cvx_median:
         print(f", {cvx_median / best[2]:.1f}x faster than cvxpy-mpc (target >= 30x)")

@@ -7,6 +7,8 @@
 >>> sol = solver.solve(ocp.initial_state)
 """
 
+import logging
+
 from .controllers import ConstantController
 from .errors import (
     BridgeError,
@@ -21,6 +23,7 @@ from .errors import (
     UnsupportedProblemError,
 )
 from .evaluation import evaluate, rollout_costs
+from .options import SolverOptions
 from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
 from .registry import (
     available_problems,
@@ -37,6 +40,9 @@ from .solver import Controller, RecedingHorizonController, RowwiseController, So
 from .status import Status
 
 __version__ = "0.1.0"
+
+# Quiet unless the application configures logging: backends log builds and fallbacks under "ocp_toolbox".
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 
 def __getattr__(name: str):
@@ -57,6 +63,7 @@ __all__ = [
     "Status",
     "Solution",
     "Solver",
+    "SolverOptions",
     "Controller",
     "RecedingHorizonController",
     "RowwiseController",

@@ -21,19 +21,33 @@ Time comes in one of two structures:
 
 How a horizon is priced and simulated under either structure is stated once, in
 :class:`HorizonLayout` (from :meth:`OCP.horizon_layout`); every backend reads it there.
+
+This module holds the definition and its validation; the other jobs sit beside it, each in
+its own module, and :class:`OCP` offers them as methods of the same names:
+
+- :mod:`ocp_toolbox.layout`: the horizon rule (:class:`HorizonLayout`, its ``walk``);
+- :mod:`ocp_toolbox.structure`: the structural questions (affine dynamics and reset,
+  control-affine form, the ``u^T R u`` control cost, quadratic costs, linearisation and
+  second-order expansion; :class:`AffineModel`, :class:`QuadraticCost`);
+- :mod:`ocp_toolbox.discretization`: the continuous dynamics' discrete step (Euler, RK4, exact).
+
+``from ocp_toolbox.problem import OCP, AffineModel, HorizonLayout, QuadraticCost`` keeps working.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from .errors import InvalidInputError, ProblemDefinitionError, UnsupportedProblemError
+from . import structure
+from .discretization import DISCRETIZATIONS, discrete_step
+from .errors import InvalidInputError, ProblemDefinitionError
 from .identity import StableDigest
+from .layout import HorizonLayout, horizon_layout
+from .structure import AffineModel, QuadraticCost
 
 __all__ = [
     "OCP",
@@ -42,163 +56,6 @@ __all__ = [
     "HorizonLayout",
     "DISCRETIZATIONS",
 ]
-
-DISCRETIZATIONS = ("euler", "rk4", "exact")
-
-
-@dataclass(frozen=True)
-class AffineModel:
-    """Affine map ``x+ = A x + B u + c`` (``B`` is ``(nx, 0)`` for a reset map)."""
-
-    A: np.ndarray
-    B: np.ndarray
-    c: np.ndarray
-
-
-@dataclass(frozen=True)
-class QuadraticCost:
-    """A cost ``1/2 z^T H z + h(p)^T z + c0(p)`` in ``z`` (``[x; u]`` or ``x``).
-
-    ``hessian`` is constant; ``linear`` and ``constant`` are CasADi functions of the
-    parameter vector ``p``.
-    """
-
-    hessian: np.ndarray
-    linear: ca.Function
-    constant: ca.Function
-
-
-@dataclass(frozen=True)
-class HorizonLayout:
-    """The horizon rule: what happens at each step of a horizon of ``H`` samples from ``start_sample``.
-
-    This is the one statement of how a horizon is simulated and priced; every backend (and
-    :meth:`OCP.plan_cost`, the Riccati recursion, the condensed QP, the NLP) reads it here,
-    either step by step through :meth:`walk` or from the arrays. At step ``j = 0..H-1``, from
-    the state ``x_j`` with the control ``u_j``:
-
-    1. the stage cost ``dt * l(x_j, u_j, p[stage_row[j]])`` is charged;
-    2. the discrete step gives the state reached, ``y = F(x_j, u_j)``;
-    3. where ``terminal_row[j] >= 0`` (a phase ends), the terminal cost ``g(y, p[terminal_row[j]])``
-       is charged on it;
-    4. where ``reset[j]`` (a phase ends before the horizon's last step), ``y = reset(y)``;
-    5. ``x_{j+1} = y``.
-
-    After the last step, where ``final_row >= 0``, the terminal cost ``g(x_H, p[final_row])`` is
-    charged on the horizon's final state (``final_row`` is ``-1`` where the last step ended a
-    phase: its terminal cost was charged in 3, once). ``p`` is the parameter table
-    (:attr:`OCP.parameter_values`, or a solver's own, see :meth:`ocp_toolbox.Solver.set_parameter_values`).
-
-    Attributes
-    ----------
-    start_sample : int
-        Phase sample of ``x_0`` (``0`` for a time-invariant OCP).
-    horizon : int
-        ``H``.
-    sample : ndarray of int, shape (H,)
-        Phase sample of step ``j`` (``0..N-1``; all ``0`` for a time-invariant OCP).
-    phase_end : ndarray of bool, shape (H,)
-        Whether the transition out of step ``j`` ends a phase (never, for a time-invariant OCP).
-    stage_row : ndarray of int, shape (H,)
-        Parameter row of the stage cost of step ``j``.
-    terminal_row : ndarray of int, shape (H,)
-        Parameter row of the terminal cost charged on the state reached by step ``j``, ``-1`` for none.
-    reset : ndarray of bool, shape (H,)
-        Whether the reset follows step ``j`` (after its terminal cost).
-    state_row : ndarray of int, shape (H + 1,)
-        Parameter row of the state ``x_j`` (after any reset), for the path constraints on it;
-        ``state_row[H]`` is that of the final state (``N`` where the horizon ends a phase).
-    final_row : int
-        Parameter row of the terminal cost on ``x_H``, ``-1`` for none.
-    """
-
-    start_sample: int
-    horizon: int
-    sample: np.ndarray
-    phase_end: np.ndarray
-    stage_row: np.ndarray
-    terminal_row: np.ndarray
-    reset: np.ndarray
-    state_row: np.ndarray
-    final_row: int
-
-    @property
-    def final_sample(self) -> int:
-        """Phase sample (parameter row) of the horizon's final state (``N`` if it ends a phase; -1 for ``H = 0``)."""
-        return -1 if self.horizon == 0 else int(self.state_row[-1])
-
-    @property
-    def ends_on_phase_end(self) -> bool:
-        """Whether the horizon's last transition ends a phase."""
-        return bool(self.horizon > 0 and self.phase_end[-1])
-
-    @property
-    def key(self) -> tuple[Any, ...]:
-        """The layout's structure (where terminal costs and resets fall): the key of a compiled problem's cache."""
-        return (
-            tuple(int(j) for j in np.flatnonzero(self.terminal_row >= 0)),
-            tuple(int(j) for j in np.flatnonzero(self.reset)),
-            self.final_row >= 0,
-        )
-
-    def walk(
-        self,
-        x0: Any,
-        control: Callable[[int, Any], Any],
-        step: Callable[[Any, Any], Any],
-        reset: Callable[[Any], Any],
-        stage: Callable[[int, Any, Any, int], Any] | None = None,
-        terminal: Callable[[int, Any, int], Any] | None = None,
-        link: Callable[[int, Any], Any] | None = None,
-        zero: Any = 0.0,
-    ) -> tuple[list[Any], Any]:
-        """Simulate and price one horizon by the rule, in whatever the callables compute with.
-
-        The same walk serves numbers (:meth:`OCP.plan_cost`), CasADi symbols (the NLP of
-        ``ipopt-ms``) and affine maps of the decisions (the condensed QP).
-
-        Parameters
-        ----------
-        x0 : object
-            The start state.
-        control : callable ``(j, x_j) -> u_j``
-        step : callable ``(x, u) -> y``
-            The discrete step.
-        reset : callable ``(y) -> y``
-            The reset map.
-        stage : callable ``(j, x_j, u_j, row) -> cost``, optional
-            The stage cost of step ``j`` with the parameter row ``row`` (``dt`` included).
-        terminal : callable ``(j, x, row) -> cost``, optional
-            The terminal cost: for ``j < H`` on the state reached by step ``j`` at a phase end
-            (before the reset), for ``j == H`` on the horizon's final state.
-        link : callable ``(j, y) -> x_{j+1}``, optional
-            The state the walk goes on from after step ``j`` (default ``y`` itself; multiple
-            shooting returns its decision variable and records the defect).
-        zero : object
-            Start value of the cost.
-
-        Returns
-        -------
-        states : list
-            ``x_0..x_H`` (after any reset and ``link``).
-        cost : object
-            ``zero`` plus every cost charged, in the order of the rule.
-        """
-        x, cost, states = x0, zero, [x0]
-        for j in range(self.horizon):
-            u = control(j, x)
-            if stage is not None:
-                cost = cost + stage(j, x, u, int(self.stage_row[j]))
-            y = step(x, u)
-            if terminal is not None and self.terminal_row[j] >= 0:
-                cost = cost + terminal(j, y, int(self.terminal_row[j]))
-            if self.reset[j]:
-                y = reset(y)
-            x = y if link is None else link(j, y)
-            states.append(x)
-        if terminal is not None and self.final_row >= 0:
-            cost = cost + terminal(self.horizon, x, int(self.final_row))
-        return states, cost
 
 
 def _as_sx(value: Any, what: str) -> ca.SX:
@@ -242,23 +99,6 @@ def _finite_array(value: Any, what: str, shape: tuple[int, ...] | None = None, a
     if not allow_inf and np.isinf(arr).any():
         raise ProblemDefinitionError(f"{what} contains inf; give finite numbers.")
     return arr
-
-
-def _expm(M: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a Taylor series (accurate to ~1e-15 here)."""
-    norm = np.linalg.norm(M, 1)
-    squarings = max(0, int(np.ceil(np.log2(norm))) + 4) if norm > 0 else 0
-    A = M / (2.0**squarings)
-    term = np.eye(M.shape[0])
-    result = term.copy()
-    for k in range(1, 30):
-        term = term @ A / k
-        result = result + term
-        if np.linalg.norm(term, 1) < 1e-18 * np.linalg.norm(result, 1):
-            break
-    for _ in range(squarings):
-        result = result @ result
-    return result
 
 
 class OCP:
@@ -592,29 +432,7 @@ class OCP:
         return labels
 
     def _discrete_step(self) -> ca.SX:
-        x, u, dt, f = self.x, self.u, self.dt, self.dynamics_expr
-        if self.discretization == "euler":
-            return x + dt * f
-        if self.discretization == "rk4":
-            fun = ca.Function("f", [x, u], [f])
-            k1 = fun(x, u)
-            k2 = fun(x + dt / 2 * k1, u)
-            k3 = fun(x + dt / 2 * k2, u)
-            k4 = fun(x + dt * k3, u)
-            return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        # exact: zero-order hold of affine dynamics, through the augmented matrix exponential
-        if not self._is_affine(f, ca.vertcat(x, u)):
-            raise ProblemDefinitionError(
-                "discretization='exact' needs dynamics affine in states and controls; "
-                "use discretization='rk4' (or 'euler') for nonlinear dynamics."
-            )
-        A, B, c = self._affine_parts(f)
-        n, m = self.nx, self.nu
-        M = np.zeros((n + m + 1, n + m + 1))
-        M[:n, :n], M[:n, n : n + m], M[:n, -1] = A, B, c
-        E = _expm(M * dt)
-        Ad, Bd, cd = E[:n, :n], E[:n, n : n + m], E[:n, -1]
-        return ca.mtimes(ca.DM(Ad), x) + ca.mtimes(ca.DM(Bd), u) + ca.DM(cd)
+        return discrete_step(self.x, self.u, self.dynamics_expr, self.dt, self.discretization)
 
     def _reset_expression(self, reset: Any) -> ca.SX:
         if reset is None:
@@ -649,146 +467,76 @@ class OCP:
             cache[name] = to_torch(getattr(self, name))
         return cache[name]
 
-    # ------------------------------------------------------------------ structure
-    @staticmethod
-    def _is_affine(expr: ca.SX, wrt: ca.SX) -> bool:
-        if wrt.size1() == 0 or expr.nnz() == 0:
-            return True
-        return bool(ca.is_linear(expr, wrt)) or not ca.depends_on(ca.jacobian(expr, wrt), wrt)
-
-    def _affine_parts(self, expr: ca.SX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        z = ca.vertcat(self.x, self.u)
-        J = ca.Function("J", [self.x, self.u], [ca.jacobian(expr, z), expr])
-        jac, val = J(np.zeros(self.nx), np.zeros(self.nu))
-        jac = np.array(jac, dtype=float).reshape(expr.size1(), z.size1())
-        return jac[:, : self.nx], jac[:, self.nx :], np.array(val, dtype=float).reshape(-1)
-
+    # ------------------------------------------------------------------ structure (see ocp_toolbox.structure)
     @property
     def has_affine_dynamics(self) -> bool:
         """Whether the discrete step is affine in ``(x, u)``."""
-        return self._is_affine(self.step(self.x, self.u), ca.vertcat(self.x, self.u))
+        return structure.has_affine_dynamics(self)
 
     @property
     def has_affine_reset(self) -> bool:
         """Whether the reset map is affine in ``x``."""
-        return self._is_affine(self.reset_expr, self.x)
+        return structure.has_affine_reset(self)
 
     def is_linear(self) -> bool:
         """Whether dynamics and reset are affine (a linear(-affine) problem)."""
         return self.has_affine_dynamics and self.has_affine_reset
 
     def affine_dynamics(self, who: str = "this backend") -> AffineModel:
-        """Matrices of the discrete step ``x+ = A x + B u + c``.
+        """Matrices of the discrete step ``x+ = A x + B u + c`` (:func:`ocp_toolbox.structure.affine_dynamics`).
 
         Raises
         ------
         UnsupportedProblemError
             If the discrete step is not affine.
         """
-        step = self.step(self.x, self.u)
-        if not self._is_affine(step, ca.vertcat(self.x, self.u)):
-            raise UnsupportedProblemError(
-                f"{who} needs linear (affine) dynamics, but the dynamics of {self.name!r} are nonlinear; "
-                "use a nonlinear backend such as 'ipopt-ms', or linearize the problem."
-            )
-        return AffineModel(*self._affine_parts(step))
+        return structure.affine_dynamics(self, who)
 
     def linearize(self, x: Any, u: Any) -> AffineModel:
         """First-order model of the discrete step around ``(x, u)``: ``x+ ~ A x + B u + c``."""
-        x = self.check_state(x, "linearization state")
-        u = np.asarray(u, dtype=float).reshape(self.nu)
-        z = ca.vertcat(self.x, self.u)
-        step = self.step(self.x, self.u)
-        J = ca.Function("J", [self.x, self.u], [ca.jacobian(step, z), step])
-        jac, val = J(x, u)
-        jac = np.array(jac, dtype=float).reshape(self.nx, self.nx + self.nu)
-        A, B = jac[:, : self.nx], jac[:, self.nx :]
-        return AffineModel(A, B, np.array(val, dtype=float).reshape(-1) - A @ x - B @ u)
+        return structure.linearize(self, x, u)
 
     def affine_reset(self, who: str = "this backend") -> AffineModel:
-        """The reset as ``x+ = S x + s``, returned as ``AffineModel(S, B=(nx, 0), s)``."""
-        if not self.has_affine_reset:
-            raise UnsupportedProblemError(
-                f"{who} needs an affine reset map, but the reset of {self.name!r} is nonlinear; "
-                "use 'ipopt-ms', or give the reset as (S, s)."
-            )
-        return self.linearize_reset(np.zeros(self.nx))
+        """The reset as ``x+ = S x + s``, returned as ``AffineModel(S, B=(nx, 0), s)``.
+
+        Raises
+        ------
+        UnsupportedProblemError
+            If the reset map is not affine.
+        """
+        return structure.affine_reset(self, who)
 
     def linearize_reset(self, x: Any) -> AffineModel:
         """First-order model of the reset around ``x``: ``x+ ~ S x + s`` (exact for affine resets)."""
-        x = self.check_state(x, "linearization state")
-        J = ca.Function("J", [self.x], [ca.jacobian(self.reset_expr, self.x), self.reset_expr])
-        jac, val = J(x)
-        S = np.array(jac, dtype=float).reshape(self.nx, self.nx)
-        return AffineModel(S, np.zeros((self.nx, 0)), np.array(val, dtype=float).reshape(-1) - S @ x)
+        return structure.linearize_reset(self, x)
 
     def control_affine(self, who: str = "this backend") -> tuple[ca.Function, ca.Function]:
-        """Continuous dynamics as ``xdot = f(x) + G(x) u``; returns CasADi functions ``f(x)`` and ``G(x)``."""
-        f = self.dynamics_expr
-        G = ca.jacobian(f, self.u)
-        if ca.depends_on(G, self.u):
-            raise UnsupportedProblemError(
-                f"{who} needs control-affine dynamics xdot = f(x) + G(x) u, but the dynamics of {self.name!r} "
-                "are nonlinear in the controls; use 'ipopt-ms'."
-            )
-        drift = ca.substitute(f, self.u, ca.DM.zeros(self.nu))
-        return (
-            ca.Function("drift", [self.x], [drift], ["x"], ["f"]),
-            ca.Function("G", [self.x], [G], ["x"], ["G"]),
-        )
+        """Continuous dynamics as ``xdot = f(x) + G(x) u``; returns CasADi functions ``f(x)`` and ``G(x)``.
+
+        Raises
+        ------
+        UnsupportedProblemError
+            If the dynamics are nonlinear in the controls.
+        """
+        return structure.control_affine(self, who)
 
     def control_cost_matrix(self, who: str = "this backend") -> np.ndarray:
-        """``R`` such that the running cost is ``q(x, p) + u^T R u``, ``R`` symmetric positive definite."""
-        lu = ca.gradient(self.running_cost_expr, self.u)
-        H = ca.jacobian(lu, self.u)
-        zero_u = ca.substitute(lu, self.u, ca.DM.zeros(self.nu))
-        if ca.depends_on(H, ca.vertcat(self.x, self.u, self.p)) or ca.depends_on(
-            ca.vertcat(zero_u, ca.SX(1)), ca.vertcat(self.x, self.p)
-        ):
-            raise UnsupportedProblemError(
-                f"{who} needs a running cost of the form q(x, p) + u^T R u (quadratic in u, no x-u cross terms, "
-                f"no linear term in u), which {self.name!r} does not have."
-            )
-        linear = np.array(ca.evalf(zero_u), dtype=float).reshape(-1)
-        if np.abs(linear).max(initial=0.0) > 0:
-            raise UnsupportedProblemError(
-                f"{who} needs a running cost q(x, p) + u^T R u without a linear term in u; {self.name!r} has one."
-            )
-        R = 0.5 * np.array(ca.evalf(H), dtype=float).reshape(self.nu, self.nu)
-        if self.nu and np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0:
-            raise UnsupportedProblemError(
-                f"{who} needs a positive-definite control weight R; the running cost of {self.name!r} has "
-                f"R with eigenvalues {np.linalg.eigvalsh(R)}. Add a strictly positive u^T R u term."
-            )
-        return R
+        """``R`` such that the running cost is ``q(x, p) + u^T R u``, ``R`` symmetric positive definite.
 
-    def _quadratic(self, expr: ca.SX, z: ca.SX, what: str, who: str, psd: bool) -> QuadraticCost:
-        grad = ca.gradient(expr, z)
-        H = ca.jacobian(grad, z)
-        if ca.depends_on(H, ca.vertcat(z, self.p)):
-            raise UnsupportedProblemError(
-                f"{who} needs a quadratic {what} with a constant Hessian; the {what} of {self.name!r} is not "
-                "quadratic (or its curvature depends on parameters). Use 'ipopt-ms'."
-            )
-        hessian = np.array(ca.evalf(H), dtype=float).reshape(z.size1(), z.size1())
-        hessian = 0.5 * (hessian + hessian.T)
-        if psd and z.size1() and np.linalg.eigvalsh(hessian).min() < -1e-10 * max(1.0, np.abs(hessian).max()):
-            raise UnsupportedProblemError(
-                f"{who} needs a convex {what} (positive semi-definite Hessian); the {what} of {self.name!r} has "
-                f"Hessian eigenvalues down to {np.linalg.eigvalsh(hessian).min():.3g}."
-            )
-        zero = ca.DM.zeros(z.size1())
-        linear = ca.Function("h", [self.p], [ca.substitute(grad, z, zero)], ["p"], ["h"])
-        constant = ca.Function("c0", [self.p], [ca.substitute(expr, z, zero)], ["p"], ["c0"])
-        return QuadraticCost(hessian, linear, constant)
+        Raises
+        ------
+        UnsupportedProblemError
+            If the running cost has another form or ``R`` is not positive definite.
+        """
+        return structure.control_cost_matrix(self, who)
 
     def quadratic_running_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
         """The running cost *rate* as ``1/2 z^T H z + h(p)^T z + c0(p)`` with ``z = [x; u]``."""
-        return self._quadratic(self.running_cost_expr, ca.vertcat(self.x, self.u), "running cost", who, psd)
+        return structure.quadratic_running_cost(self, who, psd)
 
     def quadratic_terminal_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
         """The terminal cost as ``1/2 x^T H x + h(p)^T x + c0(p)``."""
-        return self._quadratic(self.terminal_cost_expr, self.x, "terminal cost", who, psd)
+        return structure.quadratic_terminal_cost(self, who, psd)
 
     def quadratic_expansion(self, x: Any, u: Any, parameter_values: Any = None) -> tuple[QuadraticCost, QuadraticCost]:
         """Second-order Taylor expansions of running and terminal cost around ``(x, u)``, in absolute coordinates.
@@ -797,32 +545,7 @@ class OCP:
         a Hessian that depends on the parameters is taken at the first row of
         ``parameter_values`` (default :attr:`parameter_values`).
         """
-        table = self.parameter_values if parameter_values is None else self.check_parameter_values(parameter_values)
-        xs = self.check_state(x, "expansion state")
-        us = np.asarray(u, dtype=float).reshape(self.nu)
-
-        def expand(expr: ca.SX, z: ca.SX, zbar: np.ndarray) -> QuadraticCost:
-            grad = ca.gradient(expr, z)
-            H = ca.jacobian(grad, z)
-            Hfun = ca.Function("H", [z, self.p], [H, grad, expr])
-
-            def parts(p: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
-                Hv, gv, ev = Hfun(ca.DM(zbar), p)
-                lin = gv - ca.mtimes(Hv, ca.DM(zbar))
-                const = ev - ca.dot(gv, ca.DM(zbar)) + 0.5 * ca.dot(ca.DM(zbar), ca.mtimes(Hv, ca.DM(zbar)))
-                return Hv, lin, const
-
-            p = self.p
-            Hv, lin, const = parts(p)
-            hess = ca.Function("H", [p], [Hv])(table[0]) if self.np else ca.evalf(Hv)
-            hess = np.array(hess, dtype=float).reshape(z.size1(), z.size1())
-            return QuadraticCost(0.5 * (hess + hess.T), ca.Function("h", [p], [lin]), ca.Function("c0", [p], [const]))
-
-        z = ca.vertcat(self.x, self.u)
-        return (
-            expand(self.running_cost_expr, z, np.concatenate([xs, us])),
-            expand(self.terminal_cost_expr, self.x, xs),
-        )
+        return structure.quadratic_expansion(self, x, u, parameter_values)
 
     # ------------------------------------------------------------------ time layout and evaluation
     @property
@@ -843,41 +566,10 @@ class OCP:
         H = int(horizon)
         cache = self.__dict__.setdefault("_layout_cache", {})
         key = (self.phase_sample(start_sample), H)
-        layout = cache.get(key)
-        if layout is not None:
-            return layout
-        steps = np.arange(H)
-        if self.time_invariant:
-            zeros = np.zeros(H, dtype=int)
-            never = np.zeros(H, dtype=bool)
-            arrays = {
-                "sample": zeros,
-                "phase_end": never,
-                "stage_row": zeros.copy(),
-                "terminal_row": np.full(H, -1),
-                "reset": never.copy(),
-                "state_row": np.zeros(H + 1, dtype=int),
-            }
-            final = 0 if H else -1
-        else:
-            start = key[0]
-            samples = (start + steps) % self.N
-            ends = samples == self.N - 1
-            arrays = {
-                "sample": samples,
-                "phase_end": ends,
-                "stage_row": samples.copy(),
-                "terminal_row": np.where(ends, self.N, -1),
-                "reset": ends & (steps < H - 1),
-                # x_{j+1} is after the reset (row 0) inside the horizon, the phase end (row N) at its end.
-                "state_row": np.concatenate([[start], samples[1:], [samples[-1] + 1]]) if H else np.array([start]),
-            }
-            final = -1 if H == 0 or ends[-1] else int(samples[-1]) + 1
-        for arr in arrays.values():
-            arr.setflags(write=False)
-        layout = HorizonLayout(start_sample=key[0], horizon=H, final_row=final, **arrays)
-        cache[key] = layout
-        return layout
+        found = cache.get(key)
+        if found is None:
+            found = cache[key] = horizon_layout(self.N, self.time_invariant, key[0], H)
+        return found
 
     def parameter(self, sample: int) -> np.ndarray:
         """Parameter vector at phase sample ``sample`` (``0..N``; ``N`` is the phase end; one row if time-invariant)."""

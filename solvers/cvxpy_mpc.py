@@ -11,7 +11,9 @@ constraints and phase resets as ``osqp-mpc``, but in cvxpy's modelling layer, wi
   objective's value is the plan's cost. Written as ``1/2 z^T H z + h(p)^T z`` without its
   constant, the LIPM's objective is about -751 for a cost of 0.015, and every solver's
   relative tolerance then refers to the wrong scale;
-- one problem per phase offset (the reset rows move with the offset), built lazily;
+- one problem per phase offset (the reset rows move with the offset), built lazily, or all at
+  once by :meth:`CvxpyMPC.prepare` (each compilation is logged at INFO on the
+  ``ocp_toolbox.solvers.cvxpy_mpc`` logger with its time);
 - warm starts (``warm_start=True``: cvxpy re-uses the solver's set-up and updates its data);
 - an interior-point solver, CLARABEL (it ships with cvxpy), by default. OSQP's ADMM on this
   sparse formulation stops at its iteration limit (10^4) at ``eps = 1e-7`` once a state
@@ -20,10 +22,11 @@ constraints and phase resets as ``osqp-mpc``, but in cvxpy's modelling layer, wi
 The formulation is the sparse one (states and controls as variables, dynamics as equality
 constraints), which is what a cvxpy user writes; the condensed formulation lives in
 ``osqp-mpc``. Only an ``optimal`` answer counts as solved: an inaccurate one
-(``optimal_inaccurate``, ``user_limit``, ...) is re-solved with ``retry_solver``, and is
+(``optimal_inaccurate``, ``user_limit``, ...) is re-solved with ``retry_qp_solver``, and is
 reported as a failure if that fails too. On infeasible hard constraints a soft problem
 (slacks under the same exact L1 penalty as ``osqp-mpc``) is solved and the answer flagged
-``Status.SOFT_FALLBACK``.
+``Status.SOFT_FALLBACK``. When nothing gives a usable answer, the solution is the safe plan
+(see :func:`ocp_toolbox.solver.safe_solution`).
 
 The numbers come from the core's :func:`ocp_toolbox.lq.linear_quadratic_data` and the
 horizon's structure from :meth:`ocp_toolbox.OCP.horizon_layout`. Every way the reference
@@ -36,7 +39,10 @@ that moves with the parameters, when the problems are built again).
 
 from __future__ import annotations
 
+import logging
+import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,23 +50,72 @@ import numpy as np
 
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.options import SolverOptions, doc
 from ocp_toolbox.problem import OCP, HorizonLayout
-from ocp_toolbox.solver import RowwiseController, Solution, Solver, check_options, safe_control
+from ocp_toolbox.solver import RowwiseController, Solution, Solver, safe_control, safe_solution, solver_stats
 from ocp_toolbox.status import Status
 
-__all__ = ["CvxpyMPC", "CvxpyMPCController"]
+__all__ = ["CvxpyMPC", "CvxpyMPCController", "CvxpyMPCOptions"]
 
-_OPTIONS: dict[str, Any] = {
-    "cvx_solver": "CLARABEL",
-    "retry_solver": "CLARABEL",
-    "eps": 1e-9,
-    "max_iter": 10000,
-    "warm_start": True,
-    "soft_penalty": 1e3,
-    "soft_quadratic": 1.0,
-    "box_tolerance": 1e-6,
-    "solver_options": None,
-}
+logger = logging.getLogger("ocp_toolbox.solvers.cvxpy_mpc")
+
+# Options renamed so that both QP backends use the same names (an old name gets a message saying the new one).
+_RENAMED = {"cvx_solver": "qp_solver", "retry_solver": "retry_qp_solver"}
+
+
+@dataclass(frozen=True)
+class CvxpyMPCOptions(SolverOptions):
+    """Options of ``cvxpy-mpc`` (see :class:`CvxpyMPC`)."""
+
+    warm_start: bool = doc(True, "cvxpy's warm_start: re-use the solver's set-up and its last solution.")
+    solver_options: Mapping[str, Any] | None = doc(
+        None, "Extra keywords of cvxpy's Problem.solve with qp_solver (not passed to retry_qp_solver)."
+    )
+    qp_solver: str = doc(
+        "CLARABEL",
+        "cvxpy solver name: 'CLARABEL' (interior point, ships with cvxpy), 'OSQP', 'PIQP', 'PROXQP', ... where "
+        "installed (any case).",
+    )
+    retry_qp_solver: str | None = doc(
+        "CLARABEL",
+        "Solver that re-solves a problem qp_solver did not solve to 'optimal' (inaccurate, iteration limit, "
+        "solver error; not a certified infeasibility) before the answer is given up or the soft problem is "
+        "tried; None, or the same name as qp_solver, means no retry.",
+    )
+    eps: float = doc(
+        1e-9,
+        "Solver tolerance, mapped onto each solver's own keywords (1e-7 leaves up to 1e-3 of acceleration in a "
+        "nearly active position constraint of the point mass; the soft problem's relative gap is "
+        "eps / soft_penalty for CLARABEL).",
+    )
+    max_iter: int = doc(10000, "Iteration limit of each solver.")
+    soft_penalty: float = doc(1e3, "Exact L1 penalty on the slacks of the soft re-solve, per unit of h.")
+    soft_quadratic: float = doc(1.0, "Small quadratic weight on the slacks of the soft re-solve.")
+    box_tolerance: float = doc(
+        1e-6, "Answers further outside the control box than this are refused; closer ones are clipped into it."
+    )
+
+    def validate(self, who: str) -> None:
+        """Solvers installed for cvxpy; positive finite tolerances and penalties; a positive iteration limit."""
+        import cvxpy as cp
+
+        installed = cp.installed_solvers()
+        for key in ("qp_solver", "retry_qp_solver"):
+            value = getattr(self, key)
+            if value is None and key == "retry_qp_solver":
+                continue
+            if value is None or value.upper() not in installed:
+                none = " (or None for no retry)" if key == "retry_qp_solver" else ""
+                raise SolverOptionError(
+                    f"{who}: {key} {value!r} is not installed for cvxpy; choose one of {', '.join(installed)}{none}."
+                )
+        for key in ("eps", "soft_penalty", "soft_quadratic", "box_tolerance"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0):
+                raise SolverOptionError(f"{who}: {key} must be a positive finite number; got {value!r}.")
+        if self.max_iter < 1:
+            raise SolverOptionError(f"{who}: max_iter must be a positive integer; got {self.max_iter!r}.")
+
 
 # Tolerance keywords of cvxpy's solver interfaces, so ``eps`` means the same for each.
 _TOLERANCES = {
@@ -118,6 +173,8 @@ class _Problem:
     soft: bool
     layout: HorizonLayout
     references: dict[str, Any]
+    solver: str
+    compiled: bool = False  # whether cvxpy has canonicalised it (at its first solve)
 
 
 class CvxpyMPC(Solver):
@@ -129,85 +186,68 @@ class CvxpyMPC(Solver):
         Affine dynamics and reset, convex quadratic costs, path constraints affine in the state.
     horizon : int, optional
         Horizon in samples (default one phase).
-    cvx_solver : str
-        cvxpy solver name: ``"CLARABEL"`` (default; interior point, ships with cvxpy),
-        ``"OSQP"``, ``"PIQP"``, ``"PROXQP"``, ... where installed.
-    retry_solver : str or None
-        Solver that re-solves a problem the first one did not solve to ``optimal``
-        (inaccurate, iteration limit, solver error; not a certified infeasibility) before the
-        answer is given up or the soft problem is tried. Default ``"CLARABEL"``; ``None``, or
-        the same name as ``cvx_solver``, means no retry. ``stats["retry_cvx_status"]`` says
-        when one ran.
-    eps : float
-        Solver tolerance (mapped onto each solver's own keywords). Default ``1e-9``: an
-        interior-point gap of ``1e-7`` leaves slack in a nearly active state constraint, and a
-        position constraint reached through ``dt^2 / 2`` turns that slack into up to ``1e-3`` of
-        acceleration (the point mass at rest against the wall); at ``1e-9`` CLARABEL's first
-        control agrees with the exact optimum to ``3e-5`` there, in the same time. The soft
-        problem's relative duality gap is ``eps / soft_penalty`` (CLARABEL), because the penalty
-        dominates its objective.
-    max_iter : int
-        Iteration limit (of each solver).
-    warm_start : bool
-        cvxpy's ``warm_start`` (re-use the solver's set-up and last solution).
-    soft_penalty, soft_quadratic : float
-        Exact L1 penalty and small quadratic weight of the slacks of the soft re-solve.
-    box_tolerance : float
-        Answers further outside the control box are refused; closer ones are clipped into it.
-    solver_options : dict, optional
-        Extra keywords for ``Problem.solve`` with ``cvx_solver`` (not passed to ``retry_solver``).
+    **options
+        The fields of :class:`CvxpyMPCOptions` (``CvxpyMPCOptions.describe()`` lists them):
+        ``qp_solver``, ``retry_qp_solver``, ``eps``, ``max_iter``, ``warm_start``,
+        ``soft_penalty``, ``soft_quadratic``, ``box_tolerance`` and ``solver_options`` (extra
+        keywords of ``Problem.solve``).
+
+    Notes
+    -----
+    ``eps`` defaults to ``1e-9``: an interior-point gap of ``1e-7`` leaves slack in a nearly
+    active state constraint, and a position constraint reached through ``dt^2 / 2`` turns that
+    slack into up to ``1e-3`` of acceleration (the point mass at rest against the wall); at
+    ``1e-9`` CLARABEL's first control agrees with the exact optimum to ``3e-5`` there, in the
+    same time. The soft problem's relative duality gap is ``eps / soft_penalty`` (CLARABEL),
+    because the penalty dominates its objective.
+
+    ``stats``: the shared keys (``iterations`` and ``solver_time`` summed over every solve the
+    answer took, ``solver_status`` cvxpy's status of the last one, ``violation`` the plan's),
+    ``qp_solver``, and cvxpy's status of each attempt: ``cvx_status`` (the hard problem),
+    ``retry_cvx_status`` with ``retry_qp_solver`` when a retry ran, and the same with a
+    ``soft_`` prefix for the soft problem (after ``hard_status``, the hard attempt's status).
     """
 
     name = "cvxpy-mpc"
     description = "the same linear MPC in cvxpy (parameterised, vectorised, warm started): the paper's CVX comparator"
     requires = ("cvxpy",)
+    Options = CvxpyMPCOptions
+    options: CvxpyMPCOptions
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
-        super().__init__(ocp, horizon)
+        super().__init__(ocp, horizon, **options)
         import cvxpy as cp
 
         self._cp = cp
-        opts = check_options(self.name, options, _OPTIONS)
-        names: dict[str, str | None] = {}
-        for key in ("cvx_solver", "retry_solver"):
-            value = opts[key]
-            if key == "retry_solver" and value is None:
-                names[key] = None
-                continue
-            if not isinstance(value, str) or value.upper() not in cp.installed_solvers():
-                none = " (or None for no retry)" if key == "retry_solver" else ""
-                raise SolverOptionError(
-                    f"{self.name}: {key} {value!r} is not installed for cvxpy; choose one of "
-                    f"{', '.join(cp.installed_solvers())}{none}."
-                )
-            names[key] = value.upper()
-        solver = str(names["cvx_solver"])
-        for key in ("eps", "soft_penalty", "soft_quadratic", "box_tolerance"):
-            value = opts[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-                raise SolverOptionError(f"{self.name}: {key} must be a positive finite number; got {value!r}.")
-        extra = opts["solver_options"]
-        if extra is not None and not isinstance(extra, dict):
-            raise SolverOptionError(f"{self.name}: solver_options must be a dict of keywords; got {extra!r}.")
-        max_iter = opts["max_iter"]
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-            raise SolverOptionError(f"{self.name}: max_iter must be a positive integer; got {opts['max_iter']!r}.")
-        self.options = opts
-        self.cvx_solver = solver
+        opts = self.options
+        solver = opts.qp_solver.upper()
+        retry = None if opts.retry_qp_solver is None else opts.retry_qp_solver.upper()
+        self.qp_solver: str = solver
         # A retry with the solver itself would only repeat the answer.
-        self.retry_solver: str | None = names["retry_solver"] if names["retry_solver"] != solver else None
+        self.retry_qp_solver: str | None = retry if retry != solver else None
+        extra = dict(opts.solver_options or {})
         self._solve_kwargs = {
-            (name, soft): {**self._kwargs(name, soft), **(extra if name == solver and extra else {})}
-            for name in (solver, self.retry_solver)
+            (name, soft): {**self._kwargs(name, soft), **(extra if name == solver else {})}
+            for name in (solver, self.retry_qp_solver)
             if name is not None
             for soft in (False, True)
         }
+        self._warm_start = bool(opts.warm_start)
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
         # The costs in tracking form (see the class notes): factors, targets per parameter row, remainders.
         self._Lr = _factor(ocp.dt * self.data.running.hessian)
         self._Ln = _factor(self.data.terminal.hessian)
         self._targets()
         self._problems: dict[tuple[int, bool, str], _Problem] = {}
+
+    def _parse_options(self, given: dict[str, Any]) -> SolverOptions:
+        for old, new in _RENAMED.items():
+            if old in given:
+                raise SolverOptionError(
+                    f"{self.name}: option {old!r} is now called {new!r} (the same name as in osqp-mpc); "
+                    f"give {new}={given[old]!r}."
+                )
+        return super()._parse_options(given)
 
     def _targets(self) -> None:
         """Tracking targets and remainders of the costs for every parameter row of ``self.data``."""
@@ -251,18 +291,18 @@ class CvxpyMPC(Solver):
 
     def _kwargs(self, solver: str, soft: bool) -> dict[str, Any]:
         """``Problem.solve`` keywords of ``solver``: ``eps`` and ``max_iter`` under the solver's own names."""
-        eps = float(self.options["eps"])
+        eps = float(self.options.eps)
         kwargs: dict[str, Any] = {key: eps for key in _TOLERANCES.get(solver, {})}
         if soft and solver in _GAP_RELATIVE:
             # The penalty dominates the soft objective (1e3 x violation against a cost of ~1 on the LIPM), so a
             # relative gap of eps would be eps * soft_penalty in the cost's units; eps / soft_penalty keeps it ~eps.
-            kwargs[_GAP_RELATIVE[solver]] = eps / float(self.options["soft_penalty"])
+            kwargs[_GAP_RELATIVE[solver]] = eps / float(self.options.soft_penalty)
         if solver in _ITERATIONS:
-            kwargs[_ITERATIONS[solver]] = int(self.options["max_iter"])
+            kwargs[_ITERATIONS[solver]] = int(self.options.max_iter)
         return kwargs
 
     # ------------------------------------------------------------------ model
-    def _build(self, i: int, soft: bool) -> _Problem:
+    def _build(self, i: int, soft: bool, solver: str) -> _Problem:
         cp, ocp, data, H = self._cp, self.ocp, self.data, self.horizon
         nx, nu = ocp.nx, ocp.nu
         layout = ocp.horizon_layout(i, H)
@@ -328,42 +368,73 @@ class CvxpyMPC(Solver):
                 lhs = sign * (Hx[:, cols] - np.broadcast_to(bound[cols], (H, len(cols))))
                 constraints.append(lhs >= (-slack[:, cols] if soft else 0))
             if soft:
-                objective += self.options["soft_penalty"] * cp.sum(slack)
-                objective += 0.5 * self.options["soft_quadratic"] * cp.sum_squares(slack)
+                objective += self.options.soft_penalty * cp.sum(slack)
+                objective += 0.5 * self.options.soft_quadratic * cp.sum_squares(slack)
         problem = cp.Problem(cp.Minimize(objective), constraints)
         if not problem.is_dcp(dpp=True):  # pragma: no cover - guards the model against edits
             raise SolverOptionError(f"{self.name}: the model is not DPP; it would be recompiled at every call.")
         self.build_count += 1
-        return _Problem(problem, x0, X, U, soft, layout, refs)
+        return _Problem(problem, x0, X, U, soft, layout, refs, solver)
 
     def _get(self, i: int, soft: bool = False, solver: str | None = None) -> _Problem:
         # One compiled copy per solver: cvxpy would recompile a problem whose solver changes between calls.
-        key = (i, soft, solver or self.cvx_solver)
+        key = (i, soft, solver or self.qp_solver)
         prob = self._problems.get(key)
         if prob is None:
-            prob = self._problems[key] = self._build(i, soft)
+            prob = self._problems[key] = self._build(i, soft, key[2])
         return prob
 
     def prepare(self, offsets: Any = None) -> float:
-        """Build and canonicalise the problems of ``offsets`` (default all ``N``) now; returns seconds spent."""
+        """Build and canonicalise the problems of ``offsets`` (default all ``N``) now; returns seconds spent.
+
+        Every problem a later call may need is compiled: the hard one, the soft one where
+        there are path constraints, and both again for ``retry_qp_solver`` where a retry is
+        set. Otherwise each is compiled at its first use, inside that call.
+        """
         t0 = time.perf_counter()
+        solvers = [self.qp_solver] + ([self.retry_qp_solver] if self.retry_qp_solver else [])
         for i in range(self.ocp.n_offsets) if offsets is None else offsets:
-            prob = self._get(self.ocp.phase_sample(i))
-            prob.x0.value = self.ocp.initial_state
-            self._run(prob, self.cvx_solver)
-        return time.perf_counter() - t0
+            for soft in (False, True) if self.ocp.nh else (False,):
+                for solver in solvers:
+                    prob = self._get(self.ocp.phase_sample(i), soft, solver)
+                    if not prob.compiled:
+                        prob.x0.value = self.ocp.initial_state
+                        self._run(prob, solver, solver_stats())
+        elapsed = time.perf_counter() - t0
+        logger.info("%s: prepared %d problems of %r in %.3f s", self.name, len(self._problems), self.ocp.name, elapsed)
+        return elapsed
 
     # ------------------------------------------------------------------ solving
-    def _run(self, prob: _Problem, solver: str) -> tuple[np.ndarray | None, Status, str]:
-        """Solve one compiled problem with ``solver``; the controls (clipped into the box) or ``None``."""
+    def _run(self, prob: _Problem, solver: str, stats: dict[str, Any]) -> tuple[np.ndarray | None, Status, str]:
+        """Solve one compiled problem with ``solver``; the controls (clipped into the box) or ``None``.
+
+        Adds the solve's iterations and solver time to ``stats`` and sets its ``solver_status``.
+        """
         cp = self._cp
+        t = time.perf_counter()
         try:
-            prob.problem.solve(
-                solver=solver, warm_start=bool(self.options["warm_start"]), **self._solve_kwargs[solver, prob.soft]
-            )
+            prob.problem.solve(solver=solver, warm_start=self._warm_start, **self._solve_kwargs[solver, prob.soft])
         except cp.error.SolverError as exc:
-            return None, Status.NUMERICAL_ERROR, f"SolverError: {exc}"
+            stats["solver_time"] += time.perf_counter() - t
+            stats["solver_status"] = f"SolverError: {exc}"
+            return None, Status.NUMERICAL_ERROR, stats["solver_status"]
+        wall = time.perf_counter() - t
+        if not prob.compiled:
+            prob.compiled = True
+            logger.info(
+                "%s: compiled the %s problem of phase offset %d for %s (first solve) in %.3f s",
+                self.name,
+                "soft" if prob.soft else "hard",
+                prob.layout.start_sample,
+                solver,
+                wall,
+            )
+        info = prob.problem.solver_stats
+        stats["iterations"] += int(info.num_iters or 0) if info is not None else 0
+        inside = info.solve_time if info is not None else None
+        stats["solver_time"] += wall if inside is None else float(inside)
         status = prob.problem.status
+        stats["solver_status"] = str(status)
         # Only a converged answer is used: cvxpy's inaccurate statuses (optimal_inaccurate, user_limit, ...)
         # are unverified, so they are failures here (and a reason to retry), never a success.
         result = _CVX_STATUS.get(status, Status.NUMERICAL_ERROR)
@@ -371,33 +442,53 @@ class CvxpyMPC(Solver):
             return None, result if not result.success else Status.NUMERICAL_ERROR, str(status)
         U = np.asarray(prob.U.value, dtype=float)
         V = np.clip(U, self.ocp.u_lb, self.ocp.u_ub)
-        if not np.abs(U - V).max() <= self.options["box_tolerance"]:
+        if not np.abs(U - V).max() <= self.options.box_tolerance:
             return None, Status.NUMERICAL_ERROR, f"{status} (answer outside the control box)"
         return V, result, str(status)
 
     def _attempt(self, x0: np.ndarray, i: int, soft: bool, stats: dict[str, Any]) -> tuple[np.ndarray | None, Status]:
-        """The hard (or soft) problem with ``cvx_solver``, then with ``retry_solver`` unless certified infeasible."""
+        """The hard (or soft) problem with ``qp_solver``, then with ``retry_qp_solver`` unless certified infeasible."""
         prefix = "soft_" if soft else ""
         prob = self._get(i, soft)
         prob.x0.value = x0
-        U, status, raw = self._run(prob, self.cvx_solver)
+        U, status, raw = self._run(prob, self.qp_solver, stats)
         stats[prefix + "cvx_status"] = raw
         # A certified infeasibility is not retried; an inaccurate one ("infeasible_inaccurate") is.
-        if U is not None or raw == "infeasible" or self.retry_solver is None:
+        if U is not None or raw == "infeasible" or self.retry_qp_solver is None:
             return U, status
-        retry = self._get(i, soft, self.retry_solver)
+        retry = self._get(i, soft, self.retry_qp_solver)
         retry.x0.value = x0
-        U, status, raw = self._run(retry, self.retry_solver)
+        U, status, raw = self._run(retry, self.retry_qp_solver, stats)
         stats[prefix + "retry_cvx_status"] = raw
-        stats[prefix + "retry_solver"] = self.retry_solver
+        stats[prefix + "retry_qp_solver"] = self.retry_qp_solver
         return U, status
 
-    def _solve_u(self, x0: np.ndarray, i: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
-        """Controls ``(H, nu)`` from ``x0`` at phase offset ``i``: the hard problem, else the soft one."""
-        stats: dict[str, Any] = {}
+    def plan_controls(self, x0: np.ndarray, start_sample: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
+        """The controls of the plan from one state, without its states and cost: the controller's hot path.
+
+        The hard problem, else (with path constraints) the soft one, each retried with
+        ``retry_qp_solver`` where set.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (nx,)
+            A finite float state (not checked here: :meth:`solve` and the controller check their input).
+        start_sample : int
+            Sample index of ``x0`` (a global index is fine: only its phase offset counts).
+
+        Returns
+        -------
+        U : ndarray, shape (H, nu), or None
+            The controls, in the box; ``None`` when no solve gave a usable answer.
+        status : Status
+        stats : dict
+            The shared keys (see :data:`ocp_toolbox.solver.STATS_KEYS`; ``violation`` only for a
+            soft answer, else 0.0) and each attempt's cvxpy status.
+        """
+        i = self.ocp.phase_sample(start_sample)
+        stats = solver_stats()
         U, status = self._attempt(x0, i, False, stats)
         if U is not None:
-            stats["violation"] = 0.0
             return U, status, stats
         if not self.ocp.nh:
             return None, status, stats
@@ -410,23 +501,23 @@ class CvxpyMPC(Solver):
         return U, Status.SOFT_FALLBACK, stats
 
     def _violation(self, X: np.ndarray, i: int) -> float:
+        """Largest path-constraint violation of the plan's states ``x_1..x_H`` (affine: from the lq data)."""
         ocp = self.ocp
-        layout = ocp.horizon_layout(i, self.horizon)
-        worst = 0.0
-        for j, row in enumerate(layout.state_row[1:]):
-            h = np.array(ocp.path_constraints(X[j + 1], self.parameter_values[row])).reshape(-1)
-            worst = max(worst, float(np.max(ocp.h_lb - h, initial=0.0)), float(np.max(h - ocp.h_ub, initial=0.0)))
-        return worst
+        if not ocp.nh:
+            return 0.0
+        rows = ocp.horizon_layout(i, self.horizon).state_row[1:]
+        h = np.einsum("hij,hj->hi", self.data.path_jacobian[rows], X[1:]) + self.data.path_offset[rows]
+        return max(0.0, float(np.max(ocp.h_lb - h)), float(np.max(h - ocp.h_ub)))
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
         i = self.ocp.phase_sample(start_sample)
-        U, status, stats = self._solve_u(x0, i)
-        stats["cvx_solver"] = self.cvx_solver
+        U, status, stats = self.plan_controls(x0, i)
+        stats["qp_solver"] = self.qp_solver
         if U is None:
-            U = np.tile(safe_control(self.ocp), (self.horizon, 1))
-            stats["note"] = "the solve failed; the plan holds the safe control (zero projected onto the box)"
+            return safe_solution(self, x0, i, status, "the solve failed", stats, t0)
         X, cost = self.ocp.plan_cost(x0, U, i, self.parameter_values)
+        stats["violation"] = self._violation(X, i)
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=i)
 
     def controller(self) -> CvxpyMPCController:
@@ -437,9 +528,12 @@ class CvxpyMPC(Solver):
 class CvxpyMPCController(RowwiseController):
     """Receding-horizon control on the compiled cvxpy problems (no plan pricing inside a call).
 
-    A failed solve applies the next control of the row's last good plan, else the safe
-    control, and reports ``Status.SAFE_FALLBACK``.
+    Each call goes through :meth:`CvxpyMPC.plan_controls`. A failed solve applies the next
+    control of the row's last good plan, else the safe control, reports
+    ``Status.SAFE_FALLBACK`` and logs it (see :meth:`~ocp_toolbox.Controller.log_fallback`).
     """
+
+    logger = logger
 
     def __init__(self, solver: CvxpyMPC) -> None:
         self.solver = solver
@@ -452,10 +546,18 @@ class CvxpyMPCController(RowwiseController):
         self.last_status = ()
 
     def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        U, status, _ = self.solver._solve_u(x, self.ocp.phase_sample(k))
+        U, status, stats = self.solver.plan_controls(x, k)
         if U is not None:
             self._plans[b] = (k, U)
+            if status is Status.SOFT_FALLBACK:
+                self.log_fallback(
+                    status, "the hard problem has no usable solution", k, f"; violation {stats['violation']:.3g}"
+                )
             return U[0].copy(), status
+        plan = self._plans.get(b)
+        kept = plan is not None and 0 <= k - plan[0] < self.solver.horizon
+        what = "the last good plan's next control" if kept else "the safe control"
+        self.log_fallback(Status.SAFE_FALLBACK, status, k, f"; applying {what}")
         return self._fallback(b, k), Status.SAFE_FALLBACK
 
     def _fallback(self, b: int, k: int) -> np.ndarray:

@@ -21,21 +21,45 @@ recomputes the Riccati gains (of the solver and of its controllers, existing one
 
 from __future__ import annotations
 
+import logging
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
 from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.options import SolverOptions, doc
 from ocp_toolbox.problem import OCP, AffineModel
 from ocp_toolbox.riccati import DIVERGED, LQApproximation, QuadraticForm, RiccatiDivergenceError
-from ocp_toolbox.solver import Controller, Solution, Solver, check_options, safe_control
+from ocp_toolbox.solver import Controller, Solution, Solver, plan_violation, safe_control, safe_solution, solver_stats
 from ocp_toolbox.status import Status
 
-__all__ = ["LQRSolver", "LQRController", "QuadraticForm"]
+__all__ = ["LQRSolver", "LQRController", "LQROptions", "QuadraticForm"]
+
+logger = logging.getLogger("ocp_toolbox.solvers.lqr")
 
 
-_OPTIONS = {"mode": "receding", "operating_point": None}
+@dataclass(frozen=True)
+class LQROptions(SolverOptions):
+    """Options of ``lqr`` (see :class:`LQRSolver`)."""
+
+    mode: Literal["receding", "shrinking"] = doc(
+        "receding",
+        "Closed-loop policy of controller(): 'receding' applies the first gain of the horizon-step problem from "
+        "the current phase sample; 'shrinking' the optimal policy of the rest of the current phase (one Riccati "
+        "pass, the exact one-phase optimal feedback; needs phases).",
+    )
+    operating_point: tuple[Any, Any] | None = doc(
+        None,
+        "Where to linearize a nonlinear problem, a pair (x, u) of arrays; None: the origin. Irrelevant for "
+        "affine dynamics with quadratic costs.",
+    )
+
+    unsupported = {
+        "warm_start": "the LQR plan is computed in closed form (one Riccati pass); there is no iterate to start from.",
+        "solver_options": "lqr has no underlying solver: the Riccati recursion is the toolbox's own.",
+    }
 
 
 class LQRSolver(Solver):
@@ -46,33 +70,32 @@ class LQRSolver(Solver):
     ocp : OCP
     horizon : int, optional
         Horizon in samples (default one phase).
-    mode : {"receding", "shrinking"}
-        Closed-loop policy of :meth:`controller`: ``receding`` applies the first gain of the
-        ``horizon``-step problem from the current phase sample; ``shrinking`` applies the
-        optimal policy of the remainder of the current phase (one Riccati pass, the exact
-        one-phase optimal feedback).
-    operating_point : tuple (x, u), optional
-        Where to linearize a nonlinear problem (default the origin); irrelevant for affine
-        dynamics with quadratic costs.
+    **options
+        The fields of :class:`LQROptions`: ``mode`` (``"receding"`` or ``"shrinking"``) and
+        ``operating_point``. ``mode="shrinking"`` needs phases; a time-invariant OCP takes
+        ``receding`` only.
 
-    ``mode="shrinking"`` needs phases; a time-invariant OCP takes ``receding`` only.
+    Notes
+    -----
+    ``stats`` has the shared keys with ``iterations`` 0 and ``solver_status`` ``""`` (there is
+    no iterative solver), ``solver_time`` the Riccati pass (cached per phase offset, see
+    :meth:`prepare`), and ``violation`` that of the path constraints the plan ignores.
     """
 
     name = "lqr"
     description = "finite-horizon discrete LQR (Riccati) on the linearization; ignores inequalities"
+    Options = LQROptions
+    options: LQROptions
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
-        super().__init__(ocp, horizon)
-        opts = check_options(self.name, options, _OPTIONS)
-        if opts["mode"] not in ("receding", "shrinking"):
-            raise SolverOptionError(f"lqr: mode must be 'receding' or 'shrinking'; got {opts['mode']!r}.")
-        self.mode = opts["mode"]
+        super().__init__(ocp, horizon, **options)
+        self.mode = self.options.mode
         if self.mode == "shrinking" and ocp.time_invariant:
             raise SolverOptionError(
                 f"lqr: mode='shrinking' applies the optimal policy of the rest of the current phase, but "
                 f"{ocp.name!r} is time-invariant (no phases); use mode='receding'."
             )
-        point = opts["operating_point"]
+        point = self.options.operating_point
         if point is None:
             point = (np.zeros(ocp.nx), np.zeros(ocp.nu))
         try:
@@ -104,6 +127,28 @@ class LQRSolver(Solver):
         """
         return self.lq.value(x0, start_sample, self.horizon, noise_scale)
 
+    def prepare(self) -> float:
+        """Run the Riccati passes of every phase offset now (they are cached), so no later call pays for them.
+
+        Returns
+        -------
+        float
+            Wall time spent, in seconds.
+        """
+        t0 = time.perf_counter()
+        N = self.ocp.n_offsets
+        passes = [(i, self.horizon) for i in range(N)]
+        if self.mode == "shrinking":
+            passes += [(i, N - i) for i in range(N)]
+        for start, horizon in passes:
+            try:
+                self.backward_pass(start, horizon)
+            except RiccatiDivergenceError:
+                continue  # that offset answers with the safe plan; nothing to cache
+        elapsed = time.perf_counter() - t0
+        logger.info("lqr: %d Riccati passes on %r in %.3f s", len(passes), self.ocp.name, elapsed)
+        return elapsed
+
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
         ocp = self.ocp
@@ -111,6 +156,7 @@ class LQRSolver(Solver):
             K, kff, _ = self.backward_pass(start_sample, self.horizon)
         except RiccatiDivergenceError as exc:
             return self._failed(x0, start_sample, t0, str(exc), {"riccati_diverged_at": exc.step})
+        riccati_time = time.perf_counter() - t0  # the recursion is this backend's solver (cached after prepare)
         layout = ocp.horizon_layout(start_sample, self.horizon)
         U = np.empty((self.horizon, ocp.nu))
 
@@ -140,14 +186,14 @@ class LQRSolver(Solver):
             return self._failed(x0, start_sample, t0, note, {"diverged_at": exc.step})
         X = np.array(states)
         _, cost = ocp.plan_cost(x0, U, start_sample, self.parameter_values)
-        return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, start_sample=start_sample)
+        stats = solver_stats(
+            solver_time=riccati_time, violation=plan_violation(ocp, X, start_sample, self.parameter_values)
+        )
+        return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, stats, start_sample=start_sample)
 
     def _failed(self, x0: np.ndarray, start_sample: int, t0: float, why: str, stats: dict[str, Any]) -> Solution:
-        """A ``NUMERICAL_ERROR`` solution whose plan holds the safe control, priced on the model."""
-        U = np.tile(safe_control(self.ocp), (self.horizon, 1))
-        X, cost = self.ocp.plan_cost(x0, U, start_sample, self.parameter_values)
-        stats["note"] = f"{why}; the plan holds the safe control (zero projected onto the box)"
-        return Solution(X, U, cost, Status.NUMERICAL_ERROR, time.perf_counter() - t0, stats, start_sample=start_sample)
+        """A ``NUMERICAL_ERROR`` solution: the safe plan (see :func:`~ocp_toolbox.solver.safe_solution`)."""
+        return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
 
     def controller(self) -> LQRController:
         """Time-varying linear feedback (vectorised over a batch)."""
@@ -172,6 +218,8 @@ class LQRController(Controller):
     controller never returns a NaN control. After :meth:`LQRSolver.set_parameter_values`
     the gains are recomputed at the next call.
     """
+
+    logger = logger
 
     def __init__(self, solver: LQRSolver) -> None:
         self.solver = solver
@@ -217,6 +265,7 @@ class LQRController(Controller):
         rows = 1 if xs.ndim == 1 else xs.shape[0]
         if not self.has_gains[i]:
             self.last_status = (Status.NUMERICAL_ERROR,) * rows
+            self.log_fallback(Status.NUMERICAL_ERROR, "no Riccati gains at this phase sample", k, "; the safe control")
             return self._safe.copy() if xs.ndim == 1 else np.tile(self._safe, (rows, 1))
         # One comparison catches NaN, inf and diverged states alike, before they enter K x.
         bad = ~(np.abs(xs) <= DIVERGED).all(axis=-1)
@@ -228,4 +277,5 @@ class LQRController(Controller):
         u = np.where(bad[:, None], 0.0, np.atleast_2d(xs)) @ self.K[i].T + self.k[i]
         u[bad] = self._safe
         self.last_status = tuple(Status.INVALID_INPUT if b else Status.SOLVED for b in bad)
+        self.log_fallback(Status.INVALID_INPUT, "the state is not finite or diverged", k, "; the safe control")
         return u.reshape(-1) if xs.ndim == 1 else u

@@ -69,8 +69,10 @@ CASES: list[tuple[str, str, Callable[[ot.OCP], object], type, str]] = [
      operating_point=(np.zeros(4), [1])), ot.SolverOptionError, "operating_point u"),
     ("solver options", "ipopt unknown option", lambda o: ot.make_solver("ipopt-ms", o, max_itr=5),
      ot.SolverOptionError, "max_iter"),
-    ("solver options", "ipopt bad value", lambda o: ot.make_solver("ipopt-ms", o, tol=-1.0), ot.SolverOptionError,
-     "tol"),
+    ("solver options", "ipopt option as a keyword", lambda o: ot.make_solver("ipopt-ms", o, tol=1e-9),
+     ot.SolverOptionError, r"IPOPT options go in solver_options=\{\.\.\.\}"),
+    ("solver options", "ipopt bad value", lambda o: ot.make_solver("ipopt-ms", o, solver_options={"tol": -1.0}),
+     ot.SolverOptionError, "tol"),
     ("solver options", "osqp-mpc unknown qp solver", lambda o: ot.make_solver("osqp-mpc", o, qp_solver="gurobi9"),
      ot.SolverOptionError, "qp_solver 'gurobi9' is not available"),
     ("solver options", "osqp-mpc zero tolerance", lambda o: ot.make_solver("osqp-mpc", o, eps=0.0),
@@ -242,7 +244,7 @@ def test_qp_not_converged_is_reported_and_the_loop_goes_on_or_stops(ocp):
 
 @needs("ipopt-ms")
 def test_ipopt_iteration_limit_is_reported_never_nan(ocp):
-    starved = ot.make_solver("ipopt-ms", ocp, max_iter=1)
+    starved = ot.make_solver("ipopt-ms", ocp, solver_options={"max_iter": 1})
     sol = starved.solve(ocp.initial_state + np.array([0, 0, 0.3, -0.3]))
     assert sol.status is ot.Status.ITERATION_LIMIT and not sol.success
     traj = ot.simulate(ocp, starved.controller(), ocp.initial_state, n_phases=1)

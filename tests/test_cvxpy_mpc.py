@@ -82,7 +82,7 @@ def test_wall_closed_loop_never_needs_the_safe_fallback() -> None:
     px = traj.x[0, :, 0]
     assert px.max() > 1.0 - 1e-3  # the loop reaches the wall (noise may push it a little past)
     # The applied controls are the optimum: check every 6th state against ipopt-ms, an independent backend.
-    ipopt = ot.make_solver("ipopt-ms", ocp, tol=1e-12, bound_relax_factor=0.0)
+    ipopt = ot.make_solver("ipopt-ms", ocp, solver_options={"tol": 1e-12, "bound_relax_factor": 0.0})
     compared = 0
     for k in range(0, ocp.N, 6):
         ref = ipopt.solve(traj.x[0, k], k)
@@ -98,16 +98,19 @@ def test_inaccurate_answers_are_never_a_success() -> None:
     ref = ot.make_solver("osqp-mpc", ocp).solve(ocp.initial_state)
     with warnings.catch_warnings(record=True):  # OSQP's unconverged answers make cvxpy warn: expected here
         warnings.simplefilter("always")
-        starved = ot.make_solver("cvxpy-mpc", ocp, cvx_solver="OSQP", max_iter=50, retry_solver=None)
+        starved = ot.make_solver("cvxpy-mpc", ocp, qp_solver="OSQP", max_iter=50, retry_qp_solver=None)
         sol = starved.solve(ocp.initial_state)
         assert sol.stats["cvx_status"] != "optimal"
         assert not sol.success and sol.status is not ot.Status.SOLVED_INACCURATE
         ctrl = starved.controller()
         ctrl(ocp.initial_state, 0)
         assert ctrl.last_status == (ot.Status.SAFE_FALLBACK,)
-        retried = ot.make_solver("cvxpy-mpc", ocp, cvx_solver="OSQP", max_iter=50).solve(ocp.initial_state)
+        retried = ot.make_solver("cvxpy-mpc", ocp, qp_solver="OSQP", max_iter=50).solve(ocp.initial_state)
     assert retried.stats["cvx_status"] != "optimal" and retried.stats["retry_cvx_status"] == "optimal"
-    assert retried.status is ot.Status.SOLVED and retried.stats["retry_solver"] == "CLARABEL"
+    assert retried.status is ot.Status.SOLVED and retried.stats["retry_qp_solver"] == "CLARABEL"
+    assert retried.stats["solver_status"] == "optimal"  # the shared key: the status of the answer's solve
+    # Both solves' iterations count: OSQP's 50 (its limit) and CLARABEL's.
+    assert retried.stats["iterations"] > 50 and retried.stats["solver_time"] > 0
     np.testing.assert_allclose(retried.u[0], ref.u[0], atol=TOL_U0)
     assert retried.cost == pytest.approx(ref.cost, rel=TOL_COST)
 
@@ -131,10 +134,13 @@ def test_objective_value_is_the_plan_cost() -> None:
 @pytest.mark.parametrize(
     "options, fragment",
     [
-        ({"retry_solver": "NO_SUCH_SOLVER"}, "retry_solver"),
-        ({"cvx_solver": "NO_SUCH_SOLVER"}, "cvx_solver"),
+        ({"retry_qp_solver": "NO_SUCH_SOLVER"}, "retry_qp_solver 'NO_SUCH_SOLVER' is not installed"),
+        ({"qp_solver": "NO_SUCH_SOLVER"}, "qp_solver 'NO_SUCH_SOLVER' is not installed"),
         ({"max_iter": 0}, "max_iter"),
-        ({"retry_sovler": "OSQP"}, "retry_solver"),
+        ({"retry_qp_sovler": "OSQP"}, "Did you mean 'retry_qp_solver'"),
+        ({"cvx_solver": "OSQP"}, "'cvx_solver' is now called 'qp_solver'"),
+        ({"retry_solver": None}, "'retry_solver' is now called 'retry_qp_solver'"),
+        ({"solver_options": 3}, "solver_options"),
     ],
 )
 def test_bad_options(options: dict, fragment: str) -> None:
@@ -143,5 +149,5 @@ def test_bad_options(options: dict, fragment: str) -> None:
 
 
 def test_no_retry_with_the_same_solver() -> None:
-    assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp()).retry_solver is None  # CLARABEL, then CLARABEL: no
-    assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp(), cvx_solver="OSQP").retry_solver == "CLARABEL"
+    assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp()).retry_qp_solver is None  # CLARABEL, then CLARABEL: no
+    assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp(), qp_solver="osqp").retry_qp_solver == "CLARABEL"

@@ -8,7 +8,17 @@ import torch
 
 import ocp_toolbox as ot
 from problems import lipm
-from solvers.fbsde import FBSDESolver, TorchProblem, shipped_checkpoints, train_cli
+from solvers.fbsde import (
+    DEFAULT_OPTIONS,
+    FBSDEOptions,
+    FBSDESolver,
+    TorchProblem,
+    read_checkpoint,
+    read_meta,
+    save_checkpoint,
+    shipped_checkpoints,
+    train_cli,
+)
 from solvers.fbsde.learner import rollout
 
 TINY = {"iterations": 3, "batch_size": 8, "progress": False, "value_fit_iterations": 3, "value_fit_samples": 32}
@@ -33,6 +43,92 @@ def test_registered_and_options(ocp: ot.OCP) -> None:
         ot.make_solver("fbsde", ocp, hiden=16)
     with pytest.raises(ot.SolverOptionError, match="loss"):
         ot.make_solver("fbsde", ocp, loss="nonsense")
+
+
+def test_options_are_typed_documented_and_refuse_what_a_policy_cannot_use(ocp: ot.OCP) -> None:
+    rows = {r.name: r for r in FBSDEOptions.describe()}
+    assert set(DEFAULT_OPTIONS) == set(rows) - {"horizon", "warm_start", "solver_options"}
+    assert all(rows[k].default == v and rows[k].doc for k, v in DEFAULT_OPTIONS.items())
+    with pytest.raises(TypeError):
+        DEFAULT_OPTIONS["hidden"] = 8  # a read-only view
+    fb = ot.make_solver("fbsde", ocp, horizon=70, dtype=torch.float32, iterations=np.int64(5))
+    assert isinstance(fb.options, FBSDEOptions) and fb.horizon == fb.options.horizon == 70
+    assert fb.options.dtype == "float32" and fb.options.iterations == 5 and type(fb.options.iterations) is int
+    for key, value in (("warm_start", False), ("solver_options", {"tol": 1e-3})):
+        assert rows[key].doc.startswith("Not used")
+        with pytest.raises(ot.SolverOptionError, match=f"does not use option '{key}'"):
+            ot.make_solver("fbsde", ocp, **{key: value})
+    with pytest.raises(ot.SolverOptionError, match="near_fraction must be in"):
+        ot.make_solver("fbsde", ocp, near_fraction=1.5)
+    with pytest.raises(ot.SolverOptionError, match="'penalty_adapt' must be bool"):
+        ot.make_solver("fbsde", ocp, penalty_adapt="yes")
+    with pytest.raises(ot.SolverOptionError, match="hidden is fixed"):
+        fb.train(hidden=8, progress=False)
+    with pytest.raises(ot.SolverOptionError, match="horizon is fixed"):
+        fb.train(horizon=10, progress=False)
+
+
+def test_shipped_checkpoint_headers_are_read_whole() -> None:
+    """Every shipped checkpoint's stored options are options of this version, read back unchanged."""
+    entries = shipped_checkpoints()
+    assert entries
+    for entry in entries:
+        saved = read_meta(entry["path"])["options"]
+        opts, notes = FBSDEOptions.from_checkpoint(saved)
+        assert notes == [] and opts.training_dict() == saved, entry["scenario"]
+
+
+def test_old_checkpoint_header_unknown_dropped_missing_defaulted(ocp: ot.OCP, tmp_path, caplog) -> None:
+    """A header from another version: an unknown option is dropped with a note, a missing one defaulted."""
+    arrays, meta = read_checkpoint(_default_checkpoint(ocp))
+    options = dict(meta["options"])
+    options.pop("near_scale")
+    options["retired_option"] = 3
+    old = save_checkpoint(tmp_path / "old.npz", arrays, {**meta, "options": options})
+    with caplog.at_level("WARNING", logger="ocp_toolbox.solvers.fbsde"):
+        fb = ot.make_solver("fbsde", ocp, checkpoint=old)
+    assert fb.options.near_scale == FBSDEOptions().near_scale
+    assert len(fb.checkpoint_notes) == 1 and "retired_option=3" in fb.checkpoint_notes[0]
+    assert "retired_option" in caplog.text
+    shipped = ot.make_solver("fbsde", ocp, pretrained=True)
+    X = ocp.sample_initial_states(3, 1)
+    np.testing.assert_array_equal(fb.controller()(X, 0), shipped.controller()(X, 0))
+    # Before the option existed, checkpoints held the paper's head: a header without it means "lstm".
+    options.pop("head")
+    older = save_checkpoint(tmp_path / "older.npz", arrays, {**meta, "options": options})
+    assert ot.make_solver("fbsde", ocp, checkpoint=older).options.head == "lstm"
+
+
+def _default_checkpoint(ocp: ot.OCP) -> str:
+    return next(e["path"] for e in shipped_checkpoints() if e["fingerprint"] == ocp.fingerprint() and e["default"])
+
+
+def test_dependencies_go_one_way(trained: FBSDESolver, ocp: ot.OCP) -> None:
+    """The solver makes policies and controllers; a controller needs only its policy, which knows no solver."""
+    import ast
+    from pathlib import Path
+
+    import solvers.fbsde
+    from solvers.fbsde import FBSDEController, TrainedPolicy
+
+    root = Path(solvers.fbsde.__file__).parent
+
+    def imports(name: str) -> set[str]:
+        tree = ast.parse((root / f"{name}.py").read_text())
+        return {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 1}
+
+    upstream = {"solver", "training", "learner", "checkpoint", "pretrained", "cli", "options"}
+    for name in ("controller", "policy", "fused", "export"):
+        assert not imports(name) & upstream, name
+    alone = FBSDEController(TrainedPolicy(trained.network, ocp))  # no solver involved
+    X = ocp.sample_initial_states(3, 8)
+    run = {"n_phases": 1, "noise_scale": 0.1, "seed": 1}
+    np.testing.assert_array_equal(
+        ot.simulate(ocp, alone, X, **run).u_requested, ot.simulate(ocp, trained.controller(), X, **run).u_requested
+    )
+    assert trained.prepare() >= 0.0
+    with pytest.raises(ot.SolverOptionError, match="TrainedPolicy"):
+        FBSDEController(trained)
 
 
 def test_refuses_control_channels_without_noise() -> None:
@@ -81,26 +177,26 @@ def test_same_seed_same_numbers(ocp: ot.OCP) -> None:
 
 def test_paths_agree_and_reinitialise_at_phase_start(trained: FBSDESolver, ocp: ot.OCP) -> None:
     X = ocp.sample_initial_states(4, 2)
-    torch_ctrl, numpy_ctrl = trained.controller(backend="torch"), trained.controller(backend="numpy")
-    singles = [trained.controller() for _ in range(4)]
+    run = {"n_phases": 2, "noise_scale": 0.1, "seed": 5}
+    ref = ot.simulate(ocp, trained.controller(backend="torch"), X, **run)
+    assert ref.statuses() == {"solved": ref.status.size}
+    for traj in (
+        ot.simulate(ocp, trained.controller(backend="numpy"), X, **run),
+        ot.simulate(ocp, trained.controller(), X, batched=False, **run),  # one state per call
+        # simulate copies the controller per rollout here: the copy needs buffers of its own
+        ot.simulate(ocp, trained.controller(backend="numpy"), X, batched=False, **run),
+    ):
+        assert traj.statuses() == {"solved": traj.status.size}
+        np.testing.assert_allclose(traj.u_requested, ref.u_requested, rtol=0, atol=1e-12)
+    # The network as trained (unfused) gives the same controls along the same states.
     net, prob = trained.torch_policy()
-    x = X.copy()
-    state = None
-    for k in range(2 * ocp.N + 3):
-        ut, un = torch_ctrl(x, k), numpy_ctrl(x, k)
-        us = np.stack([singles[i](x[i], k) for i in range(4)])
-        with torch.no_grad():  # the network as trained (unfused) gives the same numbers
-            xt = torch.as_tensor(x)
+    with torch.no_grad():
+        for k in range(ref.n_samples):
+            xt = torch.as_tensor(ref.x[:, k])
             if k % ocp.N == 0:
                 state = net.initial_hidden(xt)
             Vx, state = net.step(xt, k, state)
-            np.testing.assert_allclose(prob.control(xt, Vx).numpy(), ut, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(un, ut, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(us, ut, rtol=0, atol=1e-12)
-        assert torch_ctrl.last_status == (ot.Status.SOLVED,) * 4
-        x = np.array([np.asarray(ocp.step(r, u)).ravel() for r, u in zip(x, ut)])
-        if k % ocp.N == ocp.N - 1:
-            x = np.array([np.asarray(ocp.reset(r)).ravel() for r in x])
+            np.testing.assert_allclose(prob.control(xt, Vx).numpy(), ref.u_requested[:, k], rtol=0, atol=1e-12)
     # At a phase start the hidden state comes from the state alone: same as a fresh controller at k = 0.
     old, fresh = trained.controller(), trained.controller()
     for k in range(5):
@@ -129,6 +225,7 @@ def test_checkpoint_round_trip_and_errors(trained: FBSDESolver, ocp: ot.OCP, tmp
     assert path.stat().st_size < 100_000
     loaded = ot.make_solver("fbsde", ocp, checkpoint=path)
     assert loaded.options == trained.options and loaded.training_info["command"] == "test"
+    assert loaded.checkpoint_notes == [] and loaded.checkpoint_path == str(path)
     X = ocp.sample_initial_states(3, 5)
     np.testing.assert_array_equal(loaded.controller()(X, 0), trained.controller()(X, 0))
     np.testing.assert_array_equal(loaded.solve(X[0]).u, trained.solve(X[0]).u)
@@ -153,7 +250,7 @@ def test_pretrained_lookup(ocp: ot.OCP) -> None:
     # A shipped default for the paper's problem must exist: a missing match is a failure, never a skip.
     assert any(e["fingerprint"] == ocp.fingerprint() and e["default"] for e in shipped_checkpoints())
     fb = ot.make_solver("fbsde", ocp, pretrained=True)
-    assert fb.trained and fb.options["loss"] == "cost"
+    assert fb.trained and fb.options.loss == "cost"
     with pytest.raises(ot.CheckpointError, match="lipm-box0.075"):
         ot.make_solver("fbsde", lipm.walking_ocp(step_time=0.6), pretrained=True)
 
@@ -173,7 +270,7 @@ def test_float32_and_nonlinear_problem() -> None:
     pend = swing_up_ocp()
     fb = ot.make_solver("fbsde", pend)
     fb.train(seed=0, dtype="float32", **TINY)
-    assert fb.options["dtype"] == "float32"
+    assert fb.options.dtype == "float32"
     sol = fb.solve(pend.initial_state)
     assert np.isfinite(sol.cost)
     traj = ot.simulate(pend, fb.controller(), np.tile(pend.initial_state, (2, 1)), n_phases=1, noise_scale=0.1)
@@ -194,25 +291,20 @@ def test_riccati_start_is_the_lqr_policy() -> None:
     """With the LSTM head silenced, the Riccati-started skip is exactly the LQR feedback (no box here)."""
     ocp = lipm.walking_ocp(cop_limit=float("inf"))
     fb = FBSDESolver(ocp, lr=1e-12, value_fit_iterations=0)
-    assert fb.options["skip_init"] == "auto"
+    assert fb.options.skip_init == "auto"
     fb.train(seed=0, iterations=1, batch_size=8, progress=False)
     with torch.no_grad():
         fb.network.head.weight.zero_()
         fb.network.head.bias.zero_()
-    from solvers.fbsde.export import compiled_policy
+    from solvers.fbsde import export
 
-    policy = fb.numpy_policy()  # fused from the current weights
-    compiled = compiled_policy(fb.numpy_policy())  # None without a C compiler
-    lqr = ot.make_solver("lqr", ocp, mode="shrinking").controller()
-    x = ocp.sample_initial_states(1, 4)[0]
-    for k in range(ocp.N):
-        if k == 0:
-            policy.start(x[None, :])
-        u = policy.step1(x, k).copy()
-        np.testing.assert_allclose(u, lqr(x, k), rtol=1e-9, atol=1e-9)
-        if compiled is not None:  # unbounded controls: the kernel's clip must pass them through
-            np.testing.assert_allclose(compiled.step1(x, k, k == 0), u, rtol=0, atol=1e-12)
-        x = np.asarray(ocp.step(x, u)).ravel()
+    x0 = ocp.sample_initial_states(1, 4)
+    lqr = ot.simulate(ocp, ot.make_solver("lqr", ocp, mode="shrinking").controller(), x0, n_phases=1)
+    fused = ot.simulate(ocp, fb.controller(backend="numpy"), x0, n_phases=1)  # fused from the current weights
+    np.testing.assert_allclose(fused.u_requested, lqr.u_requested, rtol=1e-9, atol=1e-9)
+    if export.compiler() is not None:  # unbounded controls: the kernel's clip must pass them through
+        compiled = ot.simulate(ocp, fb.controller(backend="compiled"), x0, n_phases=1, batched=False)
+        np.testing.assert_allclose(compiled.u_requested, fused.u_requested, rtol=0, atol=1e-12)
     zero = FBSDESolver(ocp, skip_init="zero", lr=1e-12, value_fit_iterations=0)
     zero.train(seed=0, iterations=1, batch_size=8, progress=False)
     assert np.abs(zero.network.skip_A.detach().numpy()).max() < 1e-9
@@ -228,24 +320,34 @@ def test_riccati_start_refused_where_it_does_not_apply() -> None:
     FBSDESolver(swing_up_ocp()).train(seed=0, **TINY)  # "auto" falls back to the zero start
 
 
+class CasadiController(ot.Controller):
+    """The policy's CasADi step as a controller: the LSTM state carried between calls, restarted at phase starts."""
+
+    def __init__(self, ocp: ot.OCP, fun) -> None:
+        self.ocp, self.fun = ocp, fun
+        self.reset()
+
+    def reset(self) -> None:
+        self.s = np.zeros(self.fun.size1_in(1))
+
+    def __call__(self, x, k: int) -> np.ndarray:
+        i = int(k) % self.ocp.N
+        u, s = self.fun(x, self.s, i, float(i == 0))
+        self.s = np.asarray(s).ravel()
+        self.last_status = (ot.Status.SOLVED,)
+        return np.asarray(u).ravel()
+
+
 def test_casadi_function_matches_the_numpy_path(trained: FBSDESolver, ocp: ot.OCP) -> None:
     import casadi as ca
 
     fun = trained.policy_function()
     assert fun.name_in() == ["x", "s", "k", "restart"] and fun.name_out() == ["u", "s_next"]
-    policy = trained.numpy_policy()
-    x = ocp.sample_initial_states(1, 9)[0]
-    s = np.zeros(fun.size1_in(1))
-    for k in range(ocp.N + 5):
-        i = k % ocp.N
-        if i == 0:
-            policy.start(x[None, :])
-        u_np = policy.step1(x, i).copy()
-        u_ca, s = fun(x, s, i, float(i == 0))
-        np.testing.assert_allclose(np.asarray(u_ca).ravel(), u_np, rtol=0, atol=1e-12)
-        x = np.asarray(ocp.step(x, u_np)).ravel()
-        if i == ocp.N - 1:
-            x = np.asarray(ocp.reset(x)).ravel()
+    x0 = ocp.sample_initial_states(1, 9)
+    run = {"n_phases": 2, "noise_scale": 0.1, "seed": 2, "batched": False}
+    via_casadi = ot.simulate(ocp, CasadiController(ocp, fun), x0, **run)
+    via_numpy = ot.simulate(ocp, trained.controller(backend="numpy"), x0, **run)
+    np.testing.assert_allclose(via_casadi.u_requested, via_numpy.u_requested, rtol=0, atol=1e-12)
     # Usable inside a CasADi graph: its Jacobian matches finite differences.
     xs = ca.MX.sym("x", ocp.nx)
     J = ca.Function("J", [xs], [ca.jacobian(fun(xs, np.zeros(fun.size1_in(1)), 3, 1.0)[0], xs)])

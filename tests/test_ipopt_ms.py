@@ -75,8 +75,8 @@ def test_unconstrained_equals_lqr(free_ocp: ot.OCP) -> None:
         assert abs(sol.cost - ref.cost) <= 1e-6 * abs(ref.cost)
         _, cost = free_ocp.plan_cost(x0, sol.u)
         assert abs(sol.cost - cost) <= 1e-9 * abs(cost)
-        assert sol.stats["iterations"] >= 1 and sol.stats["ipopt_status"] == "Solve_Succeeded"
-        assert sol.solve_time > 0 and sol.stats["ipopt_time"] > 0
+        assert sol.stats["iterations"] >= 1 and sol.stats["solver_status"] == "Solve_Succeeded"
+        assert sol.solve_time > 0 and sol.stats["solver_time"] > 0
 
 
 def test_horizon_60_crosses_reset(free_ocp: ot.OCP) -> None:
@@ -164,9 +164,15 @@ def test_pendulum_swing_up() -> None:
 
 def test_not_converged_is_not_success() -> None:
     ocp = pendulum.swing_up_ocp()
-    solver = ot.make_solver("ipopt-ms", ocp, max_iter=2)
+    solver = ot.make_solver("ipopt-ms", ocp, solver_options={"max_iter": 2})
     sol = solver.solve(ocp.initial_state)
     assert sol.status is ot.Status.ITERATION_LIMIT and not sol.success
+    # The answer is the safe plan (zero torque held: inside the +-5 box), priced on the model, not IPOPT's iterate.
+    np.testing.assert_array_equal(sol.u, np.zeros((ocp.N, 1)))
+    X, cost = ocp.plan_cost(ocp.initial_state, sol.u)
+    np.testing.assert_allclose(sol.x, X, rtol=0, atol=0)
+    assert sol.cost == cost and "safe control" in sol.stats["note"]
+    assert sol.stats["solver_status"] == "Maximum_Iterations_Exceeded" and sol.stats["iterations"] == 2
     ctrl = solver.controller()
     u = ctrl(ocp.initial_state, 0)
     assert ctrl.last_status == (ot.Status.SAFE_FALLBACK,)
@@ -187,16 +193,21 @@ def test_status_table() -> None:
 @pytest.mark.parametrize(
     "options, fragment",
     [
-        ({"max_itr": 3}, "max_iter"),
+        ({"max_itr": 3}, r"Did you mean the IPOPT option 'max_iter'\? IPOPT options go in solver_options"),
+        ({"max_iter": 3}, r"IPOPT options go in solver_options=\{\.\.\.\}, e\.g\. solver_options=\{'max_iter': 3\}"),
+        ({"ipopt.tol": 1e-9}, r"IPOPT options go in solver_options"),
         ({"soft_max_iter": 0}, "soft_max_iter"),
         ({"soft_max_iter": 2.5}, "soft_max_iter"),
         ({"no_such_option": 1}, "no option 'no_such_option'"),
-        ({"tol": "tight"}, "'tol'"),
-        ({"tol": -1.0}, "'tol'"),
-        ({"mu_strategy": "fancy"}, "'mu_strategy'"),
+        ({"solver_options": {"tol": "tight"}}, "'tol'"),
+        ({"solver_options": {"tol": -1.0}}, "'tol'"),
+        ({"solver_options": {"mu_strategy": "fancy"}}, "'mu_strategy'"),
+        ({"solver_options": {"max_itr": 3}}, "IPOPT has no option 'max_itr'.*Did you mean 'max_iter'"),
+        ({"solver_options": {"soft_penalty": 1.0}}, "option of ipopt-ms itself"),
         ({"soft_penalty": -1.0}, "soft_penalty"),
         ({"initial_guess": "guess"}, "initial_guess"),
-        ({"ipopt_options": 3}, "dict"),
+        ({"ipopt_options": {"tol": 1e-9}}, "ipopt_options is now solver_options"),
+        ({"solver_options": 3}, "solver_options"),
     ],
 )
 def test_bad_options_are_typed(box_ocp: ot.OCP, options: dict, fragment: str) -> None:
@@ -205,10 +216,21 @@ def test_bad_options_are_typed(box_ocp: ot.OCP, options: dict, fragment: str) ->
 
 
 def test_ipopt_options_accepted(box_ocp: ot.OCP) -> None:
-    solver = ot.make_solver("ipopt-ms", box_ocp, ipopt_options={"tol": 1e-10}, **{"ipopt.max_iter": 50})
+    solver = ot.make_solver("ipopt-ms", box_ocp, solver_options={"tol": 1e-10, "ipopt.max_iter": 50})
     assert solver.ipopt_options_cold["tol"] == 1e-10 and solver.ipopt_options_cold["max_iter"] == 50
     assert solver.ipopt_options_cold["print_level"] == 0
     assert solver.solve(box_ocp.initial_state).status is ot.Status.SOLVED
+
+
+def test_warm_start_is_an_option_not_a_controller_argument(box_ocp: ot.OCP) -> None:
+    solver = ot.make_solver("ipopt-ms", box_ocp, warm_start=False)
+    assert solver.options.warm_start is False
+    with pytest.raises(ot.SolverOptionError, match="warm_start is an option of the solver"):
+        solver.controller(warm_start=True)
+    # With warm starts off, a warm start handed to solve() is not used either.
+    first = solver.solve(box_ocp.initial_state)
+    again = solver.solve(box_ocp.initial_state, warm_start=first.warm_start)
+    assert not again.stats["warm_started"] and first.warm_start is not None
 
 
 def test_wrong_shaped_start(box_ocp: ot.OCP) -> None:
@@ -253,7 +275,8 @@ def test_receding_horizon_warm_start(vmin_ocp: ot.OCP) -> None:
     assert all(s is ot.Status.SOLVED for s in st_warm), st_warm
     assert all(s.stats["dual_warm_started"] for s in sols[1:])
     assert not sols[0].stats["warm_started"]
-    u_cold, st_cold, sols_cold = manual_loop(vmin_ocp, solver.controller(warm_start=False), x0, steps)
+    cold = ot.make_solver("ipopt-ms", vmin_ocp, horizon=60, warm_start=False)
+    u_cold, st_cold, sols_cold = manual_loop(vmin_ocp, cold.controller(), x0, steps)
     assert all(s is ot.Status.SOLVED for s in st_cold)
     assert not any(s.stats["warm_started"] for s in sols_cold)
     # Warm starts change the work, not the answer.
@@ -264,7 +287,7 @@ def test_receding_horizon_warm_start(vmin_ocp: ot.OCP) -> None:
 
 # The second case makes every hard solve stop at IPOPT's iteration limit, as it did on a slower CPU:
 # the soft fallback must run then too.
-@pytest.mark.parametrize("options", [{}, {"max_iter": 5}], ids=["default", "hard-iteration-limit"])
+@pytest.mark.parametrize("options", [{}, {"solver_options": {"max_iter": 5}}], ids=["default", "hard-iteration-limit"])
 def test_receding_horizon_keeps_running_when_infeasible(vmin_ocp: ot.OCP, options: dict) -> None:
     solver = ot.make_solver("ipopt-ms", vmin_ocp, horizon=35, **options)
     us, statuses, sols = manual_loop(vmin_ocp, solver.controller(), start_with_velocity(vmin_ocp, 1.368), 40)
@@ -277,7 +300,7 @@ def test_receding_horizon_keeps_running_when_infeasible(vmin_ocp: ot.OCP, option
 def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> None:
     """A hard solve cut off by max_iter (not by detected infeasibility) still gets the soft plan."""
     x0 = start_with_velocity(vmin_ocp, 1.2)  # well below the 1.368 m/s of the infeasibility test
-    solver = ot.make_solver("ipopt-ms", vmin_ocp, max_iter=3)
+    solver = ot.make_solver("ipopt-ms", vmin_ocp, solver_options={"max_iter": 3})
     assert solver.soft_max_iter >= 500  # the soft solve has its own budget
     # The hard problem is infeasible from x0: the exact-penalty problem leaves a positive violation
     # (it would be zero if the constraints could be met, see test_soft_penalty_is_exact_when_feasible).
@@ -288,7 +311,8 @@ def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> N
     assert sol.stats["hard_status"] == "Maximum_Iterations_Exceeded" and sol.stats["hard_iterations"] == 3
     assert sol.stats["hard_result"] == ot.Status.ITERATION_LIMIT.value
     assert sol.status is ot.Status.SOFT_FALLBACK and sol.success
-    assert sol.stats["soft_status"] == "Solve_Succeeded"
+    assert sol.stats["soft_status"] == sol.stats["solver_status"] == "Solve_Succeeded"
+    assert sol.stats["iterations"] == 3 + sol.stats["soft_iterations"]
     assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and np.isfinite(sol.cost)
     assert (np.abs(sol.u) <= 0.075 + 1e-8).all()
     # It is the soft problem's optimum (reached from another start than solve_soft's), and its own violation.

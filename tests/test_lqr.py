@@ -266,3 +266,20 @@ def test_shrinking_controller_has_gains_only_after_a_divergence():
         K, k, _ = solver.backward_pass(first + 7, ocp.N - first - 7)  # the remaining-phase problem itself
         np.testing.assert_allclose(ctrl(x, first + 7), K[0] @ x + k[0], rtol=1e-12)
         assert ctrl.last_status == (ot.Status.SOLVED,)
+
+
+def test_options_prepare_and_stats() -> None:
+    ocp = lipm.walking_ocp(v_min=1.0)
+    with pytest.raises(ot.SolverOptionError, match="does not use option 'warm_start': the LQR plan"):
+        ot.make_solver("lqr", ocp, warm_start=False)
+    with pytest.raises(ot.SolverOptionError, match="does not use option 'solver_options'"):
+        ot.make_solver("lqr", ocp, solver_options={"tol": 1e-9})
+    solver = ot.make_solver("lqr", ocp, horizon=60)
+    spent = solver.prepare()
+    assert isinstance(spent, float) and spent > 0
+    sol = solver.solve(ocp.initial_state)
+    assert sol.stats["iterations"] == 0 and sol.stats["solver_status"] == ""
+    assert 0 < sol.stats["solver_time"] <= sol.solve_time
+    # lqr ignores the velocity constraint; the violation reported is the plan's own (v >= 1 on x_1..x_H).
+    assert sol.stats["violation"] == pytest.approx(max(0.0, float((1.0 - sol.x[1:, 2:]).max())), abs=1e-12)
+    assert sol.stats["violation"] > 0.01

@@ -236,15 +236,49 @@ def test_controller_batch_and_invalid_rows(box_ocp: ot.OCP) -> None:
         ctrl(np.zeros(3), 0)
 
 
-def test_prepare_sets_up_every_offset(box_ocp: ot.OCP) -> None:
+def test_prepare_sets_up_every_offset(box_ocp: ot.OCP, vmin_ocp: ot.OCP) -> None:
     mpc = ot.make_solver("osqp-mpc", box_ocp, horizon=60, qp_solver="daqp")
-    assert mpc.prepare() > 0
-    assert sorted(mpc._offsets) == list(range(box_ocp.N))
+    spent = mpc.prepare()
+    assert isinstance(spent, float) and spent > 0
+    assert mpc.build_count == box_ocp.N  # one QP per phase offset (no path constraints: no soft QP)
     # A control call only updates vectors: the prepared matrices are the ones used afterwards.
-    P = mpc._offsets[5].qp.P
+    P = mpc.qp(5).P
     ctrl = mpc.controller()
     ctrl(box_ocp.initial_state, 5)
-    assert mpc._offsets[5].qp.P is P
+    assert mpc.qp(5).P is P and mpc.build_count == box_ocp.N
+    # With path constraints the soft QPs are set up too: a closed loop that needs them compiles nothing.
+    soft = ot.make_solver("osqp-mpc", vmin_ocp, horizon=35)
+    soft.prepare()
+    assert soft.build_count == 2 * vmin_ocp.N
+    ctrl = soft.controller()
+    ctrl(start(vmin_ocp, 1.368), 0)
+    assert ctrl.last_status == (ot.Status.SOFT_FALLBACK,) and soft.build_count == 2 * vmin_ocp.N
+
+
+def test_plan_controls_is_the_plan_without_its_states(vmin_ocp: ot.OCP) -> None:
+    mpc = ot.make_solver("osqp-mpc", vmin_ocp, horizon=60, qp_solver="daqp")
+    for x0, k in ((on_orbit(vmin_ocp, 12, 0.05), 12), (start(vmin_ocp, 1.368), 0)):
+        U, status, stats = mpc.plan_controls(x0, k + 2 * vmin_ocp.N)  # a global sample index is fine
+        sol = mpc.solve(x0, k)
+        assert U.shape == (60, 2) and status is sol.status
+        np.testing.assert_allclose(U, sol.u, atol=1e-12)
+        assert stats["violation"] == pytest.approx(sol.stats["violation"], abs=1e-12)
+    assert sol.status is ot.Status.SOFT_FALLBACK
+    # The shared stats keys, and the soft re-solve's own beside them.
+    assert sol.stats["iterations"] == sol.stats["hard_iterations"] + sol.stats["soft_iterations"]
+    assert sol.stats["solver_status"] == sol.stats["soft_qp_status"] and sol.stats["solver_time"] > 0
+
+
+def test_a_failed_solve_is_the_safe_plan(box_ocp: ot.OCP) -> None:
+    starved = ot.make_solver("osqp-mpc", box_ocp, max_iter=1, eps=1e-12)
+    x0 = start(box_ocp, 1.4)
+    sol = starved.solve(x0)
+    assert sol.status is ot.Status.ITERATION_LIMIT and sol.warm_start is None
+    np.testing.assert_array_equal(sol.u, np.zeros((box_ocp.N, 2)))  # zero is inside the CoP box
+    X, cost = box_ocp.plan_cost(x0, sol.u)
+    np.testing.assert_array_equal(sol.x, X)
+    assert sol.cost == cost and "safe control" in sol.stats["note"]
+    assert sol.stats["solver_status"] == "maximum iterations reached" and sol.stats["iterations"] == 1
 
 
 def test_noisy_closed_loop_with_state_constraint_never_needs_the_safe_fallback():

@@ -16,18 +16,25 @@ def step_np(ocp: ot.OCP, x: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ the LIPM against theory
 def test_nominal_orbit_closed_form():
+    """The orbit from its defining numbers: g = 9.81, z = 1 m, step L = 0.8 m, step time T = 0.7 s, dt = 0.02 s."""
     orbit = lipm.nominal_orbit()
-    w = np.sqrt(9.81)
-    v0 = 0.4 * w / np.tanh(w * 0.7 / 2)
+    g, z, L, T, dt = 9.81, 1.0, 0.8, 0.7, 0.02
+    w = np.sqrt(g / z)
+    # Zero CoP from c(0) = -L/2 to c(T) = L/2: c(t) = -L/2 cosh(w t) + v0/w sinh(w t) ends at L/2 iff
+    # v0 = (L w / 2) coth(w T / 2) (the reference of docs/design.md, "The paper's problem").
+    v0 = (L * w / 2) / np.tanh(w * T / 2)
     assert orbit.v0 == pytest.approx([v0, v0], rel=1e-14)
-    assert v0 == pytest.approx(1.5677, abs=1e-4)  # DESIGN.md section 3
-    np.testing.assert_allclose(orbit.start, [-0.4, -0.4, v0, v0], atol=1e-15)
-    np.testing.assert_allclose(orbit.end, [0.4, 0.4, v0, v0], atol=1e-12)
-    # The orbit dips below 1 m/s mid-step, so v_min = 1 binds: its minimum is sqrt(v0^2 - w^2 c0^2)
-    # (energy conservation), and on the 0.02 s grid it is about 0.944 m/s (DESIGN.md section 3).
-    fine = orbit.state(np.linspace(0, 0.7, 7001))
-    assert fine[:, 2].min() == pytest.approx(np.sqrt(v0**2 - w**2 * 0.16), abs=1e-7)
-    assert orbit.states[:, 2].min() == pytest.approx(0.943, abs=2e-3)
+    np.testing.assert_allclose(orbit.start, [-L / 2, -L / 2, v0, v0], atol=1e-15)
+    np.testing.assert_allclose(orbit.end, [L / 2, L / 2, v0, v0], atol=1e-12)
+    # Energy conservation, v^2 - w^2 c^2 = v0^2 - w^2 (L/2)^2, puts the minimum velocity at c = 0 (mid-step):
+    # v_min = sqrt(v0^2 - w^2 c0^2) with c0 = L/2, and v(t) = v_min cosh(w (t - T/2)) around it.
+    v_min = np.sqrt(v0**2 - w**2 * (L / 2) ** 2)
+    fine = orbit.state(np.linspace(0, T, 7001))
+    assert fine[:, 2].min() == pytest.approx(v_min, abs=1e-7)
+    assert v_min < 1.0  # the orbit dips below 1 m/s mid-step, so v_min = 1 binds
+    # The grid's nearest sample is at most dt/2 from mid-step: its minimum lies in [v_min, v_min cosh(w dt / 2)].
+    grid_min = orbit.states[:, 2].min()
+    assert v_min <= grid_min <= v_min * np.cosh(w * dt / 2) + 1e-12
     # It solves c'' = w^2 c (zero CoP): check by finite differences.
     t = np.linspace(0.1, 0.6, 11)
     h = 1e-4

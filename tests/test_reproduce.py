@@ -7,8 +7,10 @@ core's command only through the ``ocp_toolbox.reproductions`` entry point.
 from __future__ import annotations
 
 import json
+import re
 from importlib.metadata import entry_points
 
+import numpy as np
 import pytest
 
 import ocp_toolbox as ot
@@ -34,13 +36,74 @@ def test_reproduce_writes_every_figure_and_the_summary(tmp_path):
     ):
         assert name in files  # fmt: skip
     assert json.loads((out / "numbers.json").read_text()) == json.loads(json.dumps(numbers))
-    # The exact one-step optimum recomputed here is DESIGN.md's (box +-0.075: end std 0.102, mean 1.542).
+    # The exact one-step optimum beside Fig. 2 (box +-0.075) against an independent condensed QP.
     fig2 = numbers["fig2_box0.075"]
-    assert fig2["optimum_end_std"] == pytest.approx(0.102, abs=0.001)
-    assert fig2["optimum_end_mean"] == pytest.approx(1.542, abs=0.001)
+    end_v, cost = one_step_optimum(box=0.075)
+    assert fig2["optimum_end_std"] == pytest.approx(np.std(end_v), abs=1e-5)
+    assert fig2["optimum_end_mean"] == pytest.approx(np.mean(end_v), abs=1e-5)
+    assert fig2["optimum_cost_mean"] == pytest.approx(np.mean(cost), rel=1e-6)
     summary = (out / "summary.md").read_text()
-    assert summary.count("| Fig. 2") == 4 and summary.count("| Fig. 5") == 4 and "6.67x" in summary
+    assert summary.count("| Fig. 2") == 4 and summary.count("| Fig. 5") == 4
+    # Each Fig. 6 row reports the times of numbers.json and their measured ratio.
+    fig6 = numbers["fig6"]
+    policy = fig6["fbsde (policy)"]
+    rows = re.findall(r"\| Fig\. 6: policy vs (.+?), 420 control computations \|[^|]*\| (.+?) \|", summary)
+    assert {key for key, _ in rows} == set(fig6) - {"fbsde (policy)"} and rows
+    for key, measured in rows:
+        other = fig6[key]
+        found = re.match(r"mean ([\d.]+) us vs ([\d.]+) us: ([\d.]+)x faster \(median ratio ([\d.]+)x\)", measured)
+        assert found, measured
+        mean_other, mean_policy, ratio, median_ratio = map(float, found.groups())
+        assert mean_other == pytest.approx(other["mean"] * 1e6, abs=0.051)
+        assert mean_policy == pytest.approx(policy["mean"] * 1e6, abs=0.051)
+        assert ratio == pytest.approx(other["mean"] / policy["mean"], abs=0.051)
+        assert median_ratio == pytest.approx(other["median"] / policy["median"], abs=0.051)
     assert "could not be made" not in summary and "failed" not in summary
+
+
+def one_step_optimum(box: float, n: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """End velocities (x axis) and costs of the exact one-step optimum from Fig. 2's starts, by a condensed QP.
+
+    Built here from the LIPM's physics, not from the toolbox: per axis the state is ``(c, v)``
+    with ``c'' = w^2 (c - p)``, Euler-discretised over 35 samples of 0.02 s; the cost is
+    ``sum_k dt (|x_k - r_k|^2 + 100 p_k^2) + 100 |x_N - r_N|^2`` with ``r`` the nominal orbit, and
+    the CoP ``p`` is boxed at ``+-box``. The two axes are independent (and identical here).
+    Fig. 2's starts: the nominal start with both velocities spread evenly over ``v0 +- 0.3``.
+    """
+    import qpsolvers
+    import scipy.sparse as sp
+
+    from problems import lipm
+
+    g, dt, N = 9.81, 0.02, 35
+    orbit = lipm.nominal_orbit()
+    A = np.array([[1.0, dt], [dt * g, 1.0]])
+    B = np.array([[0.0], [-dt * g]])
+    # x_k = Phi_k x0 + Gam_k U
+    Phi, Gam = [np.eye(2)], [np.zeros((2, N))]
+    for k in range(N):
+        G = A @ Gam[-1]
+        G[:, k] += B[:, 0]
+        Phi.append(A @ Phi[-1])
+        Gam.append(G)
+    weights = [dt] * N + [100.0]  # state-error weight of x_0..x_{N-1} (times dt) and of x_N
+    end_v, cost = np.zeros(n), np.zeros(n)
+    starts = orbit.v0[0] + 0.3 * np.linspace(-1.0, 1.0, n)
+    for i, v in enumerate(starts):
+        x0 = np.array([orbit.c0[0], v])
+        P, q, const = 2 * dt * 100.0 * np.eye(N), np.zeros(N), 0.0
+        for k, wk in enumerate(weights):
+            d = Phi[k] @ x0 - orbit.states[k, [0, 2]]
+            P += 2 * wk * Gam[k].T @ Gam[k]
+            q += 2 * wk * Gam[k].T @ d
+            const += wk * d @ d
+        U = qpsolvers.solve_qp(
+            sp.csc_matrix(P), q, lb=np.full(N, -box), ub=np.full(N, box), solver="clarabel", tol_gap_abs=1e-12
+        )
+        assert U is not None
+        end_v[i] = (Phi[N] @ x0 + Gam[N] @ U)[1]
+        cost[i] = 2 * (0.5 * U @ P @ U + q @ U + const)  # both axes
+    return end_v, cost
 
 
 def test_the_reproduction_is_found_through_its_entry_point():

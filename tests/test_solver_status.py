@@ -78,6 +78,32 @@ def test_failures_are_left_as_they_are() -> None:
     assert sol.status is ot.Status.ITERATION_LIMIT and "reported_status" not in sol.stats
 
 
+def test_a_failure_with_a_non_finite_plan_gets_the_safe_plan() -> None:
+    ocp = tiny_ocp()
+    x0 = np.array([0.0, 1.0])
+    for poison in ("cost", "u", "x"):
+        sol = Liar(ocp, poison, ot.Status.ITERATION_LIMIT).solve(x0)
+        assert sol.status is ot.Status.ITERATION_LIMIT and sol.warm_start is None
+        U = np.zeros((ocp.N, 1))  # zero lies in the box [-1, 2]
+        X, cost = ocp.plan_cost(x0, U)
+        np.testing.assert_array_equal(sol.u, U)
+        np.testing.assert_array_equal(sol.x, X)
+        assert sol.cost == cost and "safe control" in sol.stats["note"]
+        assert sol.stats["iterations"] == 0 and sol.stats["solver_status"] == ""
+
+
+def test_plan_is_solve_for_one_state() -> None:
+    ocp = tiny_ocp()
+    solver = Liar(ocp, "cost")
+    x0 = np.array([1.0, 0.5])
+    sol, ref = solver.plan(x0, start_sample=ocp.N + 2), solver.solve(x0, start_sample=2)
+    assert sol.start_sample == ref.start_sample == 2  # a global sample index is fine
+    np.testing.assert_array_equal(sol.u, ref.u)
+    assert solver.plan(np.array([0.0, 1.0])).status is ot.Status.NUMERICAL_ERROR  # checked as solve() checks
+    with pytest.raises(ot.InvalidInputError):
+        solver.plan(np.zeros((2, 2)))  # a batch goes to solve()
+
+
 def test_check_finite_returns_the_same_object() -> None:
     ocp = tiny_ocp()
     X, cost = ocp.plan_cost(np.zeros(2), np.zeros((ocp.N, 1)))

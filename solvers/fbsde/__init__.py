@@ -47,6 +47,27 @@ for code generation) compiled to C once and called through ``ctypes``
 for batches, a fused torch evaluation (float64, or float32 with ``batch_dtype``). Every path
 gives the numbers of the network as trained to float64 rounding (float32: about 1e-6).
 
+Files, one job each (the dependencies go one way: the solver makes policies and
+controllers; a controller needs only its policy):
+
+``options.py``
+    :class:`FBSDEOptions`, every option typed and documented.
+``solver.py``
+    :class:`FBSDESolver`: options, checkpoint loading and saving, training, plans.
+``training.py``
+    One training run (network start, policy phase, value fit); ``learner.py`` the
+    algorithms it runs (rollouts, losses, calibration, the value fit); ``model.py`` the OCP
+    in torch; ``network.py`` the network.
+``policy.py``
+    :class:`TrainedPolicy`: the weights as a policy, with its evaluation paths
+    (``fused.py``: numpy and torch; ``export.py``: CasADi and C).
+``controller.py``
+    :class:`FBSDEController`: stateful feedback over a :class:`TrainedPolicy`.
+``checkpoint.py`` / ``pretrained.py``
+    The checkpoint file format / the shipped checkpoints and their lookup.
+``cli.py``
+    ``ocp-toolbox train fbsde`` (``python -m solvers.fbsde``).
+
 >>> import ocp_toolbox as ot
 >>> from problems import lipm
 >>> fb = ot.make_solver("fbsde", lipm.walking_ocp(), pretrained=True)
@@ -55,16 +76,22 @@ gives the numbers of the network as trained to float64 rounding (float32: about 
 
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .cli import SCENARIOS, train_cli
-from .controller import FBSDEController, NumpyPolicy
+from .controller import FBSDEController
+from .fused import NumpyPolicy
 from .model import TorchProblem, check_fbsde_problem
 from .network import FBSDENetwork
-from .solver import CHECKPOINT_DIR, DEFAULT_OPTIONS, FBSDESolver, find_pretrained, shipped_checkpoints
+from .options import DEFAULT_OPTIONS, FBSDEOptions
+from .policy import TrainedPolicy
+from .pretrained import CHECKPOINT_DIR, find_pretrained, shipped_checkpoints
+from .solver import FBSDESolver
 
 __all__ = [
     "FBSDESolver",
+    "FBSDEOptions",
     "FBSDEController",
     "FBSDENetwork",
     "NumpyPolicy",
+    "TrainedPolicy",
     "TorchProblem",
     "DEFAULT_OPTIONS",
     "CHECKPOINT_DIR",

@@ -34,6 +34,8 @@ from ocp_toolbox.problem import OCP
 from ocp_toolbox.registry import available_problems, problem_factory
 from ocp_toolbox.registry import make_problem as _make_problem
 
+from .pretrained import CHECKPOINT_DIR
+
 __all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem"]
 
 _SOLVER = "fbsde"  # this backend's registry name: the scenarios it trains are those registered for it
@@ -168,7 +170,7 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
     prog : str
         Program name shown in help and recorded in the checkpoint's command.
     """
-    from .solver import CHECKPOINT_DIR, FBSDESolver
+    from .solver import FBSDESolver  # here: the package imports this module before the solver
 
     args_list = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(prog).parse_args(args_list)
@@ -224,7 +226,7 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
                     "fingerprint": ocp.fingerprint(),
                     "command": command,
                     "seed": args.seed,
-                    "loss": solver.options["loss"],
+                    "loss": solver.options.loss,
                     "default": table[args.scenario].default if args.scenario else True,
                     "iterations": info["iterations"],
                     "wall_time_s": round(info["wall_time_s"], 1),

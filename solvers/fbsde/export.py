@@ -1,7 +1,7 @@
 """The trained policy as a CasADi ``Function``, and a compiled C step for fast single-state calls.
 
 :func:`policy_function` writes one step of the fused policy (the arithmetic of
-:class:`~solvers.fbsde.controller.NumpyPolicy`) as a CasADi MX graph::
+:class:`~solvers.fbsde.fused.NumpyPolicy`) as a CasADi MX graph::
 
     u, s_next = fbsde_policy(x, s, k, restart)
 
@@ -296,7 +296,7 @@ class CompiledPolicy:
 
 
 def compiled_policy(policy: Any) -> CompiledPolicy | None:
-    """Compile ``policy`` (a :class:`~solvers.fbsde.controller.NumpyPolicy`) for single states.
+    """Compile ``policy`` (a :class:`~solvers.fbsde.fused.NumpyPolicy`) for single states.
 
     Returns ``None`` without a C compiler, or where the control map depends on the state
     (the kernel folds a constant ``-1/2 R^{-1} G^T`` into its head).

@@ -24,7 +24,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -34,6 +34,9 @@ from ocp_toolbox.progress import ProgressOption, progress_bar
 
 from .model import TorchProblem
 from .network import FBSDENetwork
+
+if TYPE_CHECKING:  # pragma: no cover - only for the annotations
+    from .options import FBSDEOptions
 
 __all__ = ["Rollout", "rollout", "train_network", "calibrate", "fit_value", "riccati_skip"]
 
@@ -209,7 +212,7 @@ def train_network(
     net: FBSDENetwork,
     ocp: OCP,
     prob: TorchProblem,
-    opts: dict[str, Any],
+    opts: FBSDEOptions,
     *,
     iterations: int,
     batch_size: int,
@@ -219,27 +222,27 @@ def train_network(
 ) -> dict[str, list[float]]:
     """Train ``net`` in place; returns the history (one entry per logged iteration).
 
-    ``opts`` holds the solver options (loss, weights, learning rate, penalty schedule, ...).
+    ``opts`` holds the options (loss, weights, learning rate, penalty schedule, ...).
     ``progress`` as in :func:`ocp_toolbox.progress.progress_bar` (default: a bar only on a terminal).
     """
     rng = np.random.default_rng(seed)
     gen = torch.Generator(device=prob.device).manual_seed(int(seed))
-    noise_level = float(opts["train_noise"])
-    loss_kind = opts["loss"]
-    lam1 = opts["periodicity_weight"]
+    noise_level = float(opts.train_noise)
+    loss_kind = opts.loss
+    lam1 = opts.periodicity_weight
     if lam1 is None:
         lam1 = 1.0 if loss_kind == "paper" else 0.0
-    lam2 = float(opts["weight_decay"])
-    vw = float(opts["value_weight"])
-    margin = float(opts["constraint_margin"])
-    penalty = float(opts["penalty_weight"]) if prob.has_path else 0.0
-    spread = float(opts["spread_scale"])
+    lam2 = float(opts.weight_decay)
+    vw = float(opts.value_weight)
+    margin = float(opts.constraint_margin)
+    penalty = float(opts.penalty_weight) if prob.has_path else 0.0
+    spread = float(opts.spread_scale)
     base = np.asarray(ocp.initial_state, dtype=float)
-    n_near = int(round(float(opts["near_fraction"]) * batch_size))
-    near_scale = float(opts["near_scale"])
+    n_near = int(round(float(opts.near_fraction) * batch_size))
+    near_scale = float(opts.near_scale)
 
     params = list(net.parameters())
-    optim = torch.optim.Adam(params, lr=float(opts["lr"]))
+    optim = torch.optim.Adam(params, lr=float(opts.lr))
     history: dict[str, list[float]] = {
         k: []
         for k in (
@@ -256,14 +259,14 @@ def train_network(
     }
     bar = progress_bar(total=iterations, desc=f"fbsde[{loss_kind}]", unit="it", leave=False, progress=progress)
     t0 = time.perf_counter()
-    log_every = max(1, int(opts["log_every"]))
+    log_every = max(1, int(opts.log_every))
     viol_acc: list[float] = []
     N = prob.N
     try:
         for it in range(iterations):
-            factor = _lr_factor(it, iterations, opts["lr_schedule"], float(opts["lr_min_factor"]))
+            factor = _lr_factor(it, iterations, opts.lr_schedule, float(opts.lr_min_factor))
             for group in optim.param_groups:
-                group["lr"] = float(opts["lr"]) * factor
+                group["lr"] = float(opts.lr) * factor
             starts = ocp.sample_initial_states(batch_size, rng)
             if spread != 1.0:
                 starts = base + spread * (starts - base)
@@ -272,7 +275,7 @@ def train_network(
             x0 = prob.tensor(starts)
             dW = torch.randn(batch_size, N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device)
             dW = dW * math.sqrt(prob.dt)
-            r = rollout(net, prob, x0, dW, noise_level, penalty, margin, opts["value_grad"] == "value")
+            r = rollout(net, prob, x0, dW, noise_level, penalty, margin, opts.value_grad == "value")
             mismatch = ((r.yN - r.terminal) ** 2).mean()
             period = ((prob.reset(r.x[:, -1]) - x0) ** 2).sum(-1).mean()
             if loss_kind == "paper":
@@ -283,15 +286,15 @@ def train_network(
                 loss = loss + lam2 * sum((p**2).sum() for p in params)
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            if opts["grad_clip"]:
-                torch.nn.utils.clip_grad_norm_(params, float(opts["grad_clip"]))
+            if opts.grad_clip:
+                torch.nn.utils.clip_grad_norm_(params, float(opts.grad_clip))
             optim.step()
 
             worst = float(r.worst_violation.detach().mean()) if prob.has_path else 0.0
             viol_acc.append(worst)
-            if prob.has_path and opts["penalty_adapt"] and (it + 1) % int(opts["penalty_every"]) == 0:
-                if float(np.mean(viol_acc)) > float(opts["penalty_tol"]):
-                    penalty = min(penalty * float(opts["penalty_growth"]), float(opts["penalty_max"]))
+            if prob.has_path and opts.penalty_adapt and (it + 1) % int(opts.penalty_every) == 0:
+                if float(np.mean(viol_acc)) > float(opts.penalty_tol):
+                    penalty = min(penalty * float(opts.penalty_growth), float(opts.penalty_max))
                 viol_acc = []
             if it % log_every == 0 or it == iterations - 1:
                 row = {
@@ -302,7 +305,7 @@ def train_network(
                     "periodicity": float(period.detach()),
                     "violation": worst,
                     "penalty_weight": penalty,
-                    "lr": float(opts["lr"]) * factor,
+                    "lr": float(opts.lr) * factor,
                     "time": time.perf_counter() - t0,
                 }
                 for key, value in row.items():
@@ -335,9 +338,11 @@ def fit_value(
     net: FBSDENetwork,
     ocp: OCP,
     prob: TorchProblem,
-    opts: dict[str, Any],
+    opts: FBSDEOptions,
     *,
     seed: int,
+    penalty_weight: float = 0.0,
+    least_squares: bool = True,
 ) -> dict[str, float]:
     """Final value fit: freeze the policy and regress ``V(x0)`` on the value-process target.
 
@@ -349,6 +354,19 @@ def fit_value(
     layer and quadratic skip restarted at zero, and the value network trained by Adam (``value_fit_lr``,
     cosine decay, minibatches of ``batch_size``) for ``value_fit_iterations`` steps.
 
+    Parameters
+    ----------
+    net, ocp, prob
+        The network (changed in place), the problem and its torch view.
+    opts : FBSDEOptions
+        Sampling and value-fit options.
+    seed : int
+        Seeds the starts, the noise and the minibatches.
+    penalty_weight : float
+        The path-constraint penalty weight the policy phase ended with (the targets include it).
+    least_squares : bool
+        Finish the value network's last layer and quadratic skip by least squares.
+
     Returns
     -------
     dict
@@ -358,13 +376,13 @@ def fit_value(
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed + 7919)
     gen = torch.Generator(device=prob.device).manual_seed(int(seed) + 7919)
-    n = int(opts["value_fit_samples"])
+    n = int(opts.value_fit_samples)
     chunk = 2048
-    noise_level = float(opts["train_noise"])
-    spread = float(opts["spread_scale"])
+    noise_level = float(opts.train_noise)
+    spread = float(opts.spread_scale)
     base = np.asarray(ocp.initial_state, dtype=float)
-    margin = float(opts["constraint_margin"])
-    penalty = float(opts.get("_final_penalty", 0.0)) if prob.has_path else 0.0
+    margin = float(opts.constraint_margin)
+    penalty = float(penalty_weight) if prob.has_path else 0.0
     xs, ts = [], []
     with torch.no_grad():
         done = 0
@@ -392,20 +410,20 @@ def fit_value(
         net.value3.bias.zero_()
         net.value_quad.zero_()
         net.value_lin.zero_()
-    iters = int(opts["value_fit_iterations"])
-    lr = float(opts["value_fit_lr"])
+    iters = int(opts.value_fit_iterations)
+    lr = float(opts.value_fit_lr)
     optim = torch.optim.Adam(params, lr=lr)
-    mb = min(int(opts["batch_size"]) * 4, X.shape[0])
+    mb = min(int(opts.batch_size) * 4, X.shape[0])
     for it in range(iters):
         for group in optim.param_groups:
-            group["lr"] = lr * _lr_factor(it, iters, "cosine", float(opts["lr_min_factor"]))
+            group["lr"] = lr * _lr_factor(it, iters, "cosine", float(opts.lr_min_factor))
         idx = torch.randint(0, X.shape[0], (mb,), generator=gen, device=prob.device)
         loss = ((net.value(X[idx]) - T[idx]) ** 2).mean()
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()
     with torch.no_grad():
-        if opts.get("_lstsq", True):
+        if least_squares:
             # V is linear in its last layer and its quadratic skip: finish with their least-squares fit.
             z = net.normalise(X)
             a = torch.tanh(net.value2(torch.tanh(net.value1(z))))

@@ -21,7 +21,7 @@ from ocp_toolbox.lq import quadratic_cost_data
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.torch_bridge import to_torch
 
-__all__ = ["TorchProblem", "check_fbsde_problem", "control_map", "TORCH_DTYPES"]
+__all__ = ["TorchProblem", "check_fbsde_problem", "control_map", "constant_control_matrix", "TORCH_DTYPES"]
 
 #: The float types the backend trains and evaluates in, by option name.
 TORCH_DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -43,6 +43,13 @@ def control_map(ocp: OCP) -> tuple[ca.Function, bool]:
     M = -0.5 * ca.mtimes(ca.DM(Rinv), Gx.T)
     fun = ca.Function("control_map", [ocp.x], [M], ["x"], ["M"])
     return fun, not bool(ca.depends_on(M, ocp.x))
+
+
+def constant_control_matrix(ocp: OCP, fun: ca.Function, constant: bool) -> np.ndarray | None:
+    """``M = -1/2 R^{-1} G^T`` ``(nu, nx)`` of :func:`control_map` where it is constant, else ``None``."""
+    if not constant:
+        return None
+    return np.array(fun(np.zeros(ocp.nx)), dtype=float).reshape(ocp.nu, ocp.nx)
 
 
 def check_fbsde_problem(ocp: OCP) -> None:

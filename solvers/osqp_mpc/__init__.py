@@ -7,16 +7,20 @@ path constraints are inequality rows, the reference enters the linear term.
 
 Hot path. Everything but three vectors depends only on where the phase boundaries fall in
 the horizon, i.e. on the phase offset ``k % N``. So one QP solver is set up per offset
-(lazily, or all at once with :meth:`CondensedMPC.prepare`) and a control call only
-evaluates ``q = F x0 + q0`` and the row bounds into preallocated buffers, hands them to
-the set-up solver and warm starts it: no matrix is rebuilt and nothing is refactorized.
+(lazily on first use, or all at once, with the soft QPs, by :meth:`CondensedMPC.prepare`;
+each set-up is logged at INFO on the ``ocp_toolbox.solvers.osqp_mpc`` logger with its time)
+and a control call only evaluates ``q = F x0 + q0`` and the row bounds into preallocated
+buffers, hands them to the set-up solver and warm starts it: no matrix is rebuilt and
+nothing is refactorized. The controller calls :meth:`CondensedMPC.plan_controls`, the plan's
+controls without its states and cost.
 
 Infeasibility. When the hard QP has no solution (e.g. a velocity constraint that cannot
 be met from the measured state), the same solver re-solves a soft QP in which every row
 gets a slack ``s >= 0`` priced by the exact L1 penalty ``soft_penalty * sum(s)`` (plus a
 small ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
 answer is flagged ``Status.SOFT_FALLBACK`` and the violation reported in
-``Solution.stats``. The control box is never softened: every returned plan lies in it.
+``Solution.stats``. The control box is never softened: every returned plan lies in it. When no QP gives a
+usable answer, the solution is the safe plan (see :func:`ocp_toolbox.solver.safe_solution`).
 
 Parameters at run time. :meth:`CondensedMPC.set_parameter_values` re-condenses the
 prepared offsets with the new table and keeps their set-up QP solvers: the reference enters
@@ -27,36 +31,97 @@ offsets are set up again.) A time-invariant OCP has one offset.
 
 from __future__ import annotations
 
+import logging
+import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.options import SolverOptions, doc
 from ocp_toolbox.problem import OCP
-from ocp_toolbox.solver import RowwiseController, Solution, Solver, check_options, safe_control
+from ocp_toolbox.solver import RowwiseController, Solution, Solver, safe_control, safe_solution
 from ocp_toolbox.status import Status
 
-from .backends import QPBackend, QPResult, make_backend, qp_solver_names
+from .backends import QPBackend, QPResult, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP, condense
 
-__all__ = ["CondensedMPC", "CondensedMPCController", "CondensedQP", "condense", "linear_quadratic_data"]
+__all__ = [
+    "CondensedMPC",
+    "CondensedMPCController",
+    "OSQPMPCOptions",
+    "CondensedQP",
+    "condense",
+    "linear_quadratic_data",
+]
 
-_OPTIONS: dict[str, Any] = {
-    "qp_solver": "osqp",
-    "interface": "direct",
-    "eps": 1e-7,
-    "max_iter": 10000,
-    "warm_start": True,
-    "soft_penalty": 1e3,
-    "soft_quadratic": 1.0,
-    "soft_qp_solver": "auto",
-    "box_tolerance": 1e-6,
-    "row_tolerance": 1e-4,
-    "solver_options": None,
-}
+logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
+
+
+@dataclass(frozen=True)
+class OSQPMPCOptions(SolverOptions):
+    """Options of ``osqp-mpc`` (see :class:`CondensedMPC`)."""
+
+    warm_start: bool = doc(
+        True,
+        "Warm start. The direct adapters (OSQP, DAQP, ProxQP) start from their own last solution of the same "
+        "phase offset; qpsolvers backends that take a guess get the previous plan shifted by one step as "
+        "initvals. False turns OSQP's warm starting off and passes no guess.",
+    )
+    solver_options: Mapping[str, Any] | None = doc(
+        None, "Settings of the QP solver (qp_solver), passed to it as they are (e.g. {'rho': 0.1} for OSQP)."
+    )
+    qp_solver: str = doc(
+        "osqp",
+        "QP solver: 'osqp', 'daqp', 'proxqp' (through their own APIs, set up once per phase offset and warm "
+        "started), or any other solver qpsolvers offers here (set up at each call); see qp_solver_names().",
+    )
+    interface: Literal["direct", "qpsolvers"] = doc(
+        "direct", "'qpsolvers' routes even osqp/daqp/proxqp through qpsolvers (same formulation)."
+    )
+    eps: float = doc(1e-7, "Tolerance of iterative QP solvers (OSQP, ProxQP, PIQP, Clarabel, SCS).")
+    max_iter: int = doc(10000, "Iteration limit of the QP solver.")
+    soft_penalty: float = doc(
+        1e3,
+        "Weight of the exact L1 penalty on row violations in the soft re-solve, per unit of h; it must exceed "
+        "the largest constraint multiplier for the soft QP to return the hard optimum whenever that exists.",
+    )
+    soft_quadratic: float = doc(1.0, "Small quadratic weight on the slacks (keeps dense solvers' Hessian definite).")
+    soft_qp_solver: str = doc(
+        "auto",
+        "QP solver of the soft re-solve; 'auto': DAQP when qp_solver is OSQP and DAQP is installed (OSQP's ADMM "
+        "often hits its iteration limit on the nearly-LP exact-penalty QP), else qp_solver.",
+    )
+    box_tolerance: float = doc(
+        1e-6, "A QP answer further than this outside the control box is a failed solve; closer ones are clipped."
+    )
+    row_tolerance: float = doc(
+        1e-4, "A hard answer violating a row by more than this is treated as failed (re-solved softly)."
+    )
+
+    def validate(self, who: str) -> None:
+        """Solver names installed here; positive finite tolerances and penalties; a positive iteration limit."""
+        names = qp_solver_names()
+        if self.qp_solver not in names:
+            raise SolverOptionError(
+                f"{who}: qp_solver {self.qp_solver!r} is not available here; choose one of {', '.join(names)} "
+                "(install more with pip install 'ocp-toolbox[qp]')."
+            )
+        if self.soft_qp_solver != "auto" and self.soft_qp_solver not in names:
+            raise SolverOptionError(
+                f"{who}: soft_qp_solver {self.soft_qp_solver!r} is not available here; choose one of "
+                f"{', '.join(names)} or 'auto'."
+            )
+        for key in ("eps", "soft_penalty", "soft_quadratic", "box_tolerance", "row_tolerance"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0):
+                raise SolverOptionError(f"{who}: {key} must be a positive finite number; got {value!r}.")
+        if self.max_iter < 1:
+            raise SolverOptionError(f"{who}: max_iter must be a positive integer; got {self.max_iter!r}.")
 
 
 @dataclass
@@ -87,90 +152,52 @@ class CondensedMPC(Solver):
         :class:`~ocp_toolbox.UnsupportedProblemError` saying why.
     horizon : int, optional
         Horizon in samples (default one phase); it may cross phase ends.
-    qp_solver : str
-        ``"osqp"`` (default), ``"daqp"``, ``"proxqp"`` (these three through their own
-        APIs, set up once per offset and warm started), or any other solver name
-        qpsolvers offers here (``quadprog``, ``piqp``, ``clarabel``, ...; set up at each
-        call by qpsolvers). :func:`qp_solver_names` lists them.
-    interface : {"direct", "qpsolvers"}
-        ``"qpsolvers"`` routes even osqp/daqp/proxqp through qpsolvers (same formulation).
-    eps : float
-        Tolerance of iterative QP solvers (OSQP, ProxQP, PIQP, Clarabel, SCS).
-    max_iter : int
-        Iteration limit of the QP solver.
-    warm_start : bool
-        Warm start. The direct adapters (OSQP, DAQP, ProxQP) start from their own last
-        solution of the same offset (one phase earlier; on a periodic gait a better guess
-        than the shifted previous plan); qpsolvers backends get the previous plan shifted by
-        one step as ``initvals``. ``False`` turns OSQP's warm starting off and passes no guess.
-    soft_penalty : float
-        Weight of the exact L1 penalty on row violations in the soft re-solve, per unit of
-        ``h``. It must exceed the largest constraint multiplier for the soft QP to return
-        the hard optimum whenever that exists; on the LIPM the multipliers stay near 10.
-    soft_quadratic : float
-        Small quadratic weight on the slacks (keeps dense solvers' Hessian positive definite).
-    soft_qp_solver : str
-        QP solver of the soft re-solve; ``"auto"`` (default) takes DAQP when the main solver is
-        OSQP and DAQP is installed (OSQP's ADMM often hits its iteration limit on the nearly-LP
-        exact-penalty QP), else the main solver.
-    box_tolerance : float
-        A QP answer further than this outside the control box counts as a failed solve;
-        answers within it are clipped into the box.
-    row_tolerance : float
-        A hard answer violating a row by more than this is treated as failed (re-solved softly).
-    solver_options : dict, optional
-        Extra settings passed to the QP solver as they are.
+    **options
+        The fields of :class:`OSQPMPCOptions` (``OSQPMPCOptions.describe()`` lists them):
+        ``qp_solver``, ``interface``, ``eps``, ``max_iter``, ``warm_start``,
+        ``soft_penalty``, ``soft_quadratic``, ``soft_qp_solver``, ``box_tolerance``,
+        ``row_tolerance`` and ``solver_options`` (the QP solver's own settings).
+
+    Attributes
+    ----------
+    qp_solver, soft_qp_solver : str
+        The QP solvers of the hard and of the soft QP (``"auto"`` resolved).
+    takes_guess : bool
+        Whether the QP solver uses a primal guess (the others warm start from their own last solve).
+
+    Notes
+    -----
+    ``stats``: the shared keys (``iterations`` and ``solver_time`` summed over the hard and
+    soft QP, ``solver_status`` the raw status of the last QP solved, ``violation`` the plan's
+    largest row violation) and ``qp_solver``; after a soft re-solve also ``hard_status`` (the
+    toolbox status of the hard QP), ``hard_qp_status``, ``hard_iterations``, ``soft_qp_status``,
+    ``soft_iterations`` and ``soft_qp_solver``.
     """
 
     name = "osqp-mpc"
     description = "condensed linear MPC across phase resets (OSQP, or any QP solver by name via qpsolvers)"
+    Options = OSQPMPCOptions
+    options: OSQPMPCOptions
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
-        super().__init__(ocp, horizon)
-        opts = check_options(self.name, options, _OPTIONS)
-        names = qp_solver_names()
-        solver = opts["qp_solver"]
-        if not isinstance(solver, str) or solver not in names:
-            raise SolverOptionError(
-                f"{self.name}: qp_solver {solver!r} is not available here; choose one of {', '.join(names)} "
-                "(install more with pip install 'ocp-toolbox[qp]')."
-            )
-        soft = opts["soft_qp_solver"]
+        super().__init__(ocp, horizon, **options)
+        opts = self.options
+        soft = opts.soft_qp_solver
         if soft == "auto":
             # OSQP's ADMM needs thousands of iterations (or fails) on the exact-penalty QP, whose slack
             # costs make it nearly an LP; an active-set solver settles it in a few, so prefer DAQP there.
-            soft = "daqp" if solver == "osqp" and "daqp" in names else solver
-        if not isinstance(soft, str) or soft not in names:
-            raise SolverOptionError(
-                f"{self.name}: soft_qp_solver {soft!r} is not available here; choose one of {', '.join(names)} "
-                "or 'auto'."
-            )
+            soft = "daqp" if opts.qp_solver == "osqp" and "daqp" in qp_solver_names() else opts.qp_solver
         self.soft_qp_solver: str = soft
-        if opts["interface"] not in ("direct", "qpsolvers"):
-            raise SolverOptionError(
-                f"{self.name}: interface must be 'direct' or 'qpsolvers'; got {opts['interface']!r}."
-            )
-        for key in ("eps", "soft_penalty", "soft_quadratic", "box_tolerance", "row_tolerance"):
-            value = opts[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-                raise SolverOptionError(f"{self.name}: {key} must be a positive finite number; got {value!r}.")
-        if (
-            isinstance(opts["max_iter"], bool)
-            or not isinstance(opts["max_iter"], (int, np.integer))
-            or opts["max_iter"] < 1
-        ):
-            raise SolverOptionError(f"{self.name}: max_iter must be a positive integer; got {opts['max_iter']!r}.")
-        extra = opts["solver_options"]
-        if extra is not None and not isinstance(extra, dict):
-            raise SolverOptionError(f"{self.name}: solver_options must be a dict of solver settings; got {extra!r}.")
-        self.options = opts
-        self.qp_solver: str = solver
-        self.interface: str = opts["interface"]
-        self._solver_options: dict[str, Any] = dict(extra or {})
+        self.qp_solver: str = opts.qp_solver
+        self.interface: str = opts.interface
+        self.takes_guess: bool = takes_guess(self.qp_solver, self.interface)
+        self._solver_options: dict[str, Any] = dict(opts.solver_options or {})
+        # Read on every call: plain attributes.
+        self._box_tolerance = float(opts.box_tolerance)
+        self._row_tolerance = float(opts.row_tolerance)
+        self._period = ocp.n_offsets
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
         self._offsets: dict[int, _Offset] = {}
-        if (ocp.u_lb > ocp.u_ub).any():
-            raise UnsupportedProblemError(f"{self.name}: the control box of {ocp.name!r} is empty (u_lb > u_ub).")
 
     @classmethod
     def check_problem(cls, ocp: OCP) -> None:
@@ -193,7 +220,10 @@ class CondensedMPC(Solver):
         return self._offset(self.ocp.phase_sample(start_sample)).qp
 
     def prepare(self, offsets: Any = None) -> float:
-        """Set up the QP solvers of ``offsets`` (default all ``N``) now, outside any timed loop.
+        """Set up the QP solvers (hard and soft) of ``offsets`` (default all ``N``) now, outside any timed loop.
+
+        Otherwise each offset is set up on its first use (the soft QP on its first infeasible
+        start), inside that call.
 
         Returns
         -------
@@ -202,14 +232,20 @@ class CondensedMPC(Solver):
         """
         t0 = time.perf_counter()
         for i in range(self.ocp.n_offsets) if offsets is None else offsets:
-            self._offset(self.ocp.phase_sample(i))
-        return time.perf_counter() - t0
+            off = self._offset(self.ocp.phase_sample(i))
+            if off.qp.m:
+                self._soft_backend(off)
+        elapsed = time.perf_counter() - t0
+        logger.info(
+            "%s: prepared %d phase offsets of %r in %.3f s", self.name, len(self._offsets), self.ocp.name, elapsed
+        )
+        return elapsed
 
     def _backend(self, P: np.ndarray, q, lb, ub, C, l, u, solver: str | None = None) -> QPBackend:
         solver = solver or self.qp_solver
         self.build_count += 1
         options = dict(self._solver_options) if solver == self.qp_solver else {}
-        if solver == "osqp" and self.interface == "direct" and not self.options["warm_start"]:
+        if solver == "osqp" and self.interface == "direct" and not self.options.warm_start:
             options.setdefault("warm_starting", False)
         return make_backend(
             solver,
@@ -221,8 +257,8 @@ class CondensedMPC(Solver):
             C,
             l,
             u,
-            self.options["eps"],
-            self.options["max_iter"],
+            self.options.eps,
+            self.options.max_iter,
             options,
         )
 
@@ -245,24 +281,42 @@ class CondensedMPC(Solver):
         off = _Offset(qp, hard, q, l, u, np.empty(qp.m))
         off.stats["setup_time"] = time.perf_counter() - t0
         self._offsets[i] = off
+        logger.info(
+            "%s: set up the %s QP of phase offset %d (%d variables, %d rows) in %.3f s",
+            self.name,
+            self.qp_solver,
+            i,
+            qp.n,
+            qp.m,
+            off.stats["setup_time"],
+        )
         return off
 
     def _soft_backend(self, off: _Offset) -> QPBackend:
         """The soft QP of an offset: slack ``s >= 0`` per row, ``l - s <= C U``, ``C U - s <= u``."""
         if off.soft is None:
+            t0 = time.perf_counter()
             qp = off.qp
             n, m = qp.n, qp.m
             P = np.zeros((n + m, n + m))
             P[:n, :n] = qp.P
-            P[n:, n:] = self.options["soft_quadratic"] * np.eye(m)
+            P[n:, n:] = self.options.soft_quadratic * np.eye(m)
             eye = np.eye(m)
             C = np.vstack([np.hstack([qp.C, eye]), np.hstack([qp.C, -eye])])
-            off.soft_q = np.concatenate([off.q, np.full(m, float(self.options["soft_penalty"]))])
+            off.soft_q = np.concatenate([off.q, np.full(m, float(self.options.soft_penalty))])
             off.soft_l = np.concatenate([off.l, np.full(m, -np.inf)])
             off.soft_u = np.concatenate([np.full(m, np.inf), off.u])
             lb = np.concatenate([qp.lb, np.zeros(m)])
             ub = np.concatenate([qp.ub, np.full(m, np.inf)])
             off.soft = self._backend(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u, self.soft_qp_solver)
+            off.stats["soft_setup_time"] = time.perf_counter() - t0
+            logger.info(
+                "%s: set up the soft %s QP of phase offset %d in %.3f s",
+                self.name,
+                self.soft_qp_solver,
+                qp.start_sample,
+                off.stats["soft_setup_time"],
+            )
         return off.soft
 
     # ------------------------------------------------------------------ the hot path
@@ -284,7 +338,7 @@ class CondensedMPC(Solver):
         # Clip into the box; the clipping distance is NaN for NaN or infinite entries, so one test covers all.
         V = np.maximum(U, qp.lb)
         np.minimum(V, qp.ub, out=V)
-        if not np.abs(U - V).max() <= self.options["box_tolerance"]:
+        if not np.abs(U - V).max() <= self._box_tolerance:
             return None, np.inf
         U = V
         if qp.m:
@@ -299,11 +353,17 @@ class CondensedMPC(Solver):
     ) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
         """Solve the hard QP of an offset from ``x0``; on failure the soft QP. Returns ``(U, status, stats)``."""
         self._update_vectors(off, x0)
+        t = time.perf_counter()
         res: QPResult = off.hard.solve(off.q, off.l, off.u, guess)
+        t = time.perf_counter() - t
         U, viol = self._accept(off, res.z)
-        stats: dict[str, Any] = {"iterations": res.iterations, "qp_status": res.raw_status}
-        if U is not None and viol <= self.options["row_tolerance"]:
-            stats["violation"] = viol
+        stats: dict[str, Any] = {
+            "iterations": res.iterations,
+            "solver_status": res.raw_status,
+            "solver_time": t,
+            "violation": viol,
+        }
+        if U is not None and viol <= self._row_tolerance:
             return U, res.status, stats
         if not off.qp.m:
             stats["violation"] = 0.0
@@ -313,28 +373,67 @@ class CondensedMPC(Solver):
         off.soft_l[: off.qp.m] = off.l
         off.soft_u[off.qp.m :] = off.u
         sguess = None if guess is None or not soft.takes_guess else np.concatenate([guess, np.zeros(off.qp.m)])
+        ts = time.perf_counter()
         sres = soft.solve(off.soft_q, off.soft_l, off.soft_u, sguess)
+        ts = time.perf_counter() - ts
         U, viol = self._accept(off, sres.z)
         stats.update(
             {
+                "iterations": res.iterations + sres.iterations,
+                "solver_status": sres.raw_status,
+                "solver_time": t + ts,
+                "violation": viol,
                 "hard_status": res.status.value,
+                "hard_qp_status": res.raw_status,
+                "hard_iterations": res.iterations,
                 "soft_iterations": sres.iterations,
                 "soft_qp_status": sres.raw_status,
                 "soft_qp_solver": self.soft_qp_solver,
-                "violation": viol,
             }
         )
         if U is None:
             return None, sres.status if not sres.status.success else Status.NUMERICAL_ERROR, stats
-        if viol <= self.options["row_tolerance"]:
+        if viol <= self._row_tolerance:
             # The hard solve failed although the constraints can be met: the exact penalty's answer
             # is the hard optimum, but reached the long way round.
             return U, Status.SOLVED_INACCURATE, stats
         return U, Status.SOFT_FALLBACK, stats
 
+    def plan_controls(
+        self, x0: np.ndarray, start_sample: int, guess: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
+        """The controls of the plan from one state, without its states and cost: the controller's hot path.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (nx,)
+            A finite float state (not checked here: :meth:`solve` and the controller check their input).
+        start_sample : int
+            Sample index of ``x0`` (a global index is fine: only its phase offset counts).
+        guess : ndarray, shape (H, nu) or (H * nu,), optional
+            A primal guess for the controls, used only where :attr:`takes_guess` (e.g. the
+            previous plan shifted by one step).
+
+        Returns
+        -------
+        U : ndarray, shape (H, nu), or None
+            The controls, in the box; ``None`` when no QP gave a usable answer.
+        status : Status
+        stats : dict
+            The shared keys (see :data:`ocp_toolbox.solver.STATS_KEYS`) and the soft re-solve's figures.
+        """
+        i = int(start_sample) % self._period
+        off = self._offsets.get(i)
+        if off is None:
+            off = self._offset(i)
+        if guess is not None:
+            guess = guess.reshape(-1) if self.takes_guess else None
+        U, status, stats = self._solve_qp(off, x0, guess)
+        return (None if U is None else U.reshape(self.horizon, -1)), status, stats
+
     # ------------------------------------------------------------------ Solver API
     def _shifted_guess(self, warm_start: Any, start_sample: int) -> np.ndarray | None:
-        if not self.options["warm_start"] or not isinstance(warm_start, dict) or "u" not in warm_start:
+        if not self.options.warm_start or not isinstance(warm_start, dict) or "u" not in warm_start:
             return None
         U = np.asarray(warm_start["u"], dtype=float).reshape(-1)
         if U.shape != (self.horizon * self.ocp.nu,) or not np.isfinite(U).all():
@@ -351,22 +450,20 @@ class CondensedMPC(Solver):
         t0 = time.perf_counter()
         i = int(start_sample) % self.ocp.N
         off = self._offset(self.ocp.phase_sample(i))
-        guess = self._shifted_guess(warm_start, i) if off.hard.takes_guess else None
+        guess = self._shifted_guess(warm_start, i) if self.takes_guess else None
         U, status, stats = self._solve_qp(off, x0, guess)
         stats["qp_solver"] = self.qp_solver
         if U is None:
-            U = np.tile(safe_control(self.ocp), self.horizon)
-            stats["note"] = "the QP solve failed; the plan holds the safe control (zero projected onto the box)"
+            return safe_solution(self, x0, i, status, "the QP solve failed", stats, t0)
         X, cost = off.qp.plan(x0, U)
-        solve_time = time.perf_counter() - t0
         return Solution(
             X,
             U.reshape(self.horizon, self.ocp.nu),
             cost,
             status,
-            solve_time,
+            time.perf_counter() - t0,
             stats=stats,
-            warm_start={"u": U, "start_sample": i} if status.success else None,
+            warm_start={"u": U, "start_sample": i},
             start_sample=i,
         )
 
@@ -378,55 +475,50 @@ class CondensedMPC(Solver):
 class CondensedMPCController(RowwiseController):
     """Receding-horizon control on the per-offset set-up QPs: update vectors, warm start, solve, apply ``u_0``.
 
-    Each row of a batch keeps its previous plan, used as a shifted warm start and, when a
-    solve fails, as the fallback (its next control, else the safe control), reported
-    ``Status.SAFE_FALLBACK``. ``last_stats`` holds the QP figures of the last call's rows.
+    Each call goes through :meth:`CondensedMPC.plan_controls`. Each row of a batch keeps its
+    previous plan, used as a shifted warm start and, when a solve fails, as the fallback (its
+    next control, else the safe control), reported ``Status.SAFE_FALLBACK`` and logged (see
+    :meth:`~ocp_toolbox.Controller.log_fallback`).
     """
+
+    logger = logger
 
     def __init__(self, solver: CondensedMPC) -> None:
         self.solver = solver
         self.ocp = solver.ocp
         self._nu = solver.ocp.nu
-        self._nx = solver.ocp.nx
-        self._period = solver.ocp.n_offsets
-        self._guess = bool(solver.options["warm_start"])
+        self._guess = bool(solver.options.warm_start) and solver.takes_guess
         self._safe = safe_control(solver.ocp)
+        self._plan_controls = solver.plan_controls
         self.reset()
 
     def reset(self) -> None:
         """Forget the stored plans (call before a rollout)."""
         self._plans: dict[int, tuple[int, np.ndarray]] = {}
         self.last_status = ()
-        self.last_stats: list[dict[str, Any]] = []
 
     def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        solver = self.solver
-        off = solver._offsets.get(k % self._period)
-        if off is None:
-            off = solver._offset(k % self._period)
         plan = self._plans.get(b)
         guess = None
-        if self._guess and off.hard.takes_guess and plan is not None and plan[0] == k - 1:
+        if self._guess and plan is not None and plan[0] == k - 1:
             U = plan[1]
-            guess = np.concatenate([U[self._nu :], U[-self._nu :]])
-        U, status, stats = solver._solve_qp(off, x, guess)
-        self.last_stats.append(stats)
+            guess = np.concatenate([U[1:], U[-1:]])
+        U, status, stats = self._plan_controls(x, k, guess)
         if U is not None:
             self._plans[b] = (k, U)
-            return U[: self._nu].copy(), status
-        if plan is not None and 0 <= k - plan[0] < solver.horizon:
-            j = k - plan[0]
-            return plan[1][j * self._nu : (j + 1) * self._nu].copy(), Status.SAFE_FALLBACK
+            if status is Status.SOFT_FALLBACK:
+                self.log_fallback(
+                    status, "the hard QP has no usable solution", k, f"; violation {stats['violation']:.3g}"
+                )
+            return U[0].copy(), status
+        if plan is not None and 0 <= k - plan[0] < self.solver.horizon:
+            self.log_fallback(Status.SAFE_FALLBACK, status, k, "; applying the last good plan's next control")
+            return plan[1][k - plan[0]].copy(), Status.SAFE_FALLBACK
+        self.log_fallback(Status.SAFE_FALLBACK, status, k, "; applying the safe control")
         return self._safe.copy(), Status.SAFE_FALLBACK
-
-    def __call__(self, x: Any, k: int) -> np.ndarray:
-        """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
-        self.last_stats = []
-        return super().__call__(x, k)
 
     def _fallback(self, b: int, k: int) -> np.ndarray:
         plan = self._plans.get(b)
         if plan is not None and 0 <= k - plan[0] < self.solver.horizon:
-            j = k - plan[0]
-            return plan[1][j * self._nu : (j + 1) * self._nu].copy()
+            return plan[1][k - plan[0]].copy()
         return self._safe.copy()

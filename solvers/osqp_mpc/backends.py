@@ -28,7 +28,7 @@ import numpy as np
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.status import Status
 
-__all__ = ["QPResult", "QPBackend", "make_backend", "DIRECT_BACKENDS", "qp_solver_names"]
+__all__ = ["QPResult", "QPBackend", "make_backend", "DIRECT_BACKENDS", "qp_solver_names", "takes_guess"]
 
 
 @dataclass
@@ -373,6 +373,13 @@ def qp_solver_names() -> list[str]:
     except ImportError:  # pragma: no cover
         pass
     return sorted(names)
+
+
+def takes_guess(solver: str, interface: str) -> bool:
+    """Whether the adapter that :func:`make_backend` sets up for ``solver`` uses a primal guess."""
+    if interface != "qpsolvers" and solver in DIRECT_BACKENDS:
+        return DIRECT_BACKENDS[solver].takes_guess
+    return solver in _QPSOLVERS_WARM_START
 
 
 def make_backend(

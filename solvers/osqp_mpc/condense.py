@@ -38,7 +38,7 @@ class CondensedQP:
     - ``q = F x0 + q0``;
     - ``lb <= U <= ub`` (the control box, tiled over the horizon);
     - ``l0 - Lx x0 <= C U <= u0 - Lx x0`` (path constraints on ``x_1..x_H``; rows with both
-      bounds infinite are dropped); ``row_step[r]`` is the plan index ``j`` of row ``r``;
+      bounds infinite are dropped);
     - ``X = states @ w``, reshaped ``(H + 1, nx)``, is the plan (after resets, the last
       state before any);
     - ``1/2 w^T M w`` is the OCP's cost of the plan.
@@ -57,7 +57,6 @@ class CondensedQP:
     Lx: np.ndarray
     l0: np.ndarray
     u0: np.ndarray
-    row_step: np.ndarray
     states: np.ndarray
     M: np.ndarray
 
@@ -157,7 +156,7 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
     states, _ = layout.walk(T0, control, step, reset, stage, terminal)
     M = 0.5 * (M + M.T)
 
-    rows_C, rows_x, rows_l, rows_u, rows_j = [], [], [], [], []
+    rows_C, rows_x, rows_l, rows_u = [], [], [], []
     if ocp.nh:
         for j in range(H):
             row = int(layout.state_row[j + 1])
@@ -167,15 +166,14 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
             rows_x.append(G[keep, :nx])
             rows_l.append((ocp.h_lb - h0 - G[:, -1])[keep])
             rows_u.append((ocp.h_ub - h0 - G[:, -1])[keep])
-            rows_j.append(np.full(int(keep.sum()), j + 1))
 
     u_idx = slice(nx, nx + n)
     if rows_C:
         C, Lx = np.vstack(rows_C), np.vstack(rows_x)
-        l0, u0, row_step = np.concatenate(rows_l), np.concatenate(rows_u), np.concatenate(rows_j)
+        l0, u0 = np.concatenate(rows_l), np.concatenate(rows_u)
     else:
         C, Lx = np.zeros((0, n)), np.zeros((0, nx))
-        l0, u0, row_step = np.zeros(0), np.zeros(0), np.zeros(0, dtype=int)
+        l0, u0 = np.zeros(0), np.zeros(0)
     return CondensedQP(
         start_sample=int(layout.start_sample),
         horizon=H,
@@ -190,7 +188,6 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
         Lx=np.ascontiguousarray(Lx),
         l0=l0,
         u0=u0,
-        row_step=row_step.astype(int),
         states=np.vstack(states),
         M=M,
     )

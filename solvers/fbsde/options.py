@@ -1,0 +1,228 @@
+"""The options of the ``fbsde`` backend, typed: :class:`FBSDEOptions` over :class:`~ocp_toolbox.options.SolverOptions`.
+
+Each field's documentation says what it means; the measurements behind the defaults are in
+:mod:`solvers.fbsde` and ``checkpoints/README.md``. Of the base fields only ``horizon`` is
+used (the samples :meth:`FBSDESolver.solve` plans); ``warm_start`` and ``solver_options`` are
+refused with the reason (see :attr:`FBSDEOptions.unsupported`).
+
+Checkpoints store the training options as a plain dict (the non-base fields,
+:meth:`FBSDEOptions.training_dict`); :meth:`FBSDEOptions.from_checkpoint` reads such a dict
+back from any checkpoint version: keys it does not know are dropped (with a note saying
+which), missing ones take their defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, ClassVar, Literal, TypeVar
+
+import torch
+
+from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.options import SolverOptions, doc
+
+from .model import TORCH_DTYPES
+
+__all__ = ["FBSDEOptions", "DEFAULT_OPTIONS", "ARCHITECTURE", "BASE_FIELDS"]
+
+T = TypeVar("T", bound="FBSDEOptions")
+
+#: Options a checkpoint fixes: they define the network's shape.
+ARCHITECTURE = ("hidden", "value_hidden", "head")
+
+#: The fields every backend shares (:class:`~ocp_toolbox.options.SolverOptions`); not stored in checkpoints.
+BASE_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
+
+_POSITIVE_INTS = (
+    "hidden",
+    "value_hidden",
+    "iterations",
+    "batch_size",
+    "penalty_every",
+    "log_every",
+    "value_fit_samples",
+)
+_NON_NEGATIVE = (
+    "lr",
+    "train_noise",
+    "value_weight",
+    "weight_decay",
+    "grad_clip",
+    "penalty_weight",
+    "spread_scale",
+    "value_fit_lr",
+    "near_fraction",
+    "near_scale",
+)
+
+
+def _dtype_name(dtype: Any) -> str:
+    """The option name (``"float64"``, ``"float32"``) of a dtype given by name or as a torch dtype."""
+    if isinstance(dtype, torch.dtype):
+        for name, value in TORCH_DTYPES.items():
+            if value == dtype:
+                return name
+    if isinstance(dtype, str) and dtype.replace("torch.", "") in TORCH_DTYPES:
+        return dtype.replace("torch.", "")
+    raise SolverOptionError(
+        f"fbsde: dtype must be one of {', '.join(TORCH_DTYPES)} (or the torch dtypes); got {dtype!r}."
+    )
+
+
+@dataclass(frozen=True)
+class FBSDEOptions(SolverOptions):
+    """Options of the deep FBSDE learner (network, loss, sampling, optimisation, value fit, penalty)."""
+
+    # network
+    hidden: int = doc(32, "Width of the LSTM's hidden state (fixed by a loaded checkpoint).")
+    value_hidden: int = doc(32, "Width of the two tanh layers of the V(x0) network (fixed by a loaded checkpoint).")
+    head: Literal["affine", "lstm"] = doc(
+        "affine",
+        "Value-gradient head: 'affine' is Vx_k = W h_k + c + s (A_k z_k + b_k), the LSTM head plus a per-sample "
+        "affine skip on the normalised state; 'lstm' is the paper's W h_k + c (fixed by a loaded checkpoint).",
+    )
+    skip_scale: float | Literal["auto"] = doc(
+        1.0, "Output scale s of the affine skip: a positive number, or 'auto' (the RMS terminal-cost gradient)."
+    )
+    skip_init: Literal["auto", "riccati", "zero"] = doc(
+        "auto",
+        "Start of the affine skip: 'riccati' at the unconstrained one-phase LQ (Riccati) feedback, 'zero' at "
+        "nothing, 'auto' at the Riccati feedback where the problem is exactly linear-quadratic, else zero.",
+    )
+    # loss
+    loss: Literal["cost", "paper"] = doc(
+        "cost",
+        "Training loss: 'cost' is E[J] + value_weight E|y_N - g(x_N)|^2 (J the realised rollout cost); 'paper' is "
+        "the seed paper's terminal mismatch plus periodicity and weight decay.",
+    )
+    value_weight: float = doc(0.1, "Weight of the value-process mismatch E|y_N - g(x_N)|^2 in loss='cost'.")
+    value_grad: Literal["value", "full"] = doc(
+        "value", "What the value mismatch trains: 'value' only V(x0); 'full' also the policy."
+    )
+    periodicity_weight: float | None = doc(
+        None, "lambda1, weight of E|reset(x_N) - x_0|^2; None: 1 for loss='paper', 0 for loss='cost'."
+    )
+    weight_decay: float = doc(0.0, "lambda2, weight of |theta|^2 in the loss.")
+    # sampling
+    train_noise: float = doc(0.1, "Multiplies the OCP's diffusion in the training rollouts.")
+    spread_scale: float = doc(1.0, "Scales the OCP's initial-state spread of the sampled training starts.")
+    near_fraction: float = doc(
+        0.5, "Fraction (in [0, 1]) of every batch that starts near the nominal state (offsets scaled by near_scale)."
+    )
+    near_scale: float = doc(0.2, "Factor on the offset from the nominal start of the near-nominal starts.")
+    # optimisation
+    iterations: int = doc(600, "Training iterations (Adam steps) of train().")
+    batch_size: int = doc(256, "Sampled rollouts per iteration.")
+    lr: float = doc(1e-2, "Adam learning rate (the peak of the schedule).")
+    lr_schedule: Literal["cosine", "constant"] = doc(
+        "cosine", "Learning-rate schedule over the iterations: cosine decay to lr * lr_min_factor, or constant."
+    )
+    lr_min_factor: float = doc(0.02, "Final learning rate of the cosine schedule, as a fraction of lr.")
+    grad_clip: float = doc(1.0, "Global gradient-norm clip (0: none).")
+    dtype: Literal["float64", "float32"] = doc(
+        "float64", "Arithmetic of training ('float64', 'float32', or the torch dtypes)."
+    )
+    device: str = doc("cpu", "Torch device of training ('cpu', 'cuda', 'cuda:1', ...).")
+    threads: int | None = doc(1, "torch.set_num_threads during training (None: leave as is).")
+    log_every: int = doc(10, "Iterations between the entries of the training history.")
+    # final value fit
+    value_fit_iterations: int = doc(
+        2000, "Iterations of the final value fit (policy frozen, V(x0) regressed on E[J | x0]); 0: no fit."
+    )
+    value_fit_samples: int = doc(16384, "Sampled rollouts the value fit regresses on.")
+    value_fit_lr: float = doc(1e-2, "Adam learning rate of the value fit.")
+    # state constraints
+    penalty_weight: float = doc(
+        100.0, "Initial weight of the squared path-constraint violation added to the running cost."
+    )
+    penalty_adapt: bool = doc(True, "Grow the penalty weight while the mean violation exceeds penalty_tol.")
+    penalty_every: int = doc(25, "Iterations between adaptations of the penalty weight.")
+    penalty_tol: float = doc(1e-3, "Mean violation above which the penalty weight grows.")
+    penalty_growth: float = doc(2.0, "Factor the penalty weight grows by at an adaptation.")
+    penalty_max: float = doc(1e4, "Largest penalty weight.")
+    constraint_margin: float = doc(
+        0.0, "Tightening of the path-constraint bounds the penalty measures against (a safety margin)."
+    )
+    # evaluation of the OCP's pieces in torch
+    evaluation: Literal["auto", "bridge"] = doc(
+        "auto",
+        "How training evaluates the OCP in torch: 'auto' as matrix products where the OCP has the structure "
+        "(affine step, quadratic costs), else through the CasADi bridge; 'bridge' always through the bridge.",
+    )
+
+    unsupported: ClassVar[dict[str, str]] = {
+        "warm_start": "a learned policy is evaluated, not solved, so there is no solve to warm start.",
+        "solver_options": "the policy is evaluated directly; there is no inner solver to pass options to.",
+    }
+
+    @classmethod
+    def from_kwargs(cls: type[T], who: str, given: Mapping[str, Any], base: T | None = None) -> T:
+        """As :meth:`SolverOptions.from_kwargs`, with ``dtype`` also taken as a torch dtype (stored by name)."""
+        if "dtype" in given:
+            given = {**given, "dtype": _dtype_name(given["dtype"])}
+        return super().from_kwargs(who, given, base)
+
+    def validate(self, who: str) -> None:
+        """Ranges beyond the types: positive sizes and rates, non-negative weights, a usable device."""
+        sk = self.skip_scale
+        if sk != "auto" and not (sk > 0 and sk != math.inf):
+            raise SolverOptionError(f"{who}: skip_scale must be 'auto' or a positive number; got {sk!r}.")
+        for key in _POSITIVE_INTS:
+            if getattr(self, key) < 1:
+                raise SolverOptionError(f"{who}: {key} must be a positive integer; got {getattr(self, key)!r}.")
+        if self.value_fit_iterations < 0:
+            raise SolverOptionError(
+                f"{who}: value_fit_iterations must be a non-negative integer; got {self.value_fit_iterations!r}."
+            )
+        for key in _NON_NEGATIVE:
+            v = getattr(self, key)
+            if not math.isfinite(v) or v < 0:
+                raise SolverOptionError(f"{who}: {key} must be a non-negative number; got {v!r}.")
+        if self.near_fraction > 1:
+            raise SolverOptionError(f"{who}: near_fraction must be in [0, 1]; got {self.near_fraction!r}.")
+        for key in ("lr", "value_fit_lr"):
+            if not getattr(self, key) > 0:
+                raise SolverOptionError(f"{who}: {key} must be positive; got {getattr(self, key)!r}.")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise SolverOptionError(f"{who}: device {self.device!r} requested but CUDA is not available here.")
+
+    def training_dict(self) -> dict[str, Any]:
+        """The options a checkpoint stores: every field but the base ones (which say how to plan, not how to train)."""
+        return {k: v for k, v in self.as_dict().items() if k not in BASE_FIELDS}
+
+    @classmethod
+    def from_checkpoint(cls: type[T], saved: Mapping[str, Any], who: str = "fbsde") -> tuple[T, list[str]]:
+        """The options stored in a checkpoint header, from any version of the format.
+
+        Keys this version does not know (and base fields, which checkpoints do not hold) are
+        dropped; missing keys take their defaults, except ``head``, which checkpoints from
+        before the option was added lack and whose network is the paper's (``"lstm"``).
+
+        Returns
+        -------
+        options : FBSDEOptions
+        notes : list of str
+            One line per dropped key, saying which and why.
+
+        Raises
+        ------
+        SolverOptionError
+            If a stored value does not fit its option (a damaged or hand-edited header).
+        """
+        known = {f.name for f in dataclasses.fields(cls)} - set(BASE_FIELDS)
+        saved = dict(saved)
+        saved.setdefault("head", "lstm")  # checkpoints from before the option had the paper's head
+        dropped = sorted(k for k in saved if k not in known)
+        notes = [
+            f"{who}: the checkpoint's option {k}={saved[k]!r} is not an option of this version; ignored."
+            for k in dropped
+        ]
+        return cls.from_kwargs(who, {k: v for k, v in saved.items() if k in known}), notes
+
+
+#: Every training option with its default: a read-only view of ``FBSDEOptions().training_dict()`` (compatibility).
+DEFAULT_OPTIONS: Mapping[str, Any] = MappingProxyType(FBSDEOptions().training_dict())

@@ -1,0 +1,51 @@
+"""Backend ``ipopt-ms``: CasADi/IPOPT multiple shooting, open loop and receding horizon.
+
+The general nonlinear backend and the exact optimum the others are measured against.
+Over a horizon of ``H`` samples the decisions are the controls ``u_0..u_{H-1}`` and the
+states ``x_1..x_H`` (``x_0`` is data); the OCP's discrete step links them as equality
+constraints, the reset map is applied where a phase ends inside the horizon, the terminal
+cost is charged at every phase end and at the horizon's end, the control box is a
+variable bound and the path constraints ``h(x, p)`` are hard inequality rows on
+``x_1..x_H``.
+
+Each NLP is a CasADi ``nlpsol`` built once per *layout* (where the phase ends fall inside
+the horizon, which depends on the start sample's offset in its phase) with the start state
+and the time-varying parameters as NLP parameters: a re-solve only passes numbers. Layouts
+are built on first use and cached, each build logged at INFO with its time on the
+``ocp_toolbox.solvers.ipopt_ms`` logger; :meth:`IpoptMultipleShooting.prepare` builds them
+all up front, so that no closed-loop call pays for one.
+
+When the problem is linear-quadratic (affine dynamics and reset, quadratic costs, affine
+path constraints: checked on the NLP with CasADi) IPOPT is told that its Hessian and
+constraint Jacobians are constant, so it evaluates them once per solve.
+
+When the hard solve ends without a usable answer (infeasible from the current state, but
+also an iteration or time limit, a failed restoration, numerical trouble: anything except
+a user interrupt), the path constraints are softened by non-negative slacks under an
+exact (L1) penalty and the problem re-solved with its own iteration budget; the answer
+carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation in
+``stats``, so a closed loop keeps running and the caller can see what happened. A solve that
+ends without a usable answer returns the safe plan (see :func:`ocp_toolbox.solver.safe_solution`).
+
+IPOPT's own options go in ``solver_options={...}``; the backend's own are keywords
+(:class:`IpoptOptions`).
+
+The NLP follows the horizon rule of :class:`ocp_toolbox.HorizonLayout` (walked with
+:meth:`~ocp_toolbox.HorizonLayout.walk`, linking each step to its decision variable); on a
+time-invariant OCP there is one layout. The parameter table enters only the NLP's parameter
+vector, so :meth:`IpoptMultipleShooting.set_parameter_values` compiles nothing: it changes the
+numbers passed at the next solve (and the cold-start targets, from one parameterised NLP).
+
+The package, one job per module: :mod:`.status` (IPOPT's return statuses), :mod:`.options`
+(the options and their checks), :mod:`.nlp` (the NLP of a layout, hard and softened),
+:mod:`.solver` (:class:`IpoptMultipleShooting`), :mod:`.controller` (:class:`IpoptController`).
+"""
+
+from __future__ import annotations
+
+from .controller import IpoptController
+from .options import IpoptOptions
+from .solver import IpoptMultipleShooting
+from .status import IPOPT_STATUS, ipopt_status
+
+__all__ = ["IpoptMultipleShooting", "IpoptController", "IpoptOptions", "IPOPT_STATUS", "ipopt_status"]

@@ -1,0 +1,549 @@
+"""The ``ipopt-ms`` solver: layouts built per phase offset, warm starts, the soft fallback, the plan's pricing."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.options import SolverOptions
+from ocp_toolbox.problem import OCP
+from ocp_toolbox.solver import Solution, Solver, safe_control, safe_solution, solver_stats
+from ocp_toolbox.status import Status
+
+from .controller import IpoptController
+from .nlp import Layout, SoftLayout, build_layout, is_linear_quadratic, layout_expressions
+from .options import (
+    IPOPT_DEFAULTS,
+    IPOPT_LQ,
+    IPOPT_WARM,
+    SOFT_MAX_ITER,
+    IpoptOptions,
+    casadi_options,
+    check_ipopt_options,
+    ipopt_names,
+    own_option_names,
+    unknown_keyword_message,
+)
+from .status import NO_SOFTEN, ipopt_status
+
+__all__ = ["IpoptMultipleShooting"]
+
+logger = logging.getLogger("ocp_toolbox.solvers.ipopt_ms")
+
+# Stats that describe an IPOPT iterate's plan; a failed solve answers with the safe plan instead, so they go.
+_ITERATE_STATS = ("defect", "violation_per_sample", "violation_sum", "violated_samples")
+
+
+@dataclass
+class _WarmStart:
+    """What a later solve starts from: the plan (hard layout) and, if known, its multipliers."""
+
+    start_sample: int
+    horizon: int
+    w: np.ndarray  # (H, nu + nx) blocks [u_j, x_{j+1}]
+    lam_x: np.ndarray | None  # (H, nu + nx)
+    lam_g: np.ndarray | None  # (H, nx + nh)
+
+
+class IpoptMultipleShooting(Solver):
+    """Multiple shooting with IPOPT over a horizon that may cross phase resets.
+
+    Parameters
+    ----------
+    ocp : OCP
+        Any problem of the toolbox (nonlinear dynamics, costs, reset and path constraints allowed).
+    horizon : int, optional
+        Horizon in samples; default :attr:`OCP.default_horizon` (one phase).
+    **options
+        The fields of :class:`~solvers.ipopt_ms.IpoptOptions` (``IpoptOptions.describe()``
+        lists them): ``warm_start``, ``soft_fallback``, ``soft_penalty``, ``soft_max_iter``,
+        ``initial_guess``, ``linear_quadratic``, and ``solver_options``, IPOPT's own options
+        (e.g. ``solver_options={"tol": 1e-10, "max_iter": 100}``). An IPOPT option given as a
+        keyword of its own is refused with a message saying to put it in ``solver_options``.
+
+    Raises
+    ------
+    SolverOptionError
+        For an unknown option, a bad value, or an IPOPT option IPOPT rejects (named).
+
+    Notes
+    -----
+    A solve given a warm start with multipliers (the controller's shifted plan) runs a second
+    ``nlpsol`` of the same NLP with IPOPT's warm-start options (``warm_start_init_point yes``,
+    bound pushes of 1e-8, ``mu_init 1e-5``, adaptive barrier); ``solver_options`` apply to
+    both. IPOPT options cannot be changed after construction: build another solver.
+
+    One NLP is compiled per layout (where the phase ends fall in the horizon), on first use or
+    all at once by :meth:`prepare`; each compilation is logged at INFO on the
+    ``ocp_toolbox.solvers.ipopt_ms`` logger with its time. On the LIPM with a horizon of 60,
+    a closed loop that compiles as it goes pays about 0.2 s at each new phase offset.
+
+    ``sol.x`` and ``sol.cost`` are those of the returned controls simulated on the OCP's
+    discrete model (exactly :meth:`OCP.plan_cost`). ``stats``: the shared keys
+    (``iterations`` and ``solver_time`` summed over the hard and soft solves,
+    ``solver_status`` IPOPT's return status of the last one, ``violation``), ``warm_started``,
+    ``dual_warm_started``, ``defect`` (the largest gap between that simulation and IPOPT's
+    own state iterate), ``violation_per_sample``; after a soft re-solve also ``hard_status``,
+    ``hard_result``, ``hard_iterations``, ``soft_status``, ``soft_iterations``,
+    ``violation_sum`` and ``violated_samples``. A solve without a usable answer returns the
+    safe plan (:func:`~ocp_toolbox.solver.safe_solution`).
+    """
+
+    name = "ipopt-ms"
+    description = "CasADi/IPOPT multiple shooting, open loop and receding horizon (nonlinear, hard constraints)"
+    Options = IpoptOptions
+    options: IpoptOptions
+
+    def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
+        super().__init__(ocp, horizon, **options)
+        opts = self.options
+        self.soft_fallback = opts.soft_fallback
+        self.soft_penalty = float(opts.soft_penalty)
+        self.initial_guess = opts.initial_guess
+        self.user_ipopt_options: dict[str, Any] = ipopt_names(opts.solver_options)
+        self._targets: dict[int, np.ndarray | None] = {}
+        self._target_solver: tuple[ca.Function | None] | None = None
+
+        ocp = self.ocp
+        self._nb = ocp.nu + ocp.nx  # variables per block [u_j, x_{j+1}]
+        self._ngb = ocp.nx + ocp.nh  # constraint rows per block [dynamics; path]
+        self._layouts: dict[tuple[int, ...], Layout] = {}
+        self._by_start: dict[int, Layout] = {}
+        self._ends: dict[int, bool] = {}
+        self._params: dict[int, np.ndarray] = {}
+        self._guess_u = safe_control(ocp)
+        self._preparing = False
+        finite = np.concatenate([ocp.h_lb[np.isfinite(ocp.h_lb)], ocp.h_ub[np.isfinite(ocp.h_ub)]])
+        # A returned plan may break a hard path constraint by at most this (IPOPT relaxes bounds by ~1e-8).
+        self._viol_tol = 1e-6 * (1.0 + float(np.abs(finite).max(initial=0.0)))
+
+        # Build the layout of sample 0 now: structure detection, option checks, first errors early.
+        t0 = time.perf_counter()
+        first = layout_expressions(ocp, self.horizon, 0)
+        if opts.linear_quadratic == "auto":
+            self.linear_quadratic = is_linear_quadratic(first["nlp"])
+        else:
+            self.linear_quadratic = bool(opts.linear_quadratic)
+        base = dict(IPOPT_DEFAULTS)
+        if self.linear_quadratic:
+            base.update(IPOPT_LQ)
+        self.ipopt_options_cold = {**base, **self.user_ipopt_options}
+        self.ipopt_options_warm = {**base, **IPOPT_WARM, **self.user_ipopt_options}
+        check_ipopt_options(self.name, self.ipopt_options_warm, self.user_ipopt_options)
+        check_ipopt_options(self.name, self.ipopt_options_cold, self.user_ipopt_options)
+        soft_iter = opts.soft_max_iter
+        if soft_iter is None:
+            hard_iter = self.ipopt_options_cold["max_iter"]
+            soft_iter = max(SOFT_MAX_ITER, int(hard_iter)) if isinstance(hard_iter, (int, np.integer)) else None
+        self.soft_max_iter = SOFT_MAX_ITER if soft_iter is None else int(soft_iter)
+        self.ipopt_options_soft = {**self.ipopt_options_cold, "max_iter": self.soft_max_iter}
+        self._add_layout(0, first, t0)
+
+    def _parse_options(self, given: dict[str, Any]) -> SolverOptions:
+        # IPOPT's options used to be keywords of their own: say where they go now.
+        own = set(own_option_names())
+        for key, value in given.items():
+            if key not in own:
+                raise SolverOptionError(unknown_keyword_message(self.name, str(key), value))
+        return super()._parse_options(given)
+
+    def _apply_parameter_values(self, table: np.ndarray) -> None:
+        """Only numbers change: the NLPs take the table through their parameter vector."""
+        self._params.clear()
+        self._targets.clear()
+
+    # ------------------------------------------------------------------ NLPs per layout
+    def _add_layout(self, start_sample: int, expr: dict[str, Any] | None = None, t0: float | None = None) -> Layout:
+        t0 = time.perf_counter() if t0 is None else t0
+        lay = build_layout(self.ocp, self.horizon, start_sample, self.soft_penalty, expr)
+        self._layouts[lay.key] = lay
+        self._log_build(f"the NLP expressions of the layout of phase offset {start_sample}", t0)
+        return lay
+
+    def _log_build(self, what: str, t0: float) -> None:
+        if logger.isEnabledFor(logging.INFO):
+            hint = "" if self._preparing else " (prepare() builds every layout up front)"
+            logger.info(
+                "%s: built %s on %r (horizon %d) in %.3f s%s",
+                self.name,
+                what,
+                self.ocp.name,
+                self.horizon,
+                time.perf_counter() - t0,
+                hint,
+            )
+
+    def _layout(self, start_sample: int) -> Layout:
+        lay = self._by_start.get(start_sample)
+        if lay is None:
+            layout = self.ocp.horizon_layout(start_sample, self.horizon)
+            lay = self._layouts.get(layout.key)
+            if lay is None:
+                lay = self._add_layout(start_sample)
+            self._by_start[start_sample] = lay
+            self._ends[start_sample] = layout.ends_on_phase_end
+        return lay
+
+    def _solver(self, lay: Layout, kind: str) -> ca.Function:
+        fn = lay.solvers.get(kind)
+        if fn is None:
+            t0 = time.perf_counter()
+            ipopt = self.ipopt_options_warm if kind == "warm" else self.ipopt_options_cold
+            fn = ca.nlpsol(f"ipopt_ms_{kind}", "ipopt", lay.nlp, casadi_options(ipopt))
+            self.build_count += 1
+            lay.solvers[kind] = fn
+            self._log_build(f"the {kind}-start nlpsol of a layout ({len(self._layouts)} layouts so far)", t0)
+        return fn
+
+    def _soft_solver(self, soft: SoftLayout) -> ca.Function:
+        if soft.solver is None:
+            t0 = time.perf_counter()
+            soft.solver = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, casadi_options(self.ipopt_options_soft))
+            self.build_count += 1
+            self._log_build("the softened nlpsol of a layout", t0)
+        return soft.solver
+
+    def prepare(self) -> float:
+        """Build every NLP later calls may need, up front: what no closed loop should pay for inside a call.
+
+        For every start offset: its layout's cold-start ``nlpsol``, the warm-start one (when the
+        option ``warm_start`` is on), the softened one (when ``soft_fallback`` is on and there
+        are path constraints to soften) and the cold-start target of ``initial_guess="terminal"``.
+        Otherwise each is built at its first use, inside that call.
+
+        Returns
+        -------
+        float
+            Wall time spent, in seconds.
+        """
+        t0 = time.perf_counter()
+        self._preparing = True
+        try:
+            for i in range(self.ocp.n_offsets):
+                lay = self._layout(i)
+                self._solver(lay, "cold")
+                if self.options.warm_start:
+                    self._solver(lay, "warm")
+                if self.soft_fallback and lay.soft is not None:
+                    self._soft_solver(lay.soft)
+                if self.initial_guess == "terminal":
+                    self._terminal_target(self.ocp.horizon_layout(i, self.horizon).final_sample)
+        finally:
+            self._preparing = False
+        elapsed = time.perf_counter() - t0
+        logger.info(
+            "%s: prepared %d layouts (%d nlpsol instances) of %r in %.3f s",
+            self.name,
+            len(self._layouts),
+            self.build_count,
+            self.ocp.name,
+            elapsed,
+        )
+        return elapsed
+
+    def _parameters(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
+        tail = self._params.get(start_sample)
+        if tail is None:
+            ocp, table = self.ocp, self.parameter_values
+            layout = ocp.horizon_layout(start_sample, self.horizon)
+            rows = [table[int(i)] for i in layout.stage_row]
+            tail = np.concatenate(
+                [
+                    np.concatenate(rows) if rows else np.zeros(0),
+                    table[ocp.end_row],
+                    table[int(layout.state_row[-1])],
+                ]
+            )
+            self._params[start_sample] = tail
+        return np.concatenate([x0, tail])
+
+    # ------------------------------------------------------------------ warm starts
+    def _terminal_target(self, row: int) -> np.ndarray | None:
+        """Minimiser of the terminal cost with the parameter row ``row`` (``None`` if there is none)."""
+        if row in self._targets:
+            return self._targets[row]
+        ocp = self.ocp
+        if self._target_solver is None:
+            # One NLP in (z; p), compiled once: a new parameter table only changes the numbers passed.
+            z = ca.SX.sym("z", ocp.nx)
+            g = ocp.terminal_cost(z, ocp.p)
+            fn = None
+            if ca.depends_on(g, z):
+                nlp = {"x": z, "p": ocp.p, "f": g}
+                fn = ca.nlpsol("ipopt_ms_target", "ipopt", nlp, casadi_options(dict(IPOPT_DEFAULTS)))
+                self.build_count += 1
+            self._target_solver = (fn,)
+        (fn,) = self._target_solver
+        target = None
+        if fn is not None:
+            try:
+                res = fn(x0=np.zeros(ocp.nx), p=self.parameter_values[int(row)])
+                if fn.stats().get("success", False):
+                    target = np.array(res["x"]).reshape(-1)
+            except RuntimeError:
+                target = None
+            if target is not None and not np.isfinite(target).all():
+                target = None
+        self._targets[row] = target
+        return target
+
+    def _initial_guess(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
+        """Cold-start primal guess, blocks ``[u_j, x_{j+1}]`` flattened."""
+        ocp, H = self.ocp, self.horizon
+        U = np.tile(self._guess_u, (H, 1))
+        X = np.tile(x0, (H, 1))
+        if callable(self.initial_guess):
+            try:
+                Xg, Ug = self.initial_guess(x0, start_sample)
+                Xg = np.asarray(Xg, dtype=float).reshape(H, ocp.nx)
+                Ug = np.asarray(Ug, dtype=float).reshape(H, ocp.nu)
+            except (TypeError, ValueError) as exc:
+                raise SolverOptionError(
+                    f"ipopt-ms: initial_guess must return (X, U) of shapes ({H}, {ocp.nx}) and ({H}, {ocp.nu}): {exc}"
+                ) from exc
+            X, U = Xg, np.clip(Ug, ocp.u_lb, ocp.u_ub)
+        elif self.initial_guess == "terminal":
+            target = self._terminal_target(ocp.horizon_layout(start_sample, H).final_sample)
+            if target is not None:
+                s = (np.arange(1, H + 1) / H)[:, None]
+                X = (1.0 - s) * x0 + s * target
+        return np.concatenate([U, X], axis=1).reshape(-1)
+
+    def _shift(self, ws: _WarmStart, start_sample: int) -> _WarmStart | None:
+        """The warm start moved to ``start_sample`` (the plan shifted, its tail extended by the last control)."""
+        ocp, H, N = self.ocp, self.horizon, self.ocp.N
+        if ws.horizon != H or ws.w.shape != (H, self._nb):
+            return None
+        d = (int(start_sample) - ws.start_sample) % N
+        if d == 0:
+            return ws
+        if d >= H:
+            return None
+        w = ws.w.copy()
+        lam_x = None if ws.lam_x is None else ws.lam_x.copy()
+        lam_g = None if ws.lam_g is None else ws.lam_g.copy()
+        nu = ocp.nu
+        s = ws.start_sample
+        for _ in range(d):
+            self._layout(s)
+            ends = self._ends[s]
+            w[:-1] = w[1:]
+            u_last = w[-1, :nu].copy()
+            x_prev = w[-1, nu:].copy()
+            if ends and H > 1:
+                x_prev = np.array(ocp.reset(x_prev)).reshape(-1)
+                w[-2, nu:] = x_prev
+            w[-1, :nu] = u_last
+            w[-1, nu:] = np.array(ocp.step(x_prev, u_last)).reshape(-1)
+            if lam_x is not None:
+                lam_x[:-1] = lam_x[1:]
+            if lam_g is not None:
+                lam_g[:-1] = lam_g[1:]
+            s = (s + 1) % N
+        return _WarmStart(int(start_sample), H, w, lam_x, lam_g)
+
+    # ------------------------------------------------------------------ solve
+    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        t0 = time.perf_counter()
+        H = self.horizon
+        start_sample = int(start_sample) % self.ocp.N
+        lay = self._layout(start_sample)
+        P = self._parameters(x0, start_sample)
+        ws = None
+        if self.options.warm_start and isinstance(warm_start, _WarmStart):
+            ws = self._shift(warm_start, start_sample)
+
+        args: dict[str, Any] = {"p": P, "lbx": lay.lbx, "ubx": lay.ubx, "lbg": lay.lbg, "ubg": lay.ubg}
+        kind = "cold"
+        if ws is not None:
+            args["x0"] = ws.w.reshape(-1)
+            if ws.lam_x is not None and ws.lam_g is not None:
+                args["lam_x0"] = ws.lam_x.reshape(-1)
+                args["lam_g0"] = ws.lam_g.reshape(-1)
+                kind = "warm"
+        else:
+            args["x0"] = self._initial_guess(x0, start_sample)
+        res, ret, iters, t_ipopt = self._call(self._solver(lay, kind), args)
+        status = ipopt_status(ret)
+        stats = solver_stats(iters, ret, t_ipopt, warm_started=ws is not None, dual_warm_started=kind == "warm")
+        w = lam_x = lam_g = None
+        if res is not None:
+            w = np.array(res["x"]).reshape(H, self._nb)
+            lam_x = np.array(res["lam_x"]).reshape(H, self._nb)
+            lam_g = np.array(res["lam_g"]).reshape(H, self._ngb)
+
+        base = dict(stats)
+        hard = self._finish(x0, start_sample, lay, P, w, lam_x, lam_g, status, stats, t0)
+        if hard.success or not self.soft_fallback or lay.soft is None or ret in NO_SOFTEN:
+            return hard
+        # No usable hard answer (its final status, after the plan's own constraint check): the soft problem.
+        guess = ws.w if ws is not None else w
+        w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay.soft, P, x0, guess, start_sample)
+        base.update(
+            iterations=iters + it_soft,
+            solver_status=ret_soft,
+            solver_time=t_ipopt + t_soft,
+            hard_status=ret,
+            hard_result=hard.status.value,
+            hard_iterations=iters,
+            soft_status=ret_soft,
+            soft_iterations=it_soft,
+        )
+        status = Status.SOFT_FALLBACK if ipopt_status(ret_soft).success else ipopt_status(ret_soft)
+        return self._finish(x0, start_sample, lay, P, w_soft, None, None, status, base, t0)
+
+    def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
+        """Solve the softened problem directly (path constraints under the L1 exact penalty).
+
+        What :meth:`solve` falls back to when the hard solve gives no usable answer; from a start
+        where the hard problem is feasible (and ``soft_penalty`` exceeds its multipliers) the
+        two plans coincide and the reported violation is zero.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,)
+        start_sample : int
+
+        Returns
+        -------
+        Solution
+            Status :attr:`Status.SOFT_FALLBACK` when IPOPT converged; the violation in ``stats``.
+
+        Raises
+        ------
+        SolverOptionError
+            If the problem has no path constraint with a finite bound (nothing to soften).
+        """
+        t0 = time.perf_counter()
+        x0 = self.ocp.check_state(x0)
+        start_sample = int(start_sample) % self.ocp.N
+        lay = self._layout(start_sample)
+        if lay.soft is None:
+            raise SolverOptionError(
+                f"ipopt-ms: {self.ocp.name!r} has no path constraint with a finite bound, so there is nothing to "
+                "soften; use solve()."
+            )
+        P = self._parameters(x0, start_sample)
+        w, ret, iters, t_ipopt = self._solve_soft(lay.soft, P, x0, None, start_sample)
+        status = Status.SOFT_FALLBACK if ipopt_status(ret).success else ipopt_status(ret)
+        stats = solver_stats(iters, ret, t_ipopt, soft_status=ret)
+        return self._finish(x0, start_sample, lay, P, w, None, None, status, stats, t0)
+
+    @staticmethod
+    def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any] | None, str, int, float]:
+        """Run one ``nlpsol``; return its result (``None`` on an exception), IPOPT status, iterations, wall time."""
+        t = time.perf_counter()
+        try:
+            res = solver(**args)
+        except RuntimeError:  # an evaluation error inside IPOPT (e.g. NaN in a user function)
+            return None, "NonIpopt_Exception_Thrown", 0, time.perf_counter() - t
+        t = time.perf_counter() - t
+        st = solver.stats()
+        return res, str(st.get("return_status", "")), int(st.get("iter_count", 0)), t
+
+    def _finish(
+        self,
+        x0: np.ndarray,
+        start_sample: int,
+        lay: Layout,
+        P: np.ndarray,
+        w: np.ndarray | None,
+        lam_x: np.ndarray | None,
+        lam_g: np.ndarray | None,
+        status: Status,
+        stats: dict[str, Any],
+        t0: float,
+    ) -> Solution:
+        """Simulate and price the plan's controls, check the hard constraints, pack the Solution (or the safe plan)."""
+        ocp, H = self.ocp, self.horizon
+        if w is None or not np.isfinite(w).all():
+            status = Status.NUMERICAL_ERROR if status.success else status
+            return self._failed(
+                x0, start_sample, status, f"IPOPT gave no finite iterate ({stats['solver_status']})", stats, t0
+            )
+        U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
+        Xp, cost, hv = lay.plan(U.T, P)
+        X = np.array(Xp).T
+        stats["violation"] = 0.0
+        stats["defect"] = float(np.abs(X[1:] - w[:, ocp.nu :]).max())
+        if ocp.nh:
+            hv = np.array(hv).T.reshape(H, ocp.nh)
+            viol_all = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0)
+            viol = viol_all.max(axis=1)
+            stats["violation"] = float(viol.max())
+            stats["violation_per_sample"] = viol
+            if status is Status.SOFT_FALLBACK:
+                stats["violation_sum"] = float(viol_all.sum())
+                stats["violated_samples"] = int(np.count_nonzero(viol > self._viol_tol))
+            elif status.success and stats["violation"] > self._viol_tol:
+                # IPOPT converged (perhaps only to its acceptable level) but the plan breaks a hard constraint.
+                why = (
+                    f"IPOPT reported {stats['solver_status']} but the plan breaks a hard path constraint by "
+                    f"{stats['violation']:.3g}"
+                )
+                return self._failed(x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
+        if not status.success:
+            return self._failed(
+                x0, start_sample, status, f"IPOPT stopped without a usable answer ({stats['solver_status']})", stats, t0
+            )
+        warm = _WarmStart(start_sample, H, w.copy(), lam_x, lam_g)
+        return Solution(X, U, float(cost), status, time.perf_counter() - t0, stats, warm, start_sample)
+
+    def _failed(
+        self, x0: np.ndarray, start_sample: int, status: Status, why: str, stats: dict[str, Any], t0: float
+    ) -> Solution:
+        """The safe plan, with the failed attempt's solver figures (not those of its iterate)."""
+        kept = {k: v for k, v in stats.items() if k not in _ITERATE_STATS}
+        return safe_solution(self, x0, start_sample, status, why, kept, t0)
+
+    def _solve_soft(
+        self, soft: SoftLayout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, start_sample: int
+    ) -> tuple[np.ndarray | None, str, int, float]:
+        """Solve the softened problem; return the plan in the hard layout, IPOPT status, iterations, wall time."""
+        ocp, H = self.ocp, self.horizon
+        if guess is None or not np.isfinite(guess).all():
+            guess = self._initial_guess(x0, start_sample).reshape(H, self._nb)
+        # Slacks start at the guess's violation plus a margin, so that IPOPT starts inside the softened rows.
+        Xg = guess[:, ocp.nu :]
+        rows = P[ocp.nx :].reshape(H + 2, ocp.np) if ocp.np else np.zeros((H + 2, 0))
+        hv = np.array(
+            [
+                np.array(ocp.path_constraints(Xg[j], rows[j + 1] if j + 1 < H else rows[H + 1])).reshape(-1)
+                for j in range(H)
+            ]
+        ).reshape(H, ocp.nh)
+        s0 = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0) + 1e-3
+        w0 = np.concatenate([guess, np.where(np.isfinite(s0), s0, 1e-3)], axis=1).reshape(-1)
+        args = {"x0": w0, "p": P, "lbx": soft.lbx, "ubx": soft.ubx, "lbg": soft.lbg, "ubg": soft.ubg}
+        res, ret, iters, t = self._call(self._soft_solver(soft), args)
+        if res is None:
+            return None, ret, iters, t
+        w = np.array(res["x"]).reshape(H, self._nb + ocp.nh)
+        return w[:, : self._nb].copy(), ret, iters, t
+
+    # ------------------------------------------------------------------ closed loop
+    def controller(self, **removed: Any) -> IpoptController:
+        """Receding-horizon feedback: re-solve from the measured state at every call, apply the first control.
+
+        Warm starts follow the solver's option ``warm_start`` (the shifted previous plan, primal
+        and dual; ``make_solver("ipopt-ms", ocp, warm_start=False)`` starts IPOPT cold at every call).
+
+        Returns
+        -------
+        IpoptController
+        """
+        if removed:
+            name = next(iter(removed))
+            hint = (
+                " warm_start is an option of the solver now: make_solver('ipopt-ms', ocp, warm_start=False)."
+                if name == "warm_start"
+                else ""
+            )
+            raise SolverOptionError(f"ipopt-ms: controller() takes no argument {name!r}.{hint}")
+        return IpoptController(self)
