@@ -488,7 +488,6 @@ def cost_ratios(group: list[dict[str, Any]]) -> dict[int, float]:
 
 def _why_not(row: dict[str, Any]) -> str:
     """How many rollouts did not succeed, by the first part they failed (see :mod:`ocp_toolbox.evaluation`)."""
-    parts = []
     finite, bounded, met = (row.get(k, []) for k in ("rollout_finite", "rollout_bounded", "rollout_constraints_met"))
     counts = {
         "non-finite": sum(not f for f in finite),
@@ -497,6 +496,13 @@ def _why_not(row: dict[str, Any]) -> str:
     }
     parts = [f"{n} {what}" for what, n in counts.items() if n]
     return ", ".join(parts) or "-"
+
+
+def _name_failed(fig: Any, rows: list[dict[str, Any]]) -> None:
+    """Name on the figure the solvers whose cells among ``rows`` failed (never leave them out silently)."""
+    failed = sorted({r["solver"] for r in rows if r.get("error")})
+    if failed:
+        fig.text(0.01, 0.01, "failed cells (see report.md): " + ", ".join(failed), fontsize=8, color="tab:red")
 
 
 def _figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
@@ -521,20 +527,15 @@ def _figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
         ax.set_ylim(-0.05, 1.05)
         ax.set_title("Robustness: success rate against noise")
         ax.legend(loc="best")
-        failed = sorted({r["solver"] for r in rows if r.get("sweep") and r.get("error")})
-        if failed:  # a backend whose cells failed is named on the figure, not silently left out
-            fig.text(0.01, 0.01, "failed cells (see report.md): " + ", ".join(failed), fontsize=8, color="tab:red")
+        _name_failed(fig, [r for r in rows if r.get("sweep")])
         fig.savefig(folder / "robustness.png", dpi=110)
         written.append("robustness.png")
     timed = [r for r in rows if not r.get("sweep") and r.get("call_times")]
     if timed:
         first_scenario = timed[0]["scenario"]
         times = {r["solver"]: np.array(r["call_times"]) for r in timed if r["scenario"] == first_scenario}
-        fig = call_time_distribution(times, budget=None)
-        fig.axes[0].set_title(f"Time per control call ({first_scenario})")
-        failed = sorted({r["solver"] for r in rows if r["scenario"] == first_scenario and r.get("error")})
-        if failed:
-            fig.text(0.01, 0.01, "failed cells (see report.md): " + ", ".join(failed), fontsize=8, color="tab:red")
+        fig = call_time_distribution(times, budget=None, title=f"Time per control call ({first_scenario})")
+        _name_failed(fig, [r for r in rows if r["scenario"] == first_scenario])
         fig.savefig(folder / "call_times.png", dpi=110)
         written.append("call_times.png")
     return written

@@ -50,10 +50,6 @@ def _map(ocp: OCP, name: str, *args: np.ndarray) -> np.ndarray:
     return out.numpy().reshape(args[0].shape[0], -1)
 
 
-def _table(ocp: OCP, parameter_values: Any) -> np.ndarray:
-    return ocp.parameter_values if parameter_values is None else ocp.check_parameter_values(parameter_values)
-
-
 def _state_rows(ocp: OCP, samples: np.ndarray) -> np.ndarray:
     """Parameter rows of the simulated states at global samples ``samples`` (after any reset)."""
     return np.zeros(samples.shape, dtype=int) if ocp.time_invariant else samples % ocp.N
@@ -81,7 +77,7 @@ def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> t
     per_phase : ndarray, shape (B, P)
     """
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
-    table = _table(ocp, parameter_values)
+    table = ocp.check_parameter_values(parameter_values)
     layout = ocp.horizon_layout(0, K)
     params = table[layout.stage_row]
     ok = traj.success
@@ -150,7 +146,7 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
     """
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
     ok = traj.success  # ran to the end: finite and bounded
-    table = _table(ocp, parameter_values)
+    table = ocp.check_parameter_values(parameter_values)
     total, per_phase = rollout_costs(ocp, traj, table)
 
     # Control box, on what the controller asked for (the applied controls are clipped); NaN where not simulated.
@@ -181,7 +177,7 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         u_viol_all.max(axis=1, initial=0.0),
     )
     constraints_met = worst <= VIOLATION_TOLERANCE
-    success = finite_rollout & bounded & constraints_met
+    success = ok & constraints_met  # ok (ran to the end) is finite and bounded: a diverged rollout is stopped
     # The max_* and count figures are for completed rollouts; a diverged one is counted in success_rate.
     h_viol_samples *= ok[:, None]
     h_viol_ends *= ok[:, None]

@@ -152,10 +152,6 @@ def _cache(ocp: OCP) -> dict[Any, Any]:
     return ocp.__dict__.setdefault("_lq_cache", {})
 
 
-def _table(ocp: OCP, parameter_values: Any) -> np.ndarray:
-    return ocp.parameter_values if parameter_values is None else ocp.check_parameter_values(parameter_values)
-
-
 def _quadratic_costs(ocp: OCP, who: str, psd: bool) -> tuple[QuadraticCost, QuadraticCost]:
     """The OCP's quadratic costs (structure only), cached: a convex pair also serves ``psd=False``."""
     cache = _cache(ocp)
@@ -201,7 +197,7 @@ def quadratic_cost_data(
             **QuadraticCostData._cost_rows(running, terminal, table),
         )
         cache[key] = data
-    return data.with_parameter_values(_table(ocp, parameter_values))
+    return data.with_parameter_values(ocp.check_parameter_values(parameter_values))
 
 
 def linear_quadratic_data(ocp: OCP, who: str = "this backend", parameter_values: Any = None) -> LinearQuadraticData:
@@ -243,7 +239,7 @@ def linear_quadratic_data(ocp: OCP, who: str = "this backend", parameter_values:
             **LinearQuadraticData._path_rows(path, ocp.parameter_values),
         )
         cache["lq_data"] = data
-    return data.with_parameter_values(_table(ocp, parameter_values))
+    return data.with_parameter_values(ocp.check_parameter_values(parameter_values))
 
 
 @dataclass(frozen=True)
@@ -278,7 +274,7 @@ def expansion_data(ocp: OCP, x_op: Any = None, u_op: Any = None, parameter_value
     """
     x_op = np.zeros(ocp.nx) if x_op is None else np.asarray(x_op, dtype=float)
     u_op = np.zeros(ocp.nu) if u_op is None else np.asarray(u_op, dtype=float)
-    table = _table(ocp, parameter_values)
+    table = ocp.check_parameter_values(parameter_values)
     own = table is ocp.parameter_values
     key = ("expansion", x_op.tobytes(), u_op.tobytes())
     cache = _cache(ocp)

@@ -345,18 +345,30 @@ class OCP:
         table.setflags(write=False)
         return table
 
-    def check_parameter_values(self, table: Any) -> np.ndarray:
+    def check_parameter_values(self, table: Any = None) -> np.ndarray:
         """Validate a parameter table for this problem; return it as a read-only ``(n_rows, np)`` array.
 
         The shapes are those :class:`OCP` takes: ``(N + 1, np)`` per phase sample, or one
         ``(np,)`` row broadcast to every sample; a time-invariant problem takes one row,
-        ``(np,)`` or ``(1, np)``.
+        ``(np,)`` or ``(1, np)``. ``None`` means the OCP's own table. A table this method
+        returned before (read-only, of the full shape) comes back as the same object, so
+        layers that pass a checked table down neither check nor copy it again.
 
         Raises
         ------
         InvalidInputError
             On a wrong shape or non-finite entries, saying which shape is expected.
         """
+        if table is None:
+            return self.parameter_values
+        if (
+            isinstance(table, np.ndarray)
+            and not table.flags.writeable
+            and table.dtype == np.float64
+            and table.shape == (self.n_rows, self.np)
+            and np.isfinite(table).all()
+        ):
+            return table
         return self._parameter_table(table, InvalidInputError)
 
     def _time_structure(self) -> str:
@@ -601,20 +613,54 @@ class OCP:
             States; ``x[j]`` is after the reset where a phase starts at ``j``, ``x[H]`` before any reset.
         cost : float
         """
-        x0 = self.check_state(x0)
         u = np.asarray(u, dtype=float).reshape(-1, self.nu)
-        P = self.parameter_values if parameter_values is None else self.check_parameter_values(parameter_values)
-        layout = self.horizon_layout(start_sample, u.shape[0])
+        return self.rollout(x0, lambda j, x: u[j], start_sample, u.shape[0], parameter_values)
+
+    def rollout(
+        self,
+        x0: Any,
+        control: Any,
+        start_sample: int,
+        horizon: int,
+        parameter_values: Any = None,
+        link: Any = None,
+    ) -> tuple[np.ndarray, float]:
+        """Simulate ``u_j = control(j, x_j)`` over ``horizon`` steps on the discrete model and price it.
+
+        One walk of the horizon rule (see :meth:`plan_cost`, which is this with a fixed control
+        sequence): a feedback plan (``lqr``, ``fbsde``) is simulated and priced together.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,)
+        control : callable ``(j, x_j) -> u_j``
+        start_sample : int
+            Phase sample index of ``x0``.
+        horizon : int
+        parameter_values : array_like, optional
+            Parameter table to price with (default :attr:`parameter_values`).
+        link : callable ``(j, y) -> x_{j+1}``, optional
+            Called on each state the walk goes on from (e.g. to stop a diverging plan by raising).
+
+        Returns
+        -------
+        x : ndarray, shape (horizon + 1, nx)
+        cost : float
+        """
+        x0 = self.check_state(x0)
+        P = self.check_parameter_values(parameter_values)
+        layout = self.horizon_layout(start_sample, int(horizon))
         stage, terminal, step, reset = self.stage_cost, self.terminal_cost, self.step, self.reset
         states, cost = layout.walk(
             x0,
-            control=lambda j, x: u[j],
+            control=control,
             step=lambda x, uj: np.array(step(x, uj)).reshape(-1),
             reset=lambda x: np.array(reset(x)).reshape(-1),
             stage=lambda j, x, uj, row: float(stage(x, uj, P[row])),
             terminal=lambda j, x, row: float(terminal(x, P[row])),
+            link=link,
         )
-        return np.array(states).reshape(u.shape[0] + 1, self.nx), cost
+        return np.array(states).reshape(int(horizon) + 1, self.nx), cost
 
     def check_state(self, x: Any, what: str = "x0", batch: bool = False) -> np.ndarray:
         """Validate a state: shape ``(nx,)`` (or ``(B, nx)`` with ``batch=True``), finite values.

@@ -246,13 +246,13 @@ def plan_violation(ocp: OCP, x: np.ndarray, start_sample: int, parameter_values:
     x = np.asarray(x, dtype=float)
     if not np.isfinite(x).all():
         return float("inf")
-    table = ocp.parameter_values if parameter_values is None else parameter_values
+    table = ocp.check_parameter_values(parameter_values)
+    if x.shape[0] < 2:
+        return 0.0
     rows = ocp.horizon_layout(start_sample, x.shape[0] - 1).state_row[1:]
-    worst = 0.0
-    for xj, row in zip(x[1:], rows):
-        h = np.array(ocp.path_constraints(xj, table[int(row)])).reshape(-1)
-        worst = max(worst, float(np.max(ocp.h_lb - h, initial=0.0)), float(np.max(h - ocp.h_ub, initial=0.0)))
-    return worst
+    # One mapped call over the H states (a Python loop of CasADi calls costs ~40 us a state).
+    h = np.array(ocp.path_constraints.map(x.shape[0] - 1)(x[1:].T, table[rows].T)).T
+    return float(max(np.max(ocp.h_lb - h, initial=0.0), np.max(h - ocp.h_ub, initial=0.0)))
 
 
 def safe_solution(
@@ -288,8 +288,7 @@ def safe_solution(
     ocp = solver.ocp
     U = np.tile(safe_control(ocp), (solver.horizon, 1))
     X, cost = ocp.plan_cost(x0, U, start_sample, solver.parameter_values)
-    out = solver_stats(**{k: v for k, v in (stats or {}).items() if k in STATS_KEYS})
-    out.update({k: v for k, v in (stats or {}).items() if k not in STATS_KEYS})
+    out = solver_stats(**(stats or {}))
     out["violation"] = plan_violation(ocp, X, start_sample, solver.parameter_values)
     out["note"] = f"{why}; the plan holds the safe control (zero projected onto the box)"
     elapsed = 0.0 if t0 is None else time.perf_counter() - t0

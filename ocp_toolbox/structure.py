@@ -254,7 +254,7 @@ def quadratic_expansion(ocp: OCP, x: Any, u: Any, parameter_values: Any = None) 
     a Hessian that depends on the parameters is taken at the first row of
     ``parameter_values`` (default :attr:`OCP.parameter_values`).
     """
-    table = ocp.parameter_values if parameter_values is None else ocp.check_parameter_values(parameter_values)
+    table = ocp.check_parameter_values(parameter_values)
     xs = ocp.check_state(x, "expansion state")
     us = np.asarray(u, dtype=float).reshape(ocp.nu)
 

@@ -157,7 +157,6 @@ class LQRSolver(Solver):
         except RiccatiDivergenceError as exc:
             return self._failed(x0, start_sample, t0, str(exc), {"riccati_diverged_at": exc.step})
         riccati_time = time.perf_counter() - t0  # the recursion is this backend's solver (cached after prepare)
-        layout = ocp.horizon_layout(start_sample, self.horizon)
         U = np.empty((self.horizon, ocp.nu))
 
         def control(j: int, x: np.ndarray) -> np.ndarray:
@@ -171,21 +170,13 @@ class LQRSolver(Solver):
             return x
 
         try:
-            states, _ = layout.walk(
-                x0,
-                control,
-                step=lambda x, u: np.array(ocp.step(x, u)).reshape(-1),
-                reset=lambda x: np.array(ocp.reset(x)).reshape(-1),
-                link=link,
-            )
+            X, cost = ocp.rollout(x0, control, start_sample, self.horizon, self.parameter_values, link=link)
         except _DivergedError as exc:
             note = (
                 f"the LQR policy diverged on the model of {ocp.name!r}: the state after step {exc.step} is {exc.what} "
                 "(the linearization does not hold along the plan)"
             )
             return self._failed(x0, start_sample, t0, note, {"diverged_at": exc.step})
-        X = np.array(states)
-        _, cost = ocp.plan_cost(x0, U, start_sample, self.parameter_values)
         stats = solver_stats(
             solver_time=riccati_time, violation=plan_violation(ocp, X, start_sample, self.parameter_values)
         )

@@ -333,7 +333,6 @@ class FBSDESolver(Solver):
             why = "fbsde has no trained policy: train() it, or load one (checkpoint= or pretrained=True)"
             return safe_solution(self, x0, start_sample, Status.NOT_SOLVED, why, solver_stats(trained=False), t0)
         ctrl = self.controller(backend="numpy")
-        layout = ocp.horizon_layout(start_sample, self.horizon)
         U = np.empty((self.horizon, ocp.nu))
         failed: list[int] = []
 
@@ -343,18 +342,12 @@ class FBSDESolver(Solver):
                 failed.append(j)
             return U[j]
 
-        states, _ = layout.walk(
-            x0,
-            control,
-            step=lambda x, u: np.array(ocp.step(x, u)).reshape(-1),
-            reset=lambda x: np.array(ocp.reset(x)).reshape(-1),
-        )
-        X = np.array(states)
+        with np.errstate(invalid="ignore", over="ignore"):  # a diverging rollout is answered below
+            X, cost = ocp.rollout(x0, control, start_sample, self.horizon)
         # A policy rollout has no solver: no iterations, no inner status, no inner time.
         stats = solver_stats(trained=True, value=self.value(x0))
         if failed or not np.isfinite(X).all():
             why = f"the policy's control is not finite at step {failed[0]}" if failed else "the rollout diverged"
             return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
-        _, cost = ocp.plan_cost(x0, U, start_sample)
         stats["violation"] = plan_violation(ocp, X, start_sample)
         return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, stats=stats, start_sample=start_sample)
