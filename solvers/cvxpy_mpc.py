@@ -52,7 +52,15 @@ from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
 from ocp_toolbox.options import SolverOptions, doc
 from ocp_toolbox.problem import OCP, HorizonLayout
-from ocp_toolbox.solver import RowwiseController, Solution, Solver, safe_control, safe_solution, solver_stats
+from ocp_toolbox.solver import (
+    RowwiseController,
+    Solution,
+    Solver,
+    plan_violation,
+    safe_control,
+    safe_solution,
+    solver_stats,
+)
 from ocp_toolbox.status import Status
 
 __all__ = ["CvxpyMPC", "CvxpyMPCController", "CvxpyMPCOptions"]
@@ -168,12 +176,10 @@ class _Problem:
 
     problem: Any
     x0: Any
-    X: Any
     U: Any
     soft: bool
     layout: HorizonLayout
     references: dict[str, Any]
-    solver: str
     compiled: bool = False  # whether cvxpy has canonicalised it (at its first solve)
 
 
@@ -374,7 +380,7 @@ class CvxpyMPC(Solver):
         if not problem.is_dcp(dpp=True):  # pragma: no cover - guards the model against edits
             raise SolverOptionError(f"{self.name}: the model is not DPP; it would be recompiled at every call.")
         self.build_count += 1
-        return _Problem(problem, x0, X, U, soft, layout, refs, solver)
+        return _Problem(problem, x0, U, soft, layout, refs)
 
     def _get(self, i: int, soft: bool = False, solver: str | None = None) -> _Problem:
         # One compiled copy per solver: cvxpy would recompile a problem whose solver changes between calls.
@@ -486,6 +492,14 @@ class CvxpyMPC(Solver):
             soft answer, else 0.0) and each attempt's cvxpy status.
         """
         i = self.ocp.phase_sample(start_sample)
+        U, status, stats = self._controls(x0, i)
+        if status is Status.SOFT_FALLBACK:  # the softened plan's violation is what the caller must know
+            X, _ = self.ocp.plan_cost(x0, U, i, self.parameter_values)
+            stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
+        return U, status, stats
+
+    def _controls(self, x0: np.ndarray, i: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
+        """The hard problem, else (with path constraints) the soft one; ``violation`` left at 0.0."""
         stats = solver_stats()
         U, status = self._attempt(x0, i, False, stats)
         if U is not None:
@@ -496,28 +510,17 @@ class CvxpyMPC(Solver):
         U, sstatus = self._attempt(x0, i, True, stats)
         if U is None:
             return None, sstatus, stats
-        X, _ = self.ocp.plan_cost(x0, U, i, self.parameter_values)
-        stats["violation"] = self._violation(X, i)
         return U, Status.SOFT_FALLBACK, stats
-
-    def _violation(self, X: np.ndarray, i: int) -> float:
-        """Largest path-constraint violation of the plan's states ``x_1..x_H`` (affine: from the lq data)."""
-        ocp = self.ocp
-        if not ocp.nh:
-            return 0.0
-        rows = ocp.horizon_layout(i, self.horizon).state_row[1:]
-        h = np.einsum("hij,hj->hi", self.data.path_jacobian[rows], X[1:]) + self.data.path_offset[rows]
-        return max(0.0, float(np.max(ocp.h_lb - h)), float(np.max(h - ocp.h_ub)))
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
         i = self.ocp.phase_sample(start_sample)
-        U, status, stats = self.plan_controls(x0, i)
+        U, status, stats = self._controls(x0, i)
         stats["qp_solver"] = self.qp_solver
         if U is None:
             return safe_solution(self, x0, i, status, "the solve failed", stats, t0)
-        X, cost = self.ocp.plan_cost(x0, U, i, self.parameter_values)
-        stats["violation"] = self._violation(X, i)
+        X, cost = self.ocp.plan_cost(x0, U, i, self.parameter_values)  # priced once, its violation from it
+        stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=i)
 
     def controller(self) -> CvxpyMPCController:

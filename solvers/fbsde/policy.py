@@ -9,8 +9,9 @@ controllers from it; the paths it hands out are
 - :meth:`TrainedPolicy.torch`: the network as trained and the torch view of the problem, for batches;
 - :meth:`TrainedPolicy.casadi_function`: the step as a CasADi ``Function``.
 
-The compiled library and the torch copies are built once per policy (the weights they were
-made from); the numpy evaluator is fused from the network's current weights at each call.
+The fused numpy weights, the compiled library and the torch copies are built once per policy
+(the weights they were made from; the solver makes a new policy when its weights change);
+each call hands out a copy with buffers of its own.
 """
 
 from __future__ import annotations
@@ -63,17 +64,24 @@ class TrainedPolicy:
         self.u_ub = np.asarray(ocp.u_ub, dtype=float)
         self._torch: dict[str, tuple[FBSDENetwork, TorchProblem]] = {}
         self._compiled: tuple[Any, str | None] | None = None
+        self._numpy: NumpyPolicy | None = None
 
     def numpy(self) -> NumpyPolicy:
-        """A fresh fused numpy evaluator of the network's current weights (its own buffers)."""
-        return NumpyPolicy(
-            self.network.arrays(),
-            self.N,
-            self.M,
-            None if self.M_constant else self.M_fun,
-            self.u_lb,
-            self.u_ub,
-        )
+        """A fresh fused numpy evaluator of the weights (its own buffers; the fused weights are shared).
+
+        Fusing costs ~0.7 ms and every open-loop solve makes a controller, so the fused
+        evaluator is built once and handed out as copies (``NumpyPolicy.__deepcopy__``).
+        """
+        if self._numpy is None:
+            self._numpy = NumpyPolicy(
+                self.network.arrays(),
+                self.N,
+                self.M,
+                None if self.M_constant else self.M_fun,
+                self.u_lb,
+                self.u_ub,
+            )
+        return copy.deepcopy(self._numpy)
 
     def compiled(self, required: bool = False) -> Any:
         """A fresh copy of the policy compiled to C (the library is built once), or ``None``.

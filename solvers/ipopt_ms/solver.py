@@ -115,7 +115,6 @@ class IpoptMultipleShooting(Solver):
         self._ngb = ocp.nx + ocp.nh  # constraint rows per block [dynamics; path]
         self._layouts: dict[tuple[int, ...], Layout] = {}
         self._by_start: dict[int, Layout] = {}
-        self._ends: dict[int, bool] = {}
         self._params: dict[int, np.ndarray] = {}
         self._guess_u = safe_control(ocp)
         self._preparing = False
@@ -187,7 +186,6 @@ class IpoptMultipleShooting(Solver):
             if lay is None:
                 lay = self._add_layout(start_sample)
             self._by_start[start_sample] = lay
-            self._ends[start_sample] = layout.ends_on_phase_end
         return lay
 
     def _solver(self, lay: Layout, kind: str) -> ca.Function:
@@ -331,8 +329,7 @@ class IpoptMultipleShooting(Solver):
         nu = ocp.nu
         s = ws.start_sample
         for _ in range(d):
-            self._layout(s)
-            ends = self._ends[s]
+            ends = ocp.horizon_layout(s, H).ends_on_phase_end
             w[:-1] = w[1:]
             u_last = w[-1, :nu].copy()
             x_prev = w[-1, nu:].copy()

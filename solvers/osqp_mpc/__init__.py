@@ -486,7 +486,6 @@ class CondensedMPCController(RowwiseController):
     def __init__(self, solver: CondensedMPC) -> None:
         self.solver = solver
         self.ocp = solver.ocp
-        self._nu = solver.ocp.nu
         self._guess = bool(solver.options.warm_start) and solver.takes_guess
         self._safe = safe_control(solver.ocp)
         self._plan_controls = solver.plan_controls
