@@ -376,9 +376,9 @@ class IpoptMultipleShooting(Solver):
             lam_g = np.array(res["lam_g"]).reshape(H, self._ngb)
 
         base = dict(stats)
-        hard = self._finish(x0, start_sample, lay, P, w, lam_x, lam_g, status, stats, t0)
-        if hard.success or not self.soft_fallback or lay.soft is None or ret in NO_SOFTEN:
-            return hard
+        verdict = self._judge(lay, P, w, status, stats)
+        if verdict[1] is None or not self.soft_fallback or lay.soft is None or ret in NO_SOFTEN:
+            return self._pack(x0, start_sample, w, lam_x, lam_g, verdict, stats, t0)
         # No usable hard answer (its final status, after the plan's own constraint check): the soft problem.
         guess = ws.w if ws is not None else w
         w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay.soft, P, x0, guess, start_sample)
@@ -387,7 +387,7 @@ class IpoptMultipleShooting(Solver):
             solver_status=ret_soft,
             solver_time=t_ipopt + t_soft,
             hard_status=ret,
-            hard_result=hard.status.value,
+            hard_result=verdict[0].value,
             hard_iterations=iters,
             soft_status=ret_soft,
             soft_iterations=it_soft,
@@ -458,12 +458,21 @@ class IpoptMultipleShooting(Solver):
         t0: float,
     ) -> Solution:
         """Simulate and price the plan's controls, check the hard constraints, pack the Solution (or the safe plan)."""
+        return self._pack(x0, start_sample, w, lam_x, lam_g, self._judge(lay, P, w, status, stats), stats, t0)
+
+    def _judge(
+        self, lay: Layout, P: np.ndarray, w: np.ndarray | None, status: Status, stats: dict[str, Any]
+    ) -> tuple[Status, str | None, Any, Any, float]:
+        """The final status of an IPOPT answer, and why it is not usable (``None`` if it is), with its plan.
+
+        Simulates and prices the controls and checks the hard path constraints (filling
+        ``stats``), but builds no safe plan: a caller that goes on to the soft problem needs none.
+        Returns ``(status, why, X, U, cost)``; ``X``, ``U``, ``cost`` are ``None``/NaN when not usable.
+        """
         ocp, H = self.ocp, self.horizon
         if w is None or not np.isfinite(w).all():
             status = Status.NUMERICAL_ERROR if status.success else status
-            return self._failed(
-                x0, start_sample, status, f"IPOPT gave no finite iterate ({stats['solver_status']})", stats, t0
-            )
+            return status, f"IPOPT gave no finite iterate ({stats['solver_status']})", None, None, np.nan
         U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
         Xp, cost, hv = lay.plan(U.T, P)
         X = np.array(Xp).T
@@ -484,13 +493,28 @@ class IpoptMultipleShooting(Solver):
                     f"IPOPT reported {stats['solver_status']} but the plan breaks a hard path constraint by "
                     f"{stats['violation']:.3g}"
                 )
-                return self._failed(x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
+                return Status.NUMERICAL_ERROR, why, None, None, np.nan
         if not status.success:
-            return self._failed(
-                x0, start_sample, status, f"IPOPT stopped without a usable answer ({stats['solver_status']})", stats, t0
-            )
-        warm = _WarmStart(start_sample, H, w.copy(), lam_x, lam_g)
-        return Solution(X, U, float(cost), status, time.perf_counter() - t0, stats, warm, start_sample)
+            return status, f"IPOPT stopped without a usable answer ({stats['solver_status']})", None, None, np.nan
+        return status, None, X, U, float(cost)
+
+    def _pack(
+        self,
+        x0: np.ndarray,
+        start_sample: int,
+        w: np.ndarray | None,
+        lam_x: np.ndarray | None,
+        lam_g: np.ndarray | None,
+        verdict: tuple[Status, str | None, Any, Any, float],
+        stats: dict[str, Any],
+        t0: float,
+    ) -> Solution:
+        """The Solution of a judged answer: its plan with a warm start, or the safe plan where it is not usable."""
+        status, why, X, U, cost = verdict
+        if why is not None:
+            return self._failed(x0, start_sample, status, why, stats, t0)
+        warm = _WarmStart(start_sample, self.horizon, w.copy(), lam_x, lam_g)
+        return Solution(X, U, cost, status, time.perf_counter() - t0, stats, warm, start_sample)
 
     def _failed(
         self, x0: np.ndarray, start_sample: int, status: Status, why: str, stats: dict[str, Any], t0: float
