@@ -18,6 +18,7 @@ from .errors import (
     OCPToolboxError,
     ProblemDefinitionError,
     SolverOptionError,
+    TrainingWarning,
     UnknownProblemError,
     UnknownSolverError,
     UnsupportedProblemError,
@@ -57,6 +58,7 @@ def __getattr__(name: str):
 
 __all__ = [
     "OCP",
+    "TrainingWarning",
     "AffineModel",
     "HorizonLayout",
     "QuadraticCost",

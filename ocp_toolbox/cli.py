@@ -54,8 +54,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.print_config:
         print(config_text(args.config), end="")
         return 0
-    rows = run_bench(args.config, out=args.out, jobs=args.jobs, progress=False if args.quiet else None)
-    print(f"wrote {args.out}/report.md, metrics.json, metrics.csv and figures ({len(rows)} cells)")
+    rows = run_bench(
+        args.config,
+        out=args.out,
+        progress=False if args.quiet else None,
+        workers=args.workers,
+        scheduler=args.scheduler,
+    )
+    files = sorted(p.name for p in Path(args.out).iterdir())
+    print(f"wrote {args.out}/: {', '.join(files)} ({len(rows)} cells)")
     failed = failed_cells(rows)
     for line in failed:
         print(f"failed cell: {line}", file=sys.stderr)
@@ -128,7 +135,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="TOML config file or registered name (see --print-config for the default)",
     )
     p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (same metrics as a serial run)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        "--jobs",
+        dest="workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the cells on a local Dask cluster of N worker processes (same metrics as a serial run; "
+        "--jobs is the old name); needs the distributed extra",
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the cells on the running Dask cluster of this scheduler (tcp://host:port; started with "
+        "'dask scheduler' and joined by 'dask worker ADDRESS'); without --workers and --scheduler: serially",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar (by default one shows only on a terminal)")
     p.add_argument(
         "--print-config", action="store_true", help="print the config (default: the registered one) and exit"

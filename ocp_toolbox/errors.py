@@ -17,6 +17,8 @@ __all__ = [
     "CheckpointError",
     "ConfigError",
     "BridgeError",
+    "TrainingWarning",
+    "DistributedError",
 ]
 
 
@@ -64,3 +66,15 @@ class ConfigError(OCPToolboxError, ValueError):
 
 class BridgeError(OCPToolboxError, ValueError):
     """A CasADi function cannot be translated to PyTorch (e.g. an unsupported operation)."""
+
+
+class TrainingWarning(UserWarning):
+    """A learned policy finished training far from its reference, or its loss did not go down.
+
+    Issued through :func:`warnings.warn` (and logged) by learning backends at the end of
+    training; the numbers are in the backend's training report.
+    """
+
+
+class DistributedError(OCPToolboxError, RuntimeError):
+    """Running on Dask is not possible: the ``distributed`` extra is missing, or the cluster cannot be used."""

@@ -64,7 +64,7 @@ def test_small_config_end_to_end_json_matches_csv(tmp_path):
     assert {r["solver"] for r in rows} == {"lqr", "lqr receding"}
     assert all(r["error"] is None for r in rows)
     files = {p.name for p in out.iterdir()}
-    assert {"metrics.json", "metrics.csv", "report.md", "robustness.png", "call_times.png"} <= files
+    assert {"metrics.json", "metrics.csv", "cells.csv", "report.md", "robustness.png", "call_times.png"} <= files
     data = json.loads((out / "metrics.json").read_text())
     with open(out / "metrics.csv") as fh:
         table = list(csv.DictReader(fh))
@@ -94,10 +94,23 @@ def test_failed_cell_is_reported_and_others_complete(tmp_path):
 
 
 def test_serial_and_parallel_give_identical_metrics(tmp_path):
+    pytest.importorskip("distributed", reason="jobs > 1 runs on a local Dask cluster (the distributed extra)")
     serial = run_bench(SMALL, out=tmp_path / "s", jobs=1, progress=False)
     parallel = run_bench(SMALL, out=tmp_path / "p", jobs=2, progress=False)
     strip = [{k: v for k, v in r.items() if k not in TIMING} for r in serial]
     assert strip == [{k: v for k, v in r.items() if k not in TIMING} for r in parallel]
+    assert [r["cell_id"] for r in serial] == [r["cell_id"] for r in parallel]
+    assert len({r["cell_id"] for r in serial}) == len(serial)
+
+
+def test_jobs_is_the_old_name_of_workers():
+    from ocp_toolbox.cli import build_parser
+
+    assert build_parser().parse_args(["bench", "--jobs", "3"]).workers == 3
+    assert build_parser().parse_args(["bench", "--workers", "3"]).workers == 3
+    assert build_parser().parse_args(["bench"]).workers is None  # serially, as before
+    with pytest.raises(SystemExit):  # argparse: one of --workers / --scheduler
+        build_parser().parse_args(["bench", "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"])
 
 
 def test_interrupted_run_leaves_no_partial_files(tmp_path):

@@ -11,6 +11,11 @@ Re-make a shipped checkpoint (written to ``solvers/fbsde/checkpoints`` and recor
 
     python -m solvers.fbsde --scenario lipm-box0.075 --ship
 
+Train one policy per seed, on a local Dask cluster of two processes (or ``--scheduler ADDRESS``),
+evaluate each on held-out noisy rollouts and name the best::
+
+    ocp-toolbox train fbsde --scenario lipm-box0.075 --seeds 0-7 --workers 2 --out box0.075-seeds
+
 Problems are found by name through :func:`ocp_toolbox.make_problem` (or as ``module:function``);
 scenarios through the ``ocp_toolbox.scenarios`` entry points (:func:`ocp_toolbox.plugins.scenarios`),
 which problem packages register: this module names neither.
@@ -22,21 +27,25 @@ import argparse
 import ast
 import json
 import os
+import re
 import shlex
 import sys
+import tempfile
+import time
+import traceback
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from ocp_toolbox import plugins
-from ocp_toolbox.errors import OCPToolboxError, SolverOptionError
+from ocp_toolbox.errors import DistributedError, OCPToolboxError, SolverOptionError
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.registry import available_problems, problem_factory
 from ocp_toolbox.registry import make_problem as _make_problem
 
 from .pretrained import CHECKPOINT_DIR
 
-__all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem"]
+__all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem", "parse_seeds", "train_seed"]
 
 _SOLVER = "fbsde"  # this backend's registry name: the scenarios it trains are those registered for it
 
@@ -108,6 +117,34 @@ def _default_problem(table: Mapping[str, plugins.Scenario]) -> str | None:
     return problems.pop() if len(problems) == 1 else None
 
 
+_EVAL_SEED = 1_000_003  # the held-out rollouts' seed: far from the small training seeds
+
+
+def parse_seeds(text: str) -> list[int]:
+    """The seeds of ``--seeds``: comma-separated non-negative integers and ranges ``a-b`` (both ends included).
+
+    Raises
+    ------
+    SolverOptionError
+        For anything else, an empty list, a range that runs backwards, or a seed given twice.
+    """
+    seeds: list[int] = []
+    for part in str(text).split(","):
+        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if not match:
+            raise SolverOptionError(
+                f"--seeds takes non-negative integers and ranges, e.g. '0-7' or '0,3,5-6'; got {text!r}."
+            )
+        first, last = int(match.group(1)), int(match.group(2) or match.group(1))
+        if last < first:
+            raise SolverOptionError(f"--seeds: the range {part.strip()!r} runs backwards; write {last}-{first}.")
+        seeds += range(first, last + 1)
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise SolverOptionError(f"--seeds gives seed(s) {repeated} more than once; give each once.")
+    return seeds
+
+
 def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentParser:
     """Arguments of :func:`train_cli`."""
     p = argparse.ArgumentParser(
@@ -125,12 +162,59 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     p.add_argument("--scenario", choices=sorted(table), help="a shipped scenario (sets problem and keywords)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default: the option, 600)")
     p.add_argument("--batch-size", type=int, default=None, help="rollouts per iteration (default 256)")
-    p.add_argument("--seed", type=int, default=0, help="seed of weights, starts and noise (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="seed of weights, starts and noise (default 0)")
+    p.add_argument(
+        "--seeds",
+        default=None,
+        metavar="LIST",
+        help="train one policy per seed (e.g. 0-7 or 0,3,5-6), evaluate each on held-out noisy rollouts, keep "
+        "every checkpoint in the --out folder and name the best by that cost",
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        "--jobs",
+        dest="workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --seeds: train on a local Dask cluster of N worker processes (needs the distributed extra)",
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="with --seeds: train on the running Dask cluster of this scheduler (tcp://host:port)",
+    )
+    p.add_argument(
+        "--eval-rollouts", type=int, default=32, help="with --seeds: held-out rollouts per policy (default 32)"
+    )
+    p.add_argument(
+        "--eval-phases", type=int, default=4, help="with --seeds: phases of each held-out rollout (default 4)"
+    )
+    p.add_argument(
+        "--eval-noise",
+        type=float,
+        default=0.1,
+        help="with --seeds: noise scale of the held-out rollouts (ocp_toolbox.simulate's noise_scale; default 0.1)",
+    )
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        default=None,
+        help=f"with --seeds: seed of the held-out starts and noise, not one of the training seeds "
+        f"(default {_EVAL_SEED})",
+    )
     p.add_argument("--device", default=None, help="cpu or cuda (default cpu)")
     p.add_argument("--dtype", default=None, choices=["float64", "float32"], help="training dtype (default float64)")
     p.add_argument("--threads", type=int, default=None, help="torch threads during training")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="any FBSDESolver option")
-    p.add_argument("--out", default=None, help="checkpoint path (.npz); default <scenario or problem>.npz")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="checkpoint path (.npz; default <scenario or problem>.npz); with --seeds a folder, replaced whole "
+        "(default <scenario or problem>-seeds)",
+    )
     p.add_argument(
         "--ship", action="store_true", help="write into the package's checkpoints/ and record it in index.json"
     )
@@ -175,20 +259,15 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
     args_list = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(prog).parse_args(args_list)
     try:
-        extra: dict[str, Any] = {}
+        if args.seeds is not None:
+            return _train_seeds(args, args_list, prog)
+        if args.workers is not None or args.scheduler is not None:
+            raise SolverOptionError(
+                "--workers and --scheduler train one policy per seed on a cluster: give --seeds too (e.g. --seeds 0-7)."
+            )
+        args.seed = 0 if args.seed is None else args.seed
         table = scenarios()
-        if args.scenario:
-            scenario = table[args.scenario]
-            problem, extra = scenario.problem, dict(scenario.solver_options)
-            keywords = {**scenario.problem_options, **_pairs(args.kw, "--kw")}
-        else:
-            problem, keywords = args.problem or _default_problem(table), _pairs(args.kw, "--kw")
-            if problem is None:
-                raise SolverOptionError(
-                    f"no default problem (the registered scenarios train several, or none); give --problem NAME "
-                    f"(one of {', '.join(available_problems())}, or module:function) or --scenario NAME."
-                )
-        options = {**extra, **_pairs(args.option, "--option")}
+        problem, keywords, options = _resolve_problem(args)
         ocp = make_problem(problem, keywords)
         solver = FBSDESolver(ocp, **options)
         if args.threads is not None:
@@ -237,4 +316,184 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
     except OCPToolboxError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _resolve_problem(args: argparse.Namespace) -> tuple[str, dict[str, Any], dict[str, Any]]:
+    """Problem name, its keywords and the solver options of ``args`` (scenario, --problem, --kw, --option)."""
+    extra: dict[str, Any] = {}
+    table = scenarios()
+    if args.scenario:
+        scenario = table[args.scenario]
+        problem, extra = scenario.problem, dict(scenario.solver_options)
+        keywords = {**scenario.problem_options, **_pairs(args.kw, "--kw")}
+    else:
+        problem, keywords = args.problem or _default_problem(table), _pairs(args.kw, "--kw")
+        if problem is None:
+            raise SolverOptionError(
+                f"no default problem (the registered scenarios train several, or none); give --problem NAME "
+                f"(one of {', '.join(available_problems())}, or module:function) or --scenario NAME."
+            )
+    return problem, keywords, {**extra, **_pairs(args.option, "--option")}
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=lambda v: v.item() if hasattr(v, "item") else repr(v)))
+
+
+def train_seed(spec: dict[str, Any]) -> dict[str, Any]:
+    """Train one policy and score it on held-out noisy rollouts (one task of ``--seeds``; runs on a worker).
+
+    Parameters
+    ----------
+    spec : dict
+        ``problem``, ``keywords``, ``options`` (solver options), ``train`` (keywords of
+        :meth:`FBSDESolver.train`), ``seed``, ``evaluation`` (``rollouts``, ``phases``,
+        ``noise_scale``, ``seed``), ``command`` and ``problem_call`` (recorded in the checkpoint).
+
+    Returns
+    -------
+    dict
+        ``seed``, ``checkpoint`` (the file's bytes: workers need not share a file system with
+        the client), ``training`` (the solver's training information), ``final_batch_cost``,
+        ``evaluation`` (metrics of :func:`ocp_toolbox.evaluate` on the held-out rollouts),
+        ``wall_time`` and ``error`` (``None``, or what went wrong: a failed seed does not stop
+        the others).
+    """
+    import ocp_toolbox as ot
+
+    from .solver import FBSDESolver
+
+    t0 = time.perf_counter()
+    result: dict[str, Any] = {"seed": spec["seed"], "checkpoint": None, "error": None}
+    try:
+        ocp = make_problem(spec["problem"], spec["keywords"])
+        solver = FBSDESolver(ocp, **spec["options"])
+        history = solver.train(seed=spec["seed"], progress=False, **spec["train"])
+        with tempfile.TemporaryDirectory() as tmp:
+            path = solver.save(Path(tmp) / "policy.npz", command=spec["command"], problem_call=spec["problem_call"])
+            result["checkpoint"] = path.read_bytes()
+        ev = spec["evaluation"]
+        x0 = ocp.sample_initial_states(ev["rollouts"], ev["seed"])
+        traj = ot.simulate(ocp, solver.controller(), x0, ev["phases"], ev["noise_scale"], ev["seed"])
+        metrics = ot.evaluate(ocp, traj)
+        keep = ("success_rate", "cost_mean", "cost_std", "max_state_violation", "max_control_violation")
+        result["evaluation"] = {k: metrics[k] for k in keep}
+        result["training"] = _jsonable(solver.training_info)
+        costs = history.get("cost") or [None]
+        result["final_batch_cost"] = None if costs[-1] is None else float(costs[-1])
+    except Exception as exc:  # one failed seed is reported, the others go on
+        result["error"] = f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=3).splitlines()[-1]})"
+    result["wall_time"] = time.perf_counter() - t0
+    return result
+
+
+def _rank(result: dict[str, Any]) -> tuple[float, float]:
+    """Sort key of a trained policy: most held-out rollouts succeeding, then least mean cost over them."""
+    ev = result.get("evaluation") or {}
+    cost = ev.get("cost_mean")
+    return (-float(ev.get("success_rate") or 0.0), float("inf") if cost is None else float(cost))
+
+
+def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> int:
+    """``--seeds``: one policy per seed (serially, or on Dask), all kept, the best named by held-out cost."""
+    from ocp_toolbox.bench import atomic_folder
+    from ocp_toolbox.distributed import check_execution, describe_execution, run_tasks
+
+    seeds = parse_seeds(args.seeds)
+    if args.seed is not None:
+        raise SolverOptionError("give --seed (one policy) or --seeds (one per seed), not both.")
+    if args.ship:
+        raise SolverOptionError(
+            "--ship writes one shipped checkpoint; train the seeds first, then ship the best with --seed N --ship."
+        )
+    for name in ("eval_rollouts", "eval_phases"):
+        if getattr(args, name) < 1:
+            raise SolverOptionError(
+                f"--{name.replace('_', '-')} must be a positive integer; got {getattr(args, name)}."
+            )
+    if not args.eval_noise >= 0:
+        raise SolverOptionError(f"--eval-noise must be a non-negative number; got {args.eval_noise}.")
+    eval_seed = _EVAL_SEED if args.eval_seed is None else args.eval_seed
+    if eval_seed in seeds:
+        raise SolverOptionError(
+            f"--eval-seed {eval_seed} is one of the training seeds; the held-out rollouts need another seed."
+        )
+    try:
+        check_execution(args.workers, args.scheduler)
+    except DistributedError as exc:
+        raise SolverOptionError(f"--workers / --scheduler: {exc}") from exc
+    problem, keywords, options = _resolve_problem(args)
+    make_problem(problem, keywords)  # a bad problem or keyword fails here, before any task is sent
+    train = {k: v for k, v in (("iterations", args.iterations), ("batch_size", args.batch_size),
+                               ("device", args.device), ("dtype", args.dtype), ("threads", args.threads))
+             if v is not None}  # fmt: skip
+    name = args.scenario or problem.replace(":", "_").replace(".", "_")
+    out = Path(args.out or f"{name}-seeds")
+    command = " ".join([prog] + [shlex.quote(a) for a in args_list])
+    evaluation = {"rollouts": args.eval_rollouts, "phases": args.eval_phases, "noise_scale": args.eval_noise,
+                  "seed": eval_seed}  # fmt: skip
+    items = {
+        f"seed-{seed}": {
+            "problem": problem, "keywords": keywords, "options": options, "train": train, "seed": seed,
+            "evaluation": evaluation, "command": f"{command}  # seed {seed}",
+            "problem_call": _call_text(problem, keywords),
+        }
+        for seed in seeds
+    }  # fmt: skip
+    progress = True if args.progress else False if args.no_progress else None
+
+    def lost(key: str, exc: BaseException) -> dict[str, Any]:
+        return {"seed": items[key]["seed"], "checkpoint": None, "wall_time": None,
+                "error": f"{type(exc).__name__}: {exc} (the task failed on the cluster)"}  # fmt: skip
+
+    results = run_tasks(
+        train_seed, items, workers=args.workers, scheduler=args.scheduler, progress=progress, desc="train",
+        unit="seed", on_error=lost, label=lambda key, item: key,
+    )  # fmt: skip
+    trained = sorted((r for r in results.values() if not r["error"]), key=_rank)
+    best = trained[0] if trained else None
+    summary = {
+        "command": command,
+        "problem": _call_text(problem, keywords),
+        "seeds": seeds,
+        "evaluation": {**evaluation, "best_by": "most held-out rollouts succeeding, then least mean cost over them"},
+        "execution": describe_execution(args.workers, args.scheduler),
+        "best": None if best is None else {"seed": best["seed"], "file": f"seed-{best['seed']}.npz"},
+        "policies": [
+            {
+                "seed": r["seed"],
+                "file": None if r["error"] else f"seed-{r['seed']}.npz",
+                **{k: r.get(k) for k in ("evaluation", "final_batch_cost", "training", "wall_time", "error")},
+            }
+            for r in results.values()
+        ],
+    }
+
+    def fill(folder: Path) -> None:
+        for r in results.values():
+            if r["checkpoint"] is not None:
+                (folder / f"seed-{r['seed']}.npz").write_bytes(r["checkpoint"])
+        if best is not None:
+            (folder / "best.npz").write_bytes(best["checkpoint"])
+        (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=repr) + "\n")
+
+    atomic_folder(out, fill)
+    for r in results.values():
+        if r["error"]:
+            print(f"seed {r['seed']}: failed: {r['error']}", file=sys.stderr)
+            continue
+        ev = r["evaluation"]
+        cost = "-" if ev["cost_mean"] is None else f"{ev['cost_mean']:.4f}"
+        print(
+            f"seed {r['seed']}: held-out cost {cost}, success {ev['success_rate']:.0%} "
+            f"({args.eval_rollouts} rollouts x {args.eval_phases} phases, noise {args.eval_noise:g}); "
+            f"trained in {r['wall_time']:.1f} s"
+        )
+    failed = [r for r in results.values() if r["error"]]
+    if best is not None:
+        print(f"best: seed {best['seed']} (copied to {out / 'best.npz'}); all in {out}/, summary.json")
+    if failed:
+        print(f"{prog}: {len(failed)} of {len(seeds)} seeds failed (see {out}/summary.json)", file=sys.stderr)
+        return 1
     return 0
