@@ -4,7 +4,7 @@ This is the seed paper's "CVX" comparator, made a fair one: the same horizon, co
 constraints and phase resets as ``osqp-mpc``, but in cvxpy's modelling layer, with
 
 - vectorised expressions (no Python loop over the horizon in the model);
-- ``cp.Parameter``s for the measured state and for the reference (as it enters the costs'
+- ``cp.Parameter`` objects for the measured state and for the reference (as it enters the costs'
   tracking targets), so each problem is canonicalised once and re-solved with new parameter
   values (DPP compliant);
 - costs in tracking form, ``1/2 |L^T z - t(p)|^2`` with ``L L^T`` the Hessian, so that the

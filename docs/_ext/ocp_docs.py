@@ -1,0 +1,160 @@
+"""Sphinx extension of the toolbox's documentation: tables generated from the code, and the paper's run.
+
+Directives (usable from reStructuredText and MyST pages; they build docutils nodes
+directly, so the page's markup language does not matter):
+
+``ocp-options NAME``
+    Every option of backend ``NAME`` with its type, default and meaning, from its options
+    class (:func:`ocp_docs_tables.option_rows`).
+``ocp-statuses``
+    The shared :class:`ocp_toolbox.Status` table.
+``ocp-status-mapping NAME``
+    Backend ``NAME``'s table from its inner solver's outcomes to :class:`ocp_toolbox.Status`.
+``ocp-problem-support NAME``
+    Whether backend ``NAME`` takes each registered problem, with its refusal message.
+
+At ``builder-inited`` the extension runs ``ocp-toolbox reproduce --out generated/reproduce``
+(about 15 s; ``ocp_docs_reproduce = False`` or ``OCP_DOCS_REUSE_REPRODUCTION=1`` with an
+earlier run present skips it) and writes ``generated/paper_claims.md``, which the paper
+page includes.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import ocp_docs_tables as tables
+from docutils import nodes
+from sphinx.application import Sphinx
+from sphinx.errors import ExtensionError
+from sphinx.util import logging
+from sphinx.util.docutils import SphinxDirective
+
+logger = logging.getLogger(__name__)
+
+
+def _cell(content: str, literal: bool = False) -> nodes.entry:
+    entry = nodes.entry()
+    para = nodes.paragraph()
+    para += nodes.literal(content, content) if literal else nodes.Text(content)
+    entry += para
+    return entry
+
+
+def table_node(header: list[str], rows: list[tuple[Any, ...]], literal: set[int], widths: list[int]) -> nodes.table:
+    """A docutils table; the columns in ``literal`` are set as inline code."""
+    table = nodes.table(classes=["ocp-generated"])
+    group = nodes.tgroup(cols=len(header))
+    table += group
+    for width in widths:
+        group += nodes.colspec(colwidth=width)
+    head = nodes.thead()
+    group += head
+    row = nodes.row()
+    for name in header:
+        row += _cell(name)
+    head += row
+    body = nodes.tbody()
+    group += body
+    for values in rows:
+        row = nodes.row()
+        for i, value in enumerate(values):
+            row += _cell(str(value), i in literal)
+        body += row
+    return table
+
+
+def options_table(name: str) -> nodes.table:
+    """The options table of backend ``name``."""
+    return table_node(["option", "type", "default", "meaning"], tables.option_rows(name), {0, 1, 2}, [18, 16, 14, 52])
+
+
+class _Directive(SphinxDirective):
+    has_content = False
+    optional_arguments = 0
+    required_arguments = 0
+
+    def _name(self) -> str:
+        name = self.arguments[0]
+        if name not in tables.backend_names():
+            raise self.error(f"{self.name}: no backend named {name!r} here ({', '.join(tables.backend_names())})")
+        return name
+
+
+class OptionsDirective(_Directive):
+    """``.. ocp-options:: NAME``."""
+
+    required_arguments = 1
+
+    def run(self) -> list[nodes.Node]:
+        return [options_table(self._name())]
+
+
+class StatusesDirective(_Directive):
+    """``.. ocp-statuses::``."""
+
+    def run(self) -> list[nodes.Node]:
+        return [
+            table_node(["Status", "value", "code", "usable (success)"], tables.status_rows(), {0, 1}, [25, 30, 10, 15])
+        ]
+
+
+class StatusMappingDirective(_Directive):
+    """``.. ocp-status-mapping:: NAME``."""
+
+    required_arguments = 1
+
+    def run(self) -> list[nodes.Node]:
+        what, rows = tables.status_mapping_rows(self._name())
+        return [table_node([what, "toolbox Status"], rows, {0, 1}, [50, 50])]
+
+
+class ProblemSupportDirective(_Directive):
+    """``.. ocp-problem-support:: NAME``."""
+
+    required_arguments = 1
+
+    def run(self) -> list[nodes.Node]:
+        return [table_node(["problem", "check_problem's answer"], tables.support_rows(self._name()), set(), [25, 75])]
+
+
+def _reproduce(app: Sphinx) -> None:
+    """Run the paper's reproduction into ``generated/reproduce`` and write ``generated/paper_claims.md``."""
+    src = Path(app.srcdir)
+    gen = src / "generated"
+    out = gen / "reproduce"
+    gen.mkdir(exist_ok=True)
+    reuse = os.environ.get("OCP_DOCS_REUSE_REPRODUCTION") == "1" and (out / "summary.md").is_file()
+    if app.config.ocp_docs_reproduce and not reuse:
+        cmd = [sys.executable, "-m", "ocp_toolbox.cli", "reproduce", "--out", str(out)]
+        logger.info("ocp_docs: running %s", " ".join(cmd[2:]))
+        t0 = time.perf_counter()
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        if not (out / "summary.md").is_file():
+            raise ExtensionError(f"ocp_docs: the reproduction wrote no summary.md:\n{done.stdout}\n{done.stderr}")
+        if done.returncode != 0:  # parts failed: the summary lists them, the page shows the notes
+            logger.info("ocp_docs: the reproduction exited %d: %s", done.returncode, done.stderr.strip()[-500:])
+        logger.info("ocp_docs: reproduction done in %.0f s", time.perf_counter() - t0)
+    if (out / "summary.md").is_file():
+        (gen / "paper_claims.md").write_text(tables.paper_markdown(out, "generated/reproduce"))
+    else:
+        (gen / "paper_claims.md").write_text(
+            "The reproduction was not run in this build (`ocp_docs_reproduce = False`); run "
+            "`ocp-toolbox reproduce --out reproduce-out` and read `reproduce-out/summary.md`.\n"
+        )
+
+
+def setup(app: Sphinx) -> dict[str, Any]:
+    """Register the directives, the config value and the reproduction run."""
+    app.add_config_value("ocp_docs_reproduce", True, "env", [bool])
+    app.add_directive("ocp-options", OptionsDirective)
+    app.add_directive("ocp-statuses", StatusesDirective)
+    app.add_directive("ocp-status-mapping", StatusMappingDirective)
+    app.add_directive("ocp-problem-support", ProblemSupportDirective)
+    app.connect("builder-inited", _reproduce, priority=400)  # before sphinx-gallery runs the tutorials
+    return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}

@@ -1,0 +1,119 @@
+"""The documentation's generated parts: each backend page lists exactly the options that backend accepts.
+
+The option tables come from ``docs/_ext/ocp_docs_tables.py`` (plain data, no Sphinx needed);
+the Sphinx directive that renders them (``docs/_ext/ocp_docs.py``) is checked by a small
+build of a temporary project, skipped where Sphinx is not installed. The full site is built
+by ``.ci/run`` (``python -m sphinx -W -b html docs docs/_build/html``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+import ocp_toolbox as ot
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+sys.path.insert(0, str(DOCS / "_ext"))
+
+import ocp_docs_tables as tables  # noqa: E402
+
+BACKENDS = tables.backend_names()  # every registered backend, installed here or not
+
+
+def page(name: str) -> Path:
+    return DOCS / "backends" / f"{name}.rst"
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_each_backend_has_a_page_with_its_generated_option_table(name: str) -> None:
+    text = page(name).read_text()
+    assert re.findall(r"^\.\. ocp-options:: (\S+)$", text, flags=re.M) == [name]
+    assert f".. ocp-problem-support:: {name}" in text
+    assert f"   {name}\n" in (DOCS / "backends" / "index.rst").read_text()  # in the toctree
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_option_table_lists_exactly_the_options_the_backend_accepts(name: str) -> None:
+    cls = tables.options_class(name)
+    assert name not in ot.available_solvers() or cls is ot.solver_class(name).Options
+    rows = tables.option_rows(name)
+    assert [r[0] for r in rows] == [f.name for f in dataclasses.fields(cls)]
+    assert all(r[1] and r[3] for r in rows)  # a type and a meaning for every option
+    for option, _, default, _ in rows:  # each default as the table shows it is the field's default
+        field = next(f for f in dataclasses.fields(cls) if f.name == option)
+        value = field.default if field.default is not dataclasses.MISSING else field.default_factory()
+        assert default == tables.format_default(value)
+    # What the table lists is what the backend accepts: every listed option passes the options check,
+    # and a name that is not listed is refused (checks that need the backend's optional dependencies).
+    if name not in ot.available_solvers():
+        pytest.skip(f"{name} is not installed here; its table was checked against its options class only")
+    opts = cls.from_kwargs(name, {})
+    for option, *_ in rows:
+        if option not in cls.unsupported:
+            cls.from_kwargs(name, {option: getattr(opts, option)})
+    with pytest.raises(ot.SolverOptionError, match="has no option"):
+        cls.from_kwargs(name, {"not_an_option": 1})
+
+
+def test_status_tables_come_from_the_code() -> None:
+    assert [r[0] for r in tables.status_rows()] == [s.name for s in ot.Status]
+    from solvers.ipopt_ms.status import IPOPT_STATUS
+
+    _, rows = tables.status_mapping_rows("ipopt-ms")
+    assert [r[0] for r in rows] == list(IPOPT_STATUS)
+    assert set(tables.STATUS_MAPPINGS) <= set(BACKENDS)
+    assert set(BACKENDS) >= {"lqr", "ipopt-ms", "osqp-mpc", "cvxpy-mpc", "fbsde"}
+
+
+def test_support_rows_give_the_backends_own_refusal() -> None:
+    rows = dict(tables.support_rows("osqp-mpc"))
+    assert rows["lipm"] == "accepted"
+    assert rows["pendulum"].startswith("refused (UnsupportedProblemError): osqp-mpc needs linear")
+    assert dict(tables.support_rows("fbsde"))["a time-invariant double integrator"].startswith("refused")
+
+
+def test_paper_claims_parse_a_summary_with_pipes_in_a_cell(tmp_path: Path) -> None:
+    (tmp_path / "summary.md").write_text(
+        "# Reproduction\n\nMeasured in 3 s.\n\n"
+        "| paper's claim | paper's figure | measured here | figure |\n| --- | --- | --- | --- |\n"
+        "| Fig. 4: walking | 20 shown | success 100%; |drift| = 0.001 m/s | [fig4.png](fig4.png) |\n"
+        "\nNotes:\n\n- a note\n\nAll numbers are also in `numbers.json`.\n"
+    )
+    data = tables.paper_claims(tmp_path)
+    assert data["claims"] == [("Fig. 4: walking", "20 shown", "success 100%; |drift| = 0.001 m/s", "fig4.png")]
+    assert data["notes"] == ["a note"] and data["header"] == "Measured in 3 s."
+    text = tables.paper_markdown(tmp_path, "generated/reproduce")
+    assert "\\|drift\\|" in text
+
+
+def test_generated_pages_build_without_warnings(tmp_path: Path) -> None:
+    """A small project with the backend directives, built with warnings as errors; the HTML lists every option."""
+    pytest.importorskip("sphinx", reason="sphinx is not installed (pip install -e '.[docs]')")
+    from sphinx.cmd.build import build_main
+
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "conf.py").write_text(
+        f"import sys\nsys.path.insert(0, {str(DOCS / '_ext')!r})\n"
+        "extensions = ['ocp_docs']\nocp_docs_reproduce = False\nexclude_patterns = ['generated']\n"
+    )
+    lines = ["Backends", "========", "", ".. ocp-statuses::", "", ".. ocp-status-mapping:: ipopt-ms", ""]
+    for name in BACKENDS:
+        lines += [name, "-" * len(name), "", f".. ocp-options:: {name}", "", f".. ocp-problem-support:: {name}", ""]
+    (src / "index.rst").write_text("\n".join(lines))
+    out = tmp_path / "html"
+    assert build_main(["-W", "-q", "-b", "html", str(src), str(out)]) == 0
+    html = (out / "index.html").read_text()
+    for name in BACKENDS:
+        section = html.split(f'id="{name}"', 1)[1].split('<section id="', 1)[0]
+        first = (
+            r"<tr class=\"row-\w+\"><td><p><code class=\"docutils literal[^\"]*\"><span class=\"pre\">([^<]+)</span>"
+        )
+        listed = re.findall(first, section)  # the first cell of each row of the options table
+        assert listed == [f.name for f in dataclasses.fields(tables.options_class(name))], name
