@@ -211,14 +211,16 @@ def main() -> None:
         ocp = _ocp(scenario)
         X0 = start_states(ocp)
         lq = ot.simulate(ocp, LQRSolver(ocp, mode="shrinking").controller(), X0, n_phases=1, noise_scale=0.0)
-        ev = ot.evaluate(ocp, lq)
+        # Its requests leave the box (the simulator clips them), so evaluate counts those rollouts as violating
+        # and leaves them out of cost_mean; the reference is the cost of every clipped rollout.
+        lq_cost = float(np.mean(ot.rollout_costs(ocp, lq)[0]))
         v_end = lq.phase_end[:, 0, 2]
         ref = out["velocity_map"][scenario]
         print(
             f"  {'clipped LQR, ' + scenario[5:]:26s} end std {v_end.std():.4f}  end mean {v_end.mean():.4f}  "
-            f"mean cost {ev['cost_mean']:.4f} (ratio {ev['cost_mean'] / ref['opt_cost_mean']:.4f})  [reference]"
+            f"mean cost {lq_cost:.4f} (ratio {lq_cost / ref['opt_cost_mean']:.4f})  [reference]"
         )
-        out["velocity_map"][scenario]["clipped_lqr_cost_ratio"] = ev["cost_mean"] / ref["opt_cost_mean"]
+        out["velocity_map"][scenario]["clipped_lqr_cost_ratio"] = lq_cost / ref["opt_cost_mean"]
 
     print("\n(2) walking: 100 rollouts x 40 phases, noise 0.1, from the nominal start")
     for scenario in ("lipm-box0.075", "lipm-box0.15"):

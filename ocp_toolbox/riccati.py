@@ -20,7 +20,7 @@ from .errors import UnsupportedProblemError
 from .lq import expansion_data
 from .problem import OCP, AffineModel
 
-__all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED"]
+__all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED", "riccati_step"]
 
 #: Magnitude beyond which a number of the recursion (or of a state simulated under its policy) is taken
 #: as diverged. Far above any meaningful gain, cost or state, and far enough below the float range that
@@ -63,6 +63,49 @@ class QuadraticForm:
         """The form of ``y -> self(M y + m)``."""
         Pm = self.P @ m
         return QuadraticForm(M.T @ self.P @ M, M.T @ (Pm + self.q), self.r + 0.5 * m @ Pm + self.q @ m)
+
+
+def riccati_step(
+    W: QuadraticForm,
+    A: np.ndarray,
+    B: np.ndarray,
+    c: np.ndarray,
+    stage: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float],
+    who: str,
+) -> tuple[np.ndarray, np.ndarray, QuadraticForm]:
+    """One step of the discrete Riccati recursion: ``(K, k, V)`` from the cost-to-go ``W`` after the step.
+
+    The step is ``x+ = A x + B u + c`` and the stage cost
+    ``1/2 [x; u]^T [[Hxx, Hux^T], [Hux, Huu]] [x; u] + hx^T x + hu^T u + r0`` with
+    ``stage = (Hxx, Hux, Huu, hx, hu, r0)`` (already times ``dt``). Returns the minimising
+    affine law ``u = K x + k`` and the cost-to-go ``V`` before the step. Shared by
+    :class:`LQApproximation` (one operating point) and :func:`ocp_toolbox.tvlqr.trajectory_lqr`
+    (a linearization per step).
+
+    Raises
+    ------
+    UnsupportedProblemError
+        If the control Hessian ``Huu + B^T W.P B`` is not positive definite.
+    """
+    Hxx, Hux, Huu, hx, hu, r0 = stage
+    Pc = W.P @ c + W.q
+    Qxx = Hxx + A.T @ W.P @ A
+    Qux = Hux + B.T @ W.P @ A
+    Quu = Huu + B.T @ W.P @ B
+    qx = hx + A.T @ Pc
+    qu = hu + B.T @ Pc
+    r = r0 + W.r + 0.5 * c @ W.P @ c + W.q @ c
+    try:
+        L = np.linalg.cholesky(0.5 * (Quu + Quu.T))
+    except np.linalg.LinAlgError as exc:
+        raise UnsupportedProblemError(
+            f"{who}: the control Hessian of the Riccati recursion is not positive definite; "
+            "the problem needs a positive-definite control cost (add u^T R u with R > 0 to the running cost)."
+        ) from exc
+    sol = np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qux, qu])))
+    K, k = -sol[:, :-1], -sol[:, -1]
+    P = Qxx + Qux.T @ K
+    return K, k, QuadraticForm(0.5 * (P + P.T), qx + Qux.T @ k, r + 0.5 * qu @ k)
 
 
 class LQApproximation:
@@ -152,24 +195,8 @@ class LQApproximation:
             W = V.compose(S, s) if layout.reset[j] else V
             if layout.terminal_row[j] >= 0:
                 W = self.terminal[int(layout.terminal_row[j])] + W
-            Pc = W.P @ c + W.q
-            Qxx = Hxx + A.T @ W.P @ A
-            Qux = Hux + B.T @ W.P @ A
-            Quu = Huu + B.T @ W.P @ B
-            qx = self._h[i, :nx] + A.T @ Pc
-            qu = self._h[i, nx:] + B.T @ Pc
-            r = self._c[i] + W.r + 0.5 * c @ W.P @ c + W.q @ c
-            try:
-                L = np.linalg.cholesky(0.5 * (Quu + Quu.T))
-            except np.linalg.LinAlgError as exc:
-                raise UnsupportedProblemError(
-                    f"{self.who}: the control Hessian of the Riccati recursion is not positive definite; "
-                    "the problem needs a positive-definite control cost (add u^T R u with R > 0 to the running cost)."
-                ) from exc
-            sol = np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qux, qu])))
-            K[j], kff[j] = -sol[:, :nx], -sol[:, nx]
-            P = Qxx + Qux.T @ K[j]
-            V = QuadraticForm(0.5 * (P + P.T), qx + Qux.T @ kff[j], r + 0.5 * qu @ kff[j])
+            stage = (Hxx, Hux, Huu, self._h[i, :nx], self._h[i, nx:], self._c[i])
+            K[j], kff[j], V = riccati_step(W, A, B, c, stage, self.who)
             if _diverged(K[j], kff[j], V.P, V.q, V.r):
                 raise RiccatiDivergenceError(
                     f"{self.who}: the Riccati recursion diverged {H - j} steps before the end of the "

@@ -12,7 +12,7 @@ which is affine in ``F``. Two problems, each one phase (the horizon) without res
 
 - :func:`stabilization_ocp`: the pole starts 0.3 rad from upright at rest and is to be
   balanced upright with the cart back at the origin (spread +-0.1 in position and angle,
-  +-0.2 in the rates);
+  +-0.2 in the rates; ``initial_angle`` and ``angle_spread`` change the start angles);
 - :func:`swing_up_ocp`: the pole starts hanging down (``theta = pi``) and is to be swung
   up and balanced (spread +-0.1 in position and angle, +-0.1 in the rates).
 
@@ -105,6 +105,7 @@ def _ocp(
 
 def stabilization_ocp(
     initial_angle: float = 0.3,
+    angle_spread: float = 0.1,
     force_limit: float = 10.0,
     duration: float = 2.0,
     dt: float = 0.05,
@@ -121,6 +122,10 @@ def stabilization_ocp(
     ----------
     initial_angle : float
         Nominal start angle from upright in rad (cart at the origin, at rest).
+    angle_spread : float
+        Half-width of the start angles around ``initial_angle`` (``benchmarks/bench_fbsde_general.py``
+        uses ``initial_angle=0, angle_spread=0.4``: the force box binds on the first samples from the
+        wider starts).
     force_limit : float
         Box on the force in N.
     duration, dt : float
@@ -138,7 +143,7 @@ def stabilization_ocp(
     return _ocp(
         "cartpole-stabilization",
         [0.0, float(initial_angle), 0.0, 0.0],
-        [0.1, 0.1, 0.2, 0.2],
+        [0.1, float(angle_spread), 0.2, 0.2],
         (1.0, 20.0, 0.1, 0.1, 0.01),
         (10.0, 100.0, 1.0, 1.0),
         force_limit,

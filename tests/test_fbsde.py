@@ -69,13 +69,20 @@ def test_options_are_typed_documented_and_refuse_what_a_policy_cannot_use(ocp: o
 
 
 def test_shipped_checkpoint_headers_are_read_whole() -> None:
-    """Every shipped checkpoint's stored options are options of this version, read back unchanged."""
+    """Every shipped checkpoint's stored options are options of this version, read back unchanged.
+
+    Options added after a checkpoint was trained take the value that reproduces how it was
+    trained (``loss_scale`` 1: unscaled) or their default (the report's settings).
+    """
     entries = shipped_checkpoints()
     assert entries
     for entry in entries:
         saved = read_meta(entry["path"])["options"]
         opts, notes = FBSDEOptions.from_checkpoint(saved)
-        assert notes == [] and opts.training_dict() == saved, entry["scenario"]
+        read = opts.training_dict()
+        assert notes == [] and {k: read[k] for k in saved} == saved, entry["scenario"]
+        if "loss_scale" not in saved:
+            assert read["loss_scale"] == 1.0
 
 
 def test_old_checkpoint_header_unknown_dropped_missing_defaulted(ocp: ot.OCP, tmp_path, caplog) -> None:
@@ -255,6 +262,7 @@ def test_pretrained_lookup(ocp: ot.OCP) -> None:
         ot.make_solver("fbsde", lipm.walking_ocp(step_time=0.6), pretrained=True)
 
 
+@pytest.mark.filterwarnings("ignore::ocp_toolbox.errors.TrainingWarning")  # 4 iterations: poor by design
 def test_paper_loss_and_adaptive_penalty() -> None:
     ocp = lipm.walking_ocp(v_min=1.5)  # violated from the start: the weight must grow
     fb = FBSDESolver(ocp, loss="paper", penalty_every=2, penalty_weight=10.0)
@@ -306,7 +314,8 @@ def test_riccati_start_is_the_lqr_policy() -> None:
         compiled = ot.simulate(ocp, fb.controller(backend="compiled"), x0, n_phases=1, batched=False)
         np.testing.assert_allclose(compiled.u_requested, fused.u_requested, rtol=0, atol=1e-12)
     zero = FBSDESolver(ocp, skip_init="zero", lr=1e-12, value_fit_iterations=0)
-    zero.train(seed=0, iterations=1, batch_size=8, progress=False)
+    with pytest.warns(ot.TrainingWarning, match="x the ipopt-ms open-loop reference"):  # nothing learned
+        zero.train(seed=0, iterations=1, batch_size=8, progress=False)
     assert np.abs(zero.network.skip_A.detach().numpy()).max() < 1e-9
 
 
@@ -317,7 +326,9 @@ def test_riccati_start_refused_where_it_does_not_apply() -> None:
         FBSDESolver(swing_up_ocp(), skip_init="riccati")
     with pytest.raises(ot.SolverOptionError, match="skip_init"):
         FBSDESolver(lipm.walking_ocp(), skip_init="lqr")
-    FBSDESolver(swing_up_ocp()).train(seed=0, **TINY)  # "auto" falls back to the zero start
+    fb = FBSDESolver(swing_up_ocp())
+    fb.train(seed=0, **TINY)  # "auto" takes the time-varying LQR start where the Riccati one does not apply
+    assert fb.training_info["skip_start"].startswith("time-varying LQR about the ipopt-ms plan")
 
 
 class CasadiController(ot.Controller):

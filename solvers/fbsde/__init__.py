@@ -12,24 +12,49 @@ differentiated through the simulated dynamics; the value term trains ``V(x0)``),
 reaches the exact one-phase optimum to a fraction of a percent where the seed paper's
 literal loss (``loss="paper"``) does not; see ``benchmarks/bench_fbsde.py``.
 
-Default architecture ``head="affine"``: ``Vx_k = W h_k + c + s (A_k z_k + b_k)``, a
+Default architecture ``head="affine"``: ``Vx_k = s (W h_k + c + A_k z_k + b_k)``, a
 per-sample affine skip on the normalised state beside the LSTM head (``head="lstm"`` is the
 paper-literal head). For a linear-quadratic problem the optimal ``Vx_k`` is affine in
 ``x_k`` (the Riccati gain), which an LSTM with tanh gates represents poorly.
 
 Default start ``skip_init="auto"``: where the problem is exactly linear-quadratic (affine
 dynamics and reset, quadratic costs, constant ``G``; the LIPM) the skip starts at the
-Riccati feedback of the unconstrained one-phase problem (:mod:`ocp_toolbox.riccati`), so
-training begins at the clipped LQ policy and the LSTM learns the corrections where the box
-or the state constraint binds; elsewhere (the pendulum) it starts at zero
-(``skip_init="zero"`` forces that). Measured on the CoP box +-0.075 (seed 0, 600
-iterations, ``python benchmarks/bench_fbsde.py``): from a zero start the closed-loop noisy
-cost was 1.52x that of ``osqp-mpc`` at horizon 60, because the learned near-nominal
-feedback gains stayed weak (the one-phase map from spread starts was within 0.1% of the
-optimum, but the small, noise-driven deviations are a small part of ``E[J]``); from the
-Riccati start it is at the MPC's cost. Larger skip scales (``skip_scale``) also
-strengthened the gains (ratio 1.13 at scale 30) but made training unstable where the box
-saturates (one-phase cost 1.54x the optimum at scale 30 with ``near_fraction=0.8``).
+Riccati feedback of the unconstrained one-phase problem (:mod:`ocp_toolbox.riccati`);
+elsewhere at the time-varying LQR about the open-loop plan of ``reference_solver``
+(``ipopt-ms``) from the nominal start (:mod:`ocp_toolbox.tvlqr`, ``skip_init="tvlqr"``),
+which on a linear-quadratic problem is the same law (tested), and where a state-dependent
+``G(x)`` is read at the plan's states. Training then begins at the clipped LQ policy and
+the LSTM learns the corrections where the box or the state constraint binds
+(``skip_init="zero"`` starts from nothing). Measured on the CoP box +-0.075 (seed 0, 600
+iterations, ``python benchmarks/bench_fbsde.py``): from a zero start at the old learning
+rate 1e-2 the closed-loop noisy cost was 1.52x that of ``osqp-mpc`` at horizon 60, because
+the learned near-nominal feedback gains stayed weak (the one-phase map from spread starts
+was within 0.1% of the optimum, but the small, noise-driven deviations are a small part of
+``E[J]``); from the Riccati start it is at the MPC's cost.
+
+Scaling, from the problem's own magnitudes (so that no problem's cost or control units
+stall training): the head's output, LSTM part and skip, is multiplied per component by
+``vx_scale`` (``skip_scale="start"``: the RMS value gradient of the start law over a pilot
+rollout under it; for a zero start the value gradient whose control is the box's
+half-width); the normalisation comes from that pilot; the loss is divided by the first
+batch's mean cost (``loss_scale="auto"``; the squared value mismatch by its square). With
+these, training is invariant to the cost's units (tested: costs x1000 give the same
+controls to 1e-6). Before, a cart-pole (force box +-10 N, ``R = 0.01``) lost its LQR start
+within 5 iterations (cost from 0.9 to 2991), because a step of 1e-2 on an unscaled skip
+moved its force by several newtons; now it is at 1.0002x the ``ipopt-ms`` reference after
+5 iterations. Learning rate ``lr="auto"``: 1e-2 from a law start (refinement: on the
+cart-pole 1e-1 gave the same closed loop, 0.9971 against 0.9968 of the reference) and 1e-1
+from a zero start (LIPM, 600 iterations, closed loop against ``osqp-mpc``: 1.64 at 1e-2,
+1.21 at 3e-2, 1.10 at 5e-2, 1.04 at 1e-1; ``python benchmarks/bench_fbsde_general.py``).
+
+Every training ends with a report (:mod:`solvers.fbsde.report`, ``fb.training_report``,
+kept in the checkpoint header): the policy's mean cost on 4096 held-out noisy rollouts, its
+``V(x0)`` against that cost, the worst constraint violation, and its noiseless cost against
+``reference_solver``'s open loop from 16 held-out starts (the training bar shows that ratio
+as ``J/ref``). Over ``far_ratio`` (1.5), or with a loss that did not go down, training ends
+with a :class:`~ocp_toolbox.TrainingWarning` (also logged) and the policy's controls report
+``SOLVED_INACCURATE`` instead of ``SOLVED``. ``V(x0)`` is never negative where no sampled
+cost term was (``value_floor``).
 Half of every batch (``near_fraction=0.5``) starts near the nominal state (offsets scaled by 0.2).
 
 After the policy phase a value fit (``value_fit_iterations``) freezes the policy and

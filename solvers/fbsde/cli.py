@@ -296,6 +296,15 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
             f"({info['device']}, {info['dtype']}, {info['torch_threads']} threads); final batch cost "
             f"{history['cost'][-1]:.4f}; saved {path}"
         )
+        rep = solver.training_report
+        if rep:
+            print(
+                f"report: held-out noisy cost {rep['policy_cost_mean']:.5g} (V(x0) {rep['value_mean']:.5g}, "
+                f"{100 * rep['value_error']:+.2f}%); noiseless {rep['cost_ratio']:.4g}x the "
+                f"{rep['reference_solver'] or 'no'} reference on {rep['reference_starts']} held-out starts; "
+                f"worst violation {rep['worst_violation']:.3g}"
+                + ("; POOR: " + "; ".join(rep["warnings"]) if rep["far"] else "")
+            )
         if args.ship:
             _record(
                 {

@@ -98,7 +98,7 @@ class FBSDEController(Controller):
         self._fused: TorchBatchPolicy | None = None
         self._restart = True
         self._safe = safe_control(self.ocp)
-        self._ok1 = (Status.SOLVED,)
+        self._ok1 = (policy.status,)  # SOLVED, or SOLVED_INACCURATE for a policy its training found poor
         self._single_numpy = backend != "torch"
         self._ok = {1: self._ok1}
         self._compiled = None
@@ -192,11 +192,11 @@ class FBSDEController(Controller):
             u = self._call_numpy(xs, k)
         ok = self._ok.get(rows)
         if ok is None:
-            ok = self._ok[rows] = (Status.SOLVED,) * rows
+            ok = self._ok[rows] = self._ok1 * rows
         if not np.isfinite(u).all():
             bad = ~np.isfinite(u.reshape(rows, -1)).all(-1)
             u.reshape(rows, -1)[bad] = self._safe
-            self.last_status = tuple(Status.SAFE_FALLBACK if b else Status.SOLVED for b in bad)
+            self.last_status = tuple(Status.SAFE_FALLBACK if b else self._ok1[0] for b in bad)
             self.log_fallback(Status.SAFE_FALLBACK, "the policy's control is not finite", k, _SAFE)
             return u
         self.last_status = ok

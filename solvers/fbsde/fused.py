@@ -69,8 +69,9 @@ def fused_arrays(arrays: dict[str, np.ndarray], N: int, M: np.ndarray | None) ->
     if "skip_A" in a:
         A = a["skip_A"] / scale[None, None, :]  # Vx += A_k (x - mean) / scale + b_k
         c = a["skip_b"] - np.einsum("kij,j->ki", A, mean)
-        vs = a.get("vx_scale", np.ones(nx))  # the affine head's output scale
+        vs = a.get("vx_scale", np.ones(nx))  # the affine head's output scale (LSTM part and skip)
         A, c = A * vs[None, :, None], c * vs[None, :]
+        head_W, head_b = head_W * vs[:, None], head_b * vs
     else:
         A, c = np.zeros((N, nx, nx)), np.zeros((N, nx))
     Mt = np.eye(nx) if M is None else np.asarray(M, dtype=float).T  # (nx, nout)

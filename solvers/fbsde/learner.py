@@ -132,6 +132,34 @@ def rollout(
     return Rollout(X, U, V, y0, yN, J, plain, gN, worst)
 
 
+def _law_rollout(prob: TorchProblem, start: Any, x0: torch.Tensor, dW: torch.Tensor, noise_level: float) -> Any:
+    """States, controls and value gradients of a noisy rollout under the clipped start law ``u = K_k x + k_k``."""
+    K, kff = prob.tensor(start.K), prob.tensor(start.k)
+    M = np.asarray(start.M, dtype=float)
+    Mp = prob.tensor(np.broadcast_to(np.linalg.pinv(M if M.ndim == 3 else M[None]), (prob.N, prob.nx, prob.nu)))
+    noise = prob.noise(dW, noise_level) if noise_level else None
+    x, xs, vxs, cost = x0, [x0], [], torch.zeros_like(x0[:, 0])
+    for k in range(prob.N):
+        v = x @ K[k].T + kff[k]
+        vxs.append(v @ Mp[k].T)
+        u = torch.clamp(v, prob.u_lb, prob.u_ub) if prob.bounded else v
+        cost = cost + prob.running_cost(x, u, k) * prob.dt
+        x = prob.step(x, u)
+        if noise is not None:
+            x = x + noise[:, k]
+        xs.append(x)
+    return torch.stack(xs, 1), torch.stack(vxs, 1), cost + prob.terminal_cost(x)
+
+
+def _robust_scale(rms: torch.Tensor) -> torch.Tensor:
+    """Per-component scale from an RMS: non-finite and tiny components (below 1e-3 of the largest) take the largest."""
+    rms = torch.where(torch.isfinite(rms), rms, torch.zeros_like(rms))
+    top = float(rms.max())
+    if not top > 0:
+        return torch.ones_like(rms)
+    return torch.where(rms > 1e-3 * top, rms, torch.full_like(rms, top))
+
+
 def calibrate(
     net: FBSDENetwork,
     ocp: OCP,
@@ -140,62 +168,92 @@ def calibrate(
     noise_level: float,
     rng: Any,
     skip_scale: float | str = 1.0,
+    start: Any = None,
 ) -> None:
-    """Set the network's input normalisation and value scale from a pilot rollout of the untrained policy.
+    """Set the network's input normalisation, value scale and head scale from a pilot rollout.
 
-    Generic: state mean and spread over all samples of a noisy phase from sampled starts
-    (spread floored so constant states do not blow up), and the value offset/scale from the
-    spread of the pilot's terminal-plus-running costs. For the affine head, the skip's output
-    scale ``vx_scale`` is ``skip_scale`` (a number), or with ``"auto"`` the RMS terminal-cost
-    gradient at the pilot's phase ends.
+    The pilot is a noisy phase from sampled starts under the start law (``start``, a
+    :class:`~solvers.fbsde.training.SkipStart`, clipped to the box), or under the untrained
+    policy where there is none, so that the normalisation describes the states the training
+    starts from. Generic: state mean and spread over all samples (spread floored so constant
+    states do not blow up), and the value offset/scale from the pilot's costs. For the affine
+    head, the output scale ``vx_scale`` is ``skip_scale`` (a number); ``"start"`` the RMS
+    value gradient of the start law over the pilot (for a zero start, the value gradient
+    ``|M^+ w|`` whose control is the box's half-width ``w``, with ``M`` at the nominal start,
+    set before the pilot; or the ``"auto"`` scale where the box is unbounded); ``"auto"`` the
+    RMS terminal-cost gradient at the pilot's phase ends.
     """
     x0 = prob.tensor(ocp.sample_initial_states(batch, rng))
     gen = torch.Generator(device=prob.device).manual_seed(int(rng.integers(2**31)))
     dW = torch.randn(batch, prob.N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device) * math.sqrt(prob.dt)
+    box_scale = None
+    if net.head_kind == "affine" and skip_scale == "start" and start is None:
+        half = 0.5 * (np.asarray(ocp.u_ub, dtype=float) - np.asarray(ocp.u_lb, dtype=float))
+        if np.isfinite(half).all():
+            # Set before the pilot, so that the untrained policy's controls are in the box's units.
+            M = prob.M if prob.constant_control_map else prob._M(prob.tensor(ocp.initial_state)[None])[0]
+            with torch.no_grad():
+                box_scale = _robust_scale((torch.linalg.pinv(M) @ prob.tensor(half)).abs())
+                net.vx_scale.copy_(box_scale)
     with torch.no_grad():
-        r = rollout(net, prob, x0, dW, noise_level)
-        X = r.x.reshape(-1, prob.nx)
-        mean = X.mean(0)
-        std = X.std(0)
+        if start is not None:
+            X, law_vx, pilot_cost = _law_rollout(prob, start, x0, dW, noise_level)
+        else:
+            r = rollout(net, prob, x0, dW, noise_level)
+            X, law_vx, pilot_cost = r.x, None, r.plain_cost
+        flat = X.reshape(-1, prob.nx)
+        keep = torch.isfinite(flat).all(-1)
+        flat = flat[keep] if keep.any() else torch.zeros_like(flat[:1])
+        mean = flat.mean(0)
+        std = flat.std(0) if flat.shape[0] > 1 else torch.ones_like(mean)
         floor = 1e-3 * torch.clamp(std.max(), min=1.0)
         std = torch.where(std > floor, std, torch.ones_like(std))
         net.x_mean.copy_(mean)
         net.x_scale.copy_(std)
-        cost = r.plain_cost[torch.isfinite(r.plain_cost)]
+        cost = pilot_cost[torch.isfinite(pilot_cost)]
         scale = float(cost.median()) if cost.numel() else 1.0
         scale = scale if math.isfinite(scale) and scale > 0 else 1.0
-        # The pilot policy is poor, so its cost overstates the value: start the offset at a fraction of it.
         net.value_offset.fill_(0.0)
         net.value_scale.fill_(scale)
-    if net.head_kind == "affine" and skip_scale == "auto":
-        # Output scale of the skip: the RMS terminal-cost gradient at the pilot's phase ends (per component).
-        xN = r.x[:, -1].detach().clone().requires_grad_(True)
+    if net.head_kind != "affine":
+        return
+    if skip_scale == "start" and law_vx is not None:
+        with torch.no_grad():
+            net.vx_scale.copy_(_robust_scale(law_vx.pow(2).reshape(-1, prob.nx).mean(0).sqrt()))
+        return
+    if box_scale is not None:
+        return
+    if skip_scale == "start":  # a zero start without a finite box: the terminal-gradient scale
+        skip_scale = "auto"
+    if skip_scale == "auto":
+        # The RMS terminal-cost gradient at the pilot's phase ends (per component).
+        xN = X[:, -1].detach().clone().requires_grad_(True)
         (gx,) = torch.autograd.grad(prob.terminal_cost(xN).sum(), xN)
         with torch.no_grad():
-            rms = gx.pow(2).mean(0).sqrt()
-            rms = torch.where(torch.isfinite(rms), rms, torch.zeros_like(rms))
-            top = float(rms.max())
-            vs = torch.where(rms > 1e-3 * top, rms, torch.full_like(rms, top)) if top > 0 else torch.ones_like(rms)
-            net.vx_scale.copy_(vs)
-    elif net.head_kind == "affine":
-        net.vx_scale.fill_(float(skip_scale))
+            net.vx_scale.copy_(_robust_scale(gx.pow(2).mean(0).sqrt()))
+        return
+    net.vx_scale.fill_(float(skip_scale))
 
 
 def riccati_skip(net: FBSDENetwork, K: np.ndarray, kff: np.ndarray, M: np.ndarray) -> None:
-    """Start the affine skip at the linear-quadratic solution: unclipped ``u_k = K_k x + k_k``.
+    """Start the affine skip at an affine feedback: unclipped ``u_k = K_k x + k_k``.
 
-    With the constant control map ``u = M Vx`` (``M = -1/2 R^{-1} G^T``) the skip is set to
-    the least-norm value gradient giving the Riccati control, ``Vx_k = M^+ (K_k x + k_k)``,
-    in the network's normalised coordinates (call after :func:`calibrate`). The LSTM head
-    then starts as a small correction, which training shapes where the box or the
-    constraints bind.
+    With the control map ``u = M Vx`` (``M = -1/2 R^{-1} G^T``, constant ``(nu, nx)`` or one
+    per sample ``(N, nu, nx)``) the skip is set to the least-norm value gradient giving that
+    control, ``Vx_k = M_k^+ (K_k x + k_k)``, in the network's normalised coordinates (call
+    after :func:`calibrate`). Where ``M`` depends on the state, ``M_k`` is its value on the
+    trajectory the law was computed about, so the control is exact along that trajectory.
+    The LSTM head then starts as a small correction, which training shapes where the box or
+    the constraints bind.
     """
-    Mp = np.linalg.pinv(np.asarray(M, dtype=float))  # (nx, nu)
+    M = np.asarray(M, dtype=float)
+    Mp = np.linalg.pinv(M if M.ndim == 3 else M[None])  # (N or 1, nx, nu)
+    Mp = np.broadcast_to(Mp, (K.shape[0],) + Mp.shape[1:])
     mean = net.x_mean.detach().cpu().numpy().astype(float)
     scale = net.x_scale.detach().cpu().numpy().astype(float)
     vs = net.vx_scale.detach().cpu().numpy().astype(float)
-    A = np.einsum("in,knj->kij", Mp, K) * scale[None, None, :] / vs[None, :, None]
-    b = (np.einsum("in,knj,j->ki", Mp, K, mean) + kff @ Mp.T) / vs[None, :]
+    A = np.einsum("kin,knj->kij", Mp, K) * scale[None, None, :] / vs[None, :, None]
+    b = (np.einsum("kin,knj,j->ki", Mp, K, mean) + np.einsum("kin,kn->ki", Mp, kff)) / vs[None, :]
     with torch.no_grad():
         net.skip_A.copy_(torch.as_tensor(A, dtype=net.skip_A.dtype, device=net.skip_A.device))
         net.skip_b.copy_(torch.as_tensor(b, dtype=net.skip_b.dtype, device=net.skip_b.device))
@@ -219,11 +277,22 @@ def train_network(
     seed: int,
     progress: ProgressOption = None,
     callback: Callable[[int, dict[str, float]], None] | None = None,
+    monitor: Callable[[], float] | None = None,
+    lr: float | None = None,
 ) -> dict[str, list[float]]:
     """Train ``net`` in place; returns the history (one entry per logged iteration).
 
     ``opts`` holds the options (loss, weights, learning rate, penalty schedule, ...).
     ``progress`` as in :func:`ocp_toolbox.progress.progress_bar` (default: a bar only on a terminal).
+    ``monitor()``, called at every logged iteration, gives the policy's cost against its
+    reference (the history's ``reference_ratio``, the bar's ``J/ref``). ``lr`` is the peak
+    learning rate where ``opts.lr`` is ``"auto"`` (resolved by the caller, who knows the start).
+
+    The loss is made dimensionless with ``s = opts.loss_scale`` (``"auto"``: the first batch's
+    mean realised cost): cost terms are divided by ``s`` and the squared value mismatch by
+    ``s^2`` (the periodicity and weight-decay terms are not costs and stay as they are), so
+    that it starts near 1 whatever the problem's magnitudes and the gradient clip acts on a
+    gradient of comparable size everywhere. With ``loss_scale=1`` it is the loss of before.
     """
     rng = np.random.default_rng(seed)
     gen = torch.Generator(device=prob.device).manual_seed(int(seed))
@@ -242,7 +311,8 @@ def train_network(
     near_scale = float(opts.near_scale)
 
     params = list(net.parameters())
-    optim = torch.optim.Adam(params, lr=float(opts.lr))
+    peak = float(opts.lr) if opts.lr != "auto" else float(lr if lr is not None else 1e-2)
+    optim = torch.optim.Adam(params, lr=peak)
     history: dict[str, list[float]] = {
         k: []
         for k in (
@@ -255,8 +325,10 @@ def train_network(
             "penalty_weight",
             "lr",
             "time",
+            "reference_ratio",
         )
     }
+    loss_scale = None if opts.loss_scale == "auto" else float(opts.loss_scale)
     bar = progress_bar(total=iterations, desc=f"fbsde[{loss_kind}]", unit="it", leave=False, progress=progress)
     t0 = time.perf_counter()
     log_every = max(1, int(opts.log_every))
@@ -266,7 +338,7 @@ def train_network(
         for it in range(iterations):
             factor = _lr_factor(it, iterations, opts.lr_schedule, float(opts.lr_min_factor))
             for group in optim.param_groups:
-                group["lr"] = float(opts.lr) * factor
+                group["lr"] = peak * factor
             starts = ocp.sample_initial_states(batch_size, rng)
             if spread != 1.0:
                 starts = base + spread * (starts - base)
@@ -276,12 +348,17 @@ def train_network(
             dW = torch.randn(batch_size, N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device)
             dW = dW * math.sqrt(prob.dt)
             r = rollout(net, prob, x0, dW, noise_level, penalty, margin, opts.value_grad == "value")
+            if loss_scale is None:
+                first = float(r.cost.detach().mean())
+                loss_scale = first if math.isfinite(first) and first > 0 else 1.0
+            # Dimensionless: costs over the scale, squared value mismatches over its square.
             mismatch = ((r.yN - r.terminal) ** 2).mean()
+            scaled_mismatch = mismatch / loss_scale**2
             period = ((prob.reset(r.x[:, -1]) - x0) ** 2).sum(-1).mean()
             if loss_kind == "paper":
-                loss = mismatch + lam1 * period
+                loss = scaled_mismatch + lam1 * period
             else:
-                loss = r.cost.mean() + vw * mismatch + (lam1 * period if lam1 else 0.0)
+                loss = r.cost.mean() / loss_scale + vw * scaled_mismatch + (lam1 * period if lam1 else 0.0)
             if lam2:
                 loss = loss + lam2 * sum((p**2).sum() for p in params)
             optim.zero_grad(set_to_none=True)
@@ -305,8 +382,9 @@ def train_network(
                     "periodicity": float(period.detach()),
                     "violation": worst,
                     "penalty_weight": penalty,
-                    "lr": float(opts.lr) * factor,
+                    "lr": peak * factor,
                     "time": time.perf_counter() - t0,
+                    "reference_ratio": monitor() if monitor is not None else math.nan,
                 }
                 for key, value in row.items():
                     history[key].append(value)
@@ -318,6 +396,8 @@ def train_network(
                         "J": f"{row['cost']:.4g}",
                         "|y-g|2": f"{row['value_mismatch']:.3g}",
                     }
+                    if math.isfinite(row["reference_ratio"]):
+                        post["J/ref"] = f"{row['reference_ratio']:.3f}"
                     if loss_kind == "paper" or lam1:
                         post["period"] = f"{row['periodicity']:.3g}"
                     if prob.has_path:
@@ -330,6 +410,7 @@ def train_network(
     finally:
         bar.close()
     history["final_penalty_weight"] = [penalty]
+    history["loss_scale"] = [loss_scale if loss_scale is not None else 1.0]
     history["wall_time"] = [time.perf_counter() - t0]
     return history
 
@@ -371,7 +452,9 @@ def fit_value(
     -------
     dict
         ``value_fit_rmse`` (root-mean-square residual against the targets after the fit,
-        noise included), ``value_fit_target_std`` and ``value_fit_time``.
+        noise included), ``value_fit_target_std``, ``value_fit_time``, and ``value_floor``:
+        0 where no running-cost rate or terminal cost met on the samples was negative
+        (the solver then never reports a negative ``V(x0)``), else ``-inf``.
     """
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed + 7919)
@@ -384,6 +467,7 @@ def fit_value(
     margin = float(opts.constraint_margin)
     penalty = float(penalty_weight) if prob.has_path else 0.0
     xs, ts = [], []
+    lowest = math.inf  # the smallest running-cost rate or terminal cost met on the samples
     with torch.no_grad():
         done = 0
         while done < n:
@@ -396,6 +480,8 @@ def fit_value(
             r = rollout(net, prob, x0, dW * math.sqrt(prob.dt), noise_level, penalty, margin)
             # y_N = g  <=>  y_0 = J - sum Vx^T noise  (= y_0 - y_N + g with the rollout's y_N).
             target = r.y0 - r.yN + r.terminal
+            rates = prob.running_cost(r.x[:, : prob.N], r.u, slice(0, prob.N))
+            lowest = min(lowest, float(rates.min()), float(prob.terminal_cost(r.x[:, -1]).min()))
             xs.append(x0)
             ts.append(target)
             done += b
@@ -443,4 +529,11 @@ def fit_value(
             net.value_lin.copy_(sol[Hv + nq : Hv + nq + nx])
             net.value3.bias.copy_(sol[-1:])
         rmse = float(((net.value(X) - T) ** 2).mean().sqrt())
-    return {"value_fit_rmse": rmse, "value_fit_target_std": float(T.std()), "value_fit_time": time.perf_counter() - t0}
+    # An expectation of costs that were never negative on any sample is not negative: V's floor is then 0.
+    floor = 0.0 if lowest >= 0.0 else -math.inf
+    return {
+        "value_fit_rmse": rmse,
+        "value_fit_target_std": float(T.std()),
+        "value_fit_time": time.perf_counter() - t0,
+        "value_floor": floor,
+    }

@@ -6,13 +6,15 @@ sample ``k`` the cell reads the normalised state and the phase time, and a linea
 gives the value gradient ``Vx_k``.
 
 With ``head="affine"`` (the default) the head also has a per-sample affine skip on the
-normalised state, ``Vx_k = W h_k + c + A_k z_k + b_k`` (``A_k`` of shape ``(N, nx, nx)``
+normalised state, ``Vx_k = s (W h_k + c + A_k z_k + b_k)`` (``A_k`` of shape ``(N, nx, nx)``
 and ``b_k`` initialised at zero). For a linear-quadratic problem the optimal ``Vx_k`` is
 affine in ``x_k`` with a time-varying gain (the Riccati matrix), which the skip represents
 exactly; the LSTM then only learns the nonlinear part (box saturation, constraints).
-The skip's output is multiplied by a per-component scale ``vx_scale`` (a buffer set by the
-calibration from the terminal-cost gradient), so that its parameters work in units of
-order one. ``head="lstm"`` is the paper-literal linear head on ``h_k`` alone (unscaled).
+The head's output (LSTM part and skip) is multiplied by a per-component scale ``vx_scale``
+(a buffer set by the calibration from the problem's magnitudes, see
+:func:`~solvers.fbsde.learner.calibrate`), so that its parameters work in units of order
+one: a step of the optimiser changes the control by a similar fraction on every problem.
+``head="lstm"`` is the paper-literal linear head on ``h_k`` alone (unscaled).
 
 ``V(x0)`` is two tanh layers plus a quadratic skip ``z0^T Q z0 + q^T z0`` on the normalised
 initial state (``value_quad``, ``value_lin``, starting at zero).
@@ -158,7 +160,7 @@ class FBSDENetwork(nn.Module):
         Vx = self.head(h)
         if self.head_kind == "affine":
             i = int(k) % self.N
-            Vx = Vx + (z @ self.skip_A[i].T + self.skip_b[i]) * self.vx_scale
+            Vx = (Vx + z @ self.skip_A[i].T + self.skip_b[i]) * self.vx_scale
         return Vx, (h, c)
 
     # ------------------------------------------------------------------ numpy state

@@ -45,9 +45,9 @@ _POSITIVE_INTS = (
     "penalty_every",
     "log_every",
     "value_fit_samples",
+    "report_rollouts",
 )
 _NON_NEGATIVE = (
-    "lr",
     "train_noise",
     "value_weight",
     "weight_decay",
@@ -82,16 +82,27 @@ class FBSDEOptions(SolverOptions):
     value_hidden: int = doc(32, "Width of the two tanh layers of the V(x0) network (fixed by a loaded checkpoint).")
     head: Literal["affine", "lstm"] = doc(
         "affine",
-        "Value-gradient head: 'affine' is Vx_k = W h_k + c + s (A_k z_k + b_k), the LSTM head plus a per-sample "
+        "Value-gradient head: 'affine' is Vx_k = s (W h_k + c + A_k z_k + b_k), the LSTM head plus a per-sample "
         "affine skip on the normalised state; 'lstm' is the paper's W h_k + c (fixed by a loaded checkpoint).",
     )
-    skip_scale: float | Literal["auto"] = doc(
-        1.0, "Output scale s of the affine skip: a positive number, or 'auto' (the RMS terminal-cost gradient)."
+    skip_scale: float | Literal["start", "auto"] = doc(
+        "start",
+        "Output scale s of the affine head, per component: 'start' is the RMS value gradient of the start law "
+        "(skip_init) over a pilot rollout under it, or for a zero start the value gradient whose control is the "
+        "box's half-width; 'auto' the RMS terminal-cost gradient; or a positive number.",
     )
-    skip_init: Literal["auto", "riccati", "zero"] = doc(
+    skip_init: Literal["auto", "riccati", "tvlqr", "zero"] = doc(
         "auto",
-        "Start of the affine skip: 'riccati' at the unconstrained one-phase LQ (Riccati) feedback, 'zero' at "
-        "nothing, 'auto' at the Riccati feedback where the problem is exactly linear-quadratic, else zero.",
+        "Start of the affine skip: 'riccati' at the unconstrained one-phase LQ (Riccati) feedback (exactly "
+        "linear-quadratic problems only); 'tvlqr' at the time-varying LQR about the open-loop plan of "
+        "reference_solver from the nominal start (any problem; on a linear-quadratic one it is the Riccati "
+        "feedback); 'zero' at nothing; 'auto' is 'riccati' where it applies, else 'tvlqr', else zero (with a "
+        "logged reason).",
+    )
+    reference_solver: str = doc(
+        "ipopt-ms",
+        "Registered solver whose open-loop plans give the 'tvlqr' start (from the nominal start) and the "
+        "training report's reference cost (from held-out starts); '' for none.",
     )
     # loss
     loss: Literal["cost", "paper"] = doc(
@@ -117,12 +128,22 @@ class FBSDEOptions(SolverOptions):
     # optimisation
     iterations: int = doc(600, "Training iterations (Adam steps) of train().")
     batch_size: int = doc(256, "Sampled rollouts per iteration.")
-    lr: float = doc(1e-2, "Adam learning rate (the peak of the schedule).")
+    lr: float | Literal["auto"] = doc(
+        "auto",
+        "Adam learning rate (the peak of the schedule): 'auto' is 1e-2 where the skip starts at a law "
+        "(skip_init 'riccati' or 'tvlqr') or training continues, which refines it, and 1e-1 from a zero start, "
+        "which has the gains to learn; or a positive number.",
+    )
     lr_schedule: Literal["cosine", "constant"] = doc(
         "cosine", "Learning-rate schedule over the iterations: cosine decay to lr * lr_min_factor, or constant."
     )
     lr_min_factor: float = doc(0.02, "Final learning rate of the cosine schedule, as a fraction of lr.")
-    grad_clip: float = doc(1.0, "Global gradient-norm clip (0: none).")
+    grad_clip: float = doc(1.0, "Global gradient-norm clip (0: none), applied to the gradient of the scaled loss.")
+    loss_scale: float | Literal["auto"] = doc(
+        "auto",
+        "The loss is divided by this: 'auto' is the mean realised cost of the first batch (the start policy's), "
+        "so the loss starts near 1 whatever the problem's cost magnitude; or a positive number.",
+    )
     dtype: Literal["float64", "float32"] = doc(
         "float64", "Arithmetic of training ('float64', 'float32', or the torch dtypes)."
     )
@@ -135,6 +156,16 @@ class FBSDEOptions(SolverOptions):
     )
     value_fit_samples: int = doc(16384, "Sampled rollouts the value fit regresses on.")
     value_fit_lr: float = doc(1e-2, "Adam learning rate of the value fit.")
+    # training report
+    report_starts: int = doc(
+        16, "Held-out starts of the report's reference: reference_solver's open loop against the noiseless policy."
+    )
+    report_rollouts: int = doc(
+        4096, "Held-out noisy rollouts (training noise) on which the report prices the policy and checks V(x0)."
+    )
+    far_ratio: float = doc(
+        1.5, "The report warns (TrainingWarning) when the policy's cost exceeds the reference's by this factor."
+    )
     # state constraints
     penalty_weight: float = doc(
         100.0, "Initial weight of the squared path-constraint violation added to the running cost."
@@ -168,9 +199,15 @@ class FBSDEOptions(SolverOptions):
 
     def validate(self, who: str) -> None:
         """Ranges beyond the types: positive sizes and rates, non-negative weights, a usable device."""
-        sk = self.skip_scale
-        if sk != "auto" and not (sk > 0 and sk != math.inf):
-            raise SolverOptionError(f"{who}: skip_scale must be 'auto' or a positive number; got {sk!r}.")
+        for key, words in (("skip_scale", ("start", "auto")), ("loss_scale", ("auto",)), ("lr", ("auto",))):
+            v = getattr(self, key)
+            if v not in words and (isinstance(v, str) or not (v > 0 and v != math.inf)):
+                allowed = " or ".join(repr(w) for w in words)
+                raise SolverOptionError(f"{who}: {key} must be {allowed} or a positive number; got {v!r}.")
+        if self.report_starts < 0:
+            raise SolverOptionError(f"{who}: report_starts must be a non-negative integer; got {self.report_starts!r}.")
+        if not self.far_ratio > 1:
+            raise SolverOptionError(f"{who}: far_ratio must be a number above 1; got {self.far_ratio!r}.")
         for key in _POSITIVE_INTS:
             if getattr(self, key) < 1:
                 raise SolverOptionError(f"{who}: {key} must be a positive integer; got {getattr(self, key)!r}.")
@@ -184,7 +221,7 @@ class FBSDEOptions(SolverOptions):
                 raise SolverOptionError(f"{who}: {key} must be a non-negative number; got {v!r}.")
         if self.near_fraction > 1:
             raise SolverOptionError(f"{who}: near_fraction must be in [0, 1]; got {self.near_fraction!r}.")
-        for key in ("lr", "value_fit_lr"):
+        for key in ("value_fit_lr",):
             if not getattr(self, key) > 0:
                 raise SolverOptionError(f"{who}: {key} must be positive; got {getattr(self, key)!r}.")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -200,7 +237,8 @@ class FBSDEOptions(SolverOptions):
 
         Keys this version does not know (and base fields, which checkpoints do not hold) are
         dropped; missing keys take their defaults, except ``head``, which checkpoints from
-        before the option was added lack and whose network is the paper's (``"lstm"``).
+        before the option was added lack and whose network is the paper's (``"lstm"``), and
+        ``loss_scale``, 1 (unscaled) before the option was added.
 
         Returns
         -------
@@ -216,6 +254,7 @@ class FBSDEOptions(SolverOptions):
         known = {f.name for f in dataclasses.fields(cls)} - set(BASE_FIELDS)
         saved = dict(saved)
         saved.setdefault("head", "lstm")  # checkpoints from before the option had the paper's head
+        saved.setdefault("loss_scale", 1.0)  # ... and an unscaled loss
         dropped = sorted(k for k in saved if k not in known)
         notes = [
             f"{who}: the checkpoint's option {k}={saved[k]!r} is not an option of this version; ignored."

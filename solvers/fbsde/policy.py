@@ -17,6 +17,7 @@ each call hands out a copy with buffers of its own.
 from __future__ import annotations
 
 import copy
+import math
 import subprocess
 from typing import Any
 
@@ -25,6 +26,7 @@ import torch
 
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.problem import OCP
+from ocp_toolbox.status import Status
 
 from .fused import NumpyPolicy
 from .model import TorchProblem, constant_control_matrix, control_map
@@ -46,6 +48,11 @@ class TrainedPolicy:
         How the torch path evaluates the problem's pieces (see :class:`~solvers.fbsde.model.TorchProblem`).
     control : tuple, optional
         ``(M_fun, constant)`` of :func:`~solvers.fbsde.model.control_map` where already computed.
+    status : Status
+        What a finite control reports: ``SOLVED``, or ``SOLVED_INACCURATE`` for a policy its
+        training report found poor.
+    value_floor : float
+        Lower bound of ``V(x0)`` (0 where every sampled cost term was non-negative).
 
     Attributes
     ----------
@@ -53,8 +60,18 @@ class TrainedPolicy:
         The constant ``-1/2 R^{-1} G^T``; ``None`` where it depends on the state (then ``M_fun``).
     """
 
-    def __init__(self, network: FBSDENetwork, ocp: OCP, evaluation: str = "auto", control: Any = None) -> None:
+    def __init__(
+        self,
+        network: FBSDENetwork,
+        ocp: OCP,
+        evaluation: str = "auto",
+        control: Any = None,
+        status: Status = Status.SOLVED,
+        value_floor: float = -math.inf,
+    ) -> None:
         self.network = network
+        self.status = status
+        self.value_floor = float(value_floor)
         self.ocp = ocp
         self.N = ocp.N
         self.evaluation = evaluation
@@ -127,4 +144,5 @@ class TrainedPolicy:
         x = self.ocp.check_state(x0, batch=True)
         with torch.no_grad():
             v = self.network.value(torch.as_tensor(np.atleast_2d(x), dtype=torch.float64)).numpy()
+        v = np.maximum(v, self.value_floor)
         return float(v[0]) if x.ndim == 1 else v

@@ -12,6 +12,7 @@ for the options.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -33,7 +34,8 @@ from .network import FBSDENetwork
 from .options import ARCHITECTURE, BASE_FIELDS, DEFAULT_OPTIONS, FBSDEOptions
 from .policy import TrainedPolicy
 from .pretrained import CHECKPOINT_DIR, find_pretrained, shipped_checkpoints
-from .training import riccati_start, train_policy
+from .report import warn_if_poor
+from .training import skip_start, train_policy
 
 __all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
 
@@ -112,7 +114,7 @@ class FBSDESolver(Solver):
         self._arrays = None
         self._control = control_map(ocp)
         if opts.skip_init == "riccati" and not self.trained:
-            riccati_start(ocp, opts, self._control)  # refuse an impossible Riccati start now, not at train()
+            skip_start(ocp, opts, self._control)  # refuse an impossible Riccati start now, not at train()
         self._policy: TrainedPolicy | None = None
 
     check_problem = staticmethod(check_fbsde_problem)  # type: ignore[assignment]
@@ -225,7 +227,22 @@ class FBSDESolver(Solver):
         self.trained = True
         self.history = run.history
         self.training_info = {**run.info, "iterations": previous + run.info["iterations"]}
+        warn_if_poor(self.training_report, self.ocp.name)
         return run.history
+
+    @property
+    def training_report(self) -> dict[str, Any]:
+        """The last training's report (also in the checkpoint header); empty for a checkpoint without one.
+
+        Keys: ``policy_cost_mean`` (held-out noisy rollouts at the training noise),
+        ``value_mean`` and ``value_error`` (``V(x0)`` against that mean), ``worst_violation``,
+        ``reference_solver``, ``reference_cost_mean``, ``policy_cost_noiseless_mean`` and
+        ``cost_ratio`` (noiseless policy against the reference's open loop on held-out starts),
+        ``loss_first``/``loss_last``/``loss_decreased``, ``warnings`` (the reasons the policy is
+        poor, if any) and ``far`` (whether there are any; the policy's controls then report
+        ``SOLVED_INACCURATE``). See :mod:`solvers.fbsde.report`.
+        """
+        return dict(self.training_info.get("report", {}))
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Any, **extra: Any) -> Path:
@@ -254,12 +271,30 @@ class FBSDESolver(Solver):
     def policy(self) -> TrainedPolicy:
         """The current weights as a :class:`~solvers.fbsde.policy.TrainedPolicy` (made again when they are replaced)."""
         if self._policy is None or self._policy.network is not self.network:
-            self._policy = TrainedPolicy(self.network, self.ocp, self.options.evaluation, self._control)
+            report = self.training_info.get("report", {})
+            self._policy = TrainedPolicy(
+                self.network,
+                self.ocp,
+                self.options.evaluation,
+                self._control,
+                # A policy its training report found poor answers, but does not promise a solution.
+                status=Status.SOLVED_INACCURATE if report.get("far") else Status.SOLVED,
+                value_floor=float(self.training_info.get("value_floor", -math.inf)),
+            )
         return self._policy
 
     def numpy_policy(self) -> NumpyPolicy:
         """A fresh fused numpy evaluator of the current weights (its own buffers)."""
         return self.policy.numpy()
+
+    def export_onnx(self, path: Any) -> Path:
+        """Write one policy step as an ONNX model (see :func:`~solvers.fbsde.onnx_export.export_onnx`).
+
+        Needs the ``onnx`` extra (``pip install -e ".[onnx]"``); the deployment loop is in the docs.
+        """
+        from .onnx_export import export_onnx
+
+        return export_onnx(self, path)
 
     def policy_function(self, name: str = "fbsde_policy") -> Any:
         """The policy step as a CasADi ``Function`` ``(x, s, k, restart) -> (u, s_next)``.
@@ -338,7 +373,7 @@ class FBSDESolver(Solver):
 
         def control(j: int, x: np.ndarray) -> np.ndarray:
             U[j] = ctrl(x, start_sample + j)
-            if ctrl.last_status[0] is not Status.SOLVED:
+            if not ctrl.last_status[0].success:
                 failed.append(j)
             return U[j]
 
@@ -350,4 +385,5 @@ class FBSDESolver(Solver):
             why = f"the policy's control is not finite at step {failed[0]}" if failed else "the rollout diverged"
             return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
         stats["violation"] = plan_violation(ocp, X, start_sample)
-        return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, stats=stats, start_sample=start_sample)
+        status = self.policy.status
+        return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=start_sample)

@@ -2,7 +2,7 @@
 
 :func:`train_policy` is what :meth:`FBSDESolver.train` runs once the options are checked:
 it builds (or copies) the network, on a first training calibrates its normalisation and
-starts the affine skip at the Riccati feedback where :func:`riccati_start` allows it, trains
+starts the affine skip at the Riccati or time-varying LQR feedback (:func:`skip_start`), trains
 the policy (:func:`~solvers.fbsde.learner.train_network`) and fits ``V(x0)``
 (:func:`~solvers.fbsde.learner.fit_value`), all under the requested torch thread count. The
 algorithms themselves are in :mod:`solvers.fbsde.learner`.
@@ -11,6 +11,7 @@ algorithms themselves are in :mod:`solvers.fbsde.learner`.
 from __future__ import annotations
 
 import copy
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,18 +20,23 @@ from typing import Any
 import numpy as np
 import torch
 
-from ocp_toolbox.errors import UnsupportedProblemError
+from ocp_toolbox.errors import OCPToolboxError, ProblemDefinitionError, UnsupportedProblemError
 from ocp_toolbox.lq import quadratic_cost_data
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.progress import ProgressOption
+from ocp_toolbox.registry import make_solver
 from ocp_toolbox.riccati import LQApproximation
+from ocp_toolbox.tvlqr import trajectory_lqr
 
 from .learner import calibrate, fit_value, riccati_skip, train_network
 from .model import TORCH_DTYPES, TorchProblem, constant_control_matrix
 from .network import FBSDENetwork
 from .options import FBSDEOptions
+from .report import make_reference, reference_ratio, training_report
 
-__all__ = ["TrainingRun", "train_policy", "riccati_start"]
+__all__ = ["TrainingRun", "SkipStart", "train_policy", "skip_start", "nominal_plan"]
+
+logger = logging.getLogger("ocp_toolbox")
 
 _WHO = "fbsde"
 
@@ -56,14 +62,85 @@ class TrainingRun:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def riccati_start(
-    ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """``(K, k, M)`` for :func:`~solvers.fbsde.learner.riccati_skip`, or ``None`` where the skip starts at zero.
+@dataclass
+class SkipStart:
+    """The affine law the skip starts at: ``u_k = K[k] x + k[k]`` through the control maps ``M[k]``.
 
-    ``skip_init="riccati"`` needs the affine head, a constant control map and an exactly
-    linear-quadratic problem (affine dynamics and reset, quadratic costs), and says which
-    condition fails; ``"auto"`` uses the Riccati start exactly where those hold.
+    Attributes
+    ----------
+    K, k : ndarray
+        ``(N, nu, nx)`` and ``(N, nu)``.
+    M : ndarray, shape (nu, nx) or (N, nu, nx)
+        ``-1/2 R^{-1} G^T``: constant, or per sample at the trajectory the law was computed about.
+    kind : str
+        ``"riccati"`` or ``"tvlqr"``.
+    note : str
+        Where it came from (for the training information).
+    """
+
+    K: np.ndarray
+    k: np.ndarray
+    M: np.ndarray
+    kind: str
+    note: str
+
+
+def _riccati(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart:
+    """The exact one-phase Riccati feedback, or :class:`UnsupportedProblemError` saying which condition fails."""
+    fun, constant = control
+    if not constant:
+        raise UnsupportedProblemError("it needs a constant control matrix G (the control map depends on x)")
+    if not ocp.is_linear():
+        raise UnsupportedProblemError("it needs affine dynamics and reset")
+    quadratic_cost_data(ocp, _WHO)  # convex quadratic costs (cached on the OCP)
+    K, kff, _ = LQApproximation(ocp, who=_WHO).backward_pass(0, ocp.N)
+    return SkipStart(K, kff, constant_control_matrix(ocp, fun, constant), "riccati", "one-phase Riccati feedback")
+
+
+def nominal_plan(ocp: OCP, opts: FBSDEOptions) -> Any:
+    """The open-loop plan of ``reference_solver`` over one phase from the nominal start (a :class:`Solution`).
+
+    Raises
+    ------
+    UnsupportedProblemError
+        If no reference solver is set, it is not installed, refuses the problem, or its plan is not usable.
+    """
+    name = opts.reference_solver
+    if not name:
+        raise UnsupportedProblemError("no reference_solver is set")
+    try:
+        solver = make_solver(name, ocp, horizon=ocp.N)
+    except OCPToolboxError as exc:
+        raise UnsupportedProblemError(f"the reference solver {name!r} cannot be used ({exc})") from exc
+    sol = solver.solve(ocp.initial_state)
+    if not sol.status.success or not np.isfinite(sol.x).all():
+        raise UnsupportedProblemError(
+            f"the reference solver {name!r} found no plan from the nominal start ({sol.status})"
+        )
+    return sol
+
+
+def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart:
+    """The time-varying LQR about the reference solver's plan from the nominal start."""
+    sol = nominal_plan(ocp, opts)
+    law = trajectory_lqr(ocp, sol.x, sol.u, feedforward="plan", who=_WHO)  # the plan is optimal with the box
+    fun, constant = control
+    if constant:
+        M = constant_control_matrix(ocp, fun, constant)
+    else:
+        # The control map at the plan's states: the skip reproduces the law exactly along the plan.
+        M = np.stack([np.array(fun(x), dtype=float).reshape(ocp.nu, ocp.nx) for x in sol.x[: ocp.N]])
+    note = f"time-varying LQR about the {opts.reference_solver} plan from the nominal start (cost {sol.cost:.6g})"
+    return SkipStart(law.K, law.k, M, "tvlqr", note)
+
+
+def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart | None:
+    """The law the affine skip starts at (:func:`~solvers.fbsde.learner.riccati_skip`), or ``None`` for zero.
+
+    ``skip_init="riccati"`` needs an exactly linear-quadratic problem with a constant control
+    map; ``"tvlqr"`` a usable plan of ``reference_solver`` from the nominal start; ``"auto"``
+    takes the first of the two that applies, else zero, and logs why. On a linear-quadratic
+    problem the two laws coincide (tested), the Riccati one needs no solve.
 
     Parameters
     ----------
@@ -75,28 +152,35 @@ def riccati_start(
     Raises
     ------
     UnsupportedProblemError
-        For ``skip_init="riccati"`` on a problem where it cannot apply (saying to use ``"zero"``).
+        For ``skip_init="riccati"`` or ``"tvlqr"`` on a problem where it cannot apply, saying which
+        condition fails and what to use instead.
     """
     mode = opts.skip_init
     if mode == "zero" or (mode == "auto" and opts.head != "affine"):
         return None
-    fun, constant = control
-    try:
-        if opts.head != "affine":
-            raise UnsupportedProblemError("it needs head='affine' (the paper's head has no skip)")
-        if not constant:
-            raise UnsupportedProblemError("it needs a constant control matrix G (the control map depends on x)")
-        if not ocp.is_linear():
-            raise UnsupportedProblemError("it needs affine dynamics and reset")
-        quadratic_cost_data(ocp, _WHO)  # convex quadratic costs (cached on the OCP)
-        K, kff, _ = LQApproximation(ocp, who=_WHO).backward_pass(0, ocp.N)
-    except UnsupportedProblemError as exc:
-        if mode == "auto":
-            return None
+    if opts.head != "affine":
         raise UnsupportedProblemError(
-            f"fbsde: skip_init='riccati' cannot be used on this problem: {exc}. Use skip_init='zero'."
-        ) from exc
-    return K, kff, constant_control_matrix(ocp, fun, constant)
+            f"fbsde: skip_init={mode!r} needs head='affine' (the paper's head has no skip). Use skip_init='zero'."
+        )
+    reasons = []
+    for kind, make in (("riccati", _riccati), ("tvlqr", _tvlqr)):
+        if mode not in (kind, "auto"):
+            continue
+        try:
+            return make(ocp, opts, control)
+        except (UnsupportedProblemError, ProblemDefinitionError) as exc:
+            if mode == kind:
+                other = (
+                    "skip_init='tvlqr' (any problem) or skip_init='zero'"
+                    if kind == "riccati"
+                    else "skip_init='zero' or another reference_solver"
+                )
+                raise UnsupportedProblemError(
+                    f"fbsde: skip_init={kind!r} cannot be used on this problem: {exc}. Use {other}."
+                ) from exc
+            reasons.append(f"{kind}: {exc}")
+    logger.info("fbsde: the affine skip starts at zero (%s)", "; ".join(reasons))
+    return None
 
 
 def train_policy(
@@ -117,7 +201,7 @@ def train_policy(
     opts : FBSDEOptions
     network : FBSDENetwork or None
         Weights to continue from (copied, not changed); ``None`` for a first training, which
-        draws the initial weights from ``seed``, calibrates and starts the skip (:func:`riccati_start`).
+        draws the initial weights from ``seed``, calibrates and starts the skip (:func:`skip_start`).
     control : tuple
         ``(M_fun, constant)`` of :func:`~solvers.fbsde.model.control_map`.
     seed : int
@@ -130,6 +214,10 @@ def train_policy(
     if opts.threads:
         torch.set_num_threads(int(opts.threads))
     t0, c0 = time.perf_counter(), time.process_time()
+    start_note = "continued from the given weights" if network is not None else "zero"
+    lr = 1e-2  # refine a law's start, or a trained policy
+    if opts.lr != "auto":
+        lr = float(opts.lr)
     try:
         if network is None:
             with torch.random.fork_rng(devices=[]):
@@ -140,12 +228,23 @@ def train_policy(
         net = net.to(device=tdevice, dtype=tdtype)
         prob = TorchProblem(ocp, tdtype, tdevice, opts.evaluation)
         if network is None:
+            start = skip_start(ocp, opts, control)
             calibrate(
-                net, ocp, prob, opts.batch_size, opts.train_noise, np.random.default_rng(seed + 1), opts.skip_scale
+                net,
+                ocp,
+                prob,
+                opts.batch_size,
+                opts.train_noise,
+                np.random.default_rng(seed + 1),
+                opts.skip_scale,
+                start,
             )
-            gains = riccati_start(ocp, opts, control)
-            if gains is not None:
-                riccati_skip(net, *gains)
+            if start is not None:
+                riccati_skip(net, start.K, start.k, start.M)
+                start_note = start.note
+            elif opts.lr == "auto":
+                lr = 1e-1  # from nothing: the gains are to be learned (see solvers.fbsde's docstring)
+        reference = make_reference(ocp, opts, int(seed))
         history = train_network(
             net,
             ocp,
@@ -156,10 +255,15 @@ def train_policy(
             seed=int(seed),
             progress=progress,
             callback=callback,
+            monitor=(lambda: reference_ratio(net, prob, reference)) if reference.usable.any() else None,
+            lr=lr,
         )
         fit: dict[str, float] = {}
         if int(opts.value_fit_iterations) > 0:
             fit = fit_value(net, ocp, prob, opts, seed=int(seed), penalty_weight=history["final_penalty_weight"][0])
+        report = training_report(
+            net, ocp, prob, opts, reference, history, int(seed), fit.get("value_floor", -float("inf"))
+        )
     finally:
         torch.set_num_threads(old_threads)
     info = {
@@ -172,6 +276,9 @@ def train_policy(
         "torch_threads": int(opts.threads or old_threads),
         "final_cost": history["cost"][-1] if history["cost"] else float("nan"),
         "final_penalty_weight": history["final_penalty_weight"][0],
+        "skip_start": start_note,
+        "lr": lr,
         **fit,
+        "report": report,
     }
     return TrainingRun(net.to(device="cpu", dtype=torch.float64), history, info)
