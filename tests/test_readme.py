@@ -1,7 +1,10 @@
-"""Every ```python block of README.md runs as written, on its own, and prints what its comments say.
+"""Every Python block of README.md and of the docs pages its longer examples moved to runs as written.
 
-Each block runs in a fresh interpreter, in a temporary folder (files it writes land there), with
-the repository root on ``PYTHONPATH``. ``print`` is wrapped only to note which line printed what.
+The files are README.md, ``docs/getting-started.md`` and ``docs/backends/fbsde.rst`` (```python
+fences in Markdown, ``.. code-block:: python`` in reStructuredText). Each block runs on its own in
+a fresh interpreter, in a temporary folder (files it writes land there), with the repository root
+on ``PYTHONPATH``, and prints what its comments say. ``print`` is wrapped only to note which line
+printed what.
 
 A comment next to a ``print(...)`` is checked item by item (items split at top-level commas):
 an item that is a Python literal (``0.0``, ``None``, ``(35, 2)``, ``'text'``) or a single word or
@@ -25,6 +28,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+GETTING_STARTED = ROOT / "docs" / "getting-started.md"
+FBSDE_PAGE = ROOT / "docs" / "backends" / "fbsde.rst"
+EXAMPLE_FILES = (README, GETTING_STARTED, FBSDE_PAGE)
 
 # Runs the block file argv[1] as __main__ and appends {"line", "text"} per print of the block to argv[2].
 _BOOTSTRAP = """
@@ -45,10 +51,10 @@ runpy.run_path(block, run_name="__main__")
 """
 
 
-def readme_blocks() -> list[tuple[int, str]]:
-    """``(line of the opening fence, code)`` of every ```python block of README.md."""
+def markdown_blocks(path: Path) -> list[tuple[int, str]]:
+    """``(line before the first code line, code)`` of every ```python block of a Markdown file."""
     blocks, current, start = [], None, 0
-    for number, line in enumerate(README.read_text().splitlines(), start=1):
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
         if current is None and line.strip() == "```python":
             current, start = [], number
         elif current is not None and line.strip() == "```":
@@ -57,6 +63,47 @@ def readme_blocks() -> list[tuple[int, str]]:
         elif current is not None:
             current.append(line)
     return blocks
+
+
+def rst_blocks(path: Path) -> list[tuple[int, str]]:
+    """``(line before the first code line, code)`` of every ``.. code-block:: python`` of a reST file."""
+    lines = path.read_text().splitlines()
+    blocks, i = [], 0
+    while i < len(lines):
+        if lines[i].strip() not in (".. code-block:: python", ".. code:: python"):
+            i += 1
+            continue
+        i += 1
+        while i < len(lines) and (not lines[i].strip() or lines[i].strip().startswith(":")):
+            i += 1  # the directive's options and the blank line before the code
+        first = i
+        indent = len(lines[i]) - len(lines[i].lstrip()) if i < len(lines) else 0
+        assert indent > 0, f"{path.name} line {i + 1}: a code-block without indented code"
+        while i < len(lines) and (not lines[i].strip() or len(lines[i]) - len(lines[i].lstrip()) >= indent):
+            i += 1
+        code = [line[indent:] for line in lines[first:i]]
+        while code and not code[-1].strip():
+            code.pop()
+        blocks.append((first, "\n".join(code) + "\n"))
+    return blocks
+
+
+def python_blocks(path: Path) -> list[tuple[int, str]]:
+    return rst_blocks(path) if path.suffix == ".rst" else markdown_blocks(path)
+
+
+def readme_blocks() -> list[tuple[str, int, str]]:
+    """``(file name, line before the first code line, code)`` of every Python block of EXAMPLE_FILES.
+
+    A block repeated word for word in a later file (the README's example on the getting-started page) runs once.
+    """
+    found, seen = [], set()
+    for path in EXAMPLE_FILES:
+        for start, code in python_blocks(path):
+            if code not in seen:
+                seen.add(code)
+                found.append((path.name, start, code))
+    return found
 
 
 def split_items(comment: str) -> list[str]:
@@ -119,14 +166,25 @@ def test_comment_items() -> None:
     assert print_comments("x = 1  # not a print\nprint(x)  # 1\nprint(x)\n") == {2: "1"}
 
 
+def test_rst_blocks(tmp_path: Path) -> None:
+    page = tmp_path / "page.rst"
+    page.write_text("Title\n=====\n\n.. code-block:: python\n\n    x = 1\n\n    print(x)  # 1\n\nText.\n")
+    assert rst_blocks(page) == [(5, "x = 1\n\nprint(x)  # 1\n")]
+
+
 def test_readme_has_python_blocks() -> None:
-    codes = [code for _, code in readme_blocks()]
-    assert len(codes) >= 3
-    assert any("ot.simulate(" in code for code in codes) and any('"fbsde"' in code for code in codes)
+    readme = [code for _, code in python_blocks(README)]
+    assert readme and any("ot.simulate(" in code for code in readme)  # the README's one example
+    # The README's other examples moved to the docs pages and still run here.
+    assert any("ot.OCP(" in code for _, code in python_blocks(GETTING_STARTED))
+    assert any('"fbsde"' in code for _, code in python_blocks(FBSDE_PAGE))
+    assert len(readme_blocks()) >= 3
 
 
-@pytest.mark.parametrize(("start", "code"), readme_blocks(), ids=[f"line{n}" for n, _ in readme_blocks()])
-def test_readme_block_runs(start: int, code: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("name", "start", "code"), readme_blocks(), ids=[f"{name}-line{n + 1}" for name, n, _ in readme_blocks()]
+)
+def test_readme_block_runs(name: str, start: int, code: str, tmp_path: Path) -> None:
     block = tmp_path / "readme_block.py"
     block.write_text(code)
     record = tmp_path / "prints.jsonl"
@@ -141,14 +199,14 @@ def test_readme_block_runs(start: int, code: str, tmp_path: Path) -> None:
         timeout=600,
     )
     assert done.returncode == 0, (
-        f"README.md block at line {start} failed:\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}"
+        f"{name} block at line {start + 1} failed:\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}"
     )
     printed: dict[int, list[str]] = {}
     if record.exists():
         for row in map(json.loads, record.read_text().splitlines()):
             printed.setdefault(row["line"], []).append(row["text"])
     for line, comment in print_comments(code).items():
-        where = f"README.md line {start + line}"
+        where = f"{name} line {start + line}"
         assert line in printed, f"{where}: the print never ran"
         text = "\n".join(printed[line])
         for item in checked_items(comment):
