@@ -1,10 +1,12 @@
 """Sweep benchmark: wall time of a compute-bound sweep serially and on a local Dask cluster, and their ratio.
 
-Run:  python benchmarks/bench_sweep.py [--workers 2] [--repeats 1] [--seeds 4]
+Run:  python benchmarks/bench_sweep.py [--workers 2] [--repeats 1] [--seeds 4] [--rollouts 8] [--phases 8]
 
 The sweep: ``osqp-mpc`` (horizon 60) on the LIPM, CoP box x noise scale x seed
-(3 x 4 x ``--seeds`` cells, 48 by default), 4 rollouts x 4 phases per cell (about 1.5 s of
-QP solves each). Each run is a whole ``run_bench`` call, outputs written: serially, and with
+(3 x 4 x ``--seeds`` cells, 48 by default), 8 rollouts x 8 phases per cell (about 2 s of
+QP solves each on this machine: with 4 x 4 a cell is about 0.5 s, and the cluster's start and
+the workers' first imports, about 5 s together, held the ratio at 1.43). Each run is a
+whole ``run_bench`` call, outputs written: serially, and with
 ``workers=N`` (a local cluster of N single-threaded processes, started and stopped inside the
 timed call, its workers importing the toolbox on their first cell). Wall times are medians
 over ``--repeats``; both ways must give the same metrics (timings aside), which is checked.
@@ -26,12 +28,12 @@ TIMING = {"wall_time", "call_time_median", "call_time_p95", "call_time_p99", "ca
           "call_times"}  # fmt: skip
 
 
-def config(seeds: int) -> str:
+def config(seeds: int, rollouts: int = 8, phases: int = 8) -> str:
     """The sweep's TOML: 3 CoP boxes x 4 noise scales x ``seeds`` seeds of osqp-mpc on the LIPM."""
     return f"""
 [run]
-rollouts = 4
-n_phases = 4
+rollouts = {rollouts}
+n_phases = {phases}
 latency_phases = 1
 
 [problems.lipm]
@@ -63,11 +65,16 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes of the local cluster (default 2)")
     parser.add_argument("--repeats", type=int, default=1, help="runs of each way; the median is reported")
     parser.add_argument("--seeds", type=int, default=4, help="seeds per point (cells: 12 x seeds; default 48)")
+    parser.add_argument("--rollouts", type=int, default=8, help="rollouts per cell (default 8)")
+    parser.add_argument("--phases", type=int, default=8, help="phases per rollout (default 8)")
     args = parser.parse_args()
-    text = config(args.seeds)
+    text = config(args.seeds, args.rollouts, args.phases)
     n = len(load_config(text).cells)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"{n} cells (osqp-mpc, LIPM, 4 rollouts x 4 phases); {os.cpu_count()} CPUs, load average {load:.2f}")
+    print(
+        f"{n} cells (osqp-mpc, LIPM, {args.rollouts} rollouts x {args.phases} phases); {os.cpu_count()} CPUs, "
+        f"load average {load:.2f}"
+    )
     serial, parallel = [], []
     with tempfile.TemporaryDirectory() as tmp:
         reference = None
