@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from .distributed import add_cluster_arguments
 from .errors import OCPToolboxError
 
 __all__ = ["main", "build_parser"]
@@ -135,24 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="TOML config file or registered name (see --print-config for the default)",
     )
     p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--workers",
-        "--jobs",
-        dest="workers",
-        type=int,
-        default=None,
-        metavar="N",
-        help="run the cells on a local Dask cluster of N worker processes (same metrics as a serial run; "
-        "--jobs is the old name); needs the distributed extra",
-    )
-    where.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="run the cells on the running Dask cluster of this scheduler (tcp://host:port; started with "
-        "'dask scheduler' and joined by 'dask worker ADDRESS'); without --workers and --scheduler: serially",
-    )
+    add_cluster_arguments(p, "the cells")
     p.add_argument("--quiet", action="store_true", help="no progress bar (by default one shows only on a terminal)")
     p.add_argument(
         "--print-config", action="store_true", help="print the config (default: the registered one) and exit"

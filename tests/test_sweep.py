@@ -345,14 +345,30 @@ def test_ctrl_c_on_the_client_leaves_the_previous_results(cluster, tmp_path):
               out=out, progress=False)  # fmt: skip
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     marker = tmp_path / "started"
+    done = threading.Event()
 
     def interrupt() -> None:
         _wait_for(lambda: marker.is_dir() and any(marker.iterdir()), 60, "a cell to start")
-        os.kill(os.getpid(), signal.SIGINT)
+        # Ctrl-C until it lands: Python drops a KeyboardInterrupt raised inside a finaliser (a future's
+        # __del__, a collector pass), so one signal can be lost, as a user's first Ctrl-C can.
+        while not done.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
+            done.wait(0.5)
 
-    threading.Thread(target=interrupt, daemon=True).start()
-    with pytest.raises(KeyboardInterrupt):
-        run_bench(_slow_config(marker, 4, 2.0), out=out, scheduler=address, progress=False)
+    def handler(signum, frame) -> None:  # the default's KeyboardInterrupt, but only while the run is going
+        if not done.is_set():
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    thread = threading.Thread(target=interrupt, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_bench(_slow_config(marker, 4, 2.0), out=out, scheduler=address, progress=False)
+    finally:
+        done.set()
+        thread.join(timeout=70)  # no signal may reach pytest's own handler after this
+        signal.signal(signal.SIGINT, previous)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no partial folder left
     _wait_for(lambda: not any(client.processing().values()), 30, "the cancelled cells to leave the cluster")

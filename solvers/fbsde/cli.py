@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from ocp_toolbox import plugins
+from ocp_toolbox.distributed import add_cluster_arguments
 from ocp_toolbox.errors import DistributedError, OCPToolboxError, SolverOptionError
 from ocp_toolbox.problem import OCP
 from ocp_toolbox.registry import available_problems, problem_factory
@@ -170,22 +171,7 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
         help="train one policy per seed (e.g. 0-7 or 0,3,5-6), evaluate each on held-out noisy rollouts, keep "
         "every checkpoint in the --out folder and name the best by that cost",
     )
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--workers",
-        "--jobs",
-        dest="workers",
-        type=int,
-        default=None,
-        metavar="N",
-        help="with --seeds: train on a local Dask cluster of N worker processes (needs the distributed extra)",
-    )
-    where.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="with --seeds: train on the running Dask cluster of this scheduler (tcp://host:port)",
-    )
+    add_cluster_arguments(p, "the seeds' trainings", prefix="with --seeds: ")
     p.add_argument(
         "--eval-rollouts", type=int, default=32, help="with --seeds: held-out rollouts per policy (default 32)"
     )
