@@ -673,7 +673,7 @@ def _report(
         "Time per control call: one rollout alone from the nominal "
         f"start, so every call computes one control (median and p99), {execution['timing']}. "
         f"Speed ratio: {baseline or 'no baseline'} time / solver time. Every cell, with every axis value and "
-        "metric, is a row of cells.csv (and cells.parquet).",
+        "metric, is a row of cells.csv (and of cells.parquet where pandas and pyarrow are installed).",
         "",
     ]
     scenarios: dict[tuple[str, str], list[dict[str, Any]]] = {}

@@ -136,3 +136,14 @@ def test_value_is_never_negative_where_no_cost_term_is() -> None:
     fn.train(seed=0, iterations=2, **SHORT)
     assert fn.training_info["value_floor"] == -np.inf
     assert np.all(np.asarray(fn.value(np.zeros((3, 1)))) < 0)  # E[J] near -1 from the origin
+
+
+def test_a_policy_that_cuts_through_a_constraint_is_reported_poor() -> None:
+    """The wall: a cost below the reference's is no success where the policy violates what the reference keeps."""
+    from problems import point_mass
+
+    fb = FBSDESolver(point_mass.wall_ocp())
+    with pytest.warns(ot.TrainingWarning, match="violates the path constraints by"):
+        fb.train(seed=0, iterations=3, **SHORT)
+    rep = fb.training_report
+    assert rep["far"] and rep["noiseless_worst_violation"] > 0.1 and rep["cost_ratio"] < 1.0

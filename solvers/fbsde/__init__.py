@@ -41,8 +41,9 @@ batch's mean cost (``loss_scale="auto"``; the squared value mismatch by its squa
 these, training is invariant to the cost's units (tested: costs x1000 give the same
 controls to 1e-6). Before, a cart-pole (force box +-10 N, ``R = 0.01``) lost its LQR start
 within 5 iterations (cost from 0.9 to 2991), because a step of 1e-2 on an unscaled skip
-moved its force by several newtons; now it is at 1.0002x the ``ipopt-ms`` reference after
-5 iterations. Learning rate ``lr="auto"``: 1e-2 from a law start (refinement: on the
+moved its force by several newtons; now it is at 1.013x the ``ipopt-ms`` reference after
+5 iterations (the pendulum at 1.002x, the cart-pole swing-up at 1.0006x). Learning rate
+``lr="auto"``: 1e-2 from a law start (refinement: on the
 cart-pole 1e-1 gave the same closed loop, 0.9971 against 0.9968 of the reference) and 1e-1
 from a zero start (LIPM, 600 iterations, closed loop against ``osqp-mpc``: 1.64 at 1e-2,
 1.21 at 3e-2, 1.10 at 5e-2, 1.04 at 1e-1; ``python benchmarks/bench_fbsde_general.py``).
@@ -51,7 +52,8 @@ Every training ends with a report (:mod:`solvers.fbsde.report`, ``fb.training_re
 kept in the checkpoint header): the policy's mean cost on 4096 held-out noisy rollouts, its
 ``V(x0)`` against that cost, the worst constraint violation, and its noiseless cost against
 ``reference_solver``'s open loop from 16 held-out starts (the training bar shows that ratio
-as ``J/ref``). Over ``far_ratio`` (1.5), or with a loss that did not go down, training ends
+as ``J/ref``). Over ``far_ratio`` (1.5), violating a path constraint by more than
+``far_violation`` without noise, or with a loss that did not go down, training ends
 with a :class:`~ocp_toolbox.TrainingWarning` (also logged) and the policy's controls report
 ``SOLVED_INACCURATE`` instead of ``SOLVED``. ``V(x0)`` is never negative where no sampled
 cost term was (``value_floor``).

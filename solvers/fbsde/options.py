@@ -57,6 +57,7 @@ _NON_NEGATIVE = (
     "value_fit_lr",
     "near_fraction",
     "near_scale",
+    "far_violation",
 )
 
 
@@ -165,6 +166,11 @@ class FBSDEOptions(SolverOptions):
     )
     far_ratio: float = doc(
         1.5, "The report warns (TrainingWarning) when the policy's cost exceeds the reference's by this factor."
+    )
+    far_violation: float = doc(
+        1e-2,
+        "The report warns (TrainingWarning) when the noiseless policy violates a path constraint by more than "
+        "this on the reference's held-out starts.",
     )
     # state constraints
     penalty_weight: float = doc(

@@ -15,8 +15,10 @@ Two measurements, on starts the training never drew (their seed is offset from t
   learned ``V(x0)`` are compared (``V(x0)`` estimates exactly that mean cost).
 
 A :class:`~ocp_toolbox.errors.TrainingWarning` is issued (and logged) when the policy's
-cost exceeds the reference's by ``far_ratio``, when no held-out rollout stayed finite, or
-when the loss did not go down and the policy is not within 10% of its reference.
+cost exceeds the reference's by ``far_ratio``, when without noise it violates a path
+constraint by more than ``far_violation`` on the reference's starts, when no held-out
+rollout stayed finite, or when the loss did not go down and the policy is not within 10% of
+its reference.
 """
 
 from __future__ import annotations
@@ -173,7 +175,9 @@ def training_report(
     report["value_error"] = (report["value_mean"] - mean) / abs(mean) if cost.size and mean else math.nan
     ok = reference.usable
     if ok.any():
-        noiseless = policy_costs(net, prob, reference.starts[ok])["cost"]
+        clean = policy_costs(net, prob, reference.starts[ok])
+        noiseless = clean["cost"]
+        report["noiseless_worst_violation"] = float(np.nan_to_num(clean["violation"], nan=np.inf).max())
         report["policy_cost_noiseless_mean"] = float(noiseless.mean())
         report["cost_ratio"] = float(noiseless.mean() / reference.mean) if np.isfinite(noiseless).all() else math.inf
     else:
@@ -196,6 +200,13 @@ def training_report(
         reasons.append(
             f"its noiseless cost is {ratio:.3g}x the {reference.solver} open-loop reference on "
             f"{report['reference_starts']} held-out starts (threshold far_ratio={opts.far_ratio:g})"
+        )
+    worst_clean = report.get("noiseless_worst_violation", 0.0)
+    if worst_clean > float(opts.far_violation):
+        # A cost below the reference's means little where the policy cuts through a constraint the reference keeps.
+        reasons.append(
+            f"without noise it violates the path constraints by {worst_clean:.3g} on held-out starts the "
+            f"{reference.solver} reference solves within them (threshold far_violation={opts.far_violation:g})"
         )
     if loss and not report["loss_decreased"] and not ratio <= 1.1:
         reasons.append(
