@@ -47,6 +47,9 @@ def test_a_good_start_trains_without_warning_and_reports_near_its_reference() ->
     assert 0.95 < rep["cost_ratio"] < 1.1 and not rep["far"] and rep["warnings"] == []
     assert rep["finite_fraction"] == 1.0 and np.isfinite(rep["policy_cost_mean"])
     assert fb.controller().trained_policy.status is ot.Status.SOLVED
+    # What the bar shows as it goes (J/ref): the same ratio, logged at every logged iteration.
+    ratios = fb.history["reference_ratio"]
+    assert len(ratios) == len(fb.history["iteration"]) and all(0.9 < r < 1.2 for r in ratios)
 
 
 def test_a_poor_policy_warns_says_how_far_and_does_not_claim_solved(tmp_path) -> None:
