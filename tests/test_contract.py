@@ -58,7 +58,9 @@ def _fbsde(ocp: ot.OCP, problem: str) -> ot.Solver:
     if problem == "lipm":
         return ot.make_solver("fbsde", ocp, horizon=HORIZON, pretrained=True)
     fb = ot.make_solver("fbsde", ocp, horizon=HORIZON)
-    fb.train(iterations=2, batch_size=16, value_fit_iterations=0, seed=0, progress=False)
+    with warnings.catch_warnings():  # two iterations may well be poor; the contract's shapes are what is tested
+        warnings.simplefilter("ignore", ot.TrainingWarning)
+        fb.train(iterations=2, batch_size=16, value_fit_iterations=0, seed=0, progress=False)
     return fb
 
 
