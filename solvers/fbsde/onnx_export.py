@@ -219,6 +219,20 @@ def _casadi_matrix(g: _Graph, fun: ca.Function, x: str) -> str:
     return g.op("Reshape", flat, shape, stem="M")
 
 
+def _xh_product(g: _Graph, h: str, stack: np.ndarray, kk: str, nx: int, stem: str) -> str:
+    """``[x, 1, h] @ stack[k]`` at the sample ``kk``: the fused layout of a gate or head matrix (rows x, 1, h)."""
+    return g.op(
+        "Add",
+        g.op(
+            "Add",
+            g.op("MatMul", "x", g.per_sample(stack[:, :nx], kk, f"{stem}_x")),
+            g.per_sample(stack[:, nx], kk, f"{stem}_1"),
+        ),
+        g.op("MatMul", h, g.per_sample(stack[:, nx + 1 :], kk, f"{stem}_h")),
+        stem=f"{stem}s" if stem == "gate" else stem,
+    )
+
+
 def onnx_model(
     policy: Any, safe: np.ndarray, metadata: dict[str, str] | None = None, name: str = "fbsde_policy"
 ) -> Any:
@@ -255,16 +269,7 @@ def onnx_model(
     c = g.op("Where", start, g.cols(a0, H, 2 * H, "a_c"), g.cols("s", H, 2 * H, "s_c"), stem="c")
 
     # The LSTM cell at sample kk: one product per input block, gates f, i, o (sigmoid) and g (tanh).
-    pre = g.op(
-        "Add",
-        g.op(
-            "Add",
-            g.op("MatMul", "x", g.per_sample(gate[:, :nx], kk, "gate_x")),
-            g.per_sample(gate[:, nx], kk, "gate_1"),
-        ),
-        g.op("MatMul", h, g.per_sample(gate[:, nx + 1 :], kk, "gate_h")),
-        stem="gates",
-    )
+    pre = _xh_product(g, h, gate, kk, nx, "gate")
     sig = g.op("Sigmoid", g.cols(pre, 0, 3 * H, "pre_sig"))
     f, i, o = (g.cols(sig, j * H, (j + 1) * H, n) for j, n in enumerate(("f", "i", "o")))
     cell = g.op("Tanh", g.cols(pre, 3 * H, 4 * H, "pre_g"))
@@ -273,16 +278,7 @@ def onnx_model(
     nodes_s = helper.make_node("Concat", [h_next, c_next], ["s_next"], axis=1)
 
     # The head: the value gradient's head, the affine skip and (for a constant G) -1/2 R^-1 G^T, folded.
-    out = g.op(
-        "Add",
-        g.op(
-            "Add",
-            g.op("MatMul", "x", g.per_sample(head[:, :nx], kk, "head_x")),
-            g.per_sample(head[:, nx], kk, "head_1"),
-        ),
-        g.op("MatMul", h_next, g.per_sample(head[:, nx + 1 :], kk, "head_h")),
-        stem="head",
-    )
+    out = _xh_product(g, h_next, head, kk, nx, "head")
     if policy.M_fun is not None:  # u = M(x) Vx, with M written out from its CasADi expression
         M = _casadi_matrix(g, policy.M_fun, "x")
         axis = g.const([2], dtype=np.int64)
