@@ -30,8 +30,9 @@ import casadi as ca
 import numpy as np
 
 from .errors import ProblemDefinitionError, UnsupportedProblemError
+from .lq import _cache
 from .problem import OCP
-from .riccati import DIVERGED, QuadraticForm, RiccatiDivergenceError, riccati_step
+from .riccati import DIVERGED, QuadraticForm, RiccatiDivergenceError, _diverged, riccati_step
 
 __all__ = ["TrajectoryLQR", "trajectory_lqr"]
 
@@ -64,9 +65,9 @@ class TrajectoryLQR:
 
 def _expansion_functions(ocp: OCP) -> tuple[ca.Function, ca.Function]:
     """Per-step Jacobians and cost expansions as CasADi functions (cached on the OCP)."""
-    cache = ocp.__dict__.setdefault("_tvlqr_functions", {})
-    if "funs" in cache:
-        return cache["funs"]
+    cache = _cache(ocp)
+    if "tvlqr_functions" in cache:
+        return cache["tvlqr_functions"]
     x, u, p = ocp.x, ocp.u, ocp.p
     z = ca.vertcat(x, u)
     f = ocp.step(x, u)
@@ -76,7 +77,7 @@ def _expansion_functions(ocp: OCP) -> tuple[ca.Function, ca.Function]:
     g = ocp.terminal_cost(x, p)
     Hg, gg = ca.hessian(g, x)
     terminal = ca.Function("tvlqr_terminal", [x, p], [g, gg, Hg])
-    cache["funs"] = (step, terminal)
+    cache["tvlqr_functions"] = (step, terminal)
     return step, terminal
 
 
@@ -161,10 +162,10 @@ def trajectory_lqr(
         defect = F[j] - X[j + 1]  # zero where X is a rollout of U; a shooting plan's residual otherwise
         stage = (Hxx, H[nx:, :nx], H[nx:, nx:], h[:nx], h[nx:], 0.0)
         K[j], kdev[j], V = riccati_step(V, FX[j], FU[j], defect, stage, who)
-        if not np.all(np.abs(np.concatenate([K[j].ravel(), kdev[j], V.P.ravel()])) <= DIVERGED):
+        if _diverged(K[j], kdev[j], V.P):
             raise RiccatiDivergenceError(
-                f"{who}: the recursion about the trajectory diverged {N - j} steps before the phase end; the "
-                "linearization has an unstable mode the controls cannot reach.",
+                f"{who}: the recursion about the trajectory diverged {N - j} steps before the phase end (beyond "
+                f"{DIVERGED:g}); the linearization has an unstable mode the controls cannot reach.",
                 step=j,
             )
         values.append(V)

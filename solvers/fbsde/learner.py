@@ -110,6 +110,7 @@ def rollout(
     plain = rates.sum(1) * dt
     g = prob.terminal_cost(x)
     plain = plain + g
+    terms = {"running_rates": rates, "terminal_cost": g}  # before any penalty
     worst = torch.zeros_like(g)
     if prob.has_path:
         sq, ws = prob.violation(X, slice(0, N + 1), margin)
@@ -129,14 +130,23 @@ def rollout(
         if noise is not None:
             yN = yN + (V * noise).sum((1, 2))
         gN = g
-    return Rollout(X, U, V, y0, yN, J, plain, gN, worst)
+    return Rollout(X, U, V, y0, yN, J, plain, gN, worst, terms)
+
+
+def per_sample_pinv(M: np.ndarray, N: int) -> np.ndarray:
+    """``M_k^+`` ``(N, nx, nu)`` of a control map given once ``(nu, nx)`` or per sample ``(N, nu, nx)``.
+
+    It turns a control law into the least-norm value gradient giving it (``Vx = M^+ u``).
+    """
+    M = np.asarray(M, dtype=float)
+    Mp = np.linalg.pinv(M if M.ndim == 3 else M[None])
+    return np.broadcast_to(Mp, (N,) + Mp.shape[1:])
 
 
 def _law_rollout(prob: TorchProblem, start: Any, x0: torch.Tensor, dW: torch.Tensor, noise_level: float) -> Any:
     """States, controls and value gradients of a noisy rollout under the clipped start law ``u = K_k x + k_k``."""
     K, kff = prob.tensor(start.K), prob.tensor(start.k)
-    M = np.asarray(start.M, dtype=float)
-    Mp = prob.tensor(np.broadcast_to(np.linalg.pinv(M if M.ndim == 3 else M[None]), (prob.N, prob.nx, prob.nu)))
+    Mp = prob.tensor(per_sample_pinv(start.M, prob.N))
     noise = prob.noise(dW, noise_level) if noise_level else None
     x, xs, vxs, cost = x0, [x0], [], torch.zeros_like(x0[:, 0])
     for k in range(prob.N):
@@ -246,9 +256,7 @@ def riccati_skip(net: FBSDENetwork, K: np.ndarray, kff: np.ndarray, M: np.ndarra
     The LSTM head then starts as a small correction, which training shapes where the box or
     the constraints bind.
     """
-    M = np.asarray(M, dtype=float)
-    Mp = np.linalg.pinv(M if M.ndim == 3 else M[None])  # (N or 1, nx, nu)
-    Mp = np.broadcast_to(Mp, (K.shape[0],) + Mp.shape[1:])
+    Mp = per_sample_pinv(M, K.shape[0])
     mean = net.x_mean.detach().cpu().numpy().astype(float)
     scale = net.x_scale.detach().cpu().numpy().astype(float)
     vs = net.vx_scale.detach().cpu().numpy().astype(float)
@@ -278,7 +286,7 @@ def train_network(
     progress: ProgressOption = None,
     callback: Callable[[int, dict[str, float]], None] | None = None,
     monitor: Callable[[], float] | None = None,
-    lr: float | None = None,
+    lr: float,
 ) -> dict[str, list[float]]:
     """Train ``net`` in place; returns the history (one entry per logged iteration).
 
@@ -286,7 +294,7 @@ def train_network(
     ``progress`` as in :func:`ocp_toolbox.progress.progress_bar` (default: a bar only on a terminal).
     ``monitor()``, called at every logged iteration, gives the policy's cost against its
     reference (the history's ``reference_ratio``, the bar's ``J/ref``). ``lr`` is the peak
-    learning rate where ``opts.lr`` is ``"auto"`` (resolved by the caller, who knows the start).
+    learning rate (:meth:`~solvers.fbsde.options.FBSDEOptions.peak_lr`, which needs the start).
 
     The loss is made dimensionless with ``s = opts.loss_scale`` (``"auto"``: the first batch's
     mean realised cost): cost terms are divided by ``s`` and the squared value mismatch by
@@ -311,7 +319,7 @@ def train_network(
     near_scale = float(opts.near_scale)
 
     params = list(net.parameters())
-    peak = float(opts.lr) if opts.lr != "auto" else float(lr if lr is not None else 1e-2)
+    peak = float(lr)
     optim = torch.optim.Adam(params, lr=peak)
     history: dict[str, list[float]] = {
         k: []
@@ -480,8 +488,8 @@ def fit_value(
             r = rollout(net, prob, x0, dW * math.sqrt(prob.dt), noise_level, penalty, margin)
             # y_N = g  <=>  y_0 = J - sum Vx^T noise  (= y_0 - y_N + g with the rollout's y_N).
             target = r.y0 - r.yN + r.terminal
-            rates = prob.running_cost(r.x[:, : prob.N], r.u, slice(0, prob.N))
-            lowest = min(lowest, float(rates.min()), float(prob.terminal_cost(r.x[:, -1]).min()))
+            terms = r.extras
+            lowest = min(lowest, float(terms["running_rates"].min()), float(terms["terminal_cost"].min()))
             xs.append(x0)
             ts.append(target)
             done += b

@@ -233,6 +233,12 @@ class FBSDEOptions(SolverOptions):
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise SolverOptionError(f"{who}: device {self.device!r} requested but CUDA is not available here.")
 
+    def peak_lr(self, zero_start: bool) -> float:
+        """The peak learning rate: ``lr``, or for ``"auto"`` 1e-1 from a zero start and 1e-2 otherwise."""
+        if self.lr != "auto":
+            return float(self.lr)
+        return 1e-1 if zero_start else 1e-2
+
     def training_dict(self) -> dict[str, Any]:
         """The options a checkpoint stores: every field but the base ones (which say how to plan, not how to train)."""
         return {k: v for k, v in self.as_dict().items() if k not in BASE_FIELDS}

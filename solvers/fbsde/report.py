@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ocp_toolbox.errors import OCPToolboxError, TrainingWarning
+from ocp_toolbox.errors import TrainingWarning, UnsupportedProblemError
 from ocp_toolbox.problem import OCP
-from ocp_toolbox.registry import make_solver
+from ocp_toolbox.status import Status
 
 from .learner import rollout
 from .model import TorchProblem
@@ -59,10 +59,14 @@ class Reference:
     costs : ndarray, shape (n,)
     note : str
         Why there is no reference, where there is none.
+    planner : Solver or None
+        The reference solver itself (also the planner of the ``"tvlqr"`` start), where it could be built.
     """
 
-    def __init__(self, solver: str, starts: np.ndarray, costs: np.ndarray, note: str = "") -> None:
-        self.solver, self.starts, self.costs, self.note = solver, starts, costs, note
+    def __init__(
+        self, solver: str, starts: np.ndarray, costs: np.ndarray, note: str = "", planner: Any = None
+    ) -> None:
+        self.solver, self.starts, self.costs, self.note, self.planner = solver, starts, costs, note, planner
 
     @property
     def usable(self) -> np.ndarray:
@@ -78,23 +82,25 @@ class Reference:
 
 def make_reference(ocp: OCP, opts: FBSDEOptions, seed: int) -> Reference:
     """Draw the held-out reference starts and solve each open loop with ``opts.reference_solver``."""
+    from .training import reference_solver  # training imports this module
+
     n = int(opts.report_starts)
     starts = ocp.sample_initial_states(n, np.random.default_rng(int(seed) + HELD_OUT_SEED))
-    name = opts.reference_solver
-    if not n or not name:
-        return Reference("", starts, np.full(n, math.nan), "no reference_solver or report_starts=0")
     try:
-        solver = make_solver(name, ocp, horizon=ocp.N)
-    except OCPToolboxError as exc:
-        return Reference("", starts, np.full(n, math.nan), f"reference solver {name!r} unavailable: {exc}")
+        solver = reference_solver(ocp, opts)
+    except UnsupportedProblemError as exc:
+        return Reference("", starts, np.full(n, math.nan), str(exc))
+    name = opts.reference_solver
+    if not n:
+        return Reference("", starts, np.full(0, math.nan), "report_starts=0", solver)
     costs = np.full(n, math.nan)
     for i, x0 in enumerate(starts):
         sol = solver.solve(x0)
         # Only a solved plan is a reference: a soft fallback's cost is that of another problem.
-        if sol.status.name in ("SOLVED", "SOLVED_INACCURATE") and np.isfinite(sol.cost):
+        if sol.status in (Status.SOLVED, Status.SOLVED_INACCURATE) and np.isfinite(sol.cost):
             costs[i] = float(sol.cost)
     note = "" if np.isfinite(costs).any() else f"the reference solver {name!r} solved none of the {n} starts"
-    return Reference(name, starts, costs, note)
+    return Reference(name, starts, costs, note, solver)
 
 
 def policy_costs(
@@ -194,7 +200,7 @@ def training_report(
     ratio = report["cost_ratio"]
     if not cost.size:
         reasons.append(f"none of the {n} held-out rollouts stayed finite")
-    if math.isfinite(ratio) is False and not math.isnan(ratio):
+    if ratio == math.inf:
         reasons.append(f"the noiseless policy diverged from starts the {reference.solver} reference solved")
     elif ratio > float(opts.far_ratio):
         reasons.append(

@@ -85,7 +85,7 @@ class SkipStart:
     note: str
 
 
-def _riccati(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart:
+def _riccati(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None) -> SkipStart:
     """The exact one-phase Riccati feedback, or :class:`UnsupportedProblemError` saying which condition fails."""
     fun, constant = control
     if not constant:
@@ -97,21 +97,33 @@ def _riccati(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipSta
     return SkipStart(K, kff, constant_control_matrix(ocp, fun, constant), "riccati", "one-phase Riccati feedback")
 
 
-def nominal_plan(ocp: OCP, opts: FBSDEOptions) -> Any:
-    """The open-loop plan of ``reference_solver`` over one phase from the nominal start (a :class:`Solution`).
+def reference_solver(ocp: OCP, opts: FBSDEOptions) -> Any:
+    """``reference_solver`` built over one phase: the planner of the ``"tvlqr"`` start and of the report.
 
     Raises
     ------
     UnsupportedProblemError
-        If no reference solver is set, it is not installed, refuses the problem, or its plan is not usable.
+        If no reference solver is set, or it is not installed or refuses the problem.
     """
     name = opts.reference_solver
     if not name:
         raise UnsupportedProblemError("no reference_solver is set")
     try:
-        solver = make_solver(name, ocp, horizon=ocp.N)
+        return make_solver(name, ocp, horizon=ocp.N)
     except OCPToolboxError as exc:
         raise UnsupportedProblemError(f"the reference solver {name!r} cannot be used ({exc})") from exc
+
+
+def nominal_plan(ocp: OCP, opts: FBSDEOptions, solver: Any = None) -> Any:
+    """The open-loop plan of ``reference_solver`` (or of ``solver``, already built) from the nominal start.
+
+    Raises
+    ------
+    UnsupportedProblemError
+        If no reference solver can be used (see :func:`reference_solver`), or its plan is not usable.
+    """
+    name = opts.reference_solver
+    solver = solver if solver is not None else reference_solver(ocp, opts)
     sol = solver.solve(ocp.initial_state)
     if not sol.status.success or not np.isfinite(sol.x).all():
         raise UnsupportedProblemError(
@@ -120,9 +132,9 @@ def nominal_plan(ocp: OCP, opts: FBSDEOptions) -> Any:
     return sol
 
 
-def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart:
+def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None) -> SkipStart:
     """The time-varying LQR about the reference solver's plan from the nominal start."""
-    sol = nominal_plan(ocp, opts)
+    sol = nominal_plan(ocp, opts, planner)
     law = trajectory_lqr(ocp, sol.x, sol.u, feedforward="plan", who=_WHO)  # the plan is optimal with the box
     fun, constant = control
     if constant:
@@ -134,7 +146,9 @@ def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart
     return SkipStart(law.K, law.k, M, "tvlqr", note)
 
 
-def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipStart | None:
+def skip_start(
+    ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None
+) -> SkipStart | None:
     """The law the affine skip starts at (:func:`~solvers.fbsde.learner.riccati_skip`), or ``None`` for zero.
 
     ``skip_init="riccati"`` needs an exactly linear-quadratic problem with a constant control
@@ -148,6 +162,8 @@ def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipS
     opts : FBSDEOptions
     control : tuple
         ``(M_fun, constant)`` of :func:`~solvers.fbsde.model.control_map`.
+    planner : Solver, optional
+        The reference solver, already built (:func:`reference_solver`); built here if needed otherwise.
 
     Raises
     ------
@@ -167,7 +183,7 @@ def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool]) -> SkipS
         if mode not in (kind, "auto"):
             continue
         try:
-            return make(ocp, opts, control)
+            return make(ocp, opts, control, planner)
         except (UnsupportedProblemError, ProblemDefinitionError) as exc:
             if mode == kind:
                 other = (
@@ -215,9 +231,7 @@ def train_policy(
         torch.set_num_threads(int(opts.threads))
     t0, c0 = time.perf_counter(), time.process_time()
     start_note = "continued from the given weights" if network is not None else "zero"
-    lr = 1e-2  # refine a law's start, or a trained policy
-    if opts.lr != "auto":
-        lr = float(opts.lr)
+    zero_start = False  # a trained policy or a law's start is refined
     try:
         if network is None:
             with torch.random.fork_rng(devices=[]):
@@ -227,8 +241,9 @@ def train_policy(
             net = copy.deepcopy(network)
         net = net.to(device=tdevice, dtype=tdtype)
         prob = TorchProblem(ocp, tdtype, tdevice, opts.evaluation)
+        reference = make_reference(ocp, opts, int(seed))  # its solver also plans the "tvlqr" start
         if network is None:
-            start = skip_start(ocp, opts, control)
+            start = skip_start(ocp, opts, control, reference.planner)
             calibrate(
                 net,
                 ocp,
@@ -242,9 +257,9 @@ def train_policy(
             if start is not None:
                 riccati_skip(net, start.K, start.k, start.M)
                 start_note = start.note
-            elif opts.lr == "auto":
-                lr = 1e-1  # from nothing: the gains are to be learned (see solvers.fbsde's docstring)
-        reference = make_reference(ocp, opts, int(seed))
+            else:
+                zero_start = True  # from nothing: the gains are to be learned (see solvers.fbsde's docstring)
+        lr = opts.peak_lr(zero_start)
         history = train_network(
             net,
             ocp,
