@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 import ocp_toolbox as ot
-from ocp_toolbox.bench import load_config
+from ocp_toolbox.lab.bench import load_config
 from problems import lipm
 
 

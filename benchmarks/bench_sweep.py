@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ocp_toolbox.bench import load_config, run_bench
+from ocp_toolbox.lab.bench import load_config, run_bench
 
 TIMING = {"wall_time", "call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean",
           "call_times"}  # fmt: skip

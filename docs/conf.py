@@ -69,7 +69,7 @@ sphinx_gallery_conf = {
     "show_signature": False,
     "reset_modules": ("matplotlib",),
     "matplotlib_animations": False,
-    "image_scrapers": ("ocp_docs_scraper.figure_scraper", "matplotlib"),  # ocp_toolbox.plotting's figures too
+    "image_scrapers": ("ocp_docs_scraper.figure_scraper", "matplotlib"),  # ocp_toolbox.harness.plotting's figures too
     "min_reported_time": 1,
 }
 

@@ -9,7 +9,20 @@
 
 import logging
 
-from .controllers import ConstantController
+from .contract.controllers import ConstantController
+from .contract.options import SolverOptions
+from .contract.registry import (
+    available_problems,
+    available_solvers,
+    make_problem,
+    make_solver,
+    problem_factory,
+    register_problem,
+    register_solver,
+    solver_class,
+)
+from .contract.solver import Controller, RecedingHorizonController, RowwiseController, Solution, Solver, safe_control
+from .contract.status import Status
 from .errors import (
     BridgeError,
     CheckpointError,
@@ -23,22 +36,9 @@ from .errors import (
     UnknownSolverError,
     UnsupportedProblemError,
 )
-from .evaluation import evaluate, rollout_costs
-from .options import SolverOptions
-from .problem import OCP, AffineModel, HorizonLayout, QuadraticCost
-from .registry import (
-    available_problems,
-    available_solvers,
-    make_problem,
-    make_solver,
-    problem_factory,
-    register_problem,
-    register_solver,
-    solver_class,
-)
-from .simulation import Trajectory, draw_noise, simulate
-from .solver import Controller, RecedingHorizonController, RowwiseController, Solution, Solver, safe_control
-from .status import Status
+from .harness.evaluation import evaluate, rollout_costs
+from .harness.simulation import Trajectory, draw_noise, simulate
+from .model.problem import OCP, AffineModel, HorizonLayout, QuadraticCost
 
 __version__ = "0.1.0"
 
@@ -47,12 +47,16 @@ logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 
 def __getattr__(name: str):
-    # torch is imported only when the bridge is used: importing it eagerly puts ~170k objects
+    # torch and matplotlib are imported only when used: importing torch eagerly puts ~170k objects
     # under the garbage collector, whose full passes then land inside timed control calls.
     if name in ("to_torch", "TorchFunction"):
-        from . import torch_bridge
+        from .model import torch_bridge
 
         return getattr(torch_bridge, name)
+    if name == "plotting":  # ``from ocp_toolbox import plotting``
+        from .harness import plotting
+
+        return plotting
     raise AttributeError(f"module 'ocp_toolbox' has no attribute {name!r}")
 
 

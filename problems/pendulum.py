@@ -11,7 +11,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 
 __all__ = ["swing_up_ocp"]
 

@@ -20,7 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 
 __all__ = ["wall_ocp"]
 

@@ -1,1 +1,1 @@
-"""Solver backends, one module (or package) each; every one registers under its name in ``ocp_toolbox.registry``."""
+"""Solver backends, one module (or package) each; each registered by name (``ocp_toolbox.contract.registry``)."""

@@ -26,9 +26,9 @@ constraints), which is what a cvxpy user writes; the condensed formulation lives
 reported as a failure if that fails too. On infeasible hard constraints a soft problem
 (slacks under the same exact L1 penalty as ``osqp-mpc``) is solved and the answer flagged
 ``Status.SOFT_FALLBACK``. When nothing gives a usable answer, the solution is the safe plan
-(see :func:`ocp_toolbox.solver.safe_solution`).
+(see :func:`ocp_toolbox.contract.solver.safe_solution`).
 
-The numbers come from the core's :func:`ocp_toolbox.lq.linear_quadratic_data` and the
+The numbers come from the core's :func:`ocp_toolbox.lq.tables.linear_quadratic_data` and the
 horizon's structure from :meth:`ocp_toolbox.OCP.horizon_layout`. Every way the reference
 enters a compiled problem is a ``cp.Parameter`` (the tracking targets, any remainder of the
 linear terms, a path-constraint offset that depends on the parameters), so
@@ -48,11 +48,8 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
-from ocp_toolbox.options import SolverOptions, doc
-from ocp_toolbox.problem import OCP, HorizonLayout
-from ocp_toolbox.solver import (
+from ocp_toolbox.contract.options import SolverOptions, doc
+from ocp_toolbox.contract.solver import (
     RowwiseController,
     Solution,
     Solver,
@@ -61,7 +58,10 @@ from ocp_toolbox.solver import (
     safe_solution,
     solver_stats,
 )
-from ocp_toolbox.status import Status
+from ocp_toolbox.contract.status import Status
+from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.model.problem import OCP, HorizonLayout
 
 __all__ = ["CvxpyMPC", "CvxpyMPCController", "CvxpyMPCOptions"]
 
@@ -488,7 +488,7 @@ class CvxpyMPC(Solver):
             The controls, in the box; ``None`` when no solve gave a usable answer.
         status : Status
         stats : dict
-            The shared keys (see :data:`ocp_toolbox.solver.STATS_KEYS`; ``violation`` only for a
+            The shared keys (see :data:`ocp_toolbox.contract.solver.STATS_KEYS`; ``violation`` only for a
             soft answer, else 0.0) and each attempt's cvxpy status.
         """
         i = self.ocp.phase_sample(start_sample)

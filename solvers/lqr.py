@@ -10,9 +10,9 @@ is LQR around ``operating_point``.
 On a nonlinear problem the linear policy can drive the model far from the linearization
 (the cart-pole swing-up, from hanging down, reaches ``|x| ~ 1e288`` and then NaN within 22
 steps). The plan's forward simulation therefore stops when a state is non-finite or
-beyond :data:`~ocp_toolbox.riccati.DIVERGED`, and the solve is reported
+beyond :data:`~ocp_toolbox.lq.riccati.DIVERGED`, and the solve is reported
 ``Status.NUMERICAL_ERROR`` with the safe control as its plan. The same happens when the
-Riccati recursion itself diverges (:class:`~ocp_toolbox.riccati.RiccatiDivergenceError`).
+Riccati recursion itself diverges (:class:`~ocp_toolbox.lq.riccati.RiccatiDivergenceError`).
 
 On a time-invariant OCP (``phase_duration=None``) the receding-horizon gain is the same at
 every sample. :meth:`LQRSolver.set_parameter_values` re-evaluates the cost tables and
@@ -28,12 +28,20 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ocp_toolbox.contract.options import SolverOptions, doc
+from ocp_toolbox.contract.solver import (
+    Controller,
+    Solution,
+    Solver,
+    plan_violation,
+    safe_control,
+    safe_solution,
+    solver_stats,
+)
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.options import SolverOptions, doc
-from ocp_toolbox.problem import OCP, AffineModel
-from ocp_toolbox.riccati import DIVERGED, LQApproximation, QuadraticForm, RiccatiDivergenceError
-from ocp_toolbox.solver import Controller, Solution, Solver, plan_violation, safe_control, safe_solution, solver_stats
-from ocp_toolbox.status import Status
+from ocp_toolbox.lq.riccati import DIVERGED, LQApproximation, QuadraticForm, RiccatiDivergenceError
+from ocp_toolbox.model.problem import OCP, AffineModel
 
 __all__ = ["LQRSolver", "LQRController", "LQROptions", "QuadraticForm"]
 
@@ -116,14 +124,14 @@ class LQRSolver(Solver):
     def backward_pass(self, start_sample: int, horizon: int) -> tuple[np.ndarray, np.ndarray, list[QuadraticForm]]:
         """Gains ``u_j = K[j] x_j + k[j]`` and value forms of the ``horizon``-step problem.
 
-        See :meth:`ocp_toolbox.riccati.LQApproximation.backward_pass`.
+        See :meth:`ocp_toolbox.lq.riccati.LQApproximation.backward_pass`.
         """
         return self.lq.backward_pass(start_sample, horizon)
 
     def value(self, x0: Any, start_sample: int = 0, noise_scale: float = 0.0) -> Any:
         """Optimal expected cost-to-go of the horizon from ``x0`` (``(nx,)`` or ``(B, nx)``).
 
-        See :meth:`ocp_toolbox.riccati.LQApproximation.value` (noise term included for ``noise_scale > 0``).
+        See :meth:`ocp_toolbox.lq.riccati.LQApproximation.value` (noise term included for ``noise_scale > 0``).
         """
         return self.lq.value(x0, start_sample, self.horizon, noise_scale)
 
@@ -183,7 +191,7 @@ class LQRSolver(Solver):
         return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, stats, start_sample=start_sample)
 
     def _failed(self, x0: np.ndarray, start_sample: int, t0: float, why: str, stats: dict[str, Any]) -> Solution:
-        """A ``NUMERICAL_ERROR`` solution: the safe plan (see :func:`~ocp_toolbox.solver.safe_solution`)."""
+        """A ``NUMERICAL_ERROR`` solution: the safe plan (see :func:`~ocp_toolbox.contract.solver.safe_solution`)."""
         return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
 
     def controller(self) -> LQRController:
@@ -203,9 +211,9 @@ class LQRController(Controller):
     """``u = K(k) x + k(k)``, gains precomputed for every phase sample (one set for a time-invariant OCP).
 
     A phase sample whose gains do not exist (the Riccati recursion diverged there, see
-    :class:`~ocp_toolbox.riccati.RiccatiDivergenceError`) gets :func:`~ocp_toolbox.safe_control`
+    :class:`~ocp_toolbox.lq.riccati.RiccatiDivergenceError`) gets :func:`~ocp_toolbox.safe_control`
     with ``Status.NUMERICAL_ERROR``; a state that is not finite, or beyond
-    :data:`~ocp_toolbox.riccati.DIVERGED`, gets it with ``Status.INVALID_INPUT``. The
+    :data:`~ocp_toolbox.lq.riccati.DIVERGED`, gets it with ``Status.INVALID_INPUT``. The
     controller never returns a NaN control. After :meth:`LQRSolver.set_parameter_values`
     the gains are recomputed at the next call.
     """

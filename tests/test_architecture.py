@@ -122,7 +122,9 @@ def test_the_checks_catch_what_they_are_for(tmp_path):
 @pytest.mark.parametrize("path", core_files(), ids=lambda p: p.name)
 def test_core_module_imports_no_solver_and_no_problem(path):
     bad = [(line, name) for line, name in imported_modules(path) if is_forbidden_module(name)]
-    assert not bad, f"{path.name} imports {bad}; find backends and problems through ocp_toolbox.plugins instead"
+    assert not bad, (
+        f"{path.name} imports {bad}; find backends and problems through ocp_toolbox.contract.plugins instead"
+    )
 
 
 @pytest.mark.parametrize("path", core_files(), ids=lambda p: p.name)
@@ -193,7 +195,7 @@ def test_bad_problem_keyword_names_the_factory_keywords():
 
 
 def test_a_problem_registered_in_process_is_found_by_name():
-    from ocp_toolbox import registry
+    from ocp_toolbox.contract import registry
 
     base = ot.problem_factory("point-mass-wall")
 

@@ -14,8 +14,8 @@ except ImportError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 import ocp_toolbox as ot
-from ocp_toolbox import plugins
-from ocp_toolbox.bench import atomic_folder, available_configs, config_text, load_config, run_bench
+from ocp_toolbox.contract import plugins
+from ocp_toolbox.lab.bench import atomic_folder, available_configs, config_text, load_config, run_bench
 
 SMALL = """
 [run]
@@ -104,7 +104,7 @@ def test_serial_and_parallel_give_identical_metrics(tmp_path):
 
 
 def test_jobs_is_the_old_name_of_workers():
-    from ocp_toolbox.cli import build_parser
+    from ocp_toolbox.lab.cli import build_parser
 
     assert build_parser().parse_args(["bench", "--jobs", "3"]).workers == 3
     assert build_parser().parse_args(["bench", "--workers", "3"]).workers == 3
@@ -186,7 +186,7 @@ def test_default_config_is_the_registered_package_data_file():
 
 
 def test_print_config_prints_the_registered_default(capsys):
-    from ocp_toolbox.cli import main
+    from ocp_toolbox.lab.cli import main
 
     assert main(["bench", "--print-config"]) == 0
     assert capsys.readouterr().out == config_text(None)

@@ -7,7 +7,7 @@ import json
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.cli import main
+from ocp_toolbox.lab.cli import main
 
 ONE_BAD_CELL = """
 [run]

@@ -1,6 +1,6 @@
 """The backend contract, checked for every registered backend on a linear, a constrained and nonlinear problems.
 
-What every backend promises (see ``ocp_toolbox/solver.py``):
+What every backend promises (see ``ocp_toolbox/contract/solver.py``):
 
 - it takes the problem, or refuses it at construction with ``UnsupportedProblemError`` saying why;
 - ``solve(x0)`` returns a ``Solution`` with ``x (H+1, nx)``, ``u (H, nu)``, a ``Status``, the
@@ -32,8 +32,8 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.options import SolverOptions
-from ocp_toolbox.solver import STATS_KEYS
+from ocp_toolbox.contract.options import SolverOptions
+from ocp_toolbox.contract.solver import STATS_KEYS
 
 SOLVERS = ot.available_solvers()
 PROBLEMS = ("lipm", "point-mass-wall", "pendulum", "cartpole-stabilization")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.evaluation import VIOLATION_TOLERANCE
+from ocp_toolbox.harness.evaluation import VIOLATION_TOLERANCE
 
 
 def _wall_ocp() -> ot.OCP:

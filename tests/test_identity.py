@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.identity import canonical_numbers
+from ocp_toolbox.model.identity import canonical_numbers
 from problems import lipm, pendulum
 
 ROOT = Path(__file__).resolve().parents[1]

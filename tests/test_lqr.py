@@ -159,7 +159,7 @@ def test_swing_up_divergence_is_a_status_not_nan():
     """From hanging down the upright LQR policy diverges on the nonlinear cart-pole: report it, compute no NaN."""
     import warnings
 
-    from ocp_toolbox.riccati import DIVERGED
+    from ocp_toolbox.lq.riccati import DIVERGED
     from problems import cartpole
 
     ocp = cartpole.swing_up_ocp()
@@ -213,7 +213,7 @@ def unreachable_unstable_ocp(a: float = 20.0, dt: float = 0.05, duration: float 
 def test_riccati_divergence_is_detected_where_it_happens():
     import warnings
 
-    from ocp_toolbox.riccati import DIVERGED, RiccatiDivergenceError
+    from ocp_toolbox.lq.riccati import DIVERGED, RiccatiDivergenceError
 
     ocp = unreachable_unstable_ocp()
     H = 400  # long enough for (1 + a dt)^(2H) to pass 1e100
@@ -249,7 +249,7 @@ def test_shrinking_controller_has_gains_only_after_a_divergence():
     """Over one long phase the shrinking policy exists for the samples whose remaining phase is short enough."""
     import warnings
 
-    from ocp_toolbox.riccati import RiccatiDivergenceError
+    from ocp_toolbox.lq.riccati import RiccatiDivergenceError
 
     ocp = unreachable_unstable_ocp(duration=20.0)  # 400 samples in the phase
     solver = ot.make_solver("lqr", ocp, mode="shrinking")

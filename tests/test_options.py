@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.options import SolverOptions, doc
+from ocp_toolbox.contract.options import SolverOptions, doc
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.cli import main
+from ocp_toolbox.lab.cli import main
 from problems import lipm
 
 
@@ -46,7 +46,7 @@ def test_training_scenarios_are_registered_and_match_the_shipped_index():
     """The scenarios moved beside their problem: each rebuilds the problem its shipped checkpoint was trained on."""
     import json
 
-    from ocp_toolbox import plugins
+    from ocp_toolbox.contract import plugins
     from solvers.fbsde import CHECKPOINT_DIR, SCENARIOS
     from solvers.fbsde.cli import _call_text, build_parser, scenarios
 
@@ -93,7 +93,7 @@ def test_a_third_party_backend_plugs_in():
         np.testing.assert_array_equal(ctrl(ocp.sample_initial_states(3, 0), 0), np.zeros((3, 2)))
         assert ctrl.last_status == (ot.Status.SOLVED,) * 3
     finally:
-        from ocp_toolbox import registry
+        from ocp_toolbox.contract import registry
 
         registry._registered.pop("hold-zero")
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox import reproduce as core
+from ocp_toolbox.lab import reproduce as core
 
 pytestmark = pytest.mark.skipif(
     not {"fbsde", "osqp-mpc"} <= set(ot.available_solvers()), reason="needs the fbsde and osqp-mpc backends"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.solver import check_finite
+from ocp_toolbox.contract.solver import check_finite
 
 
 def tiny_ocp() -> ot.OCP:

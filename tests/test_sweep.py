@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.bench import load_config, run_bench, tidy_table
-from ocp_toolbox.cli import main
 from ocp_toolbox.errors import DistributedError
+from ocp_toolbox.lab.bench import load_config, run_bench, tidy_table
+from ocp_toolbox.lab.cli import main
 
 distributed = pytest.importorskip("distributed", reason="needs the distributed extra")
 pytest.importorskip("pandas")
@@ -240,7 +240,7 @@ def test_bad_execution_choices_are_typed_errors(tmp_path, monkeypatch):
     with pytest.raises(DistributedError, match="positive integer"):
         run_bench(GRID, out=tmp_path / "x", workers=0)
     with pytest.raises(DistributedError, match="could not reach a Dask scheduler"):
-        from ocp_toolbox.distributed import connect
+        from ocp_toolbox.lab.distributed import connect
 
         with connect(scheduler="tcp://127.0.0.1:9", announce=lambda line: None, timeout=2):
             pass

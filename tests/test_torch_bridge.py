@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import ocp_toolbox as ot
-from ocp_toolbox.torch_bridge import SUPPORTED_OPERATIONS
+from ocp_toolbox.model.torch_bridge import SUPPORTED_OPERATIONS
 from problems import lipm, pendulum
 
 a, b = ca.SX.sym("a"), ca.SX.sym("b")

@@ -1,4 +1,4 @@
-"""The time-varying LQR about a trajectory (``ocp_toolbox.tvlqr``) against what no one here chose."""
+"""The time-varying LQR about a trajectory (``ocp_toolbox.lq.tvlqr``) against what no one here chose."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.riccati import LQApproximation
-from ocp_toolbox.tvlqr import trajectory_lqr
+from ocp_toolbox.lq.riccati import LQApproximation
+from ocp_toolbox.lq.tvlqr import trajectory_lqr
 from problems import cartpole, lipm, pendulum, point_mass
 
 

@@ -131,7 +131,7 @@ def _reproduce(app: Sphinx) -> None:
     gen.mkdir(exist_ok=True)
     reuse = os.environ.get("OCP_DOCS_REUSE_REPRODUCTION") == "1" and (out / "summary.md").is_file()
     if app.config.ocp_docs_reproduce and not reuse:
-        cmd = [sys.executable, "-m", "ocp_toolbox.cli", "reproduce", "--out", str(out)]
+        cmd = [sys.executable, "-m", "ocp_toolbox.lab.cli", "reproduce", "--out", str(out)]
         logger.info("ocp_docs: running %s", " ".join(cmd[2:]))
         t0 = time.perf_counter()
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)

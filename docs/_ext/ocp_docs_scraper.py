@@ -1,6 +1,6 @@
 """A sphinx-gallery image scraper for the toolbox's own figures.
 
-:mod:`ocp_toolbox.plotting` returns :class:`matplotlib.figure.Figure` objects that pyplot
+:mod:`ocp_toolbox.harness.plotting` returns :class:`matplotlib.figure.Figure` objects that pyplot
 does not manage (no global figure state), so sphinx-gallery's matplotlib scraper, which
 saves pyplot's open figures, does not see them. This scraper saves every such figure a code
 block left in the tutorial's globals (the first time it sees it); pyplot's figures are left

@@ -44,7 +44,7 @@ STATUS_MAPPINGS: dict[str, tuple[str, str, str]] = {
 
 def backend_names() -> list[str]:
     """Every backend registered (entry points ``ocp_toolbox.solvers``), installed here or not."""
-    from ocp_toolbox import plugins
+    from ocp_toolbox.contract import plugins
 
     return sorted(plugins.registered(plugins.SOLVERS))
 
@@ -56,7 +56,7 @@ def solver_class(name: str) -> type:
     dependencies (``cvxpy`` for ``cvxpy-mpc``): backends import them lazily, so their options
     and problem checks can be documented where they are not installed.
     """
-    from ocp_toolbox import plugins
+    from ocp_toolbox.contract import plugins
 
     return plugins.load_reference(plugins.registered(plugins.SOLVERS)[name])
 

@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from ocp_toolbox.errors import ProblemDefinitionError
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 
 __all__ = ["walking_ocp", "nominal_orbit", "NominalOrbit", "RESETS"]
 

@@ -13,7 +13,7 @@ The policy is the ``fbsde`` backend (its shipped checkpoints, or trained afresh 
 A backend that is not available here is reported as such in ``summary.md``; nothing is filled in.
 
 Registered as the ``dai2021`` entry point of ``ocp_toolbox.reproductions``; the bookkeeping
-(failures, the output folder written whole) is :class:`ocp_toolbox.reproduce.Reproduction`.
+(failures, the output folder written whole) is :class:`ocp_toolbox.lab.reproduce.Reproduction`.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 
 from ocp_toolbox import plotting
+from ocp_toolbox.contract.registry import available_solvers, make_solver
 from ocp_toolbox.errors import OCPToolboxError
-from ocp_toolbox.evaluation import evaluate
-from ocp_toolbox.registry import available_solvers, make_solver
-from ocp_toolbox.reproduce import Reproduction
-from ocp_toolbox.simulation import simulate
+from ocp_toolbox.harness.evaluation import evaluate
+from ocp_toolbox.harness.simulation import simulate
+from ocp_toolbox.lab.reproduce import Reproduction
 
 from . import walking_ocp
 

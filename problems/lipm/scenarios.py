@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ocp_toolbox.plugins import Scenario
+from ocp_toolbox.contract.plugins import Scenario
 
 __all__ = ["SCENARIOS"]
 

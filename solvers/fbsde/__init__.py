@@ -19,9 +19,9 @@ paper-literal head). For a linear-quadratic problem the optimal ``Vx_k`` is affi
 
 Default start ``skip_init="auto"``: where the problem is exactly linear-quadratic (affine
 dynamics and reset, quadratic costs, constant ``G``; the LIPM) the skip starts at the
-Riccati feedback of the unconstrained one-phase problem (:mod:`ocp_toolbox.riccati`);
+Riccati feedback of the unconstrained one-phase problem (:mod:`ocp_toolbox.lq.riccati`);
 elsewhere at the time-varying LQR about the open-loop plan of ``reference_solver``
-(``ipopt-ms``) from the nominal start (:mod:`ocp_toolbox.tvlqr`, ``skip_init="tvlqr"``),
+(``ipopt-ms``) from the nominal start (:mod:`ocp_toolbox.lq.tvlqr`, ``skip_init="tvlqr"``),
 which on a linear-quadratic problem is the same law (tested), and where a state-dependent
 ``G(x)`` is read at the plan's states. Training then begins at the clipped LQ policy and
 the LSTM learns the corrections where the box or the state constraint binds

@@ -17,7 +17,7 @@ evaluate each on held-out noisy rollouts and name the best::
     ocp-toolbox train fbsde --scenario lipm-box0.075 --seeds 0-7 --workers 2 --out box0.075-seeds
 
 Problems are found by name through :func:`ocp_toolbox.make_problem` (or as ``module:function``);
-scenarios through the ``ocp_toolbox.scenarios`` entry points (:func:`ocp_toolbox.plugins.scenarios`),
+scenarios through the ``ocp_toolbox.scenarios`` entry points (:func:`ocp_toolbox.contract.plugins.scenarios`),
 which problem packages register: this module names neither.
 """
 
@@ -37,12 +37,12 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ocp_toolbox import plugins
-from ocp_toolbox.distributed import add_cluster_arguments
+from ocp_toolbox.contract import plugins
+from ocp_toolbox.contract.registry import available_problems, problem_factory
+from ocp_toolbox.contract.registry import make_problem as _make_problem
 from ocp_toolbox.errors import DistributedError, OCPToolboxError, SolverOptionError
-from ocp_toolbox.problem import OCP
-from ocp_toolbox.registry import available_problems, problem_factory
-from ocp_toolbox.registry import make_problem as _make_problem
+from ocp_toolbox.lab.distributed import add_cluster_arguments
+from ocp_toolbox.model.problem import OCP
 
 from .pretrained import CHECKPOINT_DIR
 
@@ -392,8 +392,8 @@ def _rank(result: dict[str, Any]) -> tuple[float, float]:
 
 def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> int:
     """``--seeds``: one policy per seed (serially, or on Dask), all kept, the best named by held-out cost."""
-    from ocp_toolbox.bench import atomic_folder
-    from ocp_toolbox.distributed import check_execution, describe_execution, run_tasks
+    from ocp_toolbox.lab.bench import atomic_folder
+    from ocp_toolbox.lab.distributed import check_execution, describe_execution, run_tasks
 
     seeds = parse_seeds(args.seeds)
     if args.seed is not None:

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ocp_toolbox.contract.solver import Controller, safe_control
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.solver import Controller, safe_control
-from ocp_toolbox.status import Status
 
 from .fused import NumpyPolicy, TorchBatchPolicy
 from .model import TORCH_DTYPES

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption, progress_bar
 
 from .model import TorchProblem

@@ -1,6 +1,6 @@
 """The OCP as the FBSDE learner sees it: batched torch callables built from the problem's CasADi functions.
 
-Everything comes from the :class:`~ocp_toolbox.problem.OCP`: the discrete step, running
+Everything comes from the :class:`~ocp_toolbox.model.problem.OCP`: the discrete step, running
 and terminal costs, path constraints, reset map and control-affine split go through the
 CasADi->torch bridge. Where the OCP reports the structure (affine step, quadratic costs,
 constant control matrix) the same quantities are evaluated as a few matrix products built
@@ -17,9 +17,9 @@ import numpy as np
 import torch
 
 from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
-from ocp_toolbox.lq import quadratic_cost_data
-from ocp_toolbox.problem import OCP
-from ocp_toolbox.torch_bridge import to_torch
+from ocp_toolbox.lq.tables import quadratic_cost_data
+from ocp_toolbox.model.problem import OCP
+from ocp_toolbox.model.torch_bridge import to_torch
 
 __all__ = ["TorchProblem", "check_fbsde_problem", "control_map", "constant_control_matrix", "TORCH_DTYPES"]
 

@@ -53,8 +53,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ocp_toolbox.contract.solver import safe_control
 from ocp_toolbox.errors import OCPToolboxError, SolverOptionError, UnsupportedProblemError
-from ocp_toolbox.solver import safe_control
 
 __all__ = ["export_onnx", "onnx_model", "OnnxUnavailableError", "OPSET", "IR_VERSION", "SUPPORTED_OPERATIONS"]
 
@@ -162,7 +162,7 @@ def _casadi_matrix(g: _Graph, fun: ca.Function, x: str) -> str:
     """``fun(x)`` for an SX function ``(nx,) -> (r, c)``, batched over the rows of ``x``: a ``(B, r, c)`` tensor.
 
     The function's instruction list is written out one ONNX node per operation, each work
-    variable a ``(B,)`` tensor (the way :mod:`ocp_toolbox.torch_bridge` writes it in torch).
+    variable a ``(B,)`` tensor (the way :mod:`ocp_toolbox.model.torch_bridge` writes it in torch).
     """
     if not fun.is_a("SXFunction"):
         fun = fun.expand()

@@ -1,4 +1,4 @@
-"""The options of the ``fbsde`` backend, typed: :class:`FBSDEOptions` over :class:`~ocp_toolbox.options.SolverOptions`.
+"""The options of the ``fbsde`` backend: :class:`FBSDEOptions`, over the base options of every backend.
 
 Each field's documentation says what it means; the measurements behind the defaults are in
 :mod:`solvers.fbsde` and ``checkpoints/README.md``. Of the base fields only ``horizon`` is
@@ -22,8 +22,8 @@ from typing import Any, ClassVar, Literal, TypeVar
 
 import torch
 
+from ocp_toolbox.contract.options import SolverOptions, doc
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.options import SolverOptions, doc
 
 from .model import TORCH_DTYPES
 
@@ -34,7 +34,7 @@ T = TypeVar("T", bound="FBSDEOptions")
 #: Options a checkpoint fixes: they define the network's shape.
 ARCHITECTURE = ("hidden", "value_hidden", "head")
 
-#: The fields every backend shares (:class:`~ocp_toolbox.options.SolverOptions`); not stored in checkpoints.
+#: The fields every backend shares (:class:`~ocp_toolbox.contract.options.SolverOptions`); not stored in checkpoints.
 BASE_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
 
 _POSITIVE_INTS = (

@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.problem import OCP
-from ocp_toolbox.status import Status
+from ocp_toolbox.model.problem import OCP
 
 from .fused import NumpyPolicy
 from .model import TorchProblem, constant_control_matrix, control_map

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ocp_toolbox.errors import CheckpointError
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 
 __all__ = ["CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
 

@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import TrainingWarning, UnsupportedProblemError
-from ocp_toolbox.problem import OCP
-from ocp_toolbox.status import Status
+from ocp_toolbox.model.problem import OCP
 
 from .learner import rollout
 from .model import TorchProblem
@@ -63,9 +63,7 @@ class Reference:
         The reference solver itself (also the planner of the ``"tvlqr"`` start), where it could be built.
     """
 
-    def __init__(
-        self, solver: str, starts: np.ndarray, costs: np.ndarray, note: str = "", planner: Any = None
-    ) -> None:
+    def __init__(self, solver: str, starts: np.ndarray, costs: np.ndarray, note: str = "", planner: Any = None) -> None:
         self.solver, self.starts, self.costs, self.note, self.planner = solver, starts, costs, note, planner
 
     @property

@@ -1,4 +1,4 @@
-"""Backend ``fbsde``: the deep FBSDE learner of the seed paper, as a :class:`~ocp_toolbox.solver.Solver`.
+"""Backend ``fbsde``: the deep FBSDE learner of the seed paper, as a :class:`~ocp_toolbox.contract.solver.Solver`.
 
 The solver owns the network and its options: it loads them from a checkpoint
 (:mod:`solvers.fbsde.checkpoint`, shipped ones found by :mod:`solvers.fbsde.pretrained`),
@@ -20,11 +20,11 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from ocp_toolbox.contract.solver import Solution, Solver, plan_violation, safe_solution, solver_stats
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import CheckpointError, SolverOptionError, UnsupportedProblemError
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption, show_progress
-from ocp_toolbox.solver import Solution, Solver, plan_violation, safe_solution, solver_stats
-from ocp_toolbox.status import Status
 
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .controller import FBSDEController
@@ -359,7 +359,7 @@ class FBSDESolver(Solver):
         """Open-loop plan: the noiseless rollout of the policy from ``x0`` over the horizon.
 
         Without trained weights, or where the policy's control is not finite at some step, the
-        answer is the safe plan (:func:`~ocp_toolbox.solver.safe_solution`) with ``NOT_SOLVED``
+        answer is the safe plan (:func:`~ocp_toolbox.contract.solver.safe_solution`) with ``NOT_SOLVED``
         or ``NUMERICAL_ERROR`` and ``stats["note"]`` saying why.
         """
         t0 = time.perf_counter()

@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ocp_toolbox.contract.registry import make_solver
 from ocp_toolbox.errors import OCPToolboxError, ProblemDefinitionError, UnsupportedProblemError
-from ocp_toolbox.lq import quadratic_cost_data
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.lq.riccati import LQApproximation
+from ocp_toolbox.lq.tables import quadratic_cost_data
+from ocp_toolbox.lq.tvlqr import trajectory_lqr
+from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption
-from ocp_toolbox.registry import make_solver
-from ocp_toolbox.riccati import LQApproximation
-from ocp_toolbox.tvlqr import trajectory_lqr
 
 from .learner import calibrate, fit_value, riccati_skip, train_network
 from .model import TORCH_DTYPES, TorchProblem, constant_control_matrix
@@ -146,9 +146,7 @@ def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any
     return SkipStart(law.K, law.k, M, "tvlqr", note)
 
 
-def skip_start(
-    ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None
-) -> SkipStart | None:
+def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None) -> SkipStart | None:
     """The law the affine skip starts at (:func:`~solvers.fbsde.learner.riccati_skip`), or ``None`` for zero.
 
     ``skip_init="riccati"`` needs an exactly linear-quadratic problem with a constant control

@@ -25,7 +25,7 @@ a user interrupt), the path constraints are softened by non-negative slacks unde
 exact (L1) penalty and the problem re-solved with its own iteration budget; the answer
 carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation in
 ``stats``, so a closed loop keeps running and the caller can see what happened. A solve that
-ends without a usable answer returns the safe plan (see :func:`ocp_toolbox.solver.safe_solution`).
+ends without a usable answer returns the safe plan (see :func:`ocp_toolbox.contract.solver.safe_solution`).
 
 IPOPT's own options go in ``solver_options={...}``; the backend's own are keywords
 (:class:`IpoptOptions`).

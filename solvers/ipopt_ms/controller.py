@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from ocp_toolbox.solver import RecedingHorizonController
+from ocp_toolbox.contract.solver import RecedingHorizonController
 
 __all__ = ["IpoptController"]
 

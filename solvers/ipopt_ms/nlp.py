@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.problem import OCP
+from ocp_toolbox.model.problem import OCP
 
 __all__ = ["Layout", "SoftLayout", "layout_expressions", "is_linear_quadratic", "soft_nlp", "build_layout"]
 

@@ -16,8 +16,8 @@ from typing import Any, Literal
 
 import casadi as ca
 
+from ocp_toolbox.contract.options import SolverOptions, doc
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.options import SolverOptions, doc
 
 __all__ = [
     "IpoptOptions",

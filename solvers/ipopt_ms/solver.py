@@ -10,11 +10,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ocp_toolbox.contract.options import SolverOptions
+from ocp_toolbox.contract.solver import Solution, Solver, safe_control, safe_solution, solver_stats
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.options import SolverOptions
-from ocp_toolbox.problem import OCP
-from ocp_toolbox.solver import Solution, Solver, safe_control, safe_solution, solver_stats
-from ocp_toolbox.status import Status
+from ocp_toolbox.model.problem import OCP
 
 from .controller import IpoptController
 from .nlp import Layout, SoftLayout, build_layout, is_linear_quadratic, layout_expressions
@@ -92,7 +92,7 @@ class IpoptMultipleShooting(Solver):
     own state iterate), ``violation_per_sample``; after a soft re-solve also ``hard_status``,
     ``hard_result``, ``hard_iterations``, ``soft_status``, ``soft_iterations``,
     ``violation_sum`` and ``violated_samples``. A solve without a usable answer returns the
-    safe plan (:func:`~ocp_toolbox.solver.safe_solution`).
+    safe plan (:func:`~ocp_toolbox.contract.solver.safe_solution`).
     """
 
     name = "ipopt-ms"

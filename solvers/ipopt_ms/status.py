@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ocp_toolbox.status import Status
+from ocp_toolbox.contract.status import Status
 
 __all__ = ["IPOPT_STATUS", "ipopt_status", "NO_SOFTEN"]
 

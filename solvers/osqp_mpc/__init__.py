@@ -20,7 +20,7 @@ gets a slack ``s >= 0`` priced by the exact L1 penalty ``soft_penalty * sum(s)``
 small ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
 answer is flagged ``Status.SOFT_FALLBACK`` and the violation reported in
 ``Solution.stats``. The control box is never softened: every returned plan lies in it. When no QP gives a
-usable answer, the solution is the safe plan (see :func:`ocp_toolbox.solver.safe_solution`).
+usable answer, the solution is the safe plan (see :func:`ocp_toolbox.contract.solver.safe_solution`).
 
 Parameters at run time. :meth:`CondensedMPC.set_parameter_values` re-condenses the
 prepared offsets with the new table and keeps their set-up QP solvers: the reference enters
@@ -40,12 +40,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ocp_toolbox.contract.options import SolverOptions, doc
+from ocp_toolbox.contract.solver import RowwiseController, Solution, Solver, safe_control, safe_solution
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
-from ocp_toolbox.lq import LinearQuadraticData, linear_quadratic_data
-from ocp_toolbox.options import SolverOptions, doc
-from ocp_toolbox.problem import OCP
-from ocp_toolbox.solver import RowwiseController, Solution, Solver, safe_control, safe_solution
-from ocp_toolbox.status import Status
+from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.model.problem import OCP
 
 from .backends import QPBackend, QPResult, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP, condense
@@ -420,7 +420,7 @@ class CondensedMPC(Solver):
             The controls, in the box; ``None`` when no QP gave a usable answer.
         status : Status
         stats : dict
-            The shared keys (see :data:`ocp_toolbox.solver.STATS_KEYS`) and the soft re-solve's figures.
+            The shared keys (see :data:`ocp_toolbox.contract.solver.STATS_KEYS`) and the soft re-solve's figures.
         """
         i = int(start_sample) % self._period
         off = self._offsets.get(i)

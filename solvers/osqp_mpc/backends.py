@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
-from ocp_toolbox.status import Status
 
 __all__ = ["QPResult", "QPBackend", "make_backend", "DIRECT_BACKENDS", "qp_solver_names", "takes_guess"]
 

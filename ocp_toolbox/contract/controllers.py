@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInputError
-from .problem import OCP
+from ..errors import InvalidInputError
+from ..model.problem import OCP
 from .solver import Controller
 from .status import Status
 

@@ -25,13 +25,13 @@ How a horizon is priced and simulated under either structure is stated once, in
 This module holds the definition and its validation; the other jobs sit beside it, each in
 its own module, and :class:`OCP` offers them as methods of the same names:
 
-- :mod:`ocp_toolbox.layout`: the horizon rule (:class:`HorizonLayout`, its ``walk``);
-- :mod:`ocp_toolbox.structure`: the structural questions (affine dynamics and reset,
+- :mod:`ocp_toolbox.model.layout`: the horizon rule (:class:`HorizonLayout`, its ``walk``);
+- :mod:`ocp_toolbox.model.structure`: the structural questions (affine dynamics and reset,
   control-affine form, the ``u^T R u`` control cost, quadratic costs, linearisation and
   second-order expansion; :class:`AffineModel`, :class:`QuadraticCost`);
-- :mod:`ocp_toolbox.discretization`: the continuous dynamics' discrete step (Euler, RK4, exact).
+- :mod:`ocp_toolbox.model.discretization`: the continuous dynamics' discrete step (Euler, RK4, exact).
 
-``from ocp_toolbox.problem import OCP, AffineModel, HorizonLayout, QuadraticCost`` keeps working.
+``from ocp_toolbox.model.problem import OCP, AffineModel, HorizonLayout, QuadraticCost`` keeps working.
 """
 
 from __future__ import annotations
@@ -42,9 +42,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ..errors import InvalidInputError, ProblemDefinitionError
 from . import structure
 from .discretization import DISCRETIZATIONS, discrete_step
-from .errors import InvalidInputError, ProblemDefinitionError
 from .identity import StableDigest
 from .layout import HorizonLayout, horizon_layout
 from .structure import AffineModel, QuadraticCost
@@ -479,7 +479,7 @@ class OCP:
             cache[name] = to_torch(getattr(self, name))
         return cache[name]
 
-    # ------------------------------------------------------------------ structure (see ocp_toolbox.structure)
+    # ------------------------------------------------------------------ structure (see ocp_toolbox.model.structure)
     @property
     def has_affine_dynamics(self) -> bool:
         """Whether the discrete step is affine in ``(x, u)``."""
@@ -495,7 +495,7 @@ class OCP:
         return self.has_affine_dynamics and self.has_affine_reset
 
     def affine_dynamics(self, who: str = "this backend") -> AffineModel:
-        """Matrices of the discrete step ``x+ = A x + B u + c`` (:func:`ocp_toolbox.structure.affine_dynamics`).
+        """Matrices of the discrete step ``x+ = A x + B u + c`` (:func:`ocp_toolbox.model.structure.affine_dynamics`).
 
         Raises
         ------
@@ -697,7 +697,7 @@ class OCP:
         the same on every CPU and for every supported numpy and CasADi version: numbers are
         rounded to a fixed relative precision and expressions are identified by their values
         and derivatives at fixed probe points, not by raw float bytes or printed forms (see
-        :mod:`ocp_toolbox.identity`). Labels (names, units) and the initial-state
+        :mod:`ocp_toolbox.model.identity`). Labels (names, units) and the initial-state
         distribution are not part of it.
         """
         if self._fingerprint is None:

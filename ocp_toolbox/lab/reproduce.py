@@ -18,9 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from . import plugins
+from ..contract import plugins
+from ..errors import ConfigError, OCPToolboxError
 from .bench import atomic_folder
-from .errors import ConfigError, OCPToolboxError
 
 __all__ = ["Reproduction", "available_reproductions", "reproduction", "reproduce"]
 
@@ -88,7 +88,7 @@ class Reproduction:
         dict
             The numbers; a ``"failures"`` entry lists what could not be done.
         """
-        from .progress import progress_bar
+        from ..progress import progress_bar
 
         t0 = time.perf_counter()
         for label, step in progress_bar(self.steps(), desc="reproduce", unit="figure", progress=progress):

@@ -22,7 +22,7 @@ What the cluster guarantees, and what this module adds:
   neighbours; :data:`TIMING` says so in words for reports.
 - **Interrupts.** ``Ctrl-C`` on the client cancels the outstanding tasks and closes the
   cluster it started; nothing is returned, so callers that write their outputs afterwards
-  (atomically, see :func:`ocp_toolbox.bench.atomic_folder`) leave the previous ones intact.
+  (atomically, see :func:`ocp_toolbox.lab.bench.atomic_folder`) leave the previous ones intact.
 
 ``dask`` and ``distributed`` are imported only when a cluster is asked for; without them
 :class:`~ocp_toolbox.errors.DistributedError` says what to install.
@@ -39,8 +39,8 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from typing import IO, Any, TypeVar
 
-from .errors import DistributedError
-from .progress import ProgressOption, progress_bar
+from ..errors import DistributedError
+from ..progress import ProgressOption, progress_bar
 
 __all__ = [
     "add_cluster_arguments",
@@ -111,7 +111,6 @@ def require() -> Any:
     return distributed
 
 
-
 def add_cluster_arguments(parser: Any, what: str, prefix: str = "") -> None:
     """Add the mutually exclusive ``--workers N`` (alias ``--jobs``) and ``--scheduler ADDRESS`` options.
 
@@ -141,6 +140,7 @@ def add_cluster_arguments(parser: Any, what: str, prefix: str = "") -> None:
         help=f"{prefix}run {what} on the running Dask cluster of this scheduler (tcp://host:port; started with "
         "'dask scheduler' and joined by 'dask worker ADDRESS'); without --workers and --scheduler: serially",
     )
+
 
 def check_execution(workers: int | None = None, scheduler: str | None = None) -> None:
     """Check the choice of where to run: serially (neither), ``workers`` local processes, or a ``scheduler``.

@@ -1,4 +1,4 @@
-"""The structural questions backends ask of an :class:`~ocp_toolbox.problem.OCP`, answered from its CasADi expressions.
+"""The structural questions backends ask of an :class:`~ocp_toolbox.model.problem.OCP`, answered with CasADi.
 
 Is the discrete step affine (and with which matrices)? Is the reset affine? Are the
 dynamics control-affine, ``xdot = f(x) + G(x) u``? Is the running cost ``q(x, p) + u^T R u``?
@@ -8,7 +8,7 @@ around a point? Each question that a backend needs answered yes raises
 :class:`~ocp_toolbox.errors.UnsupportedProblemError` when the answer is no, naming the backend
 (``who``) and what to use instead.
 
-The functions take the OCP as their first argument; :class:`~ocp_toolbox.problem.OCP` offers
+The functions take the OCP as their first argument; :class:`~ocp_toolbox.model.problem.OCP` offers
 each of them as a method of the same name (``ocp.affine_dynamics(who)``), which is how
 backends call them. :class:`AffineModel` and :class:`QuadraticCost` are the forms of the answers.
 """
@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 import numpy as np
 
-from .errors import UnsupportedProblemError
+from ..errors import UnsupportedProblemError
 
 if TYPE_CHECKING:  # pragma: no cover - only for the annotations
     from .problem import OCP

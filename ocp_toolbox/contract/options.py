@@ -29,7 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, TypeVar
 
-from .errors import SolverOptionError
+from ..errors import SolverOptionError
 
 __all__ = ["SolverOptions", "OptionInfo", "doc"]
 

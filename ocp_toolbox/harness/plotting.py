@@ -25,10 +25,10 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
-from .errors import InvalidInputError
-from .problem import OCP
+from ..contract.solver import Solution
+from ..errors import InvalidInputError
+from ..model.problem import OCP
 from .simulation import Trajectory
-from .solver import Solution
 
 __all__ = ["phase_map", "phase_timeline", "world_path", "constraint_band", "call_time_distribution"]
 

@@ -1,6 +1,6 @@
 """The linear-quadratic numbers of an OCP, computed once per problem and cached on it.
 
-Three consumers need the same tables: the Riccati recursion (:mod:`ocp_toolbox.riccati`,
+Three consumers need the same tables: the Riccati recursion (:mod:`ocp_toolbox.lq.riccati`,
 on the linearization around an operating point), the linear MPC backends (``osqp-mpc``
 condenses them, ``cvxpy-mpc`` writes them as a cvxpy model) and the FBSDE learner (its
 matrix forms of the costs). They all read them here:
@@ -30,8 +30,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .errors import UnsupportedProblemError
-from .problem import OCP, AffineModel, QuadraticCost
+from ..errors import UnsupportedProblemError
+from ..model.problem import OCP, AffineModel, QuadraticCost
 
 __all__ = [
     "QuadraticCostData",

@@ -2,7 +2,7 @@
 
 :func:`trajectory_lqr` linearizes the discrete step and expands the running and terminal
 costs to second order at every sample of a state/control trajectory ``(X, U)`` of one
-phase, then runs the Riccati recursion (:func:`ocp_toolbox.riccati.riccati_step`) on the
+phase, then runs the Riccati recursion (:func:`ocp_toolbox.lq.riccati.riccati_step`) on the
 deviations. The result is the affine feedback::
 
     u_j = K_j x_j + k_j        (= U_j + k^dev_j + K_j (x_j - X_j))
@@ -29,10 +29,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .errors import ProblemDefinitionError, UnsupportedProblemError
-from .lq import _cache
-from .problem import OCP
+from ..errors import ProblemDefinitionError, UnsupportedProblemError
+from ..model.problem import OCP
 from .riccati import DIVERGED, QuadraticForm, RiccatiDivergenceError, _diverged, riccati_step
+from .tables import _cache
 
 __all__ = ["TrajectoryLQR", "trajectory_lqr"]
 
@@ -90,9 +90,7 @@ def _psd(M: np.ndarray) -> np.ndarray:
     return (V * np.maximum(w, 0.0)) @ V.T
 
 
-def trajectory_lqr(
-    ocp: OCP, X: Any, U: Any, feedforward: str = "newton", who: str = "trajectory_lqr"
-) -> TrajectoryLQR:
+def trajectory_lqr(ocp: OCP, X: Any, U: Any, feedforward: str = "newton", who: str = "trajectory_lqr") -> TrajectoryLQR:
     """The time-varying LQR of ``ocp`` about the trajectory ``(X, U)`` of its first phase.
 
     Parameters
@@ -128,7 +126,7 @@ def trajectory_lqr(
     if ocp.time_invariant:
         raise UnsupportedProblemError(
             f"{who}: the problem is time-invariant (phase_duration=None), so there is no phase for the trajectory "
-            "to cover; linearize about an operating point instead (ocp_toolbox.riccati.LQApproximation)."
+            "to cover; linearize about an operating point instead (ocp_toolbox.lq.riccati.LQApproximation)."
         )
     N, nx, nu = ocp.N, ocp.nx, ocp.nu
     X = np.asarray(X, dtype=float)

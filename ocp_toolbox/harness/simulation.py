@@ -1,6 +1,6 @@
 """One closed-loop simulator for every backend.
 
-:func:`simulate` drives any :class:`~ocp_toolbox.solver.Controller` through phases of an
+:func:`simulate` drives any :class:`~ocp_toolbox.contract.solver.Controller` through phases of an
 OCP: the OCP's own discrete model plus Euler-Maruyama noise from its diffusion, the reset
 map at each phase end, one start state or a batch. The noise of rollout ``b`` comes from
 ``(seed, b)`` alone, so two controllers simulated with the same seed face the same draws,
@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInputError
-from .problem import OCP
-from .progress import ProgressOption, progress_bar
-from .solver import Controller
-from .status import Status
+from ..contract.solver import Controller
+from ..contract.status import Status
+from ..errors import InvalidInputError
+from ..model.problem import OCP
+from ..progress import ProgressOption, progress_bar
 
 __all__ = ["Trajectory", "simulate", "draw_noise"]
 

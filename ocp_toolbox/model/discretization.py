@@ -1,6 +1,6 @@
 """How an OCP's continuous dynamics ``xdot = f(x, u)`` become its discrete step ``x+ = F(x, u)``.
 
-Three rules, by the :class:`~ocp_toolbox.problem.OCP` keyword ``discretization``:
+Three rules, by the :class:`~ocp_toolbox.model.problem.OCP` keyword ``discretization``:
 
 - ``"euler"``: ``F = x + dt f(x, u)``;
 - ``"rk4"``: the classical fourth-order Runge-Kutta step, the control held over the sample;
@@ -13,7 +13,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .errors import ProblemDefinitionError
+from ..errors import ProblemDefinitionError
 from .structure import affine_parts, is_affine
 
 __all__ = ["DISCRETIZATIONS", "discrete_step", "expm"]

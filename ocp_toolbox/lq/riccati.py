@@ -3,7 +3,7 @@
 Shared by the ``lqr`` backend (the analytic reference) and by backends that start from
 the linear-quadratic solution (``fbsde`` initialises its affine head with these gains).
 It tracks the time-varying reference through the affine terms of the cost, crosses phase
-resets inside the horizon (the horizon rule of :class:`~ocp_toolbox.problem.HorizonLayout`,
+resets inside the horizon (the horizon rule of :class:`~ocp_toolbox.model.problem.HorizonLayout`,
 read backwards: terminal cost at each phase end, then the affine reset), and ignores every
 inequality. For problems that are affine with quadratic costs (the LIPM) it
 is the exact unconstrained optimum; for nonlinear problems it is LQR around an operating point.
@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import UnsupportedProblemError
-from .lq import expansion_data
-from .problem import OCP, AffineModel
+from ..errors import UnsupportedProblemError
+from ..model.problem import OCP, AffineModel
+from .tables import expansion_data
 
 __all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED", "riccati_step"]
 
@@ -79,7 +79,7 @@ def riccati_step(
     ``1/2 [x; u]^T [[Hxx, Hux^T], [Hux, Huu]] [x; u] + hx^T x + hu^T u + r0`` with
     ``stage = (Hxx, Hux, Huu, hx, hu, r0)`` (already times ``dt``). Returns the minimising
     affine law ``u = K x + k`` and the cost-to-go ``V`` before the step. Shared by
-    :class:`LQApproximation` (one operating point) and :func:`ocp_toolbox.tvlqr.trajectory_lqr`
+    :class:`LQApproximation` (one operating point) and :func:`ocp_toolbox.lq.tvlqr.trajectory_lqr`
     (a linearization per step).
 
     Raises
@@ -111,7 +111,7 @@ def riccati_step(
 class LQApproximation:
     """The OCP's discrete step, reset and costs to first and second order around ``(x_op, u_op)``.
 
-    The numbers come from :func:`ocp_toolbox.lq.expansion_data` (cached on the OCP); the
+    The numbers come from :func:`ocp_toolbox.lq.tables.expansion_data` (cached on the OCP); the
     recursion reads the horizon rule from :meth:`OCP.horizon_layout`, in reverse.
 
     Parameters

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from .problem import OCP
+from ..contract.status import Status
+from ..model.problem import OCP
 from .simulation import Trajectory
-from .status import Status
 
 __all__ = ["evaluate", "rollout_costs", "VIOLATION_TOLERANCE"]
 

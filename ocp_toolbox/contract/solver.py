@@ -1,7 +1,7 @@
 """The small surface every backend offers: ``Solver``, ``Solution`` and ``Controller``.
 
 A backend subclasses :class:`Solver`, gives it a ``name`` and an ``Options`` dataclass (over
-:class:`~ocp_toolbox.options.SolverOptions`), checks in :meth:`Solver.check_problem` that the
+:class:`~ocp_toolbox.contract.options.SolverOptions`), checks in :meth:`Solver.check_problem` that the
 OCP has the structure it needs, and implements the single-state solve ``_solve_one``; a
 backend that can follow a new parameter table at run time (:meth:`Solver.set_parameter_values`)
 overrides the one hook ``_apply_parameter_values``, and one that compiles something per phase
@@ -42,9 +42,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import InvalidInputError, SolverOptionError, UnsupportedProblemError
+from ..errors import InvalidInputError, SolverOptionError, UnsupportedProblemError
+from ..model.problem import OCP
 from .options import SolverOptions
-from .problem import OCP
 from .status import Status
 
 __all__ = [

@@ -22,7 +22,7 @@ from typing import Any
 import casadi as ca
 import torch
 
-from .errors import BridgeError
+from ..errors import BridgeError
 
 __all__ = ["TorchFunction", "to_torch", "SUPPORTED_OPERATIONS"]
 

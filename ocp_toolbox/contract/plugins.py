@@ -25,7 +25,7 @@ from importlib import resources
 from importlib.metadata import entry_points
 from typing import Any
 
-from .errors import ConfigError, OCPToolboxError
+from ..errors import ConfigError, OCPToolboxError
 
 __all__ = [
     "SOLVERS",
@@ -213,8 +213,8 @@ def scenarios(solver: str | None = None) -> dict[str, Scenario]:
             continue
         if not isinstance(table, Mapping) or not all(isinstance(s, Scenario) for s in table.values()):
             raise ConfigError(
-                f"scenario provider {provider!r} ({reference}) must be a mapping of name -> ocp_toolbox.plugins."
-                "Scenario."
+                f"scenario provider {provider!r} ({reference}) must be a mapping of name -> "
+                "ocp_toolbox.contract.plugins.Scenario."
             )
         for key, scenario in table.items():
             if key in found:

@@ -7,14 +7,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ..errors import OCPToolboxError
 from .distributed import add_cluster_arguments
-from .errors import OCPToolboxError
 
 __all__ = ["main", "build_parser"]
 
 
 def _cmd_solvers(args: argparse.Namespace) -> int:
-    from .registry import _load, _targets, available_solvers
+    from ..contract.registry import _load, _targets, available_solvers
 
     available = set(available_solvers())
     rows = []
@@ -36,7 +36,7 @@ def _cmd_solvers(args: argparse.Namespace) -> int:
 
 
 def _cmd_problems(args: argparse.Namespace) -> int:
-    from .registry import available_problems, problem_factory
+    from ..contract.registry import available_problems, problem_factory
 
     rows = []
     for name in available_problems():
@@ -99,7 +99,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .registry import solver_class
+    from ..contract.registry import solver_class
 
     cls = solver_class(args.solver)
     # A learned backend exposes train_cli(argv, prog) on its class or in its package.
@@ -109,7 +109,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         train_cli = getattr(importlib.import_module(cls.__module__.rsplit(".", 1)[0]), "train_cli", None)
     if train_cli is None:
-        from .errors import SolverOptionError
+        from ..errors import SolverOptionError
 
         raise SolverOptionError(
             f"solver {args.solver!r} has nothing to train; only learned backends (those with train_cli) do."

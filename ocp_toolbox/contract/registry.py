@@ -2,7 +2,7 @@
 
 Backends come from the ``ocp_toolbox.solvers`` entry points, problems from the
 ``ocp_toolbox.problems`` entry points (both declared in the ``pyproject.toml`` of whatever
-distribution provides them, loaded by :mod:`ocp_toolbox.plugins`), or are registered in
+distribution provides them, loaded by :mod:`ocp_toolbox.contract.plugins`), or are registered in
 process with :func:`register_solver` / :func:`register_problem`. Wherever a problem name is
 accepted, a ``module:function`` reference to a factory works too.
 """
@@ -14,9 +14,9 @@ import inspect
 from collections.abc import Callable
 from typing import Any
 
+from ..errors import ProblemDefinitionError, SolverOptionError, UnknownProblemError, UnknownSolverError
+from ..model.problem import OCP
 from . import plugins
-from .errors import ProblemDefinitionError, SolverOptionError, UnknownProblemError, UnknownSolverError
-from .problem import OCP
 from .solver import Solver
 
 __all__ = [

@@ -29,7 +29,7 @@ scenario settings, its seed, and ``axes``: the values the sweep gave it), and th
 come out as one tidy table too, one row per cell with every axis value and every metric
 (``cells.csv``, and ``cells.parquet`` where pandas and pyarrow are installed). Cells run
 serially in this process, or on Dask (``workers=`` a local cluster, ``scheduler=`` a running
-one; see :mod:`ocp_toolbox.distributed`) with the same metrics, timings aside.
+one; see :mod:`ocp_toolbox.lab.distributed`) with the same metrics, timings aside.
 """
 
 from __future__ import annotations
@@ -56,11 +56,11 @@ from typing import Any
 
 import numpy as np
 
-from . import plugins
-from .errors import ConfigError, OCPToolboxError, UnknownProblemError
-from .evaluation import evaluate
-from .registry import available_solvers, make_problem, make_solver, problem_factory, solver_class
-from .simulation import simulate
+from ..contract import plugins
+from ..contract.registry import available_solvers, make_problem, make_solver, problem_factory, solver_class
+from ..errors import ConfigError, OCPToolboxError, UnknownProblemError
+from ..harness.evaluation import evaluate
+from ..harness.simulation import simulate
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -814,7 +814,7 @@ def cost_ratios(group: list[dict[str, Any]]) -> dict[int, float]:
 
 
 def _why_not(row: dict[str, Any]) -> str:
-    """How many rollouts did not succeed, by the first part they failed (see :mod:`ocp_toolbox.evaluation`)."""
+    """How many rollouts did not succeed, by the first part they failed (see :mod:`ocp_toolbox.harness.evaluation`)."""
     finite, bounded, met = (row.get(k, []) for k in ("rollout_finite", "rollout_bounded", "rollout_constraints_met"))
     counts = {
         "non-finite": sum(not f for f in finite),
@@ -835,7 +835,7 @@ def _name_failed(fig: Any, rows: list[dict[str, Any]]) -> None:
 def _figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
     from matplotlib.figure import Figure
 
-    from .plotting import call_time_distribution
+    from ..harness.plotting import call_time_distribution
 
     written = []
     sweeps = [r for r in rows if _noise_sweep(r) and not r.get("error")]
