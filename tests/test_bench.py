@@ -15,7 +15,8 @@ except ImportError:  # pragma: no cover - Python 3.10
 
 import ocp_toolbox as ot
 from ocp_toolbox.contract import plugins
-from ocp_toolbox.lab.bench import atomic_folder, available_configs, config_text, load_config, run_bench
+from ocp_toolbox.lab.bench import available_configs, config_text, load_config, run_bench
+from ocp_toolbox.lab.files import atomic_folder
 
 SMALL = """
 [run]

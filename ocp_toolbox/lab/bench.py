@@ -43,10 +43,7 @@ import io
 import itertools
 import json
 import math
-import os
-import shutil
 import sys
-import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -61,6 +58,7 @@ from ..contract.registry import available_solvers, make_problem, make_solver, pr
 from ..errors import ConfigError, OCPToolboxError, UnknownProblemError
 from ..harness.evaluation import evaluate
 from ..harness.simulation import simulate
+from .files import atomic_folder
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -75,7 +73,6 @@ __all__ = [
     "config_text",
     "load_config",
     "run_bench",
-    "atomic_folder",
     "tidy_table",
 ]
 
@@ -986,26 +983,6 @@ def _write_outputs(
     write_table(tidy_table(rows), folder)
     _figures(rows, folder)
     (folder / "report.md").write_text(_report(rows, config.speed_baseline, seconds, execution))
-
-
-def atomic_folder(out: Path, fill: Callable[[Path], None]) -> None:
-    """Create ``out`` whole or not at all: ``fill`` writes into a hidden temporary folder that then replaces ``out``."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        tmp.chmod(0o755)  # mkdtemp's 0700 would otherwise stick to the published folder
-        fill(tmp)
-        old = None
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            os.rename(out, old / "previous")
-        os.rename(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def run_bench(

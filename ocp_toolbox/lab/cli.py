@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..errors import OCPToolboxError
-from .distributed import add_cluster_arguments
+from .arguments import add_cluster_arguments
 
 __all__ = ["main", "build_parser"]
 

@@ -22,7 +22,7 @@ What the cluster guarantees, and what this module adds:
   neighbours; :data:`TIMING` says so in words for reports.
 - **Interrupts.** ``Ctrl-C`` on the client cancels the outstanding tasks and closes the
   cluster it started; nothing is returned, so callers that write their outputs afterwards
-  (atomically, see :func:`ocp_toolbox.lab.bench.atomic_folder`) leave the previous ones intact.
+  (atomically, see :func:`ocp_toolbox.lab.files.atomic_folder`) leave the previous ones intact.
 
 ``dask`` and ``distributed`` are imported only when a cluster is asked for; without them
 :class:`~ocp_toolbox.errors.DistributedError` says what to install.
@@ -43,7 +43,6 @@ from ..errors import DistributedError
 from ..progress import ProgressOption, progress_bar
 
 __all__ = [
-    "add_cluster_arguments",
     "INSTALL_HINT",
     "PINNED_ENV",
     "SERIAL_TIMING",
@@ -109,37 +108,6 @@ def require() -> Any:
             "(on every worker machine too), or run without --workers and --scheduler (serially)."
         ) from exc
     return distributed
-
-
-def add_cluster_arguments(parser: Any, what: str, prefix: str = "") -> None:
-    """Add the mutually exclusive ``--workers N`` (alias ``--jobs``) and ``--scheduler ADDRESS`` options.
-
-    Parameters
-    ----------
-    parser : argparse.ArgumentParser
-    what : str
-        What runs on the cluster, for the help texts (e.g. "the cells").
-    prefix : str
-        Text the help texts start with (e.g. "with --seeds: ").
-    """
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument(
-        "--workers",
-        "--jobs",
-        dest="workers",
-        type=int,
-        default=None,
-        metavar="N",
-        help=f"{prefix}run {what} on a local Dask cluster of N worker processes (same results as a serial run; "
-        "--jobs is the old name); needs the distributed extra",
-    )
-    where.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help=f"{prefix}run {what} on the running Dask cluster of this scheduler (tcp://host:port; started with "
-        "'dask scheduler' and joined by 'dask worker ADDRESS'); without --workers and --scheduler: serially",
-    )
 
 
 def check_execution(workers: int | None = None, scheduler: str | None = None) -> None:

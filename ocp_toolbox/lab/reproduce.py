@@ -20,7 +20,7 @@ from typing import Any
 
 from ..contract import plugins
 from ..errors import ConfigError, OCPToolboxError
-from .bench import atomic_folder
+from .files import atomic_folder
 
 __all__ = ["Reproduction", "available_reproductions", "reproduction", "reproduce"]
 

@@ -41,7 +41,7 @@ from ocp_toolbox.contract import plugins
 from ocp_toolbox.contract.registry import available_problems, problem_factory
 from ocp_toolbox.contract.registry import make_problem as _make_problem
 from ocp_toolbox.errors import DistributedError, OCPToolboxError, SolverOptionError
-from ocp_toolbox.lab.distributed import add_cluster_arguments
+from ocp_toolbox.lab.arguments import add_cluster_arguments
 from ocp_toolbox.model.problem import OCP
 
 from .pretrained import CHECKPOINT_DIR
@@ -392,8 +392,8 @@ def _rank(result: dict[str, Any]) -> tuple[float, float]:
 
 def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> int:
     """``--seeds``: one policy per seed (serially, or on Dask), all kept, the best named by held-out cost."""
-    from ocp_toolbox.lab.bench import atomic_folder
     from ocp_toolbox.lab.distributed import check_execution, describe_execution, run_tasks
+    from ocp_toolbox.lab.files import atomic_folder
 
     seeds = parse_seeds(args.seeds)
     if args.seed is not None:
