@@ -33,6 +33,7 @@ controllers log the fallbacks they take (see :meth:`Controller.log_fallback`).
 from __future__ import annotations
 
 import abc
+import dataclasses
 import importlib.util
 import logging
 import time
@@ -458,6 +459,8 @@ class Solver(abc.ABC):
     description: ClassVar[str] = ""
     #: The backend's options dataclass (its fields are the keywords the constructor takes).
     Options: ClassVar[type[SolverOptions]] = SolverOptions
+    #: Constructor keywords beyond the options (e.g. a checkpoint to load), each with what it means.
+    extra_keywords: ClassVar[dict[str, str]] = {}
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         if not isinstance(ocp, OCP):
@@ -484,6 +487,23 @@ class Solver(abc.ABC):
         to give a more specific message for some unknown names.
         """
         return type(self).Options.from_kwargs(self.name, given)
+
+    @classmethod
+    def keywords(cls) -> tuple[frozenset[str], dict[str, str]]:
+        """The keywords ``make_solver`` takes for this backend, and the base options it refuses (with the reason).
+
+        Read from the declarations (the fields of :attr:`Options` and :attr:`extra_keywords`),
+        never from a signature, so configs can be checked without building a solver.
+
+        Returns
+        -------
+        accepted : frozenset of str
+        refused : dict
+            Base option name -> why this backend does not use it.
+        """
+        refused = dict(cls.Options.unsupported)
+        names = {f.name for f in dataclasses.fields(cls.Options)} | set(cls.extra_keywords)
+        return frozenset(names - set(refused)), refused
 
     @classmethod
     def is_available(cls) -> bool:

@@ -47,7 +47,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -243,14 +243,9 @@ def _factory_keywords(factory: str) -> set[str] | None:
     return {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
 
 
-def _solver_keywords(backend: str) -> tuple[set[str], dict[str, str]]:
-    """The options a backend takes (its Options fields and constructor keywords), and those it refuses (why)."""
-    cls = solver_class(backend)
-    names = {f.name for f in fields(cls.Options)} if hasattr(cls, "Options") else set()
-    parameters = inspect.signature(cls.__init__).parameters.values()
-    names |= {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"self", "ocp"}
-    refused = dict(getattr(getattr(cls, "Options", None), "unsupported", {}) or {})
-    return names - set(refused), refused
+def _solver_keywords(backend: str) -> tuple[frozenset[str], dict[str, str]]:
+    """The options a backend takes, and those it refuses (why), from its declarations (:meth:`Solver.keywords`)."""
+    return solver_class(backend).keywords()
 
 
 def _check_axis(

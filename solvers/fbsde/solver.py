@@ -85,6 +85,11 @@ class FBSDESolver(Solver):
     Options: ClassVar[type[FBSDEOptions]] = FBSDEOptions
     options: FBSDEOptions
 
+    extra_keywords: ClassVar[dict[str, str]] = {
+        "checkpoint": "path of a saved policy to load (its options come with it)",
+        "pretrained": "True (or a checkpoint name) loads the policy shipped for this problem",
+    }
+
     def __init__(
         self,
         ocp: OCP,
