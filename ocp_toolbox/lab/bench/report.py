@@ -1,0 +1,281 @@
+"""The Markdown report of a benchmark run (``report.md``) and its figures.
+
+One table per scenario (cost, cost over the best solver's on the rollouts every solver
+succeeds on, success and why not, violations, call times, speed against the baseline), the
+robustness table of the noise sweeps, one table per other sweep (seeds pooled), and the
+figures ``robustness.png`` and ``call_times.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .axes import SWEEP_AXES
+from .tables import tidy_table
+
+
+def _fmt(value: Any, spec: str = ".4g") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return format(value, spec) if isinstance(value, (int, float)) else str(value)
+
+
+def _noise_sweep(row: dict[str, Any]) -> bool:
+    """A cell of a sweep over the noise scale alone (and seeds): the robustness table and figure show those."""
+    axes = set(row.get("axes", {"noise_scale": None}))
+    return bool(row.get("sweep")) and "noise_scale" in axes and axes <= {"noise_scale", "seed"}
+
+
+def report_text(
+    rows: list[dict[str, Any]], baseline: str | None, seconds: float, execution: dict[str, Any] | None = None
+) -> str:
+    """The text of ``report.md``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of a run (as in ``metrics.json``).
+    baseline : str or None
+        The solver whose call time the others' speed is measured against (``None``: no speed ratio).
+    seconds : float
+        The run's wall time.
+    execution : dict, optional
+        Where the cells ran (:func:`ocp_toolbox.lab.distributed.describe_execution`; default: serially here).
+
+    Returns
+    -------
+    str
+        The Markdown report.
+    """
+    from ..distributed import describe_execution
+
+    execution = execution or describe_execution()
+    where = {
+        "serial": "serially in one process",
+        "local cluster": f"on a local Dask cluster of {execution.get('workers')} worker processes",
+        "scheduler": f"on the Dask cluster at {execution.get('scheduler')}",
+    }.get(execution.get("mode"), str(execution.get("mode")))
+    lines = [
+        "# Benchmark report",
+        "",
+        f"{len(rows)} cells in {seconds:.1f} s, run {where}. A rollout succeeds when it stays finite, within the "
+        "divergence bound, and within every constraint (path constraints on the states, and the control box on what "
+        "the controller requested) to the evaluator's tolerance; 'not succeeding' says which part failed first. "
+        "Cost: mean closed-loop cost over the solver's successful rollouts. '/ best': mean cost over the best "
+        "solver's, both on the rollouts that succeed for every solver with any success (same starts and noise). "
+        "Time per control call: one rollout alone from the nominal "
+        f"start, so every call computes one control (median and p99), {execution['timing']}. "
+        f"Speed ratio: {baseline or 'no baseline'} time / solver time. Every cell, with every axis value and "
+        "metric, is a row of cells.csv (and of cells.parquet where pandas and pyarrow are installed).",
+        "",
+    ]
+    scenarios: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows:
+        if row.get("sweep"):
+            continue
+        scenarios.setdefault((row["problem"], row["scenario"]), []).append(row)
+    for (problem, scenario), group in scenarios.items():
+        ratios = cost_ratios(group)
+        base = next((r for r in group if r["solver"] == baseline and r.get("call_time_median")), None)
+        first = group[0]
+        lines += [
+            f"## {problem}: {scenario}",
+            "",
+            f"noise scale {first['noise_scale']:g}, {first['rollouts']} rollouts x {first['n_phases']} phases, "
+            f"problem options {first['problem_options']}",
+            "",
+            "| solver | cost | / best | success | not succeeding | max state viol. | max box viol. | fallback "
+            "| median [us] | p99 [us] | speed vs baseline |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for r in sorted(group, key=lambda r: (r["solver"], r["seed"])):
+            name = r["solver"] + (f" (seed {r['seed']})" if len({g["seed"] for g in group}) > 1 else "")
+            if r.get("error"):
+                lines.append(f"| {name} | failed: {r['error'][:160]} | | | | | | | | | |")
+                continue
+            med, p99 = r.get("call_time_median"), r.get("call_time_p99")
+            speed = base["call_time_median"] / med if base and med else None
+            lines.append(
+                f"| {name} | {_fmt(r.get('cost_mean'))} | {_fmt(ratios.get(id(r)), '.3f')} "
+                f"| {_fmt(r['success_rate'], '.0%')} | {_why_not(r)} "
+                f"| {_fmt(r['max_state_violation'], '.3g')} | {_fmt(r['max_control_violation'], '.3g')} "
+                f"| {_fmt(r['fallback_rate'], '.1%')} | {_fmt(med and med * 1e6, '.1f')} "
+                f"| {_fmt(p99 and p99 * 1e6, '.1f')} | {_fmt(speed, '.1f')} |"
+            )
+        lines.append("")
+    sweeps = [r for r in rows if _noise_sweep(r)]
+    if sweeps:
+        lines += ["## Robustness: success rate against simulated noise scale", ""]
+        levels = sorted({r["noise_scale"] for r in sweeps})
+        lines += ["| solver | " + " | ".join(f"{v:g}" for v in levels) + " |", "| --- |" + " --- |" * len(levels)]
+        for solver in sorted({r["solver"] for r in sweeps}):
+            cells = []
+            for v in levels:
+                rs = [r for r in sweeps if r["solver"] == solver and r["noise_scale"] == v]
+                ok = [r["success_rate"] for r in rs if not r.get("error")]
+                cells.append(_fmt(float(np.mean(ok)), ".0%") if ok else "failed")
+            lines.append(f"| {solver} | " + " | ".join(cells) + " |")
+        lines += ["", "![robustness](robustness.png)", ""]
+    lines += _sweep_sections([r for r in rows if r.get("sweep") and not _noise_sweep(r)])
+    lines += ["![call times](call_times.png)", ""]
+    return "\n".join(lines)
+
+
+_REPORT_ROWS = 300  # table lines per sweep in report.md; cells.csv has them all
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, float):
+        return _fmt(value, "g")
+    return "-" if value is None else str(value)
+
+
+def _sweep_sections(rows: list[dict[str, Any]]) -> list[str]:
+    """One table per sweep, its columns the axes that vary in it, one line per point (seeds pooled)."""
+    lines: list[str] = []
+    by_sweep: dict[str, list[dict[str, Any]]] = {}
+    for record in tidy_table(rows):
+        by_sweep.setdefault(record["sweep"], []).append(record)
+    for name, records in by_sweep.items():
+        candidates = ["problem", "solver", *[a for a in SWEEP_AXES if a != "seed"]]
+        candidates += [c for c in records[0] if c.startswith(("problem.", "solver."))]
+        varying = [c for c in candidates if len({json.dumps(r.get(c), default=repr) for r in records}) > 1]
+        fixed = [c for c in candidates if c not in varying and records[0].get(c) is not None]
+        seeds = sorted({r["seed"] for r in records})
+        lines += [
+            f"## Sweep {name}: {' x '.join(varying) or 'one point'}",
+            "",
+            f"{len(records)} cells; seeds {', '.join(map(str, seeds))} pooled on each line (mean success, mean "
+            "cost, worst violations, median of the median call times, worst p99). Fixed: "
+            + ", ".join(f"{c} {_shown(records[0][c])}" for c in fixed)
+            + ".",
+            "",
+            "| " + " | ".join(varying) + " | cells | failed | success | cost | max state viol. | max box viol. "
+            "| fallback | median [us] | p99 [us] |",
+            "|" + " --- |" * (len(varying) + 9),
+        ]
+        points: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+        for r in records:
+            points.setdefault(tuple(json.dumps(r.get(c), default=repr) for c in varying), []).append(r)
+        for n, group in enumerate(points.values()):
+            if n == _REPORT_ROWS:
+                lines.append(f"| ... {len(points) - n} more lines: see cells.csv |")
+                break
+            ok = [r for r in group if not r.get("error")]
+
+            def pooled(key: str, fn: Callable[[list[float]], float], rs: list[dict[str, Any]] = ok) -> float | None:
+                values = [r[key] for r in rs if r.get(key) is not None]
+                return float(fn(values)) if values else None
+
+            med, p99 = pooled("call_time_median", np.median), pooled("call_time_p99", max)
+            errors = sorted({r["error"][:80] for r in group if r.get("error")})
+            lines.append(
+                "| " + " | ".join(_shown(group[0].get(c)) for c in varying)
+                + f" | {len(group)} | {len(group) - len(ok)}{': ' + '; '.join(errors) if errors else ''}"
+                f" | {_fmt(pooled('success_rate', np.mean), '.0%')} | {_fmt(pooled('cost_mean', np.mean))}"
+                f" | {_fmt(pooled('max_state_violation', max), '.3g')}"
+                f" | {_fmt(pooled('max_control_violation', max), '.3g')}"
+                f" | {_fmt(pooled('fallback_rate', np.mean), '.1%')} | {_fmt(med and med * 1e6, '.1f')}"
+                f" | {_fmt(p99 and p99 * 1e6, '.1f')} |"
+            )  # fmt: skip
+        lines.append("")
+    return lines
+
+
+def cost_ratios(group: list[dict[str, Any]]) -> dict[int, float]:
+    """Cost of each row over the best row's, on the rollouts that succeed for every row compared.
+
+    Rows of one scenario share their start states and noise per seed, so their rollouts pair
+    up. Per seed, the rows with at least one successful rollout are compared on the rollouts
+    that succeed for all of them (a rollout that breaks a constraint or diverges does not
+    count, so a controller blind to a constraint is not "best" by being cheaper); the best is
+    the least mean cost there. Keys are ``id(row)``; rows without a ratio are left out.
+    """
+    ratios: dict[int, float] = {}
+    for seed in sorted({r["seed"] for r in group}):
+        rows = [r for r in group if r["seed"] == seed and not r.get("error") and any(r.get("rollout_success", []))]
+        if not rows:
+            continue
+        common = np.logical_and.reduce([np.array(r["rollout_success"], dtype=bool) for r in rows])
+        if not common.any():
+            continue
+        means = [float(np.mean(np.array(r["rollout_cost"], dtype=float)[common])) for r in rows]
+        best = min(means)
+        for r, m in zip(rows, means):
+            ratios[id(r)] = m / best if best > 0 else float("nan")
+    return ratios
+
+
+def _why_not(row: dict[str, Any]) -> str:
+    """How many rollouts did not succeed, by the first part they failed (see :mod:`ocp_toolbox.harness.evaluation`)."""
+    finite, bounded, met = (row.get(k, []) for k in ("rollout_finite", "rollout_bounded", "rollout_constraints_met"))
+    counts = {
+        "non-finite": sum(not f for f in finite),
+        "diverged": sum(f and not b for f, b in zip(finite, bounded)),
+        "constraint": sum(f and b and not m for f, b, m in zip(finite, bounded, met)),
+    }
+    parts = [f"{n} {what}" for what, n in counts.items() if n]
+    return ", ".join(parts) or "-"
+
+
+def _name_failed(fig: Any, rows: list[dict[str, Any]]) -> None:
+    """Name on the figure the solvers whose cells among ``rows`` failed (never leave them out silently)."""
+    failed = sorted({r["solver"] for r in rows if r.get("error")})
+    if failed:
+        fig.text(0.01, 0.01, "failed cells (see report.md): " + ", ".join(failed), fontsize=8, color="tab:red")
+
+
+def write_figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
+    """Write the figures of a run into ``folder``: ``robustness.png`` (noise sweeps) and ``call_times.png``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of a run (as in ``metrics.json``).
+    folder : Path
+        The folder to write into.
+
+    Returns
+    -------
+    list of str
+        The names of the figures written (a figure with nothing to show is left out).
+    """
+    from matplotlib.figure import Figure
+
+    from ...harness.plotting import call_time_distribution
+
+    written = []
+    sweeps = [r for r in rows if _noise_sweep(r) and not r.get("error")]
+    if sweeps:
+        fig = Figure(figsize=(6, 4), layout="constrained")
+        ax = fig.subplots()
+        for solver in sorted({r["solver"] for r in sweeps}):
+            levels = sorted({r["noise_scale"] for r in sweeps if r["solver"] == solver})
+            rate = [
+                np.mean([r["success_rate"] for r in sweeps if r["solver"] == solver and r["noise_scale"] == v])
+                for v in levels
+            ]
+            ax.plot(levels, rate, marker="o", label=solver)
+        ax.set_xlabel("simulated noise scale")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title("Robustness: success rate against noise")
+        ax.legend(loc="best")
+        _name_failed(fig, [r for r in rows if _noise_sweep(r)])
+        fig.savefig(folder / "robustness.png", dpi=110)
+        written.append("robustness.png")
+    timed = [r for r in rows if not r.get("sweep") and r.get("call_times")]
+    if timed:
+        first_scenario = timed[0]["scenario"]
+        times = {r["solver"]: np.array(r["call_times"]) for r in timed if r["scenario"] == first_scenario}
+        fig = call_time_distribution(times, budget=None, title=f"Time per control call ({first_scenario})")
+        _name_failed(fig, [r for r in rows if r["scenario"] == first_scenario])
+        fig.savefig(folder / "call_times.png", dpi=110)
+        written.append("call_times.png")
+    return written
