@@ -53,7 +53,7 @@ def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int) -> dict[str, np.n
         u = ctrl(x, k)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-        sols = ctrl.last_solutions
+        sols = ctrl.last_plans
         iters.append(sols[0].stats.get("iterations", -1) if sols else -1)
         statuses.append(str(ctrl.last_status[0]))
         x = np.array(ocp.step(x, u)).reshape(-1)

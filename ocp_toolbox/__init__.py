@@ -9,19 +9,29 @@
 
 import logging
 
-from .contract.controllers import ConstantController
+from .contract.capabilities import Capabilities
+from .contract.controllers import (
+    ConstantController,
+    Controller,
+    ControlPlan,
+    RecedingHorizonController,
+    RowwiseController,
+)
 from .contract.options import SolverOptions
 from .contract.registry import (
     available_problems,
     available_solvers,
+    declared_solvers,
     make_problem,
     make_solver,
     problem_factory,
+    refused_solvers,
     register_problem,
     register_solver,
     solver_class,
 )
-from .contract.solver import Controller, RecedingHorizonController, RowwiseController, Solution, Solver, safe_control
+from .contract.solution import Solution, safe_control
+from .contract.solver import Solver
 from .contract.status import Status
 from .errors import (
     BridgeError,
@@ -38,7 +48,9 @@ from .errors import (
 )
 from .harness.evaluation import evaluate, rollout_costs
 from .harness.simulation import Trajectory, draw_noise, simulate
-from .model.problem import OCP, AffineModel, HorizonLayout, QuadraticCost
+from .model.layout import HorizonLayout
+from .model.problem import OCP
+from .model.structure import AffineModel, QuadraticCost
 
 __version__ = "0.1.0"
 
@@ -71,11 +83,15 @@ __all__ = [
     "Solver",
     "SolverOptions",
     "Controller",
+    "ControlPlan",
+    "Capabilities",
     "RecedingHorizonController",
     "RowwiseController",
     "safe_control",
     "make_solver",
     "available_solvers",
+    "refused_solvers",
+    "declared_solvers",
     "register_solver",
     "solver_class",
     "make_problem",

@@ -45,7 +45,17 @@ class UnknownProblemError(OCPToolboxError, KeyError):
 
 
 class UnsupportedProblemError(OCPToolboxError, ValueError):
-    """A backend cannot take this problem (it lacks a structure the backend needs)."""
+    """A backend cannot take this problem (it lacks a structure the backend needs).
+
+    ``feature`` names the structure that is missing (a field of
+    :class:`ocp_toolbox.model.structure.ProblemFeatures`) and ``detail`` what is in the way,
+    where the refusal comes from a structural question; both are ``None`` otherwise.
+    """
+
+    def __init__(self, message: str = "", *, feature: str | None = None, detail: str | None = None) -> None:
+        super().__init__(message)
+        self.feature = feature
+        self.detail = detail
 
 
 class SolverOptionError(OCPToolboxError, ValueError):

@@ -26,7 +26,7 @@ constraints), which is what a cvxpy user writes; the condensed formulation lives
 reported as a failure if that fails too. On infeasible hard constraints a soft problem
 (slacks under the same exact L1 penalty as ``osqp-mpc``) is solved and the answer flagged
 ``Status.SOFT_FALLBACK``. When nothing gives a usable answer, the solution is the safe plan
-(see :func:`ocp_toolbox.contract.solver.safe_solution`).
+(see :func:`ocp_toolbox.contract.solution.safe_solution`).
 
 The numbers come from the core's :func:`ocp_toolbox.lq.tables.linear_quadratic_data` and the
 horizon's structure from :meth:`ocp_toolbox.OCP.horizon_layout`. Every way the reference
@@ -48,26 +48,20 @@ from typing import Any
 
 import numpy as np
 
+from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.controllers import ControlPlan
 from ocp_toolbox.contract.options import SolverOptions, doc
-from ocp_toolbox.contract.solver import (
-    RowwiseController,
-    Solution,
-    Solver,
-    plan_violation,
-    safe_control,
-    safe_solution,
-    solver_stats,
-)
+from ocp_toolbox.contract.solution import Solution, plan_violation, safe_solution, solver_stats
+from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
-from ocp_toolbox.model.problem import OCP, HorizonLayout
+from ocp_toolbox.model.layout import HorizonLayout
+from ocp_toolbox.model.problem import OCP
 
-__all__ = ["CvxpyMPC", "CvxpyMPCController", "CvxpyMPCOptions"]
+__all__ = ["CvxpyMPC", "CvxpyMPCOptions"]
 
-logger = logging.getLogger("ocp_toolbox.solvers.cvxpy_mpc")
-
-# Options renamed so that both QP backends use the same names (an old name gets a message saying the new one).
+# Earlier names of two options (osqp-mpc spells them the same way now); either is refused with the current name.
 _RENAMED = {"cvx_solver": "qp_solver", "retry_solver": "retry_qp_solver"}
 
 
@@ -219,6 +213,8 @@ class CvxpyMPC(Solver):
     requires = ("cvxpy",)
     Options = CvxpyMPCOptions
     options: CvxpyMPCOptions
+    capabilities = Capabilities(nonlinear_dynamics=False, nonquadratic_costs=False, nonlinear_path_constraints=False)
+    logger = logging.getLogger("ocp_toolbox.solvers.cvxpy_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         super().__init__(ocp, horizon, **options)
@@ -289,11 +285,6 @@ class CvxpyMPC(Solver):
             for name, value in self._reference_values(prob.layout).items():
                 if value is not None:
                     prob.references[name].value = value
-
-    @classmethod
-    def check_problem(cls, ocp: OCP) -> None:
-        """Raise :class:`UnsupportedProblemError` unless ``ocp`` is affine with convex quadratic costs."""
-        linear_quadratic_data(ocp, cls.name)
 
     def _kwargs(self, solver: str, soft: bool) -> dict[str, Any]:
         """``Problem.solve`` keywords of ``solver``: ``eps`` and ``max_iter`` under the solver's own names."""
@@ -390,25 +381,22 @@ class CvxpyMPC(Solver):
             prob = self._problems[key] = self._build(i, soft, key[2])
         return prob
 
-    def prepare(self, offsets: Any = None) -> float:
-        """Build and canonicalise the problems of ``offsets`` (default all ``N``) now; returns seconds spent.
+    def _prepare(self, offsets: list[int]) -> str:
+        """Build and canonicalise every problem a later call from ``offsets`` may need.
 
-        Every problem a later call may need is compiled: the hard one, the soft one where
-        there are path constraints, and both again for ``retry_qp_solver`` where a retry is
-        set. Otherwise each is compiled at its first use, inside that call.
+        The hard problem, the soft one where there are path constraints, and both again for
+        ``retry_qp_solver`` where a retry is set; otherwise each is compiled at its first use,
+        inside that call.
         """
-        t0 = time.perf_counter()
         solvers = [self.qp_solver] + ([self.retry_qp_solver] if self.retry_qp_solver else [])
-        for i in range(self.ocp.n_offsets) if offsets is None else offsets:
+        for i in offsets:
             for soft in (False, True) if self.ocp.nh else (False,):
                 for solver in solvers:
-                    prob = self._get(self.ocp.phase_sample(i), soft, solver)
+                    prob = self._get(i, soft, solver)
                     if not prob.compiled:
                         prob.x0.value = self.ocp.initial_state
                         self._run(prob, solver, solver_stats())
-        elapsed = time.perf_counter() - t0
-        logger.info("%s: prepared %d problems of %r in %.3f s", self.name, len(self._problems), self.ocp.name, elapsed)
-        return elapsed
+        return f"{len(self._problems)} problems"
 
     # ------------------------------------------------------------------ solving
     def _run(self, prob: _Problem, solver: str, stats: dict[str, Any]) -> tuple[np.ndarray | None, Status, str]:
@@ -427,7 +415,7 @@ class CvxpyMPC(Solver):
         wall = time.perf_counter() - t
         if not prob.compiled:
             prob.compiled = True
-            logger.info(
+            self.logger.info(
                 "%s: compiled the %s problem of phase offset %d for %s (first solve) in %.3f s",
                 self.name,
                 "soft" if prob.soft else "hard",
@@ -488,7 +476,7 @@ class CvxpyMPC(Solver):
             The controls, in the box; ``None`` when no solve gave a usable answer.
         status : Status
         stats : dict
-            The shared keys (see :data:`ocp_toolbox.contract.solver.STATS_KEYS`; ``violation`` only for a
+            The shared keys (see :data:`ocp_toolbox.contract.solution.STATS_KEYS`; ``violation`` only for a
             soft answer, else 0.0) and each attempt's cvxpy status.
         """
         i = self.ocp.phase_sample(start_sample)
@@ -523,48 +511,10 @@ class CvxpyMPC(Solver):
         stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=i)
 
-    def controller(self) -> CvxpyMPCController:
-        """Receding-horizon feedback: set the state parameter, re-solve, apply the first control."""
-        return CvxpyMPCController(self)
+    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
+        """The controller's hot path: set the state parameter and re-solve, without pricing the plan.
 
-
-class CvxpyMPCController(RowwiseController):
-    """Receding-horizon control on the compiled cvxpy problems (no plan pricing inside a call).
-
-    Each call goes through :meth:`CvxpyMPC.plan_controls`. A failed solve applies the next
-    control of the row's last good plan, else the safe control, reports
-    ``Status.SAFE_FALLBACK`` and logs it (see :meth:`~ocp_toolbox.Controller.log_fallback`).
-    """
-
-    logger = logger
-
-    def __init__(self, solver: CvxpyMPC) -> None:
-        self.solver = solver
-        self.ocp = solver.ocp
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the stored plans."""
-        self._plans: dict[int, tuple[int, np.ndarray]] = {}
-        self.last_status = ()
-
-    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        U, status, stats = self.solver.plan_controls(x, k)
-        if U is not None:
-            self._plans[b] = (k, U)
-            if status is Status.SOFT_FALLBACK:
-                self.log_fallback(
-                    status, "the hard problem has no usable solution", k, f"; violation {stats['violation']:.3g}"
-                )
-            return U[0].copy(), status
-        plan = self._plans.get(b)
-        kept = plan is not None and 0 <= k - plan[0] < self.solver.horizon
-        what = "the last good plan's next control" if kept else "the safe control"
-        self.log_fallback(Status.SAFE_FALLBACK, status, k, f"; applying {what}")
-        return self._fallback(b, k), Status.SAFE_FALLBACK
-
-    def _fallback(self, b: int, k: int) -> np.ndarray:
-        plan = self._plans.get(b)
-        if plan is not None and 0 <= k - plan[0] < self.solver.horizon:
-            return plan[1][k - plan[0]].copy()
-        return safe_control(self.ocp)
+        cvxpy warm starts its solver from the last solve of the same problem itself, so ``warm_start`` is not used.
+        """
+        U, status, stats = self.plan_controls(x, k)
+        return ControlPlan(U, status, stats)

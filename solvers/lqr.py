@@ -28,25 +28,18 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.controllers import Controller
 from ocp_toolbox.contract.options import SolverOptions, doc
-from ocp_toolbox.contract.solver import (
-    Controller,
-    Solution,
-    Solver,
-    plan_violation,
-    safe_control,
-    safe_solution,
-    solver_stats,
-)
+from ocp_toolbox.contract.solution import Solution, plan_violation, safe_control, safe_solution, solver_stats
+from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.lq.riccati import DIVERGED, LQApproximation, QuadraticForm, RiccatiDivergenceError
-from ocp_toolbox.model.problem import OCP, AffineModel
+from ocp_toolbox.model.problem import OCP
+from ocp_toolbox.model.structure import AffineModel
 
 __all__ = ["LQRSolver", "LQRController", "LQROptions", "QuadraticForm"]
-
-logger = logging.getLogger("ocp_toolbox.solvers.lqr")
-
 
 @dataclass(frozen=True)
 class LQROptions(SolverOptions):
@@ -94,6 +87,9 @@ class LQRSolver(Solver):
     description = "finite-horizon discrete LQR (Riccati) on the linearization; ignores inequalities"
     Options = LQROptions
     options: LQROptions
+    # The Riccati recursion ignores every inequality; the plan and controller say so in their docs.
+    capabilities = Capabilities(path_constraints="ignored", control_bounds="ignored", batch="vectorised")
+    logger = logging.getLogger("ocp_toolbox.solvers.lqr")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         super().__init__(ocp, horizon, **options)
@@ -135,27 +131,17 @@ class LQRSolver(Solver):
         """
         return self.lq.value(x0, start_sample, self.horizon, noise_scale)
 
-    def prepare(self) -> float:
-        """Run the Riccati passes of every phase offset now (they are cached), so no later call pays for them.
-
-        Returns
-        -------
-        float
-            Wall time spent, in seconds.
-        """
-        t0 = time.perf_counter()
-        N = self.ocp.n_offsets
-        passes = [(i, self.horizon) for i in range(N)]
+    def _prepare(self, offsets: list[int]) -> str:
+        """Run the Riccati passes of ``offsets`` now (they are cached), so no later call pays for them."""
+        passes = [(i, self.horizon) for i in offsets]
         if self.mode == "shrinking":
-            passes += [(i, N - i) for i in range(N)]
+            passes += [(i, self.ocp.N - i) for i in offsets]
         for start, horizon in passes:
             try:
                 self.backward_pass(start, horizon)
             except RiccatiDivergenceError:
                 continue  # that offset answers with the safe plan; nothing to cache
-        elapsed = time.perf_counter() - t0
-        logger.info("lqr: %d Riccati passes on %r in %.3f s", len(passes), self.ocp.name, elapsed)
-        return elapsed
+        return f"{len(passes)} Riccati passes"
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
@@ -191,7 +177,7 @@ class LQRSolver(Solver):
         return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, stats, start_sample=start_sample)
 
     def _failed(self, x0: np.ndarray, start_sample: int, t0: float, why: str, stats: dict[str, Any]) -> Solution:
-        """A ``NUMERICAL_ERROR`` solution: the safe plan (see :func:`~ocp_toolbox.contract.solver.safe_solution`)."""
+        """A ``NUMERICAL_ERROR`` solution: the safe plan (see :func:`~ocp_toolbox.contract.solution.safe_solution`)."""
         return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
 
     def controller(self) -> LQRController:
@@ -218,8 +204,6 @@ class LQRController(Controller):
     the gains are recomputed at the next call.
     """
 
-    logger = logger
-
     def __init__(self, solver: LQRSolver) -> None:
         self.solver = solver
         self.ocp = solver.ocp
@@ -227,6 +211,9 @@ class LQRController(Controller):
         self._safe = safe_control(self.ocp)
         self._solved = (Status.SOLVED,)
         self._gains()
+
+    def _log(self) -> logging.Logger:
+        return self.solver.logger
 
     def _gains(self) -> None:
         solver = self.solver

@@ -209,3 +209,118 @@ def test_a_problem_registered_in_process_is_found_by_name():
     finally:
         registry._registered_problems.pop("near-wall")
     assert "near-wall" not in ot.available_problems()
+
+
+# ---------------------------------------------------------------------------------------- layers
+#: The core's layers (folders of ``ocp_toolbox/``; ``errors`` and ``progress`` are root modules, ``api``
+#: the package's ``__init__`` and ``__main__``) and the layers each may import. The modelling kernel
+#: imports only the errors; the lab and the package API may import every layer.
+LAYER_IMPORTS: dict[str, set[str]] = {
+    "errors": set(),
+    "progress": {"errors"},
+    "model": {"errors"},
+    "lq": {"model", "errors"},
+    "contract": {"model", "errors"},
+    "harness": {"contract", "model", "errors", "progress"},
+    "lab": {"harness", "contract", "lq", "model", "errors", "progress", "api"},
+    "api": {"lab", "harness", "contract", "lq", "model", "errors", "progress"},
+}
+LAYER_FOLDERS = {"model", "lq", "contract", "harness", "lab"}
+
+
+def layer_of(module: str) -> str:
+    """The layer of a core module name (``ocp_toolbox.model.problem`` -> ``model``)."""
+    parts = module.split(".")
+    assert parts[0] == "ocp_toolbox", module
+    if len(parts) == 1 or parts[1] in ("__init__", "__main__"):
+        return "api"
+    if parts[1] in LAYER_FOLDERS or parts[1] in ("errors", "progress"):
+        return parts[1]
+    raise AssertionError(f"{module} is in no layer; put it in one of {sorted(LAYER_FOLDERS)}, or errors/progress")
+
+
+def package_modules(root: Path) -> dict[str, Path]:
+    """Every module of the package at ``root`` by dotted name (packages by their ``__init__``)."""
+    return {module_name(path, root): path for path in sorted(root.rglob("*.py"))}
+
+
+def import_graph(root: Path) -> dict[str, set[str]]:
+    """Module -> the modules of the same package it imports (anywhere in the file: function-local and
+    ``TYPE_CHECKING`` imports count too)."""
+    modules = package_modules(root)
+    graph = {}
+    for name, path in modules.items():
+        graph[name] = {m for _, m in imported_modules(path, root) if m in modules and m != name}
+    return graph
+
+
+def layer_violations(root: Path) -> list[str]:
+    """``module imports target (layer -> layer)`` for every import the table of :data:`LAYER_IMPORTS` forbids."""
+    bad = []
+    for name, targets in import_graph(root).items():
+        for target in sorted(targets):
+            src, dst = layer_of(name), layer_of(target)
+            if src != dst and dst not in LAYER_IMPORTS[src] and not (src == "api" and dst == "api"):
+                bad.append(f"{name} imports {target} ({src} -> {dst})")
+    return bad
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every cycle of the graph, each once, as its modules in order (a cycle of two: modules importing each other)."""
+    cycles, seen = [], set()
+
+    def visit(node: str, path: list[str]) -> None:
+        for nxt in sorted(graph.get(node, ())):
+            if nxt == path[0]:
+                key = frozenset(path)
+                if key not in seen:
+                    seen.add(key)
+                    cycles.append([*path, nxt])
+            elif nxt not in path and nxt > path[0]:  # each cycle found from its smallest module only
+                visit(nxt, [*path, nxt])
+
+    for start in sorted(graph):
+        visit(start, [start])
+    return cycles
+
+
+def test_the_layer_checks_catch_what_they_are_for(tmp_path):
+    """A throw-away package: a kernel module importing the harness, and two modules importing each other."""
+    root = tmp_path / "ocp_toolbox"
+    for folder in ("model", "harness", "contract"):
+        (root / folder).mkdir(parents=True)
+        (root / folder / "__init__.py").write_text("")
+    (root / "__init__.py").write_text("")
+    (root / "errors.py").write_text("")
+    (root / "model" / "problem.py").write_text("from ..errors import X\nfrom ..harness.simulation import simulate\n")
+    (root / "harness" / "simulation.py").write_text("from ..model.problem import OCP\nfrom ..contract import solver\n")
+    (root / "contract" / "solver.py").write_text("def f():\n    from ..harness import simulation\n")
+    assert layer_violations(root) == [
+        "ocp_toolbox.contract.solver imports ocp_toolbox.harness (contract -> harness)",
+        "ocp_toolbox.contract.solver imports ocp_toolbox.harness.simulation (contract -> harness)",
+        "ocp_toolbox.model.problem imports ocp_toolbox.harness.simulation (model -> harness)",
+    ]
+    cycles = {tuple(c) for c in import_cycles(import_graph(root))}
+    assert cycles == {
+        ("ocp_toolbox.contract.solver", "ocp_toolbox.harness.simulation", "ocp_toolbox.contract.solver"),
+        ("ocp_toolbox.harness.simulation", "ocp_toolbox.model.problem", "ocp_toolbox.harness.simulation"),
+    }
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_every_core_module_is_in_a_layer():
+    for name in package_modules(CORE):
+        assert layer_of(name) in LAYER_IMPORTS
+
+
+def test_the_core_imports_follow_the_layer_table():
+    assert layer_violations(CORE) == []
+
+
+@pytest.mark.parametrize("package", ["ocp_toolbox", "solvers", "problems"])
+def test_no_two_modules_import_each_other(package):
+    cycles = import_cycles(import_graph(CORE.parent / package))
+    assert not cycles, "import cycles (break each by moving what both need into a module of its own): " + "; ".join(
+        " -> ".join(c) for c in cycles
+    )

@@ -1,17 +1,244 @@
-"""Simple controllers that need no solver: the open-loop nominal and friends."""
+"""Feedback policies: the :class:`Controller` interface, and the one receding-horizon controller.
+
+A controller is called as ``u = ctrl(x, k)``: ``x`` one state ``(nx,)`` or a batch ``(B, nx)``,
+``k`` the global sample index; after each call :attr:`Controller.last_status` holds one
+:class:`~ocp_toolbox.contract.status.Status` per row. :meth:`Controller.reset` starts a new
+rollout. A learned policy offers the same call, so it drops in wherever a solver's controller
+does.
+
+:class:`RecedingHorizonController` is the controller of every backend that re-solves its problem
+at every call. The backend supplies only how to plan from a state and a warm start
+(:meth:`~ocp_toolbox.contract.solver.Solver.control_plan`); the controller keeps one warm start
+and one plan per row of a batch and applies the one fallback rule: when a plan is not usable, the
+last good plan's next control (clipped to the box) while that plan lasts, else the safe control,
+reported ``Status.SAFE_FALLBACK``; it never hands out a NaN.
+"""
 
 from __future__ import annotations
 
-from typing import Any
+import abc
+import logging
+from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
 from ..errors import InvalidInputError
 from ..model.problem import OCP
-from .solver import Controller
+from .options import SolverOptions
+from .solution import safe_control
 from .status import Status
 
-__all__ = ["ConstantController"]
+__all__ = ["Controller", "RowwiseController", "RecedingHorizonController", "ControlPlan", "ConstantController"]
+
+logger = logging.getLogger("ocp_toolbox")
+
+
+class ControlPlan(NamedTuple):
+    """One re-solve of a receding-horizon controller, from one state.
+
+    Attributes
+    ----------
+    u : ndarray, shape (H, nu), or None
+        The plan's controls from the current sample on; ``None`` when the solve gave no usable answer.
+    status : Status
+        The solve's status (a soft answer is ``SOFT_FALLBACK``, a failed one not a success).
+    stats : dict
+        The shared keys of :data:`~ocp_toolbox.contract.solution.STATS_KEYS` and the backend's own.
+    warm_start : object
+        What the next call from this row starts from (handed back as ``warm_start``).
+    """
+
+    u: np.ndarray | None
+    status: Status
+    stats: dict[str, Any]
+    warm_start: Any = None
+
+
+class Controller(abc.ABC):
+    """A feedback policy ``u = ctrl(x, k)``.
+
+    ``x`` is ``(nx,)`` or a batch ``(B, nx)``; ``k`` is the global sample index (phase
+    ``k // N``, sample ``k % N``). The answer has shape ``(nu,)`` or ``(B, nu)``. After a
+    call, :attr:`last_status` holds one :class:`Status` per row.
+    """
+
+    ocp: OCP
+    last_status: tuple[Status, ...] = ()
+    #: Where :meth:`log_fallback` writes (a child of the ``ocp_toolbox`` logger).
+    logger: ClassVar[logging.Logger] = logger
+
+    def reset(self) -> None:  # noqa: B027 - stateless controllers need nothing
+        """Forget any state kept between calls (warm starts, hidden states). Call before a rollout."""
+
+    @abc.abstractmethod
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        """Control for state(s) ``x`` at global sample ``k``."""
+
+    def _log(self) -> logging.Logger:
+        return type(self).logger
+
+    def log_fallback(self, taken: Status, cause: Any, k: int, detail: str = "") -> None:
+        """Log that a call answered with a fallback instead of a solved plan.
+
+        The first time per controller for each pair ``(taken, cause)`` the message goes out
+        at WARNING for a safe fallback (``Status.SAFE_FALLBACK``, or a safe control for an
+        invalid state) and at INFO for a soft-constraint fallback; later ones at DEBUG, so a
+        closed loop that keeps falling back does not flood the log.
+
+        Parameters
+        ----------
+        taken : Status
+            What the call reported (``SOFT_FALLBACK``, ``SAFE_FALLBACK``, ``INVALID_INPUT``, ...).
+        cause : Status or str
+            Why (the failed solve's status, for instance).
+        k : int
+            Global sample index of the call.
+        detail : str
+            What was applied instead, or other context.
+        """
+        seen: set[tuple[Any, Any]] = self.__dict__.setdefault("_fallbacks_logged", set())
+        key = (taken, cause)
+        if key in seen:
+            level = logging.DEBUG
+        else:
+            seen.add(key)
+            level = logging.INFO if taken is Status.SOFT_FALLBACK else logging.WARNING
+        log = self._log()
+        if not log.isEnabledFor(level):
+            return
+        who = getattr(getattr(self, "solver", None), "name", type(self).__name__)
+        more = "" if level == logging.DEBUG else " (later ones of this kind are logged at DEBUG)"
+        log.log(level, "%s controller: %s at sample %d (%s)%s%s", who, taken, int(k), cause, detail, more)
+
+
+class RowwiseController(Controller):
+    """A controller that answers each row of a batch on its own (one solve per state).
+
+    Subclasses implement :meth:`_row` (the control and status for one finite state, row
+    ``b`` of the batch, so per-row state survives between calls) and :meth:`_fallback`
+    (the control for a row whose state is not finite, reported ``Status.INVALID_INPUT``).
+    """
+
+    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
+        raise NotImplementedError
+
+    def _fallback(self, b: int, k: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def _invalid(self, b: int, k: int) -> np.ndarray:
+        self.log_fallback(Status.INVALID_INPUT, "the state is not finite", k, "; applying the fallback control")
+        return self._fallback(b, k)
+
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
+        xs = np.asarray(x, dtype=float)
+        k = int(k)
+        nx = self.ocp.nx
+        if xs.ndim == 1:
+            if xs.shape[0] != nx:
+                raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
+            if not np.isfinite(xs).all():
+                self.last_status = (Status.INVALID_INPUT,)
+                return self._invalid(0, k)
+            u, status = self._row(xs, k, 0)
+            self.last_status = (status,)
+            return u
+        if xs.ndim != 2 or xs.shape[1] != nx:
+            raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
+        out = np.empty((xs.shape[0], self.ocp.nu))
+        statuses = []
+        for b, row in enumerate(xs):
+            if not np.isfinite(row).all():
+                out[b], status = self._invalid(b, k), Status.INVALID_INPUT
+            else:
+                out[b], status = self._row(row, k, b)
+            statuses.append(status)
+        self.last_status = tuple(statuses)
+        return out
+
+
+class ReSolving(Protocol):
+    """What :class:`RecedingHorizonController` needs of a solver (every :class:`~ocp_toolbox.Solver` has it)."""
+
+    name: str
+    ocp: OCP
+    options: SolverOptions
+    logger: logging.Logger
+
+    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
+        """Plan from one finite state at global sample ``k``."""
+
+
+class RecedingHorizonController(RowwiseController):
+    """Receding-horizon feedback from any solver: re-solve from the measured state, apply the first control.
+
+    Each call asks the solver for a :class:`ControlPlan` (:meth:`Solver.control_plan`), with the
+    row's warm start from its previous call (none when the solver's option ``warm_start`` is off,
+    or when that call failed). A usable plan (a success status and a finite first control) is
+    applied and kept; otherwise the row gets the kept plan's next control, clipped to the
+    control box, while the kept plan lasts, else :func:`~ocp_toolbox.contract.solution.safe_control`,
+    reported ``Status.SAFE_FALLBACK`` and logged (see :meth:`Controller.log_fallback`) on the
+    solver's logger. A soft-constraint answer is applied, reported ``SOFT_FALLBACK`` and logged.
+
+    Attributes
+    ----------
+    last_plans : list of ControlPlan
+        The plans of the last call, one per finite row.
+    """
+
+    def __init__(self, solver: ReSolving) -> None:
+        self.solver = solver
+        self.ocp = solver.ocp
+        self.keep_warm_start = bool(solver.options.warm_start)
+        self._control_plan = solver.control_plan
+        self._safe = safe_control(solver.ocp)
+        self._lb, self._ub = solver.ocp.u_lb, solver.ocp.u_ub
+        self.reset()
+
+    def _log(self) -> logging.Logger:
+        return self.solver.logger
+
+    def reset(self) -> None:
+        """Drop warm starts and kept plans."""
+        self._warm: dict[int, Any] = {}
+        self._plans: dict[int, tuple[int, np.ndarray]] = {}
+        self.last_status = ()
+        self.last_plans: list[ControlPlan] = []
+
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        self.last_plans = []
+        return super().__call__(x, k)
+
+    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
+        plan = self._control_plan(x, k, self._warm.get(b) if self.keep_warm_start else None)
+        self.last_plans.append(plan)
+        u, status = plan.u, plan.status
+        if u is not None and status.success and u.shape[0] and np.isfinite(u[0]).all():
+            self._warm[b] = plan.warm_start
+            self._plans[b] = (k, u)
+            if status is Status.SOFT_FALLBACK:
+                violation = plan.stats.get("violation")
+                detail = "" if violation is None else f"; violation {violation:.3g}"
+                self.log_fallback(status, "the hard problem has no usable solution", k, detail)
+            return u[0].copy(), status
+        self._warm.pop(b, None)
+        kept = self._kept(b, k)
+        what = "the last good plan's next control" if kept is not None else "the safe control"
+        self.log_fallback(Status.SAFE_FALLBACK, status, k, f"; applying {what}")
+        return (self._safe.copy() if kept is None else kept), Status.SAFE_FALLBACK
+
+    def _kept(self, b: int, k: int) -> np.ndarray | None:
+        """The kept plan's control for sample ``k`` (clipped to the box), or ``None`` when it has none."""
+        kept = self._plans.get(b)
+        if kept is None:
+            return None
+        k_plan, u = kept
+        j = int(k) - k_plan
+        return np.clip(u[j], self._lb, self._ub) if 0 <= j < u.shape[0] else None
+
+    def _fallback(self, b: int, k: int) -> np.ndarray:
+        kept = self._kept(b, k)
+        return self._safe.copy() if kept is None else kept
 
 
 class ConstantController(Controller):

@@ -14,7 +14,13 @@ import inspect
 from collections.abc import Callable
 from typing import Any
 
-from ..errors import ProblemDefinitionError, SolverOptionError, UnknownProblemError, UnknownSolverError
+from ..errors import (
+    ProblemDefinitionError,
+    SolverOptionError,
+    UnknownProblemError,
+    UnknownSolverError,
+    UnsupportedProblemError,
+)
 from ..model.problem import OCP
 from . import plugins
 from .solver import Solver
@@ -22,6 +28,8 @@ from .solver import Solver
 __all__ = [
     "make_solver",
     "available_solvers",
+    "refused_solvers",
+    "declared_solvers",
     "register_solver",
     "solver_class",
     "make_problem",
@@ -55,11 +63,32 @@ def _targets() -> dict[str, str | type[Solver]]:
     return targets
 
 
-def _load(name: str, target: str | type[Solver]) -> type[Solver] | None:
+def _load(target: str | type[Solver]) -> type[Solver] | None:
     """The class behind ``target``; ``None`` when its module is not installed (an uninstalled plug-in)."""
     if not isinstance(target, str):
         return target
     return plugins.load_reference(target, missing_ok=True)
+
+
+def declared_solvers() -> dict[str, type[Solver] | Exception]:
+    """Every backend declared here (entry points and in-process registrations), by name, sorted.
+
+    Returns
+    -------
+    dict
+        Name -> its :class:`Solver` subclass, or the exception its plug-in raised on loading (a
+        broken plug-in is reported, not fatal). Plug-ins whose module is not installed are left out.
+    """
+    found: dict[str, type[Solver] | Exception] = {}
+    for name, target in sorted(_targets().items()):
+        try:
+            cls = _load(target)
+        except Exception as exc:  # a broken plug-in must not hide the others
+            found[name] = exc
+            continue
+        if cls is not None:
+            found[name] = cls
+    return found
 
 
 def solver_class(name: str) -> type[Solver]:
@@ -72,7 +101,7 @@ def solver_class(name: str) -> type[Solver]:
         lists the names there are and suggests the closest.
     """
     targets = _targets()
-    cls = _load(name, targets[name]) if name in targets else None
+    cls = _load(targets[name]) if name in targets else None
     if cls is None:
         names = available_solvers()
         close = difflib.get_close_matches(str(name), names, n=1)
@@ -87,17 +116,40 @@ def solver_class(name: str) -> type[Solver]:
     return cls
 
 
-def available_solvers() -> list[str]:
-    """Names of the backends that can be used here (their optional dependencies installed), sorted."""
-    names = []
-    for name, target in _targets().items():
-        try:
-            cls = _load(name, target)
-        except Exception:  # a broken plug-in must not hide the others
-            continue
-        if cls is not None and cls.is_available():
-            names.append(name)
-    return sorted(names)
+def _installed() -> dict[str, type[Solver]]:
+    return {n: c for n, c in declared_solvers().items() if isinstance(c, type) and c.is_available()}
+
+
+def available_solvers(ocp: OCP | None = None) -> list[str]:
+    """Names of the backends that can be used here (their optional dependencies installed), sorted.
+
+    Parameters
+    ----------
+    ocp : OCP, optional
+        Only the backends that take this problem, by their declared capabilities (no solver is
+        built); :func:`refused_solvers` says why the others do not.
+
+    Returns
+    -------
+    list of str
+    """
+    installed = _installed()
+    if ocp is None:
+        return sorted(installed)
+    return sorted(n for n, cls in installed.items() if cls.capabilities.refusal(n, ocp.features) is None)
+
+
+def refused_solvers(ocp: OCP) -> dict[str, str]:
+    """The installed backends that do not take ``ocp``, each with the reason (from its declared capabilities).
+
+    Together with :func:`available_solvers` ``(ocp)`` it covers every installed backend.
+    """
+    refused = {}
+    for name, cls in sorted(_installed().items()):
+        reason = cls.capabilities.refusal(name, ocp.features)
+        if reason is not None:
+            refused[name] = reason
+    return refused
 
 
 def make_solver(name: str, ocp: OCP, **options: Any) -> Solver:
@@ -115,8 +167,29 @@ def make_solver(name: str, ocp: OCP, **options: Any) -> Solver:
     Returns
     -------
     Solver
+
+    Raises
+    ------
+    UnknownSolverError
+        For an unknown name or a backend whose optional dependency is missing.
+    UnsupportedProblemError
+        If the backend's capabilities refuse the problem: the message says why and lists the
+        backends that take it.
+    SolverOptionError
+        For an unknown option or a bad value.
     """
     cls = solver_class(name)
+    if isinstance(ocp, OCP):
+        reason = cls.capabilities.refusal(name, ocp.features)
+        if reason is not None:
+            takers = available_solvers(ocp)
+            where = f"backends that take {ocp.name!r}: {', '.join(takers)}" if takers else "no backend here takes it"
+            missing = cls.capabilities.missing(ocp.features)
+            raise UnsupportedProblemError(
+                f"{reason} {where[0].upper()}{where[1:]}.",
+                feature=missing[0],
+                detail=ocp.features.details.get(missing[0]),
+            )
     try:
         return cls(ocp, **options)
     except TypeError as exc:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..contract.status import Status
+from ..model.pricing import cost_terms, map_rows
 from ..model.problem import OCP
 from .simulation import Trajectory
 
@@ -35,19 +36,6 @@ __all__ = ["evaluate", "rollout_costs", "VIOLATION_TOLERANCE"]
 VIOLATION_TOLERANCE = 1e-4
 """A bound is *counted* as violated when exceeded by more than this (QP and NLP solvers meet their
 constraints to ~1e-5); the ``max_*`` figures are exact. A rollout with a larger violation does not succeed."""
-
-
-def _map(ocp: OCP, name: str, *args: np.ndarray) -> np.ndarray:
-    """Evaluate one of the OCP's functions on ``(n, ...)`` stacks of arguments (torch bridge, float64)."""
-    import torch
-
-    if args[0].shape[0] == 0:  # nothing to evaluate (e.g. no rollout reached a phase end)
-        return np.zeros((0, getattr(ocp, name).numel_out(0)))
-    with torch.no_grad():
-        # np.require copies read-only inputs (e.g. the OCP's frozen tables): torch.from_numpy needs writable memory.
-        tensors = (torch.from_numpy(np.require(a, dtype=float, requirements=("C", "W"))) for a in args)
-        out = ocp.torch_function(name)(*tensors)
-    return out.numpy().reshape(args[0].shape[0], -1)
 
 
 def _state_rows(ocp: OCP, samples: np.ndarray) -> np.ndarray:
@@ -79,27 +67,16 @@ def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> t
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
     table = ocp.check_parameter_values(parameter_values)
     layout = ocp.horizon_layout(0, K)
-    params = table[layout.stage_row]
     ok = traj.success
-    rows = np.flatnonzero(ok)
     stage = np.full((B, K), np.nan)
-    terminal = np.zeros((B, P))
-    terminal[~ok] = np.nan
+    terminal = np.full((B, K + 1), np.nan)
     if ok.any():
-        xs = traj.x[ok, :K].reshape(-1, ocp.nx)
-        us = traj.u[ok].reshape(-1, ocp.nu)
-        ps = np.tile(params, (rows.size, 1))
-        stage[ok] = _map(ocp, "stage_cost", xs, us, ps).reshape(-1, K)
-        charged = np.flatnonzero(layout.terminal_row >= 0)
-        if charged.size:  # at phase ends, on the state reached before the reset
-            phases = charged // N
-            ends = traj.phase_end[ok][:, phases].reshape(-1, ocp.nx)
-            pN = np.tile(table[layout.terminal_row[charged]], (rows.size, 1))
-            terminal[np.ix_(rows, phases)] = _map(ocp, "terminal_cost", ends, pN).reshape(-1, phases.size)
-        if layout.final_row >= 0:  # at the rollout's end (time-invariant problems)
-            pf = np.tile(table[layout.final_row], (rows.size, 1))
-            terminal[rows, P - 1] += _map(ocp, "terminal_cost", traj.x[ok, K], pf).reshape(-1)
-    per_phase = stage.reshape(B, P, N).sum(axis=2) + terminal
+        # The terminal costs inside the rollout fall at its phase ends, on the (noisy) states reached there.
+        ends = traj.phase_end[ok] if (layout.terminal_row >= 0).any() else None
+        stage[ok], terminal[ok] = cost_terms(ocp, layout, traj.x[ok], traj.u[ok], table, ends)
+    # Phase by phase; a terminal cost on the rollout's final state (time-invariant problems) counts in the last.
+    per_phase = stage.reshape(B, P, N).sum(axis=2) + terminal[:, :K].reshape(B, P, N).sum(axis=2)
+    per_phase[:, -1] += terminal[:, K]
     return per_phase.sum(axis=1), per_phase
 
 
@@ -161,12 +138,12 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         xs = traj.x[:, 1:].reshape(-1, ocp.nx)
         finite = np.isfinite(xs).all(axis=1)
         h = np.full((xs.shape[0], ocp.nh), np.nan)
-        h[finite] = _map(ocp, "path_constraints", xs[finite], np.tile(params, (B, 1))[finite])
+        h[finite] = map_rows(ocp.path_constraints, xs[finite], np.tile(params, (B, 1))[finite])
         h_viol_samples = np.nan_to_num(_violation(h, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, K))
         ends = traj.phase_end.reshape(-1, ocp.nx)
         finite = np.isfinite(ends).all(axis=1)
         he = np.full((ends.shape[0], ocp.nh), np.nan)
-        he[finite] = _map(ocp, "path_constraints", ends[finite], np.tile(table[ocp.end_row], (int(finite.sum()), 1)))
+        he[finite] = map_rows(ocp.path_constraints, ends[finite], np.tile(table[ocp.end_row], (int(finite.sum()), 1)))
         h_viol_ends = np.nan_to_num(_violation(he, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, P))
     # Success, part by part (see the module docstring); constraints are judged on the samples simulated.
     diverged = traj.diverged if traj.diverged is not None else np.zeros(B, dtype=bool)

@@ -25,7 +25,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
-from ..contract.solver import Solution
+from ..contract.solution import Solution
 from ..errors import InvalidInputError
 from ..model.problem import OCP
 from .simulation import Trajectory

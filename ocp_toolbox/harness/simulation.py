@@ -1,8 +1,8 @@
 """One closed-loop simulator for every backend.
 
-:func:`simulate` drives any :class:`~ocp_toolbox.contract.solver.Controller` through phases of an
-OCP: the OCP's own discrete model plus Euler-Maruyama noise from its diffusion, the reset
-map at each phase end, one start state or a batch. The noise of rollout ``b`` comes from
+:func:`simulate` drives any :class:`~ocp_toolbox.contract.controllers.Controller` through
+phases of an OCP: the OCP's own discrete model plus Euler-Maruyama noise from its diffusion, the
+reset map at each phase end, one start state or a batch. The noise of rollout ``b`` comes from
 ``(seed, b)`` alone, so two controllers simulated with the same seed face the same draws,
 and the first rollouts of a large batch are those of a small one.
 
@@ -21,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from ..contract.solver import Controller
+from ..contract.controllers import Controller
 from ..contract.status import Status
 from ..errors import InvalidInputError
+from ..model.pricing import map_rows
 from ..model.problem import OCP
 from ..progress import ProgressOption, progress_bar
 
@@ -132,10 +133,9 @@ def _model(ocp: OCP) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], Ca
             return x @ At + u @ Bt + c
 
     else:
-        stepper = ocp.step
 
         def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-            return np.array(stepper.map(x.shape[0])(x.T, u.T)).T
+            return map_rows(ocp.step, x, u)
 
     if ocp.has_affine_reset:
         r = ocp.affine_reset()
@@ -145,10 +145,9 @@ def _model(ocp: OCP) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], Ca
             return x @ St + s
 
     else:
-        resetter = ocp.reset
 
         def reset(x: np.ndarray) -> np.ndarray:
-            return np.array(resetter.map(x.shape[0])(x.T)).T
+            return map_rows(ocp.reset, x)
 
     return step, reset
 

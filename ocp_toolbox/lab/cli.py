@@ -14,24 +14,26 @@ __all__ = ["main", "build_parser"]
 
 
 def _cmd_solvers(args: argparse.Namespace) -> int:
-    from ..contract.registry import _load, _targets, available_solvers
+    from ..contract.registry import declared_solvers, make_problem
 
-    available = set(available_solvers())
+    ocp = make_problem(args.problem) if args.problem else None
     rows = []
-    targets = _targets()  # reads the entry points once
-    for name in sorted(targets):
-        try:
-            cls = _load(name, targets[name])
-        except Exception as exc:  # a broken plug-in is shown, not fatal
-            rows.append((name, "broken", str(exc)))
-            continue
-        if cls is None:
-            continue
-        state = "available" if name in available else f"needs {', '.join(cls.requires)}"
-        rows.append((name, state, cls.description))
+    for name, cls in declared_solvers().items():
+        if isinstance(cls, Exception):  # a broken plug-in is shown, not fatal
+            rows.append((name, "broken", f"{type(cls).__name__}: {cls}"))
+        elif not cls.is_available():
+            rows.append((name, f"needs {', '.join(cls.requires)}", cls.description))
+        elif ocp is None:
+            rows.append((name, "available", cls.description))
+        else:
+            reason = cls.capabilities.refusal(name, ocp.features)
+            rows.append((name, "takes it" if reason is None else "refuses", reason or cls.description))
+    if ocp is not None:
+        print(f"{ocp.describe()}\n")
     width = max(len(r[0]) for r in rows)
-    for name, state, text in rows:
-        print(f"{name:<{width}}  {state:<10}  {text}")
+    state = max(len(r[1]) for r in rows)
+    for name, status, text in rows:
+        print(f"{name:<{width}}  {status:<{state}}  {text}")
     return 0
 
 
@@ -124,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solvers", help="list the solver backends and whether they can be used here")
+    p.add_argument(
+        "--problem",
+        default=None,
+        metavar="NAME",
+        help="a registered problem (see 'ocp-toolbox problems'): say which backends take it and, for the others, why",
+    )
     p.set_defaults(func=_cmd_solvers)
     p = sub.add_parser("problems", help="list the registered problems (names for make_problem and configs)")
     p.set_defaults(func=_cmd_problems)

@@ -3,7 +3,7 @@
 Shared by the ``lqr`` backend (the analytic reference) and by backends that start from
 the linear-quadratic solution (``fbsde`` initialises its affine head with these gains).
 It tracks the time-varying reference through the affine terms of the cost, crosses phase
-resets inside the horizon (the horizon rule of :class:`~ocp_toolbox.model.problem.HorizonLayout`,
+resets inside the horizon (the horizon rule of :class:`~ocp_toolbox.model.layout.HorizonLayout`,
 read backwards: terminal cost at each phase end, then the affine reset), and ignores every
 inequality. For problems that are affine with quadratic costs (the LIPM) it
 is the exact unconstrained optimum; for nonlinear problems it is LQR around an operating point.
@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from ..errors import UnsupportedProblemError
-from ..model.problem import OCP, AffineModel
+from ..model.problem import OCP
+from ..model.structure import AffineModel
 from .tables import expansion_data
 
-__all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED", "riccati_step"]
+__all__ = ["QuadraticForm", "LQApproximation", "RiccatiDivergenceError", "DIVERGED", "diverged", "riccati_step"]
 
 #: Magnitude beyond which a number of the recursion (or of a state simulated under its policy) is taken
 #: as diverged. Far above any meaningful gain, cost or state, and far enough below the float range that
@@ -40,7 +41,7 @@ class RiccatiDivergenceError(UnsupportedProblemError):
         self.step = step
 
 
-def _diverged(*arrays: Any) -> bool:
+def diverged(*arrays: Any) -> bool:
     """Whether any entry is non-finite or beyond :data:`DIVERGED` in magnitude."""
     return any(not np.all(np.abs(np.asarray(a, dtype=float)) <= DIVERGED) for a in arrays)
 
@@ -197,7 +198,7 @@ class LQApproximation:
                 W = self.terminal[int(layout.terminal_row[j])] + W
             stage = (Hxx, Hux, Huu, self._h[i, :nx], self._h[i, nx:], self._c[i])
             K[j], kff[j], V = riccati_step(W, A, B, c, stage, self.who)
-            if _diverged(K[j], kff[j], V.P, V.q, V.r):
+            if diverged(K[j], kff[j], V.P, V.q, V.r):
                 raise RiccatiDivergenceError(
                     f"{self.who}: the Riccati recursion diverged {H - j} steps before the end of the "
                     f"{H}-step horizon from phase sample {key[0]} (gains or cost-to-go beyond {DIVERGED:g}); "

@@ -15,8 +15,9 @@ matrix forms of the costs). They all read them here:
   problem around an operating point (exact for linear-quadratic problems).
 
 The structural part (matrices, CasADi functions of the parameters) does not depend on the
-parameter table and is cached on the OCP; the per-row tables are evaluated for the OCP's
-own table once (cached too) and for any other table on demand
+parameter table and is kept in the OCP's own cache (:meth:`~ocp_toolbox.model.problem.OCP.cached`);
+the per-row tables are evaluated for the OCP's own table once (kept too) and for any other
+table on demand
 (:meth:`QuadraticCostData.with_parameter_values`), which is how a solver follows
 :meth:`ocp_toolbox.Solver.set_parameter_values` without rebuilding anything else.
 """
@@ -30,8 +31,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..errors import UnsupportedProblemError
-from ..model.problem import OCP, AffineModel, QuadraticCost
+from ..model.problem import OCP
+from ..model.structure import AffineModel, QuadraticCost, refusal
 
 __all__ = [
     "QuadraticCostData",
@@ -148,19 +149,6 @@ class LinearQuadraticData(QuadraticCostData):
         }
 
 
-def _cache(ocp: OCP) -> dict[Any, Any]:
-    return ocp.__dict__.setdefault("_lq_cache", {})
-
-
-def _quadratic_costs(ocp: OCP, who: str, psd: bool) -> tuple[QuadraticCost, QuadraticCost]:
-    """The OCP's quadratic costs (structure only), cached: a convex pair also serves ``psd=False``."""
-    cache = _cache(ocp)
-    for key in (("costs", True), ("costs", psd)):
-        if key in cache:
-            return cache[key]
-    costs = (ocp.quadratic_running_cost(who, psd=psd), ocp.quadratic_terminal_cost(who, psd=psd))
-    cache["costs", psd] = costs
-    return costs
 
 
 def quadratic_cost_data(
@@ -183,20 +171,20 @@ def quadratic_cost_data(
     UnsupportedProblemError
         If a cost is not quadratic with a constant Hessian (or, with ``psd``, not convex).
     """
-    cache = _cache(ocp)
-    key = ("cost_data", psd)
-    data = cache.get(key)
-    if data is None:
-        running, terminal = _quadratic_costs(ocp, who, psd)
+
+    def build() -> QuadraticCostData:
+        running = ocp.quadratic_running_cost(who, psd=psd)
+        terminal = ocp.quadratic_terminal_cost(who, psd=psd)
         table = ocp.parameter_values
-        data = QuadraticCostData(
+        return QuadraticCostData(
             dt=ocp.dt,
             running=running,
             terminal=terminal,
             parameter_values=table,
             **QuadraticCostData._cost_rows(running, terminal, table),
         )
-        cache[key] = data
+
+    data = ocp.cached(("lq", "cost_data", psd), build)
     return data.with_parameter_values(ocp.check_parameter_values(parameter_values))
 
 
@@ -212,24 +200,20 @@ def linear_quadratic_data(ocp: OCP, who: str = "this backend", parameter_values:
         If the dynamics or reset are not affine, a cost is not a convex quadratic, or a path
         constraint is nonlinear in the state.
     """
-    cache = _cache(ocp)
-    data = cache.get("lq_data")
-    if data is None:
+
+    def build() -> LinearQuadraticData:
         dynamics = ocp.affine_dynamics(who)
         reset = ocp.affine_reset(who)
         costs = quadratic_cost_data(ocp, who)
         jac = ca.jacobian(ocp.path_expr, ocp.x)
         if ocp.nh and ca.depends_on(jac, ocp.x):
-            raise UnsupportedProblemError(
-                f"{who} needs path constraints that are affine in the state (they become rows of the QP), but "
-                f"h(x, p) of {ocp.name!r} is nonlinear in x; use 'ipopt-ms' for nonlinear constraints."
-            )
+            raise refusal(who, "affine_path_constraints", f"h(x, p) of {ocp.name!r} is nonlinear in x")
         zero = ca.DM.zeros(ocp.nx)
         path = ca.Function(
             "h_affine", [ocp.p], [ca.substitute(jac, ocp.x, zero), ca.substitute(ocp.path_expr, ocp.x, zero)]
         )
         fields = {f.name: getattr(costs, f.name) for f in dataclasses.fields(QuadraticCostData)}
-        data = LinearQuadraticData(
+        return LinearQuadraticData(
             **fields,
             dynamics=dynamics,
             reset=reset,
@@ -238,7 +222,8 @@ def linear_quadratic_data(ocp: OCP, who: str = "this backend", parameter_values:
             path_offset_varies=bool(ocp.nh and ocp.np and ca.depends_on(ocp.path_expr, ocp.p)),
             **LinearQuadraticData._path_rows(path, ocp.parameter_values),
         )
-        cache["lq_data"] = data
+
+    data = ocp.cached(("lq", "lq_data"), build)
     return data.with_parameter_values(ocp.check_parameter_values(parameter_values))
 
 
@@ -276,20 +261,19 @@ def expansion_data(ocp: OCP, x_op: Any = None, u_op: Any = None, parameter_value
     u_op = np.zeros(ocp.nu) if u_op is None else np.asarray(u_op, dtype=float)
     table = ocp.check_parameter_values(parameter_values)
     own = table is ocp.parameter_values
-    key = ("expansion", x_op.tobytes(), u_op.tobytes())
-    cache = _cache(ocp)
-    if own and key in cache:
-        return cache[key]
-    running, terminal = ocp.quadratic_expansion(x_op, u_op, None if own else table)
-    data = ExpansionData(
-        dt=ocp.dt,
-        running=running,
-        terminal=terminal,
-        parameter_values=table,
-        **QuadraticCostData._cost_rows(running, terminal, table),
-        dynamics=ocp.linearize(x_op, u_op),
-        reset=ocp.linearize_reset(x_op),
-    )
-    if own:
-        cache[key] = data
-    return data
+
+    def build() -> ExpansionData:
+        running, terminal = ocp.quadratic_expansion(x_op, u_op, None if own else table)
+        return ExpansionData(
+            dt=ocp.dt,
+            running=running,
+            terminal=terminal,
+            parameter_values=table,
+            **QuadraticCostData._cost_rows(running, terminal, table),
+            dynamics=ocp.linearize(x_op, u_op),
+            reset=ocp.linearize_reset(x_op),
+        )
+
+    if not own:  # a Hessian may depend on the table: another table is expanded afresh, not kept
+        return build()
+    return ocp.cached(("lq", "expansion", x_op.tobytes(), u_op.tobytes()), build)

@@ -31,8 +31,7 @@ import numpy as np
 
 from ..errors import ProblemDefinitionError, UnsupportedProblemError
 from ..model.problem import OCP
-from .riccati import DIVERGED, QuadraticForm, RiccatiDivergenceError, _diverged, riccati_step
-from .tables import _cache
+from .riccati import DIVERGED, QuadraticForm, RiccatiDivergenceError, diverged, riccati_step
 
 __all__ = ["TrajectoryLQR", "trajectory_lqr"]
 
@@ -64,21 +63,20 @@ class TrajectoryLQR:
 
 
 def _expansion_functions(ocp: OCP) -> tuple[ca.Function, ca.Function]:
-    """Per-step Jacobians and cost expansions as CasADi functions (cached on the OCP)."""
-    cache = _cache(ocp)
-    if "tvlqr_functions" in cache:
-        return cache["tvlqr_functions"]
-    x, u, p = ocp.x, ocp.u, ocp.p
-    z = ca.vertcat(x, u)
-    f = ocp.step(x, u)
-    l_rate = ocp.running_cost(x, u, p)
-    Hl, gl = ca.hessian(l_rate, z)
-    step = ca.Function("tvlqr_step", [x, u, p], [f, ca.jacobian(f, x), ca.jacobian(f, u), l_rate, gl, Hl])
-    g = ocp.terminal_cost(x, p)
-    Hg, gg = ca.hessian(g, x)
-    terminal = ca.Function("tvlqr_terminal", [x, p], [g, gg, Hg])
-    cache["tvlqr_functions"] = (step, terminal)
-    return step, terminal
+    """Per-step Jacobians and cost expansions as CasADi functions (kept in the OCP's cache)."""
+
+    def build() -> tuple[ca.Function, ca.Function]:
+        x, u, p = ocp.x, ocp.u, ocp.p
+        z = ca.vertcat(x, u)
+        f = ocp.step(x, u)
+        l_rate = ocp.running_cost(x, u, p)
+        Hl, gl = ca.hessian(l_rate, z)
+        step = ca.Function("tvlqr_step", [x, u, p], [f, ca.jacobian(f, x), ca.jacobian(f, u), l_rate, gl, Hl])
+        g = ocp.terminal_cost(x, p)
+        Hg, gg = ca.hessian(g, x)
+        return step, ca.Function("tvlqr_terminal", [x, p], [g, gg, Hg])
+
+    return ocp.cached(("lq", "tvlqr_functions"), build)
 
 
 def _psd(M: np.ndarray) -> np.ndarray:
@@ -160,7 +158,7 @@ def trajectory_lqr(ocp: OCP, X: Any, U: Any, feedforward: str = "newton", who: s
         defect = F[j] - X[j + 1]  # zero where X is a rollout of U; a shooting plan's residual otherwise
         stage = (Hxx, H[nx:, :nx], H[nx:, nx:], h[:nx], h[nx:], 0.0)
         K[j], kdev[j], V = riccati_step(V, FX[j], FU[j], defect, stage, who)
-        if _diverged(K[j], kdev[j], V.P):
+        if diverged(K[j], kdev[j], V.P):
             raise RiccatiDivergenceError(
                 f"{who}: the recursion about the trajectory diverged {N - j} steps before the phase end (beyond "
                 f"{DIVERGED:g}); the linearization has an unstable mode the controls cannot reach.",

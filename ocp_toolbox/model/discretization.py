@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import ProblemDefinitionError
-from .structure import affine_parts, is_affine
+from .symbols import affine_parts, is_affine
 
 __all__ = ["DISCRETIZATIONS", "discrete_step", "expm"]
 

@@ -26,7 +26,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["SIGNIFICANT_DIGITS", "RELATIVE_FLOOR", "canonical_numbers", "probe_points", "StableDigest"]
+__all__ = [
+    "SIGNIFICANT_DIGITS",
+    "RELATIVE_FLOOR",
+    "canonical_numbers",
+    "probe_points",
+    "StableDigest",
+    "problem_fingerprint",
+]
 
 #: Digits kept of every number: 8 significant digits resolve a relative change of 1e-7.
 SIGNIFICANT_DIGITS = 8
@@ -121,3 +128,33 @@ class StableDigest:
     def hexdigest(self, length: int = 16) -> str:
         """The first ``length`` hex digits."""
         return self._hash.hexdigest()[:length]
+
+
+def problem_fingerprint(ocp: Any) -> str:
+    """The digest behind :meth:`ocp_toolbox.model.problem.OCP.fingerprint`: every number and expression of ``ocp``.
+
+    Sizes, time structure, discretisation, ``dt``, the parameter table, bounds and diffusion (as
+    numbers), then the step, costs, path constraints and reset (as probed expressions).
+    """
+    d = StableDigest("ocp-fingerprint-v2")
+    d.text("sizes", f"{ocp.nx},{ocp.nu},{ocp.np},{ocp.nh},{ocp.nw},{ocp.N}")
+    if ocp.time_invariant:  # only here, so that the identity of every phased problem is unchanged
+        d.text("time structure", "time-invariant")
+    d.text("discretization", ocp.discretization)
+    d.numbers("dt", ocp.dt)
+    for label, arr in (
+        ("parameter_values", ocp.parameter_values),
+        ("u_lb", ocp.u_lb),
+        ("u_ub", ocp.u_ub),
+        ("h_lb", ocp.h_lb),
+        ("h_ub", ocp.h_ub),
+        ("diffusion", ocp.diffusion),
+    ):
+        d.numbers(label, arr)
+    x, u, p = ocp.x, ocp.u, ocp.p
+    d.expression("step", ocp.step(x, u), (x, u))
+    d.expression("running_cost", ocp.running_cost_expr, (x, u, p))
+    d.expression("terminal_cost", ocp.terminal_cost_expr, (x, p))
+    d.expression("path_constraints", ocp.path_expr, (x, p))
+    d.expression("reset", ocp.reset_expr, (x,))
+    return d.hexdigest()

@@ -92,6 +92,27 @@ class HorizonLayout:
             self.final_row >= 0,
         )
 
+    def total(self, stage: Any, terminal: Any) -> float:
+        """One horizon's cost from its terms, added in the rule's order (what :meth:`walk` adds up).
+
+        Parameters
+        ----------
+        stage : sequence of float, length H
+            The stage cost of each step.
+        terminal : sequence of float, length H + 1
+            The terminal cost charged after each step (read where ``terminal_row >= 0``) and, last,
+            on the final state (read where ``final_row >= 0``); see
+            :func:`ocp_toolbox.model.pricing.cost_terms`.
+        """
+        cost = 0.0
+        for j in range(self.horizon):
+            cost += float(stage[j])
+            if self.terminal_row[j] >= 0:
+                cost += float(terminal[j])
+        if self.final_row >= 0:
+            cost += float(terminal[self.horizon])
+        return cost
+
     def walk(
         self,
         x0: Any,

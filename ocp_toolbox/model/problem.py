@@ -1,10 +1,11 @@
-"""The problem-definition layer: one optimal-control problem, written once in CasADi symbols.
+"""The problem definition: one optimal-control problem, written once in CasADi symbols.
 
 An :class:`OCP` holds the continuous-time model and the costs as CasADi expressions,
-compiles them to CasADi ``Function`` objects (the discrete step, the costs, the path
-constraints, the reset map between phases) and answers the structural questions the
-backends ask (affine dynamics, control-affine form, quadratic costs). Backends consume
-an OCP only through this interface, so one definition serves all of them.
+validates them, compiles them to CasADi ``Function`` objects (the discrete step, the costs,
+the path constraints, the reset map between phases), simulates and prices plans by the
+horizon rule, and answers the structural questions the backends ask (inherited from
+:class:`~ocp_toolbox.model.structure.StructureQueries`). Backends consume an OCP only through
+this interface, so one definition serves all of them.
 
 Time comes in one of two structures:
 
@@ -20,88 +21,38 @@ Time comes in one of two structures:
   counts in ``n_phases``).
 
 How a horizon is priced and simulated under either structure is stated once, in
-:class:`HorizonLayout` (from :meth:`OCP.horizon_layout`); every backend reads it there.
-
-This module holds the definition and its validation; the other jobs sit beside it, each in
-its own module, and :class:`OCP` offers them as methods of the same names:
-
-- :mod:`ocp_toolbox.model.layout`: the horizon rule (:class:`HorizonLayout`, its ``walk``);
-- :mod:`ocp_toolbox.model.structure`: the structural questions (affine dynamics and reset,
-  control-affine form, the ``u^T R u`` control cost, quadratic costs, linearisation and
-  second-order expansion; :class:`AffineModel`, :class:`QuadraticCost`);
-- :mod:`ocp_toolbox.model.discretization`: the continuous dynamics' discrete step (Euler, RK4, exact).
-
-``from ocp_toolbox.model.problem import OCP, AffineModel, HorizonLayout, QuadraticCost`` keeps working.
+:class:`~ocp_toolbox.model.layout.HorizonLayout` (from :meth:`OCP.horizon_layout`); every
+backend reads it there.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from ..errors import InvalidInputError, ProblemDefinitionError
-from . import structure
 from .discretization import DISCRETIZATIONS, discrete_step
-from .identity import StableDigest
+from .identity import problem_fingerprint
 from .layout import HorizonLayout, horizon_layout
-from .structure import AffineModel, QuadraticCost
+from .pricing import cost_terms
+from .structure import StructureQueries
+from .validation import (
+    bounds_pair,
+    disjoint_symbols,
+    expression,
+    finite_array,
+    labels,
+    parameter_table,
+    symbol_vector,
+)
 
-__all__ = [
-    "OCP",
-    "AffineModel",
-    "QuadraticCost",
-    "HorizonLayout",
-    "DISCRETIZATIONS",
-]
-
-
-def _as_sx(value: Any, what: str) -> ca.SX:
-    if isinstance(value, ca.SX):
-        return value
-    if isinstance(value, ca.MX):
-        raise ProblemDefinitionError(
-            f"{what} is a CasADi MX expression; the toolbox works on SX. "
-            "Declare the symbols with casadi.SX.sym(...) instead of casadi.MX.sym(...)."
-        )
-    try:
-        return ca.SX(ca.DM(np.asarray(value, dtype=float)))
-    except Exception as exc:  # pragma: no cover - casadi's own message is appended
-        raise ProblemDefinitionError(f"{what} must be a CasADi SX expression or numbers: {exc}") from exc
+__all__ = ["OCP"]
 
 
-def _symbol_vector(value: Any, what: str) -> ca.SX:
-    if not isinstance(value, ca.SX):
-        raise ProblemDefinitionError(
-            f"{what} must be a column of CasADi symbols, e.g. casadi.SX.sym('x', 4); got {type(value).__name__}."
-        )
-    if value.size2() != 1:
-        raise ProblemDefinitionError(f"{what} must be a column vector (n x 1); got shape {value.shape}.")
-    if not value.is_valid_input():
-        raise ProblemDefinitionError(f"{what} must consist of plain symbols (casadi.SX.sym), not expressions of them.")
-    return value
-
-
-def _finite_array(value: Any, what: str, shape: tuple[int, ...] | None = None, allow_inf: bool = False) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ProblemDefinitionError(f"{what} must be numeric; got {value!r}.") from exc
-    if shape is not None:
-        if arr.ndim == 0 and len(shape) == 1:
-            arr = np.full(shape, float(arr))
-        if arr.shape != shape:
-            raise ProblemDefinitionError(f"{what} must have shape {shape}; got {arr.shape}.")
-    if np.isnan(arr).any():
-        raise ProblemDefinitionError(f"{what} contains NaN; give finite numbers.")
-    if not allow_inf and np.isinf(arr).any():
-        raise ProblemDefinitionError(f"{what} contains inf; give finite numbers.")
-    return arr
-
-
-class OCP:
+class OCP(StructureQueries):
     """An optimal-control problem in CasADi symbols, compiled for every backend.
 
     Parameters
@@ -184,19 +135,19 @@ class OCP:
         horizon: float | None = None,
     ) -> None:
         self.name = str(name)
-        self.x = _symbol_vector(states, "states")
-        self.u = _symbol_vector(controls, "controls")
+        self.x = symbol_vector(states, "states")
+        self.u = symbol_vector(controls, "controls")
         self.nx, self.nu = self.x.size1(), self.u.size1()
         if self.nx == 0:
             raise ProblemDefinitionError("states is empty; declare at least one state symbol.")
         if parameters is None:
             parameters = ca.SX.sym("p", 0)
-        self.p = _symbol_vector(parameters, "parameters")
+        self.p = symbol_vector(parameters, "parameters")
         self.np = self.p.size1()
-        self._check_disjoint()
+        disjoint_symbols({"states": self.x, "controls": self.u, "parameters": self.p})
 
         # Time grid.
-        self.dt = float(_finite_array(dt, "dt"))
+        self.dt = float(finite_array(dt, "dt"))
         if not self.dt > 0:
             raise ProblemDefinitionError(f"dt must be positive; got {dt}.")
         if phase_duration is None and horizon is None:
@@ -212,7 +163,7 @@ class OCP:
         #: No phases: no reset, the terminal cost only at a horizon's end, one parameter row.
         self.time_invariant = phase_duration is None
         what = "horizon" if self.time_invariant else "phase_duration"
-        duration = float(_finite_array(horizon if self.time_invariant else phase_duration, what))
+        duration = float(finite_array(horizon if self.time_invariant else phase_duration, what))
         samples = duration / self.dt
         self.N = int(round(samples))
         if self.N < 1 or abs(samples - self.N) > 1e-9 * max(1.0, samples):
@@ -231,25 +182,27 @@ class OCP:
         self.end_row = 0 if self.time_invariant else self.N
 
         # Expressions.
-        self.dynamics_expr = self._expression(dynamics, "dynamics", (self.nx, 1), allowed=(self.x, self.u))
-        self.running_cost_expr = self._expression(
-            running_cost, "running_cost", (1, 1), allowed=(self.x, self.u, self.p)
+        self.dynamics_expr = expression(dynamics, "dynamics", (self.nx, 1), {"states": self.x, "controls": self.u})
+        self.running_cost_expr = expression(
+            running_cost, "running_cost", (1, 1), {"states": self.x, "controls": self.u, "parameters": self.p}
         )
         terminal_cost = ca.SX(0) if terminal_cost is None else terminal_cost
-        self.terminal_cost_expr = self._expression(terminal_cost, "terminal_cost", (1, 1), allowed=(self.x, self.p))
-
-        # Parameters table (an unused table of a problem without parameters is ignored, as it always was).
-        self.parameter_values = self._parameter_table(
-            None if self.np == 0 else parameter_values, ProblemDefinitionError
+        self.terminal_cost_expr = expression(
+            terminal_cost, "terminal_cost", (1, 1), {"states": self.x, "parameters": self.p}
         )
 
+        # Parameters table (a problem without parameters ignores a table given to it).
+        self.parameter_values = self._table(None if self.np == 0 else parameter_values, ProblemDefinitionError)
+
         # Bounds.
-        self.u_lb, self.u_ub = self._bounds(control_bounds, self.nu, "control_bounds")
+        self.u_lb, self.u_ub = bounds_pair(control_bounds, self.nu, "control_bounds")
         if path_constraints is None:
             if path_bounds is not None:
                 raise ProblemDefinitionError("path_bounds given without path_constraints; give both or neither.")
             path_constraints = ca.SX(0, 1)
-        self.path_expr = self._expression(path_constraints, "path_constraints", None, allowed=(self.x, self.p))
+        self.path_expr = expression(
+            path_constraints, "path_constraints", None, {"states": self.x, "parameters": self.p}
+        )
         if self.path_expr.size2() != 1:
             raise ProblemDefinitionError(
                 f"path_constraints must be a column (nh x 1); got shape {self.path_expr.shape}."
@@ -259,12 +212,12 @@ class OCP:
             raise ProblemDefinitionError(
                 "path_constraints given without path_bounds; give (lb, ub), with -inf/inf for a free side."
             )
-        self.h_lb, self.h_ub = self._bounds(path_bounds, self.nh, "path_bounds")
+        self.h_lb, self.h_ub = bounds_pair(path_bounds, self.nh, "path_bounds")
 
         # Noise.
         if diffusion is None:
             diffusion = np.zeros((self.nx, 1))
-        sigma = _finite_array(diffusion, "diffusion")
+        sigma = finite_array(diffusion, "diffusion")
         if sigma.ndim == 1:
             sigma = np.diag(sigma) if sigma.shape[0] == self.nx else sigma
         if sigma.ndim != 2 or sigma.shape[0] != self.nx:
@@ -296,54 +249,25 @@ class OCP:
 
         # Initial-state distribution.
         self.initial_state = (
-            np.zeros(self.nx) if initial_state is None else _finite_array(initial_state, "initial_state", (self.nx,))
+            np.zeros(self.nx) if initial_state is None else finite_array(initial_state, "initial_state", (self.nx,))
         )
         self.initial_spread = (
-            np.zeros(self.nx) if initial_spread is None else _finite_array(initial_spread, "initial_spread", (self.nx,))
+            np.zeros(self.nx) if initial_spread is None else finite_array(initial_spread, "initial_spread", (self.nx,))
         )
         if (self.initial_spread < 0).any():
             raise ProblemDefinitionError("initial_spread holds half-widths and must be non-negative.")
 
-        self.state_names = self._labels(state_names, self.nx, "state_names", "x")
-        self.state_units = self._labels(state_units, self.nx, "state_units", "")
-        self.control_names = self._labels(control_names, self.nu, "control_names", "u")
-        self.control_units = self._labels(control_units, self.nu, "control_units", "")
+        self.state_names = labels(state_names, self.nx, "state_names", "x")
+        self.state_units = labels(state_units, self.nx, "state_units", "")
+        self.control_names = labels(control_names, self.nu, "control_names", "u")
+        self.control_units = labels(control_units, self.nu, "control_units", "")
         self._fingerprint: str | None = None
+        # What other layers derive from this definition (see cached()); the OCP is not changed after this point.
+        self._derived: dict[Any, Any] = {}
 
     # ------------------------------------------------------------------ validation helpers
-    def _table_shape_text(self) -> str:
-        if self.time_invariant:
-            return f"({self.np},) (one row: the problem is time-invariant) or (1, {self.np})"
-        return f"({self.N + 1}, {self.np}) (phase samples 0..N by parameters) or ({self.np},)"
-
-    def _parameter_table(self, value: Any, error: type[Exception]) -> np.ndarray:
-        """``value`` as the ``(n_rows, np)`` table, read-only; ``error`` says what is wrong and how to fix it."""
-        rows = self.n_rows
-        if self.np == 0:
-            table = np.zeros((rows, 0))
-            if value is not None and np.asarray(value, dtype=float).size:
-                raise error(f"{self.name!r} has no parameters, so its parameter table is empty; got {value!r}.")
-        else:
-            if value is None:
-                layout = "one row" if self.time_invariant else "one row per phase sample, row N for the phase end"
-                raise error(
-                    f"parameters has {self.np} symbols but parameter_values is missing; "
-                    f"give a ({rows}, {self.np}) table ({layout})."
-                )
-            try:
-                table = np.array(value, dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise error(f"parameter_values must be numeric; got {value!r}.") from exc
-            if table.ndim == 1 and table.shape == (self.np,):
-                table = np.tile(table, (rows, 1))
-            if table.shape != (rows, self.np):
-                raise error(f"parameter_values must have shape {self._table_shape_text()}; got {table.shape}.")
-            if np.isnan(table).any():
-                raise error("parameter_values contains NaN; give finite numbers.")
-            if np.isinf(table).any():
-                raise error("parameter_values contains inf; give finite numbers.")
-        table.setflags(write=False)
-        return table
+    def _table(self, value: Any, error: type[Exception]) -> np.ndarray:
+        return parameter_table(value, self.n_rows, self.np, self.time_invariant, self.name, error)
 
     def check_parameter_values(self, table: Any = None) -> np.ndarray:
         """Validate a parameter table for this problem; return it as a read-only ``(n_rows, np)`` array.
@@ -369,79 +293,12 @@ class OCP:
             and np.isfinite(table).all()
         ):
             return table
-        return self._parameter_table(table, InvalidInputError)
+        return self._table(table, InvalidInputError)
 
     def _time_structure(self) -> str:
         if self.time_invariant:
             return f"time-invariant, default horizon N={self.N} samples"
         return f"phase of N={self.N} samples"
-
-    def _check_disjoint(self) -> None:
-        names: dict[str, str] = {}
-        for what, vec in (("states", self.x), ("controls", self.u), ("parameters", self.p)):
-            for i in range(vec.size1()):
-                key = str(vec[i])
-                if key in names:
-                    raise ProblemDefinitionError(
-                        f"symbol {key!r} appears in {names[key]} and in {what}; each symbol must be declared once "
-                        "with a unique name."
-                    )
-                names[key] = what
-
-    def _expression(self, value: Any, what: str, shape: tuple[int, int] | None, allowed: tuple[ca.SX, ...]) -> ca.SX:
-        expr = _as_sx(value, what)
-        if shape is not None and expr.shape != shape:
-            if shape == (1, 1):
-                raise ProblemDefinitionError(f"{what} must be a scalar expression; got shape {expr.shape}.")
-            if expr.shape == (shape[1], shape[0]):
-                expr = expr.T
-            else:
-                raise ProblemDefinitionError(f"{what} must have shape {shape}; got {expr.shape}.")
-        probe = ca.Function("probe", list(allowed), [expr], {"allow_free": True})
-        if probe.has_free():
-            free = ", ".join(str(s) for s in probe.free_sx())
-            kinds = {id(self.x): "states", id(self.u): "controls", id(self.p): "parameters"}
-            allowed_names = " and ".join(kinds[id(a)] for a in allowed)
-            raise ProblemDefinitionError(
-                f"{what} uses symbol(s) [{free}] that are not among its allowed inputs ({allowed_names}); "
-                "declare them as states, controls or parameters, or replace them by numbers."
-            )
-        for k in range(probe.n_instructions()):
-            if probe.instruction_id(k) == ca.OP_CONST and not np.isfinite(probe.instruction_constant(k)):
-                raise ProblemDefinitionError(
-                    f"{what} contains a non-finite constant ({probe.instruction_constant(k)}); use finite numbers."
-                )
-        return expr
-
-    def _bounds(self, bounds: Any, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
-        if bounds is None:
-            return np.full(n, -np.inf), np.full(n, np.inf)
-        try:
-            lb, ub = bounds
-        except (TypeError, ValueError) as exc:
-            raise ProblemDefinitionError(f"{what} must be a pair (lb, ub); got {bounds!r}.") from exc
-        lb = _finite_array(lb, f"{what} lower bound", (n,), allow_inf=True)
-        ub = _finite_array(ub, f"{what} upper bound", (n,), allow_inf=True)
-        bad = np.flatnonzero(lb > ub)
-        if bad.size:
-            i = int(bad[0])
-            raise ProblemDefinitionError(
-                f"{what}: lower bound {lb[i]} exceeds upper bound {ub[i]} at index {i}; swap them or fix the values."
-            )
-        if (lb == np.inf).any() or (ub == -np.inf).any():
-            raise ProblemDefinitionError(f"{what}: a lower bound of +inf or an upper bound of -inf admits nothing.")
-        lb.setflags(write=False)
-        ub.setflags(write=False)
-        return lb, ub
-
-    @staticmethod
-    def _labels(labels: Sequence[str] | None, n: int, what: str, prefix: str) -> tuple[str, ...]:
-        if labels is None:
-            return tuple(f"{prefix}{i}" if prefix else "" for i in range(n))
-        labels = tuple(str(s) for s in labels)
-        if len(labels) != n:
-            raise ProblemDefinitionError(f"{what} must have {n} entries; got {len(labels)}.")
-        return labels
 
     def _discrete_step(self) -> ca.SX:
         return discrete_step(self.x, self.u, self.dynamics_expr, self.dt, self.discretization)
@@ -450,13 +307,13 @@ class OCP:
         if reset is None:
             return ca.SX(self.x)
         if isinstance(reset, tuple) and len(reset) == 2:
-            S = _finite_array(reset[0], "reset matrix S", None)
-            s = _finite_array(reset[1], "reset offset s", (self.nx,))
+            S = finite_array(reset[0], "reset matrix S", None)
+            s = finite_array(reset[1], "reset offset s", (self.nx,))
             if S.shape != (self.nx, self.nx):
                 raise ProblemDefinitionError(f"reset matrix S must be ({self.nx}, {self.nx}); got {S.shape}.")
             return ca.mtimes(ca.DM(S), self.x) + ca.DM(s)
         if isinstance(reset, ca.SX):
-            return self._expression(reset, "reset", (self.nx, 1), allowed=(self.x,))
+            return expression(reset, "reset", (self.nx, 1), {"states": self.x})
         raise ProblemDefinitionError(
             "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the states."
         )
@@ -474,90 +331,21 @@ class OCP:
 
         if name not in self._TORCH_FUNCTIONS:
             raise ProblemDefinitionError(f"no function {name!r}; use one of {', '.join(self._TORCH_FUNCTIONS)}.")
-        cache = self.__dict__.setdefault("_torch_cache", {})
-        if name not in cache:
-            cache[name] = to_torch(getattr(self, name))
-        return cache[name]
+        return self.cached(("torch", name), lambda: to_torch(getattr(self, name)))
 
-    # ------------------------------------------------------------------ structure (see ocp_toolbox.model.structure)
-    @property
-    def has_affine_dynamics(self) -> bool:
-        """Whether the discrete step is affine in ``(x, u)``."""
-        return structure.has_affine_dynamics(self)
+    def cached(self, key: Any, build: Callable[[], Any]) -> Any:
+        """The value derived from this problem under ``key``, computed by ``build()`` on first use and kept.
 
-    @property
-    def has_affine_reset(self) -> bool:
-        """Whether the reset map is affine in ``x``."""
-        return structure.has_affine_reset(self)
-
-    def is_linear(self) -> bool:
-        """Whether dynamics and reset are affine (a linear(-affine) problem)."""
-        return self.has_affine_dynamics and self.has_affine_reset
-
-    def affine_dynamics(self, who: str = "this backend") -> AffineModel:
-        """Matrices of the discrete step ``x+ = A x + B u + c`` (:func:`ocp_toolbox.model.structure.affine_dynamics`).
-
-        Raises
-        ------
-        UnsupportedProblemError
-            If the discrete step is not affine.
+        Layers above the problem keep what they derive from it here (linear-quadratic tables,
+        expansions, torch functions, structural answers): the problem owns the cache, and since
+        an OCP is not changed after construction, nothing in it goes stale. ``key`` must be
+        hashable and name its layer, e.g. ``("lq", "costs", True)``.
         """
-        return structure.affine_dynamics(self, who)
-
-    def linearize(self, x: Any, u: Any) -> AffineModel:
-        """First-order model of the discrete step around ``(x, u)``: ``x+ ~ A x + B u + c``."""
-        return structure.linearize(self, x, u)
-
-    def affine_reset(self, who: str = "this backend") -> AffineModel:
-        """The reset as ``x+ = S x + s``, returned as ``AffineModel(S, B=(nx, 0), s)``.
-
-        Raises
-        ------
-        UnsupportedProblemError
-            If the reset map is not affine.
-        """
-        return structure.affine_reset(self, who)
-
-    def linearize_reset(self, x: Any) -> AffineModel:
-        """First-order model of the reset around ``x``: ``x+ ~ S x + s`` (exact for affine resets)."""
-        return structure.linearize_reset(self, x)
-
-    def control_affine(self, who: str = "this backend") -> tuple[ca.Function, ca.Function]:
-        """Continuous dynamics as ``xdot = f(x) + G(x) u``; returns CasADi functions ``f(x)`` and ``G(x)``.
-
-        Raises
-        ------
-        UnsupportedProblemError
-            If the dynamics are nonlinear in the controls.
-        """
-        return structure.control_affine(self, who)
-
-    def control_cost_matrix(self, who: str = "this backend") -> np.ndarray:
-        """``R`` such that the running cost is ``q(x, p) + u^T R u``, ``R`` symmetric positive definite.
-
-        Raises
-        ------
-        UnsupportedProblemError
-            If the running cost has another form or ``R`` is not positive definite.
-        """
-        return structure.control_cost_matrix(self, who)
-
-    def quadratic_running_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
-        """The running cost *rate* as ``1/2 z^T H z + h(p)^T z + c0(p)`` with ``z = [x; u]``."""
-        return structure.quadratic_running_cost(self, who, psd)
-
-    def quadratic_terminal_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
-        """The terminal cost as ``1/2 x^T H x + h(p)^T x + c0(p)``."""
-        return structure.quadratic_terminal_cost(self, who, psd)
-
-    def quadratic_expansion(self, x: Any, u: Any, parameter_values: Any = None) -> tuple[QuadraticCost, QuadraticCost]:
-        """Second-order Taylor expansions of running and terminal cost around ``(x, u)``, in absolute coordinates.
-
-        Exact for quadratic costs. Returned in the same form as :meth:`quadratic_running_cost`;
-        a Hessian that depends on the parameters is taken at the first row of
-        ``parameter_values`` (default :attr:`parameter_values`).
-        """
-        return structure.quadratic_expansion(self, x, u, parameter_values)
+        try:
+            return self._derived[key]
+        except KeyError:
+            value = self._derived[key] = build()
+            return value
 
     # ------------------------------------------------------------------ time layout and evaluation
     @property
@@ -574,14 +362,10 @@ class OCP:
         return 0 if self.time_invariant else int(sample)
 
     def horizon_layout(self, start_sample: int, horizon: int) -> HorizonLayout:
-        """The horizon rule (see :class:`HorizonLayout`) for ``horizon`` steps from phase sample ``start_sample``."""
+        """The horizon rule (:class:`~ocp_toolbox.model.layout.HorizonLayout`) of ``horizon`` steps from a sample."""
         H = int(horizon)
-        cache = self.__dict__.setdefault("_layout_cache", {})
-        key = (self.phase_sample(start_sample), H)
-        found = cache.get(key)
-        if found is None:
-            found = cache[key] = horizon_layout(self.N, self.time_invariant, key[0], H)
-        return found
+        start = self.phase_sample(start_sample)
+        return self.cached(("layout", start, H), lambda: horizon_layout(self.N, self.time_invariant, start, H))
 
     def parameter(self, sample: int) -> np.ndarray:
         """Parameter vector at phase sample ``sample`` (``0..N``; ``N`` is the phase end; one row if time-invariant)."""
@@ -594,7 +378,7 @@ class OCP:
 
         The cost is the running cost times ``dt`` at every step, plus the terminal cost at
         every phase end and at the horizon's end (once where the two coincide); the reset is
-        applied at phase ends inside the horizon (see :class:`HorizonLayout`). A
+        applied at phase ends inside the horizon (see :class:`~ocp_toolbox.model.layout.HorizonLayout`). A
         time-invariant problem charges the terminal cost at the horizon's end only.
 
         Parameters
@@ -627,8 +411,10 @@ class OCP:
     ) -> tuple[np.ndarray, float]:
         """Simulate ``u_j = control(j, x_j)`` over ``horizon`` steps on the discrete model and price it.
 
-        One walk of the horizon rule (see :meth:`plan_cost`, which is this with a fixed control
-        sequence): a feedback plan (``lqr``, ``fbsde``) is simulated and priced together.
+        The states come from one walk of the horizon rule (:meth:`HorizonLayout.walk`), the cost
+        from their terms (:func:`~ocp_toolbox.model.pricing.cost_terms`) added in the rule's order;
+        :meth:`plan_cost` is this with a fixed control sequence, a feedback plan (``lqr``,
+        ``fbsde``) passes its law.
 
         Parameters
         ----------
@@ -649,18 +435,25 @@ class OCP:
         """
         x0 = self.check_state(x0)
         P = self.check_parameter_values(parameter_values)
-        layout = self.horizon_layout(start_sample, int(horizon))
-        stage, terminal, step, reset = self.stage_cost, self.terminal_cost, self.step, self.reset
-        states, cost = layout.walk(
+        H = int(horizon)
+        layout = self.horizon_layout(start_sample, H)
+        step, reset, nu = self.step, self.reset, self.nu
+        controls: list[np.ndarray] = []
+
+        def applied(j: int, x: np.ndarray) -> np.ndarray:
+            controls.append(np.asarray(control(j, x), dtype=float).reshape(nu))
+            return controls[-1]
+
+        states, _ = layout.walk(
             x0,
-            control=control,
+            control=applied,
             step=lambda x, uj: np.array(step(x, uj)).reshape(-1),
             reset=lambda x: np.array(reset(x)).reshape(-1),
-            stage=lambda j, x, uj, row: float(stage(x, uj, P[row])),
-            terminal=lambda j, x, row: float(terminal(x, P[row])),
             link=link,
         )
-        return np.array(states).reshape(int(horizon) + 1, self.nx), cost
+        X = np.array(states).reshape(H + 1, self.nx)
+        stage, terminal = cost_terms(self, layout, X[None], np.array(controls).reshape(1, H, nu), P)
+        return X, layout.total(stage[0], terminal[0])
 
     def check_state(self, x: Any, what: str = "x0", batch: bool = False) -> np.ndarray:
         """Validate a state: shape ``(nx,)`` (or ``(B, nx)`` with ``batch=True``), finite values.
@@ -701,28 +494,7 @@ class OCP:
         distribution are not part of it.
         """
         if self._fingerprint is None:
-            d = StableDigest("ocp-fingerprint-v2")
-            d.text("sizes", f"{self.nx},{self.nu},{self.np},{self.nh},{self.nw},{self.N}")
-            if self.time_invariant:  # only here, so that the identity of every phased problem is unchanged
-                d.text("time structure", "time-invariant")
-            d.text("discretization", self.discretization)
-            d.numbers("dt", self.dt)
-            for label, arr in (
-                ("parameter_values", self.parameter_values),
-                ("u_lb", self.u_lb),
-                ("u_ub", self.u_ub),
-                ("h_lb", self.h_lb),
-                ("h_ub", self.h_ub),
-                ("diffusion", self.diffusion),
-            ):
-                d.numbers(label, arr)
-            x, u, p = self.x, self.u, self.p
-            d.expression("step", self.step(x, u), (x, u))
-            d.expression("running_cost", self.running_cost_expr, (x, u, p))
-            d.expression("terminal_cost", self.terminal_cost_expr, (x, p))
-            d.expression("path_constraints", self.path_expr, (x, p))
-            d.expression("reset", self.reset_expr, (x,))
-            self._fingerprint = d.hexdigest()
+            self._fingerprint = problem_fingerprint(self)
         return self._fingerprint
 
     def describe(self) -> str:

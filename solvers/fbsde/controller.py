@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ocp_toolbox.contract.solver import Controller, safe_control
+from ocp_toolbox.contract.controllers import Controller
+from ocp_toolbox.contract.solution import safe_control
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 

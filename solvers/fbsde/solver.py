@@ -20,7 +20,9 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from ocp_toolbox.contract.solver import Solution, Solver, plan_violation, safe_solution, solver_stats
+from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.solution import Solution, plan_violation, safe_solution, solver_stats
+from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import CheckpointError, SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.model.problem import OCP
@@ -29,7 +31,7 @@ from ocp_toolbox.progress import ProgressOption, show_progress
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .controller import FBSDEController
 from .fused import NumpyPolicy
-from .model import TorchProblem, check_fbsde_problem, control_map
+from .model import TorchProblem, control_map
 from .network import FBSDENetwork
 from .options import ARCHITECTURE, BASE_FIELDS, DEFAULT_OPTIONS, FBSDEOptions
 from .policy import TrainedPolicy
@@ -38,8 +40,6 @@ from .report import warn_if_poor
 from .training import skip_start, train_policy
 
 __all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
-
-logger = logging.getLogger("ocp_toolbox.solvers.fbsde")
 
 
 class FBSDESolver(Solver):
@@ -85,6 +85,21 @@ class FBSDESolver(Solver):
     Options: ClassVar[type[FBSDEOptions]] = FBSDEOptions
     options: FBSDEOptions
 
+    capabilities = Capabilities(
+        time_invariant=False,
+        path_constraints="penalised",
+        parameters_at_run_time=False,
+        batch="vectorised",
+        needs=("control_affine", "separable_control_cost", "controls_in_noise_range"),
+        hints={
+            "phased": "its LSTM runs over the samples of one phase and restarts at each phase end, which is not the "
+            "receding-horizon policy of a problem without phases; pose the problem with phases",
+            "controls_in_noise_range": "the deep FBSDE requires G = Sigma Gamma; give the OCP noise in the actuated "
+            "channels: OCP(..., diffusion=Sigma) with G(x) in the range of Sigma (problems.lipm.walking_ocp and "
+            "problems.pendulum.swing_up_ocp build it from a positive noise_scale)",
+        },
+    )
+    logger = logging.getLogger("ocp_toolbox.solvers.fbsde")
     extra_keywords: ClassVar[dict[str, str]] = {
         "checkpoint": "path of a saved policy to load (its options come with it)",
         "pretrained": "True (or a checkpoint name) loads the policy shipped for this problem",
@@ -122,8 +137,6 @@ class FBSDESolver(Solver):
             skip_start(ocp, opts, self._control)  # refuse an impossible Riccati start now, not at train()
         self._policy: TrainedPolicy | None = None
 
-    check_problem = staticmethod(check_fbsde_problem)  # type: ignore[assignment]
-
     def _parse_options(self, given: dict[str, Any]) -> FBSDEOptions:
         """The options: those of the checkpoint (if one is loaded), overridden by ``given``."""
         checkpoint, pretrained = self._source
@@ -143,7 +156,7 @@ class FBSDESolver(Solver):
             )
         base, notes = FBSDEOptions.from_checkpoint(meta.get("options", {}), self.name)
         for note in notes:
-            logger.warning("%s (%s)", note, checkpoint)
+            self.logger.warning("%s (%s)", note, checkpoint)
         for key in ARCHITECTURE:
             if key in given and given[key] != getattr(base, key):
                 raise SolverOptionError(
@@ -327,20 +340,11 @@ class FBSDESolver(Solver):
         """The learned ``V(x0)`` (expected one-phase cost under the training noise), ``float`` or ``(B,)``."""
         return self.policy.value(x0)
 
-    def prepare(self) -> float:
-        """Build the compiled single-state path (where a C compiler is found) and the CPU torch path now.
-
-        Returns
-        -------
-        float
-            Wall time spent, in seconds.
-        """
-        t0 = time.perf_counter()
+    def _prepare(self, offsets: list[int]) -> str:
+        """Build the compiled single-state path (where a C compiler is found) and the CPU torch path now."""
         self.policy.compiled()
         self.policy.torch("cpu")
-        elapsed = time.perf_counter() - t0
-        logger.info("fbsde: prepared the controller paths in %.3f s", elapsed)
-        return elapsed
+        return "the controller paths"
 
     def controller(
         self, backend: str = "auto", device: str | None = None, batch_dtype: str = "float64"
@@ -364,7 +368,7 @@ class FBSDESolver(Solver):
         """Open-loop plan: the noiseless rollout of the policy from ``x0`` over the horizon.
 
         Without trained weights, or where the policy's control is not finite at some step, the
-        answer is the safe plan (:func:`~ocp_toolbox.contract.solver.safe_solution`) with ``NOT_SOLVED``
+        answer is the safe plan (:func:`~ocp_toolbox.contract.solution.safe_solution`) with ``NOT_SOLVED``
         or ``NUMERICAL_ERROR`` and ``stats["note"]`` saying why.
         """
         t0 = time.perf_counter()

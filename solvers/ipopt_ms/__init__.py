@@ -25,7 +25,7 @@ a user interrupt), the path constraints are softened by non-negative slacks unde
 exact (L1) penalty and the problem re-solved with its own iteration budget; the answer
 carries :attr:`ocp_toolbox.Status.SOFT_FALLBACK` and the size of the violation in
 ``stats``, so a closed loop keeps running and the caller can see what happened. A solve that
-ends without a usable answer returns the safe plan (see :func:`ocp_toolbox.contract.solver.safe_solution`).
+ends without a usable answer returns the safe plan (see :func:`ocp_toolbox.contract.solution.safe_solution`).
 
 IPOPT's own options go in ``solver_options={...}``; the backend's own are keywords
 (:class:`IpoptOptions`).
@@ -38,14 +38,13 @@ numbers passed at the next solve (and the cold-start targets, from one parameter
 
 The package, one job per module: :mod:`.status` (IPOPT's return statuses), :mod:`.options`
 (the options and their checks), :mod:`.nlp` (the NLP of a layout, hard and softened),
-:mod:`.solver` (:class:`IpoptMultipleShooting`), :mod:`.controller` (:class:`IpoptController`).
+:mod:`.solver` (:class:`IpoptMultipleShooting`; its controller is the toolbox's receding-horizon controller).
 """
 
 from __future__ import annotations
 
-from .controller import IpoptController
 from .options import IpoptOptions
 from .solver import IpoptMultipleShooting
 from .status import IPOPT_STATUS, ipopt_status
 
-__all__ = ["IpoptMultipleShooting", "IpoptController", "IpoptOptions", "IPOPT_STATUS", "ipopt_status"]
+__all__ = ["IpoptMultipleShooting", "IpoptOptions", "IPOPT_STATUS", "ipopt_status"]

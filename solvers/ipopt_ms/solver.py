@@ -11,12 +11,14 @@ import casadi as ca
 import numpy as np
 
 from ocp_toolbox.contract.options import SolverOptions
-from ocp_toolbox.contract.solver import Solution, Solver, safe_control, safe_solution, solver_stats
+from ocp_toolbox.contract.solution import Solution, safe_control, safe_solution, solver_stats
+from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.controllers import RecedingHorizonController
+from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.model.problem import OCP
 
-from .controller import IpoptController
 from .nlp import Layout, SoftLayout, build_layout, is_linear_quadratic, layout_expressions
 from .options import (
     IPOPT_DEFAULTS,
@@ -33,8 +35,6 @@ from .options import (
 from .status import NO_SOFTEN, ipopt_status
 
 __all__ = ["IpoptMultipleShooting"]
-
-logger = logging.getLogger("ocp_toolbox.solvers.ipopt_ms")
 
 # Stats that describe an IPOPT iterate's plan; a failed solve answers with the safe plan instead, so they go.
 _ITERATE_STATS = ("defect", "violation_per_sample", "violation_sum", "violated_samples")
@@ -92,12 +92,14 @@ class IpoptMultipleShooting(Solver):
     own state iterate), ``violation_per_sample``; after a soft re-solve also ``hard_status``,
     ``hard_result``, ``hard_iterations``, ``soft_status``, ``soft_iterations``,
     ``violation_sum`` and ``violated_samples``. A solve without a usable answer returns the
-    safe plan (:func:`~ocp_toolbox.contract.solver.safe_solution`).
+    safe plan (:func:`~ocp_toolbox.contract.solution.safe_solution`).
     """
 
     name = "ipopt-ms"
     description = "CasADi/IPOPT multiple shooting, open loop and receding horizon (nonlinear, hard constraints)"
     Options = IpoptOptions
+    capabilities = Capabilities()  # any problem: nonlinear dynamics, costs and constraints, with or without phases
+    logger = logging.getLogger("ocp_toolbox.solvers.ipopt_ms")
     options: IpoptOptions
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
@@ -145,7 +147,7 @@ class IpoptMultipleShooting(Solver):
         self._add_layout(0, first, t0)
 
     def _parse_options(self, given: dict[str, Any]) -> SolverOptions:
-        # IPOPT's options used to be keywords of their own: say where they go now.
+        # A keyword that is one of IPOPT's own options is refused with where it goes (solver_options={...}).
         own = set(own_option_names())
         for key, value in given.items():
             if key not in own:
@@ -166,9 +168,9 @@ class IpoptMultipleShooting(Solver):
         return lay
 
     def _log_build(self, what: str, t0: float) -> None:
-        if logger.isEnabledFor(logging.INFO):
+        if self.logger.isEnabledFor(logging.INFO):
             hint = "" if self._preparing else " (prepare() builds every layout up front)"
-            logger.info(
+            self.logger.info(
                 "%s: built %s on %r (horizon %d) in %.3f s%s",
                 self.name,
                 what,
@@ -207,23 +209,17 @@ class IpoptMultipleShooting(Solver):
             self._log_build("the softened nlpsol of a layout", t0)
         return soft.solver
 
-    def prepare(self) -> float:
-        """Build every NLP later calls may need, up front: what no closed loop should pay for inside a call.
+    def _prepare(self, offsets: list[int]) -> str:
+        """Build every NLP a later call from ``offsets`` may need: what no closed loop should pay for inside a call.
 
-        For every start offset: its layout's cold-start ``nlpsol``, the warm-start one (when the
-        option ``warm_start`` is on), the softened one (when ``soft_fallback`` is on and there
-        are path constraints to soften) and the cold-start target of ``initial_guess="terminal"``.
+        For each offset: its layout's cold-start ``nlpsol``, the warm-start one (when the option
+        ``warm_start`` is on), the softened one (when ``soft_fallback`` is on and there are path
+        constraints to soften) and the cold-start target of ``initial_guess="terminal"``.
         Otherwise each is built at its first use, inside that call.
-
-        Returns
-        -------
-        float
-            Wall time spent, in seconds.
         """
-        t0 = time.perf_counter()
         self._preparing = True
         try:
-            for i in range(self.ocp.n_offsets):
+            for i in offsets:
                 lay = self._layout(i)
                 self._solver(lay, "cold")
                 if self.options.warm_start:
@@ -234,16 +230,7 @@ class IpoptMultipleShooting(Solver):
                     self._terminal_target(self.ocp.horizon_layout(i, self.horizon).final_sample)
         finally:
             self._preparing = False
-        elapsed = time.perf_counter() - t0
-        logger.info(
-            "%s: prepared %d layouts (%d nlpsol instances) of %r in %.3f s",
-            self.name,
-            len(self._layouts),
-            self.build_count,
-            self.ocp.name,
-            elapsed,
-        )
-        return elapsed
+        return f"{len(self._layouts)} layouts ({self.build_count} nlpsol instances)"
 
     def _parameters(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
         tail = self._params.get(start_sample)
@@ -549,7 +536,7 @@ class IpoptMultipleShooting(Solver):
         return w[:, : self._nb].copy(), ret, iters, t
 
     # ------------------------------------------------------------------ closed loop
-    def controller(self, **removed: Any) -> IpoptController:
+    def controller(self, **removed: Any) -> RecedingHorizonController:
         """Receding-horizon feedback: re-solve from the measured state at every call, apply the first control.
 
         Warm starts follow the solver's option ``warm_start`` (the shifted previous plan, primal
@@ -557,7 +544,7 @@ class IpoptMultipleShooting(Solver):
 
         Returns
         -------
-        IpoptController
+        RecedingHorizonController
         """
         if removed:
             name = next(iter(removed))
@@ -567,4 +554,4 @@ class IpoptMultipleShooting(Solver):
                 else ""
             )
             raise SolverOptionError(f"ipopt-ms: controller() takes no argument {name!r}.{hint}")
-        return IpoptController(self)
+        return RecedingHorizonController(self)

@@ -13,7 +13,7 @@ the quadratic form ``1/2 w^T M w`` of ``w = [x0; U; 1]``, and the path constrain
 Everything here depends on the phase offset only, never on the start state, so a
 controller prepares one :class:`CondensedQP` per offset and per call only evaluates the
 vectors ``q = F x0 + q0`` and the row bounds. The numbers come from the core's
-:func:`ocp_toolbox.lq.tables.linear_quadratic_data` (re-exported here); ``q0``, ``l0``, ``u0`` and ``M``
+:func:`ocp_toolbox.lq.tables.linear_quadratic_data`; ``q0``, ``l0``, ``u0`` and ``M``
 are all that a new parameter table changes (unless the path Jacobian depends on it).
 """
 
@@ -23,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.lq.tables import LinearQuadraticData
 from ocp_toolbox.model.problem import OCP
 
-__all__ = ["LinearQuadraticData", "CondensedQP", "linear_quadratic_data", "condense"]
+__all__ = ["CondensedQP", "condense"]
 
 
 @dataclass(frozen=True)

@@ -1,127 +1,28 @@
-"""Backend ``osqp-mpc``: condensed linear MPC, OSQP by default, any QP solver by name.
-
-The decisions are the controls over the horizon; the planned states are affine in them,
-``X = Phi x0 + Gamma U + e``, with the phase resets that fall inside the horizon built in
-(see :mod:`solvers.osqp_mpc.condense`). The control box is the QP's variable bounds, the
-path constraints are inequality rows, the reference enters the linear term.
-
-Hot path. Everything but three vectors depends only on where the phase boundaries fall in
-the horizon, i.e. on the phase offset ``k % N``. So one QP solver is set up per offset
-(lazily on first use, or all at once, with the soft QPs, by :meth:`CondensedMPC.prepare`;
-each set-up is logged at INFO on the ``ocp_toolbox.solvers.osqp_mpc`` logger with its time)
-and a control call only evaluates ``q = F x0 + q0`` and the row bounds into preallocated
-buffers, hands them to the set-up solver and warm starts it: no matrix is rebuilt and
-nothing is refactorized. The controller calls :meth:`CondensedMPC.plan_controls`, the plan's
-controls without its states and cost.
-
-Infeasibility. When the hard QP has no solution (e.g. a velocity constraint that cannot
-be met from the measured state), the same solver re-solves a soft QP in which every row
-gets a slack ``s >= 0`` priced by the exact L1 penalty ``soft_penalty * sum(s)`` (plus a
-small ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
-answer is flagged ``Status.SOFT_FALLBACK`` and the violation reported in
-``Solution.stats``. The control box is never softened: every returned plan lies in it. When no QP gives a
-usable answer, the solution is the safe plan (see :func:`ocp_toolbox.contract.solver.safe_solution`).
-
-Parameters at run time. :meth:`CondensedMPC.set_parameter_values` re-condenses the
-prepared offsets with the new table and keeps their set-up QP solvers: the reference enters
-only ``q0`` and the row bounds, which are handed to the solver at every call anyway. (Only a
-path-constraint Jacobian that depends on the parameters changes a QP matrix; then the
-offsets are set up again.) A time-invariant OCP has one offset.
-"""
+"""The ``osqp-mpc`` solver: a set-up QP per phase offset, vector updates and warm starts per call, soft fallback."""
 
 from __future__ import annotations
 
 import logging
-import math
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.contract.options import SolverOptions, doc
-from ocp_toolbox.contract.solver import RowwiseController, Solution, Solver, safe_control, safe_solution
+from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.controllers import ControlPlan
+from ocp_toolbox.contract.solution import Solution, safe_solution
+from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
-from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.errors import UnsupportedProblemError
 from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
 from ocp_toolbox.model.problem import OCP
 
 from .backends import QPBackend, QPResult, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP, condense
+from .options import OSQPMPCOptions
 
-__all__ = [
-    "CondensedMPC",
-    "CondensedMPCController",
-    "OSQPMPCOptions",
-    "CondensedQP",
-    "condense",
-    "linear_quadratic_data",
-]
-
-logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
-
-
-@dataclass(frozen=True)
-class OSQPMPCOptions(SolverOptions):
-    """Options of ``osqp-mpc`` (see :class:`CondensedMPC`)."""
-
-    warm_start: bool = doc(
-        True,
-        "Warm start. The direct adapters (OSQP, DAQP, ProxQP) start from their own last solution of the same "
-        "phase offset; qpsolvers backends that take a guess get the previous plan shifted by one step as "
-        "initvals. False turns OSQP's warm starting off and passes no guess.",
-    )
-    solver_options: Mapping[str, Any] | None = doc(
-        None, "Settings of the QP solver (qp_solver), passed to it as they are (e.g. {'rho': 0.1} for OSQP)."
-    )
-    qp_solver: str = doc(
-        "osqp",
-        "QP solver: 'osqp', 'daqp', 'proxqp' (through their own APIs, set up once per phase offset and warm "
-        "started), or any other solver qpsolvers offers here (set up at each call); see qp_solver_names().",
-    )
-    interface: Literal["direct", "qpsolvers"] = doc(
-        "direct", "'qpsolvers' routes even osqp/daqp/proxqp through qpsolvers (same formulation)."
-    )
-    eps: float = doc(1e-7, "Tolerance of iterative QP solvers (OSQP, ProxQP, PIQP, Clarabel, SCS).")
-    max_iter: int = doc(10000, "Iteration limit of the QP solver.")
-    soft_penalty: float = doc(
-        1e3,
-        "Weight of the exact L1 penalty on row violations in the soft re-solve, per unit of h; it must exceed "
-        "the largest constraint multiplier for the soft QP to return the hard optimum whenever that exists.",
-    )
-    soft_quadratic: float = doc(1.0, "Small quadratic weight on the slacks (keeps dense solvers' Hessian definite).")
-    soft_qp_solver: str = doc(
-        "auto",
-        "QP solver of the soft re-solve; 'auto': DAQP when qp_solver is OSQP and DAQP is installed (OSQP's ADMM "
-        "often hits its iteration limit on the nearly-LP exact-penalty QP), else qp_solver.",
-    )
-    box_tolerance: float = doc(
-        1e-6, "A QP answer further than this outside the control box is a failed solve; closer ones are clipped."
-    )
-    row_tolerance: float = doc(
-        1e-4, "A hard answer violating a row by more than this is treated as failed (re-solved softly)."
-    )
-
-    def validate(self, who: str) -> None:
-        """Solver names installed here; positive finite tolerances and penalties; a positive iteration limit."""
-        names = qp_solver_names()
-        if self.qp_solver not in names:
-            raise SolverOptionError(
-                f"{who}: qp_solver {self.qp_solver!r} is not available here; choose one of {', '.join(names)} "
-                "(install more with pip install 'ocp-toolbox[qp]')."
-            )
-        if self.soft_qp_solver != "auto" and self.soft_qp_solver not in names:
-            raise SolverOptionError(
-                f"{who}: soft_qp_solver {self.soft_qp_solver!r} is not available here; choose one of "
-                f"{', '.join(names)} or 'auto'."
-            )
-        for key in ("eps", "soft_penalty", "soft_quadratic", "box_tolerance", "row_tolerance"):
-            value = getattr(self, key)
-            if not (math.isfinite(value) and value > 0):
-                raise SolverOptionError(f"{who}: {key} must be a positive finite number; got {value!r}.")
-        if self.max_iter < 1:
-            raise SolverOptionError(f"{who}: max_iter must be a positive integer; got {self.max_iter!r}.")
+__all__ = ["CondensedMPC"]
 
 
 @dataclass
@@ -178,6 +79,8 @@ class CondensedMPC(Solver):
     description = "condensed linear MPC across phase resets (OSQP, or any QP solver by name via qpsolvers)"
     Options = OSQPMPCOptions
     options: OSQPMPCOptions
+    capabilities = Capabilities(nonlinear_dynamics=False, nonquadratic_costs=False, nonlinear_path_constraints=False)
+    logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         super().__init__(ocp, horizon, **options)
@@ -191,6 +94,7 @@ class CondensedMPC(Solver):
         self.qp_solver: str = opts.qp_solver
         self.interface: str = opts.interface
         self.takes_guess: bool = takes_guess(self.qp_solver, self.interface)
+        self._guess = bool(opts.warm_start) and self.takes_guess  # the controller's shifted-plan guess
         self._solver_options: dict[str, Any] = dict(opts.solver_options or {})
         # Read on every call: plain attributes.
         self._box_tolerance = float(opts.box_tolerance)
@@ -198,11 +102,6 @@ class CondensedMPC(Solver):
         self._period = ocp.n_offsets
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
         self._offsets: dict[int, _Offset] = {}
-
-    @classmethod
-    def check_problem(cls, ocp: OCP) -> None:
-        """Raise :class:`UnsupportedProblemError` unless ``ocp`` is affine with convex quadratic costs."""
-        linear_quadratic_data(ocp, cls.name)
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
         """Re-condense the prepared offsets on ``table``; their QP solvers stay (only vectors change)."""
@@ -219,27 +118,13 @@ class CondensedMPC(Solver):
         """The condensed QP of phase offset ``start_sample`` (prepared on first use)."""
         return self._offset(self.ocp.phase_sample(start_sample)).qp
 
-    def prepare(self, offsets: Any = None) -> float:
-        """Set up the QP solvers (hard and soft) of ``offsets`` (default all ``N``) now, outside any timed loop.
-
-        Otherwise each offset is set up on its first use (the soft QP on its first infeasible
-        start), inside that call.
-
-        Returns
-        -------
-        float
-            Wall time spent, in seconds.
-        """
-        t0 = time.perf_counter()
-        for i in range(self.ocp.n_offsets) if offsets is None else offsets:
-            off = self._offset(self.ocp.phase_sample(i))
+    def _prepare(self, offsets: list[int]) -> str:
+        """Set up the QP solvers (hard and soft) of ``offsets``; otherwise each offset is set up on first use."""
+        for i in offsets:
+            off = self._offset(i)
             if off.qp.m:
                 self._soft_backend(off)
-        elapsed = time.perf_counter() - t0
-        logger.info(
-            "%s: prepared %d phase offsets of %r in %.3f s", self.name, len(self._offsets), self.ocp.name, elapsed
-        )
-        return elapsed
+        return f"{len(self._offsets)} phase offsets"
 
     def _backend(self, P: np.ndarray, q, lb, ub, C, l, u, solver: str | None = None) -> QPBackend:
         solver = solver or self.qp_solver
@@ -281,7 +166,7 @@ class CondensedMPC(Solver):
         off = _Offset(qp, hard, q, l, u, np.empty(qp.m))
         off.stats["setup_time"] = time.perf_counter() - t0
         self._offsets[i] = off
-        logger.info(
+        self.logger.info(
             "%s: set up the %s QP of phase offset %d (%d variables, %d rows) in %.3f s",
             self.name,
             self.qp_solver,
@@ -310,7 +195,7 @@ class CondensedMPC(Solver):
             ub = np.concatenate([qp.ub, np.full(m, np.inf)])
             off.soft = self._backend(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u, self.soft_qp_solver)
             off.stats["soft_setup_time"] = time.perf_counter() - t0
-            logger.info(
+            self.logger.info(
                 "%s: set up the soft %s QP of phase offset %d in %.3f s",
                 self.name,
                 self.soft_qp_solver,
@@ -420,7 +305,7 @@ class CondensedMPC(Solver):
             The controls, in the box; ``None`` when no QP gave a usable answer.
         status : Status
         stats : dict
-            The shared keys (see :data:`ocp_toolbox.contract.solver.STATS_KEYS`) and the soft re-solve's figures.
+            The shared keys (see :data:`ocp_toolbox.contract.solution.STATS_KEYS`) and the soft re-solve's figures.
         """
         i = int(start_sample) % self._period
         off = self._offsets.get(i)
@@ -467,57 +352,16 @@ class CondensedMPC(Solver):
             start_sample=i,
         )
 
-    def controller(self) -> CondensedMPCController:
-        """Lean receding-horizon feedback on the set-up QPs (see :class:`CondensedMPCController`)."""
-        return CondensedMPCController(self)
+    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
+        """The controller's hot path: update the vectors of the set-up QP of ``k``'s offset, warm start, solve.
 
-
-class CondensedMPCController(RowwiseController):
-    """Receding-horizon control on the per-offset set-up QPs: update vectors, warm start, solve, apply ``u_0``.
-
-    Each call goes through :meth:`CondensedMPC.plan_controls`. Each row of a batch keeps its
-    previous plan, used as a shifted warm start and, when a solve fails, as the fallback (its
-    next control, else the safe control), reported ``Status.SAFE_FALLBACK`` and logged (see
-    :meth:`~ocp_toolbox.Controller.log_fallback`).
-    """
-
-    logger = logger
-
-    def __init__(self, solver: CondensedMPC) -> None:
-        self.solver = solver
-        self.ocp = solver.ocp
-        self._guess = bool(solver.options.warm_start) and solver.takes_guess
-        self._safe = safe_control(solver.ocp)
-        self._plan_controls = solver.plan_controls
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the stored plans (call before a rollout)."""
-        self._plans: dict[int, tuple[int, np.ndarray]] = {}
-        self.last_status = ()
-
-    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        plan = self._plans.get(b)
+        No plan states, no pricing. ``warm_start`` is this row's previous plan: where it was
+        made at the previous sample and the QP solver takes a guess, its controls shifted by one
+        step are the guess (the direct adapters warm start from their own last solve anyway).
+        """
         guess = None
-        if self._guess and plan is not None and plan[0] == k - 1:
-            U = plan[1]
+        if self._guess and warm_start is not None and warm_start[0] == k - 1:
+            U = warm_start[1]
             guess = np.concatenate([U[1:], U[-1:]])
-        U, status, stats = self._plan_controls(x, k, guess)
-        if U is not None:
-            self._plans[b] = (k, U)
-            if status is Status.SOFT_FALLBACK:
-                self.log_fallback(
-                    status, "the hard QP has no usable solution", k, f"; violation {stats['violation']:.3g}"
-                )
-            return U[0].copy(), status
-        if plan is not None and 0 <= k - plan[0] < self.solver.horizon:
-            self.log_fallback(Status.SAFE_FALLBACK, status, k, "; applying the last good plan's next control")
-            return plan[1][k - plan[0]].copy(), Status.SAFE_FALLBACK
-        self.log_fallback(Status.SAFE_FALLBACK, status, k, "; applying the safe control")
-        return self._safe.copy(), Status.SAFE_FALLBACK
-
-    def _fallback(self, b: int, k: int) -> np.ndarray:
-        plan = self._plans.get(b)
-        if plan is not None and 0 <= k - plan[0] < self.solver.horizon:
-            return plan[1][k - plan[0]].copy()
-        return self._safe.copy()
+        U, status, stats = self.plan_controls(x, k, guess)
+        return ControlPlan(U, status, stats, None if U is None else (k, U))

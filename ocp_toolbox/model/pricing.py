@@ -1,0 +1,109 @@
+"""Evaluating a problem's compiled functions on many rows at once, and pricing horizons by the horizon rule.
+
+:func:`map_rows` is the one batched way to evaluate an OCP's CasADi functions (the harness's
+simulator and evaluator, the plan's constraint check and the pricing below all use it): one
+mapped CasADi call, which gives bit for bit what one call per row gives.
+
+:func:`cost_terms` prices horizons (an open-loop plan, a closed-loop rollout) term by term:
+the stage cost of every step and the terminal costs where the rule of
+:class:`~ocp_toolbox.model.layout.HorizonLayout` charges them. Summing the terms is the
+caller's: :meth:`HorizonLayout.total` adds one horizon's terms in the rule's order (the cost
+of a plan), the evaluator adds them phase by phase.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+
+from .layout import HorizonLayout
+
+__all__ = ["map_rows", "cost_terms", "PricedProblem"]
+
+
+class PricedProblem(Protocol):
+    """What :func:`cost_terms` reads of a problem (an :class:`~ocp_toolbox.model.problem.OCP` has it)."""
+
+    nx: int
+    step: ca.Function
+    stage_cost: ca.Function
+    terminal_cost: ca.Function
+
+
+def map_rows(fun: ca.Function, *rows: Any) -> np.ndarray:
+    """``fun`` (first output) on ``n`` rows at once: arguments ``(n, k_i)``, result ``(n, n_out)``.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        One of the problem's compiled functions (``step``, ``stage_cost``, ``path_constraints``, ...).
+    *rows : array_like, shape (n, k_i)
+        One row of arguments per evaluation (a problem without parameters passes ``(n, 0)``).
+
+    Returns
+    -------
+    ndarray, shape (n, n_out)
+    """
+    args = [np.asarray(r, dtype=float) for r in rows]
+    n = args[0].shape[0]
+    if n == 0:  # nothing to evaluate (e.g. no rollout reached a phase end)
+        return np.zeros((0, fun.numel_out(0)))
+    out = fun.map(n)(*(a.reshape(n, -1).T if a.size else np.zeros((0, n)) for a in args))
+    return np.array(out, dtype=float).T.reshape(n, -1)
+
+
+def cost_terms(
+    ocp: PricedProblem,
+    layout: HorizonLayout,
+    X: np.ndarray,
+    U: np.ndarray,
+    table: np.ndarray,
+    ends: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The cost terms of ``B`` horizons of ``layout``: every stage cost and every terminal cost it charges.
+
+    Parameters
+    ----------
+    ocp : OCP
+    layout : HorizonLayout
+        The horizon rule of the ``H`` steps priced.
+    X : ndarray, shape (B, H + 1, nx)
+        States, after the reset where a phase starts inside the horizon.
+    U : ndarray, shape (B, H, nu)
+        Controls.
+    table : ndarray
+        Checked parameter table (rows as the layout names them).
+    ends : ndarray, shape (B, E, nx), optional
+        The states reached before the reset at the ``E`` steps after which a terminal cost falls
+        (``layout.terminal_row >= 0``), in order; default the noiseless step from ``X`` and ``U``
+        (what an open-loop plan reaches). A simulated rollout passes its own (noisy) phase ends.
+
+    Returns
+    -------
+    stage : ndarray, shape (B, H)
+        ``dt`` times the running cost of each step, with the step's parameter row.
+    terminal : ndarray, shape (B, H + 1)
+        ``[:, j]`` for ``j < H``: the terminal cost charged on the state reached by step ``j`` (0
+        where none); ``[:, H]``: the one on the final state (0 where none).
+    """
+    B, H = X.shape[0], layout.horizon
+    nx = ocp.nx
+    stage = map_rows(
+        ocp.stage_cost, X[:, :H].reshape(B * H, nx), U.reshape(B * H, -1), np.tile(table[layout.stage_row], (B, 1))
+    ).reshape(B, H)
+    terminal = np.zeros((B, H + 1))
+    charged = np.flatnonzero(layout.terminal_row >= 0)
+    if charged.size:
+        if ends is None:
+            xs, us = X[:, charged].reshape(-1, nx), U[:, charged].reshape(B * charged.size, -1)
+            reached = map_rows(ocp.step, xs, us)
+        else:
+            reached = np.asarray(ends, dtype=float).reshape(-1, nx)
+        rows = np.tile(table[layout.terminal_row[charged]], (B, 1))
+        terminal[:, charged] = map_rows(ocp.terminal_cost, reached, rows).reshape(B, charged.size)
+    if layout.final_row >= 0:
+        final = np.tile(table[layout.final_row], (B, 1))
+        terminal[:, H] = map_rows(ocp.terminal_cost, X[:, H], final).reshape(B)
+    return stage, terminal

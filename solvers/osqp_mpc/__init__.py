@@ -1,0 +1,37 @@
+"""Backend ``osqp-mpc``: condensed linear MPC, OSQP by default, any QP solver by name.
+
+The decisions are the controls over the horizon; the planned states are affine in them,
+``X = Phi x0 + Gamma U + e``, with the phase resets that fall inside the horizon built in
+(see :mod:`solvers.osqp_mpc.condense`). The control box is the QP's variable bounds, the
+path constraints are inequality rows, the reference enters the linear term.
+
+Hot path. Everything but three vectors depends only on where the phase boundaries fall in
+the horizon, i.e. on the phase offset ``k % N``. So one QP solver is set up per offset
+(lazily on first use, or all at once, with the soft QPs, by :meth:`CondensedMPC.prepare`;
+each set-up is logged at INFO on the ``ocp_toolbox.solvers.osqp_mpc`` logger with its time)
+and a control call only evaluates ``q = F x0 + q0`` and the row bounds into preallocated
+buffers, hands them to the set-up solver and warm starts it: no matrix is rebuilt and
+nothing is refactorized. The receding-horizon controller calls
+:meth:`CondensedMPC.control_plan`, the plan's controls without its states and cost.
+
+Infeasibility. When the hard QP has no solution (e.g. a velocity constraint that cannot
+be met from the measured state), the same solver re-solves a soft QP in which every row
+gets a slack ``s >= 0`` priced by the exact L1 penalty ``soft_penalty * sum(s)`` (plus a
+small ``soft_quadratic`` term so that dense solvers see a positive-definite Hessian). The
+answer is flagged ``Status.SOFT_FALLBACK`` and the violation reported in
+``Solution.stats``. The control box is never softened: every returned plan lies in it. When no QP gives a
+usable answer, the solution is the safe plan (see :func:`ocp_toolbox.contract.solution.safe_solution`).
+
+Parameters at run time. :meth:`CondensedMPC.set_parameter_values` re-condenses the
+prepared offsets with the new table and keeps their set-up QP solvers: the reference enters
+only ``q0`` and the row bounds, which are handed to the solver at every call anyway. (Only a
+path-constraint Jacobian that depends on the parameters changes a QP matrix; then the
+offsets are set up again.) A time-invariant OCP has one offset.
+"""
+
+from __future__ import annotations
+
+from .options import OSQPMPCOptions
+from .solver import CondensedMPC
+
+__all__ = ["CondensedMPC", "OSQPMPCOptions"]
