@@ -10,10 +10,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.contract.options import SolverOptions
-from ocp_toolbox.contract.solution import Solution, safe_control, safe_solution, solver_stats
 from ocp_toolbox.contract.capabilities import Capabilities
 from ocp_toolbox.contract.controllers import RecedingHorizonController
+from ocp_toolbox.contract.options import SolverOptions
+from ocp_toolbox.contract.solution import Solution, safe_control, safe_solution, solver_stats
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
