@@ -1,4 +1,9 @@
-"""Training entry point of the FBSDE backend (``ocp-toolbox train fbsde ...``).
+"""The FBSDE training command (``ocp-toolbox train fbsde ...``, ``python -m solvers.fbsde ...``): its arguments.
+
+:func:`build_parser` declares the arguments and :func:`train_cli` runs the command: one
+training, saved as a checkpoint (``--ship``: into the shipped checkpoints, recorded by
+:func:`~solvers.fbsde.pretrained.record_checkpoint`), or with ``--seeds`` one policy per seed,
+trained and ranked by :func:`solvers.fbsde.seeds.train_seeds` after the arguments are checked here.
 
 Examples
 --------
@@ -25,14 +30,9 @@ from __future__ import annotations
 
 import argparse
 import ast
-import json
-import os
 import re
 import shlex
 import sys
-import tempfile
-import time
-import traceback
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -42,11 +42,14 @@ from ocp_toolbox.contract.registry import available_problems, problem_factory
 from ocp_toolbox.contract.registry import make_problem as _make_problem
 from ocp_toolbox.errors import DistributedError, OCPToolboxError, SolverOptionError
 from ocp_toolbox.lab.arguments import add_cluster_arguments
+from ocp_toolbox.lab.distributed import check_execution
 from ocp_toolbox.model.problem import OCP
 
-from .pretrained import CHECKPOINT_DIR
+from .pretrained import CHECKPOINT_DIR, record_checkpoint
+from .seeds import train_seeds
+from .solver import FBSDESolver
 
-__all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem", "parse_seeds", "train_seed"]
+__all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem", "parse_seeds"]
 
 _SOLVER = "fbsde"  # this backend's registry name: the scenarios it trains are those registered for it
 
@@ -210,26 +213,6 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     return p
 
 
-def _record(entry: dict[str, Any], directory: Path) -> None:
-    """Add or replace ``entry`` in ``directory/index.json``, under a lock and written atomically."""
-    index_path = directory / "index.json"
-    with open(directory / ".index.lock", "w") as lock:
-        try:  # concurrent --ship runs must not lose each other's entries
-            import fcntl
-
-            fcntl.flock(lock, fcntl.LOCK_EX)
-        except ImportError:  # pragma: no cover - not POSIX
-            pass
-        index = {"checkpoints": []}
-        if index_path.is_file():
-            index = json.loads(index_path.read_text())
-        index["checkpoints"] = [e for e in index["checkpoints"] if e["scenario"] != entry["scenario"]] + [entry]
-        index["checkpoints"].sort(key=lambda e: e["scenario"])
-        tmp = index_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, index_path)
-
-
 def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train fbsde") -> int:
     """Train an FBSDE policy from the command line; returns the exit status.
 
@@ -240,8 +223,6 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
     prog : str
         Program name shown in help and recorded in the checkpoint's command.
     """
-    from .solver import FBSDESolver  # here: the package imports this module before the solver
-
     args_list = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(prog).parse_args(args_list)
     try:
@@ -292,7 +273,7 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
                 + ("; POOR: " + "; ".join(rep["warnings"]) if rep["far"] else "")
             )
         if args.ship:
-            _record(
+            record_checkpoint(
                 {
                     "scenario": name,
                     "file": path.name,
@@ -332,69 +313,8 @@ def _resolve_problem(args: argparse.Namespace) -> tuple[str, dict[str, Any], dic
     return problem, keywords, {**extra, **_pairs(args.option, "--option")}
 
 
-def _jsonable(value: Any) -> Any:
-    return json.loads(json.dumps(value, default=lambda v: v.item() if hasattr(v, "item") else repr(v)))
-
-
-def train_seed(spec: dict[str, Any]) -> dict[str, Any]:
-    """Train one policy and score it on held-out noisy rollouts (one task of ``--seeds``; runs on a worker).
-
-    Parameters
-    ----------
-    spec : dict
-        ``problem``, ``keywords``, ``options`` (solver options), ``train`` (keywords of
-        :meth:`FBSDESolver.train`), ``seed``, ``evaluation`` (``rollouts``, ``phases``,
-        ``noise_scale``, ``seed``), ``command`` and ``problem_call`` (recorded in the checkpoint).
-
-    Returns
-    -------
-    dict
-        ``seed``, ``checkpoint`` (the file's bytes: workers need not share a file system with
-        the client), ``training`` (the solver's training information), ``final_batch_cost``,
-        ``evaluation`` (metrics of :func:`ocp_toolbox.evaluate` on the held-out rollouts),
-        ``wall_time`` and ``error`` (``None``, or what went wrong: a failed seed does not stop
-        the others).
-    """
-    import ocp_toolbox as ot
-
-    from .solver import FBSDESolver
-
-    t0 = time.perf_counter()
-    result: dict[str, Any] = {"seed": spec["seed"], "checkpoint": None, "error": None}
-    try:
-        ocp = make_problem(spec["problem"], spec["keywords"])
-        solver = FBSDESolver(ocp, **spec["options"])
-        history = solver.train(seed=spec["seed"], progress=False, **spec["train"])
-        with tempfile.TemporaryDirectory() as tmp:
-            path = solver.save(Path(tmp) / "policy.npz", command=spec["command"], problem_call=spec["problem_call"])
-            result["checkpoint"] = path.read_bytes()
-        ev = spec["evaluation"]
-        x0 = ocp.sample_initial_states(ev["rollouts"], ev["seed"])
-        traj = ot.simulate(ocp, solver.controller(), x0, ev["phases"], ev["noise_scale"], ev["seed"])
-        metrics = ot.evaluate(ocp, traj)
-        keep = ("success_rate", "cost_mean", "cost_std", "max_state_violation", "max_control_violation")
-        result["evaluation"] = {k: metrics[k] for k in keep}
-        result["training"] = _jsonable(solver.training_info)
-        costs = history.get("cost") or [None]
-        result["final_batch_cost"] = None if costs[-1] is None else float(costs[-1])
-    except Exception as exc:  # one failed seed is reported, the others go on
-        result["error"] = f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=3).splitlines()[-1]})"
-    result["wall_time"] = time.perf_counter() - t0
-    return result
-
-
-def _rank(result: dict[str, Any]) -> tuple[float, float]:
-    """Sort key of a trained policy: most held-out rollouts succeeding, then least mean cost over them."""
-    ev = result.get("evaluation") or {}
-    cost = ev.get("cost_mean")
-    return (-float(ev.get("success_rate") or 0.0), float("inf") if cost is None else float(cost))
-
-
 def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> int:
-    """``--seeds``: one policy per seed (serially, or on Dask), all kept, the best named by held-out cost."""
-    from ocp_toolbox.lab.distributed import check_execution, describe_execution, run_tasks
-    from ocp_toolbox.lab.files import atomic_folder
-
+    """``--seeds``: check the arguments, train one policy per seed (:func:`~solvers.fbsde.seeds.train_seeds`), print."""
     seeds = parse_seeds(args.seeds)
     if args.seed is not None:
         raise SolverOptionError("give --seed (one policy) or --seeds (one per seed), not both.")
@@ -428,53 +348,12 @@ def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> i
     command = " ".join([prog] + [shlex.quote(a) for a in args_list])
     evaluation = {"rollouts": args.eval_rollouts, "phases": args.eval_phases, "noise_scale": args.eval_noise,
                   "seed": eval_seed}  # fmt: skip
-    items = {
-        f"seed-{seed}": {
-            "problem": problem, "keywords": keywords, "options": options, "train": train, "seed": seed,
-            "evaluation": evaluation, "command": f"{command}  # seed {seed}",
-            "problem_call": _call_text(problem, keywords),
-        }
-        for seed in seeds
-    }  # fmt: skip
-    progress = True if args.progress else False if args.no_progress else None
-
-    def lost(key: str, exc: BaseException) -> dict[str, Any]:
-        return {"seed": items[key]["seed"], "checkpoint": None, "wall_time": None,
-                "error": f"{type(exc).__name__}: {exc} (the task failed on the cluster)"}  # fmt: skip
-
-    results = run_tasks(
-        train_seed, items, workers=args.workers, scheduler=args.scheduler, progress=progress, desc="train",
-        unit="seed", on_error=lost, label=lambda key, item: key,
+    summary = train_seeds(
+        problem, keywords, options, seeds, out, train=train, evaluation=evaluation, command=command,
+        problem_call=_call_text(problem, keywords), workers=args.workers, scheduler=args.scheduler,
+        progress=True if args.progress else False if args.no_progress else None,
     )  # fmt: skip
-    trained = sorted((r for r in results.values() if not r["error"]), key=_rank)
-    best = trained[0] if trained else None
-    summary = {
-        "command": command,
-        "problem": _call_text(problem, keywords),
-        "seeds": seeds,
-        "evaluation": {**evaluation, "best_by": "most held-out rollouts succeeding, then least mean cost over them"},
-        "execution": describe_execution(args.workers, args.scheduler),
-        "best": None if best is None else {"seed": best["seed"], "file": f"seed-{best['seed']}.npz"},
-        "policies": [
-            {
-                "seed": r["seed"],
-                "file": None if r["error"] else f"seed-{r['seed']}.npz",
-                **{k: r.get(k) for k in ("evaluation", "final_batch_cost", "training", "wall_time", "error")},
-            }
-            for r in results.values()
-        ],
-    }
-
-    def fill(folder: Path) -> None:
-        for r in results.values():
-            if r["checkpoint"] is not None:
-                (folder / f"seed-{r['seed']}.npz").write_bytes(r["checkpoint"])
-        if best is not None:
-            (folder / "best.npz").write_bytes(best["checkpoint"])
-        (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=repr) + "\n")
-
-    atomic_folder(out, fill)
-    for r in results.values():
+    for r in summary["policies"]:
         if r["error"]:
             print(f"seed {r['seed']}: failed: {r['error']}", file=sys.stderr)
             continue
@@ -485,7 +364,8 @@ def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> i
             f"({args.eval_rollouts} rollouts x {args.eval_phases} phases, noise {args.eval_noise:g}); "
             f"trained in {r['wall_time']:.1f} s"
         )
-    failed = [r for r in results.values() if r["error"]]
+    failed = [r for r in summary["policies"] if r["error"]]
+    best = summary["best"]
     if best is not None:
         print(f"best: seed {best['seed']} (copied to {out / 'best.npz'}); all in {out}/, summary.json")
     if failed:

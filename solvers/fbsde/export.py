@@ -12,11 +12,11 @@ one-hot of ``k``, so the function is smooth in ``x`` and usable inside other Cas
 (an MPC's terminal policy, a shooting guess) or code-generated for a robot
 (``fun.generate(...)``).
 
-Calling a CasADi ``Function`` from Python costs 100-250 microseconds, far above the step's
-arithmetic. For Python-side real-time use :class:`CompiledPolicy` runs the same step as a
-small C loop kernel (:func:`kernel_source`), compiled once per network size with the
-system's C compiler (cached by a hash of the source), with the weights passed at run time
-and the call made through ``ctypes`` with preallocated buffers. Without a C compiler
+Calling a CasADi ``Function`` from Python costs far more than the step's arithmetic (the call
+times are on ``docs/backends/fbsde.rst``). For Python-side real-time use :class:`CompiledPolicy`
+runs the same step as a small C loop kernel (:func:`kernel_source`), compiled once per network
+size with the system's C compiler (cached by a hash of the source), with the weights passed at
+run time and the call made through ``ctypes`` with preallocated buffers. Without a C compiler
 :func:`compiled_policy` returns ``None`` and the controller keeps the fused numpy path.
 """
 
@@ -238,7 +238,7 @@ class CompiledPolicy:
     -----
     Written as a loop kernel over a weight vector rather than CasADi's generated code for
     :func:`policy_function`: expanded to scalars that code is about 400 kB of straight-line
-    instructions, fast in a tight loop (about 7 us) but 15-19 us once other work between
+    instructions, fast in a tight loop but two to three times slower once other work between
     calls has evicted it from the instruction cache; the loop kernel is a few kB. Buffers
     are preallocated and the pointers built once; a call copies ``x`` in and passes the two
     state buffers in alternating order (no allocation besides the returned copy of ``u``).

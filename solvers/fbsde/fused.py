@@ -271,9 +271,9 @@ class TorchBatchPolicy:
     Same arithmetic as :meth:`NumpyPolicy.step` up to rounding (transposed layout, one column
     per state, preallocated tensors written in place), with every nonlinearity written
     through one exponential, which torch vectorises far better than its float64 ``sigmoid``
-    and ``tanh`` (measured 2.6 against 5 and 8 ns per element): the gate matrices are
-    pre-scaled so that one product gives ``-a`` for the sigmoid gates and ``-2a`` for the
-    cell gate, ``sigmoid(a) = 1 / (1 + exp(-a))`` and ``tanh(a) = 2 sigmoid(2a) - 1``.
+    and ``tanh``: the gate matrices are pre-scaled so that one product gives ``-a`` for the
+    sigmoid gates and ``-2a`` for the cell gate, ``sigmoid(a) = 1 / (1 + exp(-a))`` and
+    ``tanh(a) = 2 sigmoid(2a) - 1``.
     Needs a constant control matrix.
 
     Parameters

@@ -1,6 +1,7 @@
 """Training of the deep FBSDE policy: sampled stochastic rollouts of one phase, two losses.
 
-Forward and value processes (DESIGN.md section 4), on the OCP's discrete model::
+Forward and value processes (the seed paper's deep FBSDE, Dai et al., arXiv 2107.07931, section III;
+``docs/backends/fbsde.rst``), on the OCP's discrete model::
 
     x_{k+1} = F(x_k, u_k) + s Sigma dW_k,          dW_k ~ N(0, dt I)
     u_k     = clip(-1/2 R^{-1} G(x_k)^T Vx_k, lb, ub)
@@ -300,7 +301,7 @@ def train_network(
     mean realised cost): cost terms are divided by ``s`` and the squared value mismatch by
     ``s^2`` (the periodicity and weight-decay terms are not costs and stay as they are), so
     that it starts near 1 whatever the problem's magnitudes and the gradient clip acts on a
-    gradient of comparable size everywhere. With ``loss_scale=1`` it is the loss of before.
+    gradient of comparable size everywhere. With ``loss_scale=1`` the loss is unscaled.
     """
     rng = np.random.default_rng(seed)
     gen = torch.Generator(device=prob.device).manual_seed(int(seed))

@@ -53,7 +53,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.contract.solver import safe_control
+from ocp_toolbox.contract.solution import safe_control
 from ocp_toolbox.errors import OCPToolboxError, SolverOptionError, UnsupportedProblemError
 
 __all__ = ["export_onnx", "onnx_model", "OnnxUnavailableError", "OPSET", "IR_VERSION", "SUPPORTED_OPERATIONS"]

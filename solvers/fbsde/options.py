@@ -1,7 +1,7 @@
 """The options of the ``fbsde`` backend: :class:`FBSDEOptions`, over the base options of every backend.
 
-Each field's documentation says what it means; the measurements behind the defaults are in
-:mod:`solvers.fbsde` and ``checkpoints/README.md``. Of the base fields only ``horizon`` is
+Each field's documentation says what it means; the measurements behind the defaults are on
+``docs/backends/fbsde.rst``. Of the base fields only ``horizon`` is
 used (the samples :meth:`FBSDESolver.solve` plans); ``warm_start`` and ``solver_options`` are
 refused with the reason (see :attr:`FBSDEOptions.unsupported`).
 
@@ -248,9 +248,9 @@ class FBSDEOptions(SolverOptions):
         """The options stored in a checkpoint header, from any version of the format.
 
         Keys this version does not know (and base fields, which checkpoints do not hold) are
-        dropped; missing keys take their defaults, except ``head``, which checkpoints from
-        before the option was added lack and whose network is the paper's (``"lstm"``), and
-        ``loss_scale``, 1 (unscaled) before the option was added.
+        dropped; missing keys take their defaults, except ``head`` and ``loss_scale``: a header
+        without them is of an earlier format version, whose network has the paper's head
+        (``"lstm"``) and was trained on an unscaled loss (``1``).
 
         Returns
         -------

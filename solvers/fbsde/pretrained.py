@@ -3,18 +3,20 @@
 ``checkpoints/index.json`` lists every shipped checkpoint with its scenario name, the
 problem it was trained for (its call and :meth:`~ocp_toolbox.OCP.fingerprint`), whether it is
 that problem's default, and the command and seed that made it (see ``checkpoints/README.md``).
+:func:`record_checkpoint` adds an entry (``ocp-toolbox train fbsde --ship``).
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 from ocp_toolbox.errors import CheckpointError
 from ocp_toolbox.model.problem import OCP
 
-__all__ = ["CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
+__all__ = ["CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained", "record_checkpoint"]
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 
@@ -68,3 +70,32 @@ def find_pretrained(ocp: OCP, which: bool | str = True) -> Path:
             f"Shipped scenarios: {listing}. Train one with FBSDESolver.train or 'ocp-toolbox train fbsde'."
         )
     return Path(match[0]["path"])
+
+
+def record_checkpoint(entry: dict[str, Any], directory: Path = CHECKPOINT_DIR) -> None:
+    """Add or replace ``entry`` (by its ``scenario``) in ``directory/index.json``, under a lock and written atomically.
+
+    Parameters
+    ----------
+    entry : dict
+        The index entry: ``scenario``, ``file``, ``problem``, ``fingerprint``, ``command``,
+        ``seed`` and what else the training command records.
+    directory : Path
+        The folder of the index (default the shipped checkpoints').
+    """
+    index_path = directory / "index.json"
+    with open(directory / ".index.lock", "w") as lock:
+        try:  # concurrent --ship runs must not lose each other's entries
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:  # pragma: no cover - not POSIX
+            pass
+        index = {"checkpoints": []}
+        if index_path.is_file():
+            index = json.loads(index_path.read_text())
+        index["checkpoints"] = [e for e in index["checkpoints"] if e["scenario"] != entry["scenario"]] + [entry]
+        index["checkpoints"].sort(key=lambda e: e["scenario"])
+        tmp = index_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, index_path)

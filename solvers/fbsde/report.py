@@ -39,6 +39,7 @@ from .learner import rollout
 from .model import TorchProblem
 from .network import FBSDENetwork
 from .options import FBSDEOptions
+from .reference import reference_solver
 
 __all__ = ["Reference", "make_reference", "policy_costs", "training_report", "warn_if_poor"]
 
@@ -80,8 +81,6 @@ class Reference:
 
 def make_reference(ocp: OCP, opts: FBSDEOptions, seed: int) -> Reference:
     """Draw the held-out reference starts and solve each open loop with ``opts.reference_solver``."""
-    from .training import reference_solver  # training imports this module
-
     n = int(opts.report_starts)
     starts = ocp.sample_initial_states(n, np.random.default_rng(int(seed) + HELD_OUT_SEED))
     try:

@@ -20,8 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ocp_toolbox.contract.registry import make_solver
-from ocp_toolbox.errors import OCPToolboxError, ProblemDefinitionError, UnsupportedProblemError
+from ocp_toolbox.errors import ProblemDefinitionError, UnsupportedProblemError
 from ocp_toolbox.lq.riccati import LQApproximation
 from ocp_toolbox.lq.tables import quadratic_cost_data
 from ocp_toolbox.lq.tvlqr import trajectory_lqr
@@ -32,9 +31,10 @@ from .learner import calibrate, fit_value, riccati_skip, train_network
 from .model import TORCH_DTYPES, TorchProblem, constant_control_matrix
 from .network import FBSDENetwork
 from .options import FBSDEOptions
+from .reference import nominal_plan
 from .report import make_reference, reference_ratio, training_report
 
-__all__ = ["TrainingRun", "SkipStart", "train_policy", "skip_start", "nominal_plan"]
+__all__ = ["TrainingRun", "SkipStart", "train_policy", "skip_start"]
 
 logger = logging.getLogger("ocp_toolbox")
 
@@ -97,41 +97,6 @@ def _riccati(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: A
     return SkipStart(K, kff, constant_control_matrix(ocp, fun, constant), "riccati", "one-phase Riccati feedback")
 
 
-def reference_solver(ocp: OCP, opts: FBSDEOptions) -> Any:
-    """``reference_solver`` built over one phase: the planner of the ``"tvlqr"`` start and of the report.
-
-    Raises
-    ------
-    UnsupportedProblemError
-        If no reference solver is set, or it is not installed or refuses the problem.
-    """
-    name = opts.reference_solver
-    if not name:
-        raise UnsupportedProblemError("no reference_solver is set")
-    try:
-        return make_solver(name, ocp, horizon=ocp.N)
-    except OCPToolboxError as exc:
-        raise UnsupportedProblemError(f"the reference solver {name!r} cannot be used ({exc})") from exc
-
-
-def nominal_plan(ocp: OCP, opts: FBSDEOptions, solver: Any = None) -> Any:
-    """The open-loop plan of ``reference_solver`` (or of ``solver``, already built) from the nominal start.
-
-    Raises
-    ------
-    UnsupportedProblemError
-        If no reference solver can be used (see :func:`reference_solver`), or its plan is not usable.
-    """
-    name = opts.reference_solver
-    solver = solver if solver is not None else reference_solver(ocp, opts)
-    sol = solver.solve(ocp.initial_state)
-    if not sol.status.success or not np.isfinite(sol.x).all():
-        raise UnsupportedProblemError(
-            f"the reference solver {name!r} found no plan from the nominal start ({sol.status})"
-        )
-    return sol
-
-
 def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None) -> SkipStart:
     """The time-varying LQR about the reference solver's plan from the nominal start."""
     sol = nominal_plan(ocp, opts, planner)
@@ -161,7 +126,8 @@ def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner:
     control : tuple
         ``(M_fun, constant)`` of :func:`~solvers.fbsde.model.control_map`.
     planner : Solver, optional
-        The reference solver, already built (:func:`reference_solver`); built here if needed otherwise.
+        The reference solver, already built (:func:`~solvers.fbsde.reference.reference_solver`); built here
+        if needed otherwise.
 
     Raises
     ------
@@ -256,7 +222,7 @@ def train_policy(
                 riccati_skip(net, start.K, start.k, start.M)
                 start_note = start.note
             else:
-                zero_start = True  # from nothing: the gains are to be learned (see solvers.fbsde's docstring)
+                zero_start = True  # from nothing: the gains are to be learned (lr, docs/backends/fbsde.rst)
         lr = opts.peak_lr(zero_start)
         history = train_network(
             net,
