@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 import pytest
 import torch
+from conftest import CLIPPED, double_integrator
 
 import ocp_toolbox as ot
 from problems import lipm, pendulum
@@ -39,9 +40,7 @@ def make(name: str, ocp: ot.OCP, **kw):
 
 
 def no_noise_on_controls() -> ot.OCP:
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    return ot.OCP(states=x, controls=u, dynamics=ca.vertcat(x[1], u), dt=0.1, phase_duration=1.0,
-                  running_cost=ca.sumsqr(x) + u**2, diffusion=np.diag([0.1, 0.0]))  # fmt: skip
+    return double_integrator(dt=0.1, T=1.0, diffusion=np.diag([0.1, 0.0]))  # noise on the position only
 
 
 def non_control_affine() -> ot.OCP:
@@ -51,9 +50,7 @@ def non_control_affine() -> ot.OCP:
 
 
 def no_control_cost() -> ot.OCP:
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    return ot.OCP(states=x, controls=u, dynamics=ca.vertcat(x[1], u), dt=0.1, phase_duration=1.0,
-                  running_cost=ca.sumsqr(x))  # fmt: skip
+    return double_integrator(dt=0.1, T=1.0, R=0.0)  # running cost |x|^2 alone
 
 
 # (category, id, call, error class, message pattern)
@@ -234,7 +231,7 @@ def test_qp_not_converged_is_reported_and_the_loop_goes_on_or_stops(ocp):
                              soft_qp_solver="osqp")  # fmt: skip
     sol = starved.solve(starved.ocp.initial_state)
     assert not sol.status.success and np.isfinite(sol.u).all()
-    assert (np.abs(sol.u) <= 0.075 + 1e-12).all()
+    assert (np.abs(sol.u) <= 0.075 + CLIPPED).all()
     goes_on = ot.simulate(starved.ocp, starved.controller(), starved.ocp.initial_state, n_phases=1)
     assert goes_on.success[0] and "safe fallback" in goes_on.statuses()
     stops = ot.simulate(starved.ocp, starved.controller(), starved.ocp.initial_state, n_phases=1,
@@ -248,4 +245,4 @@ def test_ipopt_iteration_limit_is_reported_never_nan(ocp):
     sol = starved.solve(ocp.initial_state + np.array([0, 0, 0.3, -0.3]))
     assert sol.status is ot.Status.ITERATION_LIMIT and not sol.success
     traj = ot.simulate(ocp, starved.controller(), ocp.initial_state, n_phases=1)
-    assert np.isfinite(traj.u).all() and (np.abs(traj.u_requested) <= 0.075 + 1e-12).all()
+    assert np.isfinite(traj.u).all() and (np.abs(traj.u_requested) <= 0.075 + CLIPPED).all()

@@ -18,6 +18,8 @@ from ocp_toolbox.contract import plugins
 from ocp_toolbox.lab.bench import available_configs, config_text, load_config, run_bench
 from ocp_toolbox.lab.files import atomic_folder
 
+CSV_ROUND_TRIP = 1e-12  # metrics.csv writes repr(float), which reads back exactly: round-off at most
+
 SMALL = """
 [run]
 seeds = [0, 1]
@@ -77,7 +79,7 @@ def test_small_config_end_to_end_json_matches_csv(tmp_path):
             if cell[key] is None:  # no successful rollout: no cost
                 assert line[key] == ""
             else:
-                assert float(line[key]) == pytest.approx(cell[key], rel=1e-12)
+                assert float(line[key]) == pytest.approx(cell[key], rel=CSV_ROUND_TRIP)
     report = (out / "report.md").read_text()
     assert "## lipm: noisy" in report and "## wide: noisy" in report and "Robustness" in report
 

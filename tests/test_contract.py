@@ -30,15 +30,18 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import ROUND_OFF
 
 import ocp_toolbox as ot
 from ocp_toolbox.contract.options import SolverOptions
-from ocp_toolbox.contract.solver import STATS_KEYS
+from ocp_toolbox.contract.solution import STATS_KEYS
 
 SOLVERS = ot.available_solvers()
 PROBLEMS = ("lipm", "point-mass-wall", "pendulum", "cartpole-stabilization")
 # Short horizons keep the NLP back-ends' set-up (one NLP per phase offset) quick; the contract is the same.
 HORIZON = 10
+PLAN_OWN = 1e-9  # a success's states and cost against plan_cost of its controls (shooting backends meet the dynamics)
+SAME_TABLE = 1e-6  # the same problem solved again after the same table was set: to the backends' tolerance
 
 
 _BUILT: dict[tuple[str, str], Any] = {}
@@ -115,8 +118,8 @@ def test_solve_returns_a_solution_of_the_promised_shape(name: str, problem: str)
         if sol.status.success:
             assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and math.isfinite(sol.cost)
             X, cost = ocp.plan_cost(x0, sol.u, start, solver.parameter_values)  # the cost is the plan's own
-            np.testing.assert_allclose(sol.x, X, rtol=1e-9, atol=1e-9)
-            assert sol.cost == pytest.approx(cost, rel=1e-9, abs=1e-12)
+            np.testing.assert_allclose(sol.x, X, rtol=PLAN_OWN, atol=PLAN_OWN)
+            assert sol.cost == pytest.approx(cost, rel=PLAN_OWN, abs=ROUND_OFF)
     batch = solver.solve(ocp.sample_initial_states(2, rng=1))
     assert batch.u.shape == (2, solver.horizon, ocp.nu) and len(batch.status) == 2
 
@@ -158,8 +161,8 @@ def test_a_failed_solve_returns_the_safe_plan(name: str) -> None:
     assert not sol.status.success, (name, sol.status, sol.stats)
     X, U, cost = expected_safe_plan(solver, x0)
     np.testing.assert_array_equal(sol.u, U)
-    np.testing.assert_allclose(sol.x, X, rtol=1e-12, atol=1e-12)
-    assert sol.cost == pytest.approx(cost, rel=1e-12) and math.isfinite(sol.cost)
+    np.testing.assert_allclose(sol.x, X, rtol=ROUND_OFF, atol=ROUND_OFF)
+    assert sol.cost == pytest.approx(cost, rel=ROUND_OFF) and math.isfinite(sol.cost)
     assert "safe control" in sol.stats["note"]
     assert set(STATS_KEYS) <= set(sol.stats)
     assert np.isfinite(u).all()  # the closed loop goes on (a fallback where its solve fails), never a NaN
@@ -211,7 +214,7 @@ def test_parameter_values_are_followed_or_refused_with_a_typed_error(name: str, 
     assert solver.parameter_version >= 1 and not solver.parameters_changed
     after = solver.solve(x0)
     assert after.status is before.status
-    np.testing.assert_allclose(after.u, before.u, atol=1e-6)
+    np.testing.assert_allclose(after.u, before.u, atol=SAME_TABLE)
 
 
 # ---------------------------------------------------------------------- options

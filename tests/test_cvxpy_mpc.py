@@ -6,14 +6,15 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import COMPARATOR_COST, COMPARATOR_U0, QP_TOL
 
 import ocp_toolbox as ot
 from problems import lipm, point_mass
 
 pytest.importorskip("cvxpy")
 
-# First control to 1e-4 (absolute), cost to 1e-5 (relative): the agreement the comparator promises.
-TOL_U0, TOL_COST = 1e-4, 1e-5
+CVXPY_EPS = 1e-9  # cvxpy-mpc's default eps: its solvers meet the control box to that
+WALL_REACHED = 1e-5  # the plan runs into the wall: its largest position is the wall's to the solver's tolerance
 
 
 def with_velocity(ocp: ot.OCP, sample: int, v: float | None = None, dv: float = 0.0) -> np.ndarray:
@@ -60,14 +61,14 @@ def test_cvxpy_agrees_with_osqp_mpc_without_warnings(problem: str) -> None:
             sol = cvx.solve(x0, st)
             assert ref.status is ot.Status.SOLVED, (problem, st, ref.stats)  # a feasible start, solved hard
             assert sol.status is ot.Status.SOLVED, (problem, st, sol.stats)  # converged, not merely "inaccurate"
-            np.testing.assert_allclose(sol.u[0], ref.u[0], atol=TOL_U0, err_msg=f"{problem} sample {st}")
-            assert sol.cost == pytest.approx(ref.cost, rel=TOL_COST)
-            assert (sol.u >= ocp.u_lb - 1e-9).all() and (sol.u <= ocp.u_ub + 1e-9).all()
+            np.testing.assert_allclose(sol.u[0], ref.u[0], atol=COMPARATOR_U0, err_msg=f"{problem} sample {st}")
+            assert sol.cost == pytest.approx(ref.cost, rel=COMPARATOR_COST)
+            assert (sol.u >= ocp.u_lb - CVXPY_EPS).all() and (sol.u <= ocp.u_ub + CVXPY_EPS).all()
             if problem == "point-mass-wall":
-                assert sol.x[1:, 0].max() <= 1.0 + 1e-6  # the wall holds ...
-                assert sol.x[1:, 0].max() >= 1.0 - 1e-5  # ... and the plan runs into it
+                assert sol.x[1:, 0].max() <= 1.0 + QP_TOL  # the wall holds ...
+                assert sol.x[1:, 0].max() >= 1.0 - WALL_REACHED  # ... and the plan runs into it
             if problem == "lipm-v_min":
-                assert (sol.x[1:, 2:] >= 1.0 - 1e-6).all()
+                assert (sol.x[1:, 2:] >= 1.0 - QP_TOL).all()
 
 
 def test_wall_closed_loop_never_needs_the_safe_fallback() -> None:
@@ -87,7 +88,7 @@ def test_wall_closed_loop_never_needs_the_safe_fallback() -> None:
     for k in range(0, ocp.N, 6):
         ref = ipopt.solve(traj.x[0, k], k)
         if ref.status is ot.Status.SOLVED:  # noise may have pushed the state through the wall: soft on both sides
-            np.testing.assert_allclose(traj.u[0, k], ref.u[0], atol=TOL_U0, err_msg=f"sample {k}")
+            np.testing.assert_allclose(traj.u[0, k], ref.u[0], atol=COMPARATOR_U0, err_msg=f"sample {k}")
             compared += 1
     assert compared >= 8
 
@@ -111,8 +112,8 @@ def test_inaccurate_answers_are_never_a_success() -> None:
     assert retried.stats["solver_status"] == "optimal"  # the shared key: the status of the answer's solve
     # Both solves' iterations count: OSQP's 50 (its limit) and CLARABEL's.
     assert retried.stats["iterations"] > 50 and retried.stats["solver_time"] > 0
-    np.testing.assert_allclose(retried.u[0], ref.u[0], atol=TOL_U0)
-    assert retried.cost == pytest.approx(ref.cost, rel=TOL_COST)
+    np.testing.assert_allclose(retried.u[0], ref.u[0], atol=COMPARATOR_U0)
+    assert retried.cost == pytest.approx(ref.cost, rel=COMPARATOR_COST)
 
 
 def test_status_table_has_no_inaccurate_success() -> None:
@@ -128,7 +129,7 @@ def test_objective_value_is_the_plan_cost() -> None:
     x0 = with_velocity(ocp, 0, dv=0.1)
     sol = cvx.solve(x0)
     _, cost = ocp.plan_cost(x0, sol.u)
-    assert cvx._get(0).problem.value == pytest.approx(cost, rel=1e-6)
+    assert cvx._get(0).problem.value == pytest.approx(cost, rel=QP_TOL)
 
 
 @pytest.mark.parametrize(

@@ -7,6 +7,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import ROUND_OFF, double_integrator
 
 import ocp_toolbox as ot
 from ocp_toolbox.harness.evaluation import VIOLATION_TOLERANCE
@@ -14,19 +15,7 @@ from ocp_toolbox.harness.evaluation import VIOLATION_TOLERANCE
 
 def _wall_ocp() -> ot.OCP:
     """A 1-D point mass pushed towards a wall at p = 1 (p <= 1), force box +-1."""
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        dt=0.1,
-        phase_duration=2.0,
-        running_cost=(x[0] - 2.0) ** 2 + 0.1 * u**2,
-        control_bounds=([-1.0], [1.0]),
-        path_constraints=x[0],
-        path_bounds=([-np.inf], [1.0]),
-        initial_state=[0.0, 0.0],
-    )
+    return double_integrator(dt=0.1, T=2.0, target=2.0, R=0.1, box=1.0, wall=1.0, initial_state=[0.0, 0.0])
 
 
 class Constant(ot.Controller):
@@ -51,7 +40,7 @@ def test_a_rollout_through_the_wall_does_not_succeed():
     assert m["rollout_constraints_met"] == [False, True]  # ...but the first went through the wall
     assert m["rollout_success"] == [False, True] and m["success_rate"] == 0.5
     # The cost is over the successful rollout only.
-    assert m["cost_mean"] == pytest.approx(m["cost"][1], rel=1e-12)
+    assert m["cost_mean"] == pytest.approx(m["cost"][1], rel=ROUND_OFF)
     assert m["max_state_violation"] > 0.2
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import FEW_OPERATIONS, ROUND_OFF
 
 import ocp_toolbox as ot
 from problems import lipm
@@ -22,6 +23,12 @@ from solvers.fbsde import (
 from solvers.fbsde.learner import rollout
 
 TINY = {"iterations": 3, "batch_size": 8, "progress": False, "value_fit_iterations": 3, "value_fit_samples": 32}
+HAMILTONIAN = 1e-14  # the clipped Hamiltonian minimiser against the same formula in numpy: a few products
+BRIDGE_RTOL, BRIDGE_ATOL = 1e-11, 1e-14  # the CasADi bridge and the matrix evaluation of one model, through a rollout
+RICCATI_SKIP = 1e-9  # the Riccati-started skip, head silenced after one step at lr 1e-12, against the lqr policy
+NOTHING_LEARNED = 1e-9  # skip weights after one step at lr 1e-12 from zero
+FD_RTOL, FD_ATOL = 1e-5, 1e-7  # a central difference with h = 1e-6: truncation O(h^2), round-off O(eps / h)
+FLOAT32 = 1e-5  # the float32 batch path against float64, relative to the largest control: ~100 float32 ulps
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +159,7 @@ def test_control_is_clipped_hamiltonian_minimiser(ocp: ot.OCP) -> None:
     u = prob.control(x, Vx).numpy()
     Gx = np.array(G(ocp.initial_state))
     expected = np.clip(-0.5 * Vx.numpy() @ Gx @ np.linalg.inv(R).T, ocp.u_lb, ocp.u_ub)
-    np.testing.assert_allclose(u, expected, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(u, expected, rtol=0, atol=HAMILTONIAN)
 
 
 @pytest.mark.parametrize("kw", [{}, {"v_min": 1.0}])
@@ -167,7 +174,7 @@ def test_bridge_and_matrix_evaluation_agree(kw: dict) -> None:
     ]
     for name in ("x", "u", "cost", "plain_cost", "yN", "terminal", "worst_violation"):
         np.testing.assert_allclose(
-            getattr(runs[0], name).detach(), getattr(runs[1], name).detach(), rtol=1e-11, atol=1e-14
+            getattr(runs[0], name).detach(), getattr(runs[1], name).detach(), rtol=BRIDGE_RTOL, atol=BRIDGE_ATOL
         )
 
 
@@ -194,7 +201,7 @@ def test_paths_agree_and_reinitialise_at_phase_start(trained: FBSDESolver, ocp: 
         ot.simulate(ocp, trained.controller(backend="numpy"), X, batched=False, **run),
     ):
         assert traj.statuses() == {"solved": traj.status.size}
-        np.testing.assert_allclose(traj.u_requested, ref.u_requested, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(traj.u_requested, ref.u_requested, rtol=0, atol=ROUND_OFF)
     # The network as trained (unfused) gives the same controls along the same states.
     net, prob = trained.torch_policy()
     with torch.no_grad():
@@ -203,7 +210,7 @@ def test_paths_agree_and_reinitialise_at_phase_start(trained: FBSDESolver, ocp: 
             if k % ocp.N == 0:
                 state = net.initial_hidden(xt)
             Vx, state = net.step(xt, k, state)
-            np.testing.assert_allclose(prob.control(xt, Vx).numpy(), ref.u_requested[:, k], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(prob.control(xt, Vx).numpy(), ref.u_requested[:, k], rtol=0, atol=ROUND_OFF)
     # At a phase start the hidden state comes from the state alone: same as a fresh controller at k = 0.
     old, fresh = trained.controller(), trained.controller()
     for k in range(5):
@@ -221,7 +228,7 @@ def test_solve_is_noiseless_policy_rollout(trained: FBSDESolver, ocp: ot.OCP) ->
     assert sol.cost == pytest.approx(cost)
     ctrl = trained.controller()
     np.testing.assert_allclose(sol.u[0], ctrl(ocp.initial_state, 0))
-    assert np.all(np.abs(sol.u) <= ocp.u_ub + 1e-15)
+    assert np.all(np.abs(sol.u) <= ocp.u_ub + FEW_OPERATIONS)
     batch = trained.solve(ocp.sample_initial_states(3, 0))
     assert batch.x.shape == (3, ocp.N + 1, ocp.nx)
     assert np.isfinite(trained.value(ocp.initial_state))
@@ -309,14 +316,14 @@ def test_riccati_start_is_the_lqr_policy() -> None:
     x0 = ocp.sample_initial_states(1, 4)
     lqr = ot.simulate(ocp, ot.make_solver("lqr", ocp, mode="shrinking").controller(), x0, n_phases=1)
     fused = ot.simulate(ocp, fb.controller(backend="numpy"), x0, n_phases=1)  # fused from the current weights
-    np.testing.assert_allclose(fused.u_requested, lqr.u_requested, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fused.u_requested, lqr.u_requested, rtol=RICCATI_SKIP, atol=RICCATI_SKIP)
     if export.compiler() is not None:  # unbounded controls: the kernel's clip must pass them through
         compiled = ot.simulate(ocp, fb.controller(backend="compiled"), x0, n_phases=1, batched=False)
-        np.testing.assert_allclose(compiled.u_requested, fused.u_requested, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(compiled.u_requested, fused.u_requested, rtol=0, atol=ROUND_OFF)
     zero = FBSDESolver(ocp, skip_init="zero", lr=1e-12, value_fit_iterations=0)
     with pytest.warns(ot.TrainingWarning, match="x the ipopt-ms open-loop reference"):  # nothing learned
         zero.train(seed=0, iterations=1, batch_size=8, progress=False)
-    assert np.abs(zero.network.skip_A.detach().numpy()).max() < 1e-9
+    assert np.abs(zero.network.skip_A.detach().numpy()).max() < NOTHING_LEARNED
 
 
 def test_riccati_start_refused_where_it_does_not_apply() -> None:
@@ -358,7 +365,7 @@ def test_casadi_function_matches_the_numpy_path(trained: FBSDESolver, ocp: ot.OC
     run = {"n_phases": 2, "noise_scale": 0.1, "seed": 2, "batched": False}
     via_casadi = ot.simulate(ocp, CasadiController(ocp, fun), x0, **run)
     via_numpy = ot.simulate(ocp, trained.controller(backend="numpy"), x0, **run)
-    np.testing.assert_allclose(via_casadi.u_requested, via_numpy.u_requested, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(via_casadi.u_requested, via_numpy.u_requested, rtol=0, atol=ROUND_OFF)
     # Usable inside a CasADi graph: its Jacobian matches finite differences.
     xs = ca.MX.sym("x", ocp.nx)
     J = ca.Function("J", [xs], [ca.jacobian(fun(xs, np.zeros(fun.size1_in(1)), 3, 1.0)[0], xs)])
@@ -369,7 +376,7 @@ def test_casadi_function_matches_the_numpy_path(trained: FBSDESolver, ocp: ot.OC
             for e in 1e-6 * np.eye(ocp.nx)
         ]
     )
-    np.testing.assert_allclose(np.asarray(J(x0)), fd, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(J(x0)), fd, rtol=FD_RTOL, atol=FD_ATOL)
 
 
 def test_compiled_path_and_fallback(trained: FBSDESolver, ocp: ot.OCP, monkeypatch, tmp_path) -> None:
@@ -386,13 +393,13 @@ def test_compiled_path_and_fallback(trained: FBSDESolver, ocp: ot.OCP, monkeypat
     assert ctrl.single_path == "compiled" and ref.single_path == "numpy"
     x = ocp.sample_initial_states(1, 11)[0]
     for k in range(6):
-        np.testing.assert_allclose(ctrl(x, k), ref(x, k), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ctrl(x, k), ref(x, k), rtol=0, atol=ROUND_OFF)
     twin = copy.deepcopy(ctrl)  # simulate(batched=False) copies controllers: the copy needs its own buffers
     a, b = ctrl(x, 6), twin(x, 6)
     np.testing.assert_array_equal(a, b)
-    np.testing.assert_allclose(ref(x, 6), a, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ref(x, 6), a, rtol=0, atol=ROUND_OFF)
     twin(x + 0.1, 7)
-    np.testing.assert_allclose(ctrl(x, 7), ref(x, 7), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ctrl(x, 7), ref(x, 7), rtol=0, atol=ROUND_OFF)
     # Without a compiler: "auto" keeps the numpy path, "compiled" says what to do.
     fresh = FBSDESolver(ocp, checkpoint=trained.save(tmp_path / "policy.npz"))
     monkeypatch.setattr(export, "compiler", lambda: None)
@@ -407,6 +414,6 @@ def test_float32_batch_path_agrees(trained: FBSDESolver, ocp: ot.OCP) -> None:
     for k in range(4):
         u64, u32 = c64(X, k), c32(X, k)
         assert u32.dtype == np.float64
-        np.testing.assert_allclose(u32, u64, rtol=0, atol=1e-5 * max(1.0, np.abs(u64).max()))
+        np.testing.assert_allclose(u32, u64, rtol=0, atol=FLOAT32 * max(1.0, np.abs(u64).max()))
     with pytest.raises(ot.SolverOptionError, match="batch_dtype"):
         trained.controller(batch_dtype="float16")

@@ -18,6 +18,11 @@ from solvers.fbsde import FBSDEOptions, FBSDESolver
 from solvers.fbsde.training import skip_start
 
 SHORT = {"batch_size": 32, "progress": False, "value_fit_iterations": 50, "value_fit_samples": 512}
+# The time-varying LQR about the reference solver's (IPOPT's) plan against the Riccati start of an LQ problem:
+TVLQR_GAINS = 1e-8  # the gains come from exact expansions, whatever the plan
+TVLQR_FEEDFORWARD = 1e-5  # the feedforward follows the plan: IPOPT's tolerance, relative to the largest
+SCALE_FOLLOWS = 1e-9  # the loss scale at costs x1000 against 1000 times the one at x1
+SAME_POLICY_RTOL, SAME_POLICY_ATOL = 1e-6, 1e-8  # the policies trained at costs x1 and x1000: scaled float64 arithmetic
 
 
 def test_tvlqr_start_on_a_linear_quadratic_problem_is_the_riccati_start() -> None:
@@ -27,8 +32,8 @@ def test_tvlqr_start_on_a_linear_quadratic_problem_is_the_riccati_start() -> Non
     riccati = skip_start(ocp, FBSDEOptions(skip_init="riccati"), fb._control)
     tvlqr = skip_start(ocp, FBSDEOptions(skip_init="tvlqr"), fb._control)
     assert riccati.kind == "riccati" and tvlqr.kind == "tvlqr"
-    np.testing.assert_allclose(tvlqr.K, riccati.K, rtol=1e-8, atol=1e-8 * np.abs(riccati.K).max())
-    np.testing.assert_allclose(tvlqr.k, riccati.k, rtol=0, atol=1e-5 * np.abs(riccati.k).max())
+    np.testing.assert_allclose(tvlqr.K, riccati.K, rtol=TVLQR_GAINS, atol=TVLQR_GAINS * np.abs(riccati.K).max())
+    np.testing.assert_allclose(tvlqr.k, riccati.k, rtol=0, atol=TVLQR_FEEDFORWARD * np.abs(riccati.k).max())
     # "auto" takes the exact one where it applies, the trajectory one elsewhere.
     assert skip_start(ocp, FBSDEOptions(), fb._control).kind == "riccati"
     cp = cartpole.stabilization_ocp()
@@ -107,8 +112,8 @@ def test_training_is_invariant_to_the_cost_scale() -> None:
         if factor == 1.0:
             scale1 = fb.history["loss_scale"][0]
         else:
-            assert fb.history["loss_scale"][0] == pytest.approx(1000.0 * scale1, rel=1e-9)
-    np.testing.assert_allclose(controls[1], controls[0], rtol=1e-6, atol=1e-8)
+            assert fb.history["loss_scale"][0] == pytest.approx(1000.0 * scale1, rel=SCALE_FOLLOWS)
+    np.testing.assert_allclose(controls[1], controls[0], rtol=SAME_POLICY_RTOL, atol=SAME_POLICY_ATOL)
 
 
 def test_value_is_never_negative_where_no_cost_term_is() -> None:

@@ -4,11 +4,23 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import IPOPT_TOL, ROUND_OFF
 
 import ocp_toolbox as ot
 from problems import cartpole, lipm, pendulum, point_mass
 
 pytest.importorskip("solvers.ipopt_ms")
+
+IPOPT_BOUND_RELAX = 1e-8  # IPOPT relaxes every bound by its bound_relax_factor, 1e-8: a box holds to that
+DEFECTS = 1e-8  # a plan's states against a rollout of its controls: IPOPT meets the dynamics to its tolerance
+LQ_DEFECTS = 1e-10  # the same for an unconstrained LQ plan: linear equalities, met more closely
+REPORTED_COST = 1e-9  # IPOPT's objective against plan_cost of its controls: the dynamics residual it leaves, priced
+NO_WORSE = 1e-9  # "no worse than" another feasible plan's cost, up to IPOPT's tolerance
+IPOPT_FEASIBLE = 1e-7  # a state constraint at IPOPT's optimum: met but for the bound relaxation and its residual
+RECOMPUTED = 1e-9  # the violation the backend reports, recomputed here from its plan
+SOFT_U, SOFT_COST = 1e-4, 1e-5  # the exact-penalty (soft) optimum against the hard one: slacks converge less tightly
+SOLVED_AGAIN = 1e-7  # one start alone and in a batch: the same NLP solved twice
+WARM_COLD = 1e-5  # warm and cold started closed loops: the same optima, each to IPOPT's tolerance, over 75 steps
 
 
 def rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -70,11 +82,11 @@ def test_unconstrained_equals_lqr(free_ocp: ot.OCP) -> None:
         sol, ref = solver.solve(x0), lqr.solve(x0)
         assert sol.status is ot.Status.SOLVED and sol.success
         assert sol.x.shape == (free_ocp.N + 1, 4) and sol.u.shape == (free_ocp.N, 2)
-        assert rel(sol.u, ref.u) < 1e-6
-        assert rel(sol.x, ref.x) < 1e-6
-        assert abs(sol.cost - ref.cost) <= 1e-6 * abs(ref.cost)
+        assert rel(sol.u, ref.u) < IPOPT_TOL
+        assert rel(sol.x, ref.x) < IPOPT_TOL
+        assert abs(sol.cost - ref.cost) <= IPOPT_TOL * abs(ref.cost)
         _, cost = free_ocp.plan_cost(x0, sol.u)
-        assert abs(sol.cost - cost) <= 1e-9 * abs(cost)
+        assert abs(sol.cost - cost) <= REPORTED_COST * abs(cost)
         assert sol.stats["iterations"] >= 1 and sol.stats["solver_status"] == "Solve_Succeeded"
         assert sol.solve_time > 0 and sol.stats["solver_time"] > 0
 
@@ -88,10 +100,10 @@ def test_horizon_60_crosses_reset(free_ocp: ot.OCP) -> None:
     x0[:2] = [-0.2, -0.25]  # somewhere mid-step
     sol, ref = solver.solve(x0, start_sample=10), lqr.solve(x0, start_sample=10)
     assert sol.status is ot.Status.SOLVED
-    assert rel(sol.u, ref.u) < 1e-6 and rel(sol.x, ref.x) < 1e-6
-    assert abs(sol.cost - ref.cost) <= 1e-6 * abs(ref.cost)
+    assert rel(sol.u, ref.u) < IPOPT_TOL and rel(sol.x, ref.x) < IPOPT_TOL
+    assert abs(sol.cost - ref.cost) <= IPOPT_TOL * abs(ref.cost)
     X, cost = free_ocp.plan_cost(x0, sol.u, start_sample=10)
-    assert np.abs(X - sol.x).max() < 1e-10 and abs(cost - sol.cost) <= 1e-9 * cost
+    assert np.abs(X - sol.x).max() < LQ_DEFECTS and abs(cost - sol.cost) <= REPORTED_COST * cost
 
 
 def test_box_feasible_and_no_worse_than_clipped_lqr(box_ocp: ot.OCP) -> None:
@@ -103,21 +115,21 @@ def test_box_feasible_and_no_worse_than_clipped_lqr(box_ocp: ot.OCP) -> None:
         assert np.abs(ref.u).max() > 0.075  # the box binds
         sol = solver.solve(x0)
         assert sol.status is ot.Status.SOLVED
-        assert (sol.u >= box_ocp.u_lb - 1e-8).all() and (sol.u <= box_ocp.u_ub + 1e-8).all()
-        assert np.abs(rollout(box_ocp, x0, sol.u) - sol.x).max() < 1e-8
+        assert (sol.u >= box_ocp.u_lb - IPOPT_BOUND_RELAX).all() and (sol.u <= box_ocp.u_ub + IPOPT_BOUND_RELAX).all()
+        assert np.abs(rollout(box_ocp, x0, sol.u) - sol.x).max() < DEFECTS
         _, clipped_cost = box_ocp.plan_cost(x0, np.clip(ref.u, box_ocp.u_lb, box_ocp.u_ub))
         _, cost = box_ocp.plan_cost(x0, sol.u)
-        assert abs(cost - sol.cost) <= 1e-9 * cost
-        assert sol.cost <= clipped_cost + 1e-9
+        assert abs(cost - sol.cost) <= REPORTED_COST * cost
+        assert sol.cost <= clipped_cost + NO_WORSE
 
 
 def test_velocity_constraint_holds(vmin_ocp: ot.OCP, vmin_solver: ot.Solver) -> None:
     for x0 in (vmin_ocp.initial_state,) + tuple(start_with_velocity(vmin_ocp, v) for v in (1.468, 1.568, 1.668)):
         sol = vmin_solver.solve(x0)
         assert sol.status is ot.Status.SOLVED, (x0, sol.stats)
-        assert (sol.x[1:, 2:4] >= 1.0 - 1e-7).all()
-        assert sol.stats["violation"] < 1e-7
-        assert (np.abs(sol.u) <= 0.075 + 1e-8).all()
+        assert (sol.x[1:, 2:4] >= 1.0 - IPOPT_FEASIBLE).all()
+        assert sol.stats["violation"] < IPOPT_FEASIBLE
+        assert (np.abs(sol.u) <= 0.075 + IPOPT_BOUND_RELAX).all()
     # The constraint binds from the nominal start (the nominal orbit dips to about 0.944 m/s).
     unconstrained = ot.make_solver("ipopt-ms", lipm.walking_ocp()).solve(vmin_ocp.initial_state)
     assert unconstrained.x[1:, 2:4].min() < 1.0
@@ -130,10 +142,10 @@ def test_infeasible_start_soft_fallback(vmin_ocp: ot.OCP, vmin_solver: ot.Solver
     assert sol.stats["hard_status"] == "Infeasible_Problem_Detected"
     assert sol.stats["violation"] > 1e-3 and sol.stats["violation_sum"] >= sol.stats["violation"]
     assert sol.stats["violated_samples"] >= 1
-    assert np.isclose(sol.stats["violation"], max(0.0, 1.0 - sol.x[1:, 2:4].min()), atol=1e-9)
-    assert (np.abs(sol.u) <= 0.075 + 1e-8).all()
+    assert np.isclose(sol.stats["violation"], max(0.0, 1.0 - sol.x[1:, 2:4].min()), atol=RECOMPUTED)
+    assert (np.abs(sol.u) <= 0.075 + IPOPT_BOUND_RELAX).all()
     _, cost = vmin_ocp.plan_cost(x0, sol.u)
-    assert abs(cost - sol.cost) <= 1e-9 * cost
+    assert abs(cost - sol.cost) <= REPORTED_COST * cost
     # Without the fallback the infeasibility is reported, never as a success.
     hard = ot.make_solver("ipopt-ms", vmin_ocp, soft_fallback=False).solve(x0)
     assert hard.status is ot.Status.INFEASIBLE and not hard.success
@@ -143,9 +155,9 @@ def test_soft_penalty_is_exact_when_feasible(vmin_ocp: ot.OCP, vmin_solver: ot.S
     x0 = start_with_velocity(vmin_ocp, 1.468)
     hard, soft = vmin_solver.solve(x0), vmin_solver.solve_soft(x0)
     assert soft.status is ot.Status.SOFT_FALLBACK
-    assert soft.stats["violation"] < 1e-7
-    assert np.abs(hard.u - soft.u).max() < 1e-4
-    assert abs(hard.cost - soft.cost) <= 1e-5 * hard.cost
+    assert soft.stats["violation"] < IPOPT_FEASIBLE
+    assert np.abs(hard.u - soft.u).max() < SOFT_U
+    assert abs(hard.cost - soft.cost) <= SOFT_COST * hard.cost
 
 
 def test_pendulum_swing_up() -> None:
@@ -154,12 +166,12 @@ def test_pendulum_swing_up() -> None:
     assert not solver.linear_quadratic
     sol = solver.solve(ocp.initial_state)
     assert sol.status is ot.Status.SOLVED
-    assert np.abs(sol.u).max() <= 5.0 + 1e-8
+    assert np.abs(sol.u).max() <= 5.0 + IPOPT_BOUND_RELAX
     assert 1 - np.cos(sol.x[-1, 0]) < 1e-3 and abs(sol.x[-1, 1]) < 0.1  # upright at the end
     hanging = ocp.plan_cost(ocp.initial_state, np.zeros((ocp.N, 1)))[1]
     assert sol.cost < 0.5 * hanging
     _, cost = ocp.plan_cost(ocp.initial_state, sol.u)
-    assert abs(cost - sol.cost) <= 1e-9 * cost
+    assert abs(cost - sol.cost) <= REPORTED_COST * cost
 
 
 def test_not_converged_is_not_success() -> None:
@@ -247,7 +259,7 @@ def test_batch_solve(box_ocp: ot.OCP) -> None:
     assert sol.x.shape == (3, box_ocp.N + 1, 4) and sol.u.shape == (3, box_ocp.N, 2)
     assert sol.success.all() and sol.cost.shape == (3,)
     one = solver.solve(X0[1])
-    assert np.abs(one.u - sol.u[1]).max() < 1e-7
+    assert np.abs(one.u - sol.u[1]).max() < SOLVED_AGAIN
 
 
 def manual_loop(ocp: ot.OCP, ctrl: ot.Controller, x0: np.ndarray, steps: int) -> tuple[np.ndarray, list, list]:
@@ -259,7 +271,7 @@ def manual_loop(ocp: ot.OCP, ctrl: ot.Controller, x0: np.ndarray, steps: int) ->
         u = ctrl(x, k)
         us.append(u)
         statuses.append(ctrl.last_status[0])
-        sols.append(ctrl.last_solutions[0] if ctrl.last_solutions else None)
+        sols.append(ctrl.last_plans[0] if ctrl.last_plans else None)
         x = np.array(ocp.step(x, u)).reshape(-1)
         if k % ocp.N == ocp.N - 1:
             x = np.array(ocp.reset(x)).reshape(-1)
@@ -280,9 +292,9 @@ def test_receding_horizon_warm_start(vmin_ocp: ot.OCP) -> None:
     assert all(s is ot.Status.SOLVED for s in st_cold)
     assert not any(s.stats["warm_started"] for s in sols_cold)
     # Warm starts change the work, not the answer.
-    assert np.abs(u_warm - u_cold).max() < 1e-5
+    assert np.abs(u_warm - u_cold).max() < WARM_COLD
     assert np.mean([s.stats["iterations"] for s in sols[1:]]) < np.mean([s.stats["iterations"] for s in sols_cold])
-    assert (np.abs(u_warm) <= 0.075 + 1e-8).all()
+    assert (np.abs(u_warm) <= 0.075 + IPOPT_BOUND_RELAX).all()
 
 
 # The second case makes every hard solve stop at IPOPT's iteration limit, as it did on a slower CPU:
@@ -294,7 +306,7 @@ def test_receding_horizon_keeps_running_when_infeasible(vmin_ocp: ot.OCP, option
     assert statuses[0] is ot.Status.SOFT_FALLBACK
     assert sols[0].stats["hard_status"] in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded")
     assert all(s.success for s in statuses)
-    assert np.isfinite(us).all() and (np.abs(us) <= 0.075 + 1e-8).all()
+    assert np.isfinite(us).all() and (np.abs(us) <= 0.075 + IPOPT_BOUND_RELAX).all()
 
 
 def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> None:
@@ -314,10 +326,10 @@ def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> N
     assert sol.stats["soft_status"] == sol.stats["solver_status"] == "Solve_Succeeded"
     assert sol.stats["iterations"] == 3 + sol.stats["soft_iterations"]
     assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and np.isfinite(sol.cost)
-    assert (np.abs(sol.u) <= 0.075 + 1e-8).all()
+    assert (np.abs(sol.u) <= 0.075 + IPOPT_BOUND_RELAX).all()
     # It is the soft problem's optimum (reached from another start than solve_soft's), and its own violation.
-    assert np.abs(sol.u - soft.u).max() < 1e-4 and abs(sol.cost - soft.cost) <= 1e-5 * soft.cost
-    assert np.isclose(sol.stats["violation"], max(0.0, 1.0 - sol.x[1:, 2:4].min()), atol=1e-9)
+    assert np.abs(sol.u - soft.u).max() < SOFT_U and abs(sol.cost - soft.cost) <= SOFT_COST * soft.cost
+    assert np.isclose(sol.stats["violation"], max(0.0, 1.0 - sol.x[1:, 2:4].min()), atol=RECOMPUTED)
 
     ctrl = solver.controller()
     traj = ot.simulate(vmin_ocp, ctrl, x0, n_phases=1)
@@ -326,7 +338,7 @@ def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> N
     assert ot.Status.from_code(traj.status[0, 0]) is ot.Status.SOFT_FALLBACK
     assert ctrl.last_status == (ot.Status.SOFT_FALLBACK,)
     assert str(ot.Status.SAFE_FALLBACK) not in statuses and sum(statuses.values()) == vmin_ocp.N
-    np.testing.assert_allclose(traj.u[0, 0], sol.u[0], atol=1e-6)  # the soft plan's first control is applied
+    np.testing.assert_allclose(traj.u[0, 0], sol.u[0], atol=IPOPT_TOL)  # the soft plan's first control is applied
 
 
 # ---------------------------------------------------------------------- the problem files
@@ -349,11 +361,11 @@ def test_cartpole_builds_and_solves_open_loop(factory) -> None:
         F = rng.uniform(-10, 10)
         xdot = np.array(ocp.continuous_dynamics(x, F)).reshape(-1)
         np.testing.assert_allclose(xdot[:2], x[2:])
-        np.testing.assert_allclose(xdot[2:], cartpole_lagrange(x, F), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(xdot[2:], cartpole_lagrange(x, F), rtol=ROUND_OFF, atol=ROUND_OFF)
     ocp.control_affine()  # control-affine, as the fbsde backend needs
     sol = ot.make_solver("ipopt-ms", ocp).solve(ocp.initial_state)
     assert sol.success, sol.stats
-    assert (np.abs(sol.u) <= 10.0 + 1e-8).all()
+    assert (np.abs(sol.u) <= 10.0 + IPOPT_BOUND_RELAX).all()
     assert 1 - np.cos(sol.x[-1, 1]) < 1e-2  # the pole ends near upright
     idle = ocp.plan_cost(ocp.initial_state, np.zeros((ocp.N, 1)))[1]
     assert sol.cost < 0.5 * idle
@@ -368,20 +380,17 @@ def test_wall_builds_solves_and_the_wall_is_active() -> None:
         sol, unconstrained = solver.solve(x0), free_solver.solve(x0)
         assert sol.success and unconstrained.success, sol.stats
         assert unconstrained.x[:, 0].max() > 1.0 + 0.1  # without the wall the optimum passes it: it binds
-        assert sol.x[1:, 0].max() <= 1.0 + 1e-7  # the constrained optimum respects it ...
-        assert sol.x[1:, 0].max() >= 1.0 - 1e-6  # ... and touches it
+        assert sol.x[1:, 0].max() <= 1.0 + IPOPT_FEASIBLE  # the constrained optimum respects it ...
+        assert sol.x[1:, 0].max() >= 1.0 - IPOPT_TOL  # ... and touches it
         assert sol.cost > unconstrained.cost
-        assert (np.abs(sol.u) <= 2.0 + 1e-8).all()
+        assert (np.abs(sol.u) <= 2.0 + IPOPT_BOUND_RELAX).all()
 
 
 @pytest.mark.parametrize(
     "factory", [cartpole.stabilization_ocp, cartpole.swing_up_ocp, point_mass.wall_ocp], ids=lambda f: f.__name__
 )
 def test_problem_noise_is_in_the_actuated_channels(factory) -> None:
-    """The fbsde backend's own structural check accepts the new problems."""
-    pytest.importorskip("torch")
-    from solvers.fbsde.model import check_fbsde_problem
-
+    """The fbsde backend's declared needs (control-affine, u^T R u, controls in the noise's range) accept them."""
     ocp = factory()
-    check_fbsde_problem(ocp)
+    assert "fbsde" in ot.available_solvers(ocp), ot.refused_solvers(ocp)
     assert np.array_equal(np.flatnonzero(ocp.diffusion.any(axis=1)), [2, 3])  # the velocity channels

@@ -5,27 +5,20 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import ROUND_OFF, double_integrator
 
 import ocp_toolbox as ot
 from problems import lipm
 
-
-def double_integrator(Q: np.ndarray, R: float, Qf: np.ndarray, dt: float, T: float = 2.0) -> ot.OCP:
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        dt=dt,
-        phase_duration=T,
-        running_cost=ca.bilin(ca.DM(Q), x, x) + R * u**2,
-        terminal_cost=ca.bilin(ca.DM(Qf), x, x),
-    )
+NO_FEEDFORWARD = 1e-14  # regulation to the origin: the feedforward is zero but for round-off
+# The condensed least squares (up to 80 samples across resets) loses digits to its conditioning; the recursion does not.
+LSTSQ_RTOL, LSTSQ_ATOL, LSTSQ_COST = 1e-7, 1e-10, 1e-10
+MC_STDERRS = 4  # a Monte Carlo mean against its expectation: within 4 standard errors (seeded)
 
 
 def test_against_hand_riccati():
     Q, R, Qf, dt = np.diag([1.0, 0.5]), 0.2, np.diag([10.0, 3.0]), 0.1
-    ocp = double_integrator(Q, R, Qf, dt)
+    ocp = double_integrator(dt=dt, T=2.0, Q=Q, R=R, Qf=Qf)
     A = np.array([[1, dt], [0, 1]])
     B = np.array([[0], [dt]])
     # Textbook recursion for sum_k (x'Qx + u'Ru) dt + x_N' Qf x_N.
@@ -38,14 +31,14 @@ def test_against_hand_riccati():
     gains.reverse()
     solver = ot.make_solver("lqr", ocp)
     K, k, values = solver.backward_pass(0, ocp.N)
-    np.testing.assert_allclose(K, np.stack(gains), rtol=1e-12)
-    np.testing.assert_allclose(k, 0, atol=1e-14)
-    np.testing.assert_allclose(values[0].P, 2 * P, rtol=1e-12)  # forms are 1/2 x'Px
+    np.testing.assert_allclose(K, np.stack(gains), rtol=ROUND_OFF)
+    np.testing.assert_allclose(k, 0, atol=NO_FEEDFORWARD)
+    np.testing.assert_allclose(values[0].P, 2 * P, rtol=ROUND_OFF)  # forms are 1/2 x'Px
     x0 = np.array([1.0, -0.5])
     sol = solver.solve(x0)
     assert sol.status is ot.Status.SOLVED and sol.success
-    assert sol.cost == pytest.approx(x0 @ P @ x0, rel=1e-12)
-    assert solver.value(x0) == pytest.approx(x0 @ P @ x0, rel=1e-12)
+    assert sol.cost == pytest.approx(x0 @ P @ x0, rel=ROUND_OFF)
+    assert solver.value(x0) == pytest.approx(x0 @ P @ x0, rel=ROUND_OFF)
 
 
 def condensed_unconstrained_optimum(ocp: ot.OCP, x0: np.ndarray, start: int, H: int) -> np.ndarray:
@@ -90,10 +83,10 @@ def test_lipm_across_resets_equals_batch_least_squares(start, horizon):
     solver = ot.make_solver("lqr", ocp, horizon=horizon)
     sol = solver.solve(x0, start_sample=start)
     U = condensed_unconstrained_optimum(ocp, x0, start, horizon)
-    np.testing.assert_allclose(sol.u, U, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(sol.u, U, rtol=LSTSQ_RTOL, atol=LSTSQ_ATOL)
     _, cost = ocp.plan_cost(x0, U, start)
-    assert sol.cost == pytest.approx(cost, rel=1e-10)
-    assert solver.value(x0, start) == pytest.approx(cost, rel=1e-10)
+    assert sol.cost == pytest.approx(cost, rel=LSTSQ_COST)
+    assert solver.value(x0, start) == pytest.approx(cost, rel=LSTSQ_COST)
 
 
 def test_value_with_noise_matches_monte_carlo():
@@ -107,7 +100,7 @@ def test_value_with_noise_matches_monte_carlo():
     noiseless = solver.value(x0[0])
     assert expected > noiseless * 1.5  # the noise term matters here
     stderr = costs.std() / np.sqrt(costs.size)
-    assert abs(costs.mean() - expected) < 4 * stderr
+    assert abs(costs.mean() - expected) < MC_STDERRS * stderr
 
 
 def test_controller_modes_and_batching():
@@ -120,7 +113,7 @@ def test_controller_modes_and_batching():
         np.testing.assert_allclose(ctrl(x[2], 3), batch[2])
     # Shrinking at sample 0 is the one-phase plan's first control.
     solver = ot.make_solver("lqr", ocp, mode="shrinking")
-    np.testing.assert_allclose(solver.controller()(x[0], 0), solver.solve(x[0]).u[0], rtol=1e-12)
+    np.testing.assert_allclose(solver.controller()(x[0], 0), solver.solve(x[0]).u[0], rtol=ROUND_OFF)
 
 
 def test_nonlinear_problem_linearized_at_the_operating_point():
@@ -264,7 +257,7 @@ def test_shrinking_controller_has_gains_only_after_a_divergence():
         np.testing.assert_array_equal(ctrl(x, first - 1), [0.0])
         assert ctrl.last_status == (ot.Status.NUMERICAL_ERROR,)
         K, k, _ = solver.backward_pass(first + 7, ocp.N - first - 7)  # the remaining-phase problem itself
-        np.testing.assert_allclose(ctrl(x, first + 7), K[0] @ x + k[0], rtol=1e-12)
+        np.testing.assert_allclose(ctrl(x, first + 7), K[0] @ x + k[0], rtol=ROUND_OFF)
         assert ctrl.last_status == (ot.Status.SOLVED,)
 
 
@@ -281,5 +274,5 @@ def test_options_prepare_and_stats() -> None:
     assert sol.stats["iterations"] == 0 and sol.stats["solver_status"] == ""
     assert 0 < sol.stats["solver_time"] <= sol.solve_time
     # lqr ignores the velocity constraint; the violation reported is the plan's own (v >= 1 on x_1..x_H).
-    assert sol.stats["violation"] == pytest.approx(max(0.0, float((1.0 - sol.x[1:, 2:]).max())), abs=1e-12)
+    assert sol.stats["violation"] == pytest.approx(max(0.0, float((1.0 - sol.x[1:, 2:]).max())), abs=ROUND_OFF)
     assert sol.stats["violation"] > 0.01

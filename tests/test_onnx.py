@@ -22,7 +22,7 @@ from solvers.fbsde.onnx_export import OnnxUnavailableError, export_onnx
 ort = pytest.importorskip("onnxruntime", reason="onnxruntime is not installed (pip install -e '.[onnx]')")
 
 TINY = {"iterations": 3, "batch_size": 8, "progress": False, "value_fit_iterations": 3, "value_fit_samples": 32}
-TOL = 1e-6
+TOL = 1e-6  # onnxruntime's graph against the controller's numpy path: float64, other kernels and fused products
 
 
 class OnnxPolicy:

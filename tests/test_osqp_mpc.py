@@ -7,6 +7,7 @@ import importlib.util
 import numpy as np
 import pytest
 import qpsolvers
+from conftest import CLIPPED, COMPARATOR_U0, QP_TOL, ROUND_OFF
 
 import ocp_toolbox as ot
 from problems import lipm, pendulum
@@ -14,6 +15,11 @@ from solvers.osqp_mpc.backends import DIRECT_BACKENDS
 
 HAS_CVXPY = importlib.util.find_spec("cvxpy") is not None
 needs_cvxpy = pytest.mark.skipif(not HAS_CVXPY, reason="cvxpy is not installed")
+QP_COST = 1e-7  # osqp-mpc's cost against lqr's: flat at the optimum, so closer than the plan
+CONDENSED_STATES = 1e-10  # the condensed QP's states (prediction matrices times the controls) against a rollout
+CONDENSED_COST = 1e-9  # and its cost against plan_cost of the same controls
+SOFT_VIOLATION = 1e-5  # the soft plans' violations, osqp-mpc's against cvxpy-mpc's
+SAME_QP = 1e-9  # the controller's answer and solve's first control: the same QP solved again (daqp)
 
 
 def closed_loop(ocp: ot.OCP, ctrl: ot.Controller, n_phases: int = 3, x0: np.ndarray | None = None):
@@ -87,9 +93,9 @@ def test_unconstrained_equals_lqr(horizon: int) -> None:
         x0 = ocp.initial_state + rng.uniform(-0.2, 0.2, size=4)
         a, b = mpc.solve(x0, start_sample), lqr.solve(x0, start_sample)
         assert a.status is ot.Status.SOLVED
-        np.testing.assert_allclose(a.u, b.u, atol=1e-6)
-        np.testing.assert_allclose(a.x, b.x, atol=1e-6)
-        assert a.cost == pytest.approx(b.cost, rel=1e-7)
+        np.testing.assert_allclose(a.u, b.u, atol=QP_TOL)
+        np.testing.assert_allclose(a.x, b.x, atol=QP_TOL)
+        assert a.cost == pytest.approx(b.cost, rel=QP_COST)
 
 
 @pytest.mark.parametrize("qp_solver", ["osqp", "daqp"])
@@ -101,10 +107,10 @@ def test_plan_matches_plan_cost(vmin_ocp: ot.OCP, qp_solver: str) -> None:
         assert sol.status is ot.Status.SOLVED
         X, cost = vmin_ocp.plan_cost(x0, sol.u, start_sample)
         assert sol.x.shape == (61, 4) and sol.u.shape == (60, 2)
-        np.testing.assert_allclose(sol.x, X, atol=1e-10)
-        assert sol.cost == pytest.approx(cost, rel=1e-9)
+        np.testing.assert_allclose(sol.x, X, atol=CONDENSED_STATES)
+        assert sol.cost == pytest.approx(cost, rel=CONDENSED_COST)
         assert (np.abs(sol.u) <= 0.075).all()
-        assert (sol.x[1:, 2:] >= 1.0 - 1e-6).all()
+        assert (sol.x[1:, 2:] >= 1.0 - QP_TOL).all()
 
 
 # ---------------------------------------------------------------------- osqp-mpc against cvxpy-mpc (and ipopt-ms)
@@ -119,10 +125,10 @@ def test_closed_loop_matches_cvxpy(scenario: str, box_ocp: ot.OCP, vmin_ocp: ot.
     for k, x in enumerate(xs):
         u = ctrl(x, k)
         assert ctrl.last_status[0].success
-        np.testing.assert_allclose(u, us[k], atol=1e-4, err_msg=f"sample {k}")
-    assert (np.abs(us) <= 0.075 + 1e-12).all()
+        np.testing.assert_allclose(u, us[k], atol=COMPARATOR_U0, err_msg=f"sample {k}")
+    assert (np.abs(us) <= 0.075 + CLIPPED).all()
     if scenario == "v_min":
-        assert (xs[:, 2:] >= 1.0 - 1e-6).all()
+        assert (xs[:, 2:] >= 1.0 - QP_TOL).all()
 
 
 def _ipopt_available() -> bool:
@@ -143,7 +149,7 @@ def test_closed_loop_matches_ipopt(scenario: str, box_ocp: ot.OCP, vmin_ocp: ot.
     for k in range(0, len(xs), 7):  # every 7th state of the 3-phase loop keeps IPOPT's share short
         sol = ipopt.solve(xs[k], k % ocp.N)
         assert sol.success
-        np.testing.assert_allclose(sol.u[0], us[k], atol=1e-4, err_msg=f"sample {k}")
+        np.testing.assert_allclose(sol.u[0], us[k], atol=COMPARATOR_U0, err_msg=f"sample {k}")
 
 
 # ---------------------------------------------------------------------- every QP solver, one formulation
@@ -197,7 +203,7 @@ def test_infeasible_start_gives_soft_fallback(vmin_ocp: ot.OCP, qp_solver: str, 
     assert (np.abs(sol.u) <= 0.075).all()
     assert 0.05 < sol.stats["violation"] < 0.5
     # The reported violation is the plan's own.
-    assert sol.stats["violation"] == pytest.approx(max(0.0, float((1.0 - sol.x[1:, 2:]).max())), abs=1e-6)
+    assert sol.stats["violation"] == pytest.approx(max(0.0, float((1.0 - sol.x[1:, 2:]).max())), abs=QP_TOL)
     ctrl = mpc.controller()
     u = ctrl(start(vmin_ocp, 1.368), 0)
     assert ctrl.last_status == (ot.Status.SOFT_FALLBACK,)
@@ -209,7 +215,7 @@ def test_feasible_starts_solve_hard(vmin_ocp: ot.OCP, v: float) -> None:
     for qp_solver in ("osqp", "daqp"):
         sol = ot.make_solver("osqp-mpc", vmin_ocp, qp_solver=qp_solver).solve(start(vmin_ocp, v))
         assert sol.status is ot.Status.SOLVED, (qp_solver, sol.stats)
-        assert sol.stats["violation"] <= 1e-6
+        assert sol.stats["violation"] <= QP_TOL
 
 
 @needs_cvxpy
@@ -218,8 +224,8 @@ def test_cvxpy_soft_fallback_matches(vmin_ocp: ot.OCP) -> None:
     a = ot.make_solver("osqp-mpc", vmin_ocp, qp_solver="daqp").solve(x0)
     b = ot.make_solver("cvxpy-mpc", vmin_ocp).solve(x0)
     assert a.status is b.status is ot.Status.SOFT_FALLBACK
-    np.testing.assert_allclose(a.u, b.u, atol=1e-4)
-    assert a.stats["violation"] == pytest.approx(b.stats["violation"], abs=1e-5)
+    np.testing.assert_allclose(a.u, b.u, atol=COMPARATOR_U0)
+    assert a.stats["violation"] == pytest.approx(b.stats["violation"], abs=SOFT_VIOLATION)
 
 
 # ---------------------------------------------------------------------- controller details
@@ -230,8 +236,8 @@ def test_controller_batch_and_invalid_rows(box_ocp: ot.OCP) -> None:
     U = ctrl(X, 3)
     assert U.shape == (3, 2) and np.isfinite(U).all()
     assert ctrl.last_status[2] is ot.Status.INVALID_INPUT
-    np.testing.assert_allclose(U[0], mpc.solve(X[0], 3).u[0], atol=1e-9)
-    np.testing.assert_allclose(U[1], ctrl(X[1], 3), atol=1e-9)
+    np.testing.assert_allclose(U[0], mpc.solve(X[0], 3).u[0], atol=SAME_QP)
+    np.testing.assert_allclose(U[1], ctrl(X[1], 3), atol=SAME_QP)
     with pytest.raises(ot.InvalidInputError):
         ctrl(np.zeros(3), 0)
 
@@ -261,8 +267,8 @@ def test_plan_controls_is_the_plan_without_its_states(vmin_ocp: ot.OCP) -> None:
         U, status, stats = mpc.plan_controls(x0, k + 2 * vmin_ocp.N)  # a global sample index is fine
         sol = mpc.solve(x0, k)
         assert U.shape == (60, 2) and status is sol.status
-        np.testing.assert_allclose(U, sol.u, atol=1e-12)
-        assert stats["violation"] == pytest.approx(sol.stats["violation"], abs=1e-12)
+        np.testing.assert_allclose(U, sol.u, atol=ROUND_OFF)
+        assert stats["violation"] == pytest.approx(sol.stats["violation"], abs=ROUND_OFF)
     assert sol.status is ot.Status.SOFT_FALLBACK
     # The shared stats keys, and the soft re-solve's own beside them.
     assert sol.stats["iterations"] == sol.stats["hard_iterations"] + sol.stats["soft_iterations"]

@@ -11,13 +11,16 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import IPOPT_TOL, QP_TOL, ROUND_OFF, planar_point_mass
 
 import ocp_toolbox as ot
 from problems import lipm
 
 BACKENDS = ("lqr", "ipopt-ms", "osqp-mpc", "cvxpy-mpc")
+RICCATI_AGAIN = 1e-11  # the Riccati recursion on the new table and on a fresh solver's: round-off only
 # Agreement between two solves of the same problem: exact for the Riccati recursion, else the solvers' tolerance.
-TOL = {"lqr": 1e-11, "ipopt-ms": 1e-6, "osqp-mpc": 1e-6, "cvxpy-mpc": 1e-6}
+TOL = {"lqr": RICCATI_AGAIN, "ipopt-ms": IPOPT_TOL, "osqp-mpc": QP_TOL, "cvxpy-mpc": QP_TOL}
+WALL_BINDS = 1e-5  # the plan reaches the moved wall to within the solvers' tolerance on the constraint
 
 
 def rebuilt(ocp: ot.OCP, table: np.ndarray) -> ot.OCP:
@@ -47,22 +50,11 @@ def rebuilt(ocp: ot.OCP, table: np.ndarray) -> ot.OCP:
 
 def target_ocp() -> ot.OCP:
     """A point mass driven to a parameterised target behind the wall ``px <= 1`` (phases of 1 s, no reset)."""
-    x, u, g = ca.SX.sym("x", 4), ca.SX.sym("u", 2), ca.SX.sym("target", 2)
-    e, v = x[:2] - g, x[2:]
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(v, u),
+    return planar_point_mass(
         dt=0.1,
-        phase_duration=1.0,
-        running_cost=ca.sumsqr(e) + 0.1 * ca.sumsqr(v) + 0.1 * ca.sumsqr(u),
-        terminal_cost=20 * (ca.sumsqr(e) + ca.sumsqr(v)),
-        parameters=g,
-        parameter_values=[1.5, 1.0],
-        control_bounds=([-2.0, -2.0], [2.0, 2.0]),
-        path_constraints=x[0:1],
-        path_bounds=([-np.inf], [1.0]),
-        discretization="exact",
+        T=1.0,
+        goal=(1.5, 1.0),
+        goal_symbol="target",
         initial_state=[0.0, 0.0, 0.0, 0.0],
         name="point-mass-target",
     )
@@ -106,7 +98,7 @@ def test_new_table_equals_a_solver_built_on_it(name: str, case: str) -> None:
     assert sol.success and ref.success
     assert np.abs(before.u - ref.u).max() > 100 * TOL[name]  # the change matters
     np.testing.assert_allclose(sol.u, ref.u, atol=TOL[name])
-    assert sol.cost == pytest.approx(ref.cost, rel=1e-6 if name != "lqr" else 1e-11)
+    assert sol.cost == pytest.approx(ref.cost, rel=TOL[name])
 
     for ctrl in (early, solver.controller()):
         traj = ot.simulate(ocp, ctrl, x0, n_phases=1)
@@ -125,7 +117,7 @@ def test_pricing_with_the_new_table() -> None:
     fresh = rebuilt(ocp, table)
     assert ot.evaluate(ocp, traj, parameter_values=table)["cost"] == ot.evaluate(fresh, traj)["cost"]
     sol = solver.solve(x0)
-    assert sol.cost == pytest.approx(fresh.plan_cost(x0, sol.u)[1], rel=1e-12)
+    assert sol.cost == pytest.approx(fresh.plan_cost(x0, sol.u)[1], rel=ROUND_OFF)
     assert ocp.plan_cost(x0, sol.u, parameter_values=table)[1] == fresh.plan_cost(x0, sol.u)[1]
 
 
@@ -168,8 +160,8 @@ def test_the_path_constraint_may_depend_on_the_parameters() -> None:
         solver.set_parameter_values([1.4])
         sol = solver.solve(x0)
         ref = ot.make_solver(name, rebuilt(ocp, np.array([1.4]))).solve(x0)
-        np.testing.assert_allclose(sol.u, ref.u, atol=1e-6, err_msg=name)
-        assert sol.x[:, 0].max() == pytest.approx(1.4, abs=1e-5), name  # the moved wall binds
+        np.testing.assert_allclose(sol.u, ref.u, atol=TOL[name], err_msg=name)
+        assert sol.x[:, 0].max() == pytest.approx(1.4, abs=WALL_BINDS), name  # the moved wall binds
         assert solver.build_count == builds, name
 
 

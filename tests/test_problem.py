@@ -5,9 +5,18 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import EARLY_PHASES, FEW_OPERATIONS, PHASE_ROUND_OFF, ROUND_OFF, SAME_STEPS
 
 import ocp_toolbox as ot
 from problems import lipm, pendulum
+
+CLOSED_FORM = 1e-14  # the orbit's numbers against the same closed form written here
+FINE_GRID_MIN = 1e-7  # the minimum velocity sampled every 1e-4 s misses the true one by O((w h)^2 v / 8)
+FINITE_DIFFERENCE = 1e-6  # a central second difference with h = 1e-4: truncation O(h^2), round-off O(eps / h^2)
+FIRST_PHASE = 1e-13  # the first phase along the orbit, before the instability has grown the round-off
+TAYLOR_REMAINDER = 0.05  # the dt^3 term against the dt^2 term of one Euler step at dt = 0.02
+ORDER_RATIO = 0.1  # the ratio of errors at halved steps approaches 2**order only as dt -> 0
+FIRST_ORDER_IN_DT = 0.1  # an rk4 step's Jacobian against its first-order term in dt = 0.05
 
 
 def step_np(ocp: ot.OCP, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -23,23 +32,23 @@ def test_nominal_orbit_closed_form():
     # Zero CoP from c(0) = -L/2 to c(T) = L/2: c(t) = -L/2 cosh(w t) + v0/w sinh(w t) ends at L/2 iff
     # v0 = (L w / 2) coth(w T / 2) (the reference of docs/design.md, "The paper's problem").
     v0 = (L * w / 2) / np.tanh(w * T / 2)
-    assert orbit.v0 == pytest.approx([v0, v0], rel=1e-14)
-    np.testing.assert_allclose(orbit.start, [-L / 2, -L / 2, v0, v0], atol=1e-15)
-    np.testing.assert_allclose(orbit.end, [L / 2, L / 2, v0, v0], atol=1e-12)
+    assert orbit.v0 == pytest.approx([v0, v0], rel=CLOSED_FORM)
+    np.testing.assert_allclose(orbit.start, [-L / 2, -L / 2, v0, v0], atol=FEW_OPERATIONS)
+    np.testing.assert_allclose(orbit.end, [L / 2, L / 2, v0, v0], atol=ROUND_OFF)
     # Energy conservation, v^2 - w^2 c^2 = v0^2 - w^2 (L/2)^2, puts the minimum velocity at c = 0 (mid-step):
     # v_min = sqrt(v0^2 - w^2 c0^2) with c0 = L/2, and v(t) = v_min cosh(w (t - T/2)) around it.
     v_min = np.sqrt(v0**2 - w**2 * (L / 2) ** 2)
     fine = orbit.state(np.linspace(0, T, 7001))
-    assert fine[:, 2].min() == pytest.approx(v_min, abs=1e-7)
+    assert fine[:, 2].min() == pytest.approx(v_min, abs=FINE_GRID_MIN)
     assert v_min < 1.0  # the orbit dips below 1 m/s mid-step, so v_min = 1 binds
     # The grid's nearest sample is at most dt/2 from mid-step: its minimum lies in [v_min, v_min cosh(w dt / 2)].
     grid_min = orbit.states[:, 2].min()
-    assert v_min <= grid_min <= v_min * np.cosh(w * dt / 2) + 1e-12
+    assert v_min <= grid_min <= v_min * np.cosh(w * dt / 2) + ROUND_OFF
     # It solves c'' = w^2 c (zero CoP): check by finite differences.
     t = np.linspace(0.1, 0.6, 11)
     h = 1e-4
     acc = (orbit.state(t + h)[:, 0] - 2 * orbit.state(t)[:, 0] + orbit.state(t - h)[:, 0]) / h**2
-    np.testing.assert_allclose(acc, w**2 * orbit.state(t)[:, 0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(acc, w**2 * orbit.state(t)[:, 0], rtol=FINITE_DIFFERENCE, atol=FINITE_DIFFERENCE)
 
 
 def test_nominal_orbit_keywords_shared_with_walking_ocp():
@@ -47,7 +56,7 @@ def test_nominal_orbit_keywords_shared_with_walking_ocp():
     orbit = lipm.nominal_orbit(**kw)
     ocp = lipm.walking_ocp(**kw)
     np.testing.assert_allclose(ocp.initial_state, orbit.start)
-    np.testing.assert_allclose(ocp.parameter(ocp.N), orbit.end, atol=1e-12)
+    np.testing.assert_allclose(ocp.parameter(ocp.N), orbit.end, atol=ROUND_OFF)
     with pytest.raises(ot.ProblemDefinitionError, match="unknown keyword"):
         lipm.nominal_orbit(step_lenght=0.5)
 
@@ -72,10 +81,10 @@ def test_exact_discretization_reproduces_periodic_orbit():
         worst = max(worst, np.abs(x - orbit.end).max())
         errors.append(worst)
         if phase < 6:
-            assert worst < 1e-9
-        assert worst < 1e-14 * growth ** (phase + 1) * 10
+            assert worst < EARLY_PHASES
+        assert worst < PHASE_ROUND_OFF * growth ** (phase + 1) * 10
         x = np.array(ocp.reset(x)).reshape(-1)
-    assert errors[0] < 1e-13
+    assert errors[0] < FIRST_PHASE
 
 
 def test_euler_local_error_matches_taylor_term():
@@ -89,7 +98,7 @@ def test_euler_local_error_matches_taylor_term():
     xddot = np.concatenate([xdot[2:], w2 * xdot[:2]])  # d/dt [v, w^2 (c - p)] with p constant
     predicted = 0.5 * ocp_e.dt**2 * xddot
     err = step_np(ocp_x, x, u) - step_np(ocp_e, x, u)
-    np.testing.assert_allclose(err, predicted, rtol=0.05)
+    np.testing.assert_allclose(err, predicted, rtol=TAYLOR_REMAINDER)
 
 
 @pytest.mark.parametrize(("method", "order"), [("euler", 1), ("rk4", 4)])
@@ -103,7 +112,7 @@ def test_global_error_order(method, order):
             x = step_np(ocp, x, np.zeros(2))
         errors.append(np.abs(x - lipm.nominal_orbit(dt=dt).end).max())
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
-    np.testing.assert_allclose(ratios, 2.0**order, rtol=0.1)
+    np.testing.assert_allclose(ratios, 2.0**order, rtol=ORDER_RATIO)
 
 
 def test_lipm_structure():
@@ -113,9 +122,9 @@ def test_lipm_structure():
     m = ocp.affine_dynamics()
     Ac = np.block([[np.zeros((2, 2)), np.eye(2)], [9.81 * np.eye(2), np.zeros((2, 2))]])
     Bc = np.vstack([np.zeros((2, 2)), -9.81 * np.eye(2)])
-    np.testing.assert_allclose(m.A, np.eye(4) + 0.02 * Ac, atol=1e-15)
-    np.testing.assert_allclose(m.B, 0.02 * Bc, atol=1e-15)
-    np.testing.assert_allclose(m.c, 0, atol=1e-15)
+    np.testing.assert_allclose(m.A, np.eye(4) + 0.02 * Ac, atol=FEW_OPERATIONS)
+    np.testing.assert_allclose(m.B, 0.02 * Bc, atol=FEW_OPERATIONS)
+    np.testing.assert_allclose(m.c, 0, atol=FEW_OPERATIONS)
     f, G = ocp.control_affine()
     np.testing.assert_allclose(np.array(G(np.ones(4))), Bc)
     np.testing.assert_allclose(ocp.control_cost_matrix(), 100 * np.eye(2))
@@ -143,7 +152,7 @@ def test_lipm_structure():
 def test_pendulum_structure():
     ocp = pendulum.swing_up_ocp()
     assert not ocp.has_affine_dynamics
-    with pytest.raises(ot.UnsupportedProblemError, match="nonlinear.*ipopt-ms"):
+    with pytest.raises(ot.UnsupportedProblemError, match="nonlinear.*available_solvers"):
         ocp.affine_dynamics("osqp-mpc")
     f, G = ocp.control_affine()
     np.testing.assert_allclose(np.array(G(np.array([0.3, 0.1]))).reshape(-1), [0.0, 1.0])
@@ -152,7 +161,7 @@ def test_pendulum_structure():
         ocp.quadratic_running_cost("osqp-mpc")
     lin = ocp.linearize(np.zeros(2), np.zeros(1))
     # Upright: theta'' = (g/l) theta - b theta' + u, rk4 of it to first order in dt.
-    assert lin.A[1, 0] == pytest.approx(9.81 * 0.05, rel=0.1)
+    assert lin.A[1, 0] == pytest.approx(9.81 * 0.05, rel=FIRST_ORDER_IN_DT)
 
 
 def test_non_control_affine_is_refused():
@@ -186,9 +195,9 @@ def test_plan_cost_hand_sum_across_reset():
         if i == 34:
             total += 100 * np.sum((x - ref[35]) ** 2)
             x = np.concatenate([[-0.4, -0.4], x[2:]])
-        np.testing.assert_allclose(X[j + 1], x, atol=1e-14)
+        np.testing.assert_allclose(X[j + 1], x, atol=SAME_STEPS)
     total += 100 * np.sum((x - ref[(start + H) % 35]) ** 2)
-    assert cost == pytest.approx(total, rel=1e-12)
+    assert cost == pytest.approx(total, rel=ROUND_OFF)
 
 
 def test_plan_cost_ending_on_phase_end_charges_terminal_once():
@@ -196,7 +205,7 @@ def test_plan_cost_ending_on_phase_end_charges_terminal_once():
     U = np.zeros((35, 2))
     X, cost = ocp.plan_cost(ocp.initial_state, U, 0)
     stage = sum(0.02 * np.sum((X[j] - ocp.parameter(j)) ** 2) for j in range(35))
-    assert cost == pytest.approx(stage + 100 * np.sum((X[35] - ocp.parameter(35)) ** 2), rel=1e-12)
+    assert cost == pytest.approx(stage + 100 * np.sum((X[35] - ocp.parameter(35)) ** 2), rel=ROUND_OFF)
     assert X[35][0] > 0.3  # the last state is before the reset
 
 

@@ -10,6 +10,10 @@ from hypothesis import strategies as st
 
 import ocp_toolbox as ot
 
+# Random compositions through the torch bridge against CasADi: round-off grows with the depth of the expression,
+VALUE_RTOL, VALUE_ATOL = 1e-11, 1e-12
+GRADIENT_RTOL, GRADIENT_ATOL = 1e-9, 1e-10  # and more for the gradients (products of the chain rule)
+
 SYMS = ca.SX.sym("s", 3)
 LEAVES = [SYMS[0], SYMS[1], SYMS[2], ca.SX(0.5), ca.SX(-1.25), ca.SX(2.0)]
 
@@ -38,9 +42,9 @@ def test_random_expressions_agree_with_casadi(exprs, seed):
     xs = np.random.default_rng(seed).uniform(-2, 2, (16, 3))
     t = torch.tensor(xs, requires_grad=True)
     got = ot.to_torch(fun)(t)
-    np.testing.assert_allclose(got.detach().numpy(), np.array(fun.map(16)(xs.T)).T, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(got.detach().numpy(), np.array(fun.map(16)(xs.T)).T, rtol=VALUE_RTOL, atol=VALUE_ATOL)
     (got.sum() + 0.0 * t.sum()).backward()  # a constant output has no graph of its own
-    np.testing.assert_allclose(t.grad.numpy(), np.array(jac.map(16)(xs.T)).T, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(t.grad.numpy(), np.array(jac.map(16)(xs.T)).T, rtol=GRADIENT_RTOL, atol=GRADIENT_ATOL)
 
 
 def _definition(nx: int, nu: int) -> dict:

@@ -19,6 +19,9 @@ from ocp_toolbox.lab import reproduce as core
 pytestmark = pytest.mark.skipif(
     not {"fbsde", "osqp-mpc"} <= set(ot.available_solvers()), reason="needs the fbsde and osqp-mpc backends"
 )
+# Fig. 2's one-step optimum (the reproduction's QP solve) against the independent condensed QP here (CLARABEL).
+ONE_STEP_END, ONE_STEP_COST = 1e-5, 1e-6
+ONE_DECIMAL = 0.051  # the summary prints times and ratios to one decimal: half a unit of it, and a margin
 
 
 def test_reproduce_writes_every_figure_and_the_summary(tmp_path):
@@ -39,9 +42,9 @@ def test_reproduce_writes_every_figure_and_the_summary(tmp_path):
     # The exact one-step optimum beside Fig. 2 (box +-0.075) against an independent condensed QP.
     fig2 = numbers["fig2_box0.075"]
     end_v, cost = one_step_optimum(box=0.075)
-    assert fig2["optimum_end_std"] == pytest.approx(np.std(end_v), abs=1e-5)
-    assert fig2["optimum_end_mean"] == pytest.approx(np.mean(end_v), abs=1e-5)
-    assert fig2["optimum_cost_mean"] == pytest.approx(np.mean(cost), rel=1e-6)
+    assert fig2["optimum_end_std"] == pytest.approx(np.std(end_v), abs=ONE_STEP_END)
+    assert fig2["optimum_end_mean"] == pytest.approx(np.mean(end_v), abs=ONE_STEP_END)
+    assert fig2["optimum_cost_mean"] == pytest.approx(np.mean(cost), rel=ONE_STEP_COST)
     summary = (out / "summary.md").read_text()
     assert summary.count("| Fig. 2") == 4 and summary.count("| Fig. 5") == 4
     # Each Fig. 6 row reports the times of numbers.json and their measured ratio.
@@ -54,10 +57,10 @@ def test_reproduce_writes_every_figure_and_the_summary(tmp_path):
         found = re.match(r"mean ([\d.]+) us vs ([\d.]+) us: ([\d.]+)x faster \(median ratio ([\d.]+)x\)", measured)
         assert found, measured
         mean_other, mean_policy, ratio, median_ratio = map(float, found.groups())
-        assert mean_other == pytest.approx(other["mean"] * 1e6, abs=0.051)
-        assert mean_policy == pytest.approx(policy["mean"] * 1e6, abs=0.051)
-        assert ratio == pytest.approx(other["mean"] / policy["mean"], abs=0.051)
-        assert median_ratio == pytest.approx(other["median"] / policy["median"], abs=0.051)
+        assert mean_other == pytest.approx(other["mean"] * 1e6, abs=ONE_DECIMAL)
+        assert mean_policy == pytest.approx(policy["mean"] * 1e6, abs=ONE_DECIMAL)
+        assert ratio == pytest.approx(other["mean"] / policy["mean"], abs=ONE_DECIMAL)
+        assert median_ratio == pytest.approx(other["median"] / policy["median"], abs=ONE_DECIMAL)
     assert "could not be made" not in summary and "failed" not in summary
 
 

@@ -7,9 +7,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import EARLY_PHASES, FEW_OPERATIONS, PHASE_ROUND_OFF, ROUND_OFF
 
 import ocp_toolbox as ot
 from problems import lipm
+
+SAMPLE_STD = 0.1  # the standard deviation of 560 noise draws against sigma sqrt(dt): about three standard errors
+BATCHED = 1e-13  # a rollout alone and in a batch: the batched products may round differently
 
 
 @pytest.fixture(scope="module")
@@ -33,12 +37,12 @@ def test_nominal_controller_reproduces_periodic_orbit_over_20_phases():
             np.abs(traj.x[0, p * 35 : (p + 1) * 35] - orbit.states[:35]).max(),
             np.abs(traj.phase_end[0, p] - orbit.end).max(),
         )
-        assert err < 1e-14 * growth ** (p + 1) * 10
+        assert err < PHASE_ROUND_OFF * growth ** (p + 1) * 10
         if p < 6:
-            assert err < 1e-9
-    np.testing.assert_allclose(traj.phase_start[0, :6], np.tile(orbit.start, (6, 1)), atol=1e-9)
+            assert err < EARLY_PHASES
+    np.testing.assert_allclose(traj.phase_start[0, :6], np.tile(orbit.start, (6, 1)), atol=EARLY_PHASES)
     # World frame: the feet advance by one step length per phase and the CoM path is continuous.
-    np.testing.assert_allclose(traj.frame_offset[0, 1:7, :2], np.outer(np.arange(1, 7), [0.8, 0.8]), atol=1e-9)
+    np.testing.assert_allclose(traj.frame_offset[0, 1:7, :2], np.outer(np.arange(1, 7), [0.8, 0.8]), atol=EARLY_PHASES)
     world = traj.world_states()[0]
     jumps = np.abs(np.diff(world[: 6 * 35 + 1, :2], axis=0)).max()
     assert jumps < 0.05  # no 0.8 m jumps at the footsteps
@@ -71,14 +75,14 @@ def test_same_seed_same_noise_across_controllers_and_runs(ocp):
     c = ot.simulate(ocp, NoiseProbe(ocp, 0.05), x0, n_phases=2, noise_scale=0.1, seed=7)
     d = ot.simulate(ocp, NoiseProbe(ocp, 0.05), x0, n_phases=2, noise_scale=0.1, seed=8)
     na, nb = realised_noise(ocp, a), realised_noise(ocp, b)
-    np.testing.assert_allclose(na, nb, atol=1e-12)
+    np.testing.assert_allclose(na, nb, atol=ROUND_OFF)
     assert np.abs(na[..., 2:]).max() > 1e-3  # noise on the velocities
-    np.testing.assert_allclose(na[..., :2], 0, atol=1e-12)  # none on the positions
+    np.testing.assert_allclose(na[..., :2], 0, atol=ROUND_OFF)  # none on the positions
     assert not np.allclose(a.x, b.x)
     np.testing.assert_array_equal(a.x, c.x)
     assert not np.allclose(a.x, d.x)
     # Noise has the OCP's scale: Sigma * s * sqrt(dt) per sample.
-    assert np.std(na[..., 2:]) == pytest.approx(0.1 * np.sqrt(0.02), rel=0.1)
+    assert np.std(na[..., 2:]) == pytest.approx(0.1 * np.sqrt(0.02), rel=SAMPLE_STD)
 
 
 def test_batch_equals_single_rollouts(ocp):
@@ -88,8 +92,8 @@ def test_batch_equals_single_rollouts(ocp):
     for b in range(5):
         noise = ot.draw_noise(11, 5, 3 * 35, ocp.nw)[b : b + 1]
         single = ot.simulate(ocp, ctrl, x0[b], n_phases=3, noise_scale=0.2, noise=noise)
-        np.testing.assert_allclose(single.x[0], batch.x[b], rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(single.u[0], batch.u[b], rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(single.x[0], batch.x[b], rtol=BATCHED, atol=BATCHED)
+        np.testing.assert_allclose(single.u[0], batch.u[b], rtol=BATCHED, atol=BATCHED)
     # The first rollouts of a larger batch are those of a smaller one.
     larger = ot.simulate(ocp, ctrl, ocp.sample_initial_states(8, 1)[:5], n_phases=3, noise_scale=0.2, seed=11)
     np.testing.assert_array_equal(larger.x, batch.x)
@@ -195,17 +199,17 @@ def test_evaluate_cost_equals_hand_sum():
             total += 0.02 * (np.sum((x - ref[k % 35]) ** 2) + 100 * np.sum(u**2))
         for p in range(2):
             total += 100 * np.sum((traj.phase_end[b, p] - ref[35]) ** 2)
-        assert metrics["cost"][b] == pytest.approx(total, rel=1e-12)
+        assert metrics["cost"][b] == pytest.approx(total, rel=ROUND_OFF)
     # lqr is blind to v_min: rollouts that break it do not succeed, and cost_mean is over the successful ones.
     kept = [c for c, ok in zip(metrics["cost"], metrics["rollout_success"]) if ok]
-    assert metrics["cost_mean"] == (pytest.approx(np.mean(kept), rel=1e-12) if kept else None)
+    assert metrics["cost_mean"] == (pytest.approx(np.mean(kept), rel=ROUND_OFF) if kept else None)
     free = lipm.walking_ocp(cop_limit=float("inf"))
     m_free = ot.evaluate(free, ot.simulate(free, ot.make_solver("lqr", free).controller(), x0, n_phases=2, seed=1))
     assert m_free["success_rate"] == 1.0
-    assert m_free["cost_mean"] == pytest.approx(np.mean(m_free["cost"]), rel=1e-12)
+    assert m_free["cost_mean"] == pytest.approx(np.mean(m_free["cost"]), rel=ROUND_OFF)
     # State constraint: the hand count of samples below v_min.
     v = np.concatenate([traj.x[:, 1:, 2:], traj.phase_end[:, :, 2:]], axis=1)
-    assert metrics["max_state_violation"] == pytest.approx(max(0.0, (1.0 - v).max()), abs=1e-15)
+    assert metrics["max_state_violation"] == pytest.approx(max(0.0, (1.0 - v).max()), abs=FEW_OPERATIONS)
     json.dumps(metrics)  # plain data
 
 

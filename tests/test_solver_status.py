@@ -5,25 +5,18 @@ from __future__ import annotations
 import warnings
 from typing import Any
 
-import casadi as ca
 import numpy as np
 import pytest
 
 import ocp_toolbox as ot
-from ocp_toolbox.contract.solver import check_finite
+from ocp_toolbox.contract.solution import check_finite
 
 
 def tiny_ocp() -> ot.OCP:
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        dt=0.1,
-        phase_duration=0.5,
-        running_cost=ca.sumsqr(x) + u**2,
-        control_bounds=([-1.0], [2.0]),
-    )
+    """The double integrator, phases of 0.5 s, cost ``|x|^2 + u^2``, ``u`` in [-1, 2]."""
+    from conftest import double_integrator
+
+    return double_integrator(dt=0.1, T=0.5, box=(-1.0, 2.0))
 
 
 class Liar(ot.Solver):
@@ -120,7 +113,7 @@ def test_receding_horizon_controller_never_applies_a_non_finite_plan(poison: str
     np.testing.assert_allclose(u[0], [0.5])  # the good row's plan
     np.testing.assert_allclose(u[1], ot.safe_control(ocp))  # the spoilt row: no earlier plan, the safe control
     assert ctrl.last_status == (ot.Status.SOLVED, ot.Status.SAFE_FALLBACK)
-    assert ctrl.last_solutions[1].status is ot.Status.NUMERICAL_ERROR
+    assert ctrl.last_plans[1].status is ot.Status.NUMERICAL_ERROR
 
 
 def test_real_backends_report_no_success_without_finite_numbers() -> None:

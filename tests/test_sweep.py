@@ -29,6 +29,7 @@ pytest.importorskip("pandas")
 
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
+SERIAL_CLUSTER = 1e-9  # a policy trained and evaluated in-process and on a worker: the same seeds, another process
 
 TIMING = {"wall_time", "call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean",
           "call_times"}  # fmt: skip
@@ -403,7 +404,7 @@ def test_train_one_policy_per_seed_serially_and_on_the_cluster(cluster, tmp_path
     assert summaries[1]["execution"]["mode"] == "scheduler"
     assert summaries[0]["best"] == summaries[1]["best"]
     for a, b in zip(summaries[0]["policies"], summaries[1]["policies"]):
-        assert a["evaluation"]["cost_mean"] == pytest.approx(b["evaluation"]["cost_mean"], rel=1e-9)
+        assert a["evaluation"]["cost_mean"] == pytest.approx(b["evaluation"]["cost_mean"], rel=SERIAL_CLUSTER)
     ocp = ot.make_problem("point-mass-wall", duration=0.25)
     policy = ot.make_solver("fbsde", ocp, checkpoint=tmp_path / "cluster" / "best.npz")
     assert policy.trained

@@ -1,6 +1,7 @@
 """Time-invariant problems (``phase_duration=None``): the horizon rule without phases, every backend, the analytic LQ.
 
-The problems are written here from scratch with ``phase_duration=None``; the expected values
+The problems are built with ``phase_duration=None`` (the double integrator and the planar point
+mass by the shared factories of ``conftest.py``, the cart-pole here); the expected values
 come from the OCP's own functions summed by hand, and from a finite-horizon Riccati
 recursion written in numpy.
 """
@@ -10,35 +11,24 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import IPOPT_TOL, QP_TOL, ROUND_OFF, SAME_STEPS, double_integrator, planar_point_mass
 
 import ocp_toolbox as ot
 from problems.cartpole import cartpole_dynamics
 
 ACCEPTING = ("lqr", "ipopt-ms", "osqp-mpc", "cvxpy-mpc")
 LINEAR_MPC = ("ipopt-ms", "osqp-mpc", "cvxpy-mpc")
+HAND_SUM = 1e-13  # 45 stage costs and a terminal cost summed by hand
+# The same receding-horizon problem at another sample index: lqr repeats its arithmetic, the others their tolerance.
+SAMPLE_INDEX_TOL = {"lqr": 0.0, "ipopt-ms": IPOPT_TOL, "osqp-mpc": QP_TOL, "cvxpy-mpc": QP_TOL}
+IPOPT_REPEAT = 1e-8  # IPOPT on the same NLP from the same cold start, for another sample index
+FORWARD_PLAN = 1e-10  # the hand recursion's gains applied forward over the horizon: round-off grows along the plan
+MPC_PLAN = 1e-5  # IPOPT, OSQP and cvxpy at their default tolerances against the Riccati plan, control by control
 
 
 def wall_ocp(goal=(1.5, 1.0), horizon: float = 1.0, dt: float = 0.05, wall: float = 1.0) -> ot.OCP:
     """A planar point mass pulled to a goal behind the wall ``px <= wall``; no phases, the goal a parameter."""
-    x, u, g = ca.SX.sym("x", 4), ca.SX.sym("u", 2), ca.SX.sym("goal", 2)
-    e, v = x[:2] - g, x[2:]
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(v, u),
-        dt=dt,
-        phase_duration=None,
-        horizon=horizon,
-        running_cost=ca.sumsqr(e) + 0.1 * ca.sumsqr(v) + 0.1 * ca.sumsqr(u),
-        terminal_cost=20 * (ca.sumsqr(e) + ca.sumsqr(v)),
-        parameters=g,
-        parameter_values=np.asarray(goal, dtype=float),
-        control_bounds=([-2.0, -2.0], [2.0, 2.0]),
-        path_constraints=x[0:1],
-        path_bounds=([-np.inf], [wall]),
-        discretization="exact",
-        name="wall-time-invariant",
-    )
+    return planar_point_mass(dt=dt, T=horizon, time_invariant=True, goal=goal, wall=wall, name="wall-time-invariant")
 
 
 def cartpole_ocp(horizon: float = 1.0, dt: float = 0.05) -> ot.OCP:
@@ -61,20 +51,11 @@ def cartpole_ocp(horizon: float = 1.0, dt: float = 0.05) -> ot.OCP:
     )
 
 
-def double_integrator(dt: float = 0.1, horizon: float = 1.5) -> tuple[ot.OCP, dict[str, np.ndarray]]:
+def ti_double_integrator(dt: float = 0.1, horizon: float = 1.5) -> tuple[ot.OCP, dict[str, np.ndarray]]:
     """Unconstrained LQ problem without phases, and its matrices for the hand recursion."""
     Q, R, Qf = np.diag([1.0, 0.3]), 0.5, np.diag([8.0, 2.0])
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
-    ocp = ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        dt=dt,
-        phase_duration=None,
-        horizon=horizon,
-        running_cost=ca.bilin(ca.DM(Q), x, x) + R * u[0] ** 2,
-        terminal_cost=ca.bilin(ca.DM(Qf), x, x),
-        name="double-integrator-time-invariant",
+    ocp = double_integrator(
+        dt=dt, T=horizon, time_invariant=True, Q=Q, R=R, Qf=Qf, name="double-integrator-time-invariant"
     )
     mats = {
         "A": np.array([[1.0, dt], [0.0, 1.0]]),
@@ -166,8 +147,8 @@ def test_plan_cost_charges_the_terminal_cost_once_and_never_resets(ti_wall: ot.O
         expected += float(ocp.stage_cost(xs[-1], u, p))
         xs.append(np.array(ocp.step(xs[-1], u)).reshape(-1))
     expected += float(ocp.terminal_cost(xs[-1], p))
-    np.testing.assert_allclose(X, np.array(xs), rtol=1e-14, atol=1e-14)
-    assert cost == pytest.approx(expected, rel=1e-13)
+    np.testing.assert_allclose(X, np.array(xs), rtol=SAME_STEPS, atol=SAME_STEPS)
+    assert cost == pytest.approx(expected, rel=HAND_SUM)
 
 
 def test_simulate_and_evaluate_blocks_without_reset(ti_wall: ot.OCP) -> None:
@@ -188,12 +169,12 @@ def test_simulate_and_evaluate_blocks_without_reset(ti_wall: ot.OCP) -> None:
         stage = [float(ocp.stage_cost(traj.x[b, k], traj.u[b, k], p)) for k in range(3 * N)]
         expected = sum(stage) + float(ocp.terminal_cost(traj.x[b, -1], p))
         total, per_block = ot.rollout_costs(ocp, traj)
-        assert total[b] == pytest.approx(expected, rel=1e-12)
-        assert per_block[b, 0] == pytest.approx(sum(stage[:N]), rel=1e-12)
+        assert total[b] == pytest.approx(expected, rel=ROUND_OFF)
+        assert per_block[b, 0] == pytest.approx(sum(stage[:N]), rel=ROUND_OFF)
     ev = ot.evaluate(ocp, traj)
     assert ev["success_rate"] == 1.0 and ev["n_phases"] == 3
-    assert ev["cost"][1] == pytest.approx(total[1], rel=1e-12)
-    assert ev["max_state_violation"] <= 1e-6  # the wall holds
+    assert ev["cost"][1] == pytest.approx(total[1], rel=ROUND_OFF)
+    assert ev["max_state_violation"] <= QP_TOL  # the wall holds
 
 
 # ------------------------------------------------------------------ backends
@@ -208,7 +189,7 @@ def test_receding_horizon_does_not_depend_on_the_sample_index(name: str, ti_wall
         ctrl.reset()
         u.append(ctrl(x, k))
         assert ctrl.last_status[0].success
-    tol = 0.0 if name == "lqr" else 1e-6
+    tol = SAMPLE_INDEX_TOL[name]
     np.testing.assert_allclose(u[1], u[0], atol=tol)
     np.testing.assert_allclose(u[2], u[0], atol=tol)
     # The open-loop plan does not depend on the start sample either.
@@ -224,33 +205,33 @@ def test_nonlinear_receding_horizon_does_not_depend_on_the_sample_index(name: st
     for k in (0, 7, 123):
         ctrl.reset()
         u.append(ctrl(x, k))
-    np.testing.assert_allclose(u[1], u[0], atol=0.0 if name == "lqr" else 1e-8)
-    np.testing.assert_allclose(u[2], u[0], atol=0.0 if name == "lqr" else 1e-8)
+    np.testing.assert_allclose(u[1], u[0], atol=0.0 if name == "lqr" else IPOPT_REPEAT)
+    np.testing.assert_allclose(u[2], u[0], atol=0.0 if name == "lqr" else IPOPT_REPEAT)
     traj = ot.simulate(ocp, ot.make_solver(name, ocp).controller(), x, n_phases=2)
     assert traj.success[0] and abs(traj.x[0, -1, 1]) < abs(x[1])  # it balances
 
 
 def test_lqr_gain_is_the_finite_horizon_riccati_gain_and_the_mpcs_agree() -> None:
-    ocp, m = double_integrator()
+    ocp, m = ti_double_integrator()
     H = ocp.N
     gains = riccati_gains(m, ocp.dt, H)
     lqr = ot.make_solver("lqr", ocp)
     ctrl = lqr.controller()
-    np.testing.assert_allclose(ctrl.K[0], gains[0], rtol=1e-12)
+    np.testing.assert_allclose(ctrl.K[0], gains[0], rtol=ROUND_OFF)
     x = np.array([0.7, -0.4])
     for k in (0, 3, 40):
-        np.testing.assert_allclose(ctrl(x, k), gains[0] @ x, rtol=1e-12)
+        np.testing.assert_allclose(ctrl(x, k), gains[0] @ x, rtol=ROUND_OFF)
     # The optimal plan from x: the time-varying gains of the recursion, applied along the way.
     xs, plan = x.copy(), []
     for K in gains:
         plan.append(K @ xs)
         xs = m["A"] @ xs + m["B"] @ plan[-1]
     plan = np.array(plan)
-    np.testing.assert_allclose(lqr.solve(x).u, plan, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(lqr.solve(x).u, plan, rtol=FORWARD_PLAN, atol=ROUND_OFF)
     for name in LINEAR_MPC:
         sol = ot.make_solver(name, ocp).solve(x, start_sample=11)
         assert sol.success, name
-        np.testing.assert_allclose(sol.u, plan, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(sol.u, plan, atol=MPC_PLAN, err_msg=name)
 
 
 def test_fbsde_refuses_with_the_reason(ti_wall: ot.OCP) -> None:

@@ -8,12 +8,19 @@ import casadi as ca
 import numpy as np
 import pytest
 import torch
+from conftest import FEW_OPERATIONS, ROUND_OFF
 
 import ocp_toolbox as ot
 from ocp_toolbox.model.torch_bridge import SUPPORTED_OPERATIONS
 from problems import lipm, pendulum
 
 a, b = ca.SX.sym("a"), ca.SX.sym("b")
+
+CASADI_ERFINV = 1e-5  # CasADi's own erfinv is an approximation good to ~1e-7 (torch's is exact to round-off)
+GRADIENT_FACTOR = 1e2  # a gradient against CasADi's: two digits more than its value (the chain rule's products)
+FEW_ULPS = 1e-14  # a few elementary operations, torch against CasADi or numpy: some ulps relative
+FLOAT32_RTOL, FLOAT32_ATOL = 1e-5, 1e-6  # float32 evaluation against CasADi's float64: ~100 float32 ulps
+NEAR_ZERO = 1e-14  # the absolute floor for entries near zero, where a relative tolerance means nothing
 
 # name -> (expression in a, b, sampler of (a, b) inside the domain)
 OPERATIONS = {
@@ -107,16 +114,17 @@ def test_operation_values_and_gradients_match_casadi(name):
     out = bridged(t)
     expected = np.array(fun.map(64)(xs.T)).T
     # CasADi's own erfinv is an approximation good to ~1e-7 (torch's is exact to round-off; checked below).
-    tol = 1e-5 if name == "erfinv" else 1e-12
+    tol = CASADI_ERFINV if name == "erfinv" else ROUND_OFF
     np.testing.assert_allclose(out.detach().numpy(), expected, rtol=tol, atol=tol)
     out.sum().backward()
-    np.testing.assert_allclose(t.grad.numpy(), np.array(grad.map(64)(xs.T)).T, rtol=1e2 * tol, atol=1e2 * tol)
+    gtol = GRADIENT_FACTOR * tol
+    np.testing.assert_allclose(t.grad.numpy(), np.array(grad.map(64)(xs.T)).T, rtol=gtol, atol=gtol)
 
 
 def test_erfinv_is_the_exact_inverse():
     y = torch.linspace(-0.99, 0.99, 101, dtype=torch.float64)
     x = ot.to_torch(ca.Function("f", [a], [ca.erfinv(a)]))(y.reshape(-1, 1))
-    np.testing.assert_allclose(torch.erf(x).numpy().reshape(-1), y.numpy(), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(torch.erf(x).numpy().reshape(-1), y.numpy(), rtol=FEW_ULPS, atol=FEW_OPERATIONS)
 
 
 def test_float32_and_unbatched_inputs():
@@ -126,10 +134,10 @@ def test_float32_and_unbatched_inputs():
     xs = np.random.default_rng(0).normal(size=(10, 3))
     out32 = bridged(torch.tensor(xs, dtype=torch.float32))
     assert out32.dtype == torch.float32 and out32.shape == (10, 2)
-    np.testing.assert_allclose(out32.numpy(), np.array(fun.map(10)(xs.T)).T, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out32.numpy(), np.array(fun.map(10)(xs.T)).T, rtol=FLOAT32_RTOL, atol=FLOAT32_ATOL)
     single = bridged(torch.tensor(xs[0]))
     assert single.shape == (2,)
-    np.testing.assert_allclose(single.numpy(), np.array(fun(xs[0])).reshape(-1), rtol=1e-14)
+    np.testing.assert_allclose(single.numpy(), np.array(fun(xs[0])).reshape(-1), rtol=FEW_ULPS)
 
 
 def test_matrix_inputs_outputs_and_broadcasting():
@@ -142,7 +150,7 @@ def test_matrix_inputs_outputs_and_broadcasting():
     vs = rng.normal(size=(3,))  # broadcast over the batch
     Mv, MT, const = bridged(torch.tensor(Ms), torch.tensor(vs))
     assert Mv.shape == (5, 2) and MT.shape == (5, 3, 2) and const.shape == (5, 2, 2)
-    np.testing.assert_allclose(Mv.numpy(), Ms @ vs, rtol=1e-14)
+    np.testing.assert_allclose(Mv.numpy(), Ms @ vs, rtol=FEW_ULPS)
     np.testing.assert_allclose(MT.numpy(), np.transpose(Ms, (0, 2, 1)))
     np.testing.assert_allclose(const.numpy()[3], [[1, 0], [0, 2]])
 
@@ -165,7 +173,7 @@ def test_ocp_functions_agree_with_casadi():
             fun = getattr(ocp, name)
             out = ocp.torch_function(name)(*(torch.tensor(arg) for arg in args))
             expected = np.array(fun.map(8)(*(arg.T for arg in args))).T
-            np.testing.assert_allclose(out.numpy().reshape(expected.shape), expected, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(out.numpy().reshape(expected.shape), expected, rtol=ROUND_OFF, atol=NEAR_ZERO)
 
 
 def test_gradients_of_a_composite_expression_match_casadi_jacobian():
@@ -176,7 +184,7 @@ def test_gradients_of_a_composite_expression_match_casadi_jacobian():
     u = torch.tensor([[0.7]], dtype=torch.float64)
     J = torch.autograd.functional.jacobian(lambda xx, uu: ocp.torch_function("step")(xx, uu)[0], (x, u))
     J = np.concatenate([J[0][:, 0, :].numpy(), J[1][:, 0, :].numpy()], axis=1)
-    np.testing.assert_allclose(J, np.array(jac(x.numpy()[0], u.numpy()[0])), rtol=1e-12)
+    np.testing.assert_allclose(J, np.array(jac(x.numpy()[0], u.numpy()[0])), rtol=ROUND_OFF)
 
 
 def test_unsupported_operation_is_named():

@@ -5,11 +5,18 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import IPOPT_TOL, ROUND_OFF
 
 import ocp_toolbox as ot
 from ocp_toolbox.lq.riccati import LQApproximation
 from ocp_toolbox.lq.tvlqr import trajectory_lqr
 from problems import cartpole, lipm, pendulum, point_mass
+
+SAME_LAW = 1e-9  # the same Riccati recursion on expansions taken about another trajectory (exact for LQ problems)
+VALUE_REL, VALUE_ABS = 1e-8, 1e-10  # a difference of two values of the cost-to-go: cancellation costs digits
+CLIPPED_PLAN = 1e-5  # the clipped law's first control against the IPOPT plan it was made about
+# The law rolled out through the nonlinear swing-up: the plan's own error (IPOPT's tolerance) grows along it.
+ROLLOUT_DRIFT, ROLLOUT_COST = 1e-3, 1e-4
 
 
 @pytest.mark.parametrize("make", [lipm.walking_ocp, point_mass.wall_ocp], ids=["lipm", "point-mass"])
@@ -22,12 +29,12 @@ def test_on_a_linear_quadratic_problem_it_is_the_riccati_feedback_about_any_traj
         X = ocp.initial_state + scale * rng.standard_normal((ocp.N + 1, ocp.nx))
         U = scale * rng.standard_normal((ocp.N, ocp.nu))
         law = trajectory_lqr(ocp, X, U)
-        np.testing.assert_allclose(law.K, K, rtol=1e-9, atol=1e-9 * np.abs(K).max())
-        np.testing.assert_allclose(law.k, k, rtol=1e-9, atol=1e-9 * np.abs(k).max())
+        np.testing.assert_allclose(law.K, K, rtol=SAME_LAW, atol=SAME_LAW * np.abs(K).max())
+        np.testing.assert_allclose(law.k, k, rtol=SAME_LAW, atol=SAME_LAW * np.abs(k).max())
         # Its value form prices deviations: at x = X[0] + d it is the Riccati value (exact quadratic).
         d = 0.1 * rng.standard_normal(ocp.nx)
         exact = values[0](X[0] + d) - values[0](X[0])
-        assert law.values[0](d) - law.values[0](np.zeros(ocp.nx)) == pytest.approx(exact, rel=1e-8, abs=1e-10)
+        assert law.values[0](d) - law.values[0](np.zeros(ocp.nx)) == pytest.approx(exact, rel=VALUE_REL, abs=VALUE_ABS)
 
 
 def test_about_the_unconstrained_optimum_tracking_the_plan_is_the_riccati_feedback() -> None:
@@ -36,16 +43,16 @@ def test_about_the_unconstrained_optimum_tracking_the_plan_is_the_riccati_feedba
     K, k, _ = LQApproximation(ocp).backward_pass(0, ocp.N)
     sol = ot.make_solver("ipopt-ms", ocp).solve(ocp.initial_state)
     law = trajectory_lqr(ocp, sol.x, sol.u, feedforward="plan")
-    np.testing.assert_allclose(law.K, K, rtol=1e-9, atol=1e-9 * np.abs(K).max())
-    np.testing.assert_allclose(law.k, k, rtol=0, atol=1e-6 * np.abs(k).max())
+    np.testing.assert_allclose(law.K, K, rtol=SAME_LAW, atol=SAME_LAW * np.abs(K).max())
+    np.testing.assert_allclose(law.k, k, rtol=0, atol=IPOPT_TOL * np.abs(k).max())
 
 
 def test_about_an_equilibrium_it_is_the_lqr_of_the_linearization() -> None:
     ocp = pendulum.swing_up_ocp()
     K, k, _ = LQApproximation(ocp, x_op=np.zeros(2), u_op=np.zeros(1)).backward_pass(0, ocp.N)
     law = trajectory_lqr(ocp, np.zeros((ocp.N + 1, 2)), np.zeros((ocp.N, 1)))
-    np.testing.assert_allclose(law.K, K, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(law.k, k, atol=1e-12)
+    np.testing.assert_allclose(law.K, K, rtol=SAME_LAW, atol=ROUND_OFF)
+    np.testing.assert_allclose(law.k, k, atol=ROUND_OFF)
 
 
 def test_about_an_optimal_plan_it_reproduces_the_plan_and_corrects_deviations() -> None:
@@ -54,13 +61,13 @@ def test_about_an_optimal_plan_it_reproduces_the_plan_and_corrects_deviations() 
     sol = ot.make_solver("ipopt-ms", ocp).solve(ocp.initial_state)
     assert sol.status is ot.Status.SOLVED
     law = trajectory_lqr(ocp, sol.x, sol.u, feedforward="plan")
-    np.testing.assert_allclose(np.clip(law.control(0, sol.x[0]), ocp.u_lb, ocp.u_ub), sol.u[0], atol=1e-5)
+    np.testing.assert_allclose(np.clip(law.control(0, sol.x[0]), ocp.u_lb, ocp.u_ub), sol.u[0], atol=CLIPPED_PLAN)
 
     def clipped(j: int, x: np.ndarray) -> np.ndarray:
         return np.clip(law.control(j, x), ocp.u_lb, ocp.u_ub)
 
     X, cost = ocp.rollout(ocp.initial_state, clipped, 0, ocp.N)
-    assert np.abs(X - sol.x).max() < 1e-3 and cost == pytest.approx(sol.cost, rel=1e-4)
+    assert np.abs(X - sol.x).max() < ROLLOUT_DRIFT and cost == pytest.approx(sol.cost, rel=ROLLOUT_COST)
     # From a perturbed start the feedback keeps the cost near the plan's; the open-loop plan does not.
     x0 = ocp.initial_state + np.array([0.05, 0.05, 0.1, -0.1])
     _, fb_cost = ocp.rollout(x0, clipped, 0, ocp.N)
