@@ -86,8 +86,8 @@ class TrainedPolicy:
     def numpy(self) -> NumpyPolicy:
         """A fresh fused numpy evaluator of the weights (its own buffers; the fused weights are shared).
 
-        Fusing costs ~0.7 ms and every open-loop solve makes a controller, so the fused
-        evaluator is built once and handed out as copies (``NumpyPolicy.__deepcopy__``).
+        Fusing costs far more than a step and every open-loop solve makes a controller, so the
+        fused evaluator is built once and handed out as copies (``NumpyPolicy.__deepcopy__``).
         """
         if self._numpy is None:
             self._numpy = NumpyPolicy(
