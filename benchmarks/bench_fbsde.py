@@ -1,4 +1,4 @@
-"""Benchmark of the ``fbsde`` backend: prints every figure of issue 6's "Done when" list.
+"""Benchmark of the ``fbsde`` backend on the paper's LIPM: quality against the exact optima, speed, training time.
 
 Usage::
 

@@ -1,4 +1,4 @@
-"""``fbsde`` on problems nobody tuned it for: prints every figure of issue 13's "Done when" list.
+"""``fbsde`` on problems nobody tuned it for: the cart-pole, the pendulum swing-up, the wall and a zero-start LIPM.
 
 Usage::
 

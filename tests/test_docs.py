@@ -22,6 +22,7 @@ DOCS = ROOT / "docs"
 sys.path.insert(0, str(DOCS / "_ext"))
 
 import ocp_docs_tables as tables  # noqa: E402
+import test_readme  # noqa: E402 - runs a page's Python blocks (tests/ is on sys.path under pytest)
 
 BACKENDS = tables.backend_names()  # every registered backend, installed here or not
 
@@ -30,11 +31,29 @@ def page(name: str) -> Path:
     return DOCS / "backends" / f"{name}.rst"
 
 
+# The Python blocks of the backend pages that test_readme.py does not run already.
+PAGE_BLOCKS = [
+    (name, start, code)
+    for name in BACKENDS
+    if page(name) not in test_readme.EXAMPLE_FILES
+    for start, code in test_readme.rst_blocks(page(name))
+]
+
+
+@pytest.mark.parametrize(("name", "start", "code"), PAGE_BLOCKS, ids=[f"{n}-line{s + 1}" for n, s, _ in PAGE_BLOCKS])
+def test_backend_page_examples_run(name: str, start: int, code: str, tmp_path: Path) -> None:
+    """Each Python block of a backend page runs as written and prints what its comments say (as README's blocks)."""
+    if name not in ot.available_solvers():
+        pytest.skip(f"{name} is not installed here")
+    test_readme.test_readme_block_runs(page(name).name, start, code, tmp_path)
+
+
 @pytest.mark.parametrize("name", BACKENDS)
 def test_each_backend_has_a_page_with_its_generated_option_table(name: str) -> None:
     text = page(name).read_text()
     assert re.findall(r"^\.\. ocp-options:: (\S+)$", text, flags=re.M) == [name]
     assert f".. ocp-problem-support:: {name}" in text
+    assert f".. ocp-capabilities:: {name}" in text
     assert f"   {name}\n" in (DOCS / "backends" / "index.rst").read_text()  # in the toctree
 
 
@@ -71,11 +90,57 @@ def test_status_tables_come_from_the_code() -> None:
     assert set(BACKENDS) >= {"lqr", "ipopt-ms", "osqp-mpc", "cvxpy-mpc", "fbsde"}
 
 
+@pytest.mark.parametrize("name", BACKENDS)
+def test_capability_table_shows_every_declared_field(name: str) -> None:
+    from ocp_toolbox.contract.capabilities import Capabilities
+    from ocp_toolbox.contract.registry import solver_class
+
+    cls = tables.solver_class(name)  # loads without the backend's optional dependencies
+    assert name not in ot.available_solvers() or cls is solver_class(name)
+    rows = tables.capability_rows(name)
+    assert [r[0] for r in rows] == [f.name for f in dataclasses.fields(Capabilities)]
+    for field, what, declared in rows:
+        assert what and declared == tables.format_capability(getattr(cls.capabilities, field))
+    shown = {field: declared for field, _, declared in rows}
+    if not cls.capabilities.time_invariant:  # what the table says is what check_problem does
+        assert dict(tables.support_rows(name))["a time-invariant double integrator"].startswith("refused")
+        assert shown["time_invariant"] == "no"
+
+
+def test_capability_rows_read_the_declarations() -> None:
+    from ocp_toolbox.contract.registry import solver_class
+    from ocp_toolbox.model.structure import FEATURE_TEXT
+
+    fbsde = {field: declared for field, _, declared in tables.capability_rows("fbsde")}
+    declared = solver_class("fbsde").capabilities
+    assert declared.time_invariant is False and fbsde["time_invariant"] == "no"
+    assert declared.needs and fbsde["needs"] == "; ".join(FEATURE_TEXT[n] for n in declared.needs)
+    ipopt = {field: declared for field, _, declared in tables.capability_rows("ipopt-ms")}
+    assert solver_class("ipopt-ms").capabilities.nonlinear_dynamics is True and ipopt["nonlinear_dynamics"] == "yes"
+    assert ipopt["needs"] == "none" and not solver_class("ipopt-ms").capabilities.needs
+
+
 def test_support_rows_give_the_backends_own_refusal() -> None:
     rows = dict(tables.support_rows("osqp-mpc"))
     assert rows["lipm"] == "accepted"
     assert rows["pendulum"].startswith("refused (UnsupportedProblemError): osqp-mpc needs linear")
     assert dict(tables.support_rows("fbsde"))["a time-invariant double integrator"].startswith("refused")
+
+
+def test_osqp_mpc_prints_nothing_to_a_stdout_without_a_file() -> None:
+    """The tutorials' output: sphinx-gallery's stdout has no file descriptor, and OSQP 1.x prints through it."""
+    import contextlib
+    import io
+
+    from problems import lipm
+
+    ocp = lipm.walking_ocp()
+    ctrl = ot.make_solver("osqp-mpc", ocp, horizon=60).controller()
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        for k in range(5):
+            ctrl(ocp.initial_state, k)
+    assert printed.getvalue() == ""
 
 
 def test_paper_claims_parse_a_summary_with_pipes_in_a_cell(tmp_path: Path) -> None:
@@ -93,7 +158,10 @@ def test_paper_claims_parse_a_summary_with_pipes_in_a_cell(tmp_path: Path) -> No
 
 
 def test_generated_pages_build_without_warnings(tmp_path: Path) -> None:
-    """A small project with the backend directives, built with warnings as errors; the HTML lists every option."""
+    """A small project with the backend directives, built with warnings as errors; the HTML lists every option.
+
+    It also lists every field of each backend's declared capabilities.
+    """
     pytest.importorskip("sphinx", reason="sphinx is not installed (pip install -e '.[docs]')")
     from sphinx.cmd.build import build_main
 
@@ -106,6 +174,7 @@ def test_generated_pages_build_without_warnings(tmp_path: Path) -> None:
     lines = ["Backends", "========", "", ".. ocp-statuses::", "", ".. ocp-status-mapping:: ipopt-ms", ""]
     for name in BACKENDS:
         lines += [name, "-" * len(name), "", f".. ocp-options:: {name}", "", f".. ocp-problem-support:: {name}", ""]
+        lines += [f".. ocp-capabilities:: {name}", ""]
     (src / "index.rst").write_text("\n".join(lines))
     out = tmp_path / "html"
     assert build_main(["-W", "-q", "-b", "html", str(src), str(out)]) == 0
@@ -115,5 +184,6 @@ def test_generated_pages_build_without_warnings(tmp_path: Path) -> None:
         first = (
             r"<tr class=\"row-\w+\"><td><p><code class=\"docutils literal[^\"]*\"><span class=\"pre\">([^<]+)</span>"
         )
-        listed = re.findall(first, section)  # the first cell of each row of the options table
-        assert listed == [f.name for f in dataclasses.fields(tables.options_class(name))], name
+        listed = re.findall(first, section)  # the first cell of each row: the options, then the capabilities
+        options = [f.name for f in dataclasses.fields(tables.options_class(name))]
+        assert listed == options + [r[0] for r in tables.capability_rows(name)], name

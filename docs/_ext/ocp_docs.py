@@ -10,6 +10,9 @@ directly, so the page's markup language does not matter):
     The shared :class:`ocp_toolbox.Status` table.
 ``ocp-status-mapping NAME``
     Backend ``NAME``'s table from its inner solver's outcomes to :class:`ocp_toolbox.Status`.
+``ocp-capabilities NAME``
+    What backend ``NAME`` declares it takes and does (its ``capabilities``, one row per field of
+    :class:`ocp_toolbox.contract.capabilities.Capabilities`).
 ``ocp-problem-support NAME``
     Whether backend ``NAME`` takes each registered problem, with its refusal message.
 
@@ -38,16 +41,20 @@ from sphinx.util.docutils import SphinxDirective
 logger = logging.getLogger(__name__)
 
 
-def _cell(content: str, literal: bool = False) -> nodes.entry:
+def _cell(content: str | list[nodes.Node], literal: bool = False) -> nodes.entry:
+    """A table cell: text, text set as inline code, or the given inline nodes."""
     entry = nodes.entry()
     para = nodes.paragraph()
-    para += nodes.literal(content, content) if literal else nodes.Text(content)
+    if isinstance(content, list):
+        para += content
+    else:
+        para += nodes.literal(content, content) if literal else nodes.Text(content)
     entry += para
     return entry
 
 
 def table_node(header: list[str], rows: list[tuple[Any, ...]], literal: set[int], widths: list[int]) -> nodes.table:
-    """A docutils table; the columns in ``literal`` are set as inline code."""
+    """A docutils table; the columns in ``literal`` are set as inline code, a list of nodes as it is."""
     table = nodes.table(classes=["ocp-generated"])
     group = nodes.tgroup(cols=len(header))
     table += group
@@ -64,7 +71,7 @@ def table_node(header: list[str], rows: list[tuple[Any, ...]], literal: set[int]
     for values in rows:
         row = nodes.row()
         for i, value in enumerate(values):
-            row += _cell(str(value), i in literal)
+            row += _cell(value if isinstance(value, list) else str(value), i in literal)
         body += row
     return table
 
@@ -114,6 +121,24 @@ class StatusMappingDirective(_Directive):
         return [table_node([what, "toolbox Status"], rows, {0, 1}, [50, 50])]
 
 
+def capabilities_table(name: str) -> nodes.table:
+    """The declared capabilities of backend ``name``: what (the field, as code, and its meaning) / declared."""
+    rows = [
+        ([nodes.literal(field, field), nodes.Text(f": {what}")], declared)
+        for field, what, declared in tables.capability_rows(name)
+    ]
+    return table_node(["what", "declared"], rows, set(), [70, 30])
+
+
+class CapabilitiesDirective(_Directive):
+    """``.. ocp-capabilities:: NAME``."""
+
+    required_arguments = 1
+
+    def run(self) -> list[nodes.Node]:
+        return [capabilities_table(self._name())]
+
+
 class ProblemSupportDirective(_Directive):
     """``.. ocp-problem-support:: NAME``."""
 
@@ -155,6 +180,7 @@ def setup(app: Sphinx) -> dict[str, Any]:
     app.add_directive("ocp-options", OptionsDirective)
     app.add_directive("ocp-statuses", StatusesDirective)
     app.add_directive("ocp-status-mapping", StatusMappingDirective)
+    app.add_directive("ocp-capabilities", CapabilitiesDirective)
     app.add_directive("ocp-problem-support", ProblemSupportDirective)
     app.connect("builder-inited", _reproduce, priority=400)  # before sphinx-gallery runs the tutorials
     return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}

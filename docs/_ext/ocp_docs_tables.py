@@ -5,6 +5,8 @@
 - :func:`status_rows` / :func:`status_mapping_rows`: the shared status table
   (:class:`ocp_toolbox.Status`) and a backend's mapping of its inner solver's outcomes onto
   it, where the backend keeps one as a table (:data:`STATUS_MAPPINGS`);
+- :func:`capability_rows`: what a backend declares it takes and does
+  (:class:`ocp_toolbox.contract.capabilities.Capabilities`), one row per field;
 - :func:`support_rows`: whether a backend takes each registered problem (and a
   time-invariant one), with the refusal message the backend gives;
 - :func:`paper_claims` / :func:`paper_markdown`: the claim table of an ``ocp-toolbox
@@ -17,8 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import inspect
 import json
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +33,8 @@ __all__ = [
     "status_rows",
     "status_mapping_rows",
     "STATUS_MAPPINGS",
+    "capability_rows",
+    "format_capability",
     "support_rows",
     "paper_claims",
     "paper_markdown",
@@ -95,6 +101,63 @@ def status_mapping_rows(name: str) -> tuple[str, list[tuple[str, str]]]:
     module, attr, what = STATUS_MAPPINGS[name]
     table = getattr(importlib.import_module(module), attr)
     return what, [(str(key), f"{value.name} ({value.value})") for key, value in table.items()]
+
+
+def _plain(text: str) -> str:
+    """reStructuredText inline markup as plain text: ``:role:`~a.b.C``` -> ``C``, double backquotes dropped."""
+    text = re.sub(r":\w+:`~[\w.]*?(\w+)`", r"\1", text)
+    text = re.sub(r":\w+:`([^`]+)`", r"\1", text)
+    return text.replace("``", "")
+
+
+def _attribute_docs(cls: type) -> dict[str, str]:
+    """Attribute -> its description, from the ``Attributes`` section of ``cls``'s numpydoc docstring, as plain text."""
+    lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
+    docs: dict[str, list[str]] = {}
+    current: list[str] | None = None
+    inside = False
+    for i, line in enumerate(lines):
+        underline = i + 1 < len(lines) and set(lines[i + 1].strip()) == {"-"}
+        if underline:  # a section heading
+            inside = line.strip() == "Attributes"
+            current = None
+        elif inside and line and not line[0].isspace() and " : " in line:  # "name : type"
+            current = docs.setdefault(line.split(" : ", 1)[0].strip(), [])
+        elif inside and current is not None and line.strip() and not set(line.strip()) == {"-"}:
+            current.append(line.strip())
+    return {name: _plain(" ".join(words)) for name, words in docs.items()}
+
+
+def format_capability(value: Any) -> str:
+    """A declared capability as the table shows it: yes/no, the word declared, the structures' phrases."""
+    from ocp_toolbox.model.structure import FEATURE_TEXT
+
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, Mapping):
+        return "; ".join(f"{FEATURE_TEXT[key]}: {text}" for key, text in value.items()) or "none"
+    return "; ".join(FEATURE_TEXT[key] for key in value) or "none"
+
+
+def capability_rows(name: str) -> list[tuple[str, str, str]]:
+    """``(field, what, declared)`` for every field of backend ``name``'s declared ``capabilities``, in field order.
+
+    ``what`` is the field's description in :class:`~ocp_toolbox.contract.capabilities.Capabilities`;
+    ``declared`` the backend's value (:func:`format_capability`). The class is loaded without the
+    backend's optional dependencies (:func:`solver_class`): ``capabilities`` is a class attribute.
+    """
+    from ocp_toolbox.contract.capabilities import Capabilities
+
+    declared = solver_class(name).capabilities
+    docs = _attribute_docs(Capabilities)
+    rows = []
+    for f in dataclasses.fields(Capabilities):
+        if f.name not in docs:  # every field is documented: the table never drops one
+            raise RuntimeError(f"Capabilities.{f.name} has no entry in the Attributes section of its docstring")
+        rows.append((f.name, docs[f.name], format_capability(getattr(declared, f.name))))
+    return rows
 
 
 def _time_invariant_probe() -> Any:

@@ -59,7 +59,7 @@ parameter = "noise_scale"
 values = [0.0, 0.1, 0.2]
 """
 work = Path(tempfile.mkdtemp(prefix="bench-tutorial-"))
-(work / "tiny.toml").write_text(CONFIG)
+_ = (work / "tiny.toml").write_text(CONFIG)
 
 # %%
 # Running it

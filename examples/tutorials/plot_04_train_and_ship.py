@@ -38,7 +38,7 @@ ax.plot(history["iteration"], history["cost"], "o-", label="mean realised cost o
 ax.plot(history["iteration"], history["loss"], "s--", label="loss")
 ax.set_xlabel("iteration")
 ax.set_title("fbsde training, LIPM with CoP box +-0.15")
-ax.legend()
+_ = ax.legend()
 
 # %%
 # In closed loop

@@ -102,7 +102,8 @@ def _quiet_stdout() -> Iterator[None]:
     try:
         fd = sys.stdout.fileno()
     except (AttributeError, ValueError, io.UnsupportedOperation):
-        yield
+        with contextlib.redirect_stdout(io.StringIO()):  # no file behind sys.stdout (sphinx-gallery, Jupyter)
+            yield
         return
     sys.stdout.flush()
     saved = os.dup(fd)
