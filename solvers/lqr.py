@@ -41,6 +41,7 @@ from ocp_toolbox.model.structure import AffineModel
 
 __all__ = ["LQRSolver", "LQRController", "LQROptions", "QuadraticForm"]
 
+
 @dataclass(frozen=True)
 class LQROptions(SolverOptions):
     """Options of ``lqr`` (see :class:`LQRSolver`)."""

@@ -149,8 +149,6 @@ class LinearQuadraticData(QuadraticCostData):
         }
 
 
-
-
 def quadratic_cost_data(
     ocp: OCP, who: str = "this backend", psd: bool = True, parameter_values: Any = None
 ) -> QuadraticCostData:
