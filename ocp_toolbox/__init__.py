@@ -15,7 +15,6 @@ from .contract.controllers import (
     Controller,
     ControlPlan,
     RecedingHorizonController,
-    RowwiseController,
 )
 from .contract.options import SolverOptions
 from .contract.registry import (
@@ -86,7 +85,6 @@ __all__ = [
     "ControlPlan",
     "Capabilities",
     "RecedingHorizonController",
-    "RowwiseController",
     "safe_control",
     "make_solver",
     "available_solvers",

@@ -457,35 +457,6 @@ class CvxpyMPC(Solver):
         stats[prefix + "retry_qp_solver"] = self.retry_qp_solver
         return U, status
 
-    def plan_controls(self, x0: np.ndarray, start_sample: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
-        """The controls of the plan from one state, without its states and cost: the controller's hot path.
-
-        The hard problem, else (with path constraints) the soft one, each retried with
-        ``retry_qp_solver`` where set.
-
-        Parameters
-        ----------
-        x0 : ndarray, shape (nx,)
-            A finite float state (not checked here: :meth:`solve` and the controller check their input).
-        start_sample : int
-            Sample index of ``x0`` (a global index is fine: only its phase offset counts).
-
-        Returns
-        -------
-        U : ndarray, shape (H, nu), or None
-            The controls, in the box; ``None`` when no solve gave a usable answer.
-        status : Status
-        stats : dict
-            The shared keys (see :data:`ocp_toolbox.contract.solution.STATS_KEYS`; ``violation`` only for a
-            soft answer, else 0.0) and each attempt's cvxpy status.
-        """
-        i = self.ocp.phase_sample(start_sample)
-        U, status, stats = self._controls(x0, i)
-        if status is Status.SOFT_FALLBACK:  # the softened plan's violation is what the caller must know
-            X, _ = self.ocp.plan_cost(x0, U, i, self.parameter_values)
-            stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
-        return U, status, stats
-
     def _controls(self, x0: np.ndarray, i: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
         """The hard problem, else (with path constraints) the soft one; ``violation`` left at 0.0."""
         stats = solver_stats()
@@ -514,7 +485,14 @@ class CvxpyMPC(Solver):
     def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
         """The controller's hot path: set the state parameter and re-solve, without pricing the plan.
 
-        cvxpy warm starts its solver from the last solve of the same problem itself, so ``warm_start`` is not used.
+        The hard problem, else (with path constraints) the soft one, each retried with
+        ``retry_qp_solver`` where set; ``stats["violation"]`` is the plan's only for a soft answer
+        (0.0 otherwise). cvxpy warm starts its solver from the last solve of the same problem
+        itself, so ``warm_start`` is not used. The controls are in the box and finite, or ``None``.
         """
-        U, status, stats = self.plan_controls(x, k)
+        i = self.ocp.phase_sample(k)
+        U, status, stats = self._controls(x, i)
+        if status is Status.SOFT_FALLBACK:  # the softened plan's violation is what the caller must know
+            X, _ = self.ocp.plan_cost(x, U, i, self.parameter_values)
+            stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
         return ControlPlan(U, status, stats)

@@ -261,10 +261,10 @@ def test_prepare_sets_up_every_offset(box_ocp: ot.OCP, vmin_ocp: ot.OCP) -> None
     assert ctrl.last_status == (ot.Status.SOFT_FALLBACK,) and soft.build_count == 2 * vmin_ocp.N
 
 
-def test_plan_controls_is_the_plan_without_its_states(vmin_ocp: ot.OCP) -> None:
+def test_control_plan_is_the_plan_without_its_states(vmin_ocp: ot.OCP) -> None:
     mpc = ot.make_solver("osqp-mpc", vmin_ocp, horizon=60, qp_solver="daqp")
     for x0, k in ((on_orbit(vmin_ocp, 12, 0.05), 12), (start(vmin_ocp, 1.368), 0)):
-        U, status, stats = mpc.plan_controls(x0, k + 2 * vmin_ocp.N)  # a global sample index is fine
+        U, status, stats, _ = mpc.control_plan(x0, k + 2 * vmin_ocp.N)  # a global sample index is fine
         sol = mpc.solve(x0, k)
         assert U.shape == (60, 2) and status is sol.status
         np.testing.assert_allclose(U, sol.u, atol=ROUND_OFF)

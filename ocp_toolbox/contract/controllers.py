@@ -28,7 +28,7 @@ from .options import SolverOptions
 from .solution import safe_control
 from .status import Status
 
-__all__ = ["Controller", "RowwiseController", "RecedingHorizonController", "ControlPlan", "ConstantController"]
+__all__ = ["Controller", "RecedingHorizonController", "ControlPlan", "ConstantController"]
 
 logger = logging.getLogger("ocp_toolbox")
 
@@ -36,10 +36,14 @@ logger = logging.getLogger("ocp_toolbox")
 class ControlPlan(NamedTuple):
     """One re-solve of a receding-horizon controller, from one state.
 
+    A backend's :meth:`~ocp_toolbox.contract.solver.Solver.control_plan` returns one, or a plain
+    tuple in the same field order (a hot path saves the named tuple's construction, ~0.2 us).
+
     Attributes
     ----------
     u : ndarray, shape (H, nu), or None
-        The plan's controls from the current sample on; ``None`` when the solve gave no usable answer.
+        The plan's controls from the current sample on, finite, when the plan is usable (its status
+        a success); ``None`` otherwise: the controller then falls back, and never checks again.
     status : Status
         The solve's status (a soft answer is ``SOFT_FALLBACK``, a failed one not a success).
     stats : dict
@@ -111,52 +115,6 @@ class Controller(abc.ABC):
         log.log(level, "%s controller: %s at sample %d (%s)%s%s", who, taken, int(k), cause, detail, more)
 
 
-class RowwiseController(Controller):
-    """A controller that answers each row of a batch on its own (one solve per state).
-
-    Subclasses implement :meth:`_row` (the control and status for one finite state, row
-    ``b`` of the batch, so per-row state survives between calls) and :meth:`_fallback`
-    (the control for a row whose state is not finite, reported ``Status.INVALID_INPUT``).
-    """
-
-    def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        raise NotImplementedError
-
-    def _fallback(self, b: int, k: int) -> np.ndarray:
-        raise NotImplementedError
-
-    def _invalid(self, b: int, k: int) -> np.ndarray:
-        self.log_fallback(Status.INVALID_INPUT, "the state is not finite", k, "; applying the fallback control")
-        return self._fallback(b, k)
-
-    def __call__(self, x: Any, k: int) -> np.ndarray:
-        """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
-        xs = np.asarray(x, dtype=float)
-        k = int(k)
-        nx = self.ocp.nx
-        if xs.ndim == 1:
-            if xs.shape[0] != nx:
-                raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
-            if not np.isfinite(xs).all():
-                self.last_status = (Status.INVALID_INPUT,)
-                return self._invalid(0, k)
-            u, status = self._row(xs, k, 0)
-            self.last_status = (status,)
-            return u
-        if xs.ndim != 2 or xs.shape[1] != nx:
-            raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
-        out = np.empty((xs.shape[0], self.ocp.nu))
-        statuses = []
-        for b, row in enumerate(xs):
-            if not np.isfinite(row).all():
-                out[b], status = self._invalid(b, k), Status.INVALID_INPUT
-            else:
-                out[b], status = self._row(row, k, b)
-            statuses.append(status)
-        self.last_status = tuple(statuses)
-        return out
-
-
 class ReSolving(Protocol):
     """What :class:`RecedingHorizonController` needs of a solver (every :class:`~ocp_toolbox.Solver` has it)."""
 
@@ -166,24 +124,22 @@ class ReSolving(Protocol):
     logger: logging.Logger
 
     def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
-        """Plan from one finite state at global sample ``k``."""
+        """Plan from one finite state at global sample ``k`` (a ControlPlan, or a tuple in its field order)."""
 
 
-class RecedingHorizonController(RowwiseController):
+class RecedingHorizonController(Controller):
     """Receding-horizon feedback from any solver: re-solve from the measured state, apply the first control.
 
-    Each call asks the solver for a :class:`ControlPlan` (:meth:`Solver.control_plan`), with the
-    row's warm start from its previous call (none when the solver's option ``warm_start`` is off,
-    or when that call failed). A usable plan (a success status and a finite first control) is
-    applied and kept; otherwise the row gets the kept plan's next control, clipped to the
-    control box, while the kept plan lasts, else :func:`~ocp_toolbox.contract.solution.safe_control`,
-    reported ``Status.SAFE_FALLBACK`` and logged (see :meth:`Controller.log_fallback`) on the
-    solver's logger. A soft-constraint answer is applied, reported ``SOFT_FALLBACK`` and logged.
+    Each row of a batch is answered on its own: the controller asks the solver for a
+    :class:`ControlPlan` (:meth:`Solver.control_plan`) with the row's warm start from its previous
+    call (none when the solver's option ``warm_start`` is off, or when that call failed). A usable
+    plan (its controls given: a success status, finite) is applied and kept; otherwise the row
+    gets the kept plan's next control, clipped to the control box, while the kept plan lasts,
+    else :func:`~ocp_toolbox.contract.solution.safe_control`, reported ``Status.SAFE_FALLBACK``
+    and logged (see :meth:`Controller.log_fallback`) on the solver's logger. A soft-constraint
+    answer is applied, reported ``SOFT_FALLBACK`` and logged. A row whose state is not finite
+    gets the same fallback, reported ``Status.INVALID_INPUT``.
 
-    Attributes
-    ----------
-    last_plans : list of ControlPlan
-        The plans of the last call, one per finite row.
     """
 
     def __init__(self, solver: ReSolving) -> None:
@@ -200,45 +156,69 @@ class RecedingHorizonController(RowwiseController):
 
     def reset(self) -> None:
         """Drop warm starts and kept plans."""
-        self._warm: dict[int, Any] = {}
-        self._plans: dict[int, tuple[int, np.ndarray]] = {}
+        self._kept: dict[int, tuple[int, np.ndarray, Any]] = {}  # row -> (sample, controls, warm start)
         self.last_status = ()
-        self.last_plans: list[ControlPlan] = []
+        self._last: list[tuple[Any, ...]] = []
+
+    @property
+    def last_plans(self) -> list[ControlPlan]:
+        """The plans of the last call, one per finite row."""
+        return [ControlPlan(*plan) for plan in self._last]
 
     def __call__(self, x: Any, k: int) -> np.ndarray:
-        self.last_plans = []
-        return super().__call__(x, k)
+        """Control for ``x`` (``(nx,)`` or ``(B, nx)``) at global sample ``k``."""
+        xs = np.asarray(x, dtype=float)
+        k = int(k)
+        nx = self.ocp.nx
+        self._last = []
+        if xs.ndim == 1:
+            if xs.shape[0] != nx:
+                raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
+            u, status = self._row(xs, k, 0) if np.isfinite(xs).all() else self._invalid(0, k)
+            self.last_status = (status,)
+            return u
+        if xs.ndim != 2 or xs.shape[1] != nx:
+            raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
+        out = np.empty((xs.shape[0], self.ocp.nu))
+        statuses = []
+        for b, row in enumerate(xs):
+            out[b], status = self._row(row, k, b) if np.isfinite(row).all() else self._invalid(b, k)
+            statuses.append(status)
+        self.last_status = tuple(statuses)
+        return out
 
     def _row(self, x: np.ndarray, k: int, b: int) -> tuple[np.ndarray, Status]:
-        plan = self._control_plan(x, k, self._warm.get(b) if self.keep_warm_start else None)
-        self.last_plans.append(plan)
-        u, status = plan.u, plan.status
-        if u is not None and status.success and u.shape[0] and np.isfinite(u[0]).all():
-            self._warm[b] = plan.warm_start
-            self._plans[b] = (k, u)
+        kept = self._kept.get(b)
+        plan = self._control_plan(x, k, kept[2] if kept is not None and self.keep_warm_start else None)
+        self._last.append(plan)
+        u, status, stats, warm_start = plan
+        if u is not None:
+            self._kept[b] = (k, u, warm_start)
             if status is Status.SOFT_FALLBACK:
-                violation = plan.stats.get("violation")
+                violation = stats.get("violation")
                 detail = "" if violation is None else f"; violation {violation:.3g}"
                 self.log_fallback(status, "the hard problem has no usable solution", k, detail)
             return u[0].copy(), status
-        self._warm.pop(b, None)
-        kept = self._kept(b, k)
-        what = "the last good plan's next control" if kept is not None else "the safe control"
+        # No warm start from a failed call: the next one starts afresh (the kept controls stay for the fallback).
+        if kept is not None:
+            self._kept[b] = (kept[0], kept[1], None)
+        fallback = self._fallback(b, k)
+        what = "the safe control" if fallback is None else "the last good plan's next control"
         self.log_fallback(Status.SAFE_FALLBACK, status, k, f"; applying {what}")
-        return (self._safe.copy() if kept is None else kept), Status.SAFE_FALLBACK
+        return (self._safe.copy() if fallback is None else fallback), Status.SAFE_FALLBACK
 
-    def _kept(self, b: int, k: int) -> np.ndarray | None:
+    def _invalid(self, b: int, k: int) -> tuple[np.ndarray, Status]:
+        self.log_fallback(Status.INVALID_INPUT, "the state is not finite", k, "; applying the fallback control")
+        fallback = self._fallback(b, k)
+        return (self._safe.copy() if fallback is None else fallback), Status.INVALID_INPUT
+
+    def _fallback(self, b: int, k: int) -> np.ndarray | None:
         """The kept plan's control for sample ``k`` (clipped to the box), or ``None`` when it has none."""
-        kept = self._plans.get(b)
+        kept = self._kept.get(b)
         if kept is None:
             return None
-        k_plan, u = kept
-        j = int(k) - k_plan
-        return np.clip(u[j], self._lb, self._ub) if 0 <= j < u.shape[0] else None
-
-    def _fallback(self, b: int, k: int) -> np.ndarray:
-        kept = self._kept(b, k)
-        return self._safe.copy() if kept is None else kept
+        j = int(k) - kept[0]
+        return np.clip(kept[1][j], self._lb, self._ub) if 0 <= j < kept[1].shape[0] else None
 
 
 class ConstantController(Controller):

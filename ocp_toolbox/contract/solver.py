@@ -323,7 +323,9 @@ class Solver(abc.ABC):
 
         The default is :meth:`plan` (a full solution: states, cost, checks); a backend with a
         leaner path to the controls (no plan states, no pricing) overrides it. Either way the
-        controls are those :meth:`solve` would plan from ``x``.
+        controls are those :meth:`solve` would plan from ``x``, and they are given only when the
+        plan is usable (a success status, finite numbers; ``None`` otherwise), which the
+        controller relies on.
 
         Parameters
         ----------
@@ -337,9 +339,11 @@ class Solver(abc.ABC):
         Returns
         -------
         ControlPlan
+            Or a plain tuple in its field order.
         """
-        sol = self.plan(x, k, warm_start)
-        return ControlPlan(sol.u, sol.status, sol.stats, sol.warm_start)
+        sol = self.plan(x, k, warm_start)  # check_finite: a success status comes with finite numbers
+        usable = sol.status.success and sol.u.shape[0] > 0
+        return ControlPlan(sol.u if usable else None, sol.status, sol.stats, sol.warm_start)
 
     def controller(self) -> Controller:
         """Receding-horizon feedback: re-solve at every call, apply the first control."""

@@ -284,38 +284,6 @@ class CondensedMPC(Solver):
             return U, Status.SOLVED_INACCURATE, stats
         return U, Status.SOFT_FALLBACK, stats
 
-    def plan_controls(
-        self, x0: np.ndarray, start_sample: int, guess: np.ndarray | None = None
-    ) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
-        """The controls of the plan from one state, without its states and cost: the controller's hot path.
-
-        Parameters
-        ----------
-        x0 : ndarray, shape (nx,)
-            A finite float state (not checked here: :meth:`solve` and the controller check their input).
-        start_sample : int
-            Sample index of ``x0`` (a global index is fine: only its phase offset counts).
-        guess : ndarray, shape (H, nu) or (H * nu,), optional
-            A primal guess for the controls, used only where :attr:`takes_guess` (e.g. the
-            previous plan shifted by one step).
-
-        Returns
-        -------
-        U : ndarray, shape (H, nu), or None
-            The controls, in the box; ``None`` when no QP gave a usable answer.
-        status : Status
-        stats : dict
-            The shared keys (see :data:`ocp_toolbox.contract.solution.STATS_KEYS`) and the soft re-solve's figures.
-        """
-        i = int(start_sample) % self._period
-        off = self._offsets.get(i)
-        if off is None:
-            off = self._offset(i)
-        if guess is not None:
-            guess = guess.reshape(-1) if self.takes_guess else None
-        U, status, stats = self._solve_qp(off, x0, guess)
-        return (None if U is None else U.reshape(self.horizon, -1)), status, stats
-
     # ------------------------------------------------------------------ Solver API
     def _shifted_guess(self, warm_start: Any, start_sample: int) -> np.ndarray | None:
         if not self.options.warm_start or not isinstance(warm_start, dict) or "u" not in warm_start:
@@ -352,16 +320,25 @@ class CondensedMPC(Solver):
             start_sample=i,
         )
 
-    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
-        """The controller's hot path: update the vectors of the set-up QP of ``k``'s offset, warm start, solve.
+    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan | tuple[Any, ...]:
+        """The controller's hot path: the controls of the plan from ``x`` at global sample ``k``, nothing else.
 
-        No plan states, no pricing. ``warm_start`` is this row's previous plan: where it was
-        made at the previous sample and the QP solver takes a guess, its controls shifted by one
-        step are the guess (the direct adapters warm start from their own last solve anyway).
+        Updates the vectors of the set-up QP of ``k``'s phase offset and solves it (its soft QP
+        where the hard one gives no usable answer); no plan states, no pricing. ``warm_start`` is
+        this row's previous plan: where it was made at the previous sample and the QP solver takes
+        a guess, its controls shifted by one step are the guess (the direct adapters warm start
+        from their own last solve anyway). The controls are in the box and finite, or ``None``.
         """
+        i = int(k) % self._period
+        off = self._offsets.get(i)
+        if off is None:
+            off = self._offset(i)
         guess = None
         if self._guess and warm_start is not None and warm_start[0] == k - 1:
             U = warm_start[1]
-            guess = np.concatenate([U[1:], U[-1:]])
-        U, status, stats = self.plan_controls(x, k, guess)
-        return ControlPlan(U, status, stats, None if U is None else (k, U))
+            guess = np.concatenate([U[1:], U[-1:]]).reshape(-1)
+        U, status, stats = self._solve_qp(off, x, guess)
+        if U is None:
+            return None, status, stats, None  # a ControlPlan as a plain tuple: this is the hot path
+        U = U.reshape(self.horizon, -1)
+        return U, status, stats, (k, U)
