@@ -11,8 +11,8 @@ import subprocess
 import sys
 
 import casadi as ca
-import numpy as np
 import pytest
+from conftest import double_integrator
 
 import ocp_toolbox as ot
 from ocp_toolbox.contract import registry
@@ -40,31 +40,14 @@ def unicycle_ocp(horizon: float = 2.0, dt: float = 0.1) -> ot.OCP:
     )
 
 
-def linear_ti_ocp() -> ot.OCP:
-    """A time-invariant double integrator with a box and a position wall."""
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        dt=0.1,
-        phase_duration=None,
-        horizon=1.5,
-        running_cost=ca.sumsqr(x - ca.DM([1.0, 0.0])) + 0.1 * u**2,
-        terminal_cost=10 * ca.sumsqr(x - ca.DM([1.0, 0.0])),
-        control_bounds=([-1.0], [1.0]),
-        path_constraints=x[0],
-        path_bounds=([-np.inf], [1.2]),
-        name="ti-double-integrator",
-    )
-
-
 def problems() -> dict[str, ot.OCP]:
     found = {name: ot.make_problem(name) for name in ot.available_problems()}
     found["lipm (v_min=1)"] = ot.make_problem("lipm", v_min=1.0)
     found["lipm (no noise)"] = ot.make_problem("lipm", noise_scale=0.0)
     found["unicycle"] = unicycle_ocp()
-    found["ti-double-integrator"] = linear_ti_ocp()
+    found["ti-double-integrator"] = double_integrator(
+        T=1.5, time_invariant=True, Qf=10.0, box=1.0, wall=1.2, name="ti-double-integrator"
+    )
     return found
 
 

@@ -47,7 +47,7 @@ from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .cli import SCENARIOS, train_cli
 from .controller import FBSDEController
 from .fused import NumpyPolicy
-from .model import TorchProblem, check_fbsde_problem
+from .model import TorchProblem
 from .network import FBSDENetwork
 from .options import DEFAULT_OPTIONS, FBSDEOptions
 from .policy import TrainedPolicy
@@ -68,7 +68,6 @@ __all__ = [
     "train_cli",
     "find_pretrained",
     "shipped_checkpoints",
-    "check_fbsde_problem",
     "save_checkpoint",
     "read_checkpoint",
     "read_meta",

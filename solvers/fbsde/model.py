@@ -21,7 +21,7 @@ from ocp_toolbox.lq.tables import quadratic_cost_data
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.model.torch_bridge import to_torch
 
-__all__ = ["TorchProblem", "check_fbsde_problem", "control_map", "constant_control_matrix", "TORCH_DTYPES"]
+__all__ = ["TorchProblem", "control_map", "constant_control_matrix", "TORCH_DTYPES"]
 
 #: The float types the backend trains and evaluates in, by option name.
 TORCH_DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -50,43 +50,6 @@ def constant_control_matrix(ocp: OCP, fun: ca.Function, constant: bool) -> np.nd
     if not constant:
         return None
     return np.array(fun(np.zeros(ocp.nx)), dtype=float).reshape(ocp.nu, ocp.nx)
-
-
-def check_fbsde_problem(ocp: OCP) -> None:
-    """Refuse problems the FBSDE learner cannot take, saying which condition fails.
-
-    Raises
-    ------
-    UnsupportedProblemError
-        If the problem has no phases (time-invariant), the dynamics are not control-affine, the
-        running cost is not ``q(x, p) + u^T R u``, or the control channels ``G(x)`` are not in
-        the range of the diffusion ``Sigma``.
-    """
-    if ocp.time_invariant:
-        raise UnsupportedProblemError(
-            f"{_WHO} learns a feedback policy over one phase (its LSTM runs over the phase's samples and restarts "
-            f"at each phase end), but {ocp.name!r} is time-invariant (phase_duration=None): a policy restarted every "
-            f"{ocp.N} samples would not be the receding-horizon policy of a problem without phases. Use 'lqr', "
-            "'ipopt-ms', 'osqp-mpc' or 'cvxpy-mpc', or pose the problem with phases: OCP(..., phase_duration=T)."
-        )
-    _, G = ocp.control_affine(_WHO)
-    ocp.control_cost_matrix(_WHO)
-    sigma = np.asarray(ocp.diffusion, dtype=float)
-    probes = [ocp.initial_state] + list(ocp.sample_initial_states(4, 0))
-    proj = sigma @ np.linalg.pinv(sigma) if np.abs(sigma).max(initial=0.0) > 0 else np.zeros((ocp.nx, ocp.nx))
-    for x in probes:
-        Gx = np.array(G(x), dtype=float).reshape(ocp.nx, ocp.nu)
-        resid = Gx - proj @ Gx
-        scale = max(1.0, float(np.abs(Gx).max(initial=0.0)))
-        if np.abs(resid).max(initial=0.0) > 1e-9 * scale:
-            raise UnsupportedProblemError(
-                f"{_WHO} needs the control channels G(x) in the range of the diffusion Sigma (the deep FBSDE "
-                f"requires G = Sigma Gamma), but for {ocp.name!r} they are not"
-                + (" (the diffusion is zero)" if not proj.any() else "")
-                + "; give the OCP noise in the actuated channels: OCP(..., diffusion=Sigma) with G(x) in the range "
-                "of Sigma (problems.lipm.walking_ocp and problems.pendulum.swing_up_ocp build it from a positive "
-                "noise_scale)."
-            )
 
 
 class TorchProblem:
