@@ -76,7 +76,7 @@ def one_step_optimum(ocp: ot.OCP, x0: np.ndarray) -> tuple[np.ndarray, float, bo
         Jh = np.array(ca.evalf(ca.jacobian(ocp.path_expr, ocp.x)), dtype=float)
         rows, rhs = [], []
         for j in range(1, N + 1):
-            h0 = np.array(ocp.path_constraints(np.zeros(nx), P[min(j, N)])).reshape(-1)
+            h0 = np.array(ocp.path_constraints(np.zeros(nx), np.zeros(ocp.nu), P[min(j, N)])).reshape(-1)
             base = Jh @ (Phi[j] @ x0 + d[j]) + h0
             for i in range(ocp.nh):
                 if np.isfinite(ocp.h_lb[i]):  # -Jh Gam U <= base - lb
@@ -344,7 +344,11 @@ def main() -> None:
             t0 = time.perf_counter()
             u = ctrl(x, k)
             times.append(time.perf_counter() - t0)
-            x = np.asarray(ocp.step(x, u)).reshape(-1) if k % ocp.N != ocp.N - 1 else ocp.initial_state.copy()
+            x = (
+                np.asarray(ocp.step(x, u, ocp.parameter(k % ocp.N))).reshape(-1)
+                if k % ocp.N != ocp.N - 1
+                else ocp.initial_state.copy()
+            )
         return np.array(times) * 1e6
 
     single: dict[str, Any] = {}

@@ -56,9 +56,9 @@ def closed_loop(solver: ot.Solver, x0: np.ndarray, steps: int) -> dict[str, np.n
         sols = ctrl.last_plans
         iters.append(sols[0].stats.get("iterations", -1) if sols else -1)
         statuses.append(str(ctrl.last_status[0]))
-        x = np.array(ocp.step(x, u)).reshape(-1)
+        x = np.array(ocp.step(x, u, ocp.parameter(k % ocp.N))).reshape(-1)
         if k % ocp.N == ocp.N - 1:
-            x = np.array(ocp.reset(x)).reshape(-1)
+            x = np.array(ocp.reset(x, ocp.parameter(ocp.N))).reshape(-1)
         xs.append(x.copy())
         us.append(np.asarray(u, dtype=float).copy())
     return {

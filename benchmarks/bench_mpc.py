@@ -45,9 +45,9 @@ def run_loop(ocp: ot.OCP, ctrl: ot.Controller, steps: int) -> tuple[np.ndarray, 
             times[k] = time.perf_counter() - t0
             controls[k] = u
             statuses.update(s.value for s in ctrl.last_status)
-            x = np.array(ocp.step(x, u)).reshape(-1)
+            x = np.array(ocp.step(x, u, ocp.parameter(k % ocp.N))).reshape(-1)
             if k % ocp.N == ocp.N - 1:
-                x = np.array(ocp.reset(x)).reshape(-1)
+                x = np.array(ocp.reset(x, ocp.parameter(ocp.N))).reshape(-1)
     finally:
         gc.enable()
     return times, controls, statuses

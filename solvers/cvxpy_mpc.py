@@ -213,7 +213,15 @@ class CvxpyMPC(Solver):
     requires = ("cvxpy",)
     Options = CvxpyMPCOptions
     options: CvxpyMPCOptions
-    capabilities = Capabilities(nonlinear_dynamics=False, nonquadratic_costs=False, nonlinear_path_constraints=False)
+    capabilities = Capabilities(
+        nonlinear_dynamics=False,
+        nonquadratic_costs=False,
+        nonlinear_path_constraints=False,
+        parametric_models=False,
+        mixed_constraints=False,
+        terminal_constraints="refused",
+        soft_constraints=False,
+    )
     logger = logging.getLogger("ocp_toolbox.solvers.cvxpy_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
@@ -479,7 +487,7 @@ class CvxpyMPC(Solver):
         if U is None:
             return safe_solution(self, x0, i, status, "the solve failed", stats, t0)
         X, cost = self.ocp.plan_cost(x0, U, i, self.parameter_values)  # priced once, its violation from it
-        stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
+        stats["violation"] = plan_violation(self.ocp, X, U, i, self.parameter_values)
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=i)
 
     def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
@@ -494,5 +502,5 @@ class CvxpyMPC(Solver):
         U, status, stats = self._controls(x, i)
         if status is Status.SOFT_FALLBACK:  # the softened plan's violation is what the caller must know
             X, _ = self.ocp.plan_cost(x, U, i, self.parameter_values)
-            stats["violation"] = plan_violation(self.ocp, X, i, self.parameter_values)
+            stats["violation"] = plan_violation(self.ocp, X, U, i, self.parameter_values)
         return ControlPlan(U, status, stats)

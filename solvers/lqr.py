@@ -89,7 +89,13 @@ class LQRSolver(Solver):
     Options = LQROptions
     options: LQROptions
     # The Riccati recursion ignores every inequality; the plan and controller say so in their docs.
-    capabilities = Capabilities(path_constraints="ignored", control_bounds="ignored", batch="vectorised")
+    capabilities = Capabilities(
+        parametric_models=False,  # the model is linearised at the table's first row
+        path_constraints="ignored",
+        terminal_constraints="ignored",
+        control_bounds="ignored",
+        batch="vectorised",
+    )
     logger = logging.getLogger("ocp_toolbox.solvers.lqr")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
@@ -173,7 +179,7 @@ class LQRSolver(Solver):
             )
             return self._failed(x0, start_sample, t0, note, {"diverged_at": exc.step})
         stats = solver_stats(
-            solver_time=riccati_time, violation=plan_violation(ocp, X, start_sample, self.parameter_values)
+            solver_time=riccati_time, violation=plan_violation(ocp, X, U, start_sample, self.parameter_values)
         )
         return Solution(X, U, cost, Status.SOLVED, time.perf_counter() - t0, stats, start_sample=start_sample)
 

@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import casadi as ca
+import numpy as np
 import pytest
 from conftest import double_integrator
 
@@ -40,11 +41,39 @@ def unicycle_ocp(horizon: float = 2.0, dt: float = 0.1) -> ot.OCP:
     )
 
 
+def variants() -> dict[str, ot.OCP]:
+    """Problems that use the definition's newer parts, one each (the model being the double integrator)."""
+    x, u, m = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("mass")
+    base = dict(states=x, controls=u, dt=0.1, phase_duration=1.0, running_cost=ca.sumsqr(x) + u**2)
+    return {
+        "discrete-time model": ot.OCP(
+            dynamics=ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u), discretization="discrete", **base
+        ),
+        "mass as a parameter": ot.OCP(
+            dynamics=ca.vertcat(x[1], u / m), parameters=m, parameter_values=[2.0], discretization="rk4", **base
+        ),
+        "mixed constraint": ot.OCP(
+            dynamics=ca.vertcat(x[1], u), path_constraints=x[1] + 0.5 * u, path_bounds=([-1.0], [1.0]), **base
+        ),
+        "terminal constraint": ot.OCP(
+            dynamics=ca.vertcat(x[1], u), terminal_constraints=x, terminal_bounds=([0.0, 0.0], [0.0, 0.0]), **base
+        ),
+        "soft wall": ot.OCP(
+            dynamics=ca.vertcat(x[1], u),
+            path_constraints=x[0],
+            path_bounds=([-np.inf], [0.5]),
+            path_soft={0: (10.0, 1.0)},
+            **base,
+        ),
+    }
+
+
 def problems() -> dict[str, ot.OCP]:
     found = {name: ot.make_problem(name) for name in ot.available_problems()}
     found["lipm (v_min=1)"] = ot.make_problem("lipm", v_min=1.0)
     found["lipm (no noise)"] = ot.make_problem("lipm", noise_scale=0.0)
     found["unicycle"] = unicycle_ocp()
+    found.update(variants())
     found["ti-double-integrator"] = double_integrator(
         T=1.5, time_invariant=True, Qf=10.0, box=1.0, wall=1.2, name="ti-double-integrator"
     )
@@ -79,10 +108,11 @@ def test_the_problems_here_exercise_every_answer():
         for name in ot.available_solvers()
     }
     for name, labels in takes.items():
-        if name in ("lqr", "ipopt-ms"):  # they take every problem
-            assert labels == set(PROBLEMS), name
+        assert labels, name
+        if name == "lqr":  # it ignores every constraint; only a model that uses the parameters it refuses
+            assert labels == set(PROBLEMS) - {"mass as a parameter"}, name
         else:
-            assert labels and labels != set(PROBLEMS), name
+            assert labels != set(PROBLEMS), name
     unicycle = ot.available_solvers(PROBLEMS["unicycle"])
     assert "ipopt-ms" in unicycle and "lqr" in unicycle and "osqp-mpc" not in unicycle
 

@@ -41,9 +41,9 @@ def rollout(ocp: ot.OCP, x0: np.ndarray, U: np.ndarray, start_sample: int = 0) -
     layout = ocp.horizon_layout(start_sample, U.shape[0])
     X = [np.asarray(x0, dtype=float)]
     for j, u in enumerate(U):
-        nxt = np.array(ocp.step(X[-1], u)).reshape(-1)
+        nxt = np.array(ocp.step(X[-1], u, ocp.parameter(layout.stage_row[j]))).reshape(-1)
         if layout.phase_end[j] and j < U.shape[0] - 1:
-            nxt = np.array(ocp.reset(nxt)).reshape(-1)
+            nxt = np.array(ocp.reset(nxt, ocp.parameter(ocp.N))).reshape(-1)
         X.append(nxt)
     return np.array(X)
 
@@ -272,9 +272,9 @@ def manual_loop(ocp: ot.OCP, ctrl: ot.Controller, x0: np.ndarray, steps: int) ->
         us.append(u)
         statuses.append(ctrl.last_status[0])
         sols.append(ctrl.last_plans[0] if ctrl.last_plans else None)
-        x = np.array(ocp.step(x, u)).reshape(-1)
+        x = np.array(ocp.step(x, u, ocp.parameter(k % ocp.N))).reshape(-1)
         if k % ocp.N == ocp.N - 1:
-            x = np.array(ocp.reset(x)).reshape(-1)
+            x = np.array(ocp.reset(x, ocp.parameter(ocp.N))).reshape(-1)
         assert np.isfinite(x).all()
     return np.array(us), statuses, sols
 
@@ -359,7 +359,7 @@ def test_cartpole_builds_and_solves_open_loop(factory) -> None:
     rng = np.random.default_rng(0)
     for x in rng.uniform(-3, 3, size=(5, 4)):
         F = rng.uniform(-10, 10)
-        xdot = np.array(ocp.continuous_dynamics(x, F)).reshape(-1)
+        xdot = np.array(ocp.continuous_dynamics(x, F, ocp.parameter(0))).reshape(-1)
         np.testing.assert_allclose(xdot[:2], x[2:])
         np.testing.assert_allclose(xdot[2:], cartpole_lagrange(x, F), rtol=ROUND_OFF, atol=ROUND_OFF)
     ocp.control_affine()  # control-affine, as the fbsde backend needs

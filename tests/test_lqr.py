@@ -165,7 +165,7 @@ def test_swing_up_divergence_is_a_status_not_nan():
         x, peak, states = x0.copy(), 0.0, []
         for j in range(ocp.N):
             states.append(x)
-            x = np.array(ocp.step(x, K[j] @ x + k[j])).reshape(-1)
+            x = np.array(ocp.step(x, K[j] @ x + k[j], ocp.parameter(j))).reshape(-1)
             if not np.all(np.abs(x) < 1e6):
                 break
             peak = max(peak, float(np.abs(x).max()))

@@ -31,9 +31,9 @@ def closed_loop(ocp: ot.OCP, ctrl: ot.Controller, n_phases: int = 3, x0: np.ndar
         u = ctrl(x, k)
         xs.append(x.copy())
         us.append(u)
-        x = np.array(ocp.step(x, u)).reshape(-1)
+        x = np.array(ocp.step(x, u, ocp.parameter(k % ocp.N))).reshape(-1)
         if k % ocp.N == ocp.N - 1:
-            x = np.array(ocp.reset(x)).reshape(-1)
+            x = np.array(ocp.reset(x, ocp.parameter(ocp.N))).reshape(-1)
     return np.array(xs), np.array(us)
 
 

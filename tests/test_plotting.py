@@ -125,7 +125,7 @@ def test_a_plan_over_several_phases_is_drawn_in_the_world_frame():
     ax = fig.axes[0]
     assert len(ax.patches) == 2  # a footprint per phase of the plan
     # The second foot is where the reset moved the frame: the state before it, stepped by the model, minus after it.
-    before = np.asarray(ocp.step(sol.x[ocp.N - 1], sol.u[ocp.N - 1])).reshape(-1)
+    before = np.asarray(ocp.step(sol.x[ocp.N - 1], sol.u[ocp.N - 1], ocp.parameter(ocp.N - 1))).reshape(-1)
     origin = before[0] - sol.x[ocp.N, 0]
     assert ax.patches[1].get_x() == pytest.approx(origin + ocp.u_lb[0])
     np.testing.assert_allclose(ax.lines[0].get_xdata()[ocp.N :], sol.x[ocp.N :, 0] + origin)

@@ -20,7 +20,7 @@ FIRST_ORDER_IN_DT = 0.1  # an rk4 step's Jacobian against its first-order term i
 
 
 def step_np(ocp: ot.OCP, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    return np.array(ocp.step(x, u)).reshape(-1)
+    return np.array(ocp.step(x, u, ocp.parameter(0))).reshape(-1)  # the LIPM's model uses no parameters
 
 
 # ------------------------------------------------------------------ the LIPM against theory
@@ -83,7 +83,7 @@ def test_exact_discretization_reproduces_periodic_orbit():
         if phase < 6:
             assert worst < EARLY_PHASES
         assert worst < PHASE_ROUND_OFF * growth ** (phase + 1) * 10
-        x = np.array(ocp.reset(x)).reshape(-1)
+        x = np.array(ocp.reset(x, ocp.parameter(ocp.N))).reshape(-1)
     assert errors[0] < FIRST_PHASE
 
 
@@ -94,7 +94,7 @@ def test_euler_local_error_matches_taylor_term():
     x = ocp_e.initial_state + np.array([0.05, -0.02, 0.1, -0.1])
     u = np.array([0.03, -0.04])
     w2 = 9.81
-    xdot = np.array(ocp_e.continuous_dynamics(x, u)).reshape(-1)
+    xdot = np.array(ocp_e.continuous_dynamics(x, u, ocp_e.parameter(0))).reshape(-1)
     xddot = np.concatenate([xdot[2:], w2 * xdot[:2]])  # d/dt [v, w^2 (c - p)] with p constant
     predicted = 0.5 * ocp_e.dt**2 * xddot
     err = step_np(ocp_x, x, u) - step_np(ocp_e, x, u)
@@ -229,8 +229,8 @@ def test_horizon_layout_states_the_rule(start, H):
     layout.walk(
         0.0,
         control=lambda j, x: 0.0,
-        step=lambda x, u: x,
-        reset=lambda x: x,
+        step=lambda j, x, u: x,
+        reset=lambda j, x: x,
         stage=lambda j, x, u, row: charged.append(("stage", j, row)) or 0.0,
         terminal=lambda j, x, row: charged.append(("terminal", j, row)) or 0.0,
     )
@@ -278,9 +278,12 @@ def _base(**over):
 BAD_DEFINITIONS = {
     "dynamics of wrong size": ({"dynamics": lambda x, u, p: x[0]}, "dynamics must have shape"),
     "cost not scalar": ({"running_cost": lambda x, u, p: x}, "scalar"),
-    "undeclared symbol": ({"running_cost": lambda x, u, p: ca.sumsqr(x) + ca.SX.sym("q") * u}, "not among"),
-    "dynamics using parameters": ({"dynamics": lambda x, u, p: ca.vertcat(x[1], u + p[0])}, "parameters"),
-    "terminal cost using controls": ({"terminal_cost": lambda x, u, p: u**2}, "not among"),
+    "undeclared symbol": ({"running_cost": lambda x, u, p: ca.sumsqr(x) + ca.SX.sym("q") * u}, "does not declare"),
+    "dynamics using a symbol not declared": (
+        {"dynamics": lambda x, u, p: ca.vertcat(x[1], u + ca.SX.sym("mass"))},
+        "does not declare",
+    ),
+    "terminal cost using controls": ({"terminal_cost": lambda x, u, p: u**2}, "uses the controls"),
     "lower above upper": ({"control_bounds": ([1.0], [-1.0])}, "exceeds upper"),
     "NaN bound": ({"control_bounds": ([np.nan], [1.0])}, "NaN"),
     "bounds wrong length": ({"control_bounds": ([-1.0, -1.0], [1.0, 1.0])}, "shape"),
@@ -293,9 +296,9 @@ BAD_DEFINITIONS = {
     "parameters without values": ({"parameter_values": None}, "parameter_values is missing"),
     "path constraint without bounds": ({"path_constraints": lambda x, u, p: x[1]}, "without path_bounds"),
     "path bounds without constraint": ({"path_bounds": ([0.0], [1.0])}, "without path_constraints"),
-    "path constraint using controls": (
-        {"path_constraints": lambda x, u, p: u, "path_bounds": ([0.0], [1.0])},
-        "not among",
+    "terminal constraint using controls": (
+        {"terminal_constraints": lambda x, u, p: u, "terminal_bounds": ([0.0], [1.0])},
+        "uses the controls .u.*no control is applied",
     ),
     "reset wrong shape": ({"reset": (np.eye(3), np.zeros(3))}, "reset"),
     "reset wrong type": ({"reset": "identity"}, "reset must be"),

@@ -145,7 +145,7 @@ def test_plan_cost_charges_the_terminal_cost_once_and_never_resets(ti_wall: ot.O
     xs, expected = [x0], 0.0
     for u in U:  # by hand: stage costs on every step, the step alone (no reset), terminal cost at the end only
         expected += float(ocp.stage_cost(xs[-1], u, p))
-        xs.append(np.array(ocp.step(xs[-1], u)).reshape(-1))
+        xs.append(np.array(ocp.step(xs[-1], u, p)).reshape(-1))
     expected += float(ocp.terminal_cost(xs[-1], p))
     np.testing.assert_allclose(X, np.array(xs), rtol=SAME_STEPS, atol=SAME_STEPS)
     assert cost == pytest.approx(expected, rel=HAND_SUM)

@@ -163,11 +163,12 @@ def test_ocp_functions_agree_with_casadi():
         us = rng.normal(size=(8, ocp.nu))
         ps = rng.normal(size=(8, ocp.np)) if ocp.np else np.zeros((8, 0))
         pairs = {
-            "step": (xs, us),
+            "step": (xs, us, ps),
             "stage_cost": (xs, us, ps),
             "terminal_cost": (xs, ps),
-            "path_constraints": (xs, ps),
-            "reset": (xs,),
+            "path_constraints": (xs, us, ps),
+            "terminal_constraints": (xs, ps),
+            "reset": (xs, ps),
         }
         for name, args in pairs.items():
             fun = getattr(ocp, name)
@@ -179,10 +180,12 @@ def test_ocp_functions_agree_with_casadi():
 def test_gradients_of_a_composite_expression_match_casadi_jacobian():
     ocp = pendulum.swing_up_ocp()
     z = ca.vertcat(ocp.x, ocp.u)
-    jac = ca.Function("J", [ocp.x, ocp.u], [ca.jacobian(ocp.step(ocp.x, ocp.u), z)])
+    p = ocp.parameter(0)
+    jac = ca.Function("J", [ocp.x, ocp.u], [ca.jacobian(ocp.step(ocp.x, ocp.u, p), z)])
     x = torch.tensor([[0.4, -1.2]], dtype=torch.float64)
     u = torch.tensor([[0.7]], dtype=torch.float64)
-    J = torch.autograd.functional.jacobian(lambda xx, uu: ocp.torch_function("step")(xx, uu)[0], (x, u))
+    pt = torch.tensor(p, dtype=torch.float64)
+    J = torch.autograd.functional.jacobian(lambda xx, uu: ocp.torch_function("step")(xx, uu, pt)[0], (x, u))
     J = np.concatenate([J[0][:, 0, :].numpy(), J[1][:, 0, :].numpy()], axis=1)
     np.testing.assert_allclose(J, np.array(jac(x.numpy()[0], u.numpy()[0])), rtol=ROUND_OFF)
 

@@ -113,9 +113,9 @@ def deploy(sess: "ort.InferenceSession", x0: np.ndarray, n_samples: int) -> tupl
         feed = {"x": x, "s": s, "k": np.array(k, dtype=np.int64), "restart": np.array(k == 0)}
         u, s, fallback = sess.run(None, feed)
         controls.append(u[0])
-        x = np.array(ocp.step(x[0], u[0])).reshape(1, -1)  # the plant
+        x = np.array(ocp.step(x[0], u[0], ocp.parameter(k % ocp.N))).reshape(1, -1)  # the plant
         if (k + 1) % N == 0:
-            x = np.array(ocp.reset(x[0])).reshape(1, -1)  # the next foot's frame
+            x = np.array(ocp.reset(x[0], ocp.parameter(ocp.N))).reshape(1, -1)  # the next foot's frame
         states.append(x[0].copy())
     return np.array(states), np.array(controls)
 

@@ -22,7 +22,11 @@ from ..model.structure import FEATURE_TEXT, ProblemFeatures
 __all__ = ["Capabilities"]
 
 # Structures that only mean something when another one holds: not listed as missing beside it.
-_IMPLIED_BY = {"convex_costs": "quadratic_costs", "controls_in_noise_range": "control_affine"}
+_IMPLIED_BY = {
+    "convex_costs": "quadratic_costs",
+    "controls_in_noise_range": "control_affine",
+    "affine_terminal_constraints": "no_terminal_constraints",
+}
 
 
 @dataclass(frozen=True)
@@ -39,9 +43,19 @@ class Capabilities:
         Takes path constraints that are not affine in the state.
     time_invariant : bool
         Takes problems without phases (``phase_duration=None``).
+    discrete_models : bool
+        Takes models given as their step (``discretization="discrete"``).
+    parametric_models : bool
+        Takes dynamics and resets that use the parameters (changed at run time with the table).
+    mixed_constraints : bool
+        Takes path-constraint rows that involve the controls.
+    soft_constraints : bool
+        Takes declared soft rows (and prices them as the problem says).
     path_constraints : {"enforced", "penalised", "ignored"}
         What it does with path constraints: hard constraints (softened only as a flagged fallback),
         a penalty in the cost, or nothing (documented; ``ot.evaluate`` still reports violations).
+    terminal_constraints : {"enforced", "penalised", "ignored", "refused"}
+        What it does with terminal constraints; ``"refused"``: it does not take a problem with them.
     control_bounds : {"enforced", "ignored"}
         What it does with the control box (the simulator clips applied controls either way).
     parameters_at_run_time : bool
@@ -59,7 +73,12 @@ class Capabilities:
     nonquadratic_costs: bool = True
     nonlinear_path_constraints: bool = True
     time_invariant: bool = True
+    discrete_models: bool = True
+    parametric_models: bool = True
+    mixed_constraints: bool = True
+    soft_constraints: bool = True
     path_constraints: Literal["enforced", "penalised", "ignored"] = "enforced"
+    terminal_constraints: Literal["enforced", "penalised", "ignored", "refused"] = "enforced"
     control_bounds: Literal["enforced", "ignored"] = "enforced"
     parameters_at_run_time: bool = True
     batch: Literal["per row", "vectorised"] = "per row"
@@ -79,9 +98,19 @@ class Capabilities:
         if not self.nonquadratic_costs:
             needed += ["quadratic_costs", "convex_costs"]
         if not self.nonlinear_path_constraints:
-            needed.append("affine_path_constraints")
+            needed += ["affine_path_constraints", "affine_terminal_constraints"]
         if not self.time_invariant:
             needed.append("phased")
+        if not self.discrete_models:
+            needed.append("continuous_time")
+        if not self.parametric_models:
+            needed.append("parameter_free_model")
+        if not self.mixed_constraints:
+            needed.append("state_path_constraints")
+        if self.terminal_constraints == "refused":
+            needed.append("no_terminal_constraints")
+        if not self.soft_constraints:
+            needed.append("hard_constraints")
         return needed + [n for n in self.needs if n not in needed]
 
     def missing(self, features: ProblemFeatures) -> list[str]:

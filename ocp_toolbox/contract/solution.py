@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..model.pricing import map_rows
+from ..model.pricing import row_violations
 from ..model.problem import OCP
 from .status import Status
 
@@ -158,24 +158,25 @@ def safe_control(ocp: OCP) -> np.ndarray:
     return np.clip(np.zeros(ocp.nu), ocp.u_lb, ocp.u_ub)
 
 
-def plan_violation(ocp: OCP, x: np.ndarray, start_sample: int, parameter_values: Any = None) -> float:
-    """Largest path-constraint violation of the planned states ``x_1..x_H`` of ``x`` (``(H + 1, nx)``).
+def plan_violation(ocp: OCP, x: np.ndarray, u: np.ndarray, start_sample: int, parameter_values: Any = None) -> float:
+    """Largest violation of a hard constraint row by a plan (``x`` ``(H + 1, nx)``, ``u`` ``(H, nu)``).
 
-    Each state is checked with its own parameter row (``HorizonLayout.state_row``); ``0.0``
-    when the OCP has no path constraints; ``inf`` when a state is not finite.
+    Path-constraint rows and terminal constraints wherever the horizon rule imposes them
+    (:func:`~ocp_toolbox.model.pricing.row_violations`), each with its own parameter row; ``0.0``
+    without hard rows; ``inf`` when the plan is not finite.
     """
-    if not ocp.nh:
+    hard_path, hard_terminal = ~ocp.path_rows.soft, ~ocp.terminal_rows.soft
+    if not (hard_path.any() or hard_terminal.any()):
         return 0.0
-    x = np.asarray(x, dtype=float)
-    if not np.isfinite(x).all():
+    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float).reshape(-1, ocp.nu)
+    if not (np.isfinite(x).all() and np.isfinite(u).all()):
         return float("inf")
     table = ocp.check_parameter_values(parameter_values)
     if x.shape[0] < 2:
         return 0.0
-    rows = ocp.horizon_layout(start_sample, x.shape[0] - 1).state_row[1:]
-    # One mapped call over the H states (a Python loop of CasADi calls costs ~40 us a state).
-    h = map_rows(ocp.path_constraints, x[1:], table[rows])
-    return float(max(np.max(ocp.h_lb - h, initial=0.0), np.max(h - ocp.h_ub, initial=0.0)))
+    layout = ocp.horizon_layout(start_sample, x.shape[0] - 1)
+    path, terminal = row_violations(ocp, layout, x[None], u[None], table)
+    return float(max(path[..., hard_path].max(initial=0.0), terminal[..., hard_terminal].max(initial=0.0)))
 
 
 def safe_solution(
@@ -212,7 +213,7 @@ def safe_solution(
     U = np.tile(safe_control(ocp), (solver.horizon, 1))
     X, cost = ocp.plan_cost(x0, U, start_sample, solver.parameter_values)
     out = solver_stats(**(stats or {}))
-    out["violation"] = plan_violation(ocp, X, start_sample, solver.parameter_values)
+    out["violation"] = plan_violation(ocp, X, U, start_sample, solver.parameter_values)
     out["note"] = f"{why}; the plan holds the safe control (zero projected onto the box)"
     elapsed = 0.0 if t0 is None else time.perf_counter() - t0
     return Solution(X, U, cost, status, elapsed, out, None, int(start_sample))

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..contract.status import Status
+from ..model.constraints import violation
 from ..model.pricing import cost_terms, map_rows
 from ..model.problem import OCP
 from .simulation import Trajectory
@@ -80,10 +81,23 @@ def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> t
     return per_phase.sum(axis=1), per_phase
 
 
-def _violation(values: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
-    """Amount by which ``values (..., n)`` leave ``[lb, ub]``, per entry (0 inside)."""
-    with np.errstate(invalid="ignore"):
-        return np.maximum(np.maximum(lb - values, values - ub), 0.0)
+def _worst(
+    ocp: OCP, xs: np.ndarray, us: np.ndarray | None, ps: np.ndarray, which: np.ndarray, lb: np.ndarray, ub: np.ndarray
+) -> np.ndarray:
+    """Largest violation of the path-constraint rows ``which`` per row of ``xs`` (0 where not finite)."""
+    finite = np.isfinite(xs).all(axis=1) if us is None else np.isfinite(xs).all(axis=1) & np.isfinite(us).all(axis=1)
+    us = np.zeros((xs.shape[0], ocp.nu)) if us is None else us  # the rows of the states alone do not read u
+    h = np.full((xs.shape[0], int(which.sum())), np.nan)
+    h[finite] = map_rows(ocp.path_constraints, xs[finite], us[finite], ps[finite])[:, which]
+    return np.nan_to_num(violation(h, lb, ub).max(axis=1, initial=0.0))
+
+
+def _terminal_worst(ocp: OCP, xs: np.ndarray, ps: np.ndarray, rows: Any) -> np.ndarray:
+    """Largest terminal-constraint violation per row of ``xs`` (0 where not finite)."""
+    finite = np.isfinite(xs).all(axis=1)
+    h = np.full((xs.shape[0], rows.n), np.nan)
+    h[finite] = map_rows(ocp.terminal_constraints, xs[finite], ps[finite])
+    return np.nan_to_num(violation(h, rows.lb, rows.ub).max(axis=1, initial=0.0))
 
 
 def _stat(values: np.ndarray) -> float | None:
@@ -114,8 +128,11 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         ``cost_per_phase_mean``,
         ``max_control_violation`` / ``control_violation_count`` (of the requested controls
         against the box), ``max_state_violation`` / ``state_violation_count`` /
-        ``state_violation_phase_rate`` (path constraints on every state and phase end;
-        violations are over successful rollouts, failures show in ``success_rate``),
+        ``state_violation_phase_rate`` (path constraints: the rows of the states on every state
+        and phase end, the rows that involve the controls on every state with the control
+        requested there; violations are over successful rollouts, failures show in
+        ``success_rate``), ``max_terminal_violation`` / ``terminal_violation_count`` (terminal
+        constraints where the terminal cost is charged),
         ``phase_start_mean`` / ``phase_start_std`` / ``phase_end_mean`` / ``phase_end_std``
         (per state, over the phases of successful rollouts), ``call_time_median`` /
         ``_p95`` / ``_p99`` / ``_max`` / ``_mean`` (seconds), ``statuses`` and
@@ -127,37 +144,53 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
     total, per_phase = rollout_costs(ocp, traj, table)
 
     # Control box, on what the controller asked for (the applied controls are clipped); NaN where not simulated.
-    u_viol_all = np.nan_to_num(_violation(traj.u_requested, ocp.u_lb, ocp.u_ub), nan=0.0, posinf=0.0).max(axis=-1)
+    u_viol_all = np.nan_to_num(violation(traj.u_requested, ocp.u_lb, ocp.u_ub), nan=0.0, posinf=0.0).max(axis=-1)
     u_viol = u_viol_all * ok[:, None]
 
-    # Path constraints on every visited state (after the start) and every pre-reset phase end.
+    # Path constraints: the rows of the states alone on every visited state (after the start) and every
+    # pre-reset phase end; the rows that involve the controls on every state with the control requested there.
+    rows = ocp.path_rows
     h_viol_samples = np.zeros((B, K))
     h_viol_ends = np.zeros((B, P))
-    if ocp.nh:
+    state_rows, mixed_rows = ~rows.mixed, rows.mixed
+    if state_rows.any():
+        lb, ub = rows.lb[state_rows], rows.ub[state_rows]
         params = table[_state_rows(ocp, np.arange(1, K + 1))]
         xs = traj.x[:, 1:].reshape(-1, ocp.nx)
-        finite = np.isfinite(xs).all(axis=1)
-        h = np.full((xs.shape[0], ocp.nh), np.nan)
-        h[finite] = map_rows(ocp.path_constraints, xs[finite], np.tile(params, (B, 1))[finite])
-        h_viol_samples = np.nan_to_num(_violation(h, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, K))
+        h_viol_samples = _worst(ocp, xs, None, np.tile(params, (B, 1)), state_rows, lb, ub).reshape(B, K)
         ends = traj.phase_end.reshape(-1, ocp.nx)
-        finite = np.isfinite(ends).all(axis=1)
-        he = np.full((ends.shape[0], ocp.nh), np.nan)
-        he[finite] = map_rows(ocp.path_constraints, ends[finite], np.tile(table[ocp.end_row], (int(finite.sum()), 1)))
-        h_viol_ends = np.nan_to_num(_violation(he, ocp.h_lb, ocp.h_ub).max(axis=1).reshape(B, P))
+        h_viol_ends = _worst(ocp, ends, None, np.tile(table[ocp.end_row], (ends.shape[0], 1)), state_rows, lb, ub)
+        h_viol_ends = h_viol_ends.reshape(B, P)
+    if mixed_rows.any():
+        params = table[_state_rows(ocp, np.arange(K))]
+        xs, us = traj.x[:, :K].reshape(-1, ocp.nx), traj.u_requested.reshape(-1, ocp.nu)
+        mixed = _worst(ocp, xs, us, np.tile(params, (B, 1)), mixed_rows, rows.lb[mixed_rows], rows.ub[mixed_rows])
+        h_viol_samples = np.maximum(h_viol_samples, mixed.reshape(B, K))
+    # Terminal constraints where the terminal cost is charged: each phase end (before the reset), or the
+    # rollout's final state for a time-invariant problem (in its last block).
+    t_viol = np.zeros((B, P))
+    if ocp.terminal_rows.n:
+        term = ocp.terminal_rows
+        if ocp.time_invariant:
+            finals = traj.x[:, K]
+            t_viol[:, -1] = _terminal_worst(ocp, finals, np.tile(table[0], (B, 1)), term)
+        else:
+            ends = traj.phase_end.reshape(-1, ocp.nx)
+            t_viol = _terminal_worst(ocp, ends, np.tile(table[ocp.end_row], (ends.shape[0], 1)), term).reshape(B, P)
     # Success, part by part (see the module docstring); constraints are judged on the samples simulated.
     diverged = traj.diverged if traj.diverged is not None else np.zeros(B, dtype=bool)
     bounded = ~diverged
     finite_rollout = ok | diverged
     worst = np.maximum(
         np.maximum(h_viol_samples.max(axis=1, initial=0.0), h_viol_ends.max(axis=1, initial=0.0)),
-        u_viol_all.max(axis=1, initial=0.0),
+        np.maximum(u_viol_all.max(axis=1, initial=0.0), t_viol.max(axis=1, initial=0.0)),
     )
     constraints_met = worst <= VIOLATION_TOLERANCE
     success = ok & constraints_met  # ok (ran to the end) is finite and bounded: a diverged rollout is stopped
     # The max_* and count figures are for completed rollouts; a diverged one is counted in success_rate.
     h_viol_samples *= ok[:, None]
     h_viol_ends *= ok[:, None]
+    t_viol *= ok[:, None]
     phase_viol = np.maximum(h_viol_samples.reshape(B, P, N).max(axis=2), h_viol_ends)
     completed = np.isfinite(traj.phase_end).all(axis=2) & ok[:, None]
 
@@ -195,6 +228,8 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         "control_violation_count": int((u_viol > VIOLATION_TOLERANCE).sum()),
         "max_state_violation": float(max(h_viol_samples.max(initial=0.0), h_viol_ends.max(initial=0.0))),
         "state_violation_count": int((h_viol_samples > VIOLATION_TOLERANCE).sum()),
+        "max_terminal_violation": float(t_viol.max(initial=0.0)),
+        "terminal_violation_count": int((t_viol > VIOLATION_TOLERANCE).sum()),
         "state_violation_phase_rate": float((phase_viol[completed] > VIOLATION_TOLERANCE).mean())
         if completed.any()
         else 0.0,

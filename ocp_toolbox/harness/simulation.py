@@ -69,6 +69,8 @@ class Trajectory:
         The rollout's state left ``|x_i| <= divergence_bound`` (it was stopped there).
     divergence_bound : float
         The bound the rollouts were held to.
+    parameter_values : ndarray or None
+        The parameter table the plant ran with (see ``simulate(parameter_values=...)``).
     """
 
     x: np.ndarray
@@ -91,6 +93,7 @@ class Trajectory:
     meta: dict[str, Any] = field(default_factory=dict)
     diverged: np.ndarray | None = None
     divergence_bound: float = float("inf")
+    parameter_values: np.ndarray | None = None
 
     @property
     def batch_size(self) -> int:
@@ -123,21 +126,29 @@ def draw_noise(seed: int | None, batch: int, n_samples: int, n_channels: int) ->
     )
 
 
-def _model(ocp: OCP) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
-    """Batched numpy versions of the OCP's discrete step and reset."""
-    if ocp.has_affine_dynamics:
+def _model(
+    ocp: OCP, table: np.ndarray
+) -> tuple[Callable[[np.ndarray, np.ndarray, int], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """Batched numpy versions of the OCP's discrete step (at a sample's parameter row) and reset.
+
+    An affine model that does not use the parameters is applied as matrices; any other through
+    one mapped CasADi call per sample (:func:`~ocp_toolbox.model.pricing.map_rows`), with the
+    parameter row of the sample for the step and of the phase end for the reset.
+    """
+    plain = ocp.features.parameter_free_model
+    if plain and ocp.has_affine_dynamics:
         m = ocp.affine_dynamics()
         At, Bt, c = m.A.T.copy(), m.B.T.copy(), m.c
 
-        def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        def step(x: np.ndarray, u: np.ndarray, row: int) -> np.ndarray:
             return x @ At + u @ Bt + c
 
     else:
 
-        def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-            return map_rows(ocp.step, x, u)
+        def step(x: np.ndarray, u: np.ndarray, row: int) -> np.ndarray:
+            return map_rows(ocp.step, x, u, np.broadcast_to(table[row], (x.shape[0], ocp.np)))
 
-    if ocp.has_affine_reset:
+    if plain and ocp.has_affine_reset:
         r = ocp.affine_reset()
         St, s = r.A.T.copy(), r.c
 
@@ -147,7 +158,7 @@ def _model(ocp: OCP) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], Ca
     else:
 
         def reset(x: np.ndarray) -> np.ndarray:
-            return map_rows(ocp.reset, x)
+            return map_rows(ocp.reset, x, np.broadcast_to(table[ocp.end_row], (x.shape[0], ocp.np)))
 
     return step, reset
 
@@ -166,6 +177,7 @@ def simulate(
     batched: bool = True,
     stop_on_failure: bool = False,
     progress: ProgressOption = False,
+    parameter_values: Any = None,
 ) -> Trajectory:
     """Run ``controller`` in closed loop on ``ocp``.
 
@@ -204,6 +216,11 @@ def simulate(
         A progress bar over samples: ``False`` (default) none, ``True`` always, ``None``/``"auto"``
         only when stderr is a terminal. Off by default because the benchmark and ``reproduce``
         call this inside their own bars.
+    parameter_values : array_like, optional
+        The parameter table of the plant (where the model uses parameters: a mass, a wind);
+        default the table of the controller's solver (``controller.solver.parameter_values``,
+        what :meth:`~ocp_toolbox.Solver.set_parameter_values` gave it), else the OCP's own. A
+        table other than the controller's simulates a model mismatch.
 
     Returns
     -------
@@ -232,7 +249,10 @@ def simulate(
             raise InvalidInputError(f"noise must have shape (B, K, nw) = {(B, K, ocp.nw)}; got {noise.shape}.")
     elif noise_scale > 0 and np.any(sigma):
         noise = draw_noise(seed, B, K, ocp.nw)
-    step, reset = _model(ocp)
+    if parameter_values is None:
+        parameter_values = getattr(getattr(controller, "solver", None), "parameter_values", None)
+    plant = ocp.check_parameter_values(parameter_values)
+    step, reset = _model(ocp, plant)
 
     # Time-major buffers: each sample writes one contiguous slab (transposed once at the end).
     x = np.full((K + 1, B, nx), np.nan)
@@ -321,7 +341,7 @@ def simulate(
         applied = np.clip(out, ocp.u_lb, ocp.u_ub) if clip_controls else out
         u_req[k, rows] = out[rows]
         u_app[k, rows] = applied[rows]
-        moved = step(current[rows], applied[rows])
+        moved = step(current[rows], applied[rows], ocp.parameter_row(k % N))
         if noise_t is not None:
             moved += noise_t[k, rows]
         if (k + 1) % N == 0:
@@ -366,4 +386,5 @@ def simulate(
         controller_name=getattr(controller, "name", type(controller).__name__),
         diverged=left_bound,
         divergence_bound=float(divergence_bound),
+        parameter_values=plant,
     )

@@ -68,7 +68,7 @@ def _expansion_functions(ocp: OCP) -> tuple[ca.Function, ca.Function]:
     def build() -> tuple[ca.Function, ca.Function]:
         x, u, p = ocp.x, ocp.u, ocp.p
         z = ca.vertcat(x, u)
-        f = ocp.step(x, u)
+        f = ocp.step(x, u, p)
         l_rate = ocp.running_cost(x, u, p)
         Hl, gl = ca.hessian(l_rate, z)
         step = ca.Function("tvlqr_step", [x, u, p], [f, ca.jacobian(f, x), ca.jacobian(f, u), l_rate, gl, Hl])

@@ -152,9 +152,25 @@ def problem_fingerprint(ocp: Any) -> str:
     ):
         d.numbers(label, arr)
     x, u, p = ocp.x, ocp.u, ocp.p
-    d.expression("step", ocp.step(x, u), (x, u))
+    step = ocp.step(x, u, p)
+    # Inputs an expression of a problem written before the model could use them did not take are
+    # probed only where it uses them, so the identity of every such problem is unchanged.
+    d.expression("step", step, (x, u, p) if _uses(step, p) else (x, u))
     d.expression("running_cost", ocp.running_cost_expr, (x, u, p))
     d.expression("terminal_cost", ocp.terminal_cost_expr, (x, p))
-    d.expression("path_constraints", ocp.path_expr, (x, p))
-    d.expression("reset", ocp.reset_expr, (x,))
+    d.expression("path_constraints", ocp.path_expr, (x, u, p) if _uses(ocp.path_expr, u) else (x, p))
+    d.expression("reset", ocp.reset_expr, (x, p) if _uses(ocp.reset_expr, p) else (x,))
+    if ocp.discretization == "discrete":  # the step is given: its identity is its values, named apart
+        d.text("model", "discrete-time")
+    for label, rows in (("path_soft", ocp.path_rows), ("terminal", ocp.terminal_rows)):
+        if rows.any_soft:
+            d.numbers(f"{label} l1", rows.l1)
+            d.numbers(f"{label} l2", rows.l2)
+    if ocp.terminal_rows.n:
+        d.numbers("terminal_bounds", np.concatenate([ocp.terminal_rows.lb, ocp.terminal_rows.ub]))
+        d.expression("terminal_constraints", ocp.terminal_rows.expr, (x, p))
     return d.hexdigest()
+
+
+def _uses(expr: ca.SX, symbols: ca.SX) -> bool:
+    return bool(symbols.size1() and ca.depends_on(expr, symbols))

@@ -28,16 +28,18 @@ class HorizonLayout:
     either step by step through :meth:`walk` or from the arrays. At step ``j = 0..H-1``, from
     the state ``x_j`` with the control ``u_j``:
 
-    1. the stage cost ``dt * l(x_j, u_j, p[stage_row[j]])`` is charged;
-    2. the discrete step gives the state reached, ``y = F(x_j, u_j)``;
+    1. the stage cost ``dt * l(x_j, u_j, p[stage_row[j]])`` is charged, and the path-constraint
+       rows that involve the controls are imposed on ``(x_j, u_j, p[stage_row[j]])``;
+    2. the discrete step gives the state reached, ``y = F(x_j, u_j, p[stage_row[j]])``;
     3. where ``terminal_row[j] >= 0`` (a phase ends), the terminal cost ``g(y, p[terminal_row[j]])``
-       is charged on it;
-    4. where ``reset[j]`` (a phase ends before the horizon's last step), ``y = reset(y)``;
-    5. ``x_{j+1} = y``.
+       is charged on it and the terminal constraints are imposed on it;
+    4. where ``reset[j]`` (a phase ends before the horizon's last step), ``y = reset(y, p[terminal_row[j]])``;
+    5. ``x_{j+1} = y``, on which the path-constraint rows of the states alone are imposed with
+       ``p[state_row[j + 1]]``.
 
     After the last step, where ``final_row >= 0``, the terminal cost ``g(x_H, p[final_row])`` is
-    charged on the horizon's final state (``final_row`` is ``-1`` where the last step ended a
-    phase: its terminal cost was charged in 3, once). ``p`` is the parameter table
+    charged on the horizon's final state and the terminal constraints imposed on it
+    (``final_row`` is ``-1`` where the last step ended a phase: both happened in 3, once). ``p`` is the parameter table
     (:attr:`OCP.parameter_values`, or a solver's own, see :meth:`ocp_toolbox.Solver.set_parameter_values`).
 
     Attributes
@@ -117,8 +119,8 @@ class HorizonLayout:
         self,
         x0: Any,
         control: Callable[[int, Any], Any],
-        step: Callable[[Any, Any], Any],
-        reset: Callable[[Any], Any],
+        step: Callable[[int, Any, Any], Any],
+        reset: Callable[[int, Any], Any],
         stage: Callable[[int, Any, Any, int], Any] | None = None,
         terminal: Callable[[int, Any, int], Any] | None = None,
         link: Callable[[int, Any], Any] | None = None,
@@ -134,10 +136,10 @@ class HorizonLayout:
         x0 : object
             The start state.
         control : callable ``(j, x_j) -> u_j``
-        step : callable ``(x, u) -> y``
-            The discrete step.
-        reset : callable ``(y) -> y``
-            The reset map.
+        step : callable ``(j, x, u) -> y``
+            The discrete step of step ``j`` (with the parameter row ``stage_row[j]``).
+        reset : callable ``(j, y) -> y``
+            The reset map after step ``j`` (with the parameter row ``terminal_row[j]``).
         stage : callable ``(j, x_j, u_j, row) -> cost``, optional
             The stage cost of step ``j`` with the parameter row ``row`` (``dt`` included).
         terminal : callable ``(j, x, row) -> cost``, optional
@@ -161,11 +163,11 @@ class HorizonLayout:
             u = control(j, x)
             if stage is not None:
                 cost = cost + stage(j, x, u, int(self.stage_row[j]))
-            y = step(x, u)
+            y = step(j, x, u)
             if terminal is not None and self.terminal_row[j] >= 0:
                 cost = cost + terminal(j, y, int(self.terminal_row[j]))
             if self.reset[j]:
-                y = reset(y)
+                y = reset(j, y)
             x = y if link is None else link(j, y)
             states.append(x)
         if terminal is not None and self.final_row >= 0:

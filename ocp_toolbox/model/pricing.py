@@ -18,18 +18,24 @@ from typing import Any, Protocol
 import casadi as ca
 import numpy as np
 
+from .constraints import ConstraintRows, violation
 from .layout import HorizonLayout
 
-__all__ = ["map_rows", "cost_terms", "PricedProblem"]
+__all__ = ["map_rows", "cost_terms", "row_violations", "PricedProblem"]
 
 
 class PricedProblem(Protocol):
     """What :func:`cost_terms` reads of a problem (an :class:`~ocp_toolbox.model.problem.OCP` has it)."""
 
     nx: int
+    nu: int
     step: ca.Function
     stage_cost: ca.Function
     terminal_cost: ca.Function
+    path_constraints: ca.Function
+    terminal_constraints: ca.Function
+    path_rows: ConstraintRows
+    terminal_rows: ConstraintRows
 
 
 def map_rows(fun: ca.Function, *rows: Any) -> np.ndarray:
@@ -97,8 +103,7 @@ def cost_terms(
     charged = np.flatnonzero(layout.terminal_row >= 0)
     if charged.size:
         if ends is None:
-            xs, us = X[:, charged].reshape(-1, nx), U[:, charged].reshape(B * charged.size, -1)
-            reached = map_rows(ocp.step, xs, us)
+            reached = _reached(ocp, layout, X, U, table).reshape(-1, nx)
         else:
             reached = np.asarray(ends, dtype=float).reshape(-1, nx)
         rows = np.tile(table[layout.terminal_row[charged]], (B, 1))
@@ -107,3 +112,71 @@ def cost_terms(
         final = np.tile(table[layout.final_row], (B, 1))
         terminal[:, H] = map_rows(ocp.terminal_cost, X[:, H], final).reshape(B)
     return stage, terminal
+
+
+def _reached(ocp: PricedProblem, layout: HorizonLayout, X: np.ndarray, U: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """The states reached (before any reset) by the steps after which a terminal cost falls, ``(B, E, nx)``."""
+    B, nx = X.shape[0], ocp.nx
+    charged = np.flatnonzero(layout.terminal_row >= 0)
+    xs, us = X[:, charged].reshape(-1, nx), U[:, charged].reshape(B * charged.size, -1)
+    return map_rows(ocp.step, xs, us, np.tile(table[layout.stage_row[charged]], (B, 1))).reshape(B, charged.size, nx)
+
+
+def row_violations(
+    ocp: PricedProblem,
+    layout: HorizonLayout,
+    X: np.ndarray,
+    U: np.ndarray,
+    table: np.ndarray,
+    ends: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """How far each constraint row is violated wherever the horizon rule imposes it, for ``B`` horizons.
+
+    Parameters
+    ----------
+    ocp, layout, X, U, table, ends
+        As for :func:`cost_terms`.
+
+    Returns
+    -------
+    path : ndarray, shape (B, H, nh)
+        At step ``j``: the rows of the states alone on ``x_{j+1}`` (parameter row ``state_row[j + 1]``),
+        the rows that involve the controls on ``(x_j, u_j)`` (``stage_row[j]``).
+    terminal : ndarray, shape (B, H + 1, nT)
+        ``[:, j]`` for ``j < H``: the terminal constraints on the state reached by step ``j`` where a
+        terminal cost falls (before the reset; 0 elsewhere); ``[:, H]``: on the final state where
+        ``final_row >= 0``.
+    """
+    B, H = X.shape[0], layout.horizon
+    path_rows, term_rows = ocp.path_rows, ocp.terminal_rows
+    path = np.zeros((B, H, path_rows.n))
+    terminal = np.zeros((B, H + 1, term_rows.n))
+    if path_rows.n and H:
+        states = map_rows(
+            ocp.path_constraints,
+            X[:, 1:].reshape(B * H, -1),
+            np.zeros((B * H, ocp.nu)),  # the rows of the states alone do not read u
+            np.tile(table[layout.state_row[1:]], (B, 1)),
+        ).reshape(B, H, -1)
+        values = states
+        if path_rows.mixed.any():
+            pairs = map_rows(
+                ocp.path_constraints,
+                X[:, :H].reshape(B * H, -1),
+                U.reshape(B * H, -1),
+                np.tile(table[layout.stage_row], (B, 1)),
+            ).reshape(B, H, -1)
+            values = np.where(path_rows.mixed, pairs, states)
+        path = violation(values, path_rows.lb, path_rows.ub)
+    if term_rows.n:
+        charged = np.flatnonzero(layout.terminal_row >= 0)
+        if charged.size:
+            reached = _reached(ocp, layout, X, U, table) if ends is None else np.asarray(ends, dtype=float)
+            rows = np.tile(table[layout.terminal_row[charged]], (B, 1))
+            h = map_rows(ocp.terminal_constraints, reached.reshape(-1, ocp.nx), rows).reshape(B, charged.size, -1)
+            terminal[:, charged] = violation(h, term_rows.lb, term_rows.ub)
+        if layout.final_row >= 0:
+            final = np.tile(table[layout.final_row], (B, 1))
+            h = map_rows(ocp.terminal_constraints, X[:, H], final)
+            terminal[:, H] = violation(h, term_rows.lb, term_rows.ub)
+    return path, terminal

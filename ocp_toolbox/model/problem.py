@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InvalidInputError, ProblemDefinitionError
+from .constraints import constraint_rows
 from .discretization import DISCRETIZATIONS, discrete_step
 from .identity import problem_fingerprint
 from .layout import HorizonLayout, horizon_layout
@@ -60,7 +61,9 @@ class OCP(StructureQueries):
     states, controls : casadi.SX
         Column vectors of symbols, ``(nx, 1)`` and ``(nu, 1)``.
     dynamics : casadi.SX
-        Continuous-time right-hand side ``xdot = f(x, u)``, ``(nx, 1)``.
+        Continuous-time right-hand side ``xdot = f(x, u, p)``, ``(nx, 1)``; with
+        ``discretization="discrete"`` the step itself, ``x+ = F(x, u, p)``. Parameters may reach
+        the model (a mass, a wind): the step at sample ``i`` uses the parameter row of ``i``.
     dt : float
         Sample time in seconds.
     phase_duration : float or None
@@ -87,17 +90,30 @@ class OCP(StructureQueries):
     control_bounds : tuple of array_like, optional
         ``(lb, ub)`` box on the controls; ``-inf``/``inf`` for none.
     path_constraints : casadi.SX, optional
-        Expression ``h(x, p)`` with ``path_bounds[0] <= h <= path_bounds[1]`` on every sample.
+        Column ``h(x, u, p)`` with ``path_bounds[0] <= h <= path_bounds[1]`` on every sample: a row
+        of the states only on every state after the start, a row that involves the controls on
+        every state and the control applied from it (see :mod:`ocp_toolbox.model.constraints`).
     path_bounds : tuple of array_like, optional
         Bounds of the path constraints.
+    path_soft : mapping, optional
+        Row -> ``(l1, l2)``: that row of the path constraints may be violated by ``s`` at the price
+        ``l1 * s + l2 * s**2`` per sample, added to the cost; the other rows are hard.
+    terminal_constraints : casadi.SX, optional
+        Column ``h_T(x, p)`` with ``terminal_bounds[0] <= h_T <= terminal_bounds[1]`` wherever the
+        terminal cost is charged (each phase end, before the reset, and a horizon's end).
+    terminal_bounds : tuple of array_like, optional
+        Bounds of the terminal constraints.
+    terminal_soft : mapping, optional
+        Row -> ``(l1, l2)`` soft prices of terminal-constraint rows, as ``path_soft``.
     diffusion : array_like, optional
         ``(nx, nw)`` diffusion matrix ``Sigma`` of ``dx = f dt + Sigma dW``; zero if omitted.
     reset : tuple or casadi.SX, optional
-        Map between phases: ``(S, s)`` for ``x+ = S x + s``, or an SX expression in ``states``.
-        ``None`` is the identity.
-    discretization : {"euler", "rk4", "exact"}
+        Map between phases: ``(S, s)`` for ``x+ = S x + s``, or an SX expression in ``states``
+        and ``parameters`` (with the phase end's parameter row). ``None`` is the identity.
+    discretization : {"euler", "rk4", "exact", "discrete"}
         How the continuous dynamics become the discrete step; ``exact`` (zero-order hold)
-        needs affine dynamics.
+        needs affine dynamics whose matrices do not depend on the parameters; ``discrete``:
+        ``dynamics`` is the step itself.
     initial_state, initial_spread : array_like, optional
         Nominal start state and half-widths of the uniform box around it that starts are
         sampled from (see :meth:`sample_initial_states`).
@@ -122,6 +138,10 @@ class OCP(StructureQueries):
         control_bounds: tuple[Any, Any] | None = None,
         path_constraints: ca.SX | None = None,
         path_bounds: tuple[Any, Any] | None = None,
+        path_soft: Any = None,
+        terminal_constraints: ca.SX | None = None,
+        terminal_bounds: tuple[Any, Any] | None = None,
+        terminal_soft: Any = None,
         diffusion: Any = None,
         reset: Any = None,
         discretization: str = "euler",
@@ -182,37 +202,33 @@ class OCP(StructureQueries):
         self.end_row = 0 if self.time_invariant else self.N
 
         # Expressions.
-        self.dynamics_expr = expression(dynamics, "dynamics", (self.nx, 1), {"states": self.x, "controls": self.u})
-        self.running_cost_expr = expression(
-            running_cost, "running_cost", (1, 1), {"states": self.x, "controls": self.u, "parameters": self.p}
-        )
+        of_x_u_p = {"states": self.x, "controls": self.u, "parameters": self.p}
+        of_x_p = {"states": self.x, "parameters": self.p}
+        self.dynamics_expr = expression(dynamics, "dynamics", (self.nx, 1), of_x_u_p)
+        self.running_cost_expr = expression(running_cost, "running_cost", (1, 1), of_x_u_p)
         terminal_cost = ca.SX(0) if terminal_cost is None else terminal_cost
-        self.terminal_cost_expr = expression(
-            terminal_cost, "terminal_cost", (1, 1), {"states": self.x, "parameters": self.p}
-        )
+        self.terminal_cost_expr = expression(terminal_cost, "terminal_cost", (1, 1), of_x_p, of_x_u_p)
 
         # Parameters table (a problem without parameters ignores a table given to it).
         self.parameter_values = self._table(None if self.np == 0 else parameter_values, ProblemDefinitionError)
 
         # Bounds.
         self.u_lb, self.u_ub = bounds_pair(control_bounds, self.nu, "control_bounds")
-        if path_constraints is None:
-            if path_bounds is not None:
-                raise ProblemDefinitionError("path_bounds given without path_constraints; give both or neither.")
-            path_constraints = ca.SX(0, 1)
-        self.path_expr = expression(
-            path_constraints, "path_constraints", None, {"states": self.x, "parameters": self.p}
+        #: Path-constraint rows (state rows, mixed rows, soft prices): see ocp_toolbox.model.constraints.
+        self.path_rows = constraint_rows(
+            path_constraints, path_bounds, path_soft, ("path_constraints", "path_bounds", "path_soft"), of_x_u_p, self.u
         )
-        if self.path_expr.size2() != 1:
-            raise ProblemDefinitionError(
-                f"path_constraints must be a column (nh x 1); got shape {self.path_expr.shape}."
-            )
-        self.nh = self.path_expr.size1()
-        if self.nh and path_bounds is None:
-            raise ProblemDefinitionError(
-                "path_constraints given without path_bounds; give (lb, ub), with -inf/inf for a free side."
-            )
-        self.h_lb, self.h_ub = bounds_pair(path_bounds, self.nh, "path_bounds")
+        self.path_expr, self.h_lb, self.h_ub = self.path_rows.expr, self.path_rows.lb, self.path_rows.ub
+        self.nh = self.path_rows.n
+        #: Terminal-constraint rows, imposed where the terminal cost is charged.
+        self.terminal_rows = constraint_rows(
+            terminal_constraints,
+            terminal_bounds,
+            terminal_soft,
+            ("terminal_constraints", "terminal_bounds", "terminal_soft"),
+            of_x_p,
+            declared=of_x_u_p,
+        )
 
         # Noise.
         if diffusion is None:
@@ -235,17 +251,26 @@ class OCP(StructureQueries):
                 f"unknown discretization {discretization!r}; use one of {', '.join(DISCRETIZATIONS)}."
             )
         self.discretization = discretization
+        #: The dynamics are continuous in time (``discretization`` other than ``"discrete"``).
+        self.continuous_time = discretization != "discrete"
         x, u, p = self.x, self.u, self.p
-        self.continuous_dynamics = ca.Function("f", [x, u], [self.dynamics_expr], ["x", "u"], ["xdot"])
-        self.step = ca.Function("step", [x, u], [self._discrete_step()], ["x", "u"], ["x_next"])
+        #: ``xdot = f(x, u, p)`` of a continuous-time model (``None`` for a discrete one).
+        self.continuous_dynamics = (
+            ca.Function("f", [x, u, p], [self.dynamics_expr], ["x", "u", "p"], ["xdot"])
+            if self.continuous_time
+            else None
+        )
+        step = discrete_step(x, u, p, self.dynamics_expr, self.dt, discretization)
+        self.step = ca.Function("step", [x, u, p], [step], ["x", "u", "p"], ["x_next"])
         self.running_cost = ca.Function("l", [x, u, p], [self.running_cost_expr], ["x", "u", "p"], ["l"])
         self.stage_cost = ca.Function(
             "stage_cost", [x, u, p], [self.dt * self.running_cost_expr], ["x", "u", "p"], ["cost"]
         )
         self.terminal_cost = ca.Function("g", [x, p], [self.terminal_cost_expr], ["x", "p"], ["g"])
-        self.path_constraints = ca.Function("h", [x, p], [self.path_expr], ["x", "p"], ["h"])
+        self.path_constraints = ca.Function("h", [x, u, p], [self.path_expr], ["x", "u", "p"], ["h"])
+        self.terminal_constraints = ca.Function("h_T", [x, p], [self.terminal_rows.expr], ["x", "p"], ["h_T"])
         self.reset_expr = self._reset_expression(reset)
-        self.reset = ca.Function("reset", [x], [self.reset_expr], ["x"], ["x_reset"])
+        self.reset = ca.Function("reset", [x, p], [self.reset_expr], ["x", "p"], ["x_reset"])
 
         # Initial-state distribution.
         self.initial_state = (
@@ -300,9 +325,6 @@ class OCP(StructureQueries):
             return f"time-invariant, default horizon N={self.N} samples"
         return f"phase of N={self.N} samples"
 
-    def _discrete_step(self) -> ca.SX:
-        return discrete_step(self.x, self.u, self.dynamics_expr, self.dt, self.discretization)
-
     def _reset_expression(self, reset: Any) -> ca.SX:
         if reset is None:
             return ca.SX(self.x)
@@ -313,19 +335,29 @@ class OCP(StructureQueries):
                 raise ProblemDefinitionError(f"reset matrix S must be ({self.nx}, {self.nx}); got {S.shape}.")
             return ca.mtimes(ca.DM(S), self.x) + ca.DM(s)
         if isinstance(reset, ca.SX):
-            return expression(reset, "reset", (self.nx, 1), {"states": self.x})
+            return expression(reset, "reset", (self.nx, 1), {"states": self.x, "parameters": self.p})
         raise ProblemDefinitionError(
-            "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the states."
+            "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the "
+            "states (and parameters)."
         )
 
-    _TORCH_FUNCTIONS = ("step", "running_cost", "stage_cost", "terminal_cost", "path_constraints", "reset")
+    _TORCH_FUNCTIONS = (
+        "step",
+        "running_cost",
+        "stage_cost",
+        "terminal_cost",
+        "path_constraints",
+        "terminal_constraints",
+        "reset",
+    )
 
     def torch_function(self, name: str) -> Any:
         """One of the compiled CasADi functions as a batched torch callable (built once, cached).
 
         Parameters
         ----------
-        name : {"step", "running_cost", "stage_cost", "terminal_cost", "path_constraints", "reset"}
+        name : str
+            One of the names above (``step``, ``stage_cost``, ``path_constraints``, ...).
         """
         from .torch_bridge import to_torch
 
@@ -444,11 +476,12 @@ class OCP(StructureQueries):
             controls.append(np.asarray(control(j, x), dtype=float).reshape(nu))
             return controls[-1]
 
+        srow, trow = layout.stage_row, layout.terminal_row
         states, _ = layout.walk(
             x0,
             control=applied,
-            step=lambda x, uj: np.array(step(x, uj)).reshape(-1),
-            reset=lambda x: np.array(reset(x)).reshape(-1),
+            step=lambda j, x, uj: np.array(step(x, uj, P[srow[j]])).reshape(-1),
+            reset=lambda j, x: np.array(reset(x, P[trow[j]])).reshape(-1),
             link=link,
         )
         X = np.array(states).reshape(H + 1, self.nx)

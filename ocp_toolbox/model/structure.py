@@ -68,7 +68,13 @@ FEATURE_TEXT: dict[str, str] = {
     "affine_reset": "an affine reset map x+ = S x + s",
     "quadratic_costs": "quadratic running and terminal costs with constant Hessians",
     "convex_costs": "convex costs (positive semi-definite Hessians)",
-    "affine_path_constraints": "path constraints affine in the state",
+    "affine_path_constraints": "path constraints affine in the states and controls",
+    "affine_terminal_constraints": "terminal constraints affine in the state",
+    "continuous_time": "a continuous-time model xdot = f(x, u, p) (not discretization='discrete')",
+    "parameter_free_model": "a model (dynamics and reset) that does not depend on the parameters",
+    "state_path_constraints": "path constraints of the states alone (no row that involves the controls)",
+    "no_terminal_constraints": "no terminal constraints",
+    "hard_constraints": "hard constraints only (no soft rows)",
     "control_affine": "control-affine dynamics xdot = f(x) + G(x) u",
     "separable_control_cost": "a running cost q(x, p) + u^T R u with R positive-definite (no x-u cross terms, "
     "no linear term in u)",
@@ -96,7 +102,19 @@ class ProblemFeatures:
     convex_costs : bool
         Quadratic with positive semi-definite Hessians.
     affine_path_constraints : bool
-        ``h`` is affine in the state (true without path constraints).
+        ``h`` is affine in the states and controls (true without path constraints).
+    affine_terminal_constraints : bool
+        ``h_T`` is affine in the state (true without terminal constraints).
+    continuous_time : bool
+        The dynamics are continuous in time (not ``discretization="discrete"``).
+    parameter_free_model : bool
+        Neither the dynamics nor the reset use the parameters.
+    state_path_constraints : bool
+        No path-constraint row involves the controls.
+    no_terminal_constraints : bool
+        The problem has no terminal constraints.
+    hard_constraints : bool
+        No constraint row is soft.
     control_affine : bool
         ``xdot = f(x) + G(x) u``.
     separable_control_cost : bool
@@ -115,6 +133,12 @@ class ProblemFeatures:
     quadratic_costs: bool
     convex_costs: bool
     affine_path_constraints: bool
+    affine_terminal_constraints: bool
+    continuous_time: bool
+    parameter_free_model: bool
+    state_path_constraints: bool
+    no_terminal_constraints: bool
+    hard_constraints: bool
     control_affine: bool
     separable_control_cost: bool
     controls_in_noise_range: bool
@@ -151,6 +175,10 @@ class StructureQueries:
     np: int
     nh: int
     step: ca.Function
+    reset: ca.Function
+    path_rows: Any
+    terminal_rows: Any
+    continuous_time: bool
     dynamics_expr: ca.SX
     reset_expr: ca.SX
     running_cost_expr: ca.SX
@@ -171,7 +199,7 @@ class StructureQueries:
     @property
     def has_affine_dynamics(self) -> bool:
         """Whether the discrete step is affine in ``(x, u)``."""
-        return is_affine(self.step(self.x, self.u), ca.vertcat(self.x, self.u))
+        return is_affine(self.step(self.x, self.u, self.p), ca.vertcat(self.x, self.u))
 
     @property
     def has_affine_reset(self) -> bool:
@@ -190,19 +218,36 @@ class StructureQueries:
         UnsupportedProblemError
             If the discrete step is not affine.
         """
-        step = self.step(self.x, self.u)
+        step = self.step(self.x, self.u, self.p)
         if not is_affine(step, ca.vertcat(self.x, self.u)):
             raise refusal(who, "affine_dynamics", f"the dynamics of {self.name!r} are nonlinear")
+        self.parameter_free_model_check(who)
         return AffineModel(*affine_parts(step, self.x, self.u))
 
-    def linearize(self, x: Any, u: Any) -> AffineModel:
-        """First-order model of the discrete step around ``(x, u)``: ``x+ ~ A x + B u + c``."""
+    def parameter_free_model_check(self, who: str = "this backend") -> None:
+        """Check that neither the dynamics nor the reset use the parameters.
+
+        Raises
+        ------
+        UnsupportedProblemError
+            If one of them does (its matrices would then change with the parameter table).
+        """
+        for what, expr in (("dynamics", self.dynamics_expr), ("reset", self.reset_expr)):
+            if self.np and ca.depends_on(expr, self.p):
+                raise refusal(who, "parameter_free_model", f"the {what} of {self.name!r} use the parameters")
+
+    def linearize(self, x: Any, u: Any, p: Any = None) -> AffineModel:
+        """First-order model of the discrete step around ``(x, u)``: ``x+ ~ A x + B u + c``.
+
+        ``p`` is the parameter vector the model is taken at (default the table's first row).
+        """
         x = self.check_state(x, "linearization state")
         u = np.asarray(u, dtype=float).reshape(self.nu)
+        p = self.parameter_values[0] if p is None else np.asarray(p, dtype=float).reshape(self.np)
         z = ca.vertcat(self.x, self.u)
-        step = self.step(self.x, self.u)
-        J = ca.Function("J", [self.x, self.u], [ca.jacobian(step, z), step])
-        jac, val = J(x, u)
+        step = self.step(self.x, self.u, self.p)
+        J = ca.Function("J", [self.x, self.u, self.p], [ca.jacobian(step, z), step])
+        jac, val = J(x, u, p)
         jac = np.array(jac, dtype=float).reshape(self.nx, self.nx + self.nu)
         A, B = jac[:, : self.nx], jac[:, self.nx :]
         return AffineModel(A, B, np.array(val, dtype=float).reshape(-1) - A @ x - B @ u)
@@ -222,13 +267,18 @@ class StructureQueries:
                 f"the reset of {self.name!r} is nonlinear",
                 f"{OTHER_BACKENDS}, or give it as (S, s)",
             )
+        self.parameter_free_model_check(who)
         return self.linearize_reset(np.zeros(self.nx))
 
-    def linearize_reset(self, x: Any) -> AffineModel:
-        """First-order model of the reset around ``x``: ``x+ ~ S x + s`` (exact for affine resets)."""
+    def linearize_reset(self, x: Any, p: Any = None) -> AffineModel:
+        """First-order model of the reset around ``x``: ``x+ ~ S x + s`` (exact for affine resets).
+
+        ``p`` is the parameter vector the reset is taken at (default the table's first row).
+        """
         x = self.check_state(x, "linearization state")
-        J = ca.Function("J", [self.x], [ca.jacobian(self.reset_expr, self.x), self.reset_expr])
-        jac, val = J(x)
+        p = self.parameter_values[0] if p is None else np.asarray(p, dtype=float).reshape(self.np)
+        J = ca.Function("J", [self.x, self.p], [ca.jacobian(self.reset_expr, self.x), self.reset_expr])
+        jac, val = J(x, p)
         S = np.array(jac, dtype=float).reshape(self.nx, self.nx)
         return AffineModel(S, np.zeros((self.nx, 0)), np.array(val, dtype=float).reshape(-1) - S @ x)
 
@@ -240,6 +290,9 @@ class StructureQueries:
         UnsupportedProblemError
             If the dynamics are nonlinear in the controls.
         """
+        if not self.continuous_time:
+            raise refusal(who, "continuous_time", f"{self.name!r} is given as a discrete-time model")
+        self.parameter_free_model_check(who)
         f = self.dynamics_expr
         G = ca.jacobian(f, self.u)
         if ca.depends_on(G, self.u):
@@ -396,12 +449,27 @@ class StructureQueries:
             return True
 
         quadratic = holds("quadratic_costs", lambda: self._quadratic_pair(psd=False))
-        jac = ca.jacobian(self.path_expr, self.x)
-        affine_path = not (self.nh and ca.depends_on(jac, self.x))
+        xu = ca.vertcat(self.x, self.u)
+        affine_path = is_affine(self.path_expr, xu)
         if not affine_path:
-            details["affine_path_constraints"] = f"h(x, p) of {self.name!r} is nonlinear in x"
+            details["affine_path_constraints"] = f"h(x, u, p) of {self.name!r} is nonlinear in x or u"
+        affine_terminal = is_affine(self.terminal_rows.expr, self.x)
+        if not affine_terminal:
+            details["affine_terminal_constraints"] = f"h_T(x, p) of {self.name!r} is nonlinear in x"
         if self.time_invariant:
             details["phased"] = f"{self.name!r} is time-invariant (phase_duration=None)"
+        if not self.continuous_time:
+            details["continuous_time"] = f"{self.name!r} is given as a discrete-time model"
+        mixed = np.flatnonzero(self.path_rows.mixed)
+        if mixed.size:
+            details["state_path_constraints"] = (
+                f"path-constraint row(s) {mixed.tolist()} of {self.name!r} involve the controls"
+            )
+        if self.terminal_rows.n:
+            details["no_terminal_constraints"] = f"{self.name!r} has {self.terminal_rows.n} terminal-constraint row(s)"
+        soft = self.path_rows.any_soft or self.terminal_rows.any_soft
+        if soft:
+            details["hard_constraints"] = f"{self.name!r} declares soft constraint rows"
         return ProblemFeatures(
             phased=not self.time_invariant,
             affine_dynamics=holds("affine_dynamics", self.affine_dynamics),
@@ -409,6 +477,12 @@ class StructureQueries:
             quadratic_costs=quadratic,
             convex_costs=quadratic and holds("convex_costs", lambda: self._quadratic_pair(psd=True)),
             affine_path_constraints=affine_path,
+            affine_terminal_constraints=affine_terminal,
+            continuous_time=self.continuous_time,
+            parameter_free_model=holds("parameter_free_model", self.parameter_free_model_check),
+            state_path_constraints=not mixed.size,
+            no_terminal_constraints=not self.terminal_rows.n,
+            hard_constraints=not soft,
             control_affine=holds("control_affine", self.control_affine),
             separable_control_cost=holds("separable_control_cost", self.control_cost_matrix),
             controls_in_noise_range=holds("controls_in_noise_range", self.controls_in_noise_range),

@@ -106,7 +106,13 @@ def labels(given: Sequence[str] | None, n: int, what: str, prefix: str) -> tuple
     return out
 
 
-def expression(value: Any, what: str, shape: tuple[int, int] | None, allowed: Mapping[str, ca.SX]) -> ca.SX:
+def expression(
+    value: Any,
+    what: str,
+    shape: tuple[int, int] | None,
+    allowed: Mapping[str, ca.SX],
+    declared: Mapping[str, ca.SX] | None = None,
+) -> ca.SX:
     """``value`` as an SX expression of ``shape`` (a transposed vector is turned) in the ``allowed`` symbols only.
 
     Parameters
@@ -118,6 +124,9 @@ def expression(value: Any, what: str, shape: tuple[int, int] | None, allowed: Ma
         Required shape; ``None`` for any.
     allowed : mapping
         Kind ("states", "controls", "parameters") -> the column of symbols it may use.
+    declared : mapping, optional
+        Every kind of symbol the problem declares, so that a declared symbol used where it may not
+        be is named as such (not as an undeclared one).
 
     Raises
     ------
@@ -134,10 +143,20 @@ def expression(value: Any, what: str, shape: tuple[int, int] | None, allowed: Ma
             raise ProblemDefinitionError(f"{what} must have shape {shape}; got {expr.shape}.")
     probe = ca.Function("probe", list(allowed.values()), [expr], {"allow_free": True})
     if probe.has_free():
-        free = ", ".join(str(s) for s in probe.free_sx())
+        free = [str(s) for s in probe.free_sx()]
+        kinds = ", ".join(allowed)
+        for kind, symbols in (declared or {}).items():
+            names = {str(symbols[i]) for i in range(symbols.size1())}
+            used = [s for s in free if s in names]
+            if used and kind not in allowed:
+                raise ProblemDefinitionError(
+                    f"{what} uses the {kind} [{', '.join(used)}], but {what} may use only {kinds}; write it "
+                    f"without them{_where_instead(what, kind)}."
+                )
         raise ProblemDefinitionError(
-            f"{what} uses symbol(s) [{free}] that are not among its allowed inputs ({' and '.join(allowed)}); "
-            "declare them as states, controls or parameters, or replace them by numbers."
+            f"{what} uses symbol(s) [{', '.join(free)}] that the problem does not declare; declare them as "
+            "states, controls or parameters (OCP(states=..., controls=..., parameters=...)), or replace them by "
+            "numbers."
         )
     for k in range(probe.n_instructions()):
         if probe.instruction_id(k) == ca.OP_CONST and not np.isfinite(probe.instruction_constant(k)):
@@ -145,6 +164,16 @@ def expression(value: Any, what: str, shape: tuple[int, int] | None, allowed: Ma
                 f"{what} contains a non-finite constant ({probe.instruction_constant(k)}); use finite numbers."
             )
     return expr
+
+
+def _where_instead(what: str, kind: str) -> str:
+    """Where an expression that needs ``kind`` belongs instead (a terminal term has no control applied)."""
+    if kind == "controls" and what in ("terminal_cost", "terminal_constraints"):
+        return (
+            " (a terminal term is evaluated on a state, where no control is applied; a constraint on the controls "
+            "belongs in path_constraints, a cost on them in running_cost)"
+        )
+    return ""
 
 
 def disjoint_symbols(groups: Mapping[str, ca.SX]) -> None:

@@ -114,6 +114,7 @@ class TorchProblem:
         if self.has_path:
             self._path = to_torch(ocp.path_constraints)
             self.h_lb, self.h_ub = ocp.h_lb, ocp.h_ub
+            self._no_u = torch.zeros(ocp.nu, dtype=self.dtype, device=self.device)  # state rows do not read u
         self._reset = to_torch(ocp.reset)
 
     def tensor(self, value: Any) -> torch.Tensor:
@@ -130,10 +131,10 @@ class TorchProblem:
         return torch.clamp(u, self.u_lb, self.u_ub) if self.bounded else u
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Discrete step ``F(x, u)`` (noiseless)."""
+        """Discrete step ``F(x, u)`` (noiseless; the model uses no parameters, see the backend's capabilities)."""
         if self.affine_step:
             return torch.addmm(self.c, x, self.A.T) + u @ self.B.T
-        return self._step(x, u)
+        return self._step(x, u, self.params[0])
 
     def running_cost(self, x: torch.Tensor, u: torch.Tensor, k: Any) -> torch.Tensor:
         """Running cost rate ``l(x, u, p_k)``.
@@ -162,7 +163,7 @@ class TorchProblem:
         worst : Tensor, shape (B,) or (B, K)
             Largest violation of the untightened bounds (for monitoring).
         """
-        h = self._path(x, self.params[k])
+        h = self._path(x, self._no_u, self.params[k])
         sq = torch.zeros_like(h[..., 0])
         worst = torch.zeros_like(h[..., 0])
         for i in range(h.shape[-1]):
@@ -174,8 +175,8 @@ class TorchProblem:
         return sq, worst
 
     def reset(self, x: torch.Tensor) -> torch.Tensor:
-        """Reset map between phases."""
-        return self._reset(x)
+        """Reset map between phases (it uses no parameters, see the backend's capabilities)."""
+        return self._reset(x, self.params[self.N])
 
     def noise(self, dW: torch.Tensor, scale: float) -> torch.Tensor:
         """``scale * Sigma dW`` for ``dW`` of shape ``(B, nw)``."""

@@ -87,6 +87,11 @@ class FBSDESolver(Solver):
 
     capabilities = Capabilities(
         time_invariant=False,
+        discrete_models=False,
+        parametric_models=False,
+        mixed_constraints=False,
+        soft_constraints=False,
+        terminal_constraints="refused",
         path_constraints="penalised",
         parameters_at_run_time=False,
         batch="vectorised",
@@ -94,6 +99,10 @@ class FBSDESolver(Solver):
         hints={
             "phased": "its LSTM runs over the samples of one phase and restarts at each phase end, which is not the "
             "receding-horizon policy of a problem without phases; pose the problem with phases",
+            "continuous_time": "its control is the minimiser of the continuous-time Hamiltonian, from xdot = f(x) + "
+            "G(x) u",
+            "state_path_constraints": "its control is the closed-form minimiser of the Hamiltonian over the box; a "
+            "constraint on the controls would change it",
             "controls_in_noise_range": "the deep FBSDE requires G = Sigma Gamma; give the OCP noise in the actuated "
             "channels: OCP(..., diffusion=Sigma) with G(x) in the range of Sigma (problems.lipm.walking_ocp and "
             "problems.pendulum.swing_up_ocp build it from a positive noise_scale)",
@@ -393,6 +402,6 @@ class FBSDESolver(Solver):
         if failed or not np.isfinite(X).all():
             why = f"the policy's control is not finite at step {failed[0]}" if failed else "the rollout diverged"
             return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
-        stats["violation"] = plan_violation(ocp, X, start_sample)
+        stats["violation"] = plan_violation(ocp, X, U, start_sample)
         status = self.policy.status
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=start_sample)

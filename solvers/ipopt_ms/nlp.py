@@ -73,6 +73,14 @@ def layout_expressions(ocp: OCP, horizon: int, start_sample: int) -> dict[str, A
         """Parameters of the state x_j (j = 1..H)."""
         return Pst[:, j] if j < H else pfin
 
+    no_u = ca.DM.zeros(nu)  # the rows of the states alone do not read u
+
+    def step(j: int, x: ca.SX, u: ca.SX) -> ca.SX:
+        return ocp.step(x, u, Pst[:, j])
+
+    def reset(j: int, y: ca.SX) -> ca.SX:
+        return ocp.reset(y, pN)
+
     def stage(j: int, x: ca.SX, u: ca.SX, row: int) -> ca.SX:
         return ocp.stage_cost(x, u, Pst[:, j])
 
@@ -84,13 +92,13 @@ def layout_expressions(ocp: OCP, horizon: int, start_sample: int) -> dict[str, A
     def link(j: int, y: ca.SX) -> ca.SX:
         # Multiple shooting: the walk goes on from the decision variable; the defect is a constraint.
         d = y - X[:, j]
-        h = ocp.path_constraints(X[:, j], state_parameter(j + 1))
+        h = ocp.path_constraints(X[:, j], no_u, state_parameter(j + 1))
         dyn.append(d)
         path.append(h)
         g_blocks.append(ca.vertcat(d, h))
         return X[:, j]
 
-    _, f = layout.walk(x0, lambda j, x: U[:, j], ocp.step, ocp.reset, stage, terminal, link=link, zero=ca.SX(0))
+    _, f = layout.walk(x0, lambda j, x: U[:, j], step, reset, stage, terminal, link=link, zero=ca.SX(0))
     g = ca.vertcat(*g_blocks)
     lbx = np.tile(np.concatenate([ocp.u_lb, np.full(nx, -np.inf)]), H)
     ubx = np.tile(np.concatenate([ocp.u_ub, np.full(nx, np.inf)]), H)
@@ -99,8 +107,8 @@ def layout_expressions(ocp: OCP, horizon: int, start_sample: int) -> dict[str, A
 
     # The plan's own simulation and cost, exactly as OCP.plan_cost computes them (the same walk, single shooting).
     Us = ca.SX.sym("U", nu, H)
-    xs, cost = layout.walk(x0, lambda j, x: Us[:, j], ocp.step, ocp.reset, stage, terminal, zero=ca.SX(0))
-    hs = [ocp.path_constraints(xs[j + 1], state_parameter(j + 1)) for j in range(H)]
+    xs, cost = layout.walk(x0, lambda j, x: Us[:, j], step, reset, stage, terminal, zero=ca.SX(0))
+    hs = [ocp.path_constraints(xs[j + 1], no_u, state_parameter(j + 1)) for j in range(H)]
     plan = ca.Function("plan", [Us, P], [ca.horzcat(*xs), cost, ca.horzcat(*hs)])
     return {
         "layout": layout,

@@ -98,7 +98,8 @@ class IpoptMultipleShooting(Solver):
     name = "ipopt-ms"
     description = "CasADi/IPOPT multiple shooting, open loop and receding horizon (nonlinear, hard constraints)"
     Options = IpoptOptions
-    capabilities = Capabilities()  # any problem: nonlinear dynamics, costs and constraints, with or without phases
+    # Any model (nonlinear, discrete-time, using the parameters), with or without phases.
+    capabilities = Capabilities(mixed_constraints=False, terminal_constraints="refused", soft_constraints=False)
     logger = logging.getLogger("ocp_toolbox.solvers.ipopt_ms")
     options: IpoptOptions
 
@@ -313,7 +314,7 @@ class IpoptMultipleShooting(Solver):
         w = ws.w.copy()
         lam_x = None if ws.lam_x is None else ws.lam_x.copy()
         lam_g = None if ws.lam_g is None else ws.lam_g.copy()
-        nu = ocp.nu
+        nu, table = ocp.nu, self.parameter_values
         s = ws.start_sample
         for _ in range(d):
             ends = ocp.horizon_layout(s, H).ends_on_phase_end
@@ -321,10 +322,11 @@ class IpoptMultipleShooting(Solver):
             u_last = w[-1, :nu].copy()
             x_prev = w[-1, nu:].copy()
             if ends and H > 1:
-                x_prev = np.array(ocp.reset(x_prev)).reshape(-1)
+                x_prev = np.array(ocp.reset(x_prev, table[ocp.end_row])).reshape(-1)
                 w[-2, nu:] = x_prev
             w[-1, :nu] = u_last
-            w[-1, nu:] = np.array(ocp.step(x_prev, u_last)).reshape(-1)
+            last_row = ocp.horizon_layout(s + 1, H).stage_row[-1]  # the new last step's parameter row
+            w[-1, nu:] = np.array(ocp.step(x_prev, u_last, table[last_row])).reshape(-1)
             if lam_x is not None:
                 lam_x[:-1] = lam_x[1:]
             if lam_g is not None:
@@ -520,9 +522,10 @@ class IpoptMultipleShooting(Solver):
         # Slacks start at the guess's violation plus a margin, so that IPOPT starts inside the softened rows.
         Xg = guess[:, ocp.nu :]
         rows = P[ocp.nx :].reshape(H + 2, ocp.np) if ocp.np else np.zeros((H + 2, 0))
+        no_u = np.zeros(ocp.nu)  # the rows of the states alone do not read u
         hv = np.array(
             [
-                np.array(ocp.path_constraints(Xg[j], rows[j + 1] if j + 1 < H else rows[H + 1])).reshape(-1)
+                np.array(ocp.path_constraints(Xg[j], no_u, rows[j + 1] if j + 1 < H else rows[H + 1])).reshape(-1)
                 for j in range(H)
             ]
         ).reshape(H, ocp.nh)

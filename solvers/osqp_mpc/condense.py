@@ -135,12 +135,12 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
         E[:, nx + j * nu : nx + (j + 1) * nu] = np.eye(nu)
         return E
 
-    def step(T: np.ndarray, E: np.ndarray) -> np.ndarray:
+    def step(j: int, T: np.ndarray, E: np.ndarray) -> np.ndarray:
         Tn = A @ T + B @ E
         Tn[:, -1] += c
         return Tn
 
-    def reset(T: np.ndarray) -> np.ndarray:
+    def reset(j: int, T: np.ndarray) -> np.ndarray:
         Tn = S @ T
         Tn[:, -1] += s
         return Tn

@@ -79,7 +79,15 @@ class CondensedMPC(Solver):
     description = "condensed linear MPC across phase resets (OSQP, or any QP solver by name via qpsolvers)"
     Options = OSQPMPCOptions
     options: OSQPMPCOptions
-    capabilities = Capabilities(nonlinear_dynamics=False, nonquadratic_costs=False, nonlinear_path_constraints=False)
+    capabilities = Capabilities(
+        nonlinear_dynamics=False,
+        nonquadratic_costs=False,
+        nonlinear_path_constraints=False,
+        parametric_models=False,
+        mixed_constraints=False,
+        terminal_constraints="refused",
+        soft_constraints=False,
+    )
     logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
