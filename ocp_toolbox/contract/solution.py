@@ -27,6 +27,7 @@ __all__ = [
     "safe_control",
     "safe_solution",
     "plan_violation",
+    "plan_violations",
     "check_finite",
     "Planner",
 ]
@@ -48,7 +49,8 @@ STATS_KEYS: dict[str, str] = {
     "solver_status": "the underlying solver's own status of the solve whose answer is returned (the last one run), "
     "as a string; '' where there is no underlying solver",
     "solver_time": "seconds spent inside the underlying solver, over every solve this answer took",
-    "violation": "largest path-constraint violation of the returned plan (0.0 without path constraints)",
+    "violation": "largest violation of a hard constraint row (path or terminal) by the returned plan (0.0 without "
+    "such rows)",
 }
 
 
@@ -158,25 +160,35 @@ def safe_control(ocp: OCP) -> np.ndarray:
     return np.clip(np.zeros(ocp.nu), ocp.u_lb, ocp.u_ub)
 
 
-def plan_violation(ocp: OCP, x: np.ndarray, u: np.ndarray, start_sample: int, parameter_values: Any = None) -> float:
-    """Largest violation of a hard constraint row by a plan (``x`` ``(H + 1, nx)``, ``u`` ``(H, nu)``).
+def plan_violations(
+    ocp: OCP, x: np.ndarray, u: np.ndarray, start_sample: int, parameter_values: Any = None
+) -> tuple[float, float]:
+    """Largest violation of a hard and of a soft constraint row by a plan (``x`` ``(H + 1, nx)``, ``u`` ``(H, nu)``).
 
     Path-constraint rows and terminal constraints wherever the horizon rule imposes them
     (:func:`~ocp_toolbox.model.pricing.row_violations`), each with its own parameter row; ``0.0``
-    without hard rows; ``inf`` when the plan is not finite.
+    where there are no such rows; ``inf`` when the plan is not finite.
     """
-    hard_path, hard_terminal = ~ocp.path_rows.soft, ~ocp.terminal_rows.soft
-    if not (hard_path.any() or hard_terminal.any()):
-        return 0.0
+    if not (ocp.path_rows.n or ocp.terminal_rows.n):
+        return 0.0, 0.0
     x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float).reshape(-1, ocp.nu)
     if not (np.isfinite(x).all() and np.isfinite(u).all()):
-        return float("inf")
+        return float("inf"), float("inf")
     table = ocp.check_parameter_values(parameter_values)
     if x.shape[0] < 2:
-        return 0.0
+        return 0.0, 0.0
     layout = ocp.horizon_layout(start_sample, x.shape[0] - 1)
     path, terminal = row_violations(ocp, layout, x[None], u[None], table)
-    return float(max(path[..., hard_path].max(initial=0.0), terminal[..., hard_terminal].max(initial=0.0)))
+    worst = []
+    for soft in (False, True):
+        p_rows, t_rows = ocp.path_rows.soft == soft, ocp.terminal_rows.soft == soft
+        worst.append(float(max(path[..., p_rows].max(initial=0.0), terminal[..., t_rows].max(initial=0.0))))
+    return worst[0], worst[1]
+
+
+def plan_violation(ocp: OCP, x: np.ndarray, u: np.ndarray, start_sample: int, parameter_values: Any = None) -> float:
+    """Largest violation of a hard constraint row by a plan (see :func:`plan_violations`)."""
+    return plan_violations(ocp, x, u, start_sample, parameter_values)[0]
 
 
 def safe_solution(

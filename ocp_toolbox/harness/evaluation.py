@@ -92,12 +92,46 @@ def _worst(
     return np.nan_to_num(violation(h, lb, ub).max(axis=1, initial=0.0))
 
 
-def _terminal_worst(ocp: OCP, xs: np.ndarray, ps: np.ndarray, rows: Any) -> np.ndarray:
-    """Largest terminal-constraint violation per row of ``xs`` (0 where not finite)."""
+def _path_worst(ocp: OCP, traj: Trajectory, table: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Largest violation of the path-constraint rows ``which`` per sample ``(B, K)`` and per phase end ``(B, P)``."""
+    B, K, P, rows = traj.batch_size, traj.n_samples, traj.n_phases, ocp.path_rows
+    samples, ends = np.zeros((B, K)), np.zeros((B, P))
+    state_rows, mixed_rows = which & ~rows.mixed, which & rows.mixed
+    if state_rows.any():
+        lb, ub = rows.lb[state_rows], rows.ub[state_rows]
+        params = table[_state_rows(ocp, np.arange(1, K + 1))]
+        xs = traj.x[:, 1:].reshape(-1, ocp.nx)
+        samples = _worst(ocp, xs, None, np.tile(params, (B, 1)), state_rows, lb, ub).reshape(B, K)
+        xe = traj.phase_end.reshape(-1, ocp.nx)
+        ends = _worst(ocp, xe, None, np.tile(table[ocp.end_row], (xe.shape[0], 1)), state_rows, lb, ub).reshape(B, P)
+    if mixed_rows.any():
+        params = table[_state_rows(ocp, np.arange(K))]
+        xs, us = traj.x[:, :K].reshape(-1, ocp.nx), traj.u_requested.reshape(-1, ocp.nu)
+        lb, ub = rows.lb[mixed_rows], rows.ub[mixed_rows]
+        samples = np.maximum(samples, _worst(ocp, xs, us, np.tile(params, (B, 1)), mixed_rows, lb, ub).reshape(B, K))
+    return samples, ends
+
+
+def _terminal_worst_per_phase(ocp: OCP, traj: Trajectory, table: np.ndarray, which: np.ndarray) -> np.ndarray:
+    """Largest violation of the terminal-constraint rows ``which`` per phase ``(B, P)``."""
+    B, K, P, rows = traj.batch_size, traj.n_samples, traj.n_phases, ocp.terminal_rows
+    out = np.zeros((B, P))
+    if not which.any():
+        return out
+    if ocp.time_invariant:
+        xs, ps = traj.x[:, K], np.tile(table[0], (B, 1))
+    else:
+        xs = traj.phase_end.reshape(-1, ocp.nx)
+        ps = np.tile(table[ocp.end_row], (xs.shape[0], 1))
     finite = np.isfinite(xs).all(axis=1)
     h = np.full((xs.shape[0], rows.n), np.nan)
     h[finite] = map_rows(ocp.terminal_constraints, xs[finite], ps[finite])
-    return np.nan_to_num(violation(h, rows.lb, rows.ub).max(axis=1, initial=0.0))
+    worst = np.nan_to_num(violation(h[:, which], rows.lb[which], rows.ub[which]).max(axis=1, initial=0.0))
+    if ocp.time_invariant:
+        out[:, -1] = worst
+    else:
+        out = worst.reshape(B, P)
+    return out
 
 
 def _stat(values: np.ndarray) -> float | None:
@@ -132,13 +166,14 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         and phase end, the rows that involve the controls on every state with the control
         requested there; violations are over successful rollouts, failures show in
         ``success_rate``), ``max_terminal_violation`` / ``terminal_violation_count`` (terminal
-        constraints where the terminal cost is charged),
+        constraints where the terminal cost is charged), ``max_soft_violation`` (of the declared
+        soft rows, which do not decide success: their price is in the cost),
         ``phase_start_mean`` / ``phase_start_std`` / ``phase_end_mean`` / ``phase_end_std``
         (per state, over the phases of successful rollouts), ``call_time_median`` /
         ``_p95`` / ``_p99`` / ``_max`` / ``_mean`` (seconds), ``statuses`` and
         ``fallback_rate`` (share of calls answered by a fallback or failure rather than a solve).
     """
-    B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
+    B, N, P = traj.batch_size, traj.phase_length, traj.n_phases
     ok = traj.success  # ran to the end: finite and bounded
     table = ocp.check_parameter_values(parameter_values)
     total, per_phase = rollout_costs(ocp, traj, table)
@@ -149,34 +184,13 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
 
     # Path constraints: the rows of the states alone on every visited state (after the start) and every
     # pre-reset phase end; the rows that involve the controls on every state with the control requested there.
-    rows = ocp.path_rows
-    h_viol_samples = np.zeros((B, K))
-    h_viol_ends = np.zeros((B, P))
-    state_rows, mixed_rows = ~rows.mixed, rows.mixed
-    if state_rows.any():
-        lb, ub = rows.lb[state_rows], rows.ub[state_rows]
-        params = table[_state_rows(ocp, np.arange(1, K + 1))]
-        xs = traj.x[:, 1:].reshape(-1, ocp.nx)
-        h_viol_samples = _worst(ocp, xs, None, np.tile(params, (B, 1)), state_rows, lb, ub).reshape(B, K)
-        ends = traj.phase_end.reshape(-1, ocp.nx)
-        h_viol_ends = _worst(ocp, ends, None, np.tile(table[ocp.end_row], (ends.shape[0], 1)), state_rows, lb, ub)
-        h_viol_ends = h_viol_ends.reshape(B, P)
-    if mixed_rows.any():
-        params = table[_state_rows(ocp, np.arange(K))]
-        xs, us = traj.x[:, :K].reshape(-1, ocp.nx), traj.u_requested.reshape(-1, ocp.nu)
-        mixed = _worst(ocp, xs, us, np.tile(params, (B, 1)), mixed_rows, rows.lb[mixed_rows], rows.ub[mixed_rows])
-        h_viol_samples = np.maximum(h_viol_samples, mixed.reshape(B, K))
+    # Hard rows decide success; soft rows may be violated at their price (in the cost), their worst is reported.
+    h_viol_samples, h_viol_ends = _path_worst(ocp, traj, table, ~ocp.path_rows.soft)
+    soft_samples, soft_ends = _path_worst(ocp, traj, table, ocp.path_rows.soft)
     # Terminal constraints where the terminal cost is charged: each phase end (before the reset), or the
     # rollout's final state for a time-invariant problem (in its last block).
-    t_viol = np.zeros((B, P))
-    if ocp.terminal_rows.n:
-        term = ocp.terminal_rows
-        if ocp.time_invariant:
-            finals = traj.x[:, K]
-            t_viol[:, -1] = _terminal_worst(ocp, finals, np.tile(table[0], (B, 1)), term)
-        else:
-            ends = traj.phase_end.reshape(-1, ocp.nx)
-            t_viol = _terminal_worst(ocp, ends, np.tile(table[ocp.end_row], (ends.shape[0], 1)), term).reshape(B, P)
+    t_viol = _terminal_worst_per_phase(ocp, traj, table, ~ocp.terminal_rows.soft)
+    soft_terminal = _terminal_worst_per_phase(ocp, traj, table, ocp.terminal_rows.soft)
     # Success, part by part (see the module docstring); constraints are judged on the samples simulated.
     diverged = traj.diverged if traj.diverged is not None else np.zeros(B, dtype=bool)
     bounded = ~diverged
@@ -230,6 +244,13 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         "state_violation_count": int((h_viol_samples > VIOLATION_TOLERANCE).sum()),
         "max_terminal_violation": float(t_viol.max(initial=0.0)),
         "terminal_violation_count": int((t_viol > VIOLATION_TOLERANCE).sum()),
+        "max_soft_violation": float(
+            max(
+                (soft_samples * ok[:, None]).max(initial=0.0),
+                (soft_ends * ok[:, None]).max(initial=0.0),
+                (soft_terminal * ok[:, None]).max(initial=0.0),
+            )
+        ),
         "state_violation_phase_rate": float((phase_viol[completed] > VIOLATION_TOLERANCE).mean())
         if completed.any()
         else 0.0,

@@ -35,6 +35,8 @@ from ..model.problem import OCP
 from ..model.structure import AffineModel, QuadraticCost, refusal
 
 __all__ = [
+    "AffineRows",
+    "affine_rows",
     "QuadraticCostData",
     "LinearQuadraticData",
     "ExpansionData",
@@ -100,8 +102,67 @@ class QuadraticCostData:
 
 
 @dataclass(frozen=True)
+class AffineRows:
+    """Constraint rows affine in the states and controls: ``h = Jx x + Ju u + h0(p)`` per parameter row.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``p -> (dh/dx, dh/du, h(0, 0, p))``.
+    jacobian : ndarray, shape (rows, n, nx)
+        ``dh/dx`` per parameter row.
+    control_jacobian : ndarray, shape (rows, n, nu)
+        ``dh/du`` per parameter row (zero for terminal constraints and rows of the states alone).
+    offset : ndarray, shape (rows, n)
+        ``h(0, 0, p)`` per parameter row.
+    jacobian_varies : bool
+        Whether a Jacobian depends on the parameters (then a new table changes a QP's constraint
+        matrix, not only its vectors).
+    offset_varies : bool
+        Whether ``h(0, 0, p)`` depends on the parameters.
+    """
+
+    function: ca.Function
+    jacobian: np.ndarray
+    control_jacobian: np.ndarray
+    offset: np.ndarray
+    jacobian_varies: bool
+    offset_varies: bool
+
+    def with_parameter_values(self, table: np.ndarray) -> AffineRows:
+        """The same rows evaluated on another (validated) parameter ``table``."""
+        return dataclasses.replace(self, **_affine_row_values(self.function, table))
+
+
+def _affine_row_values(fun: ca.Function, table: np.ndarray) -> dict[str, np.ndarray]:
+    values = [fun(p) for p in table]
+    n, nx, nu = fun.size1_out(0), fun.size2_out(0), fun.size2_out(1)
+    rows = table.shape[0]
+    return {
+        "jacobian": np.array([np.array(v[0], dtype=float).reshape(n, nx) for v in values]).reshape(rows, n, nx),
+        "control_jacobian": np.array([np.array(v[1], dtype=float).reshape(n, nu) for v in values]).reshape(rows, n, nu),
+        "offset": np.array([np.array(v[2], dtype=float).reshape(n) for v in values]).reshape(rows, n),
+    }
+
+
+def affine_rows(ocp: OCP, expr: ca.SX, who: str, feature: str, table: np.ndarray) -> AffineRows:
+    """``expr`` (constraint rows of ``ocp``) as :class:`AffineRows`, or the refusal of ``feature`` saying why."""
+    x, u, p = ocp.x, ocp.u, ocp.p
+    xu = ca.vertcat(x, u)
+    Jx, Ju = ca.jacobian(expr, x), ca.jacobian(expr, u)
+    if expr.size1() and ca.depends_on(ca.horzcat(Jx, Ju), xu):
+        raise refusal(who, feature, f"the rows {expr} of {ocp.name!r} are nonlinear in the states or controls")
+    zx, zu = ca.DM.zeros(ocp.nx), ca.DM.zeros(ocp.nu)
+    h0 = ca.substitute(ca.substitute(expr, x, zx), u, zu)
+    fun = ca.Function("h_affine", [p], [ca.substitute(Jx, u, zu), ca.substitute(Ju, x, zx), h0])
+    varies = bool(expr.size1() and ocp.np and ca.depends_on(ca.horzcat(Jx, Ju), p))
+    offset_varies = bool(expr.size1() and ocp.np and ca.depends_on(expr, p))
+    return AffineRows(fun, jacobian_varies=varies, offset_varies=offset_varies, **_affine_row_values(fun, table))
+
+
+@dataclass(frozen=True)
 class LinearQuadraticData(QuadraticCostData):
-    """The numbers of an affine OCP with quadratic costs and path constraints affine in the state.
+    """The numbers of an affine OCP with quadratic costs and constraint rows affine in the states and controls.
 
     Attributes
     ----------
@@ -109,43 +170,53 @@ class LinearQuadraticData(QuadraticCostData):
         ``x+ = A x + B u + c``.
     reset : AffineModel
         ``x+ = S x + s`` (in ``A`` and ``c``).
-    path : casadi.Function
-        ``p -> (dh/dx, h(0, p))``.
-    path_jacobian : ndarray, shape (rows, nh, nx)
-        ``dh/dx`` per parameter row (constant in ``x``).
-    path_offset : ndarray, shape (rows, nh)
-        ``h(0, p)`` per parameter row.
-    path_jacobian_varies : bool
-        Whether ``dh/dx`` depends on the parameters (then a new parameter table changes the
-        constraint matrix of a QP, not only its vectors).
-    path_offset_varies : bool
-        Whether ``h(0, p)`` depends on the parameters.
+    path : AffineRows
+        The path-constraint rows (``ocp.path_rows`` says which involve the controls and which are soft).
+    terminal_constraints : AffineRows
+        The terminal-constraint rows (``ocp.terminal_rows``); ``terminal`` is the terminal cost.
+    path_jacobian, path_offset : ndarray
+        ``path.jacobian`` and ``path.offset`` (the path rows' ``dh/dx`` and ``h(0, 0, p)`` per row).
+    path_jacobian_varies, path_offset_varies : bool
+        ``path.jacobian_varies`` and ``path.offset_varies``.
 
     Plus the cost data of :class:`QuadraticCostData`.
     """
 
     dynamics: AffineModel
     reset: AffineModel
-    path: ca.Function
-    path_jacobian: np.ndarray
-    path_offset: np.ndarray
-    path_jacobian_varies: bool = False
-    path_offset_varies: bool = False
+    path: AffineRows
+    terminal_constraints: AffineRows
+
+    @property
+    def path_jacobian(self) -> np.ndarray:
+        """``dh/dx`` of the path rows per parameter row, ``(rows, nh, nx)``."""
+        return self.path.jacobian
+
+    @property
+    def path_offset(self) -> np.ndarray:
+        """``h(0, 0, p)`` of the path rows per parameter row, ``(rows, nh)``."""
+        return self.path.offset
+
+    @property
+    def path_jacobian_varies(self) -> bool:
+        """Whether a path-row Jacobian depends on the parameters."""
+        return self.path.jacobian_varies
+
+    @property
+    def constraint_matrices_vary(self) -> bool:
+        """Whether a path or terminal row's Jacobian depends on the parameters (a new table changes a QP matrix)."""
+        return self.path.jacobian_varies or self.terminal_constraints.jacobian_varies
+
+    @property
+    def path_offset_varies(self) -> bool:
+        """Whether a path-row offset depends on the parameters."""
+        return self.path.offset_varies
 
     def _row_updates(self, table: np.ndarray) -> dict[str, Any]:
-        return {**super()._row_updates(table), **self._path_rows(self.path, table)}
-
-    @staticmethod
-    def _path_rows(path: ca.Function, table: np.ndarray) -> dict[str, np.ndarray]:
-        values = [path(p) for p in table]
-        nh, nx = path.size1_out(0), path.size2_out(0)
         return {
-            "path_jacobian": np.array([np.array(J, dtype=float).reshape(nh, nx) for J, _ in values]).reshape(
-                table.shape[0], nh, nx
-            ),
-            "path_offset": np.array([np.array(h0, dtype=float).reshape(nh) for _, h0 in values]).reshape(
-                table.shape[0], nh
-            ),
+            **super()._row_updates(table),
+            "path": self.path.with_parameter_values(table),
+            "terminal_constraints": self.terminal_constraints.with_parameter_values(table),
         }
 
 
@@ -195,31 +266,19 @@ def linear_quadratic_data(ocp: OCP, who: str = "this backend", parameter_values:
     Raises
     ------
     UnsupportedProblemError
-        If the dynamics or reset are not affine, a cost is not a convex quadratic, or a path
-        constraint is nonlinear in the state.
+        If the dynamics or reset are not affine (or use the parameters), a cost is not a convex
+        quadratic, or a constraint row is nonlinear in the states or controls.
     """
 
     def build() -> LinearQuadraticData:
         dynamics = ocp.affine_dynamics(who)
         reset = ocp.affine_reset(who)
         costs = quadratic_cost_data(ocp, who)
-        jac = ca.jacobian(ocp.path_expr, ocp.x)
-        if ocp.nh and ca.depends_on(jac, ocp.x):
-            raise refusal(who, "affine_path_constraints", f"h(x, p) of {ocp.name!r} is nonlinear in x")
-        zero = ca.DM.zeros(ocp.nx)
-        path = ca.Function(
-            "h_affine", [ocp.p], [ca.substitute(jac, ocp.x, zero), ca.substitute(ocp.path_expr, ocp.x, zero)]
-        )
+        table = ocp.parameter_values
+        path = affine_rows(ocp, ocp.path_expr, who, "affine_path_constraints", table)
+        terminal = affine_rows(ocp, ocp.terminal_rows.expr, who, "affine_terminal_constraints", table)
         fields = {f.name: getattr(costs, f.name) for f in dataclasses.fields(QuadraticCostData)}
-        return LinearQuadraticData(
-            **fields,
-            dynamics=dynamics,
-            reset=reset,
-            path=path,
-            path_jacobian_varies=bool(ocp.nh and ocp.np and ca.depends_on(jac, ocp.p)),
-            path_offset_varies=bool(ocp.nh and ocp.np and ca.depends_on(ocp.path_expr, ocp.p)),
-            **LinearQuadraticData._path_rows(path, ocp.parameter_values),
-        )
+        return LinearQuadraticData(**fields, dynamics=dynamics, reset=reset, path=path, terminal_constraints=terminal)
 
     data = ocp.cached(("lq", "lq_data"), build)
     return data.with_parameter_values(ocp.check_parameter_values(parameter_values))

@@ -2,8 +2,8 @@
 
 Both kinds are the same data: an expression with one row per constraint, its bounds, and per
 row an optional soft price. :func:`constraint_rows` checks what a user wrote and returns
-:class:`ConstraintRows`; :func:`violation` measures how far values leave the bounds, and
-:func:`soft_penalty` prices it, once for every layer that needs it.
+:class:`ConstraintRows`; :func:`violation` measures how far values leave the bounds (the price of soft rows is
+:func:`ocp_toolbox.model.pricing.soft_penalty_of`), once for every layer that needs it.
 
 Where the rows are imposed (the horizon rule, :class:`~ocp_toolbox.model.layout.HorizonLayout`):
 
@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import ProblemDefinitionError
 from .validation import bounds_pair, expression
 
-__all__ = ["ConstraintRows", "constraint_rows", "violation", "soft_penalty"]
+__all__ = ["ConstraintRows", "constraint_rows", "violation"]
 
 
 @dataclass(frozen=True)
@@ -160,9 +160,3 @@ def violation(values: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
     """Amount by which ``values (..., n)`` leave ``[lb, ub]``, per entry (0 inside; NaN stays NaN)."""
     with np.errstate(invalid="ignore"):
         return np.maximum(np.maximum(lb - values, values - ub), 0.0)
-
-
-def soft_penalty(values: np.ndarray, rows: ConstraintRows) -> np.ndarray:
-    """The soft rows' price of ``values (..., n)``: ``sum l1 * s + l2 * s**2`` over the soft rows, shape ``(...)``."""
-    s = violation(values, rows.lb, rows.ub) * rows.soft
-    return s @ rows.l1 + (s * s) @ rows.l2

@@ -21,7 +21,7 @@ import numpy as np
 from .constraints import ConstraintRows, violation
 from .layout import HorizonLayout
 
-__all__ = ["map_rows", "cost_terms", "row_violations", "PricedProblem"]
+__all__ = ["map_rows", "cost_terms", "row_violations", "soft_penalty_of", "PricedProblem"]
 
 
 class PricedProblem(Protocol):
@@ -89,10 +89,12 @@ def cost_terms(
     Returns
     -------
     stage : ndarray, shape (B, H)
-        ``dt`` times the running cost of each step, with the step's parameter row.
+        ``dt`` times the running cost of each step, with the step's parameter row, plus the price of
+        the soft path-constraint rows the rule imposes at that step (see :func:`row_violations`).
     terminal : ndarray, shape (B, H + 1)
         ``[:, j]`` for ``j < H``: the terminal cost charged on the state reached by step ``j`` (0
-        where none); ``[:, H]``: the one on the final state (0 where none).
+        where none); ``[:, H]``: the one on the final state (0 where none); each plus the price of
+        the soft terminal-constraint rows imposed there.
     """
     B, H = X.shape[0], layout.horizon
     nx = ocp.nx
@@ -111,7 +113,17 @@ def cost_terms(
     if layout.final_row >= 0:
         final = np.tile(table[layout.final_row], (B, 1))
         terminal[:, H] = map_rows(ocp.terminal_cost, X[:, H], final).reshape(B)
+    if ocp.path_rows.any_soft or ocp.terminal_rows.any_soft:  # the declared prices of the soft rows
+        path, term = row_violations(ocp, layout, X, U, table, ends)
+        stage = stage + soft_penalty_of(path, ocp.path_rows)
+        terminal = terminal + soft_penalty_of(term, ocp.terminal_rows)
     return stage, terminal
+
+
+def soft_penalty_of(amounts: np.ndarray, rows: ConstraintRows) -> np.ndarray:
+    """``sum l1 * s + l2 * s**2`` over the soft rows of violation amounts ``s`` ``(..., n)``, shape ``(...)``."""
+    s = amounts * rows.soft
+    return s @ rows.l1 + (s * s) @ rows.l2
 
 
 def _reached(ocp: PricedProblem, layout: HorizonLayout, X: np.ndarray, U: np.ndarray, table: np.ndarray) -> np.ndarray:
