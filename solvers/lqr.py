@@ -215,6 +215,7 @@ class LQRController(Controller):
         self.solver = solver
         self.ocp = solver.ocp
         self._period = self.ocp.n_offsets
+        self._by_sample = self.ocp.parameter_trajectory  # gains per global sample of a reference trajectory
         self._safe = safe_control(self.ocp)
         self._solved = (Status.SOLVED,)
         self._gains()
@@ -253,7 +254,7 @@ class LQRController(Controller):
     def __call__(self, x: Any, k: int) -> np.ndarray:
         if self._version != self.solver.parameter_version:
             self._gains()
-        i = int(k) % self._period
+        i = min(int(k), self._period - 1) if self._by_sample else int(k) % self._period
         xs = np.asarray(x, dtype=float)
         rows = 1 if xs.ndim == 1 else xs.shape[0]
         if not self.has_gains[i]:

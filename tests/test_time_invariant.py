@@ -110,8 +110,11 @@ def test_definition_and_layout(ti_wall: ot.OCP) -> None:
         )
     with pytest.raises(ot.ProblemDefinitionError, match="whole number of samples"):
         wall_ocp(horizon=1.01)
-    with pytest.raises(ot.ProblemDefinitionError, match=r"must have shape \(2,\)"):
-        wall_ocp(goal=np.zeros((21, 2)))  # a per-sample table makes no sense without phases
+    # A table of several rows is a trajectory by global sample (a reference along the horizon), of fixed length.
+    moving = wall_ocp(goal=np.zeros((21, 2)))
+    assert moving.parameter_trajectory and moving.n_offsets == 21 and not wall_ocp().parameter_trajectory
+    with pytest.raises(ot.InvalidInputError, match=r"must have shape \(21, 2\).*trajectory"):
+        moving.check_parameter_values(np.zeros((5, 2)))
 
 
 def test_identity_differs_from_the_phased_problem() -> None:

@@ -41,7 +41,9 @@ constraints to ~1e-5); the ``max_*`` figures are exact. A rollout with a larger 
 
 def _state_rows(ocp: OCP, samples: np.ndarray) -> np.ndarray:
     """Parameter rows of the simulated states at global samples ``samples`` (after any reset)."""
-    return np.zeros(samples.shape, dtype=int) if ocp.time_invariant else samples % ocp.N
+    if ocp.time_invariant:
+        return np.minimum(samples, ocp.n_rows - 1)
+    return samples % ocp.N
 
 
 def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> tuple[np.ndarray, np.ndarray]:
@@ -119,7 +121,7 @@ def _terminal_worst_per_phase(ocp: OCP, traj: Trajectory, table: np.ndarray, whi
     if not which.any():
         return out
     if ocp.time_invariant:
-        xs, ps = traj.x[:, K], np.tile(table[0], (B, 1))
+        xs, ps = traj.x[:, K], np.tile(table[ocp.horizon_layout(0, K).final_row], (B, 1))
     else:
         xs = traj.phase_end.reshape(-1, ocp.nx)
         ps = np.tile(table[ocp.end_row], (xs.shape[0], 1))

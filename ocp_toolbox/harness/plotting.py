@@ -88,8 +88,8 @@ def _plan_series(ocp: OCP, sol: Solution) -> _Series:
     # x[j] is after the reset where a phase starts at j: the state before it is the model's step from x[j-1].
     before = {}
     for j in [j for j in range(1, T + 1) if (s + j) % N == 0]:
-        sample = ocp.parameter_row((s + j - 1) % ocp.n_offsets)  # the step from x[j-1]
-        before[j] = x[:, T] if j == T else np.stack([_step(ocp, x[b, j - 1], u[b, j - 1], sample) for b in range(B)])
+        row = ocp.sample_row(s + j - 1)  # the step from x[j-1]
+        before[j] = x[:, T] if j == T else np.stack([_step(ocp, x[b, j - 1], u[b, j - 1], row) for b in range(B)])
     offset = np.zeros_like(x)
     for j in sorted(before):
         if j < T:
@@ -114,8 +114,8 @@ def _plan_series(ocp: OCP, sol: Solution) -> _Series:
     )
 
 
-def _step(ocp: OCP, x: np.ndarray, u: np.ndarray, sample: int) -> np.ndarray:
-    return np.asarray(ocp.step(x, u, ocp.parameter(sample)), dtype=float).reshape(-1)
+def _step(ocp: OCP, x: np.ndarray, u: np.ndarray, row: int) -> np.ndarray:
+    return np.asarray(ocp.step(x, u, ocp.parameter_values[row]), dtype=float).reshape(-1)
 
 
 def _as_dict(runs: Run | Mapping[str, Run]) -> dict[str, Run]:

@@ -341,7 +341,7 @@ def simulate(
         applied = np.clip(out, ocp.u_lb, ocp.u_ub) if clip_controls else out
         u_req[k, rows] = out[rows]
         u_app[k, rows] = applied[rows]
-        moved = step(current[rows], applied[rows], ocp.parameter_row(k % N))
+        moved = step(current[rows], applied[rows], ocp.sample_row(k))
         if noise_t is not None:
             moved += noise_t[k, rows]
         if (k + 1) % N == 0:

@@ -45,7 +45,8 @@ class HorizonLayout:
     Attributes
     ----------
     start_sample : int
-        Phase sample of ``x_0`` (``0`` for a time-invariant OCP).
+        Phase sample of ``x_0`` (``0`` for a time-invariant OCP; its global sample where it has a
+        parameter trajectory).
     horizon : int
         ``H``.
     sample : ndarray of int, shape (H,)
@@ -175,27 +176,29 @@ class HorizonLayout:
         return states, cost
 
 
-def horizon_layout(N: int, time_invariant: bool, start_sample: int, horizon: int) -> HorizonLayout:
+def horizon_layout(N: int, time_invariant: bool, start_sample: int, horizon: int, rows: int = 1) -> HorizonLayout:
     """The horizon rule for ``horizon`` steps from phase sample ``start_sample`` (``0..N-1``) of ``N``-sample phases.
 
-    ``time_invariant``: no phases (no terminal cost or reset inside the horizon, one parameter
-    row); ``start_sample`` is then ignored. :meth:`OCP.horizon_layout` caches the answers per OCP.
+    ``time_invariant``: no phases (no terminal cost or reset inside the horizon). Its parameter
+    rows: all ``0`` with one row; with a trajectory of ``rows > 1`` rows, the row of each state is
+    its global sample ``start_sample + j``, held at ``rows - 1`` past the end. :meth:`OCP.horizon_layout`
+    caches the answers per OCP.
     """
     H = int(horizon)
     steps = np.arange(H)
     if time_invariant:
-        start = 0
-        zeros = np.zeros(H, dtype=int)
+        start = int(start_sample) if rows > 1 else 0
+        by_sample = np.minimum(start + np.arange(H + 1), rows - 1)
         never = np.zeros(H, dtype=bool)
         arrays = {
-            "sample": zeros,
+            "sample": np.zeros(H, dtype=int),
             "phase_end": never,
-            "stage_row": zeros.copy(),
+            "stage_row": by_sample[:H].copy(),
             "terminal_row": np.full(H, -1),
             "reset": never.copy(),
-            "state_row": np.zeros(H + 1, dtype=int),
+            "state_row": by_sample,
         }
-        final = 0 if H else -1
+        final = int(by_sample[H]) if H else -1
     else:
         start = int(start_sample) % N
         samples = (start + steps) % N

@@ -85,8 +85,10 @@ class OCP(StructureQueries):
         Column of (time-varying) parameter symbols (e.g. the reference).
     parameter_values : array_like, optional
         Phased: ``(N + 1, np)`` table of parameter values per phase sample (one ``(np,)`` row
-        is broadcast). Time-invariant: one row, ``(np,)`` (or ``(1, np)``); it is stored as
-        the one-row table ``(1, np)``. See :meth:`check_parameter_values`.
+        is broadcast). Time-invariant: one row, ``(np,)`` (or ``(1, np)``), or a trajectory
+        ``(K, np)`` whose row ``i`` is the parameter of global sample ``i`` (a reference that
+        varies along the horizon; past its end the last row holds). See
+        :meth:`check_parameter_values`.
     control_bounds : tuple of array_like, optional
         ``(lb, ub)`` box on the controls; ``-inf``/``inf`` for none.
     path_constraints : casadi.SX, optional
@@ -180,7 +182,7 @@ class OCP(StructureQueries):
                 "horizon= is for time-invariant problems (phase_duration=None); a phased problem's default horizon is "
                 "one phase. Drop horizon= and give the solver horizon= in samples, or set phase_duration=None."
             )
-        #: No phases: no reset, the terminal cost only at a horizon's end, one parameter row.
+        #: No phases: no reset, the terminal cost only at a horizon's end, parameters by global sample.
         self.time_invariant = phase_duration is None
         what = "horizon" if self.time_invariant else "phase_duration"
         duration = float(finite_array(horizon if self.time_invariant else phase_duration, what))
@@ -194,10 +196,8 @@ class OCP(StructureQueries):
             )
         self.phase_duration: float | None = None if self.time_invariant else duration
         self.horizon_duration: float | None = duration if self.time_invariant else None
-        #: Distinct start offsets of a horizon (phase samples ``0..N-1``; one for a time-invariant problem).
-        self.n_offsets = 1 if self.time_invariant else self.N
-        #: Rows of the parameter table (``N + 1``, or one for a time-invariant problem).
-        self.n_rows = 1 if self.time_invariant else self.N + 1
+        #: Rows of the parameter table (``N + 1``; a time-invariant problem's: set by the table it is given).
+        self.n_rows = None if self.time_invariant else self.N + 1
         #: Parameter row of the terminal cost at a phase end (``N``; ``0`` for a time-invariant problem).
         self.end_row = 0 if self.time_invariant else self.N
 
@@ -211,6 +211,13 @@ class OCP(StructureQueries):
 
         # Parameters table (a problem without parameters ignores a table given to it).
         self.parameter_values = self._table(None if self.np == 0 else parameter_values, ProblemDefinitionError)
+        self.n_rows = self.parameter_values.shape[0]
+        #: A time-invariant problem given more than one row: row ``i`` is the parameter of global sample ``i``
+        #: (held at the last row past the end), so a horizon sees the reference coming.
+        self.parameter_trajectory = self.time_invariant and self.n_rows > 1
+        #: Distinct starts that fix a horizon's rule: phase samples ``0..N-1``; one for a time-invariant
+        #: problem, or one per row of its parameter trajectory.
+        self.n_offsets = self.n_rows if self.parameter_trajectory else (1 if self.time_invariant else self.N)
 
         # Bounds.
         self.u_lb, self.u_ub = bounds_pair(control_bounds, self.nu, "control_bounds")
@@ -298,8 +305,9 @@ class OCP(StructureQueries):
         """Validate a parameter table for this problem; return it as a read-only ``(n_rows, np)`` array.
 
         The shapes are those :class:`OCP` takes: ``(N + 1, np)`` per phase sample, or one
-        ``(np,)`` row broadcast to every sample; a time-invariant problem takes one row,
-        ``(np,)`` or ``(1, np)``. ``None`` means the OCP's own table. A table this method
+        ``(np,)`` row broadcast to every sample; a time-invariant problem takes a table of the
+        shape it was defined with (one row, or its trajectory's ``K`` rows). ``None`` means the
+        OCP's own table. A table this method
         returned before (read-only, of the full shape) comes back as the same object, so
         layers that pass a checked table down neither check nor copy it again.
 
@@ -386,21 +394,36 @@ class OCP(StructureQueries):
         return self.N
 
     def phase_sample(self, k: int) -> int:
-        """The start offset fixing the layout of a horizon at global sample ``k``: ``k % N`` (0 if time-invariant)."""
+        """The start that fixes the rule of a horizon at global sample ``k``.
+
+        ``k % N`` for a phased problem; ``0`` for a time-invariant one, or ``min(k, K - 1)`` where
+        it has a parameter trajectory of ``K`` rows (the rows a horizon sees move with ``k``).
+        """
+        if self.parameter_trajectory:
+            return min(int(k), self.n_rows - 1)
         return int(k) % self.n_offsets
 
     def parameter_row(self, sample: int) -> int:
-        """Row of the parameter table used at phase sample ``sample`` (``0..N``; always ``0`` if time-invariant)."""
-        return 0 if self.time_invariant else int(sample)
+        """Row of the parameter table used at ``sample``.
+
+        A phased problem's phase sample ``0..N`` is its row; a time-invariant problem's global
+        sample maps to ``min(sample, K - 1)`` (``0`` with one row).
+        """
+        return min(int(sample), self.n_rows - 1) if self.time_invariant else int(sample)
+
+    def sample_row(self, k: int) -> int:
+        """Row of the parameter table at global sample ``k`` (``k % N`` with phases; see :meth:`parameter_row`)."""
+        return self.parameter_row(int(k) if self.time_invariant else int(k) % self.N)
 
     def horizon_layout(self, start_sample: int, horizon: int) -> HorizonLayout:
         """The horizon rule (:class:`~ocp_toolbox.model.layout.HorizonLayout`) of ``horizon`` steps from a sample."""
         H = int(horizon)
         start = self.phase_sample(start_sample)
-        return self.cached(("layout", start, H), lambda: horizon_layout(self.N, self.time_invariant, start, H))
+        rows = self.n_rows if self.parameter_trajectory else 1
+        return self.cached(("layout", start, H), lambda: horizon_layout(self.N, self.time_invariant, start, H, rows))
 
     def parameter(self, sample: int) -> np.ndarray:
-        """Parameter vector at phase sample ``sample`` (``0..N``; ``N`` is the phase end; one row if time-invariant)."""
+        """Parameter vector at ``sample`` (a phase sample ``0..N``, ``N`` the phase end; see :meth:`parameter_row`)."""
         return self.parameter_values[self.parameter_row(sample)]
 
     def plan_cost(

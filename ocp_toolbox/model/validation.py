@@ -191,35 +191,44 @@ def disjoint_symbols(groups: Mapping[str, ca.SX]) -> None:
 
 
 def parameter_table(
-    value: Any, rows: int, n_params: int, time_invariant: bool, name: str, error: type[Exception]
+    value: Any, rows: int | None, n_params: int, time_invariant: bool, name: str, error: type[Exception]
 ) -> np.ndarray:
     """``value`` as the read-only ``(rows, n_params)`` parameter table of problem ``name``.
 
     A phased problem takes ``(N + 1, np)`` (``rows = N + 1``) or one ``(np,)`` row broadcast to
-    every sample; a time-invariant one takes one row, ``(np,)`` or ``(1, np)``. ``error`` is the
-    type raised, with what is wrong and the shape expected.
+    every sample. A time-invariant one takes one row, ``(np,)`` or ``(1, np)``, or a trajectory
+    ``(K, np)`` indexed by the global sample; ``rows=None`` accepts any ``K >= 1`` (the
+    definition), a number the same shape again (a new table for a defined problem). ``error`` is
+    the type raised, with what is wrong and the shape expected.
     """
     if n_params == 0:
-        table = np.zeros((rows, 0))
+        table = np.zeros((rows or 1, 0))
         if value is not None and np.asarray(value, dtype=float).size:
             raise error(f"{name!r} has no parameters, so its parameter table is empty; got {value!r}.")
         table.setflags(write=False)
         return table
     if value is None:
-        layout = "one row" if time_invariant else "one row per phase sample, row N for the phase end"
+        layout = "one row, or one per sample" if time_invariant else "one row per phase sample, row N for the phase end"
         raise error(
             f"parameters has {n_params} symbols but parameter_values is missing; "
-            f"give a ({rows}, {n_params}) table ({layout})."
+            f"give a ({rows or 1}, {n_params}) table ({layout})."
         )
     try:
         table = np.array(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise error(f"parameter_values must be numeric; got {value!r}.") from exc
     if table.ndim == 1 and table.shape == (n_params,):
-        table = np.tile(table, (rows, 1))
+        table = np.tile(table, (rows or 1, 1))
+    if rows is None and table.ndim == 2 and table.shape[1] == n_params and table.shape[0] >= 1:
+        rows = table.shape[0]
     if table.shape != (rows, n_params):
-        if time_invariant:
-            expected = f"({n_params},) (one row: the problem is time-invariant) or (1, {n_params})"
+        if time_invariant and rows in (None, 1):
+            expected = f"({n_params},) or (1, {n_params}) (one row: the problem is time-invariant)"
+        elif time_invariant:
+            expected = (
+                f"({rows}, {n_params}) (the trajectory this problem was defined with has {rows} rows; build the OCP "
+                "on a trajectory of another length to change it)"
+            )
         else:
             expected = f"({rows}, {n_params}) (phase samples 0..N by parameters) or ({n_params},)"
         raise error(f"parameter_values must have shape {expected}; got {table.shape}.")
