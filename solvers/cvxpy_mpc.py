@@ -21,20 +21,31 @@ constraints and phase resets as ``osqp-mpc``, but in cvxpy's modelling layer, wi
 
 The formulation is the sparse one (states and controls as variables, dynamics as equality
 constraints), which is what a cvxpy user writes; the condensed formulation lives in
-``osqp-mpc``. Only an ``optimal`` answer counts as solved: an inaccurate one
+``osqp-mpc``. The constraint rows (affine in the states and controls) are imposed where the
+horizon rule of :class:`~ocp_toolbox.model.layout.HorizonLayout` puts them, each with its
+parameter row: the path rows of the states alone on ``x_1..x_H`` (``state_row[1:]``), the path
+rows that involve the controls on ``(x_j, u_j)`` (``stage_row``), the terminal rows on the
+states the terminal cost is charged on (the phase ends inside the horizon, before the reset,
+and ``x_H`` where ``final_row >= 0``). A declared soft row is ``lb - s <= h <= ub + s`` with a
+slack ``s >= 0`` per place, priced ``l1 s + l2 s^2`` as declared, in every problem. A problem
+without mixed, terminal or soft rows gets none of these pieces (its model is the one of the
+state rows alone).
+
+Only an ``optimal`` answer counts as solved: an inaccurate one
 (``optimal_inaccurate``, ``user_limit``, ...) is re-solved with ``retry_qp_solver``, and is
-reported as a failure if that fails too. On infeasible hard constraints a soft problem
-(slacks under the same exact L1 penalty as ``osqp-mpc``) is solved and the answer flagged
+reported as a failure if that fails too. On infeasible hard rows a soft problem (every finite
+side of every hard path and terminal row relaxed by a slack under the same exact L1 penalty as
+``osqp-mpc``; declared soft rows keep their prices) is solved and the answer flagged
 ``Status.SOFT_FALLBACK``. When nothing gives a usable answer, the solution is the safe plan
 (see :func:`ocp_toolbox.contract.solution.safe_solution`).
 
 The numbers come from the core's :func:`ocp_toolbox.lq.tables.linear_quadratic_data` and the
 horizon's structure from :meth:`ocp_toolbox.OCP.horizon_layout`. Every way the reference
 enters a compiled problem is a ``cp.Parameter`` (the tracking targets, any remainder of the
-linear terms, a path-constraint offset that depends on the parameters), so
+linear terms, the offsets of path and terminal rows that depend on the parameters), so
 :meth:`CvxpyMPC.set_parameter_values` only assigns new values to them: nothing is
-canonicalised again (unless the new table needs another structure, e.g. a path Jacobian
-that moves with the parameters, when the problems are built again).
+canonicalised again (unless the new table needs another structure, e.g. a path or terminal
+row's Jacobian that moves with the parameters, when the problems are built again).
 """
 
 from __future__ import annotations
@@ -51,11 +62,12 @@ import numpy as np
 from ocp_toolbox.contract.capabilities import Capabilities
 from ocp_toolbox.contract.controllers import ControlPlan
 from ocp_toolbox.contract.options import SolverOptions, doc
-from ocp_toolbox.contract.solution import Solution, plan_violation, safe_solution, solver_stats
+from ocp_toolbox.contract.solution import Solution, plan_violation, plan_violations, safe_solution, solver_stats
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
+from ocp_toolbox.model.constraints import ConstraintRows
 from ocp_toolbox.model.layout import HorizonLayout
 from ocp_toolbox.model.problem import OCP
 
@@ -183,7 +195,8 @@ class CvxpyMPC(Solver):
     Parameters
     ----------
     ocp : OCP
-        Affine dynamics and reset, convex quadratic costs, path constraints affine in the state.
+        Affine dynamics and reset, convex quadratic costs, path and terminal rows affine in the
+        states and controls (hard or declared soft).
     horizon : int, optional
         Horizon in samples (default one phase).
     **options
@@ -202,9 +215,10 @@ class CvxpyMPC(Solver):
     because the penalty dominates its objective.
 
     ``stats``: the shared keys (``iterations`` and ``solver_time`` summed over every solve the
-    answer took, ``solver_status`` cvxpy's status of the last one, ``violation`` the plan's),
-    ``qp_solver``, and cvxpy's status of each attempt: ``cvx_status`` (the hard problem),
-    ``retry_cvx_status`` with ``retry_qp_solver`` when a retry ran, and the same with a
+    answer took, ``solver_status`` cvxpy's status of the last one, ``violation`` the plan's
+    worst hard-row violation), ``soft_violation`` (its worst declared soft-row violation, on a
+    problem with soft rows), ``qp_solver``, and cvxpy's status of each attempt: ``cvx_status``
+    (the hard problem), ``retry_cvx_status`` with ``retry_qp_solver`` when a retry ran, and the same with a
     ``soft_`` prefix for the soft problem (after ``hard_status``, the hard attempt's status).
     """
 
@@ -218,9 +232,6 @@ class CvxpyMPC(Solver):
         nonquadratic_costs=False,
         nonlinear_path_constraints=False,
         parametric_models=False,
-        mixed_constraints=False,
-        terminal_constraints="refused",
-        soft_constraints=False,
     )
     logger = logging.getLogger("ocp_toolbox.solvers.cvxpy_mpc")
 
@@ -248,6 +259,13 @@ class CvxpyMPC(Solver):
         self._Lr = _factor(ocp.dt * self.data.running.hessian)
         self._Ln = _factor(self.data.terminal.hessian)
         self._targets()
+        rows, terminal = ocp.path_rows, ocp.terminal_rows
+        # Path rows of the states alone (on x_1..x_H) and rows that involve the controls (on (x_j, u_j)).
+        self._state_rows: np.ndarray = np.flatnonzero(~rows.mixed)
+        self._mixed_rows: np.ndarray = np.flatnonzero(rows.mixed)
+        # Hard rows have a soft re-solve (the fallback); declared soft rows are priced in every problem.
+        self._has_hard_rows = bool((~rows.soft).any() or (~terminal.soft).any())
+        self._has_soft_rows = bool(rows.any_soft or terminal.any_soft)
         self._problems: dict[tuple[int, bool, str], _Problem] = {}
 
     def _parse_options(self, given: dict[str, Any]) -> SolverOptions:
@@ -264,11 +282,23 @@ class CvxpyMPC(Solver):
         self._run_target, self._run_rest = _tracking(self._Lr, self.ocp.dt * self.data.running_linear)
         self._term_target, self._term_rest = _tracking(self._Ln, self.data.terminal_linear)
 
-    def _reference_values(self, layout: HorizonLayout) -> dict[str, np.ndarray | None]:
-        """The values of a problem's reference parameters under the current table (``None``: not a parameter)."""
+    @staticmethod
+    def _terminal_places(layout: HorizonLayout) -> list[int]:
+        """Parameter rows of the terminal states, in the rule's order: the phase ends inside, then ``x_H``."""
         term = [*layout.terminal_row[layout.terminal_row >= 0]]
         if layout.final_row >= 0:
             term.append(layout.final_row)
+        return term
+
+    def _reference_values(self, layout: HorizonLayout) -> dict[str, np.ndarray | None]:
+        """The values of a problem's reference parameters under the current table (``None``: not a parameter).
+
+        ``path_offset``: the offsets of the path rows of the states alone on ``x_1..x_H``;
+        ``mixed_offset``: those of the rows that involve the controls on ``(x_j, u_j)``;
+        ``terminal_offset``: those of the terminal rows on the terminal states; each a parameter
+        only where the offsets depend on the parameters.
+        """
+        term = self._terminal_places(layout)
         data = self.data
         values: dict[str, np.ndarray | None] = {
             "reference_running": self._run_target[layout.stage_row],
@@ -276,9 +306,18 @@ class CvxpyMPC(Solver):
             "linear_running": None if self._run_rest is None else self._run_rest[layout.stage_row],
             "linear_terminal": None if self._term_rest is None else self._term_rest[term],
             "path_offset": None,
+            "mixed_offset": None,
+            "terminal_offset": None,
         }
         if self.ocp.nh and data.path_offset_varies:
-            values["path_offset"] = data.path_offset[layout.state_row[1:]]
+            if not len(self._mixed_rows):
+                values["path_offset"] = data.path_offset[layout.state_row[1:]]
+            else:
+                if len(self._state_rows):
+                    values["path_offset"] = data.path_offset[layout.state_row[1:]][:, self._state_rows]
+                values["mixed_offset"] = data.path_offset[layout.stage_row][:, self._mixed_rows]
+        if self.ocp.terminal_rows.n and data.terminal_constraints.offset_varies:
+            values["terminal_offset"] = data.terminal_constraints.offset[term]
         return values
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
@@ -286,7 +325,7 @@ class CvxpyMPC(Solver):
         self.data = linear_quadratic_data(self.ocp, self.name, table)
         had = (self._run_rest is None, self._term_rest is None)
         self._targets()
-        if self.data.path_jacobian_varies or had != (self._run_rest is None, self._term_rest is None):
+        if self.data.constraint_matrices_vary or had != (self._run_rest is None, self._term_rest is None):
             self._problems = {}  # the new table changes the model's structure, not only its numbers
             return
         for prob in self._problems.values():
@@ -308,6 +347,7 @@ class CvxpyMPC(Solver):
 
     # ------------------------------------------------------------------ model
     def _build(self, i: int, soft: bool, solver: str) -> _Problem:
+        """The cvxpy problem of phase offset ``i``: the hard one, or with ``soft`` the fallback's soft re-solve."""
         cp, ocp, data, H = self._cp, self.ocp, self.data, self.horizon
         nx, nu = ocp.nx, ocp.nu
         layout = ocp.horizon_layout(i, H)
@@ -357,29 +397,106 @@ class CvxpyMPC(Solver):
         if values["linear_terminal"] is not None:
             objective += cp.sum(cp.multiply(parameter("linear_terminal", (T.shape[0], nx)), T))
 
-        if ocp.nh:
+        # Constraint rows by the horizon rule: (rows imposed, the rows' values at every place, slack name).
+        path_rows, terminal_rows = ocp.path_rows, ocp.terminal_rows
+        groups: list[tuple[ConstraintRows, np.ndarray, Any, str]] = []
+        if len(self._state_rows):  # rows of the states alone on x_1..x_H, with state_row[1:]
+            idx = self._state_rows
             samples = layout.state_row[1:]
-            J = data.path_jacobian[samples]
-            h0 = data.path_offset[samples] if values["path_offset"] is None else parameter("path_offset", (H, ocp.nh))
-            slack = cp.Variable((H, ocp.nh), nonneg=True, name="slack") if soft else None
+            J = data.path_jacobian[samples][:, idx]
+            if values["path_offset"] is None:
+                h0 = data.path_offset[samples][:, idx]
+            else:
+                h0 = parameter("path_offset", (H, len(idx)))
             if np.allclose(J, J[:1]):
                 Hx = X[1:] @ J[0].T + h0
             else:  # a Jacobian that moves with the parameters: one row per sample
                 Hx = cp.vstack([X[j + 1] @ J[j].T for j in range(H)]) + h0
-            for bound, sign in ((ocp.h_lb, 1.0), (ocp.h_ub, -1.0)):
-                cols = np.flatnonzero(np.isfinite(bound))
-                if not len(cols):
-                    continue
-                lhs = sign * (Hx[:, cols] - np.broadcast_to(bound[cols], (H, len(cols))))
-                constraints.append(lhs >= (-slack[:, cols] if soft else 0))
-            if soft:
-                objective += self.options.soft_penalty * cp.sum(slack)
-                objective += 0.5 * self.options.soft_quadratic * cp.sum_squares(slack)
+            groups.append((path_rows, idx, Hx, "slack"))
+        if len(self._mixed_rows):  # rows that involve the controls on (x_j, u_j), with stage_row
+            idx = self._mixed_rows
+            G = np.concatenate([data.path.jacobian, data.path.control_jacobian], axis=2)[layout.stage_row][:, idx]
+            if values["mixed_offset"] is not None:
+                h0 = parameter("mixed_offset", (H, len(idx)))
+            else:
+                h0 = data.path_offset[layout.stage_row][:, idx]
+            if (G == G[:1]).all():
+                Hm = Z @ G[0].T + h0
+            else:  # a Jacobian that moves with the parameters: one row per step
+                Hm = cp.vstack([Z[j] @ G[j].T for j in range(H)]) + h0
+            groups.append((path_rows, idx, Hm, "mixed_slack"))
+        if terminal_rows.n:  # terminal rows on the terminal states T, with their terminal cost's rows
+            places = self._terminal_places(layout)
+            JT = data.terminal_constraints.jacobian[places]
+            if values["terminal_offset"] is not None:
+                h0 = parameter("terminal_offset", (T.shape[0], terminal_rows.n))
+            else:
+                h0 = data.terminal_constraints.offset[places]
+            if (JT == JT[:1]).all():
+                HT = T @ JT[0].T + h0
+            else:  # a Jacobian that moves with the parameters: one row per terminal state
+                HT = cp.vstack([T[e] @ JT[e].T for e in range(T.shape[0])]) + h0
+            groups.append((terminal_rows, np.arange(terminal_rows.n), HT, "terminal_slack"))
+        slacks, prices = [], []
+        for rows_of, idx, value, name in groups:
+            imposed, slack, price = self._impose(value, rows_of, idx, soft, name)
+            constraints += imposed
+            slacks += [] if slack is None else [slack]
+            prices += [] if price is None else [price]
+        for slack in slacks:  # the fallback's exact L1 penalty on the hard rows' slacks
+            objective += self.options.soft_penalty * cp.sum(slack)
+            objective += 0.5 * self.options.soft_quadratic * cp.sum_squares(slack)
+        for price in prices:  # the declared prices of the soft rows
+            objective += price
         problem = cp.Problem(cp.Minimize(objective), constraints)
         if not problem.is_dcp(dpp=True):  # pragma: no cover - guards the model against edits
             raise SolverOptionError(f"{self.name}: the model is not DPP; it would be recompiled at every call.")
         self.build_count += 1
         return _Problem(problem, x0, U, soft, layout, refs)
+
+    def _impose(
+        self, value: Any, rows: ConstraintRows, idx: np.ndarray, fallback: bool, name: str
+    ) -> tuple[list[Any], Any, Any]:
+        """The constraints of rows ``idx`` of ``rows`` on their values ``value`` ``(m, len(idx))``, one row per place.
+
+        A hard row is ``lb <= h <= ub`` (its finite sides), or in the soft re-solve (``fallback``)
+        ``lb - s <= h <= ub + s`` with a slack ``s >= 0`` per row and place. A declared soft row is
+        ``lb - s <= h <= ub + s``, ``s >= 0``, in every problem, priced ``l1 * s + l2 * s**2`` as
+        declared (one slack serves both sides: at the optimum it is the row's violation).
+
+        Returns
+        -------
+        constraints : list
+        slack : cvxpy.Variable or None
+            The hard rows' slacks ``(m, hard rows)`` of the soft re-solve (priced by the caller).
+        price : cvxpy.Expression or None
+            The declared price of the soft rows' slacks.
+        """
+        cp = self._cp
+        m = value.shape[0]
+        lb, ub, soft = rows.lb[idx], rows.ub[idx], rows.soft[idx]
+        hard_cols, soft_cols = np.flatnonzero(~soft), np.flatnonzero(soft)
+        slack = cp.Variable((m, len(hard_cols)), nonneg=True, name=name) if fallback and len(hard_cols) else None
+        declared = cp.Variable((m, len(soft_cols)), nonneg=True, name=f"soft_{name}") if len(soft_cols) else None
+        column = np.zeros(len(idx), dtype=int)  # each row's column in its slack
+        column[hard_cols], column[soft_cols] = np.arange(len(hard_cols)), np.arange(len(soft_cols))
+        constraints = []
+        for bound, sign in ((lb, 1.0), (ub, -1.0)):
+            finite = np.isfinite(bound)
+            for kind, s in ((~soft, slack), (soft, declared)):
+                cols = np.flatnonzero(finite & kind)
+                if not len(cols):
+                    continue
+                lhs = sign * (value[:, cols] - np.broadcast_to(bound[cols], (m, len(cols))))
+                constraints.append(lhs >= (-s[:, column[cols]] if s is not None else 0))
+        price = None
+        if declared is not None:
+            l1, l2 = rows.l1[idx][soft_cols], rows.l2[idx][soft_cols]
+            price = cp.sum(declared @ l1)
+            quadratic = np.flatnonzero(l2 > 0)
+            if len(quadratic):
+                price += cp.sum_squares(declared[:, quadratic] @ np.diag(np.sqrt(l2[quadratic])))
+        return constraints, slack, price
 
     def _get(self, i: int, soft: bool = False, solver: str | None = None) -> _Problem:
         # One compiled copy per solver: cvxpy would recompile a problem whose solver changes between calls.
@@ -392,13 +509,13 @@ class CvxpyMPC(Solver):
     def _prepare(self, offsets: list[int]) -> str:
         """Build and canonicalise every problem a later call from ``offsets`` may need.
 
-        The hard problem, the soft one where there are path constraints, and both again for
-        ``retry_qp_solver`` where a retry is set; otherwise each is compiled at its first use,
-        inside that call.
+        The hard problem, the soft re-solve where there are hard constraint rows (path or
+        terminal), and both again for ``retry_qp_solver`` where a retry is set; otherwise each is
+        compiled at its first use, inside that call.
         """
         solvers = [self.qp_solver] + ([self.retry_qp_solver] if self.retry_qp_solver else [])
         for i in offsets:
-            for soft in (False, True) if self.ocp.nh else (False,):
+            for soft in (False, True) if self._has_hard_rows else (False,):
                 for solver in solvers:
                     prob = self._get(i, soft, solver)
                     if not prob.compiled:
@@ -466,12 +583,12 @@ class CvxpyMPC(Solver):
         return U, status
 
     def _controls(self, x0: np.ndarray, i: int) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
-        """The hard problem, else (with path constraints) the soft one; ``violation`` left at 0.0."""
+        """The hard problem, else (with hard constraint rows) the soft re-solve; ``violation`` left at 0.0."""
         stats = solver_stats()
         U, status = self._attempt(x0, i, False, stats)
         if U is not None:
             return U, status, stats
-        if not self.ocp.nh:
+        if not self._has_hard_rows:
             return None, status, stats
         stats["hard_status"] = status.value
         U, sstatus = self._attempt(x0, i, True, stats)
@@ -485,22 +602,36 @@ class CvxpyMPC(Solver):
         U, status, stats = self._controls(x0, i)
         stats["qp_solver"] = self.qp_solver
         if U is None:
-            return safe_solution(self, x0, i, status, "the solve failed", stats, t0)
+            sol = safe_solution(self, x0, i, status, "the solve failed", stats, t0)
+            if self._has_soft_rows:
+                sol.stats["soft_violation"] = plan_violations(self.ocp, sol.x, sol.u, i, self.parameter_values)[1]
+            return sol
         X, cost = self.ocp.plan_cost(x0, U, i, self.parameter_values)  # priced once, its violation from it
-        stats["violation"] = plan_violation(self.ocp, X, U, i, self.parameter_values)
+        self._violations(stats, X, U, i)
         return Solution(X, U, cost, status, time.perf_counter() - t0, stats=stats, start_sample=i)
+
+    def _violations(self, stats: dict[str, Any], X: np.ndarray, U: np.ndarray, i: int) -> None:
+        """``stats["violation"]``: the plan's worst hard-row violation; ``soft_violation``: its worst soft one.
+
+        ``soft_violation`` only for a problem with declared soft rows.
+        """
+        if not self._has_soft_rows:
+            stats["violation"] = plan_violation(self.ocp, X, U, i, self.parameter_values)
+            return
+        stats["violation"], stats["soft_violation"] = plan_violations(self.ocp, X, U, i, self.parameter_values)
 
     def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:
         """The controller's hot path: set the state parameter and re-solve, without pricing the plan.
 
-        The hard problem, else (with path constraints) the soft one, each retried with
-        ``retry_qp_solver`` where set; ``stats["violation"]`` is the plan's only for a soft answer
-        (0.0 otherwise). cvxpy warm starts its solver from the last solve of the same problem
+        The hard problem, else (with hard constraint rows) the soft re-solve, each retried with
+        ``retry_qp_solver`` where set. ``stats["violation"]`` is the plan's for a soft answer and,
+        on a problem with declared soft rows, for every usable answer (with ``soft_violation``);
+        0.0 otherwise. cvxpy warm starts its solver from the last solve of the same problem
         itself, so ``warm_start`` is not used. The controls are in the box and finite, or ``None``.
         """
         i = self.ocp.phase_sample(k)
         U, status, stats = self._controls(x, i)
-        if status is Status.SOFT_FALLBACK:  # the softened plan's violation is what the caller must know
-            X, _ = self.ocp.plan_cost(x, U, i, self.parameter_values)
-            stats["violation"] = plan_violation(self.ocp, X, U, i, self.parameter_values)
+        if U is not None and (status is Status.SOFT_FALLBACK or self._has_soft_rows):
+            X, _ = self.ocp.plan_cost(x, U, i, self.parameter_values)  # what the caller must know of the rows
+            self._violations(stats, X, U, i)
         return ControlPlan(U, status, stats)
