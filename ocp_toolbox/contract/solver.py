@@ -171,7 +171,7 @@ class Solver(abc.ABC):
 
     @abc.abstractmethod
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
-        """Plan from one validated start state at ``start_sample`` (already :meth:`OCP.phase_sample` of it).
+        """Plan from one validated start state at ``start_sample`` (already :meth:`OCP.plan_start` of it).
 
         Return a :class:`Solution` with the shared stats (:func:`solver_stats`); on failure the
         safe plan (:func:`safe_solution`).
@@ -268,7 +268,7 @@ class Solver(abc.ABC):
         ----------
         x : array_like, shape (nx,)
         start_sample : int
-            Sample index of ``x``: a global index is fine, only :meth:`OCP.phase_sample` of it counts.
+            Sample index of ``x``: a global index is fine, only :meth:`OCP.plan_start` of it counts.
         warm_start : object, optional
             ``warm_start`` of an earlier :class:`Solution` (ignored when the option ``warm_start`` is off).
 
@@ -283,7 +283,7 @@ class Solver(abc.ABC):
             If ``x`` is not one finite state (use :meth:`solve` for a batch).
         """
         x = self.ocp.check_state(x)
-        return check_finite(self._solve_one(x, self.ocp.phase_sample(start_sample), warm_start), self, x)
+        return check_finite(self._solve_one(x, self.ocp.plan_start(start_sample), warm_start), self, x)
 
     def solve(self, x0: Any, start_sample: int = 0, warm_start: Any = None) -> Solution:
         """Plan open loop over the horizon from ``x0`` at phase sample ``start_sample``.
@@ -303,7 +303,7 @@ class Solver(abc.ABC):
             a failure with the safe plan.
         """
         x0 = self.ocp.check_state(x0, batch=True)
-        sample = self.ocp.phase_sample(start_sample)
+        sample = self.ocp.plan_start(start_sample)
         if x0.ndim == 1:
             return check_finite(self._solve_one(x0, sample, warm_start), self, x0)
         t0 = time.perf_counter()

@@ -403,6 +403,16 @@ class OCP(StructureQueries):
             return min(int(k), self.n_rows - 1)
         return int(k) % self.n_offsets
 
+    def plan_start(self, k: int) -> int:
+        """The start sample a plan from global sample ``k`` is posed at (what ``Solution.start_sample`` holds).
+
+        :meth:`phase_sample` of ``k``, except for a time-invariant problem without a parameter
+        trajectory: ``k % N``, which its horizon's rule ignores but a warm start is shifted by.
+        """
+        if self.time_invariant and not self.parameter_trajectory:
+            return int(k) % self.N
+        return self.phase_sample(k)
+
     def parameter_row(self, sample: int) -> int:
         """Row of the parameter table used at ``sample``.
 

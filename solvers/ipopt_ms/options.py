@@ -103,13 +103,14 @@ class IpoptOptions(SolverOptions):
     )
     soft_fallback: bool = doc(
         True,
-        "Re-solve with the path constraints softened (L1 exact penalty on slacks) whenever the hard solve gives "
-        "no usable answer (infeasible, iteration or time limit, restoration failure, numerical error; not after "
-        "User_Requested_Stop); the answer is flagged SOFT_FALLBACK.",
+        "Re-solve with the hard path and terminal rows softened (L1 exact penalty on slacks) whenever the hard "
+        "solve gives no usable answer (infeasible, iteration or time limit, restoration failure, numerical error; "
+        "not after User_Requested_Stop); the answer is flagged SOFT_FALLBACK. Declared soft rows are priced in "
+        "every solve, not by this.",
     )
     soft_penalty: float = doc(
         1e3,
-        "Weight of the L1 penalty on the slack of each path constraint at each sample; it must exceed the hard "
+        "Weight of the L1 penalty on the slack of each hard row at each place it is imposed; it must exceed the hard "
         "problem's multipliers for the penalty to be exact.",
     )
     soft_max_iter: int | None = doc(

@@ -13,13 +13,15 @@ import numpy as np
 from ocp_toolbox.contract.capabilities import Capabilities
 from ocp_toolbox.contract.controllers import RecedingHorizonController
 from ocp_toolbox.contract.options import SolverOptions
-from ocp_toolbox.contract.solution import Solution, safe_control, safe_solution, solver_stats
+from ocp_toolbox.contract.solution import Solution, plan_violations, safe_control, safe_solution, solver_stats
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.model.constraints import violation
+from ocp_toolbox.model.pricing import soft_penalty_of
 from ocp_toolbox.model.problem import OCP
 
-from .nlp import Layout, SoftLayout, build_layout, is_linear_quadratic, layout_expressions
+from .nlp import Layout, SoftLayout, build_layout, is_linear_quadratic, layout_expressions, row_plan
 from .options import (
     IPOPT_DEFAULTS,
     IPOPT_LQ,
@@ -46,9 +48,9 @@ class _WarmStart:
 
     start_sample: int
     horizon: int
-    w: np.ndarray  # (H, nu + nx) blocks [u_j, x_{j+1}]
-    lam_x: np.ndarray | None  # (H, nu + nx)
-    lam_g: np.ndarray | None  # (H, nx + nh)
+    w: np.ndarray  # (H, nb) blocks [u_j, x_{j+1}, s_j] (s_j: slacks of the declared soft rows, if any)
+    lam_x: np.ndarray | None  # (H, nb)
+    lam_g: np.ndarray | None  # (H, ngb): one constraint block per step
 
 
 class IpoptMultipleShooting(Solver):
@@ -57,7 +59,8 @@ class IpoptMultipleShooting(Solver):
     Parameters
     ----------
     ocp : OCP
-        Any problem of the toolbox (nonlinear dynamics, costs, reset and path constraints allowed).
+        Any problem of the toolbox (nonlinear dynamics, costs, reset, path constraints of the states
+        and mixed ones, terminal constraints and declared soft rows allowed).
     horizon : int, optional
         Horizon in samples; default :attr:`OCP.default_horizon` (one phase).
     **options
@@ -84,22 +87,31 @@ class IpoptMultipleShooting(Solver):
     ``ocp_toolbox.solvers.ipopt_ms`` logger with its time. On the LIPM with a horizon of 60,
     a closed loop that compiles as it goes pays about 0.2 s at each new phase offset.
 
+    Constraint rows are imposed where the horizon rule of :class:`ocp_toolbox.HorizonLayout`
+    imposes them (see :mod:`solvers.ipopt_ms.nlp`): the path rows of the states alone on
+    ``x_1..x_H``, the mixed rows on ``(x_j, u_j)``, the terminal rows on the state reached at
+    each phase end (before the reset) and on ``x_H`` where the terminal cost is charged, each
+    with its parameter row. A declared soft row is relaxed by a slack ``s >= 0`` per place,
+    priced ``l1 s + l2 s**2`` in the objective of every solve.
+
     ``sol.x`` and ``sol.cost`` are those of the returned controls simulated on the OCP's
-    discrete model (exactly :meth:`OCP.plan_cost`). ``stats``: the shared keys
-    (``iterations`` and ``solver_time`` summed over the hard and soft solves,
-    ``solver_status`` IPOPT's return status of the last one, ``violation``), ``warm_started``,
-    ``dual_warm_started``, ``defect`` (the largest gap between that simulation and IPOPT's
-    own state iterate), ``violation_per_sample``; after a soft re-solve also ``hard_status``,
+    discrete model (exactly :meth:`OCP.plan_cost`, the prices of the soft rows included).
+    ``stats``: the shared keys (``iterations`` and ``solver_time`` summed over the hard and
+    soft solves, ``solver_status`` IPOPT's return status of the last one, ``violation`` the
+    largest violation of a hard row), ``warm_started``, ``dual_warm_started``, ``defect`` (the
+    largest gap between that simulation and IPOPT's own state iterate), ``violation_per_sample``
+    (of the hard rows imposed at each step); on a problem with soft rows ``soft_violation`` (the
+    largest violation of a soft row); after a soft re-solve also ``hard_status``,
     ``hard_result``, ``hard_iterations``, ``soft_status``, ``soft_iterations``,
     ``violation_sum`` and ``violated_samples``. A solve without a usable answer returns the
     safe plan (:func:`~ocp_toolbox.contract.solution.safe_solution`).
     """
 
     name = "ipopt-ms"
-    description = "CasADi/IPOPT multiple shooting, open loop and receding horizon (nonlinear, hard constraints)"
+    description = "CasADi/IPOPT multiple shooting, open loop and receding horizon (nonlinear, every kind of row)"
     Options = IpoptOptions
-    # Any model (nonlinear, discrete-time, using the parameters), with or without phases.
-    capabilities = Capabilities(mixed_constraints=False, terminal_constraints="refused", soft_constraints=False)
+    # Any model (nonlinear, discrete-time, using the parameters), with or without phases; every kind of row.
+    capabilities = Capabilities()
     logger = logging.getLogger("ocp_toolbox.solvers.ipopt_ms")
     options: IpoptOptions
 
@@ -114,16 +126,16 @@ class IpoptMultipleShooting(Solver):
         self._target_solver: tuple[ca.Function | None] | None = None
 
         ocp = self.ocp
-        self._nb = ocp.nu + ocp.nx  # variables per block [u_j, x_{j+1}]
-        self._ngb = ocp.nx + ocp.nh  # constraint rows per block [dynamics; path]
+        self._rows = row_plan(ocp)
+        self._nb = ocp.nu + ocp.nx + self._rows.n_slacks  # variables per block [u_j, x_{j+1}, s_j]
         self._layouts: dict[tuple[int, ...], Layout] = {}
         self._by_start: dict[int, Layout] = {}
         self._params: dict[int, np.ndarray] = {}
         self._guess_u = safe_control(ocp)
         self._preparing = False
-        finite = np.concatenate([ocp.h_lb[np.isfinite(ocp.h_lb)], ocp.h_ub[np.isfinite(ocp.h_ub)]])
-        # A returned plan may break a hard path constraint by at most this (IPOPT relaxes bounds by ~1e-8).
-        self._viol_tol = 1e-6 * (1.0 + float(np.abs(finite).max(initial=0.0)))
+        bounds = np.concatenate([ocp.h_lb, ocp.h_ub, ocp.terminal_rows.lb, ocp.terminal_rows.ub])
+        # A returned plan may break a hard row by at most this (IPOPT relaxes bounds by ~1e-8).
+        self._viol_tol = 1e-6 * (1.0 + float(np.abs(bounds[np.isfinite(bounds)]).max(initial=0.0)))
 
         # Build the layout of sample 0 now: structure detection, option checks, first errors early.
         t0 = time.perf_counter()
@@ -214,8 +226,8 @@ class IpoptMultipleShooting(Solver):
         """Build every NLP a later call from ``offsets`` may need: what no closed loop should pay for inside a call.
 
         For each offset: its layout's cold-start ``nlpsol``, the warm-start one (when the option
-        ``warm_start`` is on), the softened one (when ``soft_fallback`` is on and there are path
-        constraints to soften) and the cold-start target of ``initial_guess="terminal"``.
+        ``warm_start`` is on), the softened one (when ``soft_fallback`` is on and there are hard
+        rows to soften) and the cold-start target of ``initial_guess="terminal"``.
         Otherwise each is built at its first use, inside that call.
         """
         self._preparing = True
@@ -301,44 +313,71 @@ class IpoptMultipleShooting(Solver):
                 X = (1.0 - s) * x0 + s * target
         return np.concatenate([U, X], axis=1).reshape(-1)
 
+    def _cold_start(self, lay: Layout, P: np.ndarray, x0: np.ndarray, start_sample: int) -> np.ndarray:
+        """Cold-start primal point, blocks ``(H, nb)``: :meth:`_initial_guess` and the slacks of the declared soft rows.
+
+        Each slack starts at its row's violation by the guess (0 where its row is not imposed).
+        """
+        guess = self._initial_guess(x0, start_sample).reshape(self.horizon, -1)
+        rp = self._rows
+        if not rp.n_slacks:
+            return guess
+        hv, tv = self._row_values(lay, P, guess)
+        ocp = self.ocp
+        prows, trows = ocp.path_rows, ocp.terminal_rows
+        s_path = violation(hv[:, rp.soft_path], prows.lb[rp.soft_path], prows.ub[rp.soft_path])
+        s_term = violation(tv[:, rp.soft_terminal], trows.lb[rp.soft_terminal], trows.ub[rp.soft_terminal])
+        s_term[~lay.imposed] = 0.0
+        return np.concatenate([guess, s_path, s_term], axis=1)
+
+    def _row_values(self, lay: Layout, P: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The path rows ``(H, nh)`` and terminal rows ``(H, nT)`` at the decisions ``blocks`` (as the NLP has them)."""
+        ocp = self.ocp
+        U, X = blocks[:, : ocp.nu], blocks[:, ocp.nu : ocp.nu + ocp.nx]
+        hv, tv = lay.values(U.T, X.T, P)
+        return np.array(hv).T.reshape(self.horizon, -1), np.array(tv).T.reshape(self.horizon, -1)
+
     def _shift(self, ws: _WarmStart, start_sample: int) -> _WarmStart | None:
         """The warm start moved to ``start_sample`` (the plan shifted, its tail extended by the last control)."""
         ocp, H, N = self.ocp, self.horizon, self.ocp.N
         if ws.horizon != H or ws.w.shape != (H, self._nb):
             return None
-        d = (int(start_sample) - ws.start_sample) % N
+        d = int(start_sample) - ws.start_sample
+        if not ocp.parameter_trajectory:  # starts are phase samples: the shift wraps around the phase
+            d %= N
         if d == 0:
             return ws
-        if d >= H:
+        if not 0 < d < H:
             return None
         w = ws.w.copy()
         lam_x = None if ws.lam_x is None else ws.lam_x.copy()
         lam_g = None if ws.lam_g is None else ws.lam_g.copy()
         nu, table = ocp.nu, self.parameter_values
+        xs = slice(nu, nu + ocp.nx)  # the state in a block (the slacks of the new last block are the old last's)
         s = ws.start_sample
         for _ in range(d):
             ends = ocp.horizon_layout(s, H).ends_on_phase_end
             w[:-1] = w[1:]
             u_last = w[-1, :nu].copy()
-            x_prev = w[-1, nu:].copy()
+            x_prev = w[-1, xs].copy()
             if ends and H > 1:
                 x_prev = np.array(ocp.reset(x_prev, table[ocp.end_row])).reshape(-1)
-                w[-2, nu:] = x_prev
+                w[-2, xs] = x_prev
             w[-1, :nu] = u_last
             last_row = ocp.horizon_layout(s + 1, H).stage_row[-1]  # the new last step's parameter row
-            w[-1, nu:] = np.array(ocp.step(x_prev, u_last, table[last_row])).reshape(-1)
+            w[-1, xs] = np.array(ocp.step(x_prev, u_last, table[last_row])).reshape(-1)
             if lam_x is not None:
                 lam_x[:-1] = lam_x[1:]
             if lam_g is not None:
                 lam_g[:-1] = lam_g[1:]
-            s = (s + 1) % N
+            s = ocp.phase_sample(s + 1)
         return _WarmStart(int(start_sample), H, w, lam_x, lam_g)
 
     # ------------------------------------------------------------------ solve
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
         H = self.horizon
-        start_sample = int(start_sample) % self.ocp.N
+        start_sample = self.ocp.plan_start(start_sample)
         lay = self._layout(start_sample)
         P = self._parameters(x0, start_sample)
         ws = None
@@ -354,7 +393,7 @@ class IpoptMultipleShooting(Solver):
                 args["lam_g0"] = ws.lam_g.reshape(-1)
                 kind = "warm"
         else:
-            args["x0"] = self._initial_guess(x0, start_sample)
+            args["x0"] = self._cold_start(lay, P, x0, start_sample).reshape(-1)
         res, ret, iters, t_ipopt = self._call(self._solver(lay, kind), args)
         status = ipopt_status(ret)
         stats = solver_stats(iters, ret, t_ipopt, warm_started=ws is not None, dual_warm_started=kind == "warm")
@@ -362,7 +401,7 @@ class IpoptMultipleShooting(Solver):
         if res is not None:
             w = np.array(res["x"]).reshape(H, self._nb)
             lam_x = np.array(res["lam_x"]).reshape(H, self._nb)
-            lam_g = np.array(res["lam_g"]).reshape(H, self._ngb)
+            lam_g = np.array(res["lam_g"]).reshape(H, -1)  # one constraint block per step
 
         base = dict(stats)
         verdict = self._judge(lay, P, w, status, stats)
@@ -370,7 +409,7 @@ class IpoptMultipleShooting(Solver):
             return self._pack(x0, start_sample, w, lam_x, lam_g, verdict, stats, t0)
         # No usable hard answer (its final status, after the plan's own constraint check): the soft problem.
         guess = ws.w if ws is not None else w
-        w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay.soft, P, x0, guess, start_sample)
+        w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay, lay.soft, P, x0, guess, start_sample)
         base.update(
             iterations=iters + it_soft,
             solver_status=ret_soft,
@@ -385,7 +424,7 @@ class IpoptMultipleShooting(Solver):
         return self._finish(x0, start_sample, lay, P, w_soft, None, None, status, base, t0)
 
     def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
-        """Solve the softened problem directly (path constraints under the L1 exact penalty).
+        """Solve the softened problem directly (every finite side of every hard row under the L1 exact penalty).
 
         What :meth:`solve` falls back to when the hard solve gives no usable answer; from a start
         where the hard problem is feasible (and ``soft_penalty`` exceeds its multipliers) the
@@ -404,19 +443,19 @@ class IpoptMultipleShooting(Solver):
         Raises
         ------
         SolverOptionError
-            If the problem has no path constraint with a finite bound (nothing to soften).
+            If the problem has no hard constraint row with a finite bound (nothing to soften).
         """
         t0 = time.perf_counter()
         x0 = self.ocp.check_state(x0)
-        start_sample = int(start_sample) % self.ocp.N
+        start_sample = self.ocp.plan_start(start_sample)
         lay = self._layout(start_sample)
         if lay.soft is None:
             raise SolverOptionError(
-                f"ipopt-ms: {self.ocp.name!r} has no path constraint with a finite bound, so there is nothing to "
-                "soften; use solve()."
+                f"ipopt-ms: {self.ocp.name!r} has no hard path or terminal constraint row with a finite bound, so "
+                "there is nothing to soften (declared soft rows are priced in solve() already); use solve()."
             )
         P = self._parameters(x0, start_sample)
-        w, ret, iters, t_ipopt = self._solve_soft(lay.soft, P, x0, None, start_sample)
+        w, ret, iters, t_ipopt = self._solve_soft(lay, lay.soft, P, x0, None, start_sample)
         status = Status.SOFT_FALLBACK if ipopt_status(ret).success else ipopt_status(ret)
         stats = solver_stats(iters, ret, t_ipopt, soft_status=ret)
         return self._finish(x0, start_sample, lay, P, w, None, None, status, stats, t0)
@@ -454,32 +493,43 @@ class IpoptMultipleShooting(Solver):
     ) -> tuple[Status, str | None, Any, Any, float]:
         """The final status of an IPOPT answer, and why it is not usable (``None`` if it is), with its plan.
 
-        Simulates and prices the controls and checks the hard path constraints (filling
-        ``stats``), but builds no safe plan: a caller that goes on to the soft problem needs none.
-        Returns ``(status, why, X, U, cost)``; ``X``, ``U``, ``cost`` are ``None``/NaN when not usable.
+        Simulates and prices the controls (the soft rows' prices included) and checks the hard
+        rows where the horizon rule imposes them (filling ``stats``), but builds no safe plan: a
+        caller that goes on to the soft problem needs none. Returns ``(status, why, X, U, cost)``;
+        ``X``, ``U``, ``cost`` are ``None``/NaN when not usable.
         """
-        ocp, H = self.ocp, self.horizon
+        ocp, H, rp = self.ocp, self.horizon, self._rows
         if w is None or not np.isfinite(w).all():
             status = Status.NUMERICAL_ERROR if status.success else status
             return status, f"IPOPT gave no finite iterate ({stats['solver_status']})", None, None, np.nan
         U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
-        Xp, cost, hv = lay.plan(U.T, P)
+        Xp, cost, hv, tv = lay.plan(U.T, P)
         X = np.array(Xp).T
         stats["violation"] = 0.0
-        stats["defect"] = float(np.abs(X[1:] - w[:, ocp.nu :]).max())
-        if ocp.nh:
-            hv = np.array(hv).T.reshape(H, ocp.nh)
-            viol_all = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0)
-            viol = viol_all.max(axis=1)
-            stats["violation"] = float(viol.max())
+        stats["defect"] = float(np.abs(X[1:] - w[:, ocp.nu : ocp.nu + ocp.nx]).max())
+        if ocp.nh or ocp.terminal_rows.n:
+            prows, trows = ocp.path_rows, ocp.terminal_rows
+            path = violation(np.array(hv).T.reshape(H, ocp.nh), prows.lb, prows.ub)
+            term = violation(np.array(tv).T.reshape(H, trows.n), trows.lb, trows.ub)
+            term[~lay.imposed] = 0.0
+            hard = (path[:, rp.hard_path], term[:, rp.hard_terminal])
+            viol_all = np.concatenate(hard, axis=1) if rp.extended else path
+            viol = viol_all.max(axis=1, initial=0.0)
+            stats["violation"] = float(viol.max(initial=0.0))
             stats["violation_per_sample"] = viol
+            if rp.n_slacks:  # the declared soft rows: their prices are part of the plan's cost
+                stats["soft_violation"] = float(
+                    max(path[:, rp.soft_path].max(initial=0.0), term[:, rp.soft_terminal].max(initial=0.0))
+                )
+                cost = float(cost) + float(soft_penalty_of(path, prows).sum() + soft_penalty_of(term, trows).sum())
             if status is Status.SOFT_FALLBACK:
                 stats["violation_sum"] = float(viol_all.sum())
                 stats["violated_samples"] = int(np.count_nonzero(viol > self._viol_tol))
             elif status.success and stats["violation"] > self._viol_tol:
                 # IPOPT converged (perhaps only to its acceptable level) but the plan breaks a hard constraint.
+                kind = "constraint row" if rp.extended else "path constraint"
                 why = (
-                    f"IPOPT reported {stats['solver_status']} but the plan breaks a hard path constraint by "
+                    f"IPOPT reported {stats['solver_status']} but the plan breaks a hard {kind} by "
                     f"{stats['violation']:.3g}"
                 )
                 return Status.NUMERICAL_ERROR, why, None, None, np.nan
@@ -510,32 +560,47 @@ class IpoptMultipleShooting(Solver):
     ) -> Solution:
         """The safe plan, with the failed attempt's solver figures (not those of its iterate)."""
         kept = {k: v for k, v in stats.items() if k not in _ITERATE_STATS}
-        return safe_solution(self, x0, start_sample, status, why, kept, t0)
+        sol = safe_solution(self, x0, start_sample, status, why, kept, t0)
+        if self._rows.n_slacks:  # the safe plan's own violation of the soft rows
+            _, soft = plan_violations(self.ocp, sol.x, sol.u, start_sample, self.parameter_values)
+            sol.stats["soft_violation"] = soft
+        return sol
 
     def _solve_soft(
-        self, soft: SoftLayout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, start_sample: int
+        self, lay: Layout, soft: SoftLayout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, start_sample: int
     ) -> tuple[np.ndarray | None, str, int, float]:
-        """Solve the softened problem; return the plan in the hard layout, IPOPT status, iterations, wall time."""
-        ocp, H = self.ocp, self.horizon
+        """Solve ``soft``, the softened problem of ``lay``.
+
+        Returns the plan in the hard layout's blocks (``None`` on an exception), IPOPT's status,
+        its iterations and wall time.
+        """
+        ocp, H, rp = self.ocp, self.horizon, self._rows
         if guess is None or not np.isfinite(guess).all():
-            guess = self._initial_guess(x0, start_sample).reshape(H, self._nb)
+            guess = self._cold_start(lay, P, x0, start_sample)
         # Slacks start at the guess's violation plus a margin, so that IPOPT starts inside the softened rows.
-        Xg = guess[:, ocp.nu :]
-        rows = P[ocp.nx :].reshape(H + 2, ocp.np) if ocp.np else np.zeros((H + 2, 0))
-        no_u = np.zeros(ocp.nu)  # the rows of the states alone do not read u
-        hv = np.array(
-            [
-                np.array(ocp.path_constraints(Xg[j], no_u, rows[j + 1] if j + 1 < H else rows[H + 1])).reshape(-1)
-                for j in range(H)
-            ]
-        ).reshape(H, ocp.nh)
-        s0 = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0) + 1e-3
+        if rp.extended:
+            hv, tv = self._row_values(lay, P, guess)
+            prows, trows, hp, ht = ocp.path_rows, ocp.terminal_rows, rp.hard_path, rp.hard_terminal
+            s_term = violation(tv[:, ht], trows.lb[ht], trows.ub[ht]) + 1e-3
+            s_term[~lay.imposed] = 0.0  # no terminal row there: the slack is fixed at 0
+            s0 = np.concatenate([violation(hv[:, hp], prows.lb[hp], prows.ub[hp]) + 1e-3, s_term], axis=1)
+        else:
+            Xg = guess[:, ocp.nu :]
+            rows = P[ocp.nx :].reshape(H + 2, ocp.np) if ocp.np else np.zeros((H + 2, 0))
+            no_u = np.zeros(ocp.nu)  # the rows of the states alone do not read u
+            hv = np.array(
+                [
+                    np.array(ocp.path_constraints(Xg[j], no_u, rows[j + 1] if j + 1 < H else rows[H + 1])).reshape(-1)
+                    for j in range(H)
+                ]
+            ).reshape(H, ocp.nh)
+            s0 = np.maximum(np.maximum(ocp.h_lb - hv, hv - ocp.h_ub), 0.0) + 1e-3
         w0 = np.concatenate([guess, np.where(np.isfinite(s0), s0, 1e-3)], axis=1).reshape(-1)
         args = {"x0": w0, "p": P, "lbx": soft.lbx, "ubx": soft.ubx, "lbg": soft.lbg, "ubg": soft.ubg}
         res, ret, iters, t = self._call(self._soft_solver(soft), args)
         if res is None:
             return None, ret, iters, t
-        w = np.array(res["x"]).reshape(H, self._nb + ocp.nh)
+        w = np.array(res["x"]).reshape(H, self._nb + rp.n_fallback)
         return w[:, : self._nb].copy(), ret, iters, t
 
     # ------------------------------------------------------------------ closed loop
