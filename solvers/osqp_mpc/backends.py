@@ -196,6 +196,16 @@ class DAQPBackend(QPBackend):
         flag, _ = self._model.setup(
             np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(C), self._bu, self._bl
         )
+        if flag == -1 and self.m:
+            # Infeasible at the set-up vectors (DAQP's presolve checks a row that no decision moves, e.g. a
+            # terminal row on a state the controls do not reach yet): set up with the rows free instead; every
+            # solve passes its own bounds, and a solve that misses a row is caught by the caller's row check.
+            free_u, free_l = self._bu.copy(), self._bl.copy()
+            free_u[self.n :], free_l[self.n :] = np.inf, -np.inf
+            self._model = daqp.Model()
+            flag, _ = self._model.setup(
+                np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(C), free_u, free_l
+            )
         if flag < 0:
             raise SolverOptionError(
                 f"daqp could not set up the QP (exit flag {flag}); its Hessian must be positive definite."

@@ -11,7 +11,7 @@ import numpy as np
 
 from ocp_toolbox.contract.capabilities import Capabilities
 from ocp_toolbox.contract.controllers import ControlPlan
-from ocp_toolbox.contract.solution import Solution, safe_solution
+from ocp_toolbox.contract.solution import Solution, plan_violations, safe_solution
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import UnsupportedProblemError
@@ -48,9 +48,9 @@ class CondensedMPC(Solver):
     Parameters
     ----------
     ocp : OCP
-        A problem with affine dynamics and reset, convex quadratic costs and path
-        constraints affine in the state (the LIPM); anything else raises
-        :class:`~ocp_toolbox.UnsupportedProblemError` saying why.
+        A problem with affine dynamics and reset, convex quadratic costs and path and
+        terminal constraint rows affine in the states and controls (hard or declared soft);
+        anything else raises :class:`~ocp_toolbox.UnsupportedProblemError` saying why.
     horizon : int, optional
         Horizon in samples (default one phase); it may cross phase ends.
     **options
@@ -70,7 +70,9 @@ class CondensedMPC(Solver):
     -----
     ``stats``: the shared keys (``iterations`` and ``solver_time`` summed over the hard and
     soft QP, ``solver_status`` the raw status of the last QP solved, ``violation`` the plan's
-    largest row violation) and ``qp_solver``; after a soft re-solve also ``hard_status`` (the
+    largest violation of a hard row) and ``qp_solver``; for a problem with declared soft rows
+    ``soft_violation``, the plan's largest violation of a soft row (its largest slack); after a
+    soft re-solve also ``hard_status`` (the
     toolbox status of the hard QP), ``hard_qp_status``, ``hard_iterations``, ``soft_qp_status``,
     ``soft_iterations`` and ``soft_qp_solver``.
     """
@@ -84,9 +86,6 @@ class CondensedMPC(Solver):
         nonquadratic_costs=False,
         nonlinear_path_constraints=False,
         parametric_models=False,
-        mixed_constraints=False,
-        terminal_constraints="refused",
-        soft_constraints=False,
     )
     logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
@@ -108,13 +107,18 @@ class CondensedMPC(Solver):
         self._box_tolerance = float(opts.box_tolerance)
         self._row_tolerance = float(opts.row_tolerance)
         self._period = ocp.n_offsets
+        self._by_sample = bool(ocp.parameter_trajectory)  # starts are global samples, held at the last row
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
         self._offsets: dict[int, _Offset] = {}
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
-        """Re-condense the prepared offsets on ``table``; their QP solvers stay (only vectors change)."""
+        """Re-condense the prepared offsets on ``table``; their QP solvers stay (only vectors change).
+
+        Where a path or terminal row's Jacobian depends on the parameters the QP matrices change
+        with the table, so the offsets are set up again (on first use, or by :meth:`prepare`).
+        """
         data = linear_quadratic_data(self.ocp, self.name, table)
-        if data.path_jacobian_varies:
+        if data.constraint_matrices_vary:
             self._offsets = {}  # the constraint matrix moves with the parameters: set the offsets up again
         else:
             for i, off in self._offsets.items():
@@ -130,7 +134,7 @@ class CondensedMPC(Solver):
         """Set up the QP solvers (hard and soft) of ``offsets``; otherwise each offset is set up on first use."""
         for i in offsets:
             off = self._offset(i)
-            if off.qp.m:
+            if off.qp.m_hard:
                 self._soft_backend(off)
         return f"{len(self._offsets)} phase offsets"
 
@@ -161,7 +165,8 @@ class CondensedMPC(Solver):
             return off
         t0 = time.perf_counter()
         qp = condense(self.ocp, self.data, i, self.horizon)
-        eig = np.linalg.eigvalsh(qp.P)
+        nc = qp.n_controls
+        eig = np.linalg.eigvalsh(qp.P[:nc, :nc])  # the controls' block (a slack priced by l1 alone has none)
         if eig[0] <= 1e-12 * max(1.0, eig[-1]):
             raise UnsupportedProblemError(
                 f"{self.name}: the condensed Hessian of {self.ocp.name!r} is not positive definite (smallest "
@@ -186,21 +191,28 @@ class CondensedMPC(Solver):
         return off
 
     def _soft_backend(self, off: _Offset) -> QPBackend:
-        """The soft QP of an offset: slack ``s >= 0`` per row, ``l - s <= C U``, ``C U - s <= u``."""
+        """The fallback QP of an offset: a slack ``t >= 0`` per hard row, ``l - t <= C z``, ``C z - t <= u``.
+
+        ``t`` costs ``soft_penalty * sum(t) + soft_quadratic / 2 * |t|^2``; the declared soft rows
+        keep their own slacks and prices (the rows after the hard ones, unchanged), so they are
+        priced as the problem declares them here too.
+        """
         if off.soft is None:
             t0 = time.perf_counter()
             qp = off.qp
-            n, m = qp.n, qp.m
-            P = np.zeros((n + m, n + m))
+            n, m, mh = qp.n, qp.m, qp.m_hard
+            P = np.zeros((n + mh, n + mh))
             P[:n, :n] = qp.P
-            P[n:, n:] = self.options.soft_quadratic * np.eye(m)
-            eye = np.eye(m)
-            C = np.vstack([np.hstack([qp.C, eye]), np.hstack([qp.C, -eye])])
-            off.soft_q = np.concatenate([off.q, np.full(m, float(self.options.soft_penalty))])
-            off.soft_l = np.concatenate([off.l, np.full(m, -np.inf)])
-            off.soft_u = np.concatenate([np.full(m, np.inf), off.u])
-            lb = np.concatenate([qp.lb, np.zeros(m)])
-            ub = np.concatenate([qp.ub, np.full(m, np.inf)])
+            P[n:, n:] = self.options.soft_quadratic * np.eye(mh)
+            eye = np.eye(mh)
+            C = np.vstack([np.hstack([qp.C[:mh], eye]), np.hstack([qp.C[:mh], -eye])])
+            if m > mh:
+                C = np.vstack([C, np.hstack([qp.C[mh:], np.zeros((m - mh, mh))])])
+            off.soft_q = np.concatenate([off.q, np.full(mh, float(self.options.soft_penalty))])
+            off.soft_l = np.concatenate([off.l[:mh], np.full(mh, -np.inf), off.l[mh:]])
+            off.soft_u = np.concatenate([np.full(mh, np.inf), off.u[:mh], off.u[mh:]])
+            lb = np.concatenate([qp.lb, np.zeros(mh)])
+            ub = np.concatenate([qp.ub, np.full(mh, np.inf)])
             off.soft = self._backend(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u, self.soft_qp_solver)
             off.stats["soft_setup_time"] = time.perf_counter() - t0
             self.logger.info(
@@ -222,54 +234,76 @@ class CondensedMPC(Solver):
             np.subtract(qp.l0, off.shift, out=off.l)
             np.subtract(qp.u0, off.shift, out=off.u)
 
-    def _accept(self, off: _Offset, z: np.ndarray | None) -> tuple[np.ndarray | None, float]:
-        """Controls of a QP answer clipped into the box, and the largest row violation; ``None`` if unusable."""
+    def _accept(self, off: _Offset, z: np.ndarray | None) -> tuple[np.ndarray | None, float, float]:
+        """Controls of a QP answer clipped into the box and its largest hard and soft row violations.
+
+        The controls are ``None`` when the answer is unusable (none, not finite, outside the box).
+        """
         qp = off.qp
         if z is None:
-            return None, np.inf
-        U = np.asarray(z[: qp.n], dtype=float)
+            return None, np.inf, np.inf
+        nc = qp.n_controls
+        U = np.asarray(z[:nc], dtype=float)
+        lb, ub = (qp.lb, qp.ub) if not qp.n_slacks else (qp.lb[:nc], qp.ub[:nc])
         # Clip into the box; the clipping distance is NaN for NaN or infinite entries, so one test covers all.
-        V = np.maximum(U, qp.lb)
-        np.minimum(V, qp.ub, out=V)
+        V = np.maximum(U, lb)
+        np.minimum(V, ub, out=V)
         if not np.abs(U - V).max() <= self._box_tolerance:
-            return None, np.inf
+            return None, np.inf, np.inf
         U = V
+        viol = soft = 0.0
         if qp.m:
-            r = qp.C @ U
-            viol = max(0.0, float(np.max(off.l - r)), float(np.max(r - off.u)))
-        else:
-            viol = 0.0
-        return U, viol
+            r = qp.C_controls @ U
+            mh = qp.m_hard
+            if mh == qp.m:
+                viol = max(0.0, float(np.max(off.l - r)), float(np.max(r - off.u)))
+            else:
+                viol = max(0.0, float(np.max(off.l[:mh] - r[:mh], initial=0.0)))
+                viol = max(viol, float(np.max(r[:mh] - off.u[:mh], initial=0.0)))
+                # Each soft row bounds one side of its place (the other is infinite): what its slack must cover.
+                soft = max(0.0, float(np.max(off.l[mh:] - r[mh:])), float(np.max(r[mh:] - off.u[mh:])))
+        return U, viol, soft
 
     def _solve_qp(
         self, off: _Offset, x0: np.ndarray, guess: np.ndarray | None
     ) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
         """Solve the hard QP of an offset from ``x0``; on failure the soft QP. Returns ``(U, status, stats)``."""
+        qp = off.qp
         self._update_vectors(off, x0)
+        if guess is not None and qp.n_slacks:
+            guess = np.concatenate([guess, np.zeros(qp.n_slacks)])  # the controls' guess; slacks from zero
         t = time.perf_counter()
         res: QPResult = off.hard.solve(off.q, off.l, off.u, guess)
         t = time.perf_counter() - t
-        U, viol = self._accept(off, res.z)
+        U, viol, soft_viol = self._accept(off, res.z)
         stats: dict[str, Any] = {
             "iterations": res.iterations,
             "solver_status": res.raw_status,
             "solver_time": t,
             "violation": viol,
         }
+        if qp.n_slacks:
+            stats["soft_violation"] = soft_viol
         if U is not None and viol <= self._row_tolerance:
             return U, res.status, stats
-        if not off.qp.m:
+        mh = qp.m_hard
+        if not mh:
             stats["violation"] = 0.0
             return None, res.status if not res.status.success else Status.NUMERICAL_ERROR, stats
         soft = self._soft_backend(off)
-        off.soft_q[: off.qp.n] = off.q
-        off.soft_l[: off.qp.m] = off.l
-        off.soft_u[off.qp.m :] = off.u
-        sguess = None if guess is None or not soft.takes_guess else np.concatenate([guess, np.zeros(off.qp.m)])
+        off.soft_q[: qp.n] = off.q
+        off.soft_l[:mh] = off.l[:mh]
+        off.soft_u[mh : 2 * mh] = off.u[:mh]
+        if qp.m > mh:  # the declared soft rows, after the relaxed hard ones
+            off.soft_l[2 * mh :] = off.l[mh:]
+            off.soft_u[2 * mh :] = off.u[mh:]
+        sguess = None if guess is None or not soft.takes_guess else np.concatenate([guess, np.zeros(mh)])
         ts = time.perf_counter()
         sres = soft.solve(off.soft_q, off.soft_l, off.soft_u, sguess)
         ts = time.perf_counter() - ts
-        U, viol = self._accept(off, sres.z)
+        U, viol, soft_viol = self._accept(off, sres.z)
+        if qp.n_slacks:
+            stats["soft_violation"] = soft_viol
         stats.update(
             {
                 "iterations": res.iterations + sres.iterations,
@@ -299,8 +333,10 @@ class CondensedMPC(Solver):
         U = np.asarray(warm_start["u"], dtype=float).reshape(-1)
         if U.shape != (self.horizon * self.ocp.nu,) or not np.isfinite(U).all():
             return None
-        shift = (int(start_sample) - int(warm_start.get("start_sample", start_sample))) % self.ocp.N
-        if shift >= self.horizon:
+        shift = int(start_sample) - int(warm_start.get("start_sample", start_sample))
+        if not self._by_sample:
+            shift %= self.ocp.N
+        if not 0 <= shift < self.horizon:
             return None
         nu = self.ocp.nu
         if shift == 0:
@@ -309,13 +345,16 @@ class CondensedMPC(Solver):
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         t0 = time.perf_counter()
-        i = int(start_sample) % self.ocp.N
-        off = self._offset(self.ocp.phase_sample(i))
+        i = self.ocp.phase_sample(start_sample)
+        off = self._offset(i)
         guess = self._shifted_guess(warm_start, i) if self.takes_guess else None
         U, status, stats = self._solve_qp(off, x0, guess)
         stats["qp_solver"] = self.qp_solver
         if U is None:
-            return safe_solution(self, x0, i, status, "the QP solve failed", stats, t0)
+            sol = safe_solution(self, x0, i, status, "the QP solve failed", stats, t0)
+            if off.qp.n_slacks:
+                sol.stats["soft_violation"] = plan_violations(self.ocp, sol.x, sol.u, i, self.parameter_values)[1]
+            return sol
         X, cost = off.qp.plan(x0, U)
         return Solution(
             X,
@@ -337,7 +376,7 @@ class CondensedMPC(Solver):
         a guess, its controls shifted by one step are the guess (the direct adapters warm start
         from their own last solve anyway). The controls are in the box and finite, or ``None``.
         """
-        i = int(k) % self._period
+        i = min(int(k), self._period - 1) if self._by_sample else int(k) % self._period
         off = self._offsets.get(i)
         if off is None:
             off = self._offset(i)
