@@ -168,3 +168,168 @@ def test_expm_of_the_double_integrator_is_the_hand_formula():
     Ad, Bd = exact_matrices()
     np.testing.assert_allclose(E[:2, :2], Ad, atol=ROUND_OFF)
     np.testing.assert_allclose(E[:2, 2:], Bd, atol=ROUND_OFF)
+
+
+# ------------------------------------------------------------------------------------ soft rows across backends
+CROSS_BACKEND_COST = 1e-6  # the issue's bar: three solvers of one priced problem agree on its cost
+CROSS_BACKEND_PLAN = 1e-4  # the controls of a flat optimum agree less closely than its cost
+
+
+def soft_problem() -> ot.OCP:
+    """The double integrator pushed past a soft wall, a soft mixed row and a soft arrival, with a hard box."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    return ot.OCP(
+        states=x,
+        controls=u,
+        dynamics=ca.vertcat(x[1], u),
+        dt=0.1,
+        phase_duration=1.0,
+        running_cost=(x[0] - 1.0) ** 2 + 0.1 * u**2,
+        terminal_cost=10 * (x[0] - 1.0) ** 2,
+        control_bounds=([-2.0], [2.0]),
+        path_constraints=ca.vertcat(x[0], x[1] + 0.5 * u),
+        path_bounds=([-np.inf, -np.inf], [0.6, 0.8]),
+        path_soft={0: (2.0, 5.0), 1: (1.0, 0.0)},
+        terminal_constraints=x[1],
+        terminal_bounds=([0.0], [0.0]),
+        terminal_soft={0: (0.0, 3.0)},
+    )
+
+
+def test_soft_rows_are_priced_identically_by_every_backend_that_takes_them():
+    ocp = soft_problem()
+    takers = [n for n in ("osqp-mpc", "cvxpy-mpc", "ipopt-ms") if n in ot.available_solvers(ocp)]
+    assert {"osqp-mpc", "ipopt-ms"} <= set(takers)
+    x0 = np.array([0.0, 0.0])
+    sols = {name: ot.make_solver(name, ocp, horizon=15).solve(x0) for name in takers}
+    costs = {name: sol.cost for name, sol in sols.items()}
+    for name, sol in sols.items():
+        assert sol.status is ot.Status.SOLVED, (name, sol.status)
+        assert sol.cost == pytest.approx(ocp.plan_cost(x0, sol.u)[1], abs=ROUND_OFF * 1e3)  # the OCP's own price
+        assert sol.stats["soft_violation"] > 0.05, name  # the optimum does pay for the soft rows
+    first = sols[takers[0]]
+    for name in takers[1:]:
+        assert costs[name] == pytest.approx(costs[takers[0]], abs=CROSS_BACKEND_COST), costs
+        np.testing.assert_allclose(sols[name].u, first.u, atol=CROSS_BACKEND_PLAN, err_msg=name)
+
+
+# ------------------------------------------------------------------------------------ references along the horizon
+PREVIEW_MARGIN = 0.5  # preview must at least halve the tracking cost of the same controller without it
+
+
+def tracking_ocp(table: np.ndarray, horizon: float = 1.0) -> ot.OCP:
+    """A time-invariant double integrator tracking a position reference ``r`` (one row, or a trajectory)."""
+    x, u, r = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("r")
+    return ot.OCP(
+        states=x,
+        controls=u,
+        dynamics=ca.vertcat(x[1], u),
+        dt=0.05,
+        phase_duration=None,
+        horizon=horizon,
+        running_cost=10 * (x[0] - r) ** 2 + 0.01 * u**2,
+        terminal_cost=10 * (x[0] - r) ** 2,
+        parameters=r,
+        parameter_values=table,
+        control_bounds=([-50.0], [50.0]),
+    )
+
+
+class WithoutPreview(ot.Controller):
+    """The same controller told only the current reference (a one-row table changed at every call)."""
+
+    def __init__(self, solver: ot.Solver, reference: np.ndarray) -> None:
+        self.solver, self.ocp, self.reference = solver, solver.ocp, reference
+        self.inner = solver.controller()
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def __call__(self, x, k):
+        self.solver.set_parameter_values([self.reference[min(k, len(self.reference) - 1)]])
+        u = self.inner(x, k)
+        self.last_status = self.inner.last_status
+        return u
+
+
+@pytest.mark.parametrize("name", ["lqr", "osqp-mpc", "ipopt-ms"])
+def test_preview_of_a_sine_reference_beats_the_same_controller_without_it(name):
+    K = 120
+    reference = 0.5 * np.sin(2 * 0.05 * np.arange(K))
+    preview = tracking_ocp(reference[:, None])
+    assert preview.parameter_trajectory and preview.horizon_layout(30, 20).stage_row[0] == 30
+    ahead = ot.simulate(preview, ot.make_solver(name, preview).controller(), np.zeros(2), n_phases=5)
+    blind = ot.make_solver(name, tracking_ocp(np.zeros(1)))
+    behind = ot.simulate(preview, WithoutPreview(blind, reference), np.zeros(2), n_phases=5)
+    with_preview, without = (ot.evaluate(preview, t)["cost_mean"] for t in (ahead, behind))
+    assert with_preview < PREVIEW_MARGIN * without, (with_preview, without)
+    # Each sample is priced with its own row: the rollout's cost is the horizon rule over the whole trajectory.
+    X, U = ahead.x[0], ahead.u[0]
+    by_hand = sum(float(preview.stage_cost(X[k], U[k], reference[min(k, K - 1)])) for k in range(U.shape[0]))
+    by_hand += float(preview.terminal_cost(X[-1], reference[min(U.shape[0], K - 1)]))
+    assert ot.evaluate(preview, ahead)["cost"][0] == pytest.approx(by_hand, rel=ROUND_OFF * 1e3)
+
+
+# ------------------------------------------------------------------------------------ checks and identity
+def _with(**over) -> ot.OCP:
+    """The double integrator of this file's soft problem, with keywords replaced."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    kw = dict(
+        states=x,
+        controls=u,
+        dynamics=ca.vertcat(x[1], u),
+        dt=0.1,
+        phase_duration=1.0,
+        running_cost=ca.sumsqr(x) + u**2,
+        path_constraints=ca.vertcat(x[0], x[1] + 0.5 * u),
+        path_bounds=([-1.0, -1.0], [1.0, 1.0]),
+        terminal_constraints=x[1],
+        terminal_bounds=([0.0], [0.0]),
+    )
+    kw.update({k: (v(x, u) if callable(v) else v) for k, v in over.items()})
+    return ot.OCP(**kw)
+
+
+@pytest.mark.parametrize(
+    ("over", "pattern"),
+    [
+        ({"path_soft": {2: (1.0, 1.0)}}, r"path_soft names row 2, but path_constraints has rows 0\.\.1"),
+        ({"path_soft": {0: (-1.0, 0.0)}}, r"non-negative"),
+        ({"path_soft": {0: (0.0, 0.0)}}, r"not both zero .*keep it hard"),
+        ({"path_soft": [1.0, 2.0]}, r"map row indices"),
+        ({"terminal_soft": {1: (1.0, 0.0)}}, r"terminal_soft names row 1"),
+        ({"terminal_constraints": None}, r"terminal_bounds given without terminal_constraints"),
+        ({"terminal_bounds": None}, r"terminal_constraints given without terminal_bounds"),
+        ({"terminal_constraints": lambda x, u: x[0] + u}, r"terminal_constraints uses the controls \[u\]"),
+        ({"reset": lambda x, u: x + u}, r"reset uses the controls \[u\]"),
+    ],
+)
+def test_new_fields_are_checked_with_what_to_write_instead(over, pattern):
+    with pytest.raises(ot.ProblemDefinitionError, match=pattern):
+        _with(**over)
+
+
+def test_which_path_rows_involve_the_controls():
+    ocp = _with()
+    assert ocp.path_rows.mixed.tolist() == [False, True] and ocp.terminal_rows.n == 1
+
+
+@pytest.mark.parametrize(
+    "over",
+    [
+        {"path_constraints": lambda x, u: ca.vertcat(x[0], x[1] + 0.4 * u)},  # another mixed row
+        {"terminal_constraints": lambda x, u: x[0]},
+        {"terminal_bounds": ([0.0], [0.1])},
+        {"path_soft": {1: (1.0, 0.0)}},
+        {"terminal_soft": {0: (0.0, 2.0)}},
+        {"dynamics": lambda x, u: ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u), "discretization": "discrete"},
+    ],
+    ids=["mixed row", "terminal row", "terminal bounds", "path soft", "terminal soft", "discrete model"],
+)
+def test_every_new_field_is_part_of_the_identity(over):
+    assert _with(**over).fingerprint() != _with().fingerprint()
+
+
+def test_soft_prices_enter_the_identity_by_value():
+    a = _with(path_soft={1: (1.0, 0.0)}).fingerprint()
+    assert a == _with(path_soft={1: (1.0, 0.0)}).fingerprint() != _with(path_soft={1: (2.0, 0.0)}).fingerprint()

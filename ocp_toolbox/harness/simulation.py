@@ -218,9 +218,9 @@ def simulate(
         call this inside their own bars.
     parameter_values : array_like, optional
         The parameter table of the plant (where the model uses parameters: a mass, a wind);
-        default the table of the controller's solver (``controller.solver.parameter_values``,
-        what :meth:`~ocp_toolbox.Solver.set_parameter_values` gave it), else the OCP's own. A
-        table other than the controller's simulates a model mismatch.
+        default the table of the controller's solver where it was built on this OCP
+        (``controller.solver.parameter_values``, what :meth:`~ocp_toolbox.Solver.set_parameter_values`
+        gave it), else the OCP's own. A table other than the controller's simulates a model mismatch.
 
     Returns
     -------
@@ -249,8 +249,9 @@ def simulate(
             raise InvalidInputError(f"noise must have shape (B, K, nw) = {(B, K, ocp.nw)}; got {noise.shape}.")
     elif noise_scale > 0 and np.any(sigma):
         noise = draw_noise(seed, B, K, ocp.nw)
-    if parameter_values is None:
-        parameter_values = getattr(getattr(controller, "solver", None), "parameter_values", None)
+    solver = getattr(controller, "solver", None)
+    if parameter_values is None and getattr(solver, "ocp", None) is ocp:  # the table the controller was given
+        parameter_values = solver.parameter_values
     plant = ocp.check_parameter_values(parameter_values)
     step, reset = _model(ocp, plant)
 

@@ -343,7 +343,8 @@ class OCP(StructureQueries):
                 raise ProblemDefinitionError(f"reset matrix S must be ({self.nx}, {self.nx}); got {S.shape}.")
             return ca.mtimes(ca.DM(S), self.x) + ca.DM(s)
         if isinstance(reset, ca.SX):
-            return expression(reset, "reset", (self.nx, 1), {"states": self.x, "parameters": self.p})
+            declared = {"states": self.x, "controls": self.u, "parameters": self.p}
+            return expression(reset, "reset", (self.nx, 1), {"states": self.x, "parameters": self.p}, declared)
         raise ProblemDefinitionError(
             "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the "
             "states (and parameters)."
