@@ -333,3 +333,24 @@ def test_every_new_field_is_part_of_the_identity(over):
 def test_soft_prices_enter_the_identity_by_value():
     a = _with(path_soft={1: (1.0, 0.0)}).fingerprint()
     assert a == _with(path_soft={1: (1.0, 0.0)}).fingerprint() != _with(path_soft={1: (2.0, 0.0)}).fingerprint()
+
+
+QP_BACKENDS_AGREE = 1e-6  # OSQP (eps 1e-7), Clarabel and the Riccati recursion on one unconstrained QP
+
+
+def test_a_reference_trajectory_gives_every_linear_backend_the_same_plan_at_every_start():
+    """Starts inside the trajectory, at its last row and past its end (where the last row holds)."""
+    K = 40
+    reference = 0.5 * np.sin(2 * 0.05 * np.arange(K))
+    ocp = tracking_ocp(reference[:, None], horizon=0.5)
+    names = [n for n in ("osqp-mpc", "cvxpy-mpc", "lqr") if n in ot.available_solvers(ocp)]
+    solvers = {n: ot.make_solver(n, ocp) for n in names}
+    for k in (0, 13, 39, 45):
+        sols = {n: s.solve([0.1, 0.0], start_sample=k) for n, s in solvers.items()}
+        assert all(sol.success for sol in sols.values()), k
+        X, cost = ocp.plan_cost([0.1, 0.0], sols["lqr"].u, k)
+        for name, sol in sols.items():
+            np.testing.assert_allclose(sol.u, sols["lqr"].u, atol=QP_BACKENDS_AGREE, err_msg=f"{name} at {k}")
+            assert sol.cost == pytest.approx(cost, abs=QP_BACKENDS_AGREE)
+    # Past the end every start sees the last row: the same plan at 45 and at 60.
+    np.testing.assert_array_equal(solvers["lqr"].solve([0.1, 0.0], 45).u, solvers["lqr"].solve([0.1, 0.0], 60).u)
