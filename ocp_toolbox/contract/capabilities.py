@@ -23,9 +23,10 @@ __all__ = ["Capabilities"]
 
 # Structures that only mean something when another one holds: not listed as missing beside it.
 _IMPLIED_BY = {
-    "convex_costs": "quadratic_costs",
-    "controls_in_noise_range": "control_affine",
-    "affine_terminal_constraints": "no_terminal_constraints",
+    "convex_costs": ("quadratic_costs",),
+    "control_affine": ("continuous_time", "parameter_free_model"),
+    "controls_in_noise_range": ("control_affine", "continuous_time", "parameter_free_model"),
+    "affine_terminal_constraints": ("no_terminal_constraints",),
 }
 
 
@@ -116,7 +117,7 @@ class Capabilities:
     def missing(self, features: ProblemFeatures) -> list[str]:
         """The required structures the problem lacks (one implied by another missing one is not repeated)."""
         lacking = [n for n in self.required() if not getattr(features, n)]
-        return [n for n in lacking if _IMPLIED_BY.get(n) not in lacking]
+        return [n for n in lacking if not set(_IMPLIED_BY.get(n, ())) & set(lacking)]
 
     def refusal(self, who: str, features: ProblemFeatures) -> str | None:
         """Why backend ``who`` refuses a problem with these ``features``, or ``None`` when it takes it."""

@@ -103,6 +103,11 @@ class FBSDESolver(Solver):
             "G(x) u",
             "state_path_constraints": "its control is the closed-form minimiser of the Hamiltonian over the box; a "
             "constraint on the controls would change it",
+            "parameter_free_model": "its control map and model are those of the table it was trained on",
+            "no_terminal_constraints": "its penalty covers the path rows along a phase; a terminal set at the "
+            "phase end has no term in its loss",
+            "hard_constraints": "its penalty on the path rows has a weight of its own, adapted in training, not "
+            "the declared prices",
             "controls_in_noise_range": "the deep FBSDE requires G = Sigma Gamma; give the OCP noise in the actuated "
             "channels: OCP(..., diffusion=Sigma) with G(x) in the range of Sigma (problems.lipm.walking_ocp and "
             "problems.pendulum.swing_up_ocp build it from a positive noise_scale)",
