@@ -30,7 +30,7 @@ are all that a new parameter table changes (unless a constraint Jacobian depends
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -93,25 +93,25 @@ class CondensedQP:
     soft_l1: np.ndarray
     soft_l2: np.ndarray
 
-    @property
-    def n(self) -> int:
-        """Number of decision variables ``H * nu + n_slacks``."""
-        return self.P.shape[0]
+    def __post_init__(self) -> None:
+        # Sizes read on every control call: plain attributes, not properties.
+        object.__setattr__(self, "n", self.P.shape[0])
+        object.__setattr__(self, "n_controls", self.horizon * self.nu)
+        object.__setattr__(self, "n_slacks", self.soft_l1.shape[0])
+        object.__setattr__(self, "m", self.C.shape[0])
+        box = (self.lb, self.ub) if not self.n_slacks else (self.lb[: self.n_controls], self.ub[: self.n_controls])
+        object.__setattr__(self, "control_box", box)
 
-    @property
-    def n_controls(self) -> int:
-        """Number of controls ``H * nu`` (the first decisions)."""
-        return self.horizon * self.nu
-
-    @property
-    def n_slacks(self) -> int:
-        """Number of slacks of the declared soft rows (the last decisions)."""
-        return self.soft_l1.shape[0]
-
-    @property
-    def m(self) -> int:
-        """Number of constraint rows (hard, then soft)."""
-        return self.C.shape[0]
+    #: Number of decision variables ``H * nu + n_slacks``.
+    n: int = field(init=False)
+    #: Number of controls ``H * nu`` (the first decisions).
+    n_controls: int = field(init=False)
+    #: Number of slacks of the declared soft rows (the last decisions).
+    n_slacks: int = field(init=False)
+    #: Number of constraint rows (hard, then soft).
+    m: int = field(init=False)
+    #: The box of the controls ``(lb, ub)`` (the first ``n_controls`` bounds).
+    control_box: tuple[np.ndarray, np.ndarray] = field(init=False)
 
     def linear_term(self, x0: np.ndarray) -> np.ndarray:
         """``q = F x0 + q0``."""

@@ -242,9 +242,8 @@ class CondensedMPC(Solver):
         qp = off.qp
         if z is None:
             return None, np.inf, np.inf
-        nc = qp.n_controls
-        U = np.asarray(z[:nc], dtype=float)
-        lb, ub = (qp.lb, qp.ub) if not qp.n_slacks else (qp.lb[:nc], qp.ub[:nc])
+        U = np.asarray(z[: qp.n_controls], dtype=float)
+        lb, ub = qp.control_box
         # Clip into the box; the clipping distance is NaN for NaN or infinite entries, so one test covers all.
         V = np.maximum(U, lb)
         np.minimum(V, ub, out=V)
