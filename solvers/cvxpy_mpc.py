@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.capabilities import LINEAR_QUADRATIC
 from ocp_toolbox.contract.controllers import ControlPlan
 from ocp_toolbox.contract.options import SolverOptions, doc
 from ocp_toolbox.contract.solution import Solution, plan_violation, plan_violations, safe_solution, solver_stats
@@ -227,12 +227,7 @@ class CvxpyMPC(Solver):
     requires = ("cvxpy",)
     Options = CvxpyMPCOptions
     options: CvxpyMPCOptions
-    capabilities = Capabilities(
-        nonlinear_dynamics=False,
-        nonquadratic_costs=False,
-        nonlinear_path_constraints=False,
-        parametric_models=False,
-    )
+    capabilities = LINEAR_QUADRATIC  # the problems the linear-quadratic tables describe
     logger = logging.getLogger("ocp_toolbox.solvers.cvxpy_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:

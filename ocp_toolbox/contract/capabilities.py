@@ -19,7 +19,7 @@ from typing import Literal
 
 from ..model.structure import FEATURE_TEXT, ProblemFeatures
 
-__all__ = ["Capabilities"]
+__all__ = ["Capabilities", "LINEAR_QUADRATIC"]
 
 # Structures that only mean something when another one holds: not listed as missing beside it.
 _IMPLIED_BY = {
@@ -130,3 +130,13 @@ class Capabilities:
             hint = self.hints.get(name)
             parts.append(f"{part} ({hint})" if hint else part)
         return f"{who} needs " + "; it also needs ".join(parts) + "."
+
+
+#: What a backend built on the linear-quadratic tables (:func:`ocp_toolbox.lq.tables.linear_quadratic_data`)
+#: takes: affine models that do not use the parameters, convex quadratic costs, affine constraint rows.
+LINEAR_QUADRATIC = Capabilities(
+    nonlinear_dynamics=False,
+    nonquadratic_costs=False,
+    nonlinear_path_constraints=False,
+    parametric_models=False,
+)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.contract.capabilities import Capabilities
+from ocp_toolbox.contract.capabilities import LINEAR_QUADRATIC
 from ocp_toolbox.contract.controllers import ControlPlan
 from ocp_toolbox.contract.solution import Solution, plan_violations, safe_solution
 from ocp_toolbox.contract.solver import Solver
@@ -81,12 +81,7 @@ class CondensedMPC(Solver):
     description = "condensed linear MPC across phase resets (OSQP, or any QP solver by name via qpsolvers)"
     Options = OSQPMPCOptions
     options: OSQPMPCOptions
-    capabilities = Capabilities(
-        nonlinear_dynamics=False,
-        nonquadratic_costs=False,
-        nonlinear_path_constraints=False,
-        parametric_models=False,
-    )
+    capabilities = LINEAR_QUADRATIC  # the problems the linear-quadratic tables describe
     logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
