@@ -13,57 +13,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 import ocp_toolbox as ot
 from ocp_toolbox import plotting
-
-
-def quadrotor_ocp() -> ot.OCP:
-    """Planar quadrotor: state [x, z, pitch, vx, vz, pitch rate], controls the two thrusts (0..5 N)."""
-    x, u, target = ca.SX.sym("x", 6), ca.SX.sym("u", 2), ca.SX.sym("target", 2)
-    theta = x[2]
-    mass, inertia, arm, g = 0.5, 0.01, 0.15, 9.81
-    thrust = u[0] + u[1]
-    dynamics = ca.vertcat(
-        x[3],
-        x[4],
-        x[5],
-        -thrust * ca.sin(theta) / mass,
-        thrust * ca.cos(theta) / mass - g,
-        arm * (u[1] - u[0]) / inertia,
-    )
-    error = ca.vertcat(x[0] - target[0], x[1] - target[1], x[2:])
-    hover = u - mass * g / 2
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=dynamics,
-        dt=0.05,
-        phase_duration=None,
-        horizon=2.0,
-        running_cost=ca.sumsqr(error) + 0.1 * ca.sumsqr(hover),
-        terminal_cost=20 * ca.sumsqr(error),
-        parameters=target,
-        parameter_values=[0.0, 1.0],
-        control_bounds=([0.0, 0.0], [5.0, 5.0]),
-        path_constraints=x[1],
-        path_bounds=([0.0], [np.inf]),
-        diffusion=np.diag([0, 0, 0, 0.05, 0.05, 0.05]),
-        discretization="rk4",
-        initial_state=[1.0, 1.0, 0.0, 0.0, 0.0, 0.0],
-        initial_spread=[0.2, 0.2, 0.1, 0.0, 0.0, 0.0],
-        state_names=("x", "z", "pitch", "vx", "vz", "pitch rate"),
-        state_units=("m", "m", "rad", "m/s", "m/s", "rad/s"),
-        control_names=("left thrust", "right thrust"),
-        control_units=("N", "N"),
-        name="planar-quadrotor",
-    )
+from problems.quadrotor import hover_ocp
 
 
 def main(out: Path) -> None:
-    ocp = quadrotor_ocp()
+    ocp = hover_ocp()
     out.mkdir(parents=True, exist_ok=True)
     print("fingerprint", ocp.fingerprint())
     starts = ocp.sample_initial_states(3, 0)

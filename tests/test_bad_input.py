@@ -39,6 +39,12 @@ def make(name: str, ocp: ot.OCP, **kw):
     return ot.make_solver(name, ocp, **kw)
 
 
+def kinked_ocp() -> ot.OCP:
+    """A cost with a kink (``fabs``): no backend that linearises twice may take it."""
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    return ot.OCP(states=x, controls=u, dynamics=-x + u, dt=0.1, phase_duration=1.0, running_cost=ca.fabs(x) + u**2)
+
+
 def no_noise_on_controls() -> ot.OCP:
     return double_integrator(dt=0.1, T=1.0, diffusion=np.diag([0.1, 0.0]))  # noise on the position only
 
@@ -84,8 +90,8 @@ CASES: list[tuple[str, str, Callable[[ot.OCP], object], type, str]] = [
      pretrained=True), ot.SolverOptionError, "either checkpoint= or pretrained="),
     ("solver options", "fbsde unknown option", lambda o: ot.make_solver("fbsde", o, hiden=16), ot.SolverOptionError,
      "Did you mean 'hidden'"),
-    ("unsupported problem", "osqp-mpc on a nonlinear problem", lambda o: ot.make_solver("osqp-mpc",
-     pendulum.swing_up_ocp()), ot.UnsupportedProblemError, "linear"),
+    ("unsupported problem", "osqp-mpc on a non-smooth problem", lambda o: ot.make_solver("osqp-mpc",
+     kinked_ocp()), ot.UnsupportedProblemError, "uses fabs"),
     ("unsupported problem", "cvxpy-mpc on a nonlinear problem", lambda o: ot.make_solver("cvxpy-mpc",
      pendulum.swing_up_ocp()), ot.UnsupportedProblemError, "linear"),
     ("unsupported problem", "fbsde without noise on the control channel", lambda o: ot.make_solver("fbsde",

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -15,7 +17,7 @@ except ImportError:  # pragma: no cover - Python 3.10
 
 import ocp_toolbox as ot
 from ocp_toolbox.contract import plugins
-from ocp_toolbox.lab.bench import available_configs, config_text, load_config, run_bench
+from ocp_toolbox.lab.bench import available_configs, config_text, load_config, run_bench, run_cell
 from ocp_toolbox.lab.files import atomic_folder
 
 CSV_ROUND_TRIP = 1e-12  # metrics.csv writes repr(float), which reads back exactly: round-off at most
@@ -212,3 +214,43 @@ def test_problems_are_found_by_registered_name_or_module_function():
     assert {c.problem: c.factory for c in cfg.cells} == {"by_name": "pendulum", "by_reference": reference}
     with pytest.raises(ot.ConfigError, match=r"'problems.x.factory'.*unknown problem factory.*Did you mean 'pendulum'"):
         load_config("[problems.x]\nfactory = 'pendulm'\n")
+
+
+NONLINEAR_PROBLEMS = {"cartpole-stabilization", "pendulum", "planar-quadrotor"}
+RECEDING = {"ipopt-ms", "osqp-mpc", "osqp-mpc (daqp)", "lqr", "lqr (hover)"}  # every solver of the config: H = 50
+
+
+def test_nonlinear_config_is_registered_with_its_problems_and_solvers():
+    """``nonlinear``: a registered package data file; each problem against ipopt-ms, osqp-mpc (OSQP, DAQP) and lqr."""
+    assert "nonlinear" in available_configs()
+    package, _, filename = plugins.registered(plugins.CONFIGS)["nonlinear"].partition(":")
+    from importlib import resources
+
+    assert config_text("nonlinear") == resources.files(package).joinpath(filename).read_text()
+    cfg = load_config("nonlinear")
+    assert {c.problem for c in cfg.cells} == {c.factory for c in cfg.cells} == NONLINEAR_PROBLEMS
+    assert cfg.speed_baseline == "ipopt-ms"
+    main = [c for c in cfg.cells if c.sweep is None]
+    for problem in NONLINEAR_PROBLEMS:
+        cells = [c for c in main if c.problem == problem]
+        lqr = "lqr (hover)" if problem == "planar-quadrotor" else "lqr"  # the quadrotor's lqr is linearised at hover
+        assert {c.solver for c in cells} == {"ipopt-ms", "osqp-mpc", "osqp-mpc (daqp)", lqr}
+        assert {c.noise_scale for c in cells} == {0.0, 1.0}  # a noiseless and a noisy scenario
+    assert not any(c.backend == "fbsde" for c in cfg.cells)  # no checkpoint for these problems (see the config)
+    assert {c.solver for c in cfg.cells} == RECEDING
+    assert all(c.solver_options["horizon"] == 50 for c in cfg.cells)
+    assert {c.solver_options.get("qp_solver") for c in cfg.cells if c.solver == "osqp-mpc (daqp)"} == {"daqp"}
+    assert any(c.sweep for c in cfg.cells)  # the robustness table and figure
+
+
+def test_a_nonlinear_config_cell_cut_short_runs_with_finite_metrics():
+    """osqp-mpc (SQP, then the real-time iteration) on the cart-pole: one rollout of one phase through run_cell."""
+    cfg = load_config("nonlinear")
+    cell = next(c for c in cfg.cells if c.problem == "cartpole-stabilization" and c.solver == "osqp-mpc"
+                and c.sweep is None and c.noise_scale == 0.0)  # fmt: skip
+    row = run_cell(dataclasses.replace(cell, rollouts=1, n_phases=1, latency_phases=1))
+    assert row["error"] is None
+    assert row["success_rate"] == 1.0 and row["fallback_rate"] == 0.0
+    for key in ("cost_mean", "max_state_violation", "max_control_violation", "call_time_median", "call_time_p99"):
+        assert math.isfinite(row[key]), key
+    assert len(row["call_times"]) == 40 and all(t > 0 for t in row["call_times"])  # one phase: 2 s at 0.05 s

@@ -58,6 +58,7 @@ def variants() -> dict[str, ot.OCP]:
         "terminal constraint": ot.OCP(
             dynamics=ca.vertcat(x[1], u), terminal_constraints=x, terminal_bounds=([0.0, 0.0], [0.0, 0.0]), **base
         ),
+        "kinked cost": ot.OCP(dynamics=ca.vertcat(x[1], u), **{**base, "running_cost": ca.fabs(x[0]) + u**2}),
         "soft wall": ot.OCP(
             dynamics=ca.vertcat(x[1], u),
             path_constraints=x[0],
@@ -116,20 +117,26 @@ def test_the_problems_here_exercise_every_answer():
         else:
             assert labels != set(PROBLEMS), name
     unicycle = ot.available_solvers(PROBLEMS["unicycle"])
-    assert "ipopt-ms" in unicycle and "lqr" in unicycle and "osqp-mpc" not in unicycle
+    assert "ipopt-ms" in unicycle and "lqr" in unicycle and "osqp-mpc" in unicycle and "cvxpy-mpc" not in unicycle
+    assert "osqp-mpc" not in ot.available_solvers(PROBLEMS["kinked cost"])
 
 
 def test_refusals_say_why_and_suggest_from_the_declarations():
-    ocp = PROBLEMS["unicycle"]
+    ocp = PROBLEMS["kinked cost"]
     with pytest.raises(ot.UnsupportedProblemError) as info:
         ot.make_solver("osqp-mpc", ocp)
     message = str(info.value)
-    assert "linear (affine) dynamics" in message and "'unicycle' are nonlinear" in message
-    assert info.value.feature == "affine_dynamics"
+    assert "twice-differentiable" in message and "running_cost of 'ocp' uses fabs" in message
+    assert info.value.feature == "smooth"
     takers = ot.available_solvers(ocp)
-    assert f"Backends that take 'unicycle': {', '.join(takers)}." in message
-    reason = ot.refused_solvers(ocp)["fbsde"]
+    assert "ipopt-ms" in takers and f"Backends that take 'ocp': {', '.join(takers)}." in message
+    reason = ot.refused_solvers(PROBLEMS["unicycle"])["fbsde"]
     assert "phases" in reason and "time-invariant" in reason
+    # A linear-only backend's refusal of a nonlinear problem names the real-time nonlinear backend among the takers.
+    if "cvxpy-mpc" in ot.available_solvers():
+        with pytest.raises(ot.UnsupportedProblemError) as info:
+            ot.make_solver("cvxpy-mpc", PROBLEMS["unicycle"])
+        assert "linear (affine) dynamics" in str(info.value) and "osqp-mpc" in str(info.value)
 
 
 def test_a_new_declaration_changes_the_suggestions():

@@ -148,9 +148,8 @@ def test_the_plant_runs_with_the_controllers_table_unless_told_otherwise():
 def test_backends_that_cannot_follow_the_model_refuse_it_saying_why():
     ocp = double_integrator("rk4", mass=True)
     refused = ot.refused_solvers(ocp)
-    for name in ("osqp-mpc", "lqr"):
-        assert "does not depend on the parameters" in refused[name], refused[name]
-    assert "ipopt-ms" in ot.available_solvers(ocp)
+    assert "does not depend on the parameters" in refused["lqr"], refused["lqr"]
+    assert {"ipopt-ms", "osqp-mpc"} <= set(ot.available_solvers(ocp))  # osqp-mpc through SQP
     with pytest.raises(ot.ProblemDefinitionError, match="exponential of numbers"):
         double_integrator("exact", mass=True)
 

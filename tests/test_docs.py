@@ -123,7 +123,8 @@ def test_capability_rows_read_the_declarations() -> None:
 def test_support_rows_give_the_backends_own_refusal() -> None:
     rows = dict(tables.support_rows("osqp-mpc"))
     assert rows["lipm"] == "accepted"
-    assert rows["pendulum"].startswith("refused (UnsupportedProblemError): osqp-mpc needs linear")
+    assert rows["pendulum"] == "accepted"  # through SQP
+    assert dict(tables.support_rows("lqr"))["lipm"] == "accepted"
     assert dict(tables.support_rows("fbsde"))["a time-invariant double integrator"].startswith("refused")
 
 

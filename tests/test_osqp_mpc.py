@@ -66,11 +66,16 @@ def test_registered() -> None:
     assert ("cvxpy-mpc" in names) == HAS_CVXPY
 
 
-@pytest.mark.parametrize("name", ["osqp-mpc", pytest.param("cvxpy-mpc", marks=needs_cvxpy)])
-def test_nonlinear_problem_is_refused_with_reason(name: str) -> None:
+@needs_cvxpy
+def test_nonlinear_problem_is_refused_by_cvxpy_mpc_naming_the_backends_that_take_it() -> None:
     with pytest.raises(ot.UnsupportedProblemError, match="linear") as info:
-        ot.make_solver(name, pendulum.swing_up_ocp())
-    assert name in str(info.value) and "ipopt-ms" in str(info.value)
+        ot.make_solver("cvxpy-mpc", pendulum.swing_up_ocp())
+    assert "cvxpy-mpc" in str(info.value) and "ipopt-ms" in str(info.value) and "osqp-mpc" in str(info.value)
+
+
+def test_a_nonlinear_problem_goes_through_sqp() -> None:
+    solver = ot.make_solver("osqp-mpc", pendulum.swing_up_ocp())
+    assert solver.nonlinear and not ot.make_solver("osqp-mpc", lipm.walking_ocp()).nonlinear
 
 
 def test_bad_options(box_ocp: ot.OCP) -> None:

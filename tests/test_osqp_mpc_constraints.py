@@ -492,16 +492,17 @@ def test_a_parameter_trajectory_moves_the_mixed_rows_with_the_start(qp_solver: s
 
 
 # ---------------------------------------------------------------------- what it still refuses
-def test_nonlinear_rows_are_refused_with_the_reason() -> None:
+def test_nonlinear_rows_go_through_sqp_and_are_met() -> None:
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
     base = dict(
         states=x, controls=u, dynamics=ca.vertcat(x[1], u), dt=DT, phase_duration=1.0, running_cost=ca.sumsqr(x) + u**2
     )
-    mixed = ot.OCP(**base, path_constraints=x[1] * u, path_bounds=([-1.0], [1.0]))
-    with pytest.raises(ot.UnsupportedProblemError, match="nonlinear") as info:
-        ot.make_solver("osqp-mpc", mixed)
-    assert info.value.feature == "affine_path_constraints"
-    terminal = ot.OCP(**base, terminal_constraints=x[0] ** 2, terminal_bounds=([0.0], [1.0]))
-    with pytest.raises(ot.UnsupportedProblemError, match="nonlinear") as info:
-        ot.make_solver("osqp-mpc", terminal)
-    assert info.value.feature == "affine_terminal_constraints"
+    x0 = np.array([1.0, 0.5])
+    mixed = ot.OCP(**base, path_constraints=x[1] * u, path_bounds=([-0.2], [0.2]), initial_state=x0)
+    terminal = ot.OCP(**base, terminal_constraints=x[0] ** 2, terminal_bounds=([0.0], [0.25]), initial_state=x0)
+    for ocp in (mixed, terminal):
+        solver = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp")
+        assert solver.nonlinear
+        sol = solver.solve(x0)
+        assert sol.status is ot.Status.SOLVED and sol.stats["violation"] <= 1e-6
+    assert (np.abs(sol.x[-1, 0]) <= 0.5 + 1e-6).all()

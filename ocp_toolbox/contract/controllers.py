@@ -160,6 +160,20 @@ class RecedingHorizonController(Controller):
         self.last_status = ()
         self._last: list[tuple[Any, ...]] = []
 
+    def prepare(self, k: int) -> None:
+        """Between samples: do now the part of the next call at global sample ``k`` that needs no measurement.
+
+        For each row with a kept warm start the solver's ``prepare_plan(warm_start, k)`` runs (the
+        real-time iteration's preparation: linearise and condense about the shifted plan), so that
+        ``ctrl(x, k)`` is the feedback alone. Solvers without a preparation phase do nothing here.
+        """
+        prepare_plan = getattr(self.solver, "prepare_plan", None)
+        if prepare_plan is None or not self.keep_warm_start:
+            return
+        for b, (sample, controls, warm_start) in list(self._kept.items()):
+            if warm_start is not None:
+                self._kept[b] = (sample, controls, prepare_plan(warm_start, int(k)))
+
     @property
     def last_plans(self) -> list[ControlPlan]:
         """The plans of the last call, one per finite row."""

@@ -345,6 +345,15 @@ class Solver(abc.ABC):
         usable = sol.status.success and sol.u.shape[0] > 0
         return ControlPlan(sol.u if usable else None, sol.status, sol.stats, sol.warm_start)
 
+    def prepare_plan(self, warm_start: Any, k: int) -> Any:
+        """Do ahead what the next :meth:`control_plan` from ``warm_start`` at sample ``k`` needs no state for.
+
+        The receding-horizon controller's :meth:`~ocp_toolbox.contract.controllers.RecedingHorizonController.prepare`
+        calls it between samples; the default has nothing to prepare and returns ``warm_start`` as it is.
+        A backend with a preparation phase (the real-time iteration) returns the warm start with it done.
+        """
+        return warm_start
+
     def controller(self) -> Controller:
         """Receding-horizon feedback: re-solve at every call, apply the first control."""
         return RecedingHorizonController(self)

@@ -13,7 +13,9 @@ class Status(enum.Enum):
     ``success`` is true only for outcomes whose answer can be used as it is:
     ``SOLVED``, ``SOLVED_INACCURATE`` (converged to a looser tolerance) and
     ``SOFT_FALLBACK`` (the hard problem was infeasible; the answer minimises an exact
-    penalty of the constraint violation, which is reported beside it).
+    penalty of the constraint violation, which is reported beside it) and
+    ``REAL_TIME_ITERATE`` (one QP solved about a plan that has not converged, the answer of a
+    real-time iteration: usable, but not an optimum of the problem).
     """
 
     SOLVED = "solved"
@@ -26,6 +28,8 @@ class Status(enum.Enum):
     INVALID_INPUT = "invalid input"
     SAFE_FALLBACK = "safe fallback"
     NOT_SOLVED = "not solved"
+    # Appended last: codes are positions, and stored arrays of codes keep their meaning.
+    REAL_TIME_ITERATE = "real-time iterate"
 
     @property
     def success(self) -> bool:
@@ -43,7 +47,7 @@ class Status(enum.Enum):
         return self.value
 
 
-_USABLE = frozenset({Status.SOLVED, Status.SOLVED_INACCURATE, Status.SOFT_FALLBACK})
+_USABLE = frozenset({Status.SOLVED, Status.SOLVED_INACCURATE, Status.SOFT_FALLBACK, Status.REAL_TIME_ITERATE})
 _BY_CODE = dict(enumerate(Status))
 for _i, _status in _BY_CODE.items():
     _status.code = _i  # a plain attribute: read on every controller call of every rollout

@@ -216,7 +216,7 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
     ends = traj.phase_end[success].reshape(-1, ocp.nx)
     statuses = traj.statuses()
     n_calls = sum(statuses.values())
-    plain = statuses.get(str(Status.SOLVED), 0) + statuses.get(str(Status.SOLVED_INACCURATE), 0)
+    plain = sum(statuses.get(str(s), 0) for s in (Status.SOLVED, Status.SOLVED_INACCURATE, Status.REAL_TIME_ITERATE))
 
     def per_state(values: np.ndarray, fn: Any) -> list[float] | None:
         return [float(v) for v in fn(values, axis=0)] if values.shape[0] else None

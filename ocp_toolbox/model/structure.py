@@ -23,7 +23,8 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UnsupportedProblemError
-from .symbols import affine_parts, is_affine
+from .least_squares import LeastSquaresSplit, split_least_squares
+from .symbols import affine_parts, is_affine, nonsmooth_operations
 
 __all__ = [
     "AffineModel",
@@ -79,6 +80,8 @@ FEATURE_TEXT: dict[str, str] = {
     "separable_control_cost": "a running cost q(x, p) + u^T R u with R positive-definite (no x-u cross terms, "
     "no linear term in u)",
     "controls_in_noise_range": "the control channels G(x) in the range of the diffusion Sigma",
+    "smooth": "twice-differentiable dynamics, reset, costs and constraints (no fabs, fmin, fmax, if_else, floor, "
+    "sign or comparisons)",
 }
 
 
@@ -121,6 +124,8 @@ class ProblemFeatures:
         The running cost is ``q(x, p) + u^T R u`` with ``R`` positive definite.
     controls_in_noise_range : bool
         ``G(x)`` lies in the range of the diffusion at the nominal start and four sampled starts.
+    smooth : bool
+        No expression of the problem uses an operation that is not twice differentiable.
     path_constraints, control_bounds, parameters : bool
         The problem has path constraints, a finite control bound, parameters.
     details : dict
@@ -142,6 +147,7 @@ class ProblemFeatures:
     control_affine: bool
     separable_control_cost: bool
     controls_in_noise_range: bool
+    smooth: bool
     path_constraints: bool
     control_bounds: bool
     parameters: bool
@@ -432,6 +438,20 @@ class StructureQueries:
         )
 
     # ------------------------------------------------------------------ all at once
+    def least_squares_costs(self) -> tuple[LeastSquaresSplit, LeastSquaresSplit]:
+        """The running and terminal costs split into ``sum(residuals**2) + rest`` (read from their expressions).
+
+        The running cost's split is in ``[x; u]``, the terminal cost's in ``x``; see
+        :mod:`ocp_toolbox.model.least_squares`. Both are least squares (``is_least_squares``)
+        when a Gauss-Newton Hessian of theirs is a positive semi-definite model of the cost.
+        """
+
+        def split() -> tuple[LeastSquaresSplit, LeastSquaresSplit]:
+            running = split_least_squares(self.running_cost_expr, ca.vertcat(self.x, self.u))
+            return running, split_least_squares(self.terminal_cost_expr, self.x)
+
+        return self.cached("least_squares_costs", split)
+
     @property
     def features(self) -> ProblemFeatures:
         """Which structures the problem has (:class:`ProblemFeatures`), answered once and kept."""
@@ -467,6 +487,22 @@ class StructureQueries:
             )
         if self.terminal_rows.n:
             details["no_terminal_constraints"] = f"{self.name!r} has {self.terminal_rows.n} terminal-constraint row(s)"
+        kinks = {
+            what: ops
+            for what, expr in (
+                ("dynamics", self.dynamics_expr),
+                ("reset", self.reset_expr),
+                ("running_cost", self.running_cost_expr),
+                ("terminal_cost", self.terminal_cost_expr),
+                ("path_constraints", self.path_expr),
+                ("terminal_constraints", self.terminal_rows.expr),
+            )
+            if (ops := nonsmooth_operations(expr))
+        }
+        if kinks:
+            details["smooth"] = "; ".join(
+                f"{what} of {self.name!r} uses {', '.join(ops)}" for what, ops in kinks.items()
+            )
         soft = self.path_rows.any_soft or self.terminal_rows.any_soft
         if soft:
             details["hard_constraints"] = f"{self.name!r} declares soft constraint rows"
@@ -486,6 +522,7 @@ class StructureQueries:
             control_affine=holds("control_affine", self.control_affine),
             separable_control_cost=holds("separable_control_cost", self.control_cost_matrix),
             controls_in_noise_range=holds("controls_in_noise_range", self.controls_in_noise_range),
+            smooth=not kinks,
             path_constraints=bool(self.nh),
             control_bounds=bool(np.isfinite(self.u_lb).any() or np.isfinite(self.u_ub).any()),
             parameters=bool(self.np),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-__all__ = ["is_affine", "affine_parts"]
+__all__ = ["is_affine", "affine_parts", "nonsmooth_operations"]
 
 
 def is_affine(expr: ca.SX, wrt: ca.SX) -> bool:
@@ -27,3 +27,43 @@ def affine_parts(expr: ca.SX, x: ca.SX, u: ca.SX) -> tuple[np.ndarray, np.ndarra
     jac, val = J(np.zeros(nx), np.zeros(nu))
     jac = np.array(jac, dtype=float).reshape(expr.size1(), z.size1())
     return jac[:, :nx], jac[:, nx:], np.array(val, dtype=float).reshape(-1)
+
+
+# Operations whose result is not twice continuously differentiable everywhere (kinks, jumps, branches).
+_NONSMOOTH = {
+    getattr(ca, name): label
+    for name, label in (
+        ("OP_FABS", "fabs"),
+        ("OP_FMIN", "fmin"),
+        ("OP_FMAX", "fmax"),
+        ("OP_IF_ELSE_ZERO", "if_else"),
+        ("OP_FLOOR", "floor"),
+        ("OP_CEIL", "ceil"),
+        ("OP_SIGN", "sign"),
+        ("OP_COPYSIGN", "copysign"),
+        ("OP_FMOD", "fmod"),
+        ("OP_REMAINDER", "remainder"),
+        ("OP_LT", "<"),
+        ("OP_LE", "<="),
+        ("OP_EQ", "=="),
+        ("OP_NE", "!="),
+        ("OP_NOT", "logic_not"),
+        ("OP_AND", "logic_and"),
+        ("OP_OR", "logic_or"),
+    )
+    if hasattr(ca, name)
+}
+
+
+def nonsmooth_operations(expr: ca.SX) -> list[str]:
+    """The operations in ``expr`` that are not twice differentiable everywhere (``fabs``, ``fmax``, ``if_else``...).
+
+    An empty list means every operation of the expression is smooth where it is defined (``sqrt``
+    and ``log`` count as smooth: they are, inside their domains).
+    """
+    if expr.nnz() == 0:
+        return []
+    inputs = ca.symvar(expr)
+    fn = ca.Function("probe", inputs, [expr]) if inputs else ca.Function("probe", [], [expr])
+    found = {_NONSMOOTH[op] for op in (fn.instruction_id(k) for k in range(fn.n_instructions())) if op in _NONSMOOTH}
+    return sorted(found)

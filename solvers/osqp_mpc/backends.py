@@ -62,6 +62,8 @@ class QPBackend(abc.ABC):
         Iteration limit.
     options : dict
         Extra solver settings, passed through.
+    dense_pattern : bool
+        See :attr:`dense_pattern`.
     """
 
     name: str = ""
@@ -80,7 +82,9 @@ class QPBackend(abc.ABC):
         eps: float,
         max_iter: int,
         options: dict[str, Any],
+        dense_pattern: bool = False,
     ) -> None:
+        self.dense_pattern = bool(dense_pattern)
         self.n, self.m = P.shape[0], C.shape[0]
         self.eps, self.max_iter, self.options = float(eps), int(max_iter), dict(options)
         self.setup(P, q, lb, ub, C, l, u)
@@ -94,6 +98,22 @@ class QPBackend(abc.ABC):
     @abc.abstractmethod
     def solve(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, guess: np.ndarray | None = None) -> QPResult:
         """Solve with new vectors; ``guess`` is a primal warm start (adapters may ignore it)."""
+
+    #: Set up with every entry of ``P``'s upper triangle and of ``C`` structural, so that
+    #: :meth:`update_matrices` can change any of them (the SQP's QPs change from one iteration to the next).
+    dense_pattern: bool = False
+
+    def update_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
+        """Replace ``P`` and ``C`` (same shapes; the next :meth:`solve` passes the vectors).
+
+        The direct adapters update their workspace in place (OSQP refactorizes, DAQP refreshes its
+        LDP form); the qpsolvers adapter sets the problem up at every solve anyway.
+        """
+        self._update_matrices(np.ascontiguousarray(P), np.ascontiguousarray(C))
+
+    @abc.abstractmethod
+    def _update_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
+        """Adapter-specific part of :meth:`update_matrices`."""
 
 
 @contextlib.contextmanager
@@ -130,7 +150,10 @@ class OSQPBackend(QPBackend):
         import scipy.sparse as sp
 
         self._osqp = osqp
-        A = sp.vstack([sp.eye(self.n, format="csc"), sp.csc_matrix(C)], format="csc")
+        if self.dense_pattern:
+            P, A = self._dense_csc(P, C)
+        else:
+            A = sp.vstack([sp.eye(self.n, format="csc"), sp.csc_matrix(C)], format="csc")
         settings = {
             "eps_abs": self.eps,
             "eps_rel": self.eps,
@@ -143,7 +166,9 @@ class OSQPBackend(QPBackend):
         self._prob = osqp.OSQP()
         self._l = np.concatenate([lb, l])
         self._u = np.concatenate([ub, u])
-        self._prob.setup(sp.triu(sp.csc_matrix(P), format="csc"), q, A, self._l, self._u, **settings)
+        self._prob.setup(
+            P if self.dense_pattern else sp.triu(sp.csc_matrix(P), format="csc"), q, A, self._l, self._u, **settings
+        )
         self._ok = {osqp.SolverStatus.OSQP_SOLVED: Status.SOLVED}
         self._inaccurate = {osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
         self._infeasible = {
@@ -152,6 +177,30 @@ class OSQPBackend(QPBackend):
         }
         self._iter_limit = {osqp.SolverStatus.OSQP_MAX_ITER_REACHED}
         self._polish = bool(settings.get("polishing", settings.get("polish", False)))
+
+    def _dense_csc(self, P: np.ndarray, C: np.ndarray) -> tuple[Any, Any]:
+        """``triu(P)`` and ``[I; C]`` as CSC matrices whose every entry is structural (zeros kept)."""
+        import scipy.sparse as sp
+
+        n, m = self.n, self.m
+        rows, cols = np.triu_indices(n)
+        order = np.lexsort((rows, cols))  # column-major, as CSC stores them
+        self._p_rows, self._p_cols = rows[order], cols[order]
+        Pm = sp.csc_matrix((P[self._p_rows, self._p_cols], (self._p_rows, self._p_cols)), shape=(n, n))
+        a_rows = np.concatenate([np.arange(n)[:, None], n + np.tile(np.arange(m), (n, 1))], axis=1).reshape(-1)
+        a_cols = np.repeat(np.arange(n), m + 1)
+        A = sp.csc_matrix((self._a_values(C), (a_rows, a_cols)), shape=(n + m, n))
+        # scipy keeps explicit zeros given as data, so the pattern is full whatever the values.
+        assert Pm.nnz == rows.size and A.nnz == n * (m + 1)
+        return Pm, A
+
+    def _a_values(self, C: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ones((self.n, 1)), C.T], axis=1).reshape(-1)
+
+    def _update_matrices(self, P, C):
+        if not self.dense_pattern:
+            raise SolverOptionError("osqp: update_matrices needs an adapter set up with dense_pattern = True.")
+        self._prob.update(Px=P[self._p_rows, self._p_cols], Ax=self._a_values(C))
 
     def solve(self, q, l, u, guess=None):  # noqa: D102
         if self.m:
@@ -214,6 +263,11 @@ class DAQPBackend(QPBackend):
         settings.update(self.options)
         self._model.settings = settings
 
+    def _update_matrices(self, P, C):
+        flag = self._model.update(H=P, A=C) if self.m else self._model.update(H=P)
+        if flag is not None and flag < 0:
+            raise SolverOptionError(f"daqp could not take the new QP matrices (exit flag {flag}).")
+
     def solve(self, q, l, u, guess=None):  # noqa: D102
         if self.m:
             self._bu[self.n :] = u
@@ -263,6 +317,12 @@ class ProxQPBackend(QPBackend):
         self._qp.solve()
         if not self.m:
             self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+    def _update_matrices(self, P, C):
+        if self.m:
+            self._qp.update(H=P, C=C)
+        else:
+            self._qp.update(H=P)
 
     def solve(self, q, l, u, guess=None):  # noqa: D102
         if self.m:
@@ -318,6 +378,11 @@ class QPSolversBackend(QPBackend):
         self._lb = lb.copy() if box else None
         self._ub = ub.copy() if box else None
         self._kwargs = dict(self.options)
+        self._bounds = (lb, ub)
+
+    def _update_matrices(self, P, C):
+        lb, ub = self._bounds
+        self.setup(P, np.zeros(self.n), lb, ub, C, np.where(self._lo, 0.0, -np.inf), np.where(self._hi, 0.0, np.inf))
 
     def solve(self, q, l, u, guess=None):  # noqa: D102
         import qpsolvers
@@ -406,11 +471,15 @@ def make_backend(
     eps: float,
     max_iter: int,
     options: dict[str, Any],
+    dense_pattern: bool = False,
 ) -> QPBackend:
-    """Set up the adapter for ``solver`` (``interface`` ``"direct"`` where there is one, else ``"qpsolvers"``)."""
+    """Set up the adapter for ``solver`` (``interface`` ``"direct"`` where there is one, else ``"qpsolvers"``).
+
+    ``dense_pattern``: set up so that :meth:`QPBackend.update_matrices` may change any entry.
+    """
     if interface != "qpsolvers" and solver in DIRECT_BACKENDS:
-        return DIRECT_BACKENDS[solver](P, q, lb, ub, C, l, u, eps, max_iter, options)
+        return DIRECT_BACKENDS[solver](P, q, lb, ub, C, l, u, eps, max_iter, options, dense_pattern=dense_pattern)
     opts = {key: eps for key in _QPSOLVERS_TOLERANCE.get(solver, ())}
     opts.update(_QPSOLVERS_DEFAULTS.get(solver, {}))
     opts.update(options)
-    return QPSolversBackend(solver, P, q, lb, ub, C, l, u, eps, max_iter, opts)
+    return QPSolversBackend(solver, P, q, lb, ub, C, l, u, eps, max_iter, opts, dense_pattern=dense_pattern)

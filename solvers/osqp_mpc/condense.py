@@ -92,6 +92,12 @@ class CondensedQP:
     slack_of_row: np.ndarray
     soft_l1: np.ndarray
     soft_l2: np.ndarray
+    #: ``U = controls @ w`` where the decisions are not the controls themselves (the SQP's QPs, condensed in
+    #: ``v`` of ``u_j = K_j x_j + v_j``); ``None``: the first ``n_controls`` decisions are the controls.
+    controls: np.ndarray | None = None
+    #: The first rows of ``C`` that the soft re-solve never relaxes (the control box as rows, where the
+    #: decisions are not the controls).
+    fixed_rows: int = 0
 
     def __post_init__(self) -> None:
         # Sizes read on every control call: plain attributes, not properties.
@@ -121,6 +127,12 @@ class CondensedQP:
         """Bounds ``(l, u)`` of the rows ``C z`` for start state ``x0``."""
         shift = self.Lx @ x0
         return self.l0 - shift, self.u0 - shift
+
+    def controls_of(self, x0: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The controls ``(H * nu,)`` of decisions ``z`` from ``x0``."""
+        if self.controls is None:
+            return np.asarray(z, dtype=float).reshape(-1)[: self.n_controls]
+        return self.controls @ self.augmented(x0, z)
 
     def augmented(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """``w = [x0; U; 1]`` (``U`` the controls, or a whole ``z`` whose controls are taken)."""

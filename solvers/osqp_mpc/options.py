@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -55,6 +55,42 @@ class OSQPMPCOptions(SolverOptions):
     row_tolerance: float = doc(
         1e-4, "A hard answer violating a row by more than this is treated as failed (re-solved softly)."
     )
+    hessian: Literal["auto", "gauss-newton", "exact"] = doc(
+        "auto",
+        "Nonlinear problems: the QP's Hessian. 'gauss-newton': 2 J^T J of the costs' residuals (found in their "
+        "expressions) plus the Hessian of the rest of the cost, no model curvature; 'exact': the Hessian of the "
+        "Lagrangian (costs, dynamics and reset times their costates); both made positive definite block by block. "
+        "'auto': gauss-newton when both costs are sums of squares (plus a convex quadratic), else exact.",
+    )
+    kkt_tol: float = doc(
+        1e-6,
+        "Nonlinear problems: SQP stops with SOLVED when the KKT residual (stationarity |H d|_inf of the QP step d "
+        "in the lifted coordinates, largest defect, largest hard row violation) is below this.",
+    )
+    sqp_max_iter: int = doc(
+        100, "Nonlinear problems: SQP iteration limit of solve() and of a closed loop's first call."
+    )
+    sqp_iterations_per_call: int = doc(
+        1,
+        "Nonlinear problems: SQP iterations per controller call after the first; 1 is the real-time iteration "
+        "(one QP about the previous plan shifted), more run SQP from there (stopping early at kkt_tol).",
+    )
+    hessian_floor: float = doc(
+        1e-8,
+        "Nonlinear problems: smallest eigenvalue of each stage's Hessian block where it is made positive definite.",
+    )
+    jit: bool = doc(
+        False,
+        "Nonlinear problems: compile the per-step linearisation, values and Riccati functions to C with gcc "
+        "(CasADi's shell JIT; gcc must be on PATH): 2-4x faster preparations, about a second of compilation when "
+        "the solver is built (kept on the OCP for later solvers of the same horizon).",
+    )
+    initial_guess: Literal["hold", "rollout"] | Callable[..., Any] = doc(
+        "hold",
+        "Nonlinear problems: cold-start plan. 'hold': x0 at every node, the safe control; 'rollout': the safe "
+        "control simulated by the model; or a callable f(x0, start_sample) -> (X, U) with X (H, nx) the states "
+        "x_1..x_H and U (H, nu), as ipopt-ms takes it.",
+    )
 
     def validate(self, who: str) -> None:
         """Solver names installed here; positive finite tolerances and penalties; a positive iteration limit."""
@@ -75,3 +111,18 @@ class OSQPMPCOptions(SolverOptions):
                 raise SolverOptionError(f"{who}: {key} must be a positive finite number; got {value!r}.")
         if self.max_iter < 1:
             raise SolverOptionError(f"{who}: max_iter must be a positive integer; got {self.max_iter!r}.")
+        for key in ("kkt_tol", "hessian_floor"):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise SolverOptionError(f"{who}: {key} must be a positive finite number; got {value!r}.")
+        for key in ("sqp_max_iter", "sqp_iterations_per_call"):
+            value = getattr(self, key)
+            if not (isinstance(value, int) and value >= 1):
+                raise SolverOptionError(f"{who}: {key} must be a positive integer; got {value!r} (1 = one QP).")
+        if self.hessian not in ("auto", "gauss-newton", "exact"):
+            raise SolverOptionError(f"{who}: hessian must be 'auto', 'gauss-newton' or 'exact'; got {self.hessian!r}.")
+        if not (callable(self.initial_guess) or self.initial_guess in ("hold", "rollout")):
+            raise SolverOptionError(
+                f"{who}: initial_guess must be 'hold', 'rollout' or a callable f(x0, start_sample) -> (X, U); "
+                f"got {self.initial_guess!r}."
+            )

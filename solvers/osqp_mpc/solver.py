@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.contract.capabilities import LINEAR_QUADRATIC
+from ocp_toolbox.contract.capabilities import LINEAR_QUADRATIC, Capabilities
 from ocp_toolbox.contract.controllers import ControlPlan
 from ocp_toolbox.contract.solution import Solution, plan_violations, safe_solution
 from ocp_toolbox.contract.solver import Solver
@@ -20,44 +19,43 @@ from ocp_toolbox.model.problem import OCP
 
 from .backends import QPBackend, QPResult, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP, condense
+from .nonlinear import SQPDriver
+from .offsets import QPOffset
 from .options import OSQPMPCOptions
+from .sqp import Iterate
 
 __all__ = ["CondensedMPC"]
 
 
-@dataclass
-class _Offset:
-    """Everything prepared for one phase offset: the QP, its set-up solver(s) and the work buffers."""
-
-    qp: CondensedQP
-    hard: QPBackend
-    q: np.ndarray
-    l: np.ndarray
-    u: np.ndarray
-    shift: np.ndarray
-    soft: QPBackend | None = None
-    soft_q: np.ndarray | None = None
-    soft_l: np.ndarray | None = None
-    soft_u: np.ndarray | None = None
-    stats: dict[str, Any] = field(default_factory=dict)
+#: What osqp-mpc takes: every problem whose expressions are twice differentiable (affine-quadratic ones
+#: by the exact condensed QP, the others by SQP and the real-time iteration on the same QPs).
+SMOOTH_PROBLEMS = Capabilities(
+    needs=("smooth",),
+    hints={"smooth": "SQP linearises every expression; write a kink as a smooth function or use a soft row"},
+)
 
 
 class CondensedMPC(Solver):
-    """Condensed linear MPC across phase resets, one set-up QP solver per phase offset.
+    """Condensed MPC across phase resets: the exact QP of affine-quadratic problems, SQP and RTI for the others.
 
     Parameters
     ----------
     ocp : OCP
-        A problem with affine dynamics and reset, convex quadratic costs and path and
-        terminal constraint rows affine in the states and controls (hard or declared soft);
-        anything else raises :class:`~ocp_toolbox.UnsupportedProblemError` saying why.
+        A problem whose dynamics, reset, costs and constraints are twice differentiable. One with
+        affine dynamics and reset that do not use the parameters, convex quadratic costs and
+        affine rows is solved by one condensed QP per call (the linear MPC); any other goes
+        through SQP on condensed QPs of its linearisation (:mod:`solvers.osqp_mpc.sqp`): ``solve``
+        to the KKT tolerance, the controller by the real-time iteration. A problem with a kink
+        (``fabs``, ``fmax``, ``if_else``...) raises :class:`~ocp_toolbox.UnsupportedProblemError`.
     horizon : int, optional
         Horizon in samples (default one phase); it may cross phase ends.
     **options
         The fields of :class:`OSQPMPCOptions` (``OSQPMPCOptions.describe()`` lists them):
         ``qp_solver``, ``interface``, ``eps``, ``max_iter``, ``warm_start``,
         ``soft_penalty``, ``soft_quadratic``, ``soft_qp_solver``, ``box_tolerance``,
-        ``row_tolerance`` and ``solver_options`` (the QP solver's own settings).
+        ``row_tolerance`` and ``solver_options`` (the QP solver's own settings); for nonlinear
+        problems also ``hessian``, ``kkt_tol``, ``sqp_max_iter``, ``sqp_iterations_per_call``,
+        ``hessian_floor``, ``jit`` and ``initial_guess``.
 
     Attributes
     ----------
@@ -66,8 +64,24 @@ class CondensedMPC(Solver):
     takes_guess : bool
         Whether the QP solver uses a primal guess (the others warm start from their own last solve).
 
+    nonlinear : bool
+        Whether the problem goes through SQP (it is not affine-quadratic).
+
     Notes
     -----
+    Nonlinear problems: ``solve`` runs SQP to ``kkt_tol`` (``stats``: ``sqp_iterations``,
+    ``qp_iterations``, ``kkt_residual``, ``line_search_steps``, ``merit_penalty``, ``hessian``;
+    ``SOLVED`` only at the tolerance, ``ITERATION_LIMIT`` otherwise, with the safe plan). The
+    controller's first call from a row runs SQP to convergence from ``initial_guess``; each later
+    call is one real-time iteration (``sqp_iterations_per_call`` = 1) about the row's previous
+    plan shifted by one sample, answered ``Status.REAL_TIME_ITERATE`` (``stats``:
+    ``preparation_time`` (linearising, condensing and loading the QP's matrices), ``feedback_time``
+    and ``kkt_residual_before``, the KKT residual of the plan the previous call answered with,
+    under its own linearisation, NaN where none is known). A QP that fails about the shifted plan
+    is followed, in the same call, by SQP to convergence from that plan (``stats["rti_qp_status"]``
+    says why); only when that fails too does the controller fall back. ``ctrl.prepare(k)``
+    between samples does the preparation ahead, so that ``ctrl(x, k)`` is the feedback alone.
+
     ``stats``: the shared keys (``iterations`` and ``solver_time`` summed over the hard and
     soft QP, ``solver_status`` the raw status of the last QP solved, ``violation`` the plan's
     largest violation of a hard row) and ``qp_solver``; for a problem with declared soft rows
@@ -78,10 +92,13 @@ class CondensedMPC(Solver):
     """
 
     name = "osqp-mpc"
-    description = "condensed linear MPC across phase resets (OSQP, or any QP solver by name via qpsolvers)"
+    description = (
+        "condensed MPC across phase resets: the exact QP of linear-quadratic problems, SQP and the real-time "
+        "iteration for smooth nonlinear ones (OSQP, DAQP, or any QP solver by name via qpsolvers)"
+    )
     Options = OSQPMPCOptions
     options: OSQPMPCOptions
-    capabilities = LINEAR_QUADRATIC  # the problems the linear-quadratic tables describe
+    capabilities = SMOOTH_PROBLEMS
     logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
@@ -103,8 +120,14 @@ class CondensedMPC(Solver):
         self._row_tolerance = float(opts.row_tolerance)
         self._period = ocp.n_offsets
         self._by_sample = bool(ocp.parameter_trajectory)  # starts are global samples, held at the last row
-        self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
-        self._offsets: dict[int, _Offset] = {}
+        self._offsets: dict[int, QPOffset] = {}
+        self.nonlinear: bool = LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
+        self._sqp: SQPDriver | None = None
+        if self.nonlinear:
+            self.data: LinearQuadraticData | None = None
+            self._sqp = SQPDriver(self)
+        else:
+            self.data = linear_quadratic_data(ocp, self.name)
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
         """Re-condense the prepared offsets on ``table``; their QP solvers stay (only vectors change).
@@ -112,6 +135,9 @@ class CondensedMPC(Solver):
         Where a path or terminal row's Jacobian depends on the parameters the QP matrices change
         with the table, so the offsets are set up again (on first use, or by :meth:`prepare`).
         """
+        if self._sqp is not None:
+            self._sqp.set_table(table)  # the linearisations read their parameter rows from the table
+            return
         data = linear_quadratic_data(self.ocp, self.name, table)
         if data.constraint_matrices_vary:
             self._offsets = {}  # the constraint matrix moves with the parameters: set the offsets up again
@@ -122,18 +148,34 @@ class CondensedMPC(Solver):
 
     # ------------------------------------------------------------------ set-up per offset
     def qp(self, start_sample: int) -> CondensedQP:
-        """The condensed QP of phase offset ``start_sample`` (prepared on first use)."""
-        return self._offset(self.ocp.phase_sample(start_sample)).qp
+        """The condensed QP of phase offset ``start_sample`` (prepared on first use).
+
+        For a nonlinear problem: the QP of its linearisation about the cold-start plan from the
+        OCP's initial state (every SQP iteration and control call poses its own).
+        """
+        i = self.ocp.phase_sample(start_sample)
+        if self._sqp is not None:
+            x0 = self.ocp.initial_state
+            X, U = self._sqp.cold_start(x0, i)
+            zero = np.zeros((self.horizon, self.ocp.nx))
+            return self._sqp.workspace(i).linearize(X, U, zero, zero).qp
+        return self._offset(i).qp
 
     def _prepare(self, offsets: list[int]) -> str:
         """Set up the QP solvers (hard and soft) of ``offsets``; otherwise each offset is set up on first use."""
+        if self._sqp is not None:
+            for i in offsets:
+                self._sqp.workspace(i)
+            return f"{len(offsets)} phase offsets of the horizon model"
         for i in offsets:
             off = self._offset(i)
             if off.qp.m_hard:
                 self._soft_backend(off)
         return f"{len(self._offsets)} phase offsets"
 
-    def _backend(self, P: np.ndarray, q, lb, ub, C, l, u, solver: str | None = None) -> QPBackend:
+    def _backend(
+        self, P: np.ndarray, q, lb, ub, C, l, u, solver: str | None = None, dense_pattern: bool = False
+    ) -> QPBackend:
         solver = solver or self.qp_solver
         self.build_count += 1
         options = dict(self._solver_options) if solver == self.qp_solver else {}
@@ -152,9 +194,21 @@ class CondensedMPC(Solver):
             self.options.eps,
             self.options.max_iter,
             options,
+            dense_pattern=dense_pattern,
         )
 
-    def _offset(self, i: int) -> _Offset:
+    def setup_qp(self, qp: CondensedQP, dense_pattern: bool = False) -> QPOffset:
+        """A set-up QP adapter and work buffers for ``qp`` (``dense_pattern``: its matrices may be replaced).
+
+        The SQP driver sets one up per phase offset and replaces its matrices at each iteration.
+        """
+        x0 = self.ocp.initial_state
+        q = qp.linear_term(x0)
+        l, u = qp.row_bounds(x0)
+        hard = self._backend(qp.P, q, qp.lb, qp.ub, qp.C, l, u, dense_pattern=dense_pattern)
+        return QPOffset(qp, hard, q, l, u, np.empty(qp.m))
+
+    def _offset(self, i: int) -> QPOffset:
         off = self._offsets.get(i)
         if off is not None:
             return off
@@ -167,11 +221,7 @@ class CondensedMPC(Solver):
                 f"{self.name}: the condensed Hessian of {self.ocp.name!r} is not positive definite (smallest "
                 f"eigenvalue {eig[0]:.3g}); the running cost needs a positive-definite control weight u^T R u."
             )
-        x0 = self.ocp.initial_state
-        q = qp.linear_term(x0)
-        l, u = qp.row_bounds(x0)
-        hard = self._backend(qp.P, q, qp.lb, qp.ub, qp.C, l, u)
-        off = _Offset(qp, hard, q, l, u, np.empty(qp.m))
+        off = self.setup_qp(qp)
         off.stats["setup_time"] = time.perf_counter() - t0
         self._offsets[i] = off
         self.logger.info(
@@ -185,7 +235,7 @@ class CondensedMPC(Solver):
         )
         return off
 
-    def _soft_backend(self, off: _Offset) -> QPBackend:
+    def _soft_backend(self, off: QPOffset) -> QPBackend:
         """The fallback QP of an offset: a slack ``t >= 0`` per hard row, ``l - t <= C z``, ``C z - t <= u``.
 
         ``t`` costs ``soft_penalty * sum(t) + soft_quadratic / 2 * |t|^2``; the declared soft rows
@@ -195,17 +245,21 @@ class CondensedMPC(Solver):
         if off.soft is None:
             t0 = time.perf_counter()
             qp = off.qp
-            n, m, mh = qp.n, qp.m, qp.m_hard
+            n, m, f = qp.n, qp.m, qp.fixed_rows
+            mh = qp.m_hard - f  # the relaxed rows: the hard ones after the fixed ones
+            hard = slice(f, f + mh)
             P = np.zeros((n + mh, n + mh))
             P[:n, :n] = qp.P
             P[n:, n:] = self.options.soft_quadratic * np.eye(mh)
             eye = np.eye(mh)
-            C = np.vstack([np.hstack([qp.C[:mh], eye]), np.hstack([qp.C[:mh], -eye])])
-            if m > mh:
-                C = np.vstack([C, np.hstack([qp.C[mh:], np.zeros((m - mh, mh))])])
+            C = np.vstack([np.hstack([qp.C[hard], eye]), np.hstack([qp.C[hard], -eye])])
+            if f:
+                C = np.vstack([np.hstack([qp.C[:f], np.zeros((f, mh))]), C])
+            if m > f + mh:
+                C = np.vstack([C, np.hstack([qp.C[f + mh :], np.zeros((m - f - mh, mh))])])
             off.soft_q = np.concatenate([off.q, np.full(mh, float(self.options.soft_penalty))])
-            off.soft_l = np.concatenate([off.l[:mh], np.full(mh, -np.inf), off.l[mh:]])
-            off.soft_u = np.concatenate([np.full(mh, np.inf), off.u[:mh], off.u[mh:]])
+            off.soft_l = np.concatenate([off.l[:f], off.l[hard], np.full(mh, -np.inf), off.l[f + mh :]])
+            off.soft_u = np.concatenate([off.u[:f], np.full(mh, np.inf), off.u[hard], off.u[f + mh :]])
             lb = np.concatenate([qp.lb, np.zeros(mh)])
             ub = np.concatenate([qp.ub, np.full(mh, np.inf)])
             off.soft = self._backend(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u, self.soft_qp_solver)
@@ -220,7 +274,7 @@ class CondensedMPC(Solver):
         return off.soft
 
     # ------------------------------------------------------------------ the hot path
-    def _update_vectors(self, off: _Offset, x0: np.ndarray) -> None:
+    def _update_vectors(self, off: QPOffset, x0: np.ndarray) -> None:
         qp = off.qp
         np.matmul(qp.F, x0, out=off.q)
         off.q += qp.q0
@@ -229,7 +283,7 @@ class CondensedMPC(Solver):
             np.subtract(qp.l0, off.shift, out=off.l)
             np.subtract(qp.u0, off.shift, out=off.u)
 
-    def _accept(self, off: _Offset, z: np.ndarray | None) -> tuple[np.ndarray | None, float, float]:
+    def _accept(self, off: QPOffset, z: np.ndarray | None) -> tuple[np.ndarray | None, float, float]:
         """Controls of a QP answer clipped into the box and its largest hard and soft row violations.
 
         The controls are ``None`` when the answer is unusable (none, not finite, outside the box).
@@ -258,8 +312,8 @@ class CondensedMPC(Solver):
                 soft = max(0.0, float(np.max(off.l[mh:] - r[mh:])), float(np.max(r[mh:] - off.u[mh:])))
         return U, viol, soft
 
-    def _solve_qp(
-        self, off: _Offset, x0: np.ndarray, guess: np.ndarray | None
+    def solve_offset(
+        self, off: QPOffset, x0: np.ndarray, guess: np.ndarray | None
     ) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
         """Solve the hard QP of an offset from ``x0``; on failure the soft QP. Returns ``(U, status, stats)``."""
         qp = off.qp
@@ -280,17 +334,21 @@ class CondensedMPC(Solver):
             stats["soft_violation"] = soft_viol
         if U is not None and viol <= self._row_tolerance:
             return U, res.status, stats
-        mh = qp.m_hard
+        f = qp.fixed_rows
+        mh = qp.m_hard - f
         if not mh:
-            stats["violation"] = 0.0
+            stats["violation"] = 0.0 if not f else stats["violation"]
             return None, res.status if not res.status.success else Status.NUMERICAL_ERROR, stats
         soft = self._soft_backend(off)
         off.soft_q[: qp.n] = off.q
-        off.soft_l[:mh] = off.l[:mh]
-        off.soft_u[mh : 2 * mh] = off.u[:mh]
-        if qp.m > mh:  # the declared soft rows, after the relaxed hard ones
-            off.soft_l[2 * mh :] = off.l[mh:]
-            off.soft_u[2 * mh :] = off.u[mh:]
+        if f:  # rows the soft QP keeps hard (the control box as rows)
+            off.soft_l[:f] = off.l[:f]
+            off.soft_u[:f] = off.u[:f]
+        off.soft_l[f : f + mh] = off.l[f : f + mh]
+        off.soft_u[f + mh : f + 2 * mh] = off.u[f : f + mh]
+        if qp.m > f + mh:  # the declared soft rows, after the relaxed hard ones
+            off.soft_l[f + 2 * mh :] = off.l[f + mh :]
+            off.soft_u[f + 2 * mh :] = off.u[f + mh :]
         sguess = None if guess is None or not soft.takes_guess else np.concatenate([guess, np.zeros(mh)])
         ts = time.perf_counter()
         sres = soft.solve(off.soft_q, off.soft_l, off.soft_u, sguess)
@@ -338,11 +396,13 @@ class CondensedMPC(Solver):
         return np.concatenate([U[shift * nu :], np.tile(U[-nu:], shift)])
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        if self._sqp is not None:
+            return self._solve_sqp(x0, start_sample, warm_start)
         t0 = time.perf_counter()
         i = self.ocp.phase_sample(start_sample)
         off = self._offset(i)
         guess = self._shifted_guess(warm_start, i) if self.takes_guess else None
-        U, status, stats = self._solve_qp(off, x0, guess)
+        U, status, stats = self.solve_offset(off, x0, guess)
         stats["qp_solver"] = self.qp_solver
         if U is None:
             sol = safe_solution(self, x0, i, status, "the QP solve failed", stats, t0)
@@ -361,6 +421,94 @@ class CondensedMPC(Solver):
             start_sample=i,
         )
 
+    def _solve_sqp(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        """SQP to ``kkt_tol`` from the cold-start plan, or from a previous solution's ``warm_start`` shifted."""
+        t0 = time.perf_counter()
+        sqp = self._sqp
+        assert sqp is not None
+        moved = sqp.shifted(warm_start, start_sample) if isinstance(warm_start, Iterate) else None
+        if moved is None:
+            it, status, stats = sqp.cold_iterate(x0, start_sample)
+        else:
+            it, status, stats = sqp.sqp(x0, start_sample, *moved, sqp.max_iter)
+        stats["qp_solver"] = self.qp_solver
+        i = self.ocp.phase_sample(start_sample)
+        if not status.success or not (np.isfinite(it.X).all() and np.isfinite(it.U).all()):
+            why = (
+                f"SQP stopped after {stats['sqp_iterations']} iterations with KKT residual "
+                f"{stats.get('kkt_residual', np.inf):.3g} > kkt_tol {sqp.kkt_tol:g}"
+                if status is Status.ITERATION_LIMIT
+                else f"the QP of SQP iteration {stats['sqp_iterations']} failed ({status})"
+            )
+            sol = safe_solution(self, x0, start_sample, status, why, stats, t0)
+            sol.warm_start = it  # a later solve may go on from the last iterate
+            return sol
+        # The plan as every backend states it: the model's own trajectory under the controls, and its cost
+        # (the iterate's nodes differ from it by the defects, below kkt_tol).
+        X, cost = self.ocp.plan_cost(x0, it.U, i, self.parameter_values)
+        violation, soft_violation = plan_violations(self.ocp, X, it.U, i, self.parameter_values)
+        stats["violation"] = violation
+        if self.ocp.path_rows.any_soft or self.ocp.terminal_rows.any_soft:
+            stats["soft_violation"] = soft_violation
+        stats.setdefault("iterations", stats["qp_iterations"])
+        stats.setdefault("solver_status", stats.get("qp_status", ""))
+        stats.setdefault("solver_time", stats["qp_time"])
+        stats["defect"] = float(np.abs(X - it.X).max())
+        return Solution(
+            X,
+            it.U.copy(),
+            cost,
+            status,
+            time.perf_counter() - t0,
+            stats=stats,
+            warm_start=it,
+            start_sample=i,
+        )
+
+    def prepare_plan(self, warm_start: Any, k: int) -> Any:
+        """The real-time iteration's preparation for global sample ``k`` (nonlinear problems; see the class notes)."""
+        if self._sqp is not None and isinstance(warm_start, Iterate):
+            return self._sqp.prepare(warm_start, k)
+        return warm_start
+
+    def _control_plan_sqp(self, x: np.ndarray, k: int, warm_start: Any) -> tuple[Any, ...]:
+        sqp = self._sqp
+        assert sqp is not None
+        it = None
+        if isinstance(warm_start, Iterate) and 0 <= int(k) - warm_start.sample < self.horizon:
+            it, status, stats = sqp.feedback(x, k, warm_start)
+            if it is None:
+                # The QP about the shifted plan failed: rather than the fallback, SQP to convergence now, from
+                # that plan (or, where it is not finite, from the cold start, as the first call of a loop does).
+                failed = {"rti_qp_status": str(status), "rti_feedback_time": stats.get("feedback_time")}
+                moved = sqp.shifted(warm_start, k)
+                if moved is not None and all(np.isfinite(a).all() for a in moved):
+                    it, status, stats = sqp.sqp(x, k, *moved, sqp.max_iter)
+                    self._shared_stats(stats)
+                else:
+                    it, status, stats = self._cold_control_plan(x, k)
+                stats.update(failed)
+        else:
+            it, status, stats = self._cold_control_plan(x, k)
+        if it is None or not status.success or not np.isfinite(it.U).all():
+            return None, status, stats, None
+        return it.U, status, stats, it
+
+    def _cold_control_plan(self, x: np.ndarray, k: int) -> tuple[Iterate, Status, dict[str, Any]]:
+        sqp = self._sqp
+        assert sqp is not None
+        it, status, stats = sqp.cold_iterate(x, k)
+        self._shared_stats(stats)
+        return it, status, stats
+
+    @staticmethod
+    def _shared_stats(stats: dict[str, Any]) -> None:
+        """The shared keys of an SQP run's stats (a controller call's plan reports them too)."""
+        stats.setdefault("iterations", stats["qp_iterations"])
+        stats.setdefault("solver_status", stats.get("qp_status", ""))
+        stats.setdefault("solver_time", stats["qp_time"])
+        stats.setdefault("violation", 0.0)
+
     def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan | tuple[Any, ...]:
         """The controller's hot path: the controls of the plan from ``x`` at global sample ``k``, nothing else.
 
@@ -370,6 +518,8 @@ class CondensedMPC(Solver):
         a guess, its controls shifted by one step are the guess (the direct adapters warm start
         from their own last solve anyway). The controls are in the box and finite, or ``None``.
         """
+        if self._sqp is not None:
+            return self._control_plan_sqp(x, k, warm_start)
         i = min(int(k), self._period - 1) if self._by_sample else int(k) % self._period
         off = self._offsets.get(i)
         if off is None:
@@ -378,7 +528,7 @@ class CondensedMPC(Solver):
         if self._guess and warm_start is not None and warm_start[0] == k - 1:
             U = warm_start[1]
             guess = np.concatenate([U[1:], U[-1:]]).reshape(-1)
-        U, status, stats = self._solve_qp(off, x, guess)
+        U, status, stats = self.solve_offset(off, x, guess)
         if U is None:
             return None, status, stats, None  # a ControlPlan as a plain tuple: this is the hot path
         U = U.reshape(self.horizon, -1)

@@ -1,0 +1,329 @@
+"""The SQP driver of ``osqp-mpc`` for problems that are not affine-quadratic: solve, RTI, preparation.
+
+:class:`SQPDriver` owns the compiled horizon model (:class:`~solvers.osqp_mpc.linearize.HorizonModel`,
+one per solver), one :class:`~solvers.osqp_mpc.sqp.SQPWorkspace` per phase offset and one set-up QP
+adapter per offset whose matrices are replaced at each iteration (``update_matrices``: no new
+workspace). The QP itself is solved by the solver's own ``solve_offset``, so a QP that fails takes the
+same soft re-solve as the linear MPC's, and a plan leaves only with finite controls in the box.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from ocp_toolbox.contract.solution import safe_control
+from ocp_toolbox.contract.status import Status
+from ocp_toolbox.errors import SolverOptionError
+
+from .linearize import HessianKind, HorizonModel
+from .offsets import QPOffset
+from .sqp import HorizonRows, Iterate, Linearization, SQPWorkspace
+
+__all__ = ["SQPDriver", "resolve_hessian"]
+
+logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
+
+# Line search: Armijo constant, smallest step, backtracking factor.
+_ARMIJO, _MIN_STEP, _BACKTRACK = 1e-4, 1e-6, 0.5
+
+
+def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
+    """The Hessian model ``"auto"`` means for ``ocp``: Gauss-Newton where both costs are least squares."""
+    if solver_hessian != "auto":
+        return solver_hessian  # type: ignore[return-value]
+    running, terminal = ocp.least_squares_costs()
+    return "gauss-newton" if running.is_least_squares and terminal.is_least_squares else "exact"
+
+
+class SQPDriver:
+    """SQP to convergence, and the real-time iteration, on the condensed QPs of ``solver``'s problem.
+
+    ``solver`` is the :class:`~solvers.osqp_mpc.solver.CondensedMPC` that owns the driver: its
+    options, parameter table and QP machinery (``setup_qp``, ``solve_offset``) are used here.
+    """
+
+    def __init__(self, solver: Any) -> None:
+        self.solver = solver
+        ocp, opts = solver.ocp, solver.options
+        self.ocp, self.H = ocp, solver.horizon
+        self.hessian: HessianKind = resolve_hessian(opts.hessian, ocp)
+        running, terminal = ocp.least_squares_costs()
+        # A Gauss-Newton model of residuals and a convex quadratic rest is positive semi-definite as it is.
+        psd = self.hessian == "gauss-newton" and running.is_least_squares and terminal.is_least_squares
+        self.pd_floor: float | None = None if psd else float(opts.hessian_floor)
+        self.rows = HorizonRows.of(ocp)
+        jit = bool(opts.jit)
+        rows = self.rows
+
+        def build() -> HorizonModel:
+            t0 = time.perf_counter()
+            try:
+                model = HorizonModel(ocp, self.H, self.hessian, rows.state, rows.mixed, rows.terminal, jit=jit)
+            except RuntimeError as exc:
+                if not jit:
+                    raise
+                raise SolverOptionError(
+                    f"osqp-mpc: jit=True could not compile the horizon model with gcc ({exc}); "
+                    "put gcc on PATH, or use jit=False."
+                ) from exc
+            solver.build_count += 1
+            logger.info(
+                "%s: compiled the horizon model of %r (H = %d, %s Hessian%s) in %.3f s",
+                solver.name,
+                ocp.name,
+                self.H,
+                self.hessian,
+                ", C code" if jit else "",
+                time.perf_counter() - t0,
+            )
+            return model
+
+        # Kept on the OCP: later solvers of the same horizon and Hessian reuse the compiled functions.
+        self.model: HorizonModel = ocp.cached(("osqp-mpc", "horizon model", self.H, self.hessian, jit), build)
+        self.kkt_tol = float(opts.kkt_tol)
+        self.max_iter = int(opts.sqp_max_iter)
+        self.per_call = int(opts.sqp_iterations_per_call)
+        self._workspaces: dict[int, SQPWorkspace] = {}
+        self._qps: dict[int, QPOffset] = {}
+        self._table: np.ndarray | None = None
+        self._safe = safe_control(ocp)
+
+    # ------------------------------------------------------------------ set-up
+    def workspace(self, i: int) -> SQPWorkspace:
+        """The workspace of phase offset ``i`` (built on first use)."""
+        ws = self._workspaces.get(i)
+        if ws is None:
+            ws = SQPWorkspace(self.ocp, self.H, i, self.model, self.rows, self.hessian, self.pd_floor)
+            ws.set_table(self._table)
+            self._workspaces[i] = ws
+        return ws
+
+    def set_table(self, table: np.ndarray) -> None:
+        """Follow a new parameter table (the workspaces read their rows from it; nothing is recompiled)."""
+        self._table = table
+        for ws in self._workspaces.values():
+            ws.set_table(table)
+
+    def _qp_offset(self, lin: Linearization) -> QPOffset:
+        """The set-up QP adapter of the linearisation's offset, given the linearisation's matrices."""
+        i, qp = lin.start_sample, lin.qp
+        off = self._qps.get(i)
+        if off is not None and off.loaded is lin:
+            return off
+        try:
+            if off is not None and off.qp.n == qp.n and off.qp.m == qp.m:
+                off.hard.update_matrices(qp.P, qp.C)
+                off.qp, off.soft = qp, None  # the soft QP is set up again from these matrices if it is needed
+            else:
+                off = self.solver.setup_qp(qp, dense_pattern=True)
+                self._qps[i] = off
+        except SolverOptionError as exc:  # the QP solver refused these matrices: a failed QP, not an error
+            self._qps.pop(i, None)
+            lin.unusable = f"the QP solver refused the linearisation's matrices ({exc})"
+            return None
+        off.loaded = lin
+        return off
+
+    # ------------------------------------------------------------------ guesses and shifts
+    def cold_start(self, x0: np.ndarray, start_sample: int) -> tuple[np.ndarray, np.ndarray]:
+        """The cold-start plan ``(X, U)`` of the option ``initial_guess``."""
+        ocp, H = self.ocp, self.H
+        guess = self.solver.options.initial_guess
+        U = np.tile(self._safe, (H, 1))
+        if callable(guess):
+            try:
+                Xg, Ug = guess(x0, start_sample)
+                Xg = np.asarray(Xg, dtype=float).reshape(H, ocp.nx)
+                Ug = np.asarray(Ug, dtype=float).reshape(H, ocp.nu)
+            except (TypeError, ValueError) as exc:
+                raise SolverOptionError(
+                    f"osqp-mpc: initial_guess must return (X, U) of shapes ({H}, {ocp.nx}) and ({H}, {ocp.nu}): {exc}"
+                ) from exc
+            return np.vstack([x0, Xg]), np.clip(Ug, ocp.u_lb, ocp.u_ub)
+        if guess == "rollout":
+            X, _ = ocp.plan_cost(x0, U, start_sample, self.solver.parameter_values)
+            if np.isfinite(X).all():
+                return X, U
+        return np.tile(x0, (H + 1, 1)), U
+
+    def shifted(self, it: Iterate, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The iterate moved to start at global sample ``k`` (its last node and control repeated), or ``None``."""
+        s = int(k) - it.sample
+        if not 0 <= s < self.H:
+            return None
+        if s == 0:
+            return it.X, it.U, it.nu_y, it.lam_r
+
+        def move(a: np.ndarray) -> np.ndarray:
+            return np.concatenate([a[s:], np.repeat(a[-1:], s, axis=0)])
+
+        return move(it.X), move(it.U), move(it.nu_y), move(it.lam_r)
+
+    # ------------------------------------------------------------------ one QP about a plan
+    def solve_qp(
+        self, lin: Linearization, x0: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None, Status, dict[str, Any]]:
+        """The QP of ``lin`` from ``x0``: its states and controls ``(X, U)`` (``None`` on failure), status, stats.
+
+        The controls are clipped into the box (the QP holds it as rows, met to ``row_tolerance``).
+        """
+        off = None if lin.unusable else self._qp_offset(lin)
+        if off is None:
+            return None, None, Status.NUMERICAL_ERROR, {"note": lin.unusable, "iterations": 0, "violation": np.inf}
+        V, status, stats = self.solver.solve_offset(off, x0, None)
+        if V is None:
+            return None, None, status, stats
+        qp = lin.qp
+        w = qp.augmented(x0, V)
+        U = np.clip((qp.controls @ w).reshape(self.H, self.ocp.nu), self.ocp.u_lb, self.ocp.u_ub)
+        X = (qp.states @ w).reshape(self.H + 1, self.ocp.nx)
+        return X, U, status, stats
+
+    # ------------------------------------------------------------------ SQP
+    def sqp(
+        self, x0: np.ndarray, k: int, X: np.ndarray, U: np.ndarray, nu_y: np.ndarray, lam_r: np.ndarray, max_iter: int
+    ) -> tuple[Iterate, Status, dict[str, Any]]:
+        """SQP from the plan ``(X, U)`` with ``X[0]`` set to ``x0``, at most ``max_iter`` iterations.
+
+        Returns the last iterate, ``SOLVED`` when its KKT residual is below ``kkt_tol`` (or a failed
+        QP's status, or ``ITERATION_LIMIT``) and the stats (``sqp_iterations``, ``qp_iterations``,
+        ``kkt_residual``, ``line_search_steps``, ``merit_penalty``, times).
+        """
+        i = self.ocp.phase_sample(k)
+        ws = self.workspace(i)
+        X = np.array(X, dtype=float)
+        X[0] = x0
+        U = np.array(U, dtype=float)
+        rho = 1.0
+        stats: dict[str, Any] = {"sqp_iterations": 0, "qp_iterations": 0, "line_search_steps": 0}
+        t_lin = t_qp = 0.0
+        status, kkt, soft = Status.ITERATION_LIMIT, np.inf, False
+        lin = ws.linearize(X, U, nu_y, lam_r)
+        for _ in range(max_iter):
+            t_lin += lin.seconds
+            t = time.perf_counter()
+            Xq, Uq, qp_status, qp_stats = self.solve_qp(lin, x0)
+            t_qp += time.perf_counter() - t
+            stats["sqp_iterations"] += 1
+            stats["qp_iterations"] += int(qp_stats.get("iterations", 0))
+            stats["qp_status"] = str(qp_status)
+            if Uq is None:
+                status = qp_status if not qp_status.success else Status.NUMERICAL_ERROR
+                break
+            soft = qp_status is Status.SOFT_FALLBACK
+            cost, defects, hard, defect_max, hard_max = lin.merit_parts
+            model_change, stationarity = ws.step_model(lin, Xq, Uq)
+            kkt = max(stationarity, defect_max, hard_max)
+            if kkt <= self.kkt_tol and not soft:
+                status = Status.SOLVED
+                break
+            # Merit: cost + rho (|defects|_1 + |hard rows|_1); raise rho so the QP step is a descent direction.
+            infeas = defects + hard
+            if infeas > 0 and model_change > 0:
+                rho = max(rho, 2.0 * model_change / infeas)
+            predicted = -model_change + rho * infeas
+            phi0 = cost + rho * infeas
+            alpha = 1.0
+            dX, dU = Xq - X, Uq - U
+            while True:
+                c1, d1, h1, _, _ = ws.evaluate(X + alpha * dX, U + alpha * dU)
+                phi = c1 + rho * (d1 + h1)
+                if np.isfinite(phi) and phi <= phi0 - _ARMIJO * alpha * max(predicted, 0.0):
+                    break
+                if alpha <= _MIN_STEP:
+                    break
+                alpha *= _BACKTRACK
+                stats["line_search_steps"] += 1
+            X_new, U_new = X + alpha * dX, U + alpha * dU
+            if self.hessian == "exact":
+                nu_new, lam_new = ws.multipliers(lin, Xq, Uq)
+                nu_y = nu_y + alpha * (nu_new - nu_y)
+                lam_r = lam_r + alpha * (lam_new - lam_r)
+            X, U = X_new, U_new
+            lin = ws.linearize(X, U, nu_y, lam_r)
+        stats.update(
+            {
+                "kkt_residual": float(kkt),
+                "merit_penalty": float(rho),
+                "linearize_time": t_lin,
+                "qp_time": t_qp,
+                "hessian": self.hessian,
+            }
+        )
+        if soft and status is Status.ITERATION_LIMIT:
+            stats["note"] = "the last QPs needed the soft re-solve: the hard problem may be infeasible from x0"
+        it = Iterate(int(k), X, U, nu_y, lam_r)
+        return it, status, stats
+
+    def cold_iterate(self, x0: np.ndarray, k: int) -> tuple[Iterate, Status, dict[str, Any]]:
+        """SQP to convergence from the cold-start plan."""
+        X, U = self.cold_start(x0, self.ocp.phase_sample(k))
+        zero = np.zeros((self.H, self.ocp.nx))
+        return self.sqp(x0, k, X, U, zero, zero.copy(), self.max_iter)
+
+    # ------------------------------------------------------------------ the real-time iteration
+    def prepare(self, it: Iterate, k: int) -> Iterate:
+        """Preparation for global sample ``k``: linearise and condense about ``it`` shifted to ``k``."""
+        moved = self.shifted(it, k)
+        if moved is None:
+            it.prepared, it.prepared_for = None, -1
+            return it
+        if it.source is not None:
+            # What the feedback left for later: the costates (exact Hessian) and the KKT residual of its plan.
+            src = it.source
+            ws_src = self.workspace(src.start_sample)
+            _, stationarity = ws_src.step_model(src, it.X, it.U)
+            it.kkt_residual = max(stationarity, src.merit_parts[3], src.merit_parts[4])
+            if self.hessian == "exact":
+                it.nu_y, it.lam_r = ws_src.multipliers(src, it.X, it.U)
+            it.source = None
+            moved = self.shifted(it, k)
+            assert moved is not None
+        X, U, nu_y, lam_r = moved
+        ws = self.workspace(self.ocp.phase_sample(k))
+        t0 = time.perf_counter()
+        lin = ws.linearize(X, U, nu_y, lam_r)
+        if not lin.unusable:
+            self._qp_offset(lin)  # the QP matrices go to the adapter now, not in the feedback
+        lin.seconds = time.perf_counter() - t0  # what the preparation took, the QP's matrices loaded
+        it.prepared = lin
+        it.prepared_for = int(k)
+        return it
+
+    def feedback(self, x: np.ndarray, k: int, it: Iterate) -> tuple[Iterate | None, Status, dict[str, Any]]:
+        """One QP with the measured ``x`` about the prepared linearisation (then more SQP iterations if asked)."""
+        prepared_here = it.prepared is None or it.prepared_for != int(k)
+        t0 = time.perf_counter()
+        if prepared_here:
+            self.prepare(it, k)
+        lin = it.prepared
+        t_prep = time.perf_counter() - t0 if prepared_here else 0.0
+        if lin is None:
+            return None, Status.NOT_SOLVED, {"note": "no plan to shift to this sample"}
+        t1 = time.perf_counter()
+        X, U, qp_status, stats = self.solve_qp(lin, x)
+        stats["feedback_time"] = time.perf_counter() - t1
+        stats["preparation_time"] = t_prep if prepared_here else lin.seconds
+        stats["prepared_in_call"] = prepared_here
+        stats["kkt_residual_before"] = it.kkt_residual  # of the previous plan, found by this call's preparation
+        it.prepared, it.prepared_for = None, -1
+        if U is None or X is None:
+            return None, qp_status, stats
+        new = Iterate(int(k), X, U, it.nu_y, it.lam_r, source=lin)
+        status = Status.REAL_TIME_ITERATE if qp_status is not Status.SOFT_FALLBACK else Status.SOFT_FALLBACK
+        if self.per_call > 1:
+            if self.hessian == "exact":
+                new.nu_y, new.lam_r = self.workspace(lin.start_sample).multipliers(lin, X, U)
+            new.source = None
+            more, sqp_status, sqp_stats = self.sqp(x, k, X, U, new.nu_y, new.lam_r, self.per_call - 1)
+            stats.update({f"sqp_{key}" if key in stats else key: v for key, v in sqp_stats.items()})
+            if sqp_status is Status.SOLVED:
+                status = Status.SOLVED
+            elif not sqp_status.success and sqp_status is not Status.ITERATION_LIMIT:
+                return new, status, stats  # the later QP failed: keep the first answer
+            new = more
+        return new, status, stats

@@ -1,0 +1,529 @@
+"""SQP and the real-time iteration of ``osqp-mpc`` on problems that are not affine-quadratic.
+
+An iterate is a multiple-shooting plan ``(X, U)``: states ``x_0..x_H`` and controls
+``u_0..u_{H-1}`` that need not match the model yet (the *defects* ``R(F(x_j, u_j)) - x_{j+1}``).
+One SQP iteration:
+
+1. **Linearise** the whole horizon about the iterate (:class:`~solvers.osqp_mpc.linearize.HorizonModel`:
+   two mapped CasADi calls): the step, the reset, the rows; a Hessian model of the costs (Gauss-Newton
+   on the residuals the problem layer finds, or the exact Hessian of the Lagrangian, made positive
+   definite block by block).
+2. **Condense** (:func:`condense_model`): the linearised model in absolute coordinates,
+   ``x_{j+1} = A_j x_j + B_j u_j + c_j`` with ``c_j`` carrying the defect, pre-stabilised by the
+   Riccati gains of the model (``u_j = K_j x_j + v_j``), gives every state and control as an
+   affine map of ``w = [x0; v; 1]``; the QP in ``v`` has the block-diagonal Hessian of the Riccati
+   recursion (well conditioned where the model is unstable), the control box and the linearised
+   rows as its rows, and the form of the linear MPC's
+   :class:`~solvers.osqp_mpc.condense.CondensedQP` (so the same QP adapters and soft fallback
+   serve it; the box rows are never relaxed). The start ``x0`` enters only its vectors.
+3. **Solve** the QP and take a step along it, globalised by a backtracking line search on the
+   exact L1 merit function ``cost + rho (|defects|_1 + |hard row violations|_1)`` (``rho`` raised
+   as the step needs, Nocedal & Wright eq. 18.36).
+
+Convergence is judged on the KKT residual of the iterate: the largest of the stationarity
+residual ``|H d|_inf`` (``d`` the QP step in the lifted coordinates, ``H`` the stage and terminal
+Hessian blocks: at the QP's optimum ``H d = -(grad L)``, the gradient of the Lagrangian at the
+iterate with the QP's multipliers) and the primal infeasibility (largest defect, largest hard
+row violation). ``SOLVED`` only when it is below ``kkt_tol``; the iteration
+limit is ``ITERATION_LIMIT``.
+
+The real-time iteration (RTI) is one such iteration per control call with the full step: the
+*preparation* (linearise and condense about the previous plan shifted by one sample) needs no
+measurement, the *feedback* (the QP's vectors for the measured state, one QP solve) is what a
+real-time loop waits for; its answer is ``Status.REAL_TIME_ITERATE`` (a QP about a plan that has
+not converged is not an SQP optimum).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ocp_toolbox.model.problem import OCP
+
+from .condense import CondensedQP, _with_slacks
+from .linearize import HessianKind, HorizonModel, NodeValues, StageValues, positive_definite
+
+__all__ = ["Iterate", "HorizonRows", "condense_model", "Linearization", "SQPWorkspace"]
+
+
+@dataclass
+class Iterate:
+    """An SQP iterate and its multiplier estimates; also the controller's warm start between calls.
+
+    Attributes
+    ----------
+    sample : int
+        The global sample its start ``X[0]`` belongs to.
+    X : ndarray, shape (H + 1, nx)
+    U : ndarray, shape (H, nu)
+    nu_y : ndarray, shape (H, nx)
+        Multipliers of the steps' values ``y_j = F(x_j, u_j)`` (exact Hessian only; zeros otherwise).
+    lam_r : ndarray, shape (H, nx)
+        Multipliers of ``x_{j+1} = R(y_j)`` where a reset follows step ``j`` (exact Hessian only).
+    prepared : Linearization or None
+        The linearisation about this plan shifted to ``prepared_for`` (the RTI's preparation).
+    """
+
+    sample: int
+    X: np.ndarray
+    U: np.ndarray
+    nu_y: np.ndarray
+    lam_r: np.ndarray
+    prepared: Linearization | None = None
+    prepared_for: int = -1
+    #: The linearisation whose QP gave this plan (the real-time iteration's; for the next preparation).
+    source: Linearization | None = None
+    #: KKT residual of the previous plan under its own linearisation (found by the preparation that follows it).
+    kkt_residual: float = float("nan")
+
+
+@dataclass(frozen=True)
+class HorizonRows:
+    """Which constraint rows are imposed (a finite bound), split by where: indices into the OCP's rows."""
+
+    state: np.ndarray
+    mixed: np.ndarray
+    terminal: np.ndarray
+
+    @classmethod
+    def of(cls, ocp: OCP) -> HorizonRows:
+        path, term = ocp.path_rows, ocp.terminal_rows
+        keep = np.isfinite(path.lb) | np.isfinite(path.ub)
+        return cls(
+            np.flatnonzero(keep & ~path.mixed),
+            np.flatnonzero(keep & path.mixed),
+            np.flatnonzero(np.isfinite(term.lb) | np.isfinite(term.ub)),
+        )
+
+
+@dataclass
+class Linearization:
+    """One linearisation of a horizon: the condensed QP about a plan and what the step needs."""
+
+    start_sample: int
+    X: np.ndarray
+    U: np.ndarray
+    stages: StageValues
+    nodes: NodeValues
+    qp: CondensedQP
+    seconds: float = 0.0
+    #: Why its QP cannot be posed (a Riccati block not positive definite, numbers not finite), or "".
+    unusable: str = ""
+    #: Cost (soft prices in), L1 norms of the defects and of the hard rows' violations, and their largest entries.
+    merit_parts: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _bmv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``A[j] @ x[j]`` for every ``j`` (batched matrix-vector products)."""
+    return np.matmul(A, x[..., None])[..., 0]
+
+
+def _affine_steps(st: StageValues, X: np.ndarray, U: np.ndarray, reset: np.ndarray, nx: int) -> tuple[np.ndarray, ...]:
+    """``A_j, B_j, c_j`` of ``x_{j+1} = A_j x_j + B_j u_j + c_j`` and ``c0_j`` of the step's value ``y_j``."""
+    H = U.shape[0]
+    A, B = st.jac[:, :, :nx], st.jac[:, :, nx:]
+    lin = _bmv(A, X[:H]) + _bmv(B, U)
+    c0 = st.y - lin  # y_j = A x_j + B u_j + c0_j (exact at the iterate)
+    A_hat, B_hat, c_hat = A.copy(), B.copy(), c0.copy()
+    for j in np.flatnonzero(reset):  # x_{j+1} = R(y) ~ R(y_bar) + R_y (y - y_bar)
+        S = st.reset_jac[j]
+        A_hat[j], B_hat[j] = S @ A[j], S @ B[j]
+        c_hat[j] = st.reset[j] - S @ lin[j]
+    return A_hat, B_hat, c_hat, c0
+
+
+def condense_model(
+    ocp: OCP,
+    layout: Any,
+    rows: HorizonRows,
+    st: StageValues,
+    nd: NodeValues,
+    X: np.ndarray,
+    U: np.ndarray,
+    pd_floor: float | None,
+    model: HorizonModel,
+    riccati_floor: float | None = None,
+    static: dict[str, Any] | None = None,
+) -> CondensedQP:
+    """The condensed QP of the model of a horizon about the plan ``(X, U)``, in ``v`` of ``u_j = K_j x_j + v_j``.
+
+    The decisions are ``v`` (and the soft rows' slacks); the controls are ``U = controls @ w`` with
+    ``w = [x0; v; 1]``, the states ``X = states @ w``; the control box is the first ``fixed_rows``
+    rows (kept hard by the soft re-solve). ``K_j`` are the Riccati gains of the linearised model
+    and Hessian model (see :meth:`~solvers.osqp_mpc.linearize.HorizonModel.stabilise`).
+
+    Parameters
+    ----------
+    ocp : OCP
+    layout : HorizonLayout
+    rows : HorizonRows
+    st, nd : StageValues, NodeValues
+        The horizon model at ``(X, U)``.
+    X, U : ndarray
+        The plan, ``(H + 1, nx)`` and ``(H, nu)``.
+    pd_floor : float or None
+        Raise the eigenvalues of each stage's and terminal Hessian to at least this (``None``: the
+        Hessians are positive semi-definite by construction and left as they are).
+    model : HorizonModel
+        Whose compiled Riccati recursion gives the gains and closed-loop maps.
+    riccati_floor : float, optional
+        Added to ``R + B^T P B`` in the recursion (default ``pd_floor``, or 1e-10).
+    static : dict, optional
+        What depends only on the layout (row bounds, their order, index arrays), filled on the first
+        call and reused by later ones with the same layout.
+    """
+    nx, nu = ocp.nx, ocp.nu
+    H = U.shape[0]
+    n = H * nu
+    d = nx + n + 1
+    nz = nx + nu
+    A_hat, B_hat, c_hat, c0 = _affine_steps(st, X, U, layout.reset, nx)
+    project = (lambda h: h) if pd_floor is None else (lambda h: positive_definite(h, pd_floor))  # noqa: E731
+    Hs = project(st.cost_hess)
+    charged = np.flatnonzero(layout.terminal_row >= 0)
+    Ht = project(st.term_hess[charged]) if charged.size else np.zeros((0, nx, nx))
+    Hf = project(nd.term_hess[H]) if layout.final_row >= 0 else np.zeros((nx, nx))
+
+    # The quadratic model in absolute coordinates: 1/2 z^T H z + h^T z per stage (h = g - H z_bar), each phase
+    # end's terminal cost on y_j = J_j z_j + c0_j folded into its stage, the final one in the last block.
+    zbar = np.concatenate([X[:H], U], axis=1)
+    hess = np.zeros((H + 1, nz, nz))
+    lin = np.zeros((H + 1, nz))
+    hess[:H] = Hs
+    lin[:H] = st.cost_grad - _bmv(Hs, zbar)
+    J = st.jac[charged]
+    if charged.size:
+        hess[charged] += np.swapaxes(J, 1, 2) @ Ht @ J
+        h_y = st.term_grad[charged] - _bmv(Ht, st.y[charged]) + _bmv(Ht, c0[charged])
+        lin[charged] += _bmv(np.swapaxes(J, 1, 2), h_y)
+    if layout.final_row >= 0:
+        hess[H, :nx, :nx] = Hf
+        lin[H, :nx] = nd.term_grad[H] - Hf @ X[H]
+    floor = riccati_floor if riccati_floor is not None else (1e-10 if pd_floor is None else pd_floor)
+    K, T, Quu, qu = model.stabilise(A_hat, B_hat, c_hat, hess, lin, floor)
+
+    # Controls of w = [x0; v; 1]: u_j = K_j x_j + v_j. The QP in v: the block-diagonal Quu, the linear term qu.
+    Ucl = np.matmul(K, T[:H])
+    idx = np.arange(H)
+    for a in range(nu):
+        Ucl[idx, a, nx + idx * nu + a] += 1.0
+    if static is None:
+        static = {}
+    if "P_index" not in static:
+        rows_p = np.repeat(idx * nu, nu * nu) + np.tile(np.repeat(np.arange(nu), nu), H)
+        cols_p = np.repeat(idx * nu, nu * nu) + np.tile(np.tile(np.arange(nu), nu), H)
+        static["P_index"] = (rows_p, cols_p)
+    P = np.zeros((n, n))
+    P[static["P_index"]] = Quu.reshape(-1)
+    P = 0.5 * (P + P.T)
+    q0 = np.ascontiguousarray(qu.reshape(-1))
+    Ys = {}
+    A, B = st.jac[:, :, :nx], st.jac[:, :, nx:]
+    for j in charged:
+        Y = A[j] @ T[j] + B[j] @ Ucl[j]
+        Y[:, -1] += c0[j]
+        Ys[int(j)] = Y
+
+    # Rows, linearised in absolute coordinates: h ~ h_bar + J (z - z_bar) = (J Z) w + (h_bar - J z_bar).
+    # The control box first (rows of v now), then the problem's rows; hard rows, then the declared soft ones.
+    blocks = []
+    finite = np.isfinite(ocp.u_lb) | np.isfinite(ocp.u_ub)
+    if finite.any():
+        blocks.append(Ucl[:, finite].reshape(-1, d) if not finite.all() else Ucl.reshape(-1, d))
+    if rows.mixed.size:
+        Z = np.concatenate([T[:H], Ucl], axis=1)
+        G = np.matmul(st.mixed_jac, Z)
+        G[:, :, -1] += st.mixed - _bmv(st.mixed_jac, zbar)
+        blocks.append(G.reshape(-1, d))
+    if rows.state.size:
+        G = np.matmul(nd.state_jac[1:], T[1:])
+        G[:, :, -1] += nd.state[1:] - _bmv(nd.state_jac[1:], X[1:])
+        blocks.append(G.reshape(-1, d))
+    if rows.terminal.size:
+        for j, Y in Ys.items():
+            Jt = st.term_rows_jac[j]
+            G = Jt @ Y
+            G[:, -1] += st.term_rows[j] - Jt @ st.y[j]
+            blocks.append(G)
+        if layout.final_row >= 0:
+            Jt = nd.term_rows_jac[H]
+            G = Jt @ T[H]
+            G[:, -1] += nd.term_rows[H] - Jt @ X[H]
+            blocks.append(G)
+    if "rows" not in static:
+        static["rows"] = _row_bounds(ocp, layout, rows, finite, H, len(Ys))
+    lb, ub, soft, l1, l2, order, fixed = static["rows"]
+    Gw = np.vstack(blocks) if len(blocks) > 1 else (blocks[0] if blocks else np.zeros((0, d)))
+    if order is not None:
+        Gw = Gw[order]
+    C = np.ascontiguousarray(Gw[:, nx : nx + n])
+    Lx = np.ascontiguousarray(Gw[:, :nx])
+    l0, u0 = lb - Gw[:, -1], ub - Gw[:, -1]
+
+    free_lb, free_ub = np.full(n, -np.inf), np.full(n, np.inf)
+    F = np.zeros((n, nx))
+    m_hard = C.shape[0]
+    slack_of_row = np.zeros(0, dtype=int)
+    soft_l1 = soft_l2 = np.zeros(0)
+    C_controls = C
+    if soft.any():
+        C, Lx, l0, u0, P, F, q0, free_lb, free_ub, slack_of_row, soft_l1, soft_l2 = _with_slacks(
+            C, Lx, l0, u0, soft, l1, l2, P, F, q0, free_lb, free_ub
+        )
+        m_hard = int((~soft).sum())
+        C_controls = np.ascontiguousarray(C[:, :n])
+    return CondensedQP(
+        start_sample=int(layout.start_sample),
+        horizon=H,
+        nx=nx,
+        nu=nu,
+        P=P,
+        F=F,
+        q0=q0,
+        lb=free_lb,
+        ub=free_ub,
+        C=C,
+        Lx=Lx,
+        l0=l0,
+        u0=u0,
+        states=T.reshape((H + 1) * nx, d),
+        M=np.zeros((0, 0)),  # the cost is the OCP's, on the model (the QP's is that minus V_0(x0))
+        m_hard=m_hard,
+        C_controls=C_controls,
+        slack_of_row=slack_of_row,
+        soft_l1=soft_l1,
+        soft_l2=soft_l2,
+        controls=Ucl.reshape(n, d),
+        fixed_rows=fixed,
+    )
+
+
+def _row_bounds(
+    ocp: OCP, layout: Any, rows: HorizonRows, finite: np.ndarray, H: int, n_charged: int
+) -> tuple[Any, ...]:
+    """Bounds, soft flags and prices of the condensed rows (box, mixed, state, terminal), hard rows first.
+
+    Returns ``lb, ub, soft, l1, l2, order, fixed``: ``order`` the permutation that puts the hard
+    rows first (``None`` when they already are), ``fixed`` the number of box rows (at the top).
+    """
+    parts = []
+    if finite.any():
+        lo, hi = np.tile(ocp.u_lb[finite], H), np.tile(ocp.u_ub[finite], H)
+        parts.append((lo, hi, np.zeros(lo.size, dtype=bool), np.zeros(lo.size), np.zeros(lo.size)))
+    fixed = parts[0][0].size if parts else 0
+    path, term = ocp.path_rows, ocp.terminal_rows
+    places = [(path, rows.mixed, H), (path, rows.state, H)]
+    places += [(term, rows.terminal, 1)] * (n_charged + (layout.final_row >= 0 if rows.terminal.size else 0))
+    for which, idx, count in places:
+        if idx.size:
+            tile = np.tile(idx, count)
+            parts.append((which.lb[tile], which.ub[tile], which.soft[tile], which.l1[tile], which.l2[tile]))
+    if not parts:
+        empty = np.zeros(0)
+        return empty, empty, empty.astype(bool), empty, empty, None, 0
+    lb, ub, soft, l1, l2 = (np.concatenate([p[k] for p in parts]) for k in range(5))
+    soft = soft.astype(bool)
+    order = None
+    if soft.any():
+        order = np.concatenate([np.flatnonzero(~soft), np.flatnonzero(soft)])
+        lb, ub, soft, l1, l2 = lb[order], ub[order], soft[order], l1[order], l2[order]
+    return lb, ub, soft, l1, l2, order, fixed
+
+
+def _unusable(qp: CondensedQP) -> str:
+    """Why the QP of a linearisation cannot be solved as posed (``""`` when it can).
+
+    Far from any plan (a state thrown off by a large disturbance, a diverged iterate) the model's
+    numbers can overflow and the Riccati blocks lose definiteness; a QP solver would then fail or,
+    worse, answer. Checked here once, on the blocks: the caller treats it as a failed QP.
+    """
+    nu = qp.nu
+    blocks = qp.P[: qp.n_controls, : qp.n_controls]
+    if not (np.isfinite(blocks).all() and np.isfinite(qp.q0).all() and np.isfinite(qp.C).all()):
+        return "the linearisation has numbers that are not finite"
+    if not np.isfinite(qp.states).all():
+        return "the linearised model's state maps overflow"
+    diag = blocks.reshape(qp.horizon, nu, qp.horizon, nu)[np.arange(qp.horizon), :, np.arange(qp.horizon), :]
+    w = np.linalg.eigvalsh(diag) if nu > 1 else diag.reshape(-1, 1)
+    scale = max(1.0, float(np.abs(w).max()))
+    if w.min() <= 1e-12 * scale:
+        return f"a Riccati block of the QP is not positive definite (eigenvalue {w.min():.3g})"
+    return ""
+
+
+class SQPWorkspace:
+    """The horizon model of one phase offset and the parameter rows it reads (built once, reused).
+
+    Parameters
+    ----------
+    ocp : OCP
+    horizon : int
+    start_sample : int
+        Phase sample (or start row of a parameter trajectory) of the offset.
+    model : HorizonModel
+        Shared by every offset (one compiled pair of mapped functions per solver).
+    rows : HorizonRows
+    hessian : {"gauss-newton", "exact"}
+    pd_floor : float or None
+    """
+
+    def __init__(
+        self,
+        ocp: OCP,
+        horizon: int,
+        start_sample: int,
+        model: HorizonModel,
+        rows: HorizonRows,
+        hessian: HessianKind,
+        pd_floor: float | None,
+    ) -> None:
+        self.ocp, self.H, self.model, self.rows = ocp, int(horizon), model, rows
+        self.layout = ocp.horizon_layout(start_sample, self.H)
+        self.hessian, self.pd_floor = hessian, pd_floor
+        self._static: dict[str, Any] = {}  # what condense_model derives from the layout alone
+        self.set_table(None)
+
+    def set_table(self, table: np.ndarray | None) -> None:
+        """Take the parameter rows of each step and node from ``table`` (the OCP's own when ``None``)."""
+        lay = self.layout
+        tab = self.ocp.parameter_values if table is None else table
+        self.params = (
+            np.ascontiguousarray(tab[lay.stage_row]),
+            np.ascontiguousarray(tab[np.maximum(lay.terminal_row, 0)]),
+            np.ascontiguousarray(tab[lay.state_row]),
+            np.ascontiguousarray(tab[max(lay.final_row, 0)][None]),
+        )
+
+    def linearize(self, X: np.ndarray, U: np.ndarray, nu_y: np.ndarray, lam_r: np.ndarray) -> Linearization:
+        """Linearise and condense about the plan ``(X, U)`` (multipliers used by the exact Hessian only)."""
+        t0 = time.perf_counter()
+        st, nd = self.model.linearize(X, U, self.params, nu_y, lam_r)
+        if self.pd_floor is not None:  # the Hessian model the QP and the step's model use, made positive definite
+            floor, lay = self.pd_floor, self.layout
+            st.cost_hess = positive_definite(st.cost_hess, floor)
+            charged = np.flatnonzero(lay.terminal_row >= 0)
+            if charged.size:
+                st.term_hess[charged] = positive_definite(st.term_hess[charged], floor)
+            if lay.final_row >= 0:
+                nd.term_hess[self.H] = positive_definite(nd.term_hess[self.H], floor)
+        qp = condense_model(
+            self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
+        )
+        lin = Linearization(int(self.layout.start_sample), X, U, st, nd, qp)
+        lin.unusable = _unusable(qp)
+        lin.merit_parts = self.merit_parts(st.cost, st.term, st.y, st.reset, st.mixed, st.term_rows, nd, X)
+        lin.seconds = time.perf_counter() - t0
+        return lin
+
+    def merit_parts(
+        self,
+        cost: np.ndarray,
+        term: np.ndarray,
+        y: np.ndarray,
+        reset: np.ndarray,
+        mixed: np.ndarray,
+        term_rows: np.ndarray,
+        nd: Any,
+        X: np.ndarray,
+    ) -> tuple[float, float, float, float, float]:
+        """A plan's cost (soft prices in), L1 norms of its defects and hard row violations, and their maxima.
+
+        ``nd`` holds the node values (a :class:`NodeValues` or the ``n_*`` entries of
+        :meth:`HorizonModel.values`).
+        """
+        lay, ocp, H = self.layout, self.ocp, self.H
+        get = (lambda k: nd[f"n_{k}"]) if isinstance(nd, dict) else (lambda k: getattr(nd, k))  # noqa: E731
+        n_term, n_state, n_term_rows = get("term"), get("state"), get("term_rows")
+        charged = lay.terminal_row >= 0
+        total = float(cost.sum()) + float(term[charged].sum())
+        if lay.final_row >= 0:
+            total += float(n_term[H])
+        nxt = np.where(lay.reset[:, None], reset, y)
+        gaps = np.abs(nxt - X[1:])
+        defects, defect_max = float(gaps.sum()), float(gaps.max(initial=0.0))
+        hard = hard_max = soft_price = 0.0
+        path, trows = ocp.path_rows, ocp.terminal_rows
+        for values, rows, idx in (
+            (mixed, path, self.rows.mixed),
+            (n_state[1:], path, self.rows.state),
+            (term_rows[charged], trows, self.rows.terminal),
+            (n_term_rows[H:] if lay.final_row >= 0 else n_term_rows[:0], trows, self.rows.terminal),
+        ):
+            if not idx.size or not values.size:
+                continue
+            v = np.maximum(np.maximum(rows.lb[idx] - values, values - rows.ub[idx]), 0.0)
+            s = rows.soft[idx]
+            hard += float(v[:, ~s].sum())
+            hard_max = max(hard_max, float(v[:, ~s].max(initial=0.0)))
+            if s.any():
+                vs = v[:, s]
+                soft_price += float((vs * rows.l1[idx][s]).sum() + (vs * vs * rows.l2[idx][s]).sum())
+        return total + soft_price, defects, hard, defect_max, hard_max
+
+    def evaluate(self, X: np.ndarray, U: np.ndarray) -> tuple[float, float, float, float, float]:
+        """:meth:`merit_parts` of a plan (one evaluation of the horizon's values; used by the line search)."""
+        v = self.model.values(X, U, self.params)
+        return self.merit_parts(v["cost"], v["term"], v["y"], v["reset"], v["mixed"], v["term_rows"], v, X)
+
+    def step_model(self, lin: Linearization, X_new: np.ndarray, U_new: np.ndarray) -> tuple[float, float]:
+        """The quadratic model's change of the cost along a QP step, and the stationarity residual of the iterate.
+
+        Both in the lifted coordinates of the iterate (``d_j = (x_j, u_j)`` of the QP's answer minus
+        the iterate's), where the linearised model is well conditioned even when the condensed
+        QP is not: the model change is ``sum_j g_j^T d_j + 1/2 d_j^T H_j d_j`` over the stages and
+        terminal charges; at the QP's optimum its stationarity reads ``H d + g + (multiplier
+        terms) = 0``, so ``|H d|_inf`` is the residual of the Lagrangian's gradient at the iterate
+        with the QP's multipliers (zero exactly where the iterate is a KKT point).
+        """
+        st, nd, lay = lin.stages, lin.nodes, self.layout
+        H = self.H
+        dz = np.concatenate([X_new[:H] - lin.X[:H], U_new - lin.U], axis=1)
+        Hd = _bmv(st.cost_hess, dz)
+        change = float((st.cost_grad * dz).sum() + 0.5 * (Hd * dz).sum())
+        stat = float(np.abs(Hd[1:]).max(initial=0.0)) if H > 1 else 0.0
+        stat = max(stat, float(np.abs(Hd[0, self.ocp.nx :]).max(initial=0.0)))  # x_0 is given, not a decision
+        for j in np.flatnonzero(lay.terminal_row >= 0):
+            dy = st.jac[j] @ dz[j]
+            Hy = st.term_hess[j] @ dy
+            change += float(st.term_grad[j] @ dy + 0.5 * Hy @ dy)
+            stat = max(stat, float(np.abs(Hy).max(initial=0.0)))
+        if lay.final_row >= 0:
+            dx = X_new[H] - lin.X[H]
+            Hx = nd.term_hess[H] @ dx
+            change += float(nd.term_grad[H] @ dx + 0.5 * Hx @ dx)
+            stat = max(stat, float(np.abs(Hx).max(initial=0.0)))
+        return change, stat
+
+    def multipliers(self, lin: Linearization, X_new: np.ndarray, U_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Costate estimates at the QP's answer, by the adjoint recursion of the linearised model.
+
+        ``nu_y[j]`` multiplies ``y_j = F(x_j, u_j)``, ``lam_r[j]`` the reset's ``x_{j+1} = R(y_j)``.
+        Row multipliers are not included (the QP adapters do not return them), so where rows are
+        active the exact Hessian misses their share of the costates.
+        """
+        st, nd, lay = lin.stages, lin.nodes, self.layout
+        H, nx = self.H, self.ocp.nx
+        dz = np.concatenate([X_new[:H] - lin.X[:H], U_new - lin.U], axis=1)
+        grad = st.cost_grad + _bmv(st.cost_hess, dz)
+        A = st.jac[:, :, :nx]
+        nu_y = np.zeros((H, nx))
+        lam_r = np.zeros((H, nx))
+        lam = np.zeros(nx)  # costate of x_{j+1}
+        if lay.final_row >= 0:
+            lam = nd.term_grad[H] + nd.term_hess[H] @ (X_new[H] - lin.X[H])
+        for j in range(H - 1, -1, -1):
+            nu = lam
+            if lay.reset[j]:
+                lam_r[j] = lam
+                nu = st.reset_jac[j].T @ lam
+            if lay.terminal_row[j] >= 0:
+                dy = st.jac[j] @ dz[j]
+                nu = nu + st.term_grad[j] + st.term_hess[j] @ dy
+            nu_y[j] = nu
+            lam = grad[j, :nx] + A[j].T @ nu
+        return nu_y, lam_r
