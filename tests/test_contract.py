@@ -166,6 +166,10 @@ def test_a_failed_solve_returns_the_safe_plan(name: str) -> None:
     assert "safe control" in sol.stats["note"]
     assert set(STATS_KEYS) <= set(sol.stats)
     assert np.isfinite(u).all()  # the closed loop goes on (a fallback where its solve fails), never a NaN
+    if name == "fbsde":  # an untrained policy's controls are answered, but not as a solution
+        ctrl = solver.controller()
+        ctrl(x0, 0)
+        assert ctrl.last_status == (ot.Status.NOT_SOLVED,)
 
 
 # ---------------------------------------------------------------------- closed loop

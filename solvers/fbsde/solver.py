@@ -309,8 +309,13 @@ class FBSDESolver(Solver):
                 self.ocp,
                 self.options.evaluation,
                 self._control,
-                # A policy its training report found poor answers, but does not promise a solution.
-                status=Status.SOLVED_INACCURATE if report.get("far") else Status.SOLVED,
+                # A policy its training report found poor answers, but does not promise a solution; weights that
+                # were never trained promise nothing (their controls are answered, flagged NOT_SOLVED).
+                status=(
+                    Status.NOT_SOLVED
+                    if not self.trained
+                    else (Status.SOLVED_INACCURATE if report.get("far") else Status.SOLVED)
+                ),
                 value_floor=float(self.training_info.get("value_floor", -math.inf)),
             )
         return self._policy
