@@ -223,6 +223,20 @@ def test_rti_closed_loop_cost_is_close_to_receding_ipopt() -> None:
     assert costs["osqp-mpc"] == pytest.approx(costs["ipopt-ms"], rel=0.01)
 
 
+def test_from_hanging_down_the_terminal_guess_finds_the_swing_up_ipopt_finds() -> None:
+    # Hanging at rest is a stationary point of the costs (1 - cos has zero slope there): from the 'hold' guess
+    # SQP would stay; the default guess heads for the terminal cost's minimiser, as ipopt-ms's does.
+    from problems.pendulum import swing_up_ocp
+
+    ocp = swing_up_ocp()
+    sol = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp").solve(ocp.initial_state)
+    want = ot.make_solver("ipopt-ms", ocp).solve(ocp.initial_state)
+    assert sol.status is Status.SOLVED and want.status is Status.SOLVED
+    # The same cost: the swing one way or its mirror image the other (the problem is symmetric in the angle).
+    assert abs(sol.cost - want.cost) <= COST_TOL * abs(want.cost)
+    assert np.abs(np.abs(sol.u) - np.abs(want.u)).max() <= 1e-3
+
+
 def test_the_iteration_limit_is_not_a_success() -> None:
     ocp = unicycle_around_a_disc()
     sol = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp", sqp_max_iter=2).solve(ocp.initial_state)
@@ -321,7 +335,8 @@ def test_compiled_horizon_functions_give_the_same_numbers() -> None:
     if not (shutil.which("gcc") or shutil.which("cc")):
         pytest.skip("no C compiler here")
     ocp = unicycle_around_a_disc(horizon=0.6)
-    plain = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp").solve(ocp.initial_state)
-    fast = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp", jit=True).solve(ocp.initial_state)
+    opts = {"qp_solver": "daqp", "hessian": "exact"}  # Gauss-Newton crawls on this short horizon's large residuals
+    plain = ot.make_solver("osqp-mpc", ocp, **opts).solve(ocp.initial_state)
+    fast = ot.make_solver("osqp-mpc", ocp, jit=True, **opts).solve(ocp.initial_state)
     assert fast.status is Status.SOLVED
     assert np.abs(fast.u - plain.u).max() <= 1e-12

@@ -545,9 +545,7 @@ def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[_Buffered, _
     col_f = ca.SX.sym("col", nx * nx + nx * nu + nx + nu * nx + nu * d)
     sizes_f = (nx * nx, nx * nu, nx, nu * nx, nu * d)
     pf = ca.vertsplit(col_f, list(np.cumsum((0, *sizes_f))))
-    Tn = forward(
-        rm(state_f, nx, d), rm(pf[0], nx, nx), rm(pf[1], nx, nu), pf[2], rm(pf[3], nu, nx), rm(pf[4], nu, d)
-    )
+    Tn = forward(rm(state_f, nx, d), rm(pf[0], nx, nx), rm(pf[1], nx, nu), pf[2], rm(pf[3], nu, nx), rm(pf[4], nu, d))
     step_f = compile_function("riccati_forward", [state_f, col_f], [_rowmajor(Tn)], True)
 
     w = ca.MX.sym("w", inp.size)

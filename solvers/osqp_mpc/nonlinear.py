@@ -18,6 +18,7 @@ import numpy as np
 from ocp_toolbox.contract.solution import safe_control
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.model.targets import terminal_minimizer
 
 from .linearize import HessianKind, HorizonModel
 from .offsets import QPOffset
@@ -27,8 +28,10 @@ __all__ = ["SQPDriver", "resolve_hessian"]
 
 logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
-# Line search: Armijo constant, smallest step, backtracking factor.
-_ARMIJO, _MIN_STEP, _BACKTRACK = 1e-4, 1e-6, 0.5
+# Line search: Armijo constant, smallest step, backtracking factor, the merit's relative round-off.
+_ARMIJO, _MIN_STEP, _BACKTRACK, _ROUNDOFF = 1e-4, 1e-6, 0.5, 1e-13
+_RHO_MIN = 1.0  # the merit's smallest penalty on defects and violations
+_NONMONOTONE = 5  # iterates the line search's reference merit looks back over
 
 
 def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
@@ -91,6 +94,7 @@ class SQPDriver:
         self._qps: dict[int, QPOffset] = {}
         self._table: np.ndarray | None = None
         self._safe = safe_control(ocp)
+        self._targets: dict[int, np.ndarray | None] = {}  # terminal-cost minimisers per parameter row
 
     # ------------------------------------------------------------------ set-up
     def workspace(self, i: int) -> SQPWorkspace:
@@ -105,6 +109,7 @@ class SQPDriver:
     def set_table(self, table: np.ndarray) -> None:
         """Follow a new parameter table (the workspaces read their rows from it; nothing is recompiled)."""
         self._table = table
+        self._targets = {}
         for ws in self._workspaces.values():
             ws.set_table(table)
 
@@ -148,6 +153,15 @@ class SQPDriver:
             X, _ = ocp.plan_cost(x0, U, start_sample, self.solver.parameter_values)
             if np.isfinite(X).all():
                 return X, U
+        if guess == "terminal":
+            layout = ocp.horizon_layout(start_sample, H)
+            row = layout.final_sample if layout.final_row >= 0 else int(layout.state_row[-1])
+            target = self._targets.get(row, False)
+            if target is False:
+                target = self._targets[row] = terminal_minimizer(ocp, self.solver.parameter_values[row])
+            if target is not None:
+                s = (np.arange(H + 1) / H)[:, None]
+                return (1.0 - s) * x0 + s * target, U
         return np.tile(x0, (H + 1, 1)), U
 
     def shifted(self, it: Iterate, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -198,7 +212,8 @@ class SQPDriver:
         X = np.array(X, dtype=float)
         X[0] = x0
         U = np.array(U, dtype=float)
-        rho = 1.0
+        rho = _RHO_MIN
+        history: list[tuple[float, float]] = []  # (cost, infeasibility) of the last iterates
         stats: dict[str, Any] = {"sqp_iterations": 0, "qp_iterations": 0, "line_search_steps": 0}
         t_lin = t_qp = 0.0
         status, kkt, soft = Status.ITERATION_LIMIT, np.inf, False
@@ -221,23 +236,46 @@ class SQPDriver:
             if kkt <= self.kkt_tol and not soft:
                 status = Status.SOLVED
                 break
-            # Merit: cost + rho (|defects|_1 + |hard rows|_1); raise rho so the QP step is a descent direction.
+            # Merit: cost + rho (|defects|_1 + |hard rows|_1); raise rho so the QP step is a descent direction
+            # (not for an infeasibility at round-off, where 2 model_change / infeas would be noise over noise).
             infeas = defects + hard
-            if infeas > 0 and model_change > 0:
+            roundoff = _ROUNDOFF * (1.0 + abs(cost))
+            if infeas > roundoff and model_change > 0:
                 rho = max(rho, 2.0 * model_change / infeas)
             predicted = -model_change + rho * infeas
-            phi0 = cost + rho * infeas
+            # Non-monotone Armijo (Grippo-Lampariello-Lucidi): against the worst merit of the last few iterates,
+            # so a full step that raises the merit for a while (the Maratos effect of an exact penalty near a
+            # curved constraint or defect) is still taken; convergence of the sequence is kept.
+            history.append((cost, infeas))
+            del history[:-_NONMONOTONE]
+            phi0 = max(c + rho * v for c, v in history)
             alpha = 1.0
             dX, dU = Xq - X, Uq - U
             while True:
                 c1, d1, h1, _, _ = ws.evaluate(X + alpha * dX, U + alpha * dU)
                 phi = c1 + rho * (d1 + h1)
-                if np.isfinite(phi) and phi <= phi0 - _ARMIJO * alpha * max(predicted, 0.0):
+                # Armijo, with the merit's round-off allowed: a step whose decrease is below it is taken whole
+                # (near the optimum the QP step still shrinks the KKT residual when the cost cannot tell).
+                if np.isfinite(phi) and phi <= phi0 - _ARMIJO * alpha * max(predicted, 0.0) + roundoff:
                     break
                 if alpha <= _MIN_STEP:
                     break
                 alpha *= _BACKTRACK
                 stats["line_search_steps"] += 1
+            if logger.isEnabledFor(logging.DEBUG):
+                logger.debug(
+                    "%s SQP iteration %d: cost %.10g, KKT %.3g (stationarity %.3g, defect %.3g, rows %.3g), "
+                    "step %.3g, rho %.3g",
+                    self.solver.name,
+                    stats["sqp_iterations"],
+                    cost,
+                    kkt,
+                    stationarity,
+                    defect_max,
+                    hard_max,
+                    alpha,
+                    rho,
+                )
             X_new, U_new = X + alpha * dX, U + alpha * dU
             if self.hessian == "exact":
                 nu_new, lam_new = ws.multipliers(lin, Xq, Uq)
@@ -272,6 +310,7 @@ class SQPDriver:
         if moved is None:
             it.prepared, it.prepared_for = None, -1
             return it
+        t0 = time.perf_counter()
         if it.source is not None:
             # What the feedback left for later: the costates (exact Hessian) and the KKT residual of its plan.
             src = it.source
@@ -285,11 +324,10 @@ class SQPDriver:
             assert moved is not None
         X, U, nu_y, lam_r = moved
         ws = self.workspace(self.ocp.phase_sample(k))
-        t0 = time.perf_counter()
         lin = ws.linearize(X, U, nu_y, lam_r)
         if not lin.unusable:
             self._qp_offset(lin)  # the QP matrices go to the adapter now, not in the feedback
-        lin.seconds = time.perf_counter() - t0  # what the preparation took, the QP's matrices loaded
+        lin.seconds = time.perf_counter() - t0  # the whole preparation: costates, linearisation, QP matrices loaded
         it.prepared = lin
         it.prepared_for = int(k)
         return it

@@ -85,11 +85,12 @@ class OSQPMPCOptions(SolverOptions):
         "(CasADi's shell JIT; gcc must be on PATH): 2-4x faster preparations, about a second of compilation when "
         "the solver is built (kept on the OCP for later solvers of the same horizon).",
     )
-    initial_guess: Literal["hold", "rollout"] | Callable[..., Any] = doc(
-        "hold",
-        "Nonlinear problems: cold-start plan. 'hold': x0 at every node, the safe control; 'rollout': the safe "
-        "control simulated by the model; or a callable f(x0, start_sample) -> (X, U) with X (H, nx) the states "
-        "x_1..x_H and U (H, nu), as ipopt-ms takes it.",
+    initial_guess: Literal["terminal", "hold", "rollout"] | Callable[..., Any] = doc(
+        "terminal",
+        "Nonlinear problems: cold-start plan. 'terminal': states interpolated from x0 to the minimiser of the "
+        "terminal cost (found by Newton's method from 0; 'hold' where there is none), controls at the safe control, "
+        "as ipopt-ms starts; 'hold': x0 at every node; 'rollout': the safe control simulated by the model; or a "
+        "callable f(x0, start_sample) -> (X, U) with X (H, nx) the states x_1..x_H and U (H, nu).",
     )
 
     def validate(self, who: str) -> None:
@@ -121,8 +122,8 @@ class OSQPMPCOptions(SolverOptions):
                 raise SolverOptionError(f"{who}: {key} must be a positive integer; got {value!r} (1 = one QP).")
         if self.hessian not in ("auto", "gauss-newton", "exact"):
             raise SolverOptionError(f"{who}: hessian must be 'auto', 'gauss-newton' or 'exact'; got {self.hessian!r}.")
-        if not (callable(self.initial_guess) or self.initial_guess in ("hold", "rollout")):
+        if not (callable(self.initial_guess) or self.initial_guess in ("terminal", "hold", "rollout")):
             raise SolverOptionError(
-                f"{who}: initial_guess must be 'hold', 'rollout' or a callable f(x0, start_sample) -> (X, U); "
-                f"got {self.initial_guess!r}."
+                f"{who}: initial_guess must be 'terminal', 'hold', 'rollout' or a callable "
+                f"f(x0, start_sample) -> (X, U); got {self.initial_guess!r}."
             )

@@ -403,7 +403,13 @@ class SQPWorkspace:
         """Linearise and condense about the plan ``(X, U)`` (multipliers used by the exact Hessian only)."""
         t0 = time.perf_counter()
         st, nd = self.model.linearize(X, U, self.params, nu_y, lam_r)
-        if self.pd_floor is not None:  # the Hessian model the QP and the step's model use, made positive definite
+        qp = condense_model(
+            self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
+        )
+        if self.pd_floor is not None and _unusable(qp):
+            # The Hessian blocks as they are give a QP that is not convex in v (a Riccati block not positive
+            # definite): make each block positive definite and condense again. Blocks that are indefinite on
+            # their own but give positive Riccati blocks are kept exact (near a solution: Newton's rate).
             floor, lay = self.pd_floor, self.layout
             st.cost_hess = positive_definite(st.cost_hess, floor)
             charged = np.flatnonzero(lay.terminal_row >= 0)
@@ -411,9 +417,9 @@ class SQPWorkspace:
                 st.term_hess[charged] = positive_definite(st.term_hess[charged], floor)
             if lay.final_row >= 0:
                 nd.term_hess[self.H] = positive_definite(nd.term_hess[self.H], floor)
-        qp = condense_model(
-            self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
-        )
+            qp = condense_model(
+                self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
+            )
         lin = Linearization(int(self.layout.start_sample), X, U, st, nd, qp)
         lin.unusable = _unusable(qp)
         lin.merit_parts = self.merit_parts(st.cost, st.term, st.y, st.reset, st.mixed, st.term_rows, nd, X)
