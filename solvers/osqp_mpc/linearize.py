@@ -315,6 +315,7 @@ class HorizonModel:
             _horizon_function("horizon_values", inp, H, stage_plain, stage_in[:4], node_plain, node_in, jit)
         )
         self._stabilise = _riccati_function(H, nx, nu, jit)
+        self._costates = _costate_function(H, nx, jit) if exact else None
 
     # ------------------------------------------------------------------ evaluation
     def _set_inputs(
@@ -413,6 +414,78 @@ class HorizonModel:
         inp.view(arg, "floor")[:] = floor
         res = fn()
         return out.view(res, "K"), out.view(res, "T"), out.view(res, "Quu"), out.view(res, "qu")
+
+    def costates(
+        self, A: np.ndarray, S: np.ndarray, g: np.ndarray, t: np.ndarray, mask: np.ndarray, lamH: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The adjoint recursion of the exact Hessian's costates (see :func:`_costate_function`): ``(nu_y, lam_r)``."""
+        if self._costates is None:
+            raise RuntimeError("costates are compiled for the exact Hessian only")
+        fn, inp, out = self._costates
+        arg = fn.arg
+        inp.view(arg, "A")[:] = A
+        inp.view(arg, "S")[:] = S
+        inp.view(arg, "g")[:] = g
+        inp.view(arg, "t")[:] = t
+        inp.view(arg, "mask")[:] = mask
+        inp.view(arg, "lamH")[:] = lamH
+        res = fn()
+        return out.view(res, "nu_y"), out.view(res, "lam_r")
+
+
+def _costate_function(H: int, nx: int, jit: bool) -> tuple[_Buffered, _Packer, _Packer]:
+    """The adjoint recursion ``lam_j = g_j + A_j^T nu_j``, ``nu_j = S_j^T lam_{j+1} + t_j``, as one function.
+
+    Per step ``j``: ``A`` the step's Jacobian in ``x``, ``S`` the reset's Jacobian (the identity
+    where none follows), ``g`` the stage model's gradient in ``x``, ``t`` what a terminal charge on
+    ``y_j`` adds, ``mask`` 1 where a reset follows; ``lamH`` the costate of ``x_H``. Outputs
+    ``nu_y`` (the costate of each ``y_j``) and ``lam_r`` (that of each reset's output, 0 elsewhere).
+    """
+    inp = _Packer()
+    inp.add("A", H, nx, nx)
+    inp.add("S", H, nx, nx)
+    inp.add("g", H, nx)
+    inp.add("t", H, nx)
+    inp.add("mask", H)
+    inp.add("lamH", 1, nx)
+    out = _Packer()
+    out.add("nu_y", H, nx)
+    out.add("lam_r", H, nx)
+
+    def step(lam: ca.SX, A: ca.SX, S: ca.SX, g: ca.SX, t: ca.SX, mask: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        nu = ca.mtimes(S.T, lam) + t
+        return g + ca.mtimes(A.T, nu), nu, mask * lam
+
+    if not jit:
+        w = ca.SX.sym("w", inp.size)
+        A, S, g, t = (inp.symbols(w, key) for key in ("A", "S", "g", "t"))
+        mask = inp.symbols(w, "mask")
+        lam = inp.symbols(w, "lamH")[0]
+        nus: list[ca.SX] = [ca.SX()] * H
+        lrs: list[ca.SX] = [ca.SX()] * H
+        for j in range(H - 1, -1, -1):
+            lam, nus[j], lrs[j] = step(lam, A[j], S[j], g[j], t[j], mask[j])
+        return _Buffered(ca.Function("costates", [w], [ca.vertcat(*nus, *lrs)])), inp, out
+
+    lam_s = ca.SX.sym("lam", nx)
+    col = ca.SX.sym("col", 2 * nx * nx + 2 * nx + 1)
+    parts = ca.vertsplit(col, list(np.cumsum((0, nx * nx, nx * nx, nx, nx, 1))))
+    rm = lambda v, r, c: ca.reshape(v, c, r).T  # noqa: E731 - a row-major column back to a matrix
+    lam_n, nu, lr = step(lam_s, rm(parts[0], nx, nx), rm(parts[1], nx, nx), parts[2], parts[3], parts[4])
+    step_c = compile_function("costate_step", [lam_s, col], [lam_n, ca.vertcat(nu, lr)], True)
+    w = ca.MX.sym("w", inp.size)
+
+    def block(key: str) -> ca.MX:
+        start, shape = inp.slots[key]
+        count, width = shape[0], int(np.prod(shape[1:])) if len(shape) > 1 else 1
+        return ca.reshape(w[start : start + count * width], width, count)
+
+    reverse = list(range(H - 1, -1, -1))
+    cols = ca.vertcat(block("A"), block("S"), block("g"), block("t"), block("mask"))[:, reverse]
+    _, per_step = step_c.mapaccum(H)(block("lamH"), cols)
+    per_step = per_step[:, reverse]
+    res = ca.vertcat(ca.vec(per_step[:nx, :]), ca.vec(per_step[nx:, :]))
+    return _Buffered(ca.Function("costates", [w], [res])), inp, out
 
 
 def _horizon_function(

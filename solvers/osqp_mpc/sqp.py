@@ -406,7 +406,8 @@ class SQPWorkspace:
         qp = condense_model(
             self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
         )
-        if self.pd_floor is not None and _unusable(qp):
+        why = _unusable(qp)
+        if self.pd_floor is not None and why:
             # The Hessian blocks as they are give a QP that is not convex in v (a Riccati block not positive
             # definite): make each block positive definite and condense again. Blocks that are indefinite on
             # their own but give positive Riccati blocks are kept exact (near a solution: Newton's rate).
@@ -420,8 +421,9 @@ class SQPWorkspace:
             qp = condense_model(
                 self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
             )
+            why = _unusable(qp)
         lin = Linearization(int(self.layout.start_sample), X, U, st, nd, qp)
-        lin.unusable = _unusable(qp)
+        lin.unusable = why
         lin.merit_parts = self.merit_parts(st.cost, st.term, st.y, st.reset, st.mixed, st.term_rows, nd, X)
         lin.seconds = time.perf_counter() - t0
         return lin
@@ -515,21 +517,18 @@ class SQPWorkspace:
         st, nd, lay = lin.stages, lin.nodes, self.layout
         H, nx = self.H, self.ocp.nx
         dz = np.concatenate([X_new[:H] - lin.X[:H], U_new - lin.U], axis=1)
-        grad = st.cost_grad + _bmv(st.cost_hess, dz)
-        A = st.jac[:, :, :nx]
-        nu_y = np.zeros((H, nx))
-        lam_r = np.zeros((H, nx))
-        lam = np.zeros(nx)  # costate of x_{j+1}
+        g = st.cost_grad[:, :nx] + _bmv(st.cost_hess[:, :nx], dz)
+        if "costate_static" not in self._static:
+            charged = lay.terminal_row >= 0
+            eye = np.broadcast_to(np.eye(nx), (H, nx, nx))
+            self._static["costate_static"] = (charged, lay.reset.astype(float), eye)
+        charged, mask, eye = self._static["costate_static"]
+        S = np.where(lay.reset[:, None, None], st.reset_jac, eye)
+        t = np.zeros((H, nx))
+        if charged.any():
+            t[charged] = st.term_grad[charged] + _bmv(st.term_hess[charged], _bmv(st.jac[charged], dz[charged]))
+        lamH = np.zeros(nx)
         if lay.final_row >= 0:
-            lam = nd.term_grad[H] + nd.term_hess[H] @ (X_new[H] - lin.X[H])
-        for j in range(H - 1, -1, -1):
-            nu = lam
-            if lay.reset[j]:
-                lam_r[j] = lam
-                nu = st.reset_jac[j].T @ lam
-            if lay.terminal_row[j] >= 0:
-                dy = st.jac[j] @ dz[j]
-                nu = nu + st.term_grad[j] + st.term_hess[j] @ dy
-            nu_y[j] = nu
-            lam = grad[j, :nx] + A[j].T @ nu
+            lamH = nd.term_grad[H] + nd.term_hess[H] @ (X_new[H] - lin.X[H])
+        nu_y, lam_r = self.model.costates(st.jac[:, :, :nx], S, g, t, mask, lamH)
         return nu_y, lam_r
