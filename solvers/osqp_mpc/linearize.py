@@ -165,6 +165,18 @@ def _rowmajor(M: ca.SX) -> ca.SX:
     return ca.vec(ca.densify(M).T)
 
 
+def _from_rowmajor(v: ca.SX, rows: int, cols: int) -> ca.SX:
+    """A ``(rows, cols)`` matrix from its entries row by row (the inverse of :func:`_rowmajor`)."""
+    return ca.reshape(v, cols, rows).T
+
+
+def _columns(inp: _Packer, w: ca.MX, key: str) -> ca.MX:
+    """Block ``key`` of the flat input ``w`` as a matrix whose column ``j`` is the ``j``-th row of the block."""
+    start, shape = inp.slots[key]
+    count, width = shape[0], int(np.prod(shape[1:])) if len(shape) > 1 else 1
+    return ca.reshape(w[start : start + count * width], width, count)
+
+
 def _cost_hessian(expr: ca.SX, z: ca.SX, residuals: ca.SX, rest: ca.SX, kind: HessianKind) -> ca.SX:
     if kind == "exact":
         return ca.hessian(expr, z)[0]
@@ -470,15 +482,13 @@ def _costate_function(H: int, nx: int, jit: bool) -> tuple[_Buffered, _Packer, _
     lam_s = ca.SX.sym("lam", nx)
     col = ca.SX.sym("col", 2 * nx * nx + 2 * nx + 1)
     parts = ca.vertsplit(col, list(np.cumsum((0, nx * nx, nx * nx, nx, nx, 1))))
-    rm = lambda v, r, c: ca.reshape(v, c, r).T  # noqa: E731 - a row-major column back to a matrix
+    rm = _from_rowmajor
     lam_n, nu, lr = step(lam_s, rm(parts[0], nx, nx), rm(parts[1], nx, nx), parts[2], parts[3], parts[4])
     step_c = compile_function("costate_step", [lam_s, col], [lam_n, ca.vertcat(nu, lr)], True)
     w = ca.MX.sym("w", inp.size)
 
     def block(key: str) -> ca.MX:
-        start, shape = inp.slots[key]
-        count, width = shape[0], int(np.prod(shape[1:])) if len(shape) > 1 else 1
-        return ca.reshape(w[start : start + count * width], width, count)
+        return _columns(inp, w, key)
 
     reverse = list(range(H - 1, -1, -1))
     cols = ca.vertcat(block("A"), block("S"), block("g"), block("t"), block("mask"))[:, reverse]
@@ -524,9 +534,7 @@ def _horizon_function(
     w = ca.MX.sym("w", inp.size)
 
     def block(key: str) -> ca.MX:
-        start, shape = inp.slots[key]
-        count, width = shape[0], int(np.prod(shape[1:]))
-        return ca.reshape(w[start : start + count * width], width, count)  # column j: the j-th row of the block
+        return _columns(inp, w, key)
 
     st = stage_c.map(H)(*[block(key)[:, :H] if key == "X" else block(key) for key in stage_in])
     nd_args = [ca.repmat(block(key), 1, H + 1) if key == "p_final" else block(key) for key in node_in]
@@ -571,8 +579,7 @@ def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[_Buffered, _
         last[0, d - 1] = 1.0
         return ca.mtimes(A + ca.mtimes(B, K), T) + ca.mtimes(B, select) + ca.mtimes(c, last)
 
-    def rm(v: ca.SX, rows: int, cols: int) -> ca.SX:
-        return ca.reshape(v, cols, rows).T  # a row-major column back to a matrix
+    rm = _from_rowmajor
 
     if not jit:
         w = ca.SX.sym("w", inp.size)
@@ -624,9 +631,7 @@ def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[_Buffered, _
     w = ca.MX.sym("w", inp.size)
 
     def block(key: str) -> ca.MX:
-        start, shape = inp.slots[key]
-        count, width = shape[0], int(np.prod(shape[1:]))
-        return ca.reshape(w[start : start + count * width], width, count)
+        return _columns(inp, w, key)
 
     A, B, c, Hs, hs = block("A"), block("B"), block("c"), block("hess"), block("lin")
     floor = w[inp.slots["floor"][0]]
