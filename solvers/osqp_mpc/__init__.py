@@ -1,6 +1,13 @@
-"""Backend ``osqp-mpc``: condensed linear MPC, OSQP by default, any QP solver by name.
+"""Backend ``osqp-mpc``: condensed MPC, OSQP by default, any QP solver by name.
 
-The decisions are the controls over the horizon; the planned states are affine in them,
+Two paths, chosen by the problem's structure (``CondensedMPC.nonlinear``): a problem with affine
+dynamics and reset that do not use the parameters, convex quadratic costs and affine rows is
+solved by one exact condensed QP per call, described below; any other twice-differentiable
+problem goes through SQP and the real-time iteration on condensed QPs of its linearisation
+(:mod:`solvers.osqp_mpc.nonlinear`, :mod:`solvers.osqp_mpc.sqp`, :mod:`solvers.osqp_mpc.linearize`),
+with the same QP adapters and soft fallback.
+
+Linear-quadratic problems. The decisions are the controls over the horizon; the planned states are affine in them,
 ``X = Phi x0 + Gamma U + e``, with the phase resets that fall inside the horizon built in
 (see :mod:`solvers.osqp_mpc.condense`). The control box is the QP's variable bounds, the
 reference enters the linear term, and every constraint row is an inequality (or equality) row
