@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..errors import SolverOptionError
 from ..model.pricing import row_violations
 from ..model.problem import OCP
 from .status import Status
@@ -25,6 +26,7 @@ __all__ = [
     "STATS_KEYS",
     "solver_stats",
     "safe_control",
+    "guessed_plan",
     "safe_solution",
     "plan_violation",
     "plan_violations",
@@ -158,6 +160,27 @@ def check_finite(sol: Solution, solver: Planner | None = None, x0: np.ndarray | 
 def safe_control(ocp: OCP) -> np.ndarray:
     """The documented fallback control when a solver fails: zero projected onto the control box."""
     return np.clip(np.zeros(ocp.nu), ocp.u_lb, ocp.u_ub)
+
+
+def guessed_plan(
+    who: str, guess: Any, ocp: OCP, x0: np.ndarray, start_sample: int, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """A user's cold-start plan: ``guess(x0, start_sample) -> (X, U)``, checked and its controls clipped to the box.
+
+    Returns ``X`` ``(H, nx)``, the states ``x_1..x_H``, and ``U`` ``(H, nu)``. A callable that
+    returns anything else raises :class:`~ocp_toolbox.errors.SolverOptionError` naming ``who``
+    and the shapes expected (the backends that take an ``initial_guess`` callable share it).
+    """
+    H = int(horizon)
+    try:
+        X, U = guess(x0, start_sample)
+        X = np.asarray(X, dtype=float).reshape(H, ocp.nx)
+        U = np.asarray(U, dtype=float).reshape(H, ocp.nu)
+    except (TypeError, ValueError) as exc:
+        raise SolverOptionError(
+            f"{who}: initial_guess must return (X, U) of shapes ({H}, {ocp.nx}) and ({H}, {ocp.nu}): {exc}"
+        ) from exc
+    return X, np.clip(U, ocp.u_lb, ocp.u_ub)
 
 
 def plan_violations(

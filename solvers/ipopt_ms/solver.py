@@ -13,7 +13,14 @@ import numpy as np
 from ocp_toolbox.contract.capabilities import Capabilities
 from ocp_toolbox.contract.controllers import RecedingHorizonController
 from ocp_toolbox.contract.options import SolverOptions
-from ocp_toolbox.contract.solution import Solution, plan_violations, safe_control, safe_solution, solver_stats
+from ocp_toolbox.contract.solution import (
+    Solution,
+    guessed_plan,
+    plan_violations,
+    safe_control,
+    safe_solution,
+    solver_stats,
+)
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
@@ -297,15 +304,7 @@ class IpoptMultipleShooting(Solver):
         U = np.tile(self._guess_u, (H, 1))
         X = np.tile(x0, (H, 1))
         if callable(self.initial_guess):
-            try:
-                Xg, Ug = self.initial_guess(x0, start_sample)
-                Xg = np.asarray(Xg, dtype=float).reshape(H, ocp.nx)
-                Ug = np.asarray(Ug, dtype=float).reshape(H, ocp.nu)
-            except (TypeError, ValueError) as exc:
-                raise SolverOptionError(
-                    f"ipopt-ms: initial_guess must return (X, U) of shapes ({H}, {ocp.nx}) and ({H}, {ocp.nu}): {exc}"
-                ) from exc
-            X, U = Xg, np.clip(Ug, ocp.u_lb, ocp.u_ub)
+            X, U = guessed_plan(self.name, self.initial_guess, ocp, x0, start_sample, H)
         elif self.initial_guess == "terminal":
             target = self._terminal_target(ocp.horizon_layout(start_sample, H).final_sample)
             if target is not None:

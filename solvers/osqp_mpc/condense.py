@@ -38,7 +38,7 @@ from ocp_toolbox.lq.tables import LinearQuadraticData
 from ocp_toolbox.model.constraints import ConstraintRows
 from ocp_toolbox.model.problem import OCP
 
-__all__ = ["CondensedQP", "condense"]
+__all__ = ["CondensedQP", "condense", "condensed_qp"]
 
 
 @dataclass(frozen=True)
@@ -127,12 +127,6 @@ class CondensedQP:
         """Bounds ``(l, u)`` of the rows ``C z`` for start state ``x0``."""
         shift = self.Lx @ x0
         return self.l0 - shift, self.u0 - shift
-
-    def controls_of(self, x0: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """The controls ``(H * nu,)`` of decisions ``z`` from ``x0``."""
-        if self.controls is None:
-            return np.asarray(z, dtype=float).reshape(-1)[: self.n_controls]
-        return self.controls @ self.augmented(x0, z)
 
     def augmented(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """``w = [x0; U; 1]`` (``U`` the controls, or a whole ``z`` whose controls are taken)."""
@@ -306,6 +300,39 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
     F = np.ascontiguousarray(M[u_idx, :nx])
     q0 = np.ascontiguousarray(M[u_idx, -1])
     lb, ub = np.tile(ocp.u_lb, H), np.tile(ocp.u_ub, H)
+    return condensed_qp(
+        int(layout.start_sample), H, nx, nu, P, F, q0, lb, ub, C, Lx, l0, u0, soft, l1, l2, np.vstack(states), M
+    )
+
+
+def condensed_qp(
+    start_sample: int,
+    horizon: int,
+    nx: int,
+    nu: int,
+    P: np.ndarray,
+    F: np.ndarray,
+    q0: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    C: np.ndarray,
+    Lx: np.ndarray,
+    l0: np.ndarray,
+    u0: np.ndarray,
+    soft: np.ndarray,
+    l1: np.ndarray,
+    l2: np.ndarray,
+    states: np.ndarray,
+    M: np.ndarray,
+    controls: np.ndarray | None = None,
+    fixed_rows: int = 0,
+) -> CondensedQP:
+    """A :class:`CondensedQP` from its parts over the controls, with a slack per declared soft row added.
+
+    ``C``, ``Lx``, ``l0``, ``u0`` hold every row in order (hard, then soft); ``soft``, ``l1``, ``l2``
+    flag and price them. The linear MPC's condensing and the SQP's both end here.
+    """
+    n = horizon * nu
     m_hard = C.shape[0]
     slack_of_row = np.zeros(0, dtype=int)
     soft_l1 = soft_l2 = np.zeros(0)
@@ -317,8 +344,8 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
         m_hard = int((~soft).sum())
         C_controls = np.ascontiguousarray(C[:, :n])
     return CondensedQP(
-        start_sample=int(layout.start_sample),
-        horizon=H,
+        start_sample=start_sample,
+        horizon=horizon,
         nx=nx,
         nu=nu,
         P=P,
@@ -330,13 +357,15 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
         Lx=np.ascontiguousarray(Lx),
         l0=l0,
         u0=u0,
-        states=np.vstack(states),
+        states=states,
         M=M,
         m_hard=m_hard,
         C_controls=C_controls,
         slack_of_row=slack_of_row,
         soft_l1=soft_l1,
         soft_l2=soft_l2,
+        controls=controls,
+        fixed_rows=fixed_rows,
     )
 
 

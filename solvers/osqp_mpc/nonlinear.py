@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ocp_toolbox.contract.solution import safe_control
+from ocp_toolbox.contract.solution import guessed_plan, safe_control
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.model.targets import terminal_minimizer
@@ -140,15 +140,8 @@ class SQPDriver:
         guess = self.solver.options.initial_guess
         U = np.tile(self._safe, (H, 1))
         if callable(guess):
-            try:
-                Xg, Ug = guess(x0, start_sample)
-                Xg = np.asarray(Xg, dtype=float).reshape(H, ocp.nx)
-                Ug = np.asarray(Ug, dtype=float).reshape(H, ocp.nu)
-            except (TypeError, ValueError) as exc:
-                raise SolverOptionError(
-                    f"osqp-mpc: initial_guess must return (X, U) of shapes ({H}, {ocp.nx}) and ({H}, {ocp.nu}): {exc}"
-                ) from exc
-            return np.vstack([x0, Xg]), np.clip(Ug, ocp.u_lb, ocp.u_ub)
+            Xg, Ug = guessed_plan(self.solver.name, guess, ocp, x0, start_sample, H)
+            return np.vstack([x0, Xg]), Ug
         if guess == "rollout":
             X, _ = ocp.plan_cost(x0, U, start_sample, self.solver.parameter_values)
             if np.isfinite(X).all():

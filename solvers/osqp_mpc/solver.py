@@ -450,9 +450,7 @@ class CondensedMPC(Solver):
         stats["violation"] = violation
         if self.ocp.path_rows.any_soft or self.ocp.terminal_rows.any_soft:
             stats["soft_violation"] = soft_violation
-        stats.setdefault("iterations", stats["qp_iterations"])
-        stats.setdefault("solver_status", stats.get("qp_status", ""))
-        stats.setdefault("solver_time", stats["qp_time"])
+        self._shared_stats(stats)
         stats["defect"] = float(np.abs(X - it.X).max())
         return Solution(
             X,

@@ -44,7 +44,7 @@ import numpy as np
 
 from ocp_toolbox.model.problem import OCP
 
-from .condense import CondensedQP, _with_slacks
+from .condense import CondensedQP, condensed_qp
 from .linearize import HessianKind, HorizonModel, NodeValues, StageValues, positive_definite
 
 __all__ = ["Iterate", "HorizonRows", "condense_model", "Linearization", "SQPWorkspace"]
@@ -145,9 +145,8 @@ def condense_model(
     nd: NodeValues,
     X: np.ndarray,
     U: np.ndarray,
-    pd_floor: float | None,
     model: HorizonModel,
-    riccati_floor: float | None = None,
+    riccati_floor: float,
     static: dict[str, Any] | None = None,
 ) -> CondensedQP:
     """The condensed QP of the model of a horizon about the plan ``(X, U)``, in ``v`` of ``u_j = K_j x_j + v_j``.
@@ -163,16 +162,14 @@ def condense_model(
     layout : HorizonLayout
     rows : HorizonRows
     st, nd : StageValues, NodeValues
-        The horizon model at ``(X, U)``.
+        The horizon model at ``(X, U)``; their Hessians are the QP's as they are (made positive
+        definite beforehand where they must be, see :meth:`SQPWorkspace.linearize`).
     X, U : ndarray
         The plan, ``(H + 1, nx)`` and ``(H, nu)``.
-    pd_floor : float or None
-        Raise the eigenvalues of each stage's and terminal Hessian to at least this (``None``: the
-        Hessians are positive semi-definite by construction and left as they are).
     model : HorizonModel
         Whose compiled Riccati recursion gives the gains and closed-loop maps.
-    riccati_floor : float, optional
-        Added to ``R + B^T P B`` in the recursion (default ``pd_floor``, or 1e-10).
+    riccati_floor : float
+        Added to ``R + B^T P B`` where the recursion computes the gains.
     static : dict, optional
         What depends only on the layout (row bounds, their order, index arrays), filled on the first
         call and reused by later ones with the same layout.
@@ -183,11 +180,10 @@ def condense_model(
     d = nx + n + 1
     nz = nx + nu
     A_hat, B_hat, c_hat, c0 = _affine_steps(st, X, U, layout.reset, nx)
-    project = (lambda h: h) if pd_floor is None else (lambda h: positive_definite(h, pd_floor))  # noqa: E731
-    Hs = project(st.cost_hess)
+    Hs = st.cost_hess
     charged = np.flatnonzero(layout.terminal_row >= 0)
-    Ht = project(st.term_hess[charged]) if charged.size else np.zeros((0, nx, nx))
-    Hf = project(nd.term_hess[H]) if layout.final_row >= 0 else np.zeros((nx, nx))
+    Ht = st.term_hess[charged]
+    Hf = nd.term_hess[H] if layout.final_row >= 0 else np.zeros((nx, nx))
 
     # The quadratic model in absolute coordinates: 1/2 z^T H z + h^T z per stage (h = g - H z_bar), each phase
     # end's terminal cost on y_j = J_j z_j + c0_j folded into its stage, the final one in the last block.
@@ -204,8 +200,7 @@ def condense_model(
     if layout.final_row >= 0:
         hess[H, :nx, :nx] = Hf
         lin[H, :nx] = nd.term_grad[H] - Hf @ X[H]
-    floor = riccati_floor if riccati_floor is not None else (1e-10 if pd_floor is None else pd_floor)
-    K, T, Quu, qu = model.stabilise(A_hat, B_hat, c_hat, hess, lin, floor)
+    K, T, Quu, qu = model.stabilise(A_hat, B_hat, c_hat, hess, lin, riccati_floor)
 
     # Controls of w = [x0; v; 1]: u_j = K_j x_j + v_j. The QP in v: the block-diagonal Quu, the linear term qu.
     Ucl = np.matmul(K, T[:H])
@@ -261,43 +256,30 @@ def condense_model(
     Gw = np.vstack(blocks) if len(blocks) > 1 else (blocks[0] if blocks else np.zeros((0, d)))
     if order is not None:
         Gw = Gw[order]
-    C = np.ascontiguousarray(Gw[:, nx : nx + n])
-    Lx = np.ascontiguousarray(Gw[:, :nx])
     l0, u0 = lb - Gw[:, -1], ub - Gw[:, -1]
 
-    free_lb, free_ub = np.full(n, -np.inf), np.full(n, np.inf)
-    F = np.zeros((n, nx))
-    m_hard = C.shape[0]
-    slack_of_row = np.zeros(0, dtype=int)
-    soft_l1 = soft_l2 = np.zeros(0)
-    C_controls = C
-    if soft.any():
-        C, Lx, l0, u0, P, F, q0, free_lb, free_ub, slack_of_row, soft_l1, soft_l2 = _with_slacks(
-            C, Lx, l0, u0, soft, l1, l2, P, F, q0, free_lb, free_ub
-        )
-        m_hard = int((~soft).sum())
-        C_controls = np.ascontiguousarray(C[:, :n])
-    return CondensedQP(
-        start_sample=int(layout.start_sample),
-        horizon=H,
-        nx=nx,
-        nu=nu,
-        P=P,
-        F=F,
-        q0=q0,
-        lb=free_lb,
-        ub=free_ub,
-        C=C,
-        Lx=Lx,
-        l0=l0,
-        u0=u0,
-        states=T.reshape((H + 1) * nx, d),
-        M=np.zeros((0, 0)),  # the cost is the OCP's, on the model (the QP's is that minus V_0(x0))
-        m_hard=m_hard,
-        C_controls=C_controls,
-        slack_of_row=slack_of_row,
-        soft_l1=soft_l1,
-        soft_l2=soft_l2,
+    free = np.full(n, np.inf)
+    M = np.zeros((0, 0))  # the cost is the OCP's, on the model (the QP's is that minus V_0(x0))
+    states = T.reshape((H + 1) * nx, d)
+    return condensed_qp(
+        int(layout.start_sample),
+        H,
+        nx,
+        nu,
+        P,
+        np.zeros((n, nx)),
+        q0,
+        -free,
+        free,
+        Gw[:, nx : nx + n],
+        Gw[:, :nx],
+        l0,
+        u0,
+        soft,
+        l1,
+        l2,
+        states,
+        M,
         controls=Ucl.reshape(n, d),
         fixed_rows=fixed,
     )
@@ -403,9 +385,14 @@ class SQPWorkspace:
         """Linearise and condense about the plan ``(X, U)`` (multipliers used by the exact Hessian only)."""
         t0 = time.perf_counter()
         st, nd = self.model.linearize(X, U, self.params, nu_y, lam_r)
-        qp = condense_model(
-            self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
-        )
+        riccati_floor = 1e-10 if self.pd_floor is None else self.pd_floor
+
+        def condensed() -> CondensedQP:
+            return condense_model(
+                self.ocp, self.layout, self.rows, st, nd, X, U, self.model, riccati_floor, self._static
+            )
+
+        qp = condensed()
         why = _unusable(qp)
         if self.pd_floor is not None and why:
             # The Hessian blocks as they are give a QP that is not convex in v (a Riccati block not positive
@@ -418,9 +405,7 @@ class SQPWorkspace:
                 st.term_hess[charged] = positive_definite(st.term_hess[charged], floor)
             if lay.final_row >= 0:
                 nd.term_hess[self.H] = positive_definite(nd.term_hess[self.H], floor)
-            qp = condense_model(
-                self.ocp, self.layout, self.rows, st, nd, X, U, None, self.model, self.pd_floor, self._static
-            )
+            qp = condensed()
             why = _unusable(qp)
         lin = Linearization(int(self.layout.start_sample), X, U, st, nd, qp)
         lin.unusable = why
