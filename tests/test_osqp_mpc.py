@@ -304,3 +304,26 @@ def test_noisy_closed_loop_with_state_constraint_never_needs_the_safe_fallback()
     statuses = ot.evaluate(ocp, traj)["statuses"]
     assert traj.success[0] and statuses.get("soft-constraint fallback", 0) > 0
     assert "safe fallback" not in statuses
+
+
+@pytest.mark.parametrize("problem", ["lipm-vmin", "point-mass-wall"])
+def test_daqp_about_the_minimiser_equals_the_plain_qp(problem, monkeypatch):
+    """DAQP's QPs posed about the unconstrained minimiser (bounds only move) give the plain QP's closed loop.
+
+    On the LIPM with its velocity row and on the point mass against a wall (rows binding); the
+    plain form is the same solver with the minimiser form switched off.
+    """
+    from problems import point_mass
+    from solvers.osqp_mpc.solver import CondensedMPC
+
+    ocp = lipm.walking_ocp(v_min=1.0) if problem == "lipm-vmin" else point_mass.wall_ocp()
+    x0 = ocp.sample_initial_states(3, 1)
+    shifted = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp")
+    traj = ot.simulate(ocp, shifted.controller(), x0, n_phases=2, noise_scale=0.1, seed=3)
+    assert all(off.minimiser is not None for off in shifted._offsets.values())
+    monkeypatch.setattr(CondensedMPC, "_minimiser_form", lambda self, qp: None)
+    plain = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp")
+    ref = ot.simulate(ocp, plain.controller(), x0, n_phases=2, noise_scale=0.1, seed=3)
+    assert all(off.minimiser is None for off in plain._offsets.values())
+    np.testing.assert_allclose(traj.u, ref.u, atol=1e-9)
+    assert [list(s) for s in traj.status] == [list(s) for s in ref.status]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
@@ -188,7 +189,9 @@ class RecedingHorizonController(Controller):
         if xs.ndim == 1:
             if xs.shape[0] != nx:
                 raise InvalidInputError(f"x must have shape ({nx},) or (B, {nx}); got {xs.shape}.")
-            u, status = self._row(xs, k, 0) if np.isfinite(xs).all() else self._invalid(0, k)
+            # all(map(isfinite)) on the row's floats: a third of np.isfinite(...).all()'s time for a short state.
+            finite = all(map(math.isfinite, xs.tolist()))
+            u, status = self._row(xs, k, 0) if finite else self._invalid(0, k)
             self.last_status = (status,)
             return u
         if xs.ndim != 2 or xs.shape[1] != nx:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -15,6 +16,7 @@ from ocp_toolbox.contract.controllers import RecedingHorizonController
 from ocp_toolbox.contract.options import SolverOptions
 from ocp_toolbox.contract.solution import (
     Solution,
+    check_finite,
     guessed_plan,
     plan_violations,
     safe_control,
@@ -58,6 +60,22 @@ class _WarmStart:
     w: np.ndarray  # (H, nb) blocks [u_j, x_{j+1}, s_j] (s_j: slacks of the declared soft rows, if any)
     lam_x: np.ndarray | None  # (H, nb)
     lam_g: np.ndarray | None  # (H, ngb): one constraint block per step
+
+
+@dataclass
+class _Attempt:
+    """One run of the hard NLP: its layout and parameters, the shifted warm start, IPOPT's answer and figures."""
+
+    lay: Layout
+    P: np.ndarray
+    ws: _WarmStart | None
+    ret: str
+    iters: int
+    t_ipopt: float
+    stats: dict[str, Any]
+    w: np.ndarray | None
+    lam_x: np.ndarray | None
+    lam_g: np.ndarray | None
 
 
 class IpoptMultipleShooting(Solver):
@@ -373,10 +391,9 @@ class IpoptMultipleShooting(Solver):
         return _WarmStart(int(start_sample), H, w, lam_x, lam_g)
 
     # ------------------------------------------------------------------ solve
-    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
-        t0 = time.perf_counter()
+    def _attempt(self, x0: np.ndarray, start_sample: int, warm_start: Any) -> _Attempt:
+        """The hard NLP from ``x0`` at plan start ``start_sample``, started from the shifted warm start or cold."""
         H = self.horizon
-        start_sample = self.ocp.plan_start(start_sample)
         lay = self._layout(start_sample)
         P = self._parameters(x0, start_sample)
         ws = None
@@ -394,14 +411,24 @@ class IpoptMultipleShooting(Solver):
         else:
             args["x0"] = self._cold_start(lay, P, x0, start_sample).reshape(-1)
         res, ret, iters, t_ipopt = self._call(self._solver(lay, kind), args)
-        status = ipopt_status(ret)
         stats = solver_stats(iters, ret, t_ipopt, warm_started=ws is not None, dual_warm_started=kind == "warm")
         w = lam_x = lam_g = None
         if res is not None:
             w = np.array(res["x"]).reshape(H, self._nb)
             lam_x = np.array(res["lam_x"]).reshape(H, self._nb)
             lam_g = np.array(res["lam_g"]).reshape(H, -1)  # one constraint block per step
+        return _Attempt(lay, P, ws, ret, iters, t_ipopt, stats, w, lam_x, lam_g)
 
+    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
+        t0 = time.perf_counter()
+        start_sample = self.ocp.plan_start(start_sample)
+        return self._conclude(x0, start_sample, self._attempt(x0, start_sample, warm_start), t0)
+
+    def _conclude(self, x0: np.ndarray, start_sample: int, att: _Attempt, t0: float) -> Solution:
+        """The Solution of an attempt: judged (plan simulated, priced, rows checked), else the soft problem's."""
+        lay, P, ws, ret, iters, t_ipopt = att.lay, att.P, att.ws, att.ret, att.iters, att.t_ipopt
+        stats, w, lam_x, lam_g = att.stats, att.w, att.lam_x, att.lam_g
+        status = ipopt_status(ret)
         base = dict(stats)
         verdict = self._judge(lay, P, w, status, stats)
         if verdict[1] is None or not self.soft_fallback or lay.soft is None or ret in NO_SOFTEN:
@@ -421,6 +448,31 @@ class IpoptMultipleShooting(Solver):
         )
         status = Status.SOFT_FALLBACK if ipopt_status(ret_soft).success else ipopt_status(ret_soft)
         return self._finish(x0, start_sample, lay, P, w_soft, None, None, status, base, t0)
+
+    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> Any:
+        """The controller's hot path: IPOPT's controls where it succeeded on a problem without rows to check.
+
+        With no hard path or terminal rows there is nothing for :meth:`plan`'s judgement to find in a
+        finite answer of a successful solve, so the controls are taken as they are (clipped into the
+        box, as the plan's are); the plan's states, cost and defect are not computed. Any other case
+        (rows to check, a failed or non-finite solve) goes the whole way of :meth:`plan`, from this
+        same attempt.
+        """
+        ocp = self.ocp
+        if ocp.nh or ocp.terminal_rows.n:
+            return super().control_plan(x, k, warm_start)
+        t0 = time.perf_counter()
+        start = ocp.plan_start(k)
+        att = self._attempt(x, start, warm_start)
+        status = ipopt_status(att.ret)
+        w = att.w
+        if status.success and w is not None and all(map(math.isfinite, w.ravel().tolist())):
+            U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
+            att.stats["violation"] = 0.0
+            return U, status, att.stats, _WarmStart(start, self.horizon, w, att.lam_x, att.lam_g)
+        sol = check_finite(self._conclude(x, start, att, t0), self, x)
+        usable = sol.status.success and sol.u.shape[0] > 0
+        return sol.u if usable else None, sol.status, sol.stats, sol.warm_start
 
     def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
         """Solve the softened problem directly (every finite side of every hard row under the L1 exact penalty).

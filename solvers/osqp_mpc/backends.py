@@ -28,7 +28,16 @@ import numpy as np
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 
-__all__ = ["QPResult", "QPBackend", "make_backend", "DIRECT_BACKENDS", "qp_solver_names", "takes_guess"]
+__all__ = [
+    "QPResult",
+    "QPBackend",
+    "backend_class",
+    "make_backend",
+    "DIRECT_BACKENDS",
+    "OSQP_DEFAULTS",
+    "qp_solver_names",
+    "takes_guess",
+]
 
 
 @dataclass
@@ -69,6 +78,9 @@ class QPBackend(abc.ABC):
     name: str = ""
     takes_guess: bool = False
     """Whether :meth:`solve` uses a primal guess (others warm start from their own last solve)."""
+    bounds_form: bool = False
+    """Whether :meth:`solve_bounds` (new bounds only, the linear term left at its set-up value) is cheaper
+    than :meth:`solve`; the condensed MPC then poses its QPs about the unconstrained minimiser."""
 
     def __init__(
         self,
@@ -98,6 +110,10 @@ class QPBackend(abc.ABC):
     @abc.abstractmethod
     def solve(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, guess: np.ndarray | None = None) -> QPResult:
         """Solve with new vectors; ``guess`` is a primal warm start (adapters may ignore it)."""
+
+    def solve_bounds(self, lower: np.ndarray, upper: np.ndarray) -> QPResult:
+        """Solve with new bounds ``[lb; l]`` and ``[ub; u]`` (variables, then rows), the rest as set up."""
+        raise NotImplementedError(f"{self.name}: no bounds-only solve; use solve().")
 
     #: Set up with every entry of ``P``'s upper triangle and of ``C`` structural, so that
     #: :meth:`update_matrices` can change any of them (the SQP's QPs change from one iteration to the next).
@@ -136,6 +152,21 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(saved)
 
 
+#: OSQP's settings here unless ``solver_options`` say otherwise. From a sweep on the LIPM's condensed QP at
+#: H = 60 (``benchmarks/bench_osqp_settings.py``): ``rho`` 1e-3 rather than 0.1 needs no rho update (each one
+#: a refactorisation) under noise and answers closer to DAQP's optimum at the same tolerance; checking for
+#: termination every 5 iterations rather than 25 stops sooner after warm starts (a check costs about two
+#: iterations, so not every one); polishing (a factorisation of the active set's KKT system, once per solve)
+#: adds time for nothing at eps 1e-7. Adaptive rho stays on for problems unlike the LIPM.
+OSQP_DEFAULTS: dict[str, Any] = {
+    "rho": 1e-3,
+    "check_termination": 5,
+    "polishing": True,
+    "verbose": False,
+    "warm_starting": True,
+}
+
+
 class OSQPBackend(QPBackend):
     """OSQP through its own API: box rows ``I`` stacked on ``C``; ``update(q, l, u)``, warm start, no refactorization.
 
@@ -154,14 +185,7 @@ class OSQPBackend(QPBackend):
             P, A = self._dense_csc(P, C)
         else:
             A = sp.vstack([sp.eye(self.n, format="csc"), sp.csc_matrix(C)], format="csc")
-        settings = {
-            "eps_abs": self.eps,
-            "eps_rel": self.eps,
-            "max_iter": self.max_iter,
-            "polishing": True,
-            "verbose": False,
-            "warm_starting": True,
-        }
+        settings = dict(OSQP_DEFAULTS, eps_abs=self.eps, eps_rel=self.eps, max_iter=self.max_iter)
         settings.update(self.options)
         self._prob = osqp.OSQP()
         self._l = np.concatenate([lb, l])
@@ -232,9 +256,14 @@ class OSQPBackend(QPBackend):
 
 
 class DAQPBackend(QPBackend):
-    """DAQP's reusable ``Model``: dual active set, hot started from the working set of its last solve."""
+    """DAQP's reusable ``Model``: dual active set, hot started from the working set of its last solve.
+
+    A new linear term costs DAQP two triangular products (its least-distance form), new bounds
+    one: :meth:`solve_bounds` serves QPs posed with a constant linear term.
+    """
 
     name = "daqp"
+    bounds_form = True
 
     def setup(self, P, q, lb, ub, C, l, u):  # noqa: D102
         import daqp
@@ -275,6 +304,13 @@ class DAQPBackend(QPBackend):
             self._model.update(f=q, bupper=self._bu, blower=self._bl)
         else:
             self._model.update(f=q)
+        return self._solve()
+
+    def solve_bounds(self, lower, upper):  # noqa: D102
+        self._model.update(bupper=upper, blower=lower)
+        return self._solve()
+
+    def _solve(self) -> QPResult:
         z, _, flag, info = self._model.solve()
         if flag == 1 or flag == 2:
             status = Status.SOLVED
@@ -456,6 +492,13 @@ def takes_guess(solver: str, interface: str) -> bool:
     if interface != "qpsolvers" and solver in DIRECT_BACKENDS:
         return DIRECT_BACKENDS[solver].takes_guess
     return solver in _QPSOLVERS_WARM_START
+
+
+def backend_class(solver: str, interface: str) -> type[QPBackend]:
+    """The adapter class that :func:`make_backend` sets up for ``solver``."""
+    if interface != "qpsolvers" and solver in DIRECT_BACKENDS:
+        return DIRECT_BACKENDS[solver]
+    return QPSolversBackend
 
 
 def make_backend(

@@ -17,10 +17,10 @@ from ocp_toolbox.errors import UnsupportedProblemError
 from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
 from ocp_toolbox.model.problem import OCP
 
-from .backends import QPBackend, QPResult, make_backend, qp_solver_names, takes_guess
+from .backends import QPBackend, QPResult, backend_class, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP, condense
 from .nonlinear import SQPDriver
-from .offsets import QPOffset
+from .offsets import MinimiserForm, QPOffset
 from .options import OSQPMPCOptions
 from .sqp import Iterate
 
@@ -144,6 +144,8 @@ class CondensedMPC(Solver):
         else:
             for i, off in self._offsets.items():
                 off.qp = condense(self.ocp, data, i, self.horizon)
+                if off.minimiser is not None:  # its map holds the rows' bounds and the linear term
+                    off.minimiser = self._minimiser_form(off.qp)
         self.data = data
 
     # ------------------------------------------------------------------ set-up per offset
@@ -205,8 +207,33 @@ class CondensedMPC(Solver):
         x0 = self.ocp.initial_state
         q = qp.linear_term(x0)
         l, u = qp.row_bounds(x0)
-        hard = self._backend(qp.P, q, qp.lb, qp.ub, qp.C, l, u, dense_pattern=dense_pattern)
-        return QPOffset(qp, hard, q, l, u, np.empty(qp.m))
+        form = None if dense_pattern else self._minimiser_form(qp)
+        if form is None:
+            hard = self._backend(qp.P, q, qp.lb, qp.ub, qp.C, l, u, dense_pattern=dense_pattern)
+        else:
+            form.place(x0)
+            n = qp.n
+            hard = self._backend(
+                qp.P, np.zeros(n), form.lower[:n], form.upper[:n], qp.C, form.lower[n:], form.upper[n:]
+            )
+        return QPOffset(qp, hard, q, l, u, np.empty(qp.m), minimiser=form)
+
+    def _minimiser_form(self, qp: CondensedQP) -> MinimiserForm | None:
+        """``qp`` about its unconstrained minimiser, where the QP solver updates bounds cheaper than the linear term.
+
+        Not for QPs with slacks (a slack priced by ``l1`` alone has no curvature, so no minimiser).
+        """
+        if qp.n_slacks or not backend_class(self.qp_solver, self.interface).bounds_form:
+            return None
+        try:
+            factor = np.linalg.cholesky(qp.P)
+        except np.linalg.LinAlgError:
+            return None
+
+        def solve(b: np.ndarray) -> np.ndarray:
+            return np.linalg.solve(factor.T, np.linalg.solve(factor, b))
+
+        return MinimiserForm(-solve(qp.F), -solve(qp.q0), qp.lb, qp.ub, qp.C, qp.Lx, qp.l0, qp.u0)
 
     def _offset(self, i: int) -> QPOffset:
         off = self._offsets.get(i)
@@ -278,6 +305,11 @@ class CondensedMPC(Solver):
         qp = off.qp
         np.matmul(qp.F, x0, out=off.q)
         off.q += qp.q0
+        self._update_rows(off, x0)
+
+    @staticmethod
+    def _update_rows(off: QPOffset, x0: np.ndarray) -> None:
+        qp = off.qp
         if qp.m:
             np.matmul(qp.Lx, x0, out=off.shift)
             np.subtract(qp.l0, off.shift, out=off.l)
@@ -317,12 +349,22 @@ class CondensedMPC(Solver):
     ) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
         """Solve the hard QP of an offset from ``x0``; on failure the soft QP. Returns ``(U, status, stats)``."""
         qp = off.qp
-        self._update_vectors(off, x0)
-        if guess is not None and qp.n_slacks:
-            guess = np.concatenate([guess, np.zeros(qp.n_slacks)])  # the controls' guess; slacks from zero
-        t = time.perf_counter()
-        res: QPResult = off.hard.solve(off.q, off.l, off.u, guess)
-        t = time.perf_counter() - t
+        form = off.minimiser
+        if form is None:
+            self._update_vectors(off, x0)
+            if guess is not None and qp.n_slacks:
+                guess = np.concatenate([guess, np.zeros(qp.n_slacks)])  # the controls' guess; slacks from zero
+            t = time.perf_counter()
+            res: QPResult = off.hard.solve(off.q, off.l, off.u, guess)
+            t = time.perf_counter() - t
+        else:
+            self._update_rows(off, x0)
+            form.place(x0)
+            t = time.perf_counter()
+            res = off.hard.solve_bounds(form.lower, form.upper)
+            t = time.perf_counter() - t
+            if res.z is not None:
+                res.z += form.zc
         U, viol, soft_viol = self._accept(off, res.z)
         stats: dict[str, Any] = {
             "iterations": res.iterations,
@@ -340,6 +382,9 @@ class CondensedMPC(Solver):
             stats["violation"] = 0.0 if not f else stats["violation"]
             return None, res.status if not res.status.success else Status.NUMERICAL_ERROR, stats
         soft = self._soft_backend(off)
+        if form is not None:  # the hard solve skipped the linear term
+            np.matmul(qp.F, x0, out=off.q)
+            off.q += qp.q0
         off.soft_q[: qp.n] = off.q
         if f:  # rows the soft QP keeps hard (the control box as rows)
             off.soft_l[:f] = off.l[:f]
