@@ -400,6 +400,10 @@ def test_compiled_path_and_fallback(trained: FBSDESolver, ocp: ot.OCP, monkeypat
     np.testing.assert_allclose(ref(x, 6), a, rtol=0, atol=ROUND_OFF)
     twin(x + 0.1, 7)
     np.testing.assert_allclose(ctrl(x, 7), ref(x, 7), rtol=0, atol=ROUND_OFF)
+    # A non-finite control from the kernel (its own test, not the controller's) is the safe control, flagged.
+    twin._compiled.weights[: -2 * ocp.nu] = np.nan  # every weight but the box: NaN controls
+    u = twin(x, 8)
+    assert twin.last_status == (ot.Status.SAFE_FALLBACK,) and np.isfinite(u).all()
     # Without a compiler: "auto" keeps the numpy path, "compiled" says what to do.
     fresh = FBSDESolver(ocp, checkpoint=trained.save(tmp_path / "policy.npz"))
     monkeypatch.setattr(export, "compiler", lambda: None)

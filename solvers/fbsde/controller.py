@@ -168,6 +168,7 @@ class FBSDEController(Controller):
             comp = self._compiled
             if comp is not None:
                 out = comp.step1(x, i, i == 0 or not comp.started)
+                finite = comp.finite
             else:
                 pol = self.policy
                 if pol.rows != 1:
@@ -175,8 +176,9 @@ class FBSDEController(Controller):
                 if i == 0 or not pol.started:
                     pol.start(x[None, :])
                 out = pol.step1(x, i)
-            total = sum(out.tolist())
-            if total - total != 0.0:  # NaN or inf anywhere
+                total = sum(out.tolist())
+                finite = total - total == 0.0  # False for NaN or inf anywhere
+            if not finite:
                 self.last_status = (Status.SAFE_FALLBACK,)
                 self.log_fallback(Status.SAFE_FALLBACK, "the policy's control is not finite", k, _SAFE)
                 return self._safe.copy()

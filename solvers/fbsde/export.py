@@ -156,7 +156,7 @@ int fbsde_policy_step(const double *w, const double *x, const double *s_in, doub
     const double *tau_row = gate + NV * 4 * H, *head_h = tau_row + 4 * H;
     const double *skip = head_h + H * NOUT, *lb = skip + NS * (NX + 1) * NOUT, *ub = lb + NOUT;
     double v[NV], c[H], g[4 * H];
-    int i, j, o, kk = k %% NS;
+    int i, j, o, kk = k %% NS, bad = 0;
     for (i = 0; i < NX; ++i) v[i] = x[i];
     v[NX] = 1.0;
     if (restart) { /* H0(x): a = x init_W + init_b, h = tanh(a[:H]), c = a[H:] */
@@ -184,8 +184,9 @@ int fbsde_policy_step(const double *w, const double *x, const double *s_in, doub
         for (i = 0; i <= NX; ++i) acc += v[i] * sk[i * NOUT + o];
         for (j = 0; j < H; ++j) acc += s_out[j] * head_h[j * NOUT + o];
         u[o] = acc < lb[o] ? lb[o] : (acc > ub[o] ? ub[o] : acc);
+        if (!(u[o] - u[o] == 0.0)) bad = 1; /* NaN or inf */
     }
-    return 0;
+    return bad;
 }
 """
 
@@ -264,6 +265,7 @@ class CompiledPolicy:
         self._s_p = (p(self.s[0]), p(self.s[1]))
         self._cur = 0  # the state buffer holding the current state
         self.started = False
+        self.finite = True  # whether the last step's controls are finite
 
     @property
     def state(self) -> np.ndarray:
@@ -284,12 +286,13 @@ class CompiledPolicy:
     def step1(self, x: np.ndarray, k: int, restart: bool) -> np.ndarray:
         """Control for one state ``x`` at phase sample ``k``; ``restart`` re-initialises the state from ``x``.
 
-        Returns the internal ``u`` buffer (copy it to keep it).
+        Returns the internal ``u`` buffer (copy it to keep it); :attr:`finite` says whether it is finite.
         """
         self.x[...] = x
         cur = self._cur
         s_in, s_out = self._s_p[cur], self._s_p[1 - cur]
-        self._fn(self._w_p, self._x_p, s_in, s_out, self._u_p, int(k), 1 if restart else 0)
+        # The kernel returns 1 where a control is NaN or infinite: the caller needs no test of its own.
+        self.finite = not self._fn(self._w_p, self._x_p, s_in, s_out, self._u_p, int(k), 1 if restart else 0)
         self._cur = 1 - cur
         self.started = True
         return self.u

@@ -143,6 +143,9 @@ class Layout:
     values: ca.Function | None = None  # (U, X, P) -> (path rows, terminal rows) at the decisions; extended only
     soft: SoftLayout | None = None
     solvers: dict[str, ca.Function] = field(default_factory=dict)  # "cold" / "warm" nlpsol instances
+    #: lbx, ubx, lbg, ubg as CasADi matrices, converted once: CasADi takes ~30 us to convert each NumPy vector
+    #: of a solve's arguments, and these four never change.
+    bounds_dm: dict[str, ca.DM] = field(default_factory=dict)
 
 
 def _pick(v: ca.SX, idx: np.ndarray) -> ca.SX:

@@ -400,7 +400,10 @@ class IpoptMultipleShooting(Solver):
         if self.options.warm_start and isinstance(warm_start, _WarmStart):
             ws = self._shift(warm_start, start_sample)
 
-        args: dict[str, Any] = {"p": P, "lbx": lay.lbx, "ubx": lay.ubx, "lbg": lay.lbg, "ubg": lay.ubg}
+        bounds = lay.bounds_dm
+        if not bounds:
+            bounds.update(lbx=ca.DM(lay.lbx), ubx=ca.DM(lay.ubx), lbg=ca.DM(lay.lbg), ubg=ca.DM(lay.ubg))
+        args: dict[str, Any] = {"p": P, **bounds}
         kind = "cold"
         if ws is not None:
             args["x0"] = ws.w.reshape(-1)
