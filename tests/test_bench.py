@@ -6,6 +6,8 @@ import csv
 import dataclasses
 import json
 import math
+import re
+import sys
 from pathlib import Path
 
 import pytest
@@ -254,3 +256,176 @@ def test_a_nonlinear_config_cell_cut_short_runs_with_finite_metrics():
     for key in ("cost_mean", "max_state_violation", "max_control_violation", "call_time_median", "call_time_p99"):
         assert math.isfinite(row[key]), key
     assert len(row["call_times"]) == 40 and all(t > 0 for t in row["call_times"])  # one phase: 2 s at 0.05 s
+
+
+# ------------------------------------------------------------------------------------------- rollouts / latency split
+TINY = """
+[run]
+seeds = [0]
+rollouts = 2
+n_phases = 2
+latency_phases = 1
+
+[problems.lipm]
+factory = "lipm"
+
+[solvers]
+names = ["lqr", "osqp-mpc"]
+
+[solvers.options.osqp-mpc]
+horizon = 20
+
+[[scenarios]]
+name = "noiseless"
+noise_scale = 0.0
+
+[[scenarios]]
+name = "noisy"
+noise_scale = 0.1
+"""
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def _bench(tmp_path, name, *extra):
+    from ocp_toolbox.lab.cli import main
+
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    out = tmp_path / name
+    assert main(["bench", "--config", str(config), "--out", str(out), "--quiet", *extra]) == 0
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_rollouts_then_latency_give_the_whole_cells_metrics():
+    """run_rollouts leaves the call times None; the bench's latency rollouts fill them; the rest is run_cell's."""
+    from ocp_toolbox.lab.bench import run_rollouts
+    from ocp_toolbox.lab.bench.runner import _run_cells
+
+    cells = load_config(TINY).cells
+    part = run_rollouts(cells[0])
+    assert part["error"] is None and all(part[k] is None for k in TIMING - {"wall_time"})
+    rows, breakdown = _run_cells(cells, progress=False)
+    whole = [run_cell(c) for c in cells]
+    assert _strip([{k: v for k, v in r.items() if k != "cell_id"} for r in rows]) == _strip(whole)
+    assert [list(r) for r in rows] == [["cell_id", *w] for w in whole]  # the same keys in the same places
+    n = ot.make_problem("lipm").N
+    assert all(len(r["call_times"]) == n and r["call_time_median"] > 0 for r in rows)  # latency_phases = 1
+    assert breakdown["processes"] == 1 and breakdown["solver_builds"] == 2  # one solver per backend, reused
+    assert set(breakdown["cells"]) == {r["cell_id"] for r in rows}
+
+
+def test_the_default_uses_every_core_and_gives_the_serial_metrics(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("distributed", reason="the default's local cluster needs the distributed extra")
+    from ocp_toolbox.lab import distributed as dist
+
+    monkeypatch.setattr(dist, "cores", lambda: 2)  # two workers even on a one-core machine
+    _, serial = _bench(tmp_path, "serial", "--serial")
+    out, default = _bench(tmp_path, "default")
+    assert _strip(default["cells"]) == _strip(serial["cells"])
+    execution = default["meta"]["execution"]
+    assert execution["mode"] == "local cluster" and execution["workers"] == 2 and execution["workers_auto"]
+    breakdown = default["meta"]["time_breakdown"]
+    assert breakdown["processes"] == 3
+    assert breakdown["solver_builds"] == 2  # the latency rollouts' solvers, here, one per backend
+    assert serial["meta"]["execution"]["mode"] == "serial"
+    report = (out / "report.md").read_text()
+    assert "local Dask cluster of 2 worker processes" in report and "measured serially in this process" in report
+    printed = capsys.readouterr()
+    assert "dask: local cluster of 2 worker process(es)" in printed.err
+
+
+def test_the_report_and_the_command_end_with_where_the_time_went(tmp_path, capsys):
+    out, data = _bench(tmp_path, "out", "--serial")
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert printed[-1].startswith(f"wrote {out}/")
+    text = "\n".join(printed)
+    assert "Where the time went:" in text and "1 process:" in text
+    assert re.search(r"^lqr\s+2\s+[\d.]+\s+[\d.]+\s+[\d.]+$", text, re.M)  # a line per solver
+    assert re.search(r"^noisy\s+2\s+", text, re.M) and re.search(r"^all\s+4\s+", text, re.M)  # and per scenario
+    report = (out / "report.md").read_text()
+    section = report[report.index("## Where the time went") :]
+    assert "| solver | cells | rollouts [s] | latency [s] | total [s] |" in section
+    assert "| scenario | cells | rollouts [s] | latency [s] | total [s] |" in section
+    assert "for the latency rollouts, serially in this process" in section
+    breakdown = data["meta"]["time_breakdown"]
+    assert {"parallel_s", "serial_s", "processes", "cells"} <= set(breakdown)
+    total = sum(c["rollouts_s"] + c["latency_s"] for c in breakdown["cells"].values())
+    assert total == pytest.approx(sum(r["wall_time"] for r in data["cells"]))
+
+
+def test_without_the_distributed_extra_the_default_runs_serially_and_says_what_to_install(
+    tmp_path, monkeypatch, capsys
+):
+    from ocp_toolbox.lab import distributed as dist
+
+    monkeypatch.setattr(dist, "cores", lambda: 4)
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if the extra were not installed
+    _, data = _bench(tmp_path, "out")
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "every core" in line]
+    assert lines == [
+        'ocp-toolbox bench: running the cells serially in this process; pip install -e ".[distributed]" makes the '
+        "bench use every core (4 here)"
+    ]
+    assert data["meta"]["execution"]["mode"] == "serial" and all(r["error"] is None for r in data["cells"])
+
+
+def test_one_core_runs_serially_without_a_word(tmp_path, monkeypatch, capsys):
+    from ocp_toolbox.lab import distributed as dist
+
+    monkeypatch.setattr(dist, "cores", lambda: 1)
+    _, data = _bench(tmp_path, "out")
+    assert data["meta"]["execution"]["mode"] == "serial" and "every core" not in capsys.readouterr().err
+
+
+def test_schedule_order_follows_the_last_run_and_changes_no_result(tmp_path):
+    """A rerun starts the cells that took longest last time first; the metrics are those of the first run."""
+    from ocp_toolbox.lab.bench import runner
+
+    first, a = _bench(tmp_path, "out", "--serial")
+    order = [r["cell_id"] for r in a["cells"]]
+    data = json.loads((first / "metrics.json").read_text())
+    for i, key in enumerate(order):  # pretend the last cell took longest, the first shortest
+        data["meta"]["time_breakdown"]["cells"][key]["rollouts_s"] = float(i)
+    (first / "metrics.json").write_text(json.dumps(data))
+    started = []
+    real = runner.run_rollouts
+
+    def spy(cell):
+        started.append(cell.cell_id)
+        return real(cell)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(runner, "run_rollouts", spy)
+        _, b = _bench(tmp_path, "out", "--serial")
+    assert started == order[::-1]
+    assert [r["cell_id"] for r in b["cells"]] == order  # rows in the config's order
+    assert _strip(b["cells"]) == _strip(a["cells"])
+
+
+def test_serial_with_workers_is_refused(tmp_path, capsys):
+    from ocp_toolbox.lab.cli import main
+
+    assert main(["bench", "--serial", "--workers", "2", "--out", str(tmp_path / "x")]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_a_latency_rollout_that_raises_fails_its_cell_and_the_run_goes_on(monkeypatch):
+    from ocp_toolbox.lab.bench import runner
+
+    real = runner._latency_solver
+
+    def broken(cell):
+        if cell.solver == "osqp-mpc":
+            raise ot.SolverOptionError("no latency today (simulated by the test)")
+        return real(cell)
+
+    monkeypatch.setattr(runner, "_latency_solver", broken)
+    rows, _ = runner._run_cells(load_config(TINY).cells, progress=False)
+    bad = [r for r in rows if r["solver"] == "osqp-mpc"]
+    assert len(bad) == 2 and all(r["error"].startswith("SolverOptionError: no latency today") for r in bad)
+    assert all("cost_mean" not in r and r["wall_time"] > 0 for r in bad)  # a failed cell's row, as before
+    assert all(r["error"] is None and r["call_times"] for r in rows if r["solver"] == "lqr")

@@ -52,19 +52,35 @@ def _cmd_problems(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import json
+
     from .bench import config_text, failed_cells, run_bench
+    from .bench.report import time_breakdown
 
     if args.print_config:
         print(config_text(args.config), end="")
         return 0
+    if args.serial and (args.workers is not None or args.scheduler is not None):
+        from ..errors import DistributedError
+
+        raise DistributedError("give --serial, or --workers / --scheduler, not both.")
+    # By default the rollouts use every core (a local Dask cluster; serially without the distributed extra).
+    workers = args.workers if args.workers is not None or args.scheduler is not None or args.serial else "auto"
     rows = run_bench(
         args.config,
         out=args.out,
         progress=False if args.quiet else None,
-        workers=args.workers,
+        workers=workers,
         scheduler=args.scheduler,
     )
     files = sorted(p.name for p in Path(args.out).iterdir())
+    try:
+        data = json.loads((Path(args.out) / "metrics.json").read_text())
+        meta = data["meta"]
+        print("\n".join(time_breakdown(data["cells"], meta["time_breakdown"], markdown=False)))
+        print()
+    except (OSError, ValueError, KeyError):  # the outputs are written; only the summary is missing
+        pass
     print(f"wrote {args.out}/: {', '.join(files)} ({len(rows)} cells)")
     failed = failed_cells(rows)
     for line in failed:
@@ -136,7 +152,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("problems", help="list the registered problems (names for make_problem and configs)")
     p.set_defaults(func=_cmd_problems)
 
-    p = sub.add_parser("bench", help="run the comparative benchmark (the registered default without --config)")
+    p = sub.add_parser(
+        "bench",
+        help="run the comparative benchmark (the registered default without --config)",
+        description="Run the comparative benchmark. Each cell's rollouts (untimed) run on a local Dask cluster of a "
+        "worker process per core by default (serially with --serial, or without the distributed extra), or on "
+        "--workers N / --scheduler ADDRESS; afterwards every cell's latency rollout (its call times) runs serially "
+        "in this process, one cell at a time, threads pinned to one. The last lines say where the time went.",
+    )
     p.add_argument(
         "--config",
         type=str,
@@ -144,7 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="TOML config file or registered name (see --print-config for the default)",
     )
     p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
-    add_cluster_arguments(p, "the cells")
+    add_cluster_arguments(p, "the cells' rollouts")
+    p.add_argument(
+        "--serial",
+        action="store_true",
+        help="run every cell in this process, one after the other (by default the rollouts run on a local Dask "
+        "cluster of a worker process per core, where the distributed extra is installed); call times are measured "
+        "serially in this process either way",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar (by default one shows only on a terminal)")
     p.add_argument(
         "--print-config", action="store_true", help="print the config (default: the registered one) and exit"

@@ -19,7 +19,9 @@ What the cluster guarantees, and what this module adds:
   BLAS and torch threads pinned to one (environment variables given to the local cluster's
   worker processes, and set again around every task). Per-call latencies measured inside a
   task are then those of one single-threaded core, not of a task competing with its
-  neighbours; :data:`TIMING` says so in words for reports.
+  neighbours; :data:`TIMING` says so in words for reports. (The benchmark goes further: it
+  times its control calls after the cluster's work is done, serially in this process, with
+  :func:`pinned_threads`; see :mod:`ocp_toolbox.lab.bench.runner`.)
 - **Interrupts.** ``Ctrl-C`` on the client cancels the outstanding tasks and closes the
   cluster it started; nothing is returned, so callers that write their outputs afterwards
   (atomically, see :func:`ocp_toolbox.lab.files.atomic_folder`) leave the previous ones intact.
@@ -47,9 +49,12 @@ __all__ = [
     "PINNED_ENV",
     "SERIAL_TIMING",
     "TIMING",
+    "available",
     "check_execution",
     "connect",
+    "cores",
     "describe_execution",
+    "pinned_threads",
     "require",
     "run_tasks",
 ]
@@ -108,6 +113,23 @@ def require() -> Any:
             "(on every worker machine too), or run without --workers and --scheduler (serially)."
         ) from exc
     return distributed
+
+
+def available() -> bool:
+    """Whether ``dask`` and ``distributed`` can be imported here (the ``distributed`` extra)."""
+    try:
+        require()
+    except DistributedError:
+        return False
+    return True
+
+
+def cores() -> int:
+    """The cores this process may run on: its CPU affinity where the platform has one, else ``os.cpu_count()``."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def check_execution(workers: int | None = None, scheduler: str | None = None) -> None:
@@ -237,6 +259,63 @@ def connect(
                     pass
 
 
+class _Pinned:
+    """What :func:`pinned_threads` pinned, and how to undo it."""
+
+    def __init__(self) -> None:
+        self.saved_env = {k: os.environ.get(k) for k in PINNED_ENV}
+        self.torch_threads: int | None = None
+        self.limiter: Any = None
+        self.torch = False
+        self.blas = False
+
+    def pin(self) -> None:
+        """Pin what is loaded now (again after a build that imported torch; a no-op for what is pinned)."""
+        os.environ.update(PINNED_ENV)
+        torch = sys.modules.get("torch")  # never imported here: it would weigh on every collector pass
+        if torch is not None and self.torch_threads is None:
+            self.torch_threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            self.torch = True
+        if self.limiter is None:
+            try:
+                from threadpoolctl import threadpool_limits
+            except ImportError:
+                return
+            self.limiter = threadpool_limits(limits=1)
+            self.blas = True
+
+    def restore(self) -> None:
+        if self.limiter is not None:
+            self.limiter.restore_original_limits()
+        torch = sys.modules.get("torch")
+        if torch is not None and self.torch_threads is not None:
+            torch.set_num_threads(self.torch_threads)
+        for k, v in self.saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextmanager
+def pinned_threads() -> Iterator[_Pinned]:
+    """OpenMP, BLAS and torch threads pinned to one in this process while inside; restored on leaving.
+
+    Sets :data:`PINNED_ENV` (read by libraries loaded later), torch's intra-op threads (when
+    torch is loaded) and, where ``threadpoolctl`` is installed, the thread pools of the BLAS and
+    OpenMP libraries already loaded (without it, those keep the threads they started with).
+    Yields an object whose ``pin()`` pins again what was loaded since (torch imported by a
+    build), and whose ``torch`` and ``blas`` say what was pinned.
+    """
+    pinned = _Pinned()
+    pinned.pin()
+    try:
+        yield pinned
+    finally:
+        pinned.restore()
+
+
 def _pin_threads() -> None:
     os.environ.update(PINNED_ENV)
     torch = sys.modules.get("torch")  # never imported here: it would weigh on every collector pass
@@ -322,6 +401,9 @@ def run_tasks(
     -------
     dict of str to object
         One result per id, in the order of ``items``.
+
+    Tasks start in the order of ``items`` (on a cluster, as workers free up: Dask's scheduler
+    keeps the order of one ``map``), so a caller can put its longest tasks first.
     """
     check_execution(workers, scheduler)
     ids = list(items)

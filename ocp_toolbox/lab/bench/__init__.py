@@ -29,7 +29,9 @@ scenario settings, its seed, and ``axes``: the values the sweep gave it), and th
 come out as one tidy table too, one row per cell with every axis value and every metric
 (``cells.csv``, and ``cells.parquet`` where pandas and pyarrow are installed). Cells run
 serially in this process, or on Dask (``workers=`` a local cluster, ``scheduler=`` a running
-one; see :mod:`ocp_toolbox.lab.distributed`) with the same metrics, timings aside.
+one; see :mod:`ocp_toolbox.lab.distributed`) with the same metrics, timings aside; ``ocp-toolbox
+bench`` by default runs them on a local cluster of a worker process per core. Wherever the
+rollouts ran, the call times are measured afterwards, serially in this process (see :mod:`.runner`).
 
 The modules: :mod:`.source` (the config's TOML text, errors pointing at its lines),
 :mod:`.axes` (sweep axes), :mod:`.config` (the config parsed into cells), :mod:`.runner`
@@ -42,7 +44,7 @@ from __future__ import annotations
 from .axes import SWEEP_AXES
 from .config import BenchConfig, Cell, cell_ids, load_config
 from .report import cost_ratios
-from .runner import failed_cells, run_bench, run_cell
+from .runner import failed_cells, run_bench, run_cell, run_rollouts
 from .source import DEFAULT, available_configs, config_text
 from .tables import tidy_table, write_table
 
@@ -59,6 +61,7 @@ __all__ = [
     "load_config",
     "run_bench",
     "run_cell",
+    "run_rollouts",
     "tidy_table",
     "write_table",
 ]

@@ -33,7 +33,11 @@ def _noise_sweep(row: dict[str, Any]) -> bool:
 
 
 def report_text(
-    rows: list[dict[str, Any]], baseline: str | None, seconds: float, execution: dict[str, Any] | None = None
+    rows: list[dict[str, Any]],
+    baseline: str | None,
+    seconds: float,
+    execution: dict[str, Any] | None = None,
+    breakdown: dict[str, Any] | None = None,
 ) -> str:
     """The text of ``report.md``.
 
@@ -47,6 +51,9 @@ def report_text(
         The run's wall time.
     execution : dict, optional
         Where the cells ran (:func:`ocp_toolbox.lab.distributed.describe_execution`; default: serially here).
+    breakdown : dict, optional
+        Where the time went (``meta.time_breakdown`` of ``metrics.json``): the report ends with
+        it (:func:`time_breakdown`).
 
     Returns
     -------
@@ -56,11 +63,7 @@ def report_text(
     from ..distributed import describe_execution
 
     execution = execution or describe_execution()
-    where = {
-        "serial": "serially in one process",
-        "local cluster": f"on a local Dask cluster of {execution.get('workers')} worker processes",
-        "scheduler": f"on the Dask cluster at {execution.get('scheduler')}",
-    }.get(execution.get("mode"), str(execution.get("mode")))
+    where = _where(execution)
     lines = [
         "# Benchmark report",
         "",
@@ -124,7 +127,100 @@ def report_text(
         lines += ["", "![robustness](robustness.png)", ""]
     lines += _sweep_sections([r for r in rows if r.get("sweep") and not _noise_sweep(r)])
     lines += ["![call times](call_times.png)", ""]
+    if breakdown is not None:
+        lines += time_breakdown(rows, breakdown) + [""]
     return "\n".join(lines)
+
+
+def _where(execution: dict[str, Any]) -> str:
+    """Where the cells ran, completing "48 cells in 90 s, run ..."."""
+    pinned = "one task per worker process at a time, threads pinned to one"
+    return {
+        "serial": "serially in one process",
+        "local cluster": f"with their rollouts on a local Dask cluster of {execution.get('workers')} worker "
+        f"processes ({pinned})",
+        "scheduler": f"with their rollouts on the Dask cluster at {execution.get('scheduler')} ({pinned})",
+    }.get(execution.get("mode"), str(execution.get("mode")))
+
+
+def _seconds_table(rows: list[dict[str, Any]], cells: dict[str, dict[str, Any]], by: str, markdown: bool) -> list[str]:
+    """Seconds per ``by`` (``solver`` or ``scenario``): rollouts, latency and both, summed over its cells."""
+    groups: dict[str, list[float]] = {}
+    for row in rows:
+        part = cells.get(row.get("cell_id"), {})
+        sums = groups.setdefault(str(row.get(by)), [0, 0.0, 0.0])
+        sums[0] += 1
+        sums[1] += part.get("rollouts_s") or 0.0
+        sums[2] += part.get("latency_s") or 0.0
+    order = sorted(groups, key=lambda name: -(groups[name][1] + groups[name][2]))
+    total = [sum(groups[g][i] for g in groups) for i in range(3)]
+    table = [[by, "cells", "rollouts [s]", "latency [s]", "total [s]"]]
+    for name in order + ["all"]:
+        n, a, b = groups[name] if name != "all" else total
+        table.append([name, str(int(n)), f"{a:.1f}", f"{b:.1f}", f"{a + b:.1f}"])
+    if markdown:
+        lines = ["| " + " | ".join(table[0]) + " |", "|" + " --- |" * len(table[0])]
+        return lines + ["| " + " | ".join(line) + " |" for line in table[1:]]
+    widths = [max(len(line[i]) for line in table) for i in range(len(table[0]))]
+    return [
+        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(line, widths)))
+        for line in table
+    ]
+
+
+def time_breakdown(rows: list[dict[str, Any]], breakdown: dict[str, Any], markdown: bool = True) -> list[str]:
+    """Where a run's time went: wall seconds of its two parts, and cell seconds per solver and per scenario.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of a run (as in ``metrics.json``, with their ``cell_id``).
+    breakdown : dict
+        ``meta.time_breakdown`` of the run's ``metrics.json``.
+    markdown : bool
+        Markdown (the report's section) or plain text with aligned columns (the command's last lines).
+
+    Returns
+    -------
+    list of str
+        The lines.
+    """
+    parallel, serial = breakdown.get("parallel_s") or 0.0, breakdown.get("serial_s") or 0.0
+    workers, processes = breakdown.get("workers"), breakdown.get("processes")
+    if processes is None:
+        where = "on the Dask cluster's workers"
+        used = "the cluster's worker processes and this one"
+    elif workers:
+        where = f"on a local Dask cluster of {workers} worker processes"
+        used = f"{processes} processes ({workers} workers, then this one alone)"
+    else:
+        where = "serially in this process"
+        used = "1 process"
+    side_by_side = (
+        " (on whichever worker ran them: cells ran side by side, so their sum exceeds that part's wall time)"
+        if workers or processes is None
+        else ""
+    )
+    built = (
+        f"{breakdown.get('solver_builds', 0)} solvers built, prepared and warmed up in "
+        f"{breakdown.get('solver_build_s', 0.0):.1f} s of it"
+    )
+    start = breakdown.get("cluster_start_s")
+    started = f", {start:.1f} s of it starting the cluster" if start is not None else ""
+    text = (
+        f"{parallel + serial:.1f} s for the cells with {used}: {parallel:.1f} s for the rollouts {where}{started}; "
+        f"then {serial:.1f} s for the latency rollouts, serially in this process ({built}). The tables sum each "
+        f"cell's seconds: its rollouts{side_by_side} and its latency rollout (here, with the solver's set-up where "
+        "the cell built it)."
+    )
+    cells = breakdown.get("cells") or {}
+    head = ["## Where the time went", "", text, ""] if markdown else ["Where the time went: " + text, ""]
+    return (
+        head
+        + _seconds_table(rows, cells, "solver", markdown)
+        + [""]
+        + _seconds_table(rows, cells, "scenario", markdown)
+    )
 
 
 _REPORT_ROWS = 300  # table lines per sweep in report.md; cells.csv has them all
