@@ -429,3 +429,26 @@ def test_a_latency_rollout_that_raises_fails_its_cell_and_the_run_goes_on(monkey
     assert len(bad) == 2 and all(r["error"].startswith("SolverOptionError: no latency today") for r in bad)
     assert all("cost_mean" not in r and r["wall_time"] > 0 for r in bad)  # a failed cell's row, as before
     assert all(r["error"] is None and r["call_times"] for r in rows if r["solver"] == "lqr")
+
+
+def test_a_sweep_point_that_is_also_a_scenario_runs_once_and_is_reported_under_both():
+    """Cells that differ only by their scenario's or sweep's name share one run: the same numbers under each name."""
+    from ocp_toolbox.lab.bench.runner import _run_cells
+
+    text = TINY + '\n[[sweeps]]\nname = "robustness"\nparameter = "noise_scale"\nvalues = [0.0, 0.05]\n'
+    cells = load_config(text).cells
+    rows, breakdown = _run_cells(cells, progress=False)
+    by = {(r["scenario"], r["solver"]): r for r in rows}
+    assert breakdown["shared_cells"] == 2  # the sweep's 0.0 for each solver; 0.05 is new work
+    names = ("cell_id", "scenario", "sweep", "axes", *TIMING)
+    for solver in ("lqr", "osqp-mpc"):
+        ref, twin = by[("noiseless", solver)], by[("robustness noise_scale=0", solver)]
+        assert twin["sweep"] == "robustness" and twin["axes"] == {"noise_scale": 0.0}
+        assert {k: v for k, v in twin.items() if k not in names} == {k: v for k, v in ref.items() if k not in names}
+        assert breakdown["cells"][twin["cell_id"]]["same_work_as"] == ref["cell_id"]
+    # The shared numbers are those the cell gets run on its own.
+    alone = run_cell(next(c for c in cells if c.scenario == "robustness noise_scale=0" and c.solver == "osqp-mpc"))
+    twin = by[("robustness noise_scale=0", "osqp-mpc")]
+    assert {k: v for k, v in alone.items() if k not in TIMING} == {
+        k: v for k, v in twin.items() if k not in TIMING and k != "cell_id"
+    }

@@ -213,6 +213,13 @@ def time_breakdown(rows: list[dict[str, Any]], breakdown: dict[str, Any], markdo
         f"cell's seconds: its rollouts{side_by_side} and its latency rollout (here, with the solver's set-up where "
         "the cell built it)."
     )
+    shared = breakdown.get("shared_cells") or 0
+    if shared:
+        text += (
+            f" {shared} cells do the same work as another cell (the same problem, solver, options, noise, starts and "
+            "seed, under another scenario's or sweep's name): it ran once, and its numbers are reported under each "
+            "(0 s under the later ones)."
+        )
     cells = breakdown.get("cells") or {}
     head = ["## Where the time went", "", text, ""] if markdown else ["Where the time went: " + text, ""]
     return (

@@ -161,6 +161,15 @@ def _solver_key(cell: Cell) -> str:
     )  # fmt: skip
 
 
+#: What names a cell without changing its work: a scenario's or sweep's name, the axes a sweep gave it.
+_NAMES = ("scenario", "sweep", "axes")
+
+
+def _work_key(cell: Cell) -> str:
+    """Cells of one key do the same work (every value that defines it but the names) and get the same numbers."""
+    return json.dumps({k: v for k, v in asdict(cell).items() if k not in _NAMES}, sort_keys=True, default=repr)
+
+
 def _latency_solver(cell: Cell) -> tuple[Any, Any]:
     """A problem and solver for ``cell``'s latency rollouts, set up so that no timed call pays for set-up.
 
@@ -298,7 +307,12 @@ def _run_cells(
     """
     from ..distributed import run_tasks
 
-    items = dict(zip(cell_ids(cells), cells))
+    every = dict(zip(cell_ids(cells), cells))
+    # A cell whose work another cell already does (a sweep's point that is also a scenario, say) is run once:
+    # the run is deterministic, so its numbers would be the same; each cell keeps its own names in its row.
+    first: dict[str, str] = {}
+    shared = {key: first.setdefault(_work_key(cell), key) for key, cell in every.items()}
+    items = {key: cell for key, cell in every.items() if shared[key] == key}
     before = _previous_seconds(out)
     position = {key: i for i, key in enumerate(items)}
 
@@ -328,6 +342,11 @@ def _run_cells(
     rows = {key: results[key] for key in items}
     rollout_s = {key: row["wall_time"] for key, row in rows.items()}
     latency = _time_latencies(rows, items, progress)
+    for key, cell in every.items():
+        if shared[key] != key:  # the numbers of the cell that did the work, under this cell's own names
+            rows[key] = {**rows[shared[key]], **{name: getattr(cell, name) for name in _NAMES}, "wall_time": 0.0}
+            rollout_s[key] = 0.0
+    rows = {key: rows[key] for key in every}
     breakdown = {
         "workers": workers,
         "processes": None if scheduler is not None else 1 if workers is None else workers + 1,
@@ -337,7 +356,12 @@ def _run_cells(
         "solver_builds": latency["builds"],
         "solver_build_s": latency["build_s"],
         "pinned": latency["pinned"],
-        "cells": {key: {"rollouts_s": rollout_s[key], "latency_s": latency["latency_s"].get(key)} for key in items},
+        "cells": {
+            key: {"rollouts_s": rollout_s[key], "latency_s": latency["latency_s"].get(key)}
+            | ({"same_work_as": shared[key]} if shared[key] != key else {})
+            for key in every
+        },
+        "shared_cells": sum(shared[key] != key for key in every),
     }
     return [{"cell_id": key, **row} for key, row in rows.items()], breakdown
 
