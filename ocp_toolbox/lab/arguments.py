@@ -7,7 +7,7 @@ from typing import Any
 __all__ = ["add_cluster_arguments"]
 
 
-def add_cluster_arguments(parser: Any, what: str, prefix: str = "") -> None:
+def add_cluster_arguments(parser: Any, what: str, prefix: str = "", otherwise: str = "serially") -> None:
     """Add the mutually exclusive ``--workers N`` (alias ``--jobs``) and ``--scheduler ADDRESS`` options.
 
     Parameters
@@ -17,6 +17,8 @@ def add_cluster_arguments(parser: Any, what: str, prefix: str = "") -> None:
         What runs on the cluster, for the help texts (e.g. "the cells").
     prefix : str
         Text the help texts start with (e.g. "with --seeds: ").
+    otherwise : str
+        Where they run without either option, for the help text.
     """
     where = parser.add_mutually_exclusive_group()
     where.add_argument(
@@ -34,5 +36,5 @@ def add_cluster_arguments(parser: Any, what: str, prefix: str = "") -> None:
         default=None,
         metavar="ADDRESS",
         help=f"{prefix}run {what} on the running Dask cluster of this scheduler (tcp://host:port; started with "
-        "'dask scheduler' and joined by 'dask worker ADDRESS'); without --workers and --scheduler: serially",
+        f"'dask scheduler' and joined by 'dask worker ADDRESS'); without --workers and --scheduler: {otherwise}",
     )

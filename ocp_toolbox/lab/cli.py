@@ -167,7 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="TOML config file or registered name (see --print-config for the default)",
     )
     p.add_argument("--out", type=str, default="bench-out", help="output folder, replaced whole at the end")
-    add_cluster_arguments(p, "the cells' rollouts")
+    add_cluster_arguments(
+        p, "the cells' rollouts", otherwise="on every core (a local cluster) where the distributed extra is installed"
+    )
     p.add_argument(
         "--serial",
         action="store_true",
