@@ -3,7 +3,9 @@
 Drives ``osqp-mpc``'s set-up QPs (LIPM, CoP box +-0.075, horizon 60) through a closed loop of
 ``--steps`` samples, noiseless and with noise, for each combination of ``rho``,
 ``check_termination`` and ``eps`` (adaptive rho on, polishing on: the defaults of
-:data:`solvers.osqp_mpc.backends.OSQP_DEFAULTS` apart from the swept ones). OSQP warm starts
+:data:`solvers.osqp_mpc.backends.OSQP_DEFAULTS` apart from the swept ones), from the nominal
+start only: the closed-loop costs over spread starts are the bench's to judge (``ocp-toolbox
+bench``; its ``osqp-mpc`` cells against ``osqp-mpc (daqp)``). OSQP warm starts
 each phase offset's instance from its own last solution, as the controller does. Printed per
 setting: the median CPU time of a call (thread time: a figure less disturbed by other work on
 the machine than wall time, for comparing settings within one run, not a latency to quote),
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     ocp = lipm.walking_ocp()
     reference = ot.make_solver("osqp-mpc", ocp, horizon=60, qp_solver="daqp")
     reference.prepare()
-    print(f"defaults here: {OSQP_DEFAULTS}; OSQP's own: rho 0.1, check_termination 25")
+    print(f"defaults here: {OSQP_DEFAULTS}, with OSQP's own rho 0.1 and check_termination 25")
     print("| noise | rho | check_termination | eps | cpu us | it median | it p90 | it max | max |du - daqp| |")
     print("|---|---|---|---|---|---|---|---|---|")
     for noise, rho, every, eps in itertools.product(args.noise, (1e-3, 0.1), (5, 25), (1e-7, 1e-6, 1e-5)):

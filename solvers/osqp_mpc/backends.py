@@ -152,15 +152,13 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(saved)
 
 
-#: OSQP's settings here unless ``solver_options`` say otherwise. From a sweep on the LIPM's condensed QP at
-#: H = 60 (``benchmarks/bench_osqp_settings.py``): ``rho`` 1e-3 rather than 0.1 needs no rho update (each one
-#: a refactorisation) under noise and answers closer to DAQP's optimum at the same tolerance; checking for
-#: termination every 5 iterations rather than 25 stops sooner after warm starts (a check costs about two
-#: iterations, so not every one); polishing (a factorisation of the active set's KKT system, once per solve)
-#: adds time for nothing at eps 1e-7. Adaptive rho stays on for problems unlike the LIPM.
+#: OSQP's settings here unless ``solver_options`` say otherwise: OSQP's own defaults (``rho`` 0.1, termination
+#: checked every 25 iterations), polishing on. ``benchmarks/bench_osqp_settings.py`` sweeps rho,
+#: check_termination and eps on the LIPM's condensed QP at H = 60: rho 1e-3 with a check every 5 iterations
+#: is 10-20 % faster from the nominal start and closer to DAQP's optimum per call there, but over the bench's
+#: spread starts its closed-loop costs moved further from DAQP's (noise 0.2: 3.7e-5 relative against 2.0e-5),
+#: and without polishing further still (7.1e-5); so these stay as they were.
 OSQP_DEFAULTS: dict[str, Any] = {
-    "rho": 1e-3,
-    "check_termination": 5,
     "polishing": True,
     "verbose": False,
     "warm_starting": True,
