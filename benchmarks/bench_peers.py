@@ -61,7 +61,6 @@ import gc  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections import Counter  # noqa: E402
@@ -80,6 +79,7 @@ from peers.base import quiet_stdout  # noqa: E402
 from peers.problems import LINEAR_TOL, NONLINEAR_TOL, PROBLEMS, ProblemSpec  # noqa: E402
 
 import ocp_toolbox as ot  # noqa: E402
+from ocp_toolbox.lab.files import atomic_file, plain_json  # noqa: E402
 
 REFERENCE = "ipopt-ms"
 DEFAULT_OUT = Path("bench-peers-out")
@@ -235,7 +235,7 @@ def peer_entries(spec: ProblemSpec, ocp: ot.OCP, names: list[str], notes: list[s
             notes.append(line)
             continue
         versions[module.DIST] = version
-        why = module.cannot_express(ocp)
+        why = peers.cannot_express(module, ocp)
         if why:
             notes.append(f"{name}: cannot express this problem: {why}")
             continue
@@ -529,52 +529,11 @@ def plot_times(problems: list[dict[str, Any]], path: Path) -> None:
     ]
     fig.legend(handles=handles, loc="upper center", ncol=2, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
-    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=120), binary=True)
+    atomic_file(path, lambda fh: fig.savefig(fh, format="png", dpi=120), binary=True)
     plt.close(fig)
 
 
 # ---------------------------------------------------------------------- output files
-def to_jsonable(obj: Any) -> Any:
-    """Plain JSON data (non-finite floats as None)."""
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
-def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = False) -> None:
-    """Write ``path`` whole or not at all: ``write(file)`` on a temporary file beside it, then ``os.replace``.
-
-    Parameters
-    ----------
-    path : Path
-    write : callable
-        Called with the open temporary file.
-    binary : bool
-        Open it in binary mode.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb" if binary else "w") as fh:
-            write(fh)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def machine_info() -> dict[str, Any]:
     """Where the figures come from: processor, cores, Python, BLAS threads, load."""
     model = ""
@@ -718,7 +677,7 @@ def _run(args: argparse.Namespace, argv: list[str] | None) -> int:
     print("versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()))
     for p in problems:
         print()
-        print(markdown_table(to_jsonable(p)))
+        print(markdown_table(plain_json(p)))
     flags = [f"{p['key']}: {f}" for p in problems for f in p["flags"]]
     data = {
         "benchmark": "bench_peers",
@@ -732,9 +691,9 @@ def _run(args: argparse.Namespace, argv: list[str] | None) -> int:
         "ok": not flags,
     }
     out = Path(args.out)
-    atomic_write(out / "peers.json", lambda fh: json.dump(to_jsonable(data), fh, indent=1, allow_nan=False))
+    atomic_file(out / "peers.json", lambda fh: json.dump(plain_json(data), fh, indent=1, allow_nan=False))
     try:
-        plot_times(to_jsonable(problems), out / "peer_times.png")
+        plot_times(plain_json(problems), out / "peer_times.png")
     except Exception as exc:  # noqa: BLE001 - the figure is secondary; its failure is reported, not fatal
         flags.append(f"figure not written: {type(exc).__name__}: {exc}")
     print()

@@ -70,7 +70,6 @@ import gc  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections import Counter  # noqa: E402
@@ -83,6 +82,7 @@ import numpy as np  # noqa: E402
 
 import ocp_toolbox as ot  # noqa: E402
 from ocp_toolbox.harness.simulation import draw_noise  # noqa: E402
+from ocp_toolbox.lab.files import atomic_file, plain_json  # noqa: E402
 
 #: The timed problems and their horizons (None: the problem's default, one phase / its horizon).
 PROBLEMS: dict[str, int | None] = {"cartpole-stabilization": 50, "pendulum": None, "planar-quadrotor": None}
@@ -653,39 +653,9 @@ def print_optimum(res: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------- output
-def to_jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    return obj
-
-
 def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` whole or not at all (a temporary file beside it, then ``os.replace``).
-
-    ``ocp_toolbox.lab.files`` offers ``atomic_folder`` only (for output folders); this is the same
-    rule for one file.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(to_jsonable(data), fh, indent=2, allow_nan=False)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` to ``path`` whole or not at all (:func:`ocp_toolbox.lab.files.atomic_file`)."""
+    atomic_file(path, lambda fh: json.dump(plain_json(data), fh, indent=2, allow_nan=False))
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -746,7 +716,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.json is not None:
         write_json(args.json, data)
         print(f"wrote {args.json}")
-    return to_jsonable(data)
+    return plain_json(data)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 One module per peer (``do_mpc_peer``, ``rockit_peer``, ``python_control_peer``, ``tinympc_peer``,
 ``casadi_opti``); each names the documentation its formulation follows (``DOCS``), how to install
 the peer (``INSTALL``), whether it solves the problem to optimality (``EXACT``), which problems it
-cannot express and why (``cannot_express``), and builds a controller (``build``). The peer itself
+cannot express and why (``cannot_express``, where there are any), and its controller class
+(``CONTROLLER``, or a ``build`` of its ``VARIANTS``). The peer itself
 is imported only when a controller is built, so a missing peer costs nothing but a skip line
 (:func:`installed`). ``benchmarks/bench_peers.py`` runs them; :mod:`peers.problems` holds the problems.
 """
@@ -17,7 +18,7 @@ from typing import Any
 
 import ocp_toolbox as ot
 
-__all__ = ["PEER_MODULES", "peer_module", "installed", "variants", "how", "build"]
+__all__ = ["PEER_MODULES", "peer_module", "installed", "variants", "how", "cannot_express", "build"]
 
 #: Command-line name -> module of this package, in the order of the report.
 PEER_MODULES: dict[str, str] = {
@@ -80,8 +81,14 @@ def how(module: ModuleType, label: str) -> str:
     return table[label][1] if table else module.HOW
 
 
+def cannot_express(module: ModuleType, ocp: ot.OCP) -> str | None:
+    """Why a peer cannot take ``ocp`` (its module's ``cannot_express``), or None when it can."""
+    check = getattr(module, "cannot_express", None)
+    return None if check is None else check(ocp)
+
+
 def build(module: ModuleType, ocp: ot.OCP, horizon: int, label: str) -> Any:
     """The controller of one variant of a peer on ``ocp`` with ``horizon`` steps."""
     if hasattr(module, "VARIANTS"):
         return module.build(ocp, horizon, label)
-    return module.build(ocp, horizon)
+    return module.CONTROLLER(ocp, horizon)

@@ -31,6 +31,7 @@ import ocp_toolbox as ot
 from solvers.ipopt_ms.status import ipopt_status as _ipopt_status
 
 __all__ = [
+    "has_affine_terms",
     "PeerController",
     "HorizonSignals",
     "horizon_signals",
@@ -59,6 +60,18 @@ def ipopt_status(stats: dict[str, Any] | None) -> ot.Status:
     if not stats:
         return ot.Status.NOT_SOLVED
     return _ipopt_status(str(stats.get("return_status", "")))
+
+
+def has_affine_terms(ocp: ot.OCP, terminal: bool = True) -> bool:
+    """Whether the LQ data have linear cost terms (the running cost's, and the terminal one's) or a model offset.
+
+    The LQ peers are written about zero (regulation, no reference): such terms they cannot take.
+    """
+    p = ocp.parameter_values[0]
+    parts = [np.array(ocp.quadratic_running_cost().linear(p)).ravel(), np.asarray(ocp.affine_dynamics().c).ravel()]
+    if terminal:
+        parts.append(np.array(ocp.quadratic_terminal_cost().linear(p)).ravel())
+    return bool(np.abs(np.concatenate(parts)).max(initial=0.0) > 0)
 
 
 def check_peer_problem(ocp: ot.OCP) -> None:

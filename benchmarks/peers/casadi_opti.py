@@ -33,21 +33,6 @@ DOCS = (
 HOW = "Opti (IPOPT), opti.solve() per call"
 
 
-def cannot_express(ocp: ot.OCP) -> str | None:
-    """Why this peer cannot take the problem.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-
-    Returns
-    -------
-    str or None
-        The reason, or None when it can.
-    """
-    return None
-
-
 class OptiController(PeerController):
     """Receding-horizon MPC with one CasADi ``Opti`` problem, solved by ``opti.solve()`` at each call."""
 
@@ -116,17 +101,5 @@ class OptiController(PeerController):
         return u[:, 0], status
 
 
-def build(ocp: ot.OCP, horizon: int) -> OptiController:
-    """The Opti controller of ``ocp`` with ``horizon`` steps.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-    horizon : int
-        Steps of the MPC's horizon.
-
-    Returns
-    -------
-    OptiController
-    """
-    return OptiController(ocp, horizon)
+#: What :func:`peers.build` makes: ``CONTROLLER(ocp, horizon)``.
+CONTROLLER = OptiController

@@ -42,21 +42,6 @@ DOCS = (
 HOW = "Model('discrete') + MPC (IPOPT), make_step"
 
 
-def cannot_express(ocp: ot.OCP) -> str | None:
-    """Why this peer cannot take the problem.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-
-    Returns
-    -------
-    str or None
-        The reason, or None when it can.
-    """
-    return None
-
-
 class DoMPCController(PeerController):
     """Receding-horizon MPC with a do-mpc ``MPC`` object, one ``make_step`` per call."""
 
@@ -143,17 +128,5 @@ class DoMPCController(PeerController):
         return np.asarray(u0, dtype=float).reshape(-1), ipopt_status(mpc.solver_stats)
 
 
-def build(ocp: ot.OCP, horizon: int) -> DoMPCController:
-    """The do-mpc controller of ``ocp`` with ``horizon`` steps.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-    horizon : int
-        Steps of the MPC's horizon.
-
-    Returns
-    -------
-    DoMPCController
-    """
-    return DoMPCController(ocp, horizon)
+#: What :func:`peers.build` makes: ``CONTROLLER(ocp, horizon)``.
+CONTROLLER = DoMPCController

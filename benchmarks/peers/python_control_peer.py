@@ -30,7 +30,7 @@ import numpy as np
 
 import ocp_toolbox as ot
 
-from .base import PeerController
+from .base import PeerController, has_affine_terms
 
 NAME = "python-control"
 DIST = "control"
@@ -68,17 +68,9 @@ def cannot_express(ocp: ot.OCP) -> str | None:
     f = ocp.features
     if not (f.affine_dynamics and f.quadratic_costs):
         why.append("this adapter writes the LQ formulation of the MPC example (ss + quadratic_cost)")
-    elif not why and _has_linear_terms(ocp):
+    elif not why and has_affine_terms(ocp):
         why.append("the costs or the model have affine terms; the adapter writes ss and quadratic_cost about zero")
     return "; ".join(why) or None
-
-
-def _has_linear_terms(ocp: ot.OCP) -> bool:
-    p = ocp.parameter_values[0]
-    run, term = ocp.quadratic_running_cost(), ocp.quadratic_terminal_cost()
-    linear = np.concatenate([np.array(run.linear(p)).ravel(), np.array(term.linear(p)).ravel()])
-    offset = ocp.affine_dynamics().c
-    return bool(np.abs(linear).max(initial=0.0) > 0 or np.abs(offset).max(initial=0.0) > 0)
 
 
 class PythonControlController(PeerController):
@@ -130,17 +122,5 @@ class PythonControlController(PeerController):
         return inputs[:, 0], ot.Status.ITERATION_LIMIT if status == 9 else ot.Status.NUMERICAL_ERROR
 
 
-def build(ocp: ot.OCP, horizon: int) -> PythonControlController:
-    """The python-control controller of ``ocp`` with ``horizon`` steps.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-    horizon : int
-        Steps of the MPC's horizon.
-
-    Returns
-    -------
-    PythonControlController
-    """
-    return PythonControlController(ocp, horizon)
+#: What :func:`peers.build` makes: ``CONTROLLER(ocp, horizon)``.
+CONTROLLER = PythonControlController

@@ -38,21 +38,6 @@ DOCS = (
 HOW = "Ocp + MultipleShooting (IPOPT), ocp.to_function"
 
 
-def cannot_express(ocp: ot.OCP) -> str | None:
-    """Why this peer cannot take the problem.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-
-    Returns
-    -------
-    str or None
-        The reason, or None when it can.
-    """
-    return None
-
-
 class RockitController(PeerController):
     """Receding-horizon MPC with one rockit ``Ocp``, called through its ``to_function`` CasADi function."""
 
@@ -143,17 +128,5 @@ class RockitController(PeerController):
         return U[:, 0], status
 
 
-def build(ocp: ot.OCP, horizon: int) -> RockitController:
-    """The rockit controller of ``ocp`` with ``horizon`` steps.
-
-    Parameters
-    ----------
-    ocp : ot.OCP
-    horizon : int
-        Steps of the MPC's horizon.
-
-    Returns
-    -------
-    RockitController
-    """
-    return RockitController(ocp, horizon)
+#: What :func:`peers.build` makes: ``CONTROLLER(ocp, horizon)``.
+CONTROLLER = RockitController

@@ -29,7 +29,7 @@ import numpy as np
 
 import ocp_toolbox as ot
 
-from .base import PeerController, quiet_stdout
+from .base import PeerController, has_affine_terms, quiet_stdout
 
 NAME = "tinympc"
 DIST = "tinympc"
@@ -83,8 +83,7 @@ def cannot_express(ocp: ot.OCP) -> str | None:
         H = ocp.quadratic_running_cost().hessian
         if np.abs(H - np.diag(np.diag(H))).max(initial=0.0) > 0:
             why.append("diagonal Q and R only (no cross terms)")
-        run = ocp.quadratic_running_cost().linear(ocp.parameter_values[0])
-        if np.abs(np.array(run)).max(initial=0.0) > 0 or np.abs(ocp.affine_dynamics().c).max(initial=0.0) > 0:
+        if has_affine_terms(ocp, terminal=False):  # TinyMPC builds its own terminal cost
             why.append("the adapter writes regulation to zero (no reference, no model offset)")
     return "; ".join(why) or None
 
