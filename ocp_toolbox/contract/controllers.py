@@ -58,6 +58,12 @@ class ControlPlan(NamedTuple):
     stats: dict[str, Any]
     warm_start: Any = None
 
+    @classmethod
+    def of(cls, sol: Any) -> ControlPlan:
+        """The plan of a checked :class:`~ocp_toolbox.contract.solution.Solution`: its controls where it is usable."""
+        usable = sol.status.success and sol.u.shape[0] > 0
+        return cls(sol.u if usable else None, sol.status, sol.stats, sol.warm_start)
+
 
 class Controller(abc.ABC):
     """A feedback policy ``u = ctrl(x, k)``.

@@ -341,9 +341,7 @@ class Solver(abc.ABC):
         ControlPlan
             Or a plain tuple in its field order.
         """
-        sol = self.plan(x, k, warm_start)  # check_finite: a success status comes with finite numbers
-        usable = sol.status.success and sol.u.shape[0] > 0
-        return ControlPlan(sol.u if usable else None, sol.status, sol.stats, sol.warm_start)
+        return ControlPlan.of(self.plan(x, k, warm_start))  # check_finite: a success comes with finite numbers
 
     def prepare_plan(self, warm_start: Any, k: int) -> Any:
         """Do ahead what the next :meth:`control_plan` from ``warm_start`` at sample ``k`` needs no state for.

@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 
 from ocp_toolbox.contract.capabilities import Capabilities
-from ocp_toolbox.contract.controllers import RecedingHorizonController
+from ocp_toolbox.contract.controllers import ControlPlan, RecedingHorizonController
 from ocp_toolbox.contract.options import SolverOptions
 from ocp_toolbox.contract.solution import (
     Solution,
@@ -473,9 +473,7 @@ class IpoptMultipleShooting(Solver):
             U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
             att.stats["violation"] = 0.0
             return U, status, att.stats, _WarmStart(start, self.horizon, w, att.lam_x, att.lam_g)
-        sol = check_finite(self._conclude(x, start, att, t0), self, x)
-        usable = sol.status.success and sol.u.shape[0] > 0
-        return sol.u if usable else None, sol.status, sol.stats, sol.warm_start
+        return ControlPlan.of(check_finite(self._conclude(x, start, att, t0), self, x))
 
     def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
         """Solve the softened problem directly (every finite side of every hard row under the L1 exact penalty).

@@ -302,10 +302,13 @@ class CondensedMPC(Solver):
 
     # ------------------------------------------------------------------ the hot path
     def _update_vectors(self, off: QPOffset, x0: np.ndarray) -> None:
-        qp = off.qp
-        np.matmul(qp.F, x0, out=off.q)
-        off.q += qp.q0
+        self._update_linear(off, x0)
         self._update_rows(off, x0)
+
+    @staticmethod
+    def _update_linear(off: QPOffset, x0: np.ndarray) -> None:
+        np.matmul(off.qp.F, x0, out=off.q)
+        off.q += off.qp.q0
 
     @staticmethod
     def _update_rows(off: QPOffset, x0: np.ndarray) -> None:
@@ -383,8 +386,7 @@ class CondensedMPC(Solver):
             return None, res.status if not res.status.success else Status.NUMERICAL_ERROR, stats
         soft = self._soft_backend(off)
         if form is not None:  # the hard solve skipped the linear term
-            np.matmul(qp.F, x0, out=off.q)
-            off.q += qp.q0
+            self._update_linear(off, x0)
         off.soft_q[: qp.n] = off.q
         if f:  # rows the soft QP keeps hard (the control box as rows)
             off.soft_l[:f] = off.l[:f]
