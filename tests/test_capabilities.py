@@ -131,7 +131,7 @@ def test_refusals_say_why_and_suggest_from_the_declarations():
     takers = ot.available_solvers(ocp)
     assert "ipopt-ms" in takers and f"Backends that take 'ocp': {', '.join(takers)}." in message
     reason = ot.refused_solvers(PROBLEMS["unicycle"])["fbsde"]
-    assert "phases" in reason and "time-invariant" in reason
+    assert "diffusion" in reason and "time-invariant" not in reason  # fbsde takes time-invariant problems
     # A linear-only backend's refusal of a nonlinear problem names the real-time nonlinear backend among the takers.
     if "cvxpy-mpc" in ot.available_solvers():
         with pytest.raises(ot.UnsupportedProblemError) as info:

@@ -113,7 +113,7 @@ def test_capability_rows_read_the_declarations() -> None:
 
     fbsde = {field: declared for field, _, declared in tables.capability_rows("fbsde")}
     declared = solver_class("fbsde").capabilities
-    assert declared.time_invariant is False and fbsde["time_invariant"] == "no"
+    assert declared.time_invariant is True and fbsde["time_invariant"] == "yes"
     assert declared.needs and fbsde["needs"] == "; ".join(FEATURE_TEXT[n] for n in declared.needs)
     ipopt = {field: declared for field, _, declared in tables.capability_rows("ipopt-ms")}
     assert solver_class("ipopt-ms").capabilities.nonlinear_dynamics is True and ipopt["nonlinear_dynamics"] == "yes"
@@ -125,7 +125,8 @@ def test_support_rows_give_the_backends_own_refusal() -> None:
     assert rows["lipm"] == "accepted"
     assert rows["pendulum"] == "accepted"  # through SQP
     assert dict(tables.support_rows("lqr"))["lipm"] == "accepted"
-    assert dict(tables.support_rows("fbsde"))["a time-invariant double integrator"].startswith("refused")
+    probe = dict(tables.support_rows("fbsde"))["a time-invariant double integrator"]
+    assert probe.startswith("refused") and "diffusion" in probe  # for its missing noise, not its time invariance
 
 
 def test_osqp_mpc_prints_nothing_to_a_stdout_without_a_file() -> None:

@@ -237,9 +237,11 @@ def test_lqr_gain_is_the_finite_horizon_riccati_gain_and_the_mpcs_agree() -> Non
         np.testing.assert_allclose(sol.u, plan, atol=MPC_PLAN, err_msg=name)
 
 
-def test_fbsde_refuses_with_the_reason(ti_wall: ot.OCP) -> None:
-    with pytest.raises(ot.UnsupportedProblemError, match="time-invariant"):
+def test_fbsde_takes_time_invariant_problems_and_refuses_for_the_noise(ti_wall: ot.OCP) -> None:
+    # Time invariance is no longer in the way (its stationary policy); the wall problem has no noise, which is.
+    with pytest.raises(ot.UnsupportedProblemError, match="diffusion") as info:
         ot.make_solver("fbsde", ti_wall)
+    assert "phases" not in str(info.value)
 
 
 def test_lqr_shrinking_mode_needs_phases(ti_wall: ot.OCP) -> None:

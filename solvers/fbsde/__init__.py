@@ -31,6 +31,9 @@ controllers; a controller needs only its policy):
     (``fused.py``: numpy and torch; ``export.py``: CasADi and C; ``onnx_export.py``: ONNX).
 ``controller.py``
     :class:`FBSDEController`: stateful feedback over a :class:`TrainedPolicy`.
+``stationary.py``
+    The stationary policy of a time-invariant problem: :class:`StationaryNetwork` (an MLP, no
+    phase clock), its training, :class:`StationaryPolicy` and :class:`StationaryController`.
 ``checkpoint.py`` / ``pretrained.py``
     The checkpoint file format / the shipped checkpoints, their index and their lookup.
 ``cli.py`` / ``seeds.py``
@@ -53,6 +56,7 @@ from .options import DEFAULT_OPTIONS, FBSDEOptions
 from .policy import TrainedPolicy
 from .pretrained import CHECKPOINT_DIR, find_pretrained, shipped_checkpoints
 from .solver import FBSDESolver
+from .stationary import StationaryController, StationaryNetwork, StationaryPolicy
 
 __all__ = [
     "FBSDESolver",
@@ -61,6 +65,9 @@ __all__ = [
     "FBSDENetwork",
     "NumpyPolicy",
     "TrainedPolicy",
+    "StationaryNetwork",
+    "StationaryPolicy",
+    "StationaryController",
     "TorchProblem",
     "DEFAULT_OPTIONS",
     "CHECKPOINT_DIR",

@@ -54,6 +54,19 @@ __all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem"
 _SOLVER = "fbsde"  # this backend's registry name: the scenarios it trains are those registered for it
 
 
+def _iterations(text: str) -> int | str:
+    """``--iterations``: a positive integer or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto'; got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto'; got {text!r}")
+    return value
+
+
 def scenarios() -> dict[str, plugins.Scenario]:
     """The registered training scenarios of this backend, by name (entry points ``ocp_toolbox.scenarios``)."""
     return plugins.scenarios(solver=_SOLVER)
@@ -164,7 +177,13 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     )
     p.add_argument("--kw", action="append", default=[], metavar="KEY=VALUE", help="keyword of the problem factory")
     p.add_argument("--scenario", choices=sorted(table), help="a shipped scenario (sets problem and keywords)")
-    p.add_argument("--iterations", type=int, default=None, help="training iterations (default: the option, 600)")
+    p.add_argument(
+        "--iterations",
+        type=_iterations,
+        default=None,
+        help="training iterations, or 'auto' (until the held-out ratio reaches target_ratio or stops improving; "
+        "default: the option, 600)",
+    )
     p.add_argument("--batch-size", type=int, default=None, help="rollouts per iteration (default 256)")
     p.add_argument("--seed", type=int, default=None, help="seed of weights, starts and noise (default 0)")
     p.add_argument(

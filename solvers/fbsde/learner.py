@@ -39,7 +39,16 @@ from .network import FBSDENetwork
 if TYPE_CHECKING:  # pragma: no cover - only for the annotations
     from .options import FBSDEOptions
 
-__all__ = ["Rollout", "rollout", "train_network", "calibrate", "fit_value", "riccati_skip"]
+__all__ = [
+    "AutoBudget",
+    "Rollout",
+    "rollout",
+    "train_network",
+    "training_starts",
+    "calibrate",
+    "fit_value",
+    "riccati_skip",
+]
 
 
 @dataclass
@@ -162,6 +171,57 @@ def _law_rollout(prob: TorchProblem, start: Any, x0: torch.Tensor, dW: torch.Ten
     return torch.stack(xs, 1), torch.stack(vxs, 1), cost + prob.terminal_cost(x)
 
 
+#: The widenings of the box :func:`choose_relaxation` tries, in order.
+RELAXATIONS = (1.0, 1.25, 1.5, 2.0, 3.0, 4.0)
+
+
+def choose_relaxation(
+    prob: TorchProblem, start: Any, starts: np.ndarray, reference_mean: float, far_ratio: float
+) -> tuple[float, dict[str, float]]:
+    """The box homotopy's first widening (``box_relaxation="auto"``): the least box the start law holds the starts in.
+
+    The start law (clipped) is rolled out without noise from the reference's held-out starts
+    in the box widened by each of :data:`RELAXATIONS`, and its mean cost compared with the
+    reference's open-loop optimum (the true box) from the same starts. Where the law is within
+    ``far_ratio`` of the optimum with the true box (it can be refined as it is), or no widening
+    brings it there, the answer is 1: no homotopy. Otherwise it is the first widening that
+    does: a law that loses starts with the true box (a pole that falls because the force binds
+    longer than along the plan it was computed about) starts training on a problem it solves,
+    which narrows back to the true one while the policy follows.
+
+    Parameters
+    ----------
+    prob : TorchProblem
+    start : SkipStart
+        The law.
+    starts : ndarray, shape (n, nx)
+        The held-out starts the reference solved.
+    reference_mean : float
+        The reference's mean open-loop cost from them.
+    far_ratio : float
+        The report's threshold of a poor policy.
+
+    Returns
+    -------
+    factor : float
+    ratios : dict
+        The law's mean cost over the reference's at each widening tried (``"ratio_at_<factor>"``).
+    """
+    info: dict[str, float] = {}
+    if not len(starts) or not (math.isfinite(reference_mean) and reference_mean > 0):
+        return 1.0, info  # nothing to judge the law against
+    x0 = prob.tensor(starts)
+    dW = torch.zeros(len(starts), prob.N, prob.nw, dtype=prob.dtype, device=prob.device)
+    with torch.no_grad():
+        for factor in RELAXATIONS:
+            _, _, cost = _law_rollout(prob.with_box_scaled(factor), start, x0, dW, 0.0)
+            ratio = float(cost.mean()) / reference_mean
+            info[f"ratio_at_{factor:g}"] = ratio
+            if math.isfinite(ratio) and ratio <= far_ratio:
+                return factor, info
+    return 1.0, info
+
+
 def _robust_scale(rms: torch.Tensor) -> torch.Tensor:
     """Per-component scale from an RMS: non-finite and tiny components (below 1e-3 of the largest) take the largest."""
     rms = torch.where(torch.isfinite(rms), rms, torch.zeros_like(rms))
@@ -254,8 +314,8 @@ def riccati_skip(net: FBSDENetwork, K: np.ndarray, kff: np.ndarray, M: np.ndarra
     control, ``Vx_k = M_k^+ (K_k x + k_k)``, in the network's normalised coordinates (call
     after :func:`calibrate`). Where ``M`` depends on the state, ``M_k`` is its value on the
     trajectory the law was computed about, so the control is exact along that trajectory.
-    The LSTM head then starts as a small correction, which training shapes where the box or
-    the constraints bind.
+    The LSTM's part of the head starts at zero (the policy is then exactly the law), a
+    correction which training shapes where the box or the constraints bind.
     """
     Mp = per_sample_pinv(M, K.shape[0])
     mean = net.x_mean.detach().cpu().numpy().astype(float)
@@ -266,6 +326,89 @@ def riccati_skip(net: FBSDENetwork, K: np.ndarray, kff: np.ndarray, M: np.ndarra
     with torch.no_grad():
         net.skip_A.copy_(torch.as_tensor(A, dtype=net.skip_A.dtype, device=net.skip_A.device))
         net.skip_b.copy_(torch.as_tensor(b, dtype=net.skip_b.dtype, device=net.skip_b.device))
+        # The LSTM's part of the head starts at zero, so that the policy starts exactly at the law
+        # (a random head moves the control by about a tenth of its scale, enough to lose an
+        # unstable system the law holds); its weights get gradients from the first step.
+        net.head.weight.zero_()
+        net.head.bias.zero_()
+
+
+def training_starts(
+    ocp: OCP,
+    opts: FBSDEOptions,
+    n: int,
+    rng: np.random.Generator,
+    visited: np.ndarray | None = None,
+) -> np.ndarray:
+    """``n`` starts drawn as training draws them: the OCP's start law scaled by ``spread_scale``, of
+    which the first ``near_fraction`` are pulled towards the nominal start by ``near_scale``.
+
+    ``visited`` (``(M, nx)``: states the policy visited, the stationary network's previous
+    batch) replaces the last ``visited_fraction`` of the starts by rows of it drawn uniformly
+    (non-finite rows are skipped); the others are drawn as above. ``None`` (the phased
+    network, the first batch): every start from the start law.
+    """
+    n_visit = 0
+    if visited is not None and len(visited):
+        visited = np.asarray(visited, dtype=float).reshape(-1, ocp.nx)
+        visited = visited[np.isfinite(visited).all(1)]
+        n_visit = min(n, int(round(float(opts.visited_fraction) * n))) if len(visited) else 0
+    if n_visit:
+        fresh = training_starts(ocp, opts, n - n_visit, rng)
+        return np.concatenate([fresh, visited[rng.integers(0, len(visited), n_visit)]], 0)
+    base = np.asarray(ocp.initial_state, dtype=float)
+    starts = ocp.sample_initial_states(n, rng)
+    spread = float(opts.spread_scale)
+    if spread != 1.0:
+        starts = base + spread * (starts - base)
+    n_near = int(round(float(opts.near_fraction) * n))
+    if n_near:
+        starts[:n_near] = base + float(opts.near_scale) * (starts[:n_near] - base)
+    return starts
+
+
+@dataclass
+class AutoBudget:
+    """When ``iterations="auto"`` stops training, and its learning-rate cuts.
+
+    At every logged iteration the score (the held-out ratio ``J/ref`` where there is a
+    reference, else the batch's mean cost) is checked. Training stops when it reaches
+    ``target``, when the wall time passes ``time_limit``, or when it has not improved by
+    ``tolerance`` (relative) over ``patience`` iterations after ``cuts`` cuts of the learning
+    rate by ``cut_factor`` (each cut made at such a plateau). The learning rate is otherwise
+    the constant peak: a cosine schedule needs the length it is to decay over.
+    """
+
+    target: float
+    time_limit: float
+    patience: int
+    cuts: int = 2
+    cut_factor: float = 0.3
+    tolerance: float = 2e-3
+    best: float = math.inf
+    best_at: int = 0
+    cuts_made: int = 0
+    lr_factor: float = 1.0
+    reason: str = ""
+
+    def stop(self, it: int, score: float, elapsed: float) -> bool:
+        """Record the score at iteration ``it``; whether to stop (the reason in :attr:`reason`)."""
+        if math.isfinite(score) and score <= self.target:
+            self.reason = f"reached the target ({score:.4g} <= {self.target:g})"
+            return True
+        if elapsed > self.time_limit:
+            self.reason = f"time limit ({self.time_limit:g} s)"
+            return True
+        if math.isfinite(score) and score < self.best * (1.0 - self.tolerance):
+            self.best, self.best_at = score, it
+        elif it - self.best_at >= self.patience:
+            if self.cuts_made >= self.cuts:
+                self.reason = f"no improvement over {self.patience} iterations after {self.cuts} learning-rate cuts"
+                return True
+            self.cuts_made += 1
+            self.lr_factor *= self.cut_factor
+            self.best_at = it
+        return False
 
 
 def _lr_factor(it: int, iterations: int, schedule: str, min_factor: float) -> float:
@@ -286,16 +429,25 @@ def train_network(
     seed: int,
     progress: ProgressOption = None,
     callback: Callable[[int, dict[str, float]], None] | None = None,
-    monitor: Callable[[], float] | None = None,
+    monitor: Callable[[], tuple[float, float]] | None = None,
     lr: float,
+    budget: AutoBudget | None = None,
+    relaxation: float = 1.0,
 ) -> dict[str, list[float]]:
     """Train ``net`` in place; returns the history (one entry per logged iteration).
 
     ``opts`` holds the options (loss, weights, learning rate, penalty schedule, ...).
     ``progress`` as in :func:`ocp_toolbox.progress.progress_bar` (default: a bar only on a terminal).
-    ``monitor()``, called at every logged iteration, gives the policy's cost against its
-    reference (the history's ``reference_ratio``, the bar's ``J/ref``). ``lr`` is the peak
+    ``monitor()``, called at every logged iteration, gives the policy's noiseless cost against its
+    reference and its worst path-constraint violation there (the history's ``reference_ratio``, the
+    bar's ``J/ref``, and ``reference_violation``). ``lr`` is the peak
     learning rate (:meth:`~solvers.fbsde.options.FBSDEOptions.peak_lr`, which needs the start).
+    With a ``budget`` (``iterations="auto"``), ``iterations`` is the most it may run and the
+    budget decides when to stop (see :class:`AutoBudget`); its reason is ``history["stop_reason"]``.
+    ``relaxation`` (>= 1) widens the control box of the training rollouts at the start, narrowing
+    it linearly to the true box over the first ``relaxation_ramp`` of the iterations (with a
+    budget: over ``4 * patience`` iterations, before which it does not stop); the monitor and
+    the report always see the true box.
 
     The loss is made dimensionless with ``s = opts.loss_scale`` (``"auto"``: the first batch's
     mean realised cost): cost terms are divided by ``s`` and the squared value mismatch by
@@ -314,10 +466,6 @@ def train_network(
     vw = float(opts.value_weight)
     margin = float(opts.constraint_margin)
     penalty = float(opts.penalty_weight) if prob.has_path else 0.0
-    spread = float(opts.spread_scale)
-    base = np.asarray(ocp.initial_state, dtype=float)
-    n_near = int(round(float(opts.near_fraction) * batch_size))
-    near_scale = float(opts.near_scale)
 
     params = list(net.parameters())
     peak = float(lr)
@@ -333,8 +481,10 @@ def train_network(
             "violation",
             "penalty_weight",
             "lr",
+            "box_widening",
             "time",
             "reference_ratio",
+            "reference_violation",
         )
     }
     loss_scale = None if opts.loss_scale == "auto" else float(opts.loss_scale)
@@ -343,20 +493,27 @@ def train_network(
     log_every = max(1, int(opts.log_every))
     viol_acc: list[float] = []
     N = prob.N
+    # A stationary policy is applied at every state it reaches: it also trains from those (on-policy starts).
+    on_policy = getattr(net, "kind", None) == "stationary" and float(opts.visited_fraction) > 0
+    visited: np.ndarray | None = None
     try:
         for it in range(iterations):
-            factor = _lr_factor(it, iterations, opts.lr_schedule, float(opts.lr_min_factor))
+            if budget is None:
+                factor = _lr_factor(it, iterations, opts.lr_schedule, float(opts.lr_min_factor))
+                done = it / max(iterations - 1, 1)
+            else:  # the budget's cuts; the ramps over the patience's first iterations
+                factor, done = budget.lr_factor, min(1.0, it / (4 * budget.patience))
             for group in optim.param_groups:
                 group["lr"] = peak * factor
-            starts = ocp.sample_initial_states(batch_size, rng)
-            if spread != 1.0:
-                starts = base + spread * (starts - base)
-            if n_near:
-                starts[:n_near] = base + near_scale * (starts[:n_near] - base)
-            x0 = prob.tensor(starts)
+            widening = 1.0 + (relaxation - 1.0) * max(0.0, 1.0 - done / float(opts.relaxation_ramp))
+            x0 = prob.tensor(training_starts(ocp, opts, batch_size, rng, visited))
             dW = torch.randn(batch_size, N, prob.nw, generator=gen, dtype=prob.dtype, device=prob.device)
             dW = dW * math.sqrt(prob.dt)
-            r = rollout(net, prob, x0, dW, noise_level, penalty, margin, opts.value_grad == "value")
+            r = rollout(
+                net, prob.with_box_scaled(widening), x0, dW, noise_level, penalty, margin, opts.value_grad == "value"
+            )
+            if on_policy:  # the next batch's visited starts (stationary network only)
+                visited = r.x.detach().reshape(-1, r.x.shape[-1]).cpu().numpy()
             if loss_scale is None:
                 first = float(r.cost.detach().mean())
                 loss_scale = first if math.isfinite(first) and first > 0 else 1.0
@@ -392,8 +549,9 @@ def train_network(
                     "violation": worst,
                     "penalty_weight": penalty,
                     "lr": peak * factor,
+                    "box_widening": widening,
                     "time": time.perf_counter() - t0,
-                    "reference_ratio": monitor() if monitor is not None else math.nan,
+                    **dict(zip(("reference_ratio", "reference_violation"), monitor() if monitor else (math.nan, 0.0))),
                 }
                 for key, value in row.items():
                     history[key].append(value)
@@ -414,8 +572,20 @@ def train_network(
                         post["w"] = f"{penalty:.3g}"
                     bar.set_postfix(post, refresh=False)
             bar.update(1)
+            history["iterations_run"] = [it + 1]
             if not math.isfinite(float(loss.detach())):
+                history["stop_reason"] = ["the loss is not finite"]
                 break
+            if budget is not None and it % log_every == 0 and widening == 1.0:
+                score = row["reference_ratio"] if monitor is not None else row["cost"]
+                if row["reference_violation"] > float(opts.far_violation):
+                    score = math.inf  # cheaper through a constraint the reference keeps: not a step towards it
+                if budget.stop(it, score, row["time"]):
+                    history["stop_reason"] = [budget.reason]
+                    break
+        else:
+            if budget is not None:
+                history["stop_reason"] = [f"the most iterations ({iterations})"]
     finally:
         bar.close()
     history["final_penalty_weight"] = [penalty]

@@ -10,6 +10,7 @@ training; ``evaluation="bridge"`` forces the bridge everywhere. Both give the sa
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import casadi as ca
@@ -21,12 +22,17 @@ from ocp_toolbox.lq.tables import quadratic_cost_data
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.model.torch_bridge import to_torch
 
-__all__ = ["TorchProblem", "control_map", "constant_control_matrix", "TORCH_DTYPES"]
+__all__ = ["TorchProblem", "control_map", "constant_control_matrix", "horizon_rows", "TORCH_DTYPES"]
 
 #: The float types the backend trains and evaluates in, by option name.
 TORCH_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 _WHO = "fbsde"
+
+
+def horizon_rows(ocp: OCP) -> list[int]:
+    """The parameter row of each sample ``0..N`` of a horizon from sample 0 (``N`` its end)."""
+    return [ocp.parameter_row(i) for i in range(ocp.N + 1)]
 
 
 def control_map(ocp: OCP) -> tuple[ca.Function, bool]:
@@ -72,6 +78,10 @@ class TorchProblem:
         self.nx, self.nu, self.N, self.dt = ocp.nx, ocp.nu, ocp.N, ocp.dt
         t = self.tensor
         self.params = t(ocp.parameter_values)  # (N + 1, np)
+        if ocp.time_invariant:
+            # One row per sample of the horizon (the table's row of that global sample, from sample 0), so that
+            # samples index the rows as a phase's do.
+            self.params = self.params[horizon_rows(ocp)]
         self.u_lb, self.u_ub = t(ocp.u_lb), t(ocp.u_ub)
         self.bounded = bool(np.isfinite(ocp.u_lb).any() or np.isfinite(ocp.u_ub).any())
         self.sigma = t(ocp.diffusion)  # (nx, nw)
@@ -103,6 +113,8 @@ class TorchProblem:
                 self.H_run = t(costs.running.hessian)
                 self.h_run = t(costs.running_linear)
                 self.c_run = t(costs.running_constant)
+                if ocp.time_invariant:  # the core's tables hold the parameter rows; one per horizon sample here
+                    self.h_run, self.c_run = self.h_run[horizon_rows(ocp)], self.c_run[horizon_rows(ocp)]
                 self.H_term = t(costs.terminal.hessian)
                 self.h_term = t(costs.terminal_linear[ocp.end_row])
                 self.c_term = float(costs.terminal_constant[ocp.end_row])
@@ -117,17 +129,34 @@ class TorchProblem:
             self._no_u = torch.zeros(ocp.nu, dtype=self.dtype, device=self.device)  # state rows do not read u
         self._reset = to_torch(ocp.reset)
 
+    def with_box_scaled(self, factor: float) -> TorchProblem:
+        """A view of this problem whose control box is widened ``factor`` times about its centre (finite sides only).
+
+        The training's box homotopy (``box_relaxation``) rolls out on it; everything else is shared.
+        """
+        if factor == 1.0 or not self.bounded:
+            return self
+        view = copy.copy(self)
+        both = torch.isfinite(self.u_lb) & torch.isfinite(self.u_ub)
+        centre = torch.where(both, 0.5 * (self.u_lb + self.u_ub), torch.zeros_like(self.u_lb))
+        view.u_lb = torch.where(both, centre + factor * (self.u_lb - centre), self.u_lb)
+        view.u_ub = torch.where(both, centre + factor * (self.u_ub - centre), self.u_ub)
+        return view
+
     def tensor(self, value: Any) -> torch.Tensor:
         """``value`` as a tensor of this problem's dtype and device."""
         return torch.as_tensor(np.array(value, dtype=float), dtype=self.dtype, device=self.device)
 
     # ------------------------------------------------------------------ pieces
+    def unclipped_control(self, x: torch.Tensor, Vx: torch.Tensor) -> torch.Tensor:
+        """Unconstrained Hamiltonian minimiser ``-1/2 R^{-1} G(x)^T Vx``."""
+        if self.constant_control_map:
+            return Vx @ self.M.T
+        return (self._M(x) @ Vx.unsqueeze(-1)).squeeze(-1)
+
     def control(self, x: torch.Tensor, Vx: torch.Tensor) -> torch.Tensor:
         """Box-saturated Hamiltonian minimiser ``clip(-1/2 R^{-1} G(x)^T Vx, lb, ub)``."""
-        if self.constant_control_map:
-            u = Vx @ self.M.T
-        else:
-            u = (self._M(x) @ Vx.unsqueeze(-1)).squeeze(-1)
+        u = self.unclipped_control(x, Vx)
         return torch.clamp(u, self.u_lb, self.u_ub) if self.bounded else u
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

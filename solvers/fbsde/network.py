@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["FBSDENetwork", "PARAMETER_SHAPES"]
+__all__ = ["PolicyNetwork", "FBSDENetwork", "PARAMETER_SHAPES"]
 
 
 HEADS = ("affine", "lstm")
@@ -70,7 +70,48 @@ def PARAMETER_SHAPES(  # noqa: N802
     return shapes
 
 
-class FBSDENetwork(nn.Module):
+class PolicyNetwork(nn.Module):
+    """What every FBSDE network has: the normalisation and output-scale buffers, ``V(x0)`` and the numpy state.
+
+    Subclasses register the buffers first (this ``__init__``), then their policy layers, then the
+    value network (:meth:`_add_value_network`): that order fixes which weights a seed draws.
+    """
+
+    def __init__(self, nx: int) -> None:
+        super().__init__()
+        self.register_buffer("x_mean", torch.zeros(nx))
+        self.register_buffer("x_scale", torch.ones(nx))
+        self.register_buffer("value_offset", torch.zeros(1))
+        self.register_buffer("value_scale", torch.ones(1))
+        self.register_buffer("vx_scale", torch.ones(nx))
+
+    def _add_value_network(self, nx: int, value_hidden: int) -> None:
+        self.value1 = nn.Linear(nx, value_hidden)
+        self.value2 = nn.Linear(value_hidden, value_hidden)
+        self.value3 = nn.Linear(value_hidden, 1)
+        # Quadratic skip of V(x0) (z^T Q z + q^T z, starting at zero): the value of a
+        # linear-quadratic problem is quadratic, which two tanh layers fit only to a few percent.
+        self.value_quad = nn.Parameter(torch.zeros(nx, nx))
+        self.value_lin = nn.Parameter(torch.zeros(nx))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / scale``."""
+        return (x - self.x_mean) / self.x_scale
+
+    def value(self, x0: torch.Tensor) -> torch.Tensor:
+        """``V(x0)``, shape ``(B,)``."""
+        z = self.normalise(x0)
+        a = torch.tanh(self.value1(z))
+        a = torch.tanh(self.value2(a))
+        quad = ((z @ self.value_quad) * z).sum(-1) + z @ self.value_lin
+        return (self.value3(a).squeeze(-1) + quad) * self.value_scale + self.value_offset
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every parameter and buffer as a float64 numpy array (checkpoint layout)."""
+        return {k: v.detach().cpu().to(torch.float64).numpy().copy() for k, v in self.state_dict().items()}
+
+
+class FBSDENetwork(PolicyNetwork):
     """``V(x0)``, ``H0(x0)`` and an LSTM cell giving ``Vx_k`` at every sample of a phase.
 
     Parameters
@@ -89,17 +130,12 @@ class FBSDENetwork(nn.Module):
     """
 
     def __init__(self, nx: int, hidden: int, value_hidden: int, N: int, head: str = "affine") -> None:
-        super().__init__()
+        super().__init__(nx)
         if head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}; got {head!r}")
         self.nx, self.hidden, self.value_hidden, self.N = int(nx), int(hidden), int(value_hidden), int(N)
         self.head_kind = head
         H = self.hidden
-        self.register_buffer("x_mean", torch.zeros(nx))
-        self.register_buffer("x_scale", torch.ones(nx))
-        self.register_buffer("value_offset", torch.zeros(1))
-        self.register_buffer("value_scale", torch.ones(1))
-        self.register_buffer("vx_scale", torch.ones(nx))
         self.init = nn.Linear(nx, 2 * H)
         self.cell = nn.Module()
         bound = 1.0 / math.sqrt(H)
@@ -114,30 +150,13 @@ class FBSDENetwork(nn.Module):
         if head == "affine":
             self.skip_A = nn.Parameter(torch.zeros(self.N, nx, nx))
             self.skip_b = nn.Parameter(torch.zeros(self.N, nx))
-        self.value1 = nn.Linear(nx, value_hidden)
-        self.value2 = nn.Linear(value_hidden, value_hidden)
-        self.value3 = nn.Linear(value_hidden, 1)
-        # Quadratic skip of V(x0) (z^T Q z + q^T z, starting at zero): the value of a
-        # linear-quadratic problem is quadratic, which two tanh layers fit only to a few percent.
-        self.value_quad = nn.Parameter(torch.zeros(nx, nx))
-        self.value_lin = nn.Parameter(torch.zeros(nx))
+        self._add_value_network(nx, value_hidden)
 
     # ------------------------------------------------------------------ pieces
-    def normalise(self, x: torch.Tensor) -> torch.Tensor:
-        """``(x - mean) / scale``."""
-        return (x - self.x_mean) / self.x_scale
 
     def tau(self, k: int) -> float:
         """Phase-time feature of sample ``k`` in ``[-1, 1)``."""
         return 2.0 * (int(k) % self.N) / self.N - 1.0
-
-    def value(self, x0: torch.Tensor) -> torch.Tensor:
-        """``V(x0)``, shape ``(B,)``."""
-        z = self.normalise(x0)
-        a = torch.tanh(self.value1(z))
-        a = torch.tanh(self.value2(a))
-        quad = ((z @ self.value_quad) * z).sum(-1) + z @ self.value_lin
-        return (self.value3(a).squeeze(-1) + quad) * self.value_scale + self.value_offset
 
     def initial_hidden(self, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``H0(x0) = (h, c)``: ``h = tanh(W z0 + b)[:H]``, ``c = (W z0 + b)[H:]``."""
@@ -164,10 +183,6 @@ class FBSDENetwork(nn.Module):
         return Vx, (h, c)
 
     # ------------------------------------------------------------------ numpy state
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Every parameter and buffer as a float64 numpy array (checkpoint layout)."""
-        return {k: v.detach().cpu().to(torch.float64).numpy().copy() for k, v in self.state_dict().items()}
-
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Load arrays in the layout of :meth:`arrays` (shapes must match)."""
         ref = self.state_dict()

@@ -32,7 +32,7 @@ __all__ = ["FBSDEOptions", "DEFAULT_OPTIONS", "ARCHITECTURE", "BASE_FIELDS"]
 T = TypeVar("T", bound="FBSDEOptions")
 
 #: Options a checkpoint fixes: they define the network's shape.
-ARCHITECTURE = ("hidden", "value_hidden", "head")
+ARCHITECTURE = ("hidden", "value_hidden", "head", "parameter_spread")
 
 #: The fields every backend shares (:class:`~ocp_toolbox.contract.options.SolverOptions`); not stored in checkpoints.
 BASE_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
@@ -40,7 +40,8 @@ BASE_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
 _POSITIVE_INTS = (
     "hidden",
     "value_hidden",
-    "iterations",
+    "max_iterations",
+    "patience",
     "batch_size",
     "penalty_every",
     "log_every",
@@ -58,6 +59,7 @@ _NON_NEGATIVE = (
     "near_fraction",
     "near_scale",
     "far_violation",
+    "visited_fraction",
 )
 
 
@@ -85,6 +87,13 @@ class FBSDEOptions(SolverOptions):
         "affine",
         "Value-gradient head: 'affine' is Vx_k = s (W h_k + c + A_k z_k + b_k), the LSTM head plus a per-sample "
         "affine skip on the normalised state; 'lstm' is the paper's W h_k + c (fixed by a loaded checkpoint).",
+    )
+    parameter_spread: float | tuple[float, ...] | None = doc(
+        None,
+        "Time-invariant problems with parameters: the stationary policy takes the parameter vector as an input, "
+        "trained on parameters drawn uniformly from the OCP's row +- this (one number or one per parameter), so "
+        "that set_parameter_values changes them at run time within that box; None: the policy is trained for the "
+        "OCP's row only and refuses a new one (fixed by a loaded checkpoint).",
     )
     skip_scale: float | Literal["start", "auto"] = doc(
         "start",
@@ -126,14 +135,43 @@ class FBSDEOptions(SolverOptions):
         0.5, "Fraction (in [0, 1]) of every batch that starts near the nominal state (offsets scaled by near_scale)."
     )
     near_scale: float = doc(0.2, "Factor on the offset from the nominal start of the near-nominal starts.")
+    visited_fraction: float = doc(
+        0.5,
+        "Stationary policy only: fraction (in [0, 1]) of every batch (after the first) that starts at states of "
+        "the previous batch's rollouts, drawn at random samples (on-policy starts, the states the receding "
+        "closed loop visits); the phased LSTM's starts are phase starts and ignore it.",
+    )
+    # box homotopy
+    box_relaxation: float | Literal["auto"] = doc(
+        "auto",
+        "Training starts on the problem with its control box widened this many times (about its centre) and "
+        "narrows it back to the true box over the first relaxation_ramp of the iterations: 'auto' is 1 (none) "
+        "where the start law's noiseless cost on the report's held-out starts is within far_ratio of the "
+        "reference's, else the first of 1.25, 1.5, 2, 3, 4 at which it is (1 where none is, or without a start "
+        "law, a box or a reference); or a number >= 1.",
+    )
+    relaxation_ramp: float = doc(
+        0.5, "Fraction of the iterations over which a widened box narrows back to the true one (linearly)."
+    )
     # optimisation
-    iterations: int = doc(600, "Training iterations (Adam steps) of train().")
+    iterations: int | Literal["auto"] = doc(
+        600,
+        "Training iterations (Adam steps) of train(); 'auto' trains until the held-out ratio J/ref reaches "
+        "target_ratio, stops improving (after two learning-rate cuts) or time_limit passes, at most max_iterations.",
+    )
+    target_ratio: float = doc(1.02, "iterations='auto' stops once the held-out ratio J/ref is at most this.")
+    time_limit: float = doc(1800.0, "iterations='auto' stops after this many seconds of training.")
+    max_iterations: int = doc(5000, "The most iterations of iterations='auto'.")
+    patience: int = doc(
+        150, "iterations='auto': iterations without a 0.2% better J/ref before the learning rate is cut (by 0.3)."
+    )
     batch_size: int = doc(256, "Sampled rollouts per iteration.")
     lr: float | Literal["auto"] = doc(
         "auto",
         "Adam learning rate (the peak of the schedule): 'auto' is 1e-2 where the skip starts at a law "
-        "(skip_init 'riccati' or 'tvlqr') or training continues, which refines it, and 1e-1 from a zero start, "
-        "which has the gains to learn; or a positive number.",
+        "(skip_init 'riccati' or 'tvlqr') or training continues, which refines it, 1e-3 where that law needs the "
+        "box homotopy (box_relaxation above 1: the policy follows a problem that narrows under it, from a start "
+        "that larger steps lose), and 1e-1 from a zero start, which has the gains to learn; or a positive number.",
     )
     lr_schedule: Literal["cosine", "constant"] = doc(
         "cosine", "Learning-rate schedule over the iterations: cosine decay to lr * lr_min_factor, or constant."
@@ -201,10 +239,22 @@ class FBSDEOptions(SolverOptions):
         """As :meth:`SolverOptions.from_kwargs`, with ``dtype`` also taken as a torch dtype (stored by name)."""
         if "dtype" in given:
             given = {**given, "dtype": _dtype_name(given["dtype"])}
+        spread = given.get("parameter_spread")
+        if isinstance(spread, (list, tuple)):  # one form, a tuple of floats: a checkpoint's list then compares equal
+            try:
+                given = {**given, "parameter_spread": tuple(float(v) for v in spread)}
+            except (TypeError, ValueError) as exc:
+                raise SolverOptionError(f"{who}: parameter_spread must hold numbers; got {spread!r}.") from exc
         return super().from_kwargs(who, given, base)
 
     def validate(self, who: str) -> None:
         """Ranges beyond the types: positive sizes and rates, non-negative weights, a usable device."""
+        if self.box_relaxation != "auto" and (isinstance(self.box_relaxation, str) or not self.box_relaxation >= 1):
+            raise SolverOptionError(
+                f"{who}: box_relaxation must be 'auto' or a number >= 1; got {self.box_relaxation!r}."
+            )
+        if not 0 < self.relaxation_ramp <= 1:
+            raise SolverOptionError(f"{who}: relaxation_ramp must be in (0, 1]; got {self.relaxation_ramp!r}.")
         for key, words in (("skip_scale", ("start", "auto")), ("loss_scale", ("auto",)), ("lr", ("auto",))):
             v = getattr(self, key)
             if v not in words and (isinstance(v, str) or not (v > 0 and v != math.inf)):
@@ -214,6 +264,12 @@ class FBSDEOptions(SolverOptions):
             raise SolverOptionError(f"{who}: report_starts must be a non-negative integer; got {self.report_starts!r}.")
         if not self.far_ratio > 1:
             raise SolverOptionError(f"{who}: far_ratio must be a number above 1; got {self.far_ratio!r}.")
+        if self.iterations != "auto" and (isinstance(self.iterations, (str, bool)) or self.iterations < 1):
+            raise SolverOptionError(f"{who}: iterations must be a positive integer or 'auto'; got {self.iterations!r}.")
+        for key in ("target_ratio", "time_limit"):
+            v = getattr(self, key)
+            if not (v > 0):
+                raise SolverOptionError(f"{who}: {key} must be a positive number; got {v!r}.")
         for key in _POSITIVE_INTS:
             if getattr(self, key) < 1:
                 raise SolverOptionError(f"{who}: {key} must be a positive integer; got {getattr(self, key)!r}.")
@@ -225,19 +281,23 @@ class FBSDEOptions(SolverOptions):
             v = getattr(self, key)
             if not math.isfinite(v) or v < 0:
                 raise SolverOptionError(f"{who}: {key} must be a non-negative number; got {v!r}.")
-        if self.near_fraction > 1:
-            raise SolverOptionError(f"{who}: near_fraction must be in [0, 1]; got {self.near_fraction!r}.")
+        for key in ("near_fraction", "visited_fraction"):
+            if getattr(self, key) > 1:
+                raise SolverOptionError(f"{who}: {key} must be in [0, 1]; got {getattr(self, key)!r}.")
         for key in ("value_fit_lr",):
             if not getattr(self, key) > 0:
                 raise SolverOptionError(f"{who}: {key} must be positive; got {getattr(self, key)!r}.")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise SolverOptionError(f"{who}: device {self.device!r} requested but CUDA is not available here.")
 
-    def peak_lr(self, zero_start: bool) -> float:
-        """The peak learning rate: ``lr``, or for ``"auto"`` 1e-1 from a zero start and 1e-2 otherwise."""
+    def peak_lr(self, zero_start: bool, relaxed: bool = False) -> float:
+        """The peak learning rate: ``lr``, or for ``"auto"`` 1e-1 from a zero start, 1e-3 from a law that
+        needs the box homotopy (``relaxed``) and 1e-2 from any other law."""
         if self.lr != "auto":
             return float(self.lr)
-        return 1e-1 if zero_start else 1e-2
+        if zero_start:
+            return 1e-1
+        return 1e-3 if relaxed else 1e-2
 
     def training_dict(self) -> dict[str, Any]:
         """The options a checkpoint stores: every field but the base ones (which say how to plan, not how to train)."""

@@ -41,7 +41,15 @@ from .network import FBSDENetwork
 from .options import FBSDEOptions
 from .reference import reference_solver
 
-__all__ = ["Reference", "make_reference", "policy_costs", "training_report", "warn_if_poor"]
+__all__ = [
+    "BUDGET_RATIOS",
+    "budget_figures",
+    "Reference",
+    "make_reference",
+    "policy_costs",
+    "training_report",
+    "warn_if_poor",
+]
 
 logger = logging.getLogger("ocp_toolbox.solvers.fbsde")
 
@@ -119,13 +127,49 @@ def policy_costs(
     }
 
 
-def reference_ratio(net: FBSDENetwork, prob: TorchProblem, reference: Reference) -> float:
-    """Mean noiseless policy cost over mean reference cost, on the starts the reference solved."""
+def reference_ratio(net: FBSDENetwork, prob: TorchProblem, reference: Reference) -> tuple[float, float]:
+    """Mean noiseless policy cost over mean reference cost, and its worst path-constraint violation there.
+
+    On the starts the reference solved; ``(nan, 0)`` where it solved none. A ratio with a
+    violation beyond ``far_violation`` is not comparable: the policy is cheaper by cutting
+    through a constraint the reference keeps (the training budget does not count it).
+    """
     ok = reference.usable
     if not ok.any():
-        return math.nan
-    cost = policy_costs(net, prob, reference.starts[ok])["cost"]
-    return float(cost.mean() / reference.costs[ok].mean()) if np.isfinite(cost).all() else math.inf
+        return math.nan, 0.0
+    run = policy_costs(net, prob, reference.starts[ok])
+    cost, violation = run["cost"], float(np.nan_to_num(run["violation"], nan=np.inf).max(initial=0.0))
+    ratio = float(cost.mean() / reference.costs[ok].mean()) if np.isfinite(cost).all() else math.inf
+    return ratio, violation
+
+
+#: The held-out ratios the report says how long training took to reach (:func:`budget_figures`).
+BUDGET_RATIOS = (1.10, 1.02)
+
+
+def budget_figures(history: dict[str, list[float]], far_violation: float = math.inf) -> dict[str, float | None]:
+    """Iterations and seconds training took to first reach each of :data:`BUDGET_RATIOS` (``None``: never).
+
+    From the logged held-out ratios ``J/ref`` (every ``log_every`` iterations, so the figure is
+    exact to that step), counting only those whose noiseless policy kept the path constraints
+    within ``far_violation``; keys ``iterations_to_1.10``, ``seconds_to_1.10``, ... . Where
+    training had no reference there are no ratios and every figure is ``None``.
+    """
+    out: dict[str, float | None] = {}
+    its, times, ratios = history.get("iteration", []), history.get("time", []), history.get("reference_ratio", [])
+    violations = history.get("reference_violation", [0.0] * len(ratios))
+    for target in BUDGET_RATIOS:
+        hit = next(
+            (
+                i
+                for i, (r, v) in enumerate(zip(ratios, violations))
+                if math.isfinite(r) and r <= target and v <= far_violation
+            ),
+            None,
+        )
+        out[f"iterations_to_{target:.2f}"] = int(its[hit]) + 1 if hit is not None else None
+        out[f"seconds_to_{target:.2f}"] = float(times[hit]) if hit is not None else None
+    return out
 
 
 def training_report(
@@ -187,6 +231,7 @@ def training_report(
         report["policy_cost_noiseless_mean"] = math.nan
         report["cost_ratio"] = math.nan
         report["reference_note"] = reference.note
+    report.update(budget_figures(history, float(opts.far_violation)))
     loss = [v for v in history.get("loss", []) if math.isfinite(v)]
     w = max(1, len(loss) // 10)
     report["loss_first"] = float(np.mean(loss[:w])) if loss else math.nan

@@ -30,20 +30,34 @@ from ocp_toolbox.progress import ProgressOption, show_progress
 
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
 from .controller import FBSDEController
-from .fused import NumpyPolicy
 from .model import TorchProblem, control_map
 from .network import FBSDENetwork
 from .options import ARCHITECTURE, BASE_FIELDS, DEFAULT_OPTIONS, FBSDEOptions
 from .policy import TrainedPolicy
 from .pretrained import CHECKPOINT_DIR, find_pretrained, shipped_checkpoints
 from .report import warn_if_poor
+from .stationary import (
+    NETWORK_KIND,
+    StationaryController,
+    StationaryNetwork,
+    StationaryPolicy,
+    check_stationary_problem,
+    parameter_box,
+    stationary_start,
+    train_stationary,
+    training_ocp,
+)
 from .training import skip_start, train_policy
 
 __all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
 
 
 class FBSDESolver(Solver):
-    """Deep FBSDE learner: an LSTM feedback policy over one phase, trained on sampled stochastic rollouts.
+    """Deep FBSDE learner: a feedback policy trained on sampled stochastic rollouts.
+
+    With phases, an LSTM over the samples of one phase (restarted at each phase start); on a
+    time-invariant problem (``phase_duration=None``) a stationary MLP policy ``u = pi(x[, p])``
+    trained on the horizon's expected cost and applied receding (:mod:`solvers.fbsde.stationary`).
 
     Parameters
     ----------
@@ -64,8 +78,11 @@ class FBSDESolver(Solver):
     Attributes
     ----------
     options : FBSDEOptions
-    network : FBSDENetwork
-        The weights (float64, CPU).
+    network : FBSDENetwork or StationaryNetwork
+        The weights (float64, CPU): the phased LSTM network, or for a time-invariant problem the
+        stationary one (over ``[x; p]`` where it takes the parameters, ``parameter_spread``).
+    stationary : bool
+        Whether the policy is the stationary one (the problem is time-invariant).
     trained : bool
     training_info : dict
         What the checkpoint or the last :meth:`train` recorded (iterations, seed, times, ...).
@@ -81,12 +98,15 @@ class FBSDESolver(Solver):
     """
 
     name = "fbsde"
-    description = "deep FBSDE: LSTM feedback policy trained on sampled stochastic rollouts of one phase (PyTorch)"
+    description = (
+        "deep FBSDE: feedback policy trained on sampled stochastic rollouts (PyTorch): an LSTM over a phase, or a "
+        "stationary MLP on a time-invariant problem"
+    )
     Options: ClassVar[type[FBSDEOptions]] = FBSDEOptions
     options: FBSDEOptions
 
     capabilities = Capabilities(
-        time_invariant=False,
+        time_invariant=True,
         discrete_models=False,
         parametric_models=False,
         mixed_constraints=False,
@@ -97,13 +117,13 @@ class FBSDESolver(Solver):
         batch="vectorised",
         needs=("control_affine", "separable_control_cost", "controls_in_noise_range"),
         hints={
-            "phased": "its LSTM runs over the samples of one phase and restarts at each phase end, which is not the "
-            "receding-horizon policy of a problem without phases; pose the problem with phases",
             "continuous_time": "its control is the minimiser of the continuous-time Hamiltonian, from xdot = f(x) + "
             "G(x) u",
             "state_path_constraints": "its control is the closed-form minimiser of the Hamiltonian over the box; a "
             "constraint on the controls would change it",
-            "parameter_free_model": "its control map and model are those of the table it was trained on",
+            "parameter_free_model": "its control map and model are those of the table it was trained on; a "
+            "stationary policy (time-invariant problem) takes parameters of the costs as an input with "
+            "parameter_spread, not of the model",
             "no_terminal_constraints": "its penalty covers the path rows along a phase; a terminal set at the "
             "phase end has no term in its loss",
             "hard_constraints": "its penalty on the path rows has a weight of its own, adapted in training, not "
@@ -136,7 +156,21 @@ class FBSDESolver(Solver):
         self._arrays: dict[str, np.ndarray] | None = None
         super().__init__(ocp, horizon, **options)  # checks the problem, then _parse_options
         opts = self.options
-        self.network = FBSDENetwork(ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head).to(torch.float64)
+        self.stationary = ocp.time_invariant
+        check_stationary_problem(ocp, opts)
+        #: The parameter vector a stationary policy that takes p reads (changed in place by set_parameter_values).
+        self._parameter: np.ndarray | None = None
+        self._parameter_box = parameter_box(ocp, opts.parameter_spread) if self.stationary else None
+        self.network: FBSDENetwork | StationaryNetwork
+        if self.stationary:
+            self._train_ocp = training_ocp(ocp, opts)
+            if self._parameter_box is not None:
+                self._parameter = np.array(ocp.parameter_values[0], dtype=float)
+            self.network = StationaryNetwork(self._train_ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head).to(
+                torch.float64
+            )
+        else:
+            self.network = FBSDENetwork(ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head).to(torch.float64)
         if self._arrays is not None:
             try:
                 self.network.load_arrays(self._arrays)
@@ -148,8 +182,12 @@ class FBSDESolver(Solver):
         self._arrays = None
         self._control = control_map(ocp)
         if opts.skip_init == "riccati" and not self.trained:
-            skip_start(ocp, opts, self._control)  # refuse an impossible Riccati start now, not at train()
-        self._policy: TrainedPolicy | None = None
+            # Refuse an impossible Riccati start now, not at train().
+            if self.stationary:
+                stationary_start(self._train_ocp, opts, control_map(self._train_ocp))
+            else:
+                skip_start(ocp, opts, self._control)
+        self._policy: TrainedPolicy | StationaryPolicy | None = None
 
     def _parse_options(self, given: dict[str, Any]) -> FBSDEOptions:
         """The options: those of the checkpoint (if one is loaded), overridden by ``given``."""
@@ -177,6 +215,13 @@ class FBSDESolver(Solver):
                     f"fbsde: option {key}={given[key]!r} contradicts the checkpoint's {getattr(base, key)!r}; "
                     "the architecture comes from the checkpoint."
                 )
+        kind = meta.get("network", "lstm")  # checkpoints from before the stationary network are LSTM ones
+        wanted = NETWORK_KIND if ocp.time_invariant else "lstm"
+        if kind != wanted:
+            raise CheckpointError(
+                f"fbsde: checkpoint {str(checkpoint)!r} holds a {kind} network; this problem needs a {wanted} one "
+                f"({'time-invariant' if ocp.time_invariant else 'phased'})."
+            )
         self._arrays = arrays
         self.training_info = dict(meta.get("training", {}))
         self.checkpoint_path = str(checkpoint)
@@ -184,7 +229,32 @@ class FBSDESolver(Solver):
         return FBSDEOptions.from_kwargs(self.name, given, base)
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
-        """Refused: the policy and its value were trained for the OCP's own table."""
+        """A stationary policy that takes ``p`` reads the new row; refused otherwise (trained for the OCP's table)."""
+        if self.stationary and self._parameter is not None:
+            box = self._parameter_box
+            assert box is not None
+            if table.shape[0] != 1:
+                raise UnsupportedProblemError(
+                    f"fbsde's stationary policy takes one parameter row; got a trajectory of {table.shape[0]} rows, "
+                    "which a policy that does not know the sample cannot follow. Give one row."
+                )
+            row = table[0]
+            tol = 1e-9 * np.maximum(1.0, np.abs(row))
+            if (row < box[0] - tol).any() or (row > box[1] + tol).any():
+                raise UnsupportedProblemError(
+                    f"fbsde: the stationary policy was trained for parameters in [{box[0].tolist()}, "
+                    f"{box[1].tolist()}] (the OCP's row +- parameter_spread); {row.tolist()} is outside, where it "
+                    "would extrapolate. Build a solver with a wider parameter_spread and train it."
+                )
+            self._parameter[...] = row  # in place: the policy and every controller made from it read this vector
+            return
+        if self.stationary:
+            raise UnsupportedProblemError(
+                "fbsde cannot change its parameter table at run time: this stationary policy does not take the "
+                "parameters as an input (it was built without parameter_spread, so it was trained for the OCP's own "
+                "row). Build FBSDESolver(ocp, parameter_spread=...) and train it: its policy takes p as an input and "
+                "follows set_parameter_values within that box without retraining."
+            )
         raise UnsupportedProblemError(
             "fbsde cannot change its parameter table at run time: the policy (and V(x0)) was trained for the "
             "reference of the OCP it was built on, and would not track another. Build a solver per reference, "
@@ -207,8 +277,12 @@ class FBSDESolver(Solver):
 
         Parameters
         ----------
-        iterations, batch_size : int, optional
-            Default the options ``iterations`` (600) and ``batch_size`` (256).
+        iterations : int or "auto", optional
+            Default the option ``iterations`` (600). ``"auto"`` trains until the held-out ratio
+            ``J/ref`` reaches ``target_ratio``, stops improving or ``time_limit`` passes (see
+            :class:`~solvers.fbsde.learner.AutoBudget`; why it stopped is ``training_info["stop_reason"]``).
+        batch_size : int, optional
+            Default the option ``batch_size`` (256).
         seed : int
             Seeds the initial weights (first training only), the sampled starts and the noise:
             the same seed on the same device and dtype gives the same numbers.
@@ -228,7 +302,8 @@ class FBSDESolver(Solver):
         dict of str to list of float
             The history: ``iteration``, ``loss``, ``cost`` (mean realised OCP cost of the batch),
             ``value_mismatch``, ``periodicity``, ``violation``, ``penalty_weight``, ``lr``, ``time``;
-            plus ``wall_time`` and ``final_penalty_weight``.
+            ``box_widening`` (the box homotopy's widening of that iteration, 1 on the true box);
+            plus ``wall_time``, ``final_penalty_weight`` and ``iterations_run``.
         """
         given = dict(overrides)
         for key, value in (("iterations", iterations), ("batch_size", batch_size), ("device", device)):
@@ -244,15 +319,27 @@ class FBSDESolver(Solver):
             raise SolverOptionError(f"fbsde: seed must be an integer; got {seed!r}.")
         show_progress(progress)  # a bad value fails here, not after the set-up
         self.options = opts
-        run = train_policy(
-            self.ocp,
-            opts,
-            self.network if self.trained else None,
-            self._control,
-            seed=int(seed),
-            progress=progress,
-            callback=callback,
-        )
+        if self.stationary:
+            assert isinstance(self.network, StationaryNetwork)
+            run = train_stationary(
+                self.ocp,
+                opts,
+                self.network if self.trained else None,
+                seed=int(seed),
+                progress=progress,
+                callback=callback,
+            )
+        else:
+            assert isinstance(self.network, FBSDENetwork)
+            run = train_policy(
+                self.ocp,
+                opts,
+                self.network if self.trained else None,
+                self._control,
+                seed=int(seed),
+                progress=progress,
+                callback=callback,
+            )
         self.network = run.network
         self._policy = None
         previous = int(self.training_info.get("iterations", 0)) if self.trained else 0
@@ -285,6 +372,7 @@ class FBSDESolver(Solver):
         info = dict(self.training_info)
         info.update(extra)
         meta = {
+            "network": NETWORK_KIND if self.stationary else "lstm",
             "fingerprint": self.ocp.fingerprint(),
             "problem": self.ocp.describe(),
             "problem_name": self.ocp.name,
@@ -300,28 +388,46 @@ class FBSDESolver(Solver):
 
     # ------------------------------------------------------------------ inference
     @property
-    def policy(self) -> TrainedPolicy:
-        """The current weights as a :class:`~solvers.fbsde.policy.TrainedPolicy` (made again when they are replaced)."""
+    def policy(self) -> Any:
+        """The current weights as a policy (made again when they are replaced).
+
+        A :class:`~solvers.fbsde.policy.TrainedPolicy`, or for a time-invariant problem a
+        :class:`~solvers.fbsde.stationary.StationaryPolicy`.
+        """
         if self._policy is None or self._policy.network is not self.network:
             report = self.training_info.get("report", {})
-            self._policy = TrainedPolicy(
-                self.network,
-                self.ocp,
-                self.options.evaluation,
-                self._control,
-                # A policy its training report found poor answers, but does not promise a solution; weights that
-                # were never trained promise nothing (their controls are answered, flagged NOT_SOLVED).
-                status=(
-                    Status.NOT_SOLVED
-                    if not self.trained
-                    else (Status.SOLVED_INACCURATE if report.get("far") else Status.SOLVED)
-                ),
-                value_floor=float(self.training_info.get("value_floor", -math.inf)),
+            # A policy its training report found poor answers, but does not promise a solution; weights that
+            # were never trained promise nothing (their controls are answered, flagged NOT_SOLVED).
+            status = (
+                Status.NOT_SOLVED
+                if not self.trained
+                else (Status.SOLVED_INACCURATE if report.get("far") else Status.SOLVED)
             )
+            floor = float(self.training_info.get("value_floor", -math.inf))
+            if self.stationary:
+                assert isinstance(self.network, StationaryNetwork)
+                self._policy = StationaryPolicy(
+                    self.network,
+                    self.ocp,
+                    self._train_ocp,
+                    self.options.evaluation,
+                    self._parameter,
+                    status=status,
+                    value_floor=floor,
+                )
+            else:
+                assert isinstance(self.network, FBSDENetwork)
+                self._policy = TrainedPolicy(
+                    self.network, self.ocp, self.options.evaluation, self._control, status=status, value_floor=floor
+                )
         return self._policy
 
-    def numpy_policy(self) -> NumpyPolicy:
-        """A fresh fused numpy evaluator of the current weights (its own buffers)."""
+    def numpy_policy(self) -> Any:
+        """A fresh numpy evaluator of the current weights (its own buffers).
+
+        A :class:`~solvers.fbsde.fused.NumpyPolicy`, or for a time-invariant problem a
+        :class:`~solvers.fbsde.stationary.StationaryNumpyPolicy` (``u = pol(x)``).
+        """
         return self.policy.numpy()
 
     def export_onnx(self, path: Any) -> Path:
@@ -329,6 +435,11 @@ class FBSDESolver(Solver):
 
         Needs the ``onnx`` extra (``pip install -e ".[onnx]"``); the deployment loop is in the docs.
         """
+        if self.stationary:
+            raise SolverOptionError(
+                "fbsde: the stationary policy (time-invariant problem) has no ONNX export; use policy_function() "
+                "(a CasADi Function (x) -> u, code-generatable with fun.generate()) or the controller."
+            )
         from .onnx_export import export_onnx
 
         return export_onnx(self, path)
@@ -339,7 +450,9 @@ class FBSDESolver(Solver):
         ``s = [h; c]`` is the LSTM state (``2 * hidden``), ``k`` the sample within the phase,
         and a non-zero ``restart`` re-initialises the state from ``x`` first (phase start).
         Same numbers as the controller's other paths; usable inside other CasADi graphs and
-        for code generation (see :mod:`solvers.fbsde.export`).
+        for code generation (see :mod:`solvers.fbsde.export`). For a time-invariant problem
+        the stationary policy has no state: ``(x) -> u``, or ``(x, p) -> u`` where it takes the
+        parameters (``parameter_spread``).
         """
         return self.policy.casadi_function(name)
 
@@ -347,12 +460,16 @@ class FBSDESolver(Solver):
         """The policy compiled to C through CasADi's code generator (cached per weights), or ``None``.
 
         ``None`` where no C compiler is found or the build fails, unless ``required``, in
-        which case that raises :class:`~ocp_toolbox.errors.SolverOptionError` saying why.
+        which case that raises :class:`~ocp_toolbox.errors.SolverOptionError` saying why. The
+        stationary policy (time-invariant problem) has none: ``None``, or the error.
         """
         return self.policy.compiled(required)
 
-    def torch_policy(self, device: Any = "cpu") -> tuple[FBSDENetwork, TorchProblem]:
-        """The network and the torch view of the problem on ``device`` (float64), for batched evaluation."""
+    def torch_policy(self, device: Any = "cpu") -> tuple[Any, TorchProblem]:
+        """The network and the torch view of the problem on ``device`` (float64), for batched evaluation.
+
+        For a stationary policy that takes the parameters, the problem is the ``[x; p]`` one it trained on.
+        """
         return self.policy.torch(device)
 
     def value(self, x0: Any) -> Any:
@@ -367,8 +484,12 @@ class FBSDESolver(Solver):
 
     def controller(
         self, backend: str = "auto", device: str | None = None, batch_dtype: str = "float64"
-    ) -> FBSDEController:
+    ) -> FBSDEController | StationaryController:
         """Stateful feedback policy (hidden state re-initialised at each phase start).
+
+        For a time-invariant problem a :class:`~solvers.fbsde.stationary.StationaryController`:
+        the same control for the same state at every ``k`` (numpy for one state, torch for
+        batches; ``backend="compiled"`` is refused, saying what to use).
 
         Parameters
         ----------
@@ -381,6 +502,8 @@ class FBSDESolver(Solver):
             Arithmetic of the batched torch path. ``float32`` is about twice as fast on CPU
             and agrees with the float64 paths to about 1e-6 (relative to the control's scale).
         """
+        if self.stationary:
+            return StationaryController(self.policy, backend=backend, device=device, batch_dtype=batch_dtype)
         return FBSDEController(self.policy, backend=backend, device=device, batch_dtype=batch_dtype)
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
@@ -406,7 +529,7 @@ class FBSDESolver(Solver):
             return U[j]
 
         with np.errstate(invalid="ignore", over="ignore"):  # a diverging rollout is answered below
-            X, cost = ocp.rollout(x0, control, start_sample, self.horizon)
+            X, cost = ocp.rollout(x0, control, start_sample, self.horizon, self.parameter_values)
         # A policy rollout has no solver: no iterations, no inner status, no inner time.
         stats = solver_stats(trained=True, value=self.value(x0))
         if failed or not np.isfinite(X).all():

@@ -27,14 +27,14 @@ from ocp_toolbox.lq.tvlqr import trajectory_lqr
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption
 
-from .learner import calibrate, fit_value, riccati_skip, train_network
+from .learner import AutoBudget, calibrate, choose_relaxation, fit_value, riccati_skip, train_network
 from .model import TORCH_DTYPES, TorchProblem, constant_control_matrix
 from .network import FBSDENetwork
 from .options import FBSDEOptions
 from .reference import nominal_plan
 from .report import make_reference, reference_ratio, training_report
 
-__all__ = ["TrainingRun", "SkipStart", "train_policy", "skip_start"]
+__all__ = ["TrainingRun", "SkipStart", "NetworkKind", "PHASED", "train_policy", "skip_start"]
 
 logger = logging.getLogger("ocp_toolbox")
 
@@ -163,6 +163,46 @@ def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner:
     return None
 
 
+@dataclass(frozen=True)
+class NetworkKind:
+    """What :func:`train_policy` needs to know of a kind of network: how to build it and start it.
+
+    Attributes
+    ----------
+    name : str
+        Stored in the training information (``"lstm"``, ``"stationary"``).
+    build : callable
+        ``build(ocp, opts)``: a network with fresh weights (drawn from torch's generator).
+    start : callable
+        ``start(ocp, opts, control, planner)``: the law the skip starts at, or ``None``
+        (:func:`skip_start` for the phased network).
+    apply_start : callable
+        ``apply_start(net, law)``: set the skip to the law, after the calibration.
+    """
+
+    name: str
+    build: Callable[[OCP, FBSDEOptions], Any]
+    start: Callable[..., Any]
+    apply_start: Callable[[Any, Any], None]
+
+
+def _phased_network(ocp: OCP, opts: FBSDEOptions) -> FBSDENetwork:
+    return FBSDENetwork(ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head)
+
+
+def _phased_skip(net: FBSDENetwork, start: SkipStart) -> None:
+    riccati_skip(net, start.K, start.k, start.M)
+
+
+#: The LSTM over the samples of a phase (the seed paper's network).
+PHASED = NetworkKind("lstm", _phased_network, skip_start, _phased_skip)
+
+
+def _iterations_run(history: dict[str, list[float]]) -> int:
+    """The iterations a training ran."""
+    return int(history.get("iterations_run", [0])[0])
+
+
 def train_policy(
     ocp: OCP,
     opts: FBSDEOptions,
@@ -172,6 +212,7 @@ def train_policy(
     seed: int,
     progress: ProgressOption = None,
     callback: Callable[[int, dict[str, float]], None] | None = None,
+    kind: NetworkKind = PHASED,
 ) -> TrainingRun:
     """Train a policy for ``ocp`` with the (checked) options ``opts``.
 
@@ -188,6 +229,8 @@ def train_policy(
         Seeds the initial weights (first training only), the sampled starts and the noise.
     progress, callback
         As :func:`~solvers.fbsde.learner.train_network` takes them.
+    kind : NetworkKind
+        The network's kind (default the phased LSTM; :data:`solvers.fbsde.stationary.STATIONARY`).
     """
     tdtype, tdevice = TORCH_DTYPES[opts.dtype], torch.device(opts.device)
     old_threads = torch.get_num_threads()
@@ -196,18 +239,19 @@ def train_policy(
     t0, c0 = time.perf_counter(), time.process_time()
     start_note = "continued from the given weights" if network is not None else "zero"
     zero_start = False  # a trained policy or a law's start is refined
+    start: Any = None  # the law the skip starts at (a first training only)
     try:
         if network is None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(int(seed))
-                net = FBSDENetwork(ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head)
+                net = kind.build(ocp, opts)
         else:
             net = copy.deepcopy(network)
         net = net.to(device=tdevice, dtype=tdtype)
         prob = TorchProblem(ocp, tdtype, tdevice, opts.evaluation)
         reference = make_reference(ocp, opts, int(seed))  # its solver also plans the "tvlqr" start
         if network is None:
-            start = skip_start(ocp, opts, control, reference.planner)
+            start = kind.start(ocp, opts, control, reference.planner)
             calibrate(
                 net,
                 ocp,
@@ -219,23 +263,34 @@ def train_policy(
                 start,
             )
             if start is not None:
-                riccati_skip(net, start.K, start.k, start.M)
+                kind.apply_start(net, start)
                 start_note = start.note
             else:
                 zero_start = True  # from nothing: the gains are to be learned (lr, docs/backends/fbsde.rst)
-        lr = opts.peak_lr(zero_start)
+        relaxation, relaxation_info = 1.0, {}
+        if opts.box_relaxation != "auto":
+            relaxation = float(opts.box_relaxation)
+        elif network is None and start is not None and prob.bounded:
+            ok = reference.usable
+            relaxation, relaxation_info = choose_relaxation(
+                prob, start, reference.starts[ok], reference.mean, float(opts.far_ratio)
+            )
+        lr = opts.peak_lr(zero_start, relaxation > 1.0)
+        auto = opts.iterations == "auto"
         history = train_network(
             net,
             ocp,
             prob,
             opts,
-            iterations=int(opts.iterations),
+            iterations=int(opts.max_iterations) if auto else int(opts.iterations),
             batch_size=int(opts.batch_size),
             seed=int(seed),
             progress=progress,
             callback=callback,
             monitor=(lambda: reference_ratio(net, prob, reference)) if reference.usable.any() else None,
             lr=lr,
+            budget=AutoBudget(float(opts.target_ratio), float(opts.time_limit), int(opts.patience)) if auto else None,
+            relaxation=relaxation,
         )
         fit: dict[str, float] = {}
         if int(opts.value_fit_iterations) > 0:
@@ -246,7 +301,7 @@ def train_policy(
     finally:
         torch.set_num_threads(old_threads)
     info = {
-        "iterations": int(opts.iterations),
+        "iterations": _iterations_run(history),
         "seed": int(seed),
         "wall_time_s": time.perf_counter() - t0,
         "cpu_time_s": time.process_time() - c0,
@@ -257,7 +312,12 @@ def train_policy(
         "final_penalty_weight": history["final_penalty_weight"][0],
         "skip_start": start_note,
         "lr": lr,
+        "network": kind.name,
+        "box_relaxation": relaxation,
+        **{f"box_relaxation_{k}": v for k, v in relaxation_info.items()},
         **fit,
         "report": report,
     }
+    if "stop_reason" in history:
+        info["stop_reason"] = history["stop_reason"][0]
     return TrainingRun(net.to(device="cpu", dtype=torch.float64), history, info)
