@@ -446,8 +446,8 @@ def train_network(
     budget decides when to stop (see :class:`AutoBudget`); its reason is ``history["stop_reason"]``.
     ``relaxation`` (>= 1) widens the control box of the training rollouts at the start, narrowing
     it linearly to the true box over the first ``relaxation_ramp`` of the iterations (with a
-    budget: over ``4 * patience`` iterations, before which it does not stop); the monitor and
-    the report always see the true box.
+    budget: over ``relaxation_ramp * 4 * patience`` iterations, before which it does not stop);
+    the monitor and the report always see the true box.
 
     The loss is made dimensionless with ``s = opts.loss_scale`` (``"auto"``: the first batch's
     mean realised cost): cost terms are divided by ``s`` and the squared value mismatch by
