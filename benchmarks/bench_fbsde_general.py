@@ -27,10 +27,10 @@ priced by ``ot.rollout_costs``):
    receding ``ipopt-ms``): the textbook (Barto-Sutton-Anderson) cart-pole at 0.4 +- 0.1 rad with
    a +-8 N box, the torque-limited pendulum at 0.6 +- 0.1 rad, and ``cartpole_dynamics`` with a
    heavy, long pole at 0.45 +- 0.1 rad;
-6. time-invariant problems (the stationary policy): the planar quadrotor (thrusts about hover)
-   and a cart-pole stabilisation without phases, 16 rollouts of two horizons against receding
-   ``ipopt-ms``; and, not a controller of the toolbox, the quadrotor's horizon trained as one
-   phase with the phased policy, whose first-sample law is applied receding (``quadrotor-ti-sample0``);
+6. time-invariant problems (the default ``time_invariant_policy="first_sample"``: the phased policy
+   of the horizon, its first-sample law applied receding): the planar quadrotor (thrusts about
+   hover) and a cart-pole stabilisation without phases, 16 rollouts of two horizons against
+   receding ``ipopt-ms``; and the quadrotor with the stationary MLP (``quadrotor-ti-mlp``);
 7. ``V(x0)`` against the realised mean cost: the training report's held-out figure (4096
    noisy rollouts), and on the one-phase problems also over the closed-loop rollouts;
 8. honest failure: 5 training iterations on the cart-pole with a zero start must end with
@@ -65,7 +65,6 @@ import ocp_toolbox as ot
 from ocp_toolbox.lab.files import atomic_file, plain_json
 from problems import cartpole, lipm, pendulum, point_mass
 from solvers.fbsde import FBSDESolver
-from solvers.fbsde.stationary import phased_twin
 
 NOISE = 0.1
 ROLLOUTS = 32
@@ -126,8 +125,12 @@ def _problems() -> dict[str, dict[str, Any]]:
         # Its own diffusion (0.05 on the velocities) at scale 1, as examples/planar_quadrotor.py runs it.
         "quadrotor-ti": {"ocp": _hover_shifted_ocp, "noise": 1.0, **stationary},
         "cartpole-ti": {"ocp": _cartpole_ti_ocp, "noise": NOISE, "task": "cartpole", **stationary},
-        # Not the toolbox's stationary policy: the phased policy of the horizon, its first-sample law receding.
-        "quadrotor-ti-sample0": {"ocp": _hover_shifted_ocp, "noise": 1.0, "sample0": True, **stationary},
+        # The stationary MLP instead of the default first-sample law.
+        "quadrotor-ti-mlp": {
+            "ocp": _hover_shifted_ocp,
+            "noise": 1.0,
+            **{**stationary, "options": {"time_invariant_policy": "stationary"}},
+        },
     }
 
 
@@ -161,33 +164,10 @@ def _task_figures(task: str | None, ocp: ot.OCP, traj: ot.Trajectory) -> dict[st
     return {}
 
 
-class SampleZero(ot.Controller):
-    """A phased policy's first-sample law, applied receding: the LSTM restarts from the state at every call.
-
-    ``ctrl(x, k)`` is the phased controller's ``ctrl(x, 0)`` whatever ``k``: a stationary feedback,
-    the first control of the learned time-varying policy over the horizon (what a receding
-    controller applies), for the ``sample0`` cases (not a controller of the toolbox).
-    """
-
-    def __init__(self, inner: ot.Controller) -> None:
-        self.inner = inner
-
-    def reset(self) -> None:
-        self.inner.reset()
-
-    @property
-    def last_status(self) -> Any:
-        return self.inner.last_status
-
-    def __call__(self, x: Any, k: int) -> np.ndarray:
-        return self.inner(x, 0)
-
-
 def run_problem(name: str, spec: dict[str, Any], seed: int) -> dict[str, Any]:
     """Train with the default options, report, run the closed loop against the reference; one row of figures."""
     ocp = spec["ocp"]()
-    # sample0: train the phased policy on the horizon as one phase, apply its first-sample law receding.
-    fb = FBSDESolver(phased_twin(ocp) if spec.get("sample0") else ocp, **spec["options"])
+    fb = FBSDESolver(ocp, **spec["options"])
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ot.TrainingWarning)
@@ -196,7 +176,7 @@ def run_problem(name: str, spec: dict[str, Any], seed: int) -> dict[str, Any]:
     rep = fb.training_report
     info = fb.training_info
     t1 = time.perf_counter()
-    traj = _closed_loop(spec, ocp, SampleZero(fb.controller()) if spec.get("sample0") else fb.controller())
+    traj = _closed_loop(spec, ocp, fb.controller())
     fb_s = time.perf_counter() - t1
     ev = ot.evaluate(ocp, traj)
     t1 = time.perf_counter()

@@ -19,8 +19,10 @@ import pytest
 import torch
 
 import ocp_toolbox as ot
+from ocp_toolbox.errors import SolverOptionError
 from solvers.fbsde import FBSDESolver, learner
 from solvers.fbsde.checkpoint import read_checkpoint, save_checkpoint
+from solvers.fbsde.controller import FBSDEController
 from solvers.fbsde.learner import calibrate
 from solvers.fbsde.model import TorchProblem, control_map
 from solvers.fbsde.network import FBSDENetwork
@@ -41,6 +43,8 @@ ROUND_OFF = 1e-10  # the start law through the network's normalisation and the p
 SAME_ARITHMETIC = 1e-12  # the numpy, torch and CasADi paths of the same small MLP
 
 # Small trainings: a handful of reference solves and held-out rollouts, a short value fit.
+#: The stationary MLP (not the default first-sample law), which this file tests.
+MLP = {"time_invariant_policy": "stationary"}
 FAST = {
     "batch_size": 64,
     "report_starts": 4,
@@ -102,7 +106,7 @@ def started_network(ocp: ot.OCP, opts: FBSDEOptions) -> tuple[StationaryNetwork,
 
 @pytest.fixture(scope="module")
 def trained() -> FBSDESolver:
-    fb = FBSDESolver(ti_double_integrator(), **FAST)
+    fb = FBSDESolver(ti_double_integrator(), **MLP, **FAST)
     fb.train(iterations=20, seed=0, progress=False)
     return fb
 
@@ -177,7 +181,7 @@ def test_never_a_non_finite_control(trained: FBSDESolver) -> None:
 
 
 def test_untrained_policy_promises_nothing() -> None:
-    fb = FBSDESolver(ti_double_integrator())
+    fb = FBSDESolver(ti_double_integrator(), **MLP)
     assert fb.solve([1.0, 0.0]).status is ot.Status.NOT_SOLVED
     ctrl = fb.controller()
     ctrl([1.0, 0.0], 0)
@@ -186,7 +190,7 @@ def test_untrained_policy_promises_nothing() -> None:
 
 # ------------------------------------------------------------------ training
 def test_short_training_lowers_the_cost() -> None:
-    fb = FBSDESolver(ti_double_integrator(), skip_init="zero", **FAST)
+    fb = FBSDESolver(ti_double_integrator(), **MLP, skip_init="zero", **FAST)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ot.TrainingWarning)  # two iterations from nothing are far, and say so
         fb.train(iterations=2, seed=0, progress=False)
@@ -199,7 +203,7 @@ def test_short_training_lowers_the_cost() -> None:
 
 
 def test_a_far_policy_reports_inaccurate() -> None:
-    fb = FBSDESolver(ti_double_integrator(), skip_init="zero", far_ratio=1.0001, **FAST)
+    fb = FBSDESolver(ti_double_integrator(), **MLP, skip_init="zero", far_ratio=1.0001, **FAST)
     with pytest.warns(ot.TrainingWarning, match="open-loop reference"):
         fb.train(iterations=2, seed=0, progress=False)
     assert fb.training_report["far"] and fb.training_report["cost_ratio"] > 1.0001
@@ -213,7 +217,7 @@ def test_a_far_policy_reports_inaccurate() -> None:
 # ------------------------------------------------------------------ parameters at run time
 def test_parameter_input_follows_set_parameter_values() -> None:
     ocp = ti_double_integrator(target=0.0)
-    fb = FBSDESolver(ocp, parameter_spread=0.5, **FAST)
+    fb = FBSDESolver(ocp, **MLP, parameter_spread=0.5, **FAST)
     fb.train(iterations=20, seed=0, progress=False)
     ctrl = fb.controller()  # made before the change: it follows it
     x = np.array([0.3, 0.0])  # the Riccati law about the targets 0 and +-0.4: -0.59, 0.20 and -1.38 (clipped)
@@ -232,7 +236,7 @@ def test_parameter_input_follows_set_parameter_values() -> None:
 
 
 def test_policy_without_parameter_input_refuses_a_new_table() -> None:
-    fb = FBSDESolver(ti_double_integrator(target=0.0))
+    fb = FBSDESolver(ti_double_integrator(target=0.0), **MLP)
     with pytest.raises(ot.UnsupportedProblemError, match="parameter_spread"):
         fb.set_parameter_values([0.4])
 
@@ -257,7 +261,7 @@ def test_checkpoint_round_trip(trained: FBSDESolver, tmp_path: Path) -> None:
 
 def test_parameter_input_checkpoint_keeps_its_box(tmp_path: Path) -> None:
     ocp = ti_double_integrator(target=0.0)
-    fb = FBSDESolver(ocp, parameter_spread=0.5, **FAST)
+    fb = FBSDESolver(ocp, **MLP, parameter_spread=0.5, **FAST)
     fb.train(iterations=3, seed=0, progress=False)
     loaded = FBSDESolver(ocp, checkpoint=fb.save(tmp_path / "p.npz"))
     assert loaded.options.parameter_spread == 0.5
@@ -278,9 +282,9 @@ def test_refusals_say_what_to_use(trained: FBSDESolver, tmp_path: Path) -> None:
     with pytest.raises(ot.SolverOptionError, match="policy_function"):
         trained.export_onnx(tmp_path / "p.onnx")
     with pytest.raises(ot.SolverOptionError, match="no parameters"):
-        FBSDESolver(ti_double_integrator(), parameter_spread=0.5)
+        FBSDESolver(ti_double_integrator(), **MLP, parameter_spread=0.5)
     with pytest.raises(ot.SolverOptionError, match="one number or 1"):
-        FBSDESolver(ti_double_integrator(target=0.0), parameter_spread=(0.5, 0.5))
+        FBSDESolver(ti_double_integrator(target=0.0), **MLP, parameter_spread=(0.5, 0.5))
 
 
 def test_refuses_a_parameter_trajectory_and_spread_with_phases() -> None:
@@ -301,7 +305,7 @@ def test_refuses_a_parameter_trajectory_and_spread_with_phases() -> None:
         diffusion=np.array([[0.0], [1.0]]),
     )
     with pytest.raises(ot.UnsupportedProblemError, match="parameter trajectory"):
-        FBSDESolver(moving)
+        FBSDESolver(moving, **MLP)
     phased = ot.OCP(
         states=ocp.x,
         controls=ocp.u,
@@ -383,3 +387,37 @@ def test_phased_training_starts_ignore_visited_fraction(monkeypatch: pytest.Monk
 def test_visited_fraction_outside_0_1_is_refused(fraction: float) -> None:
     with pytest.raises(ot.SolverOptionError, match="visited_fraction"):
         FBSDEOptions.from_kwargs("fbsde", {"visited_fraction": fraction})
+
+
+# ---------------------------------------------------------------------- the default: the first-sample law
+def test_default_time_invariant_policy_is_the_first_sample_law_of_the_phased_policy(tmp_path) -> None:
+    """The phased policy trained on the horizon as one phase; its controller restarts at every call."""
+    ocp = ti_double_integrator()
+    fb = FBSDESolver(ocp, **FAST)
+    assert fb.first_sample and not fb.stationary and fb.options.time_invariant_policy == "first_sample"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ot.TrainingWarning)
+        fb.train(iterations=5, seed=0, progress=False)
+    assert isinstance(fb.network, FBSDENetwork) and fb.network.N == ocp.N
+    ctrl = fb.controller(backend="numpy")
+    x = np.array([0.7, -0.2])
+    u0 = ctrl(x, 0)
+    ctrl(np.array([-0.3, 0.4]), 1)  # another state in between: nothing is carried to the next call
+    np.testing.assert_array_equal(ctrl(x, 17), u0)
+    # It is the phased controller's control at a phase start, from the same weights.
+    phased = FBSDEController(fb.policy, backend="numpy")
+    np.testing.assert_array_equal(phased(x, 0), u0)
+    xs = ocp.sample_initial_states(5, 3)
+    torch_ctrl = fb.controller(backend="torch")
+    np.testing.assert_allclose(torch_ctrl(xs, 9), np.array([ctrl(xi, 0) for xi in xs]), rtol=1e-9, atol=1e-12)
+    # The checkpoint keeps the kind; a new parameter row is refused, naming what takes one.
+    loaded = FBSDESolver(ocp, checkpoint=fb.save(tmp_path / "first.npz"))
+    assert loaded.first_sample
+    np.testing.assert_array_equal(loaded.controller(backend="numpy")(x, 3), u0)
+    with pytest.raises(SolverOptionError, match="contradicts the checkpoint"):
+        FBSDESolver(ocp, checkpoint=tmp_path / "first.npz", time_invariant_policy="stationary")
+    target = ti_double_integrator(target=0.0)
+    with pytest.raises(ot.UnsupportedProblemError, match="time_invariant_policy='stationary'"):
+        FBSDESolver(target, **FAST).set_parameter_values([0.5])
+    with pytest.raises(SolverOptionError, match="time_invariant_policy='stationary'"):
+        FBSDESolver(target, parameter_spread=0.5)

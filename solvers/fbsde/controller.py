@@ -26,7 +26,7 @@ from .fused import NumpyPolicy, TorchBatchPolicy
 from .model import TORCH_DTYPES
 from .policy import TrainedPolicy
 
-__all__ = ["FBSDEController", "BACKENDS"]
+__all__ = ["FBSDEController", "FirstSampleController", "BACKENDS"]
 
 #: The controller's evaluation paths (``backend=``).
 BACKENDS = ("auto", "numpy", "torch", "compiled")
@@ -204,3 +204,37 @@ class FBSDEController(Controller):
             return u
         self.last_status = ok
         return u
+
+
+class FirstSampleController(Controller):
+    """A phased policy's first-sample law applied receding: ``ctrl(x, k)`` is ``inner(x, 0)`` at every ``k``.
+
+    The controller of a time-invariant problem with ``time_invariant_policy="first_sample"``:
+    the phased policy was trained on the problem's horizon as one phase, and every call
+    restarts its LSTM from the state (``k = 0`` is a phase start), so the same state gives the
+    same control at any sample: the first control of the learned time-varying policy, which
+    is what a receding-horizon controller applies.
+
+    Parameters
+    ----------
+    inner : FBSDEController
+        The phased controller of the horizon's policy.
+    """
+
+    def __init__(self, inner: FBSDEController) -> None:
+        self.inner = inner
+        self.trained_policy = inner.trained_policy
+        self.single_path = inner.single_path
+
+    def reset(self) -> None:
+        """Nothing is carried between calls; resets the inner controller."""
+        self.inner.reset()
+
+    @property
+    def last_status(self) -> tuple[Status, ...]:  # type: ignore[override]
+        """The inner controller's status of the last call."""
+        return self.inner.last_status
+
+    def __call__(self, x: Any, k: int) -> np.ndarray:
+        """The first-sample control for ``x`` (``(nx,)`` or ``(B, nx)``); ``k`` is ignored."""
+        return self.inner(x, 0)

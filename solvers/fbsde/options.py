@@ -32,7 +32,7 @@ __all__ = ["FBSDEOptions", "DEFAULT_OPTIONS", "ARCHITECTURE", "BASE_FIELDS"]
 T = TypeVar("T", bound="FBSDEOptions")
 
 #: Options a checkpoint fixes: they define the network's shape.
-ARCHITECTURE = ("hidden", "value_hidden", "head", "parameter_spread")
+ARCHITECTURE = ("hidden", "value_hidden", "head", "time_invariant_policy", "parameter_spread")
 
 #: The fields every backend shares (:class:`~ocp_toolbox.contract.options.SolverOptions`); not stored in checkpoints.
 BASE_FIELDS = tuple(f.name for f in dataclasses.fields(SolverOptions))
@@ -94,6 +94,14 @@ class FBSDEOptions(SolverOptions):
         "trained on parameters drawn uniformly from the OCP's row +- this (one number or one per parameter), so "
         "that set_parameter_values changes them at run time within that box; None: the policy is trained for the "
         "OCP's row only and refuses a new one (fixed by a loaded checkpoint).",
+    )
+    time_invariant_policy: Literal["first_sample", "stationary"] = doc(
+        "first_sample",
+        "The policy of a time-invariant problem: 'first_sample' trains the phased LSTM policy on the horizon as "
+        "one phase and applies its first-sample law receding (the LSTM restarted from the state at every call, "
+        "the first control of the learned time-varying policy, as a receding controller applies); 'stationary' "
+        "an MLP u = pi(x[, p]) trained on the horizon's expected cost (the one that takes parameter_spread). "
+        "Fixed by a loaded checkpoint.",
     )
     skip_scale: float | Literal["start", "auto"] = doc(
         "start",

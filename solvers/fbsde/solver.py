@@ -29,7 +29,7 @@ from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption, show_progress
 
 from .checkpoint import read_checkpoint, read_meta, save_checkpoint
-from .controller import FBSDEController
+from .controller import FBSDEController, FirstSampleController
 from .model import TorchProblem, control_map
 from .network import FBSDENetwork
 from .options import ARCHITECTURE, BASE_FIELDS, DEFAULT_OPTIONS, FBSDEOptions
@@ -43,6 +43,7 @@ from .stationary import (
     StationaryPolicy,
     check_stationary_problem,
     parameter_box,
+    phased_twin,
     stationary_start,
     train_stationary,
     training_ocp,
@@ -56,8 +57,11 @@ class FBSDESolver(Solver):
     """Deep FBSDE learner: a feedback policy trained on sampled stochastic rollouts.
 
     With phases, an LSTM over the samples of one phase (restarted at each phase start); on a
-    time-invariant problem (``phase_duration=None``) a stationary MLP policy ``u = pi(x[, p])``
-    trained on the horizon's expected cost and applied receding (:mod:`solvers.fbsde.stationary`).
+    time-invariant problem (``phase_duration=None``) by default the same LSTM trained on the
+    horizon as one phase, its first-sample law applied receding
+    (:class:`~solvers.fbsde.controller.FirstSampleController`), or with
+    ``time_invariant_policy="stationary"`` an MLP policy ``u = pi(x[, p])`` trained on the
+    horizon's expected cost (:mod:`solvers.fbsde.stationary`).
 
     Parameters
     ----------
@@ -82,7 +86,10 @@ class FBSDESolver(Solver):
         The weights (float64, CPU): the phased LSTM network, or for a time-invariant problem the
         stationary one (over ``[x; p]`` where it takes the parameters, ``parameter_spread``).
     stationary : bool
-        Whether the policy is the stationary one (the problem is time-invariant).
+        Whether the policy is the stationary MLP (a time-invariant problem, ``time_invariant_policy="stationary"``).
+    first_sample : bool
+        Whether the policy is the phased one's first-sample law applied receding (a time-invariant
+        problem, ``time_invariant_policy="first_sample"``, the default).
     trained : bool
     training_info : dict
         What the checkpoint or the last :meth:`train` recorded (iterations, seed, times, ...).
@@ -156,8 +163,17 @@ class FBSDESolver(Solver):
         self._arrays: dict[str, np.ndarray] | None = None
         super().__init__(ocp, horizon, **options)  # checks the problem, then _parse_options
         opts = self.options
-        self.stationary = ocp.time_invariant
+        #: A time-invariant problem's policy: the phased one's first-sample law (first_sample), or the MLP.
+        self.first_sample = ocp.time_invariant and opts.time_invariant_policy == "first_sample"
+        self.stationary = ocp.time_invariant and not self.first_sample
+        if self.first_sample and opts.parameter_spread is not None:
+            raise SolverOptionError(
+                "fbsde: parameter_spread (the parameters as an input of the policy) is for the stationary MLP; "
+                "use time_invariant_policy='stationary' with it."
+            )
         check_stationary_problem(ocp, opts)
+        #: The problem the policy is trained and evaluated on: the horizon as one phase for first_sample.
+        self._policy_ocp = phased_twin(ocp) if self.first_sample else ocp
         #: The parameter vector a stationary policy that takes p reads (changed in place by set_parameter_values).
         self._parameter: np.ndarray | None = None
         self._parameter_box = parameter_box(ocp, opts.parameter_spread) if self.stationary else None
@@ -186,7 +202,7 @@ class FBSDESolver(Solver):
             if self.stationary:
                 stationary_start(self._train_ocp, opts, control_map(self._train_ocp))
             else:
-                skip_start(ocp, opts, self._control)
+                skip_start(self._policy_ocp, opts, self._control)
         self._policy: TrainedPolicy | StationaryPolicy | None = None
 
     def _parse_options(self, given: dict[str, Any]) -> FBSDEOptions:
@@ -216,7 +232,7 @@ class FBSDESolver(Solver):
                     "the architecture comes from the checkpoint."
                 )
         kind = meta.get("network", "lstm")  # checkpoints from before the stationary network are LSTM ones
-        wanted = NETWORK_KIND if ocp.time_invariant else "lstm"
+        wanted = NETWORK_KIND if ocp.time_invariant and base.time_invariant_policy == "stationary" else "lstm"
         if kind != wanted:
             raise CheckpointError(
                 f"fbsde: checkpoint {str(checkpoint)!r} holds a {kind} network; this problem needs a {wanted} one "
@@ -254,6 +270,13 @@ class FBSDESolver(Solver):
                 "parameters as an input (it was built without parameter_spread, so it was trained for the OCP's own "
                 "row). Build FBSDESolver(ocp, parameter_spread=...) and train it: its policy takes p as an input and "
                 "follows set_parameter_values within that box without retraining."
+            )
+        if self.first_sample:
+            raise UnsupportedProblemError(
+                "fbsde cannot change its parameter table at run time: this time-invariant problem's policy (the "
+                "first-sample law of the phased policy) was trained for the OCP's own row. Build "
+                "FBSDESolver(ocp, time_invariant_policy='stationary', parameter_spread=...) and train it: its "
+                "policy takes p as an input and follows set_parameter_values within that box."
             )
         raise UnsupportedProblemError(
             "fbsde cannot change its parameter table at run time: the policy (and V(x0)) was trained for the "
@@ -332,7 +355,7 @@ class FBSDESolver(Solver):
         else:
             assert isinstance(self.network, FBSDENetwork)
             run = train_policy(
-                self.ocp,
+                self._policy_ocp,
                 opts,
                 self.network if self.trained else None,
                 self._control,
@@ -418,7 +441,12 @@ class FBSDESolver(Solver):
             else:
                 assert isinstance(self.network, FBSDENetwork)
                 self._policy = TrainedPolicy(
-                    self.network, self.ocp, self.options.evaluation, self._control, status=status, value_floor=floor
+                    self.network,
+                    self._policy_ocp,
+                    self.options.evaluation,
+                    self._control,
+                    status=status,
+                    value_floor=floor,
                 )
         return self._policy
 
@@ -484,12 +512,14 @@ class FBSDESolver(Solver):
 
     def controller(
         self, backend: str = "auto", device: str | None = None, batch_dtype: str = "float64"
-    ) -> FBSDEController | StationaryController:
+    ) -> FBSDEController | FirstSampleController | StationaryController:
         """Stateful feedback policy (hidden state re-initialised at each phase start).
 
-        For a time-invariant problem a :class:`~solvers.fbsde.stationary.StationaryController`:
-        the same control for the same state at every ``k`` (numpy for one state, torch for
-        batches; ``backend="compiled"`` is refused, saying what to use).
+        For a time-invariant problem the same control for the same state at every ``k``: a
+        :class:`~solvers.fbsde.controller.FirstSampleController` (the default
+        ``time_invariant_policy="first_sample"``: the phased controller of the horizon, restarted
+        at every call), or a :class:`~solvers.fbsde.stationary.StationaryController` (numpy for one
+        state, torch for batches; ``backend="compiled"`` is refused, saying what to use).
 
         Parameters
         ----------
@@ -504,7 +534,8 @@ class FBSDESolver(Solver):
         """
         if self.stationary:
             return StationaryController(self.policy, backend=backend, device=device, batch_dtype=batch_dtype)
-        return FBSDEController(self.policy, backend=backend, device=device, batch_dtype=batch_dtype)
+        inner = FBSDEController(self.policy, backend=backend, device=device, batch_dtype=batch_dtype)
+        return FirstSampleController(inner) if self.first_sample else inner
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
         """Open-loop plan: the noiseless rollout of the policy from ``x0`` over the horizon.
