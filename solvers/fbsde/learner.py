@@ -494,7 +494,7 @@ def train_network(
     viol_acc: list[float] = []
     N = prob.N
     # A stationary policy is applied at every state it reaches: it also trains from those (on-policy starts).
-    on_policy = getattr(net, "kind", None) == "stationary" and float(opts.visited_fraction) > 0
+    on_policy = net.on_policy_starts and float(opts.visited_fraction) > 0
     visited: np.ndarray | None = None
     try:
         for it in range(iterations):

@@ -27,6 +27,7 @@ the controller evaluates exactly the same arithmetic.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -76,6 +77,10 @@ class PolicyNetwork(nn.Module):
     Subclasses register the buffers first (this ``__init__``), then their policy layers, then the
     value network (:meth:`_add_value_network`): that order fixes which weights a seed draws.
     """
+
+    #: Whether training also starts rollouts at states the policy visited (``visited_fraction``): a
+    #: stationary policy is applied at every state it reaches; a phased one only from phase starts.
+    on_policy_starts: ClassVar[bool] = False
 
     def __init__(self, nx: int) -> None:
         super().__init__()

@@ -134,13 +134,19 @@ def reference_ratio(net: FBSDENetwork, prob: TorchProblem, reference: Reference)
     violation beyond ``far_violation`` is not comparable: the policy is cheaper by cutting
     through a constraint the reference keeps (the training budget does not count it).
     """
-    ok = reference.usable
-    if not ok.any():
+    if not reference.usable.any():
         return math.nan, 0.0
-    run = policy_costs(net, prob, reference.starts[ok])
-    cost, violation = run["cost"], float(np.nan_to_num(run["violation"], nan=np.inf).max(initial=0.0))
-    ratio = float(cost.mean() / reference.costs[ok].mean()) if np.isfinite(cost).all() else math.inf
+    _, ratio, violation = _noiseless_against(net, prob, reference)
     return ratio, violation
+
+
+def _noiseless_against(net: FBSDENetwork, prob: TorchProblem, reference: Reference) -> tuple[np.ndarray, float, float]:
+    """The noiseless policy from the starts the reference solved: its costs, their mean over the
+    reference's (``inf`` where one diverged), and its worst path-constraint violation."""
+    run = policy_costs(net, prob, reference.starts[reference.usable])
+    cost = run["cost"]
+    ratio = float(cost.mean() / reference.mean) if np.isfinite(cost).all() else math.inf
+    return cost, ratio, float(np.nan_to_num(run["violation"], nan=np.inf).max(initial=0.0))
 
 
 #: The held-out ratios the report says how long training took to reach (:func:`budget_figures`).
@@ -222,11 +228,8 @@ def training_report(
     report["value_error"] = (report["value_mean"] - mean) / abs(mean) if cost.size and mean else math.nan
     ok = reference.usable
     if ok.any():
-        clean = policy_costs(net, prob, reference.starts[ok])
-        noiseless = clean["cost"]
-        report["noiseless_worst_violation"] = float(np.nan_to_num(clean["violation"], nan=np.inf).max())
+        noiseless, report["cost_ratio"], report["noiseless_worst_violation"] = _noiseless_against(net, prob, reference)
         report["policy_cost_noiseless_mean"] = float(noiseless.mean())
-        report["cost_ratio"] = float(noiseless.mean() / reference.mean) if np.isfinite(noiseless).all() else math.inf
     else:
         report["policy_cost_noiseless_mean"] = math.nan
         report["cost_ratio"] = math.nan

@@ -38,17 +38,16 @@ from .pretrained import CHECKPOINT_DIR, find_pretrained, shipped_checkpoints
 from .report import warn_if_poor
 from .stationary import (
     NETWORK_KIND,
+    STATIONARY,
     StationaryController,
     StationaryNetwork,
     StationaryPolicy,
     check_stationary_problem,
     parameter_box,
     phased_twin,
-    stationary_start,
-    train_stationary,
     training_ocp,
 )
-from .training import skip_start, train_policy
+from .training import PHASED, train_policy
 
 __all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
 
@@ -172,21 +171,19 @@ class FBSDESolver(Solver):
                 "use time_invariant_policy='stationary' with it."
             )
         check_stationary_problem(ocp, opts)
-        #: The problem the policy is trained and evaluated on: the horizon as one phase for first_sample.
-        self._policy_ocp = phased_twin(ocp) if self.first_sample else ocp
+        #: The kind of network, and the problem it is trained and evaluated on: the OCP itself, its horizon as
+        #: one phase (first_sample), or the stationary MLP's (its [x; p] form where it takes the parameters).
+        self._kind = STATIONARY if self.stationary else PHASED
+        if self.stationary:
+            self._policy_ocp = training_ocp(ocp, opts)
+        else:
+            self._policy_ocp = phased_twin(ocp) if self.first_sample else ocp
         #: The parameter vector a stationary policy that takes p reads (changed in place by set_parameter_values).
         self._parameter: np.ndarray | None = None
         self._parameter_box = parameter_box(ocp, opts.parameter_spread) if self.stationary else None
-        self.network: FBSDENetwork | StationaryNetwork
-        if self.stationary:
-            self._train_ocp = training_ocp(ocp, opts)
-            if self._parameter_box is not None:
-                self._parameter = np.array(ocp.parameter_values[0], dtype=float)
-            self.network = StationaryNetwork(self._train_ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head).to(
-                torch.float64
-            )
-        else:
-            self.network = FBSDENetwork(ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head).to(torch.float64)
+        if self._parameter_box is not None:
+            self._parameter = np.array(ocp.parameter_values[0], dtype=float)
+        self.network: FBSDENetwork | StationaryNetwork = self._kind.build(self._policy_ocp, opts).to(torch.float64)
         if self._arrays is not None:
             try:
                 self.network.load_arrays(self._arrays)
@@ -196,13 +193,9 @@ class FBSDESolver(Solver):
                 ) from exc
             self.trained = bool(self.training_info.get("iterations", 1))
         self._arrays = None
-        self._control = control_map(ocp)
+        self._control = control_map(self._policy_ocp)
         if opts.skip_init == "riccati" and not self.trained:
-            # Refuse an impossible Riccati start now, not at train().
-            if self.stationary:
-                stationary_start(self._train_ocp, opts, control_map(self._train_ocp))
-            else:
-                skip_start(self._policy_ocp, opts, self._control)
+            self._kind.start(self._policy_ocp, opts, self._control)  # refuse an impossible Riccati start now
         self._policy: TrainedPolicy | StationaryPolicy | None = None
 
     def _parse_options(self, given: dict[str, Any]) -> FBSDEOptions:
@@ -342,27 +335,16 @@ class FBSDESolver(Solver):
             raise SolverOptionError(f"fbsde: seed must be an integer; got {seed!r}.")
         show_progress(progress)  # a bad value fails here, not after the set-up
         self.options = opts
-        if self.stationary:
-            assert isinstance(self.network, StationaryNetwork)
-            run = train_stationary(
-                self.ocp,
-                opts,
-                self.network if self.trained else None,
-                seed=int(seed),
-                progress=progress,
-                callback=callback,
-            )
-        else:
-            assert isinstance(self.network, FBSDENetwork)
-            run = train_policy(
-                self._policy_ocp,
-                opts,
-                self.network if self.trained else None,
-                self._control,
-                seed=int(seed),
-                progress=progress,
-                callback=callback,
-            )
+        run = train_policy(
+            self._policy_ocp,
+            opts,
+            self.network if self.trained else None,
+            self._control,
+            seed=int(seed),
+            progress=progress,
+            callback=callback,
+            kind=self._kind,
+        )
         self.network = run.network
         self._policy = None
         previous = int(self.training_info.get("iterations", 0)) if self.trained else 0
@@ -432,7 +414,7 @@ class FBSDESolver(Solver):
                 self._policy = StationaryPolicy(
                     self.network,
                     self.ocp,
-                    self._train_ocp,
+                    self._policy_ocp,
                     self.options.evaluation,
                     self._parameter,
                     status=status,

@@ -40,7 +40,6 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -57,12 +56,11 @@ from ocp_toolbox.errors import (
     UnsupportedProblemError,
 )
 from ocp_toolbox.model.problem import OCP
-from ocp_toolbox.progress import ProgressOption
 
 from .model import TORCH_DTYPES, TorchProblem, constant_control_matrix, control_map
 from .network import PolicyNetwork
 from .options import FBSDEOptions
-from .training import NetworkKind, SkipStart, TrainingRun, skip_start, train_policy
+from .training import NetworkKind, SkipStart, skip_start
 
 __all__ = [
     "NETWORK_KIND",
@@ -76,7 +74,6 @@ __all__ = [
     "phased_twin",
     "stationary_start",
     "stationary_skip",
-    "train_stationary",
 ]
 
 #: The checkpoint header's ``network`` of a stationary policy (a header without the key is an LSTM one).
@@ -227,6 +224,7 @@ class StationaryNetwork(PolicyNetwork):
     """
 
     kind = NETWORK_KIND
+    on_policy_starts = True
 
     def __init__(self, nx: int, hidden: int, value_hidden: int, N: int, head: str = "affine") -> None:
         super().__init__(nx)
@@ -328,38 +326,6 @@ def _build(ocp: OCP, opts: FBSDEOptions) -> StationaryNetwork:
 
 #: How :func:`~solvers.fbsde.training.train_policy` builds and starts a stationary network.
 STATIONARY = NetworkKind(NETWORK_KIND, _build, stationary_start, stationary_skip)
-
-
-def train_stationary(
-    ocp: OCP,
-    opts: FBSDEOptions,
-    network: StationaryNetwork | None,
-    *,
-    seed: int,
-    progress: ProgressOption = None,
-    callback: Callable[[int, dict[str, float]], None] | None = None,
-) -> TrainingRun:
-    """Train the stationary policy of the time-invariant ``ocp``: what :meth:`FBSDESolver.train` runs for one.
-
-    The phased run (:func:`~solvers.fbsde.training.train_policy`) with the stationary network on
-    :func:`training_ocp`: calibrate and start the skip (first training), train on the horizon's
-    expected cost from sampled starts, fit ``V(x0)`` and write the report against
-    ``reference_solver``'s open loop.
-
-    Parameters
-    ----------
-    ocp : OCP
-        The time-invariant problem (checked by :func:`check_stationary_problem`).
-    opts : FBSDEOptions
-    network : StationaryNetwork or None
-        Weights to continue from (copied); ``None`` for a first training.
-    seed, progress, callback
-        As :func:`~solvers.fbsde.training.train_policy` takes them.
-    """
-    tocp = training_ocp(ocp, opts)
-    return train_policy(
-        tocp, opts, network, control_map(tocp), seed=seed, progress=progress, callback=callback, kind=STATIONARY
-    )
 
 
 # ---------------------------------------------------------------------- evaluation
