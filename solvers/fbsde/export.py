@@ -149,9 +149,31 @@ _KERNEL = r"""
 #define NOUT %(nout)d
 #define NV (NX + 1 + H)
 
-int fbsde_policy_step(const double *w, const double *x, const double *s_in, double *s_out,
-                      double *u, int k, int restart)
+/* tanh through exp: (1 - e) / (1 + e) with e = exp(-2|x|), signed. libm's tanh costs about 12 ns a
+   call here against 2 for exp, and the cell has 64 of them; this form is within a few units in the
+   last place of tanh where |tanh| > 1e-3 and within 1e-16 absolutely everywhere. NaN stays NaN. */
+static inline double tanh_exp(double x)
 {
+    const double e = exp(-2.0 * fabs(x)), t = (1.0 - e) / (1.0 + e);
+    return x < 0.0 ? -t : t;
+}
+
+/* Built for AVX2 and for the baseline ISA, picked at load time where the compiler supports it. The
+   build passes -ffp-contract=off, so neither clone fuses a multiply and an add: the same bits on both. */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define CLONES
+#endif
+
+/* ctx holds the buffers: w, x, s[0], s[1], u. flags: bit 0 restart, bit 1 which s holds the input
+   (the other receives the output). Three arguments: ctypes converts each one on every call. */
+CLONES int fbsde_policy_step(void *const *ctx, int k, int flags)
+{
+    const double *w = (const double *)ctx[0], *x = (const double *)ctx[1];
+    const double *s_in = (const double *)ctx[2 + ((flags >> 1) & 1)];
+    double *s_out = (double *)ctx[3 - ((flags >> 1) & 1)], *u = (double *)ctx[4];
+    const int restart = flags & 1;
     const double *init_W = w, *init_b = init_W + NX * 2 * H, *gate = init_b + 2 * H;
     const double *tau_row = gate + NV * 4 * H, *head_h = tau_row + 4 * H;
     const double *skip = head_h + H * NOUT, *lb = skip + NS * (NX + 1) * NOUT, *ub = lb + NOUT;
@@ -163,20 +185,27 @@ int fbsde_policy_step(const double *w, const double *x, const double *s_in, doub
         double a[2 * H];
         for (j = 0; j < 2 * H; ++j) a[j] = init_b[j];
         for (i = 0; i < NX; ++i) for (j = 0; j < 2 * H; ++j) a[j] += x[i] * init_W[i * 2 * H + j];
-        for (j = 0; j < H; ++j) { v[NX + 1 + j] = tanh(a[j]); c[j] = a[H + j]; }
+        for (j = 0; j < H; ++j) { v[NX + 1 + j] = tanh_exp(a[j]); c[j] = a[H + j]; }
     } else {
         for (j = 0; j < H; ++j) { v[NX + 1 + j] = s_in[j]; c[j] = s_in[H + j]; }
     }
     for (j = 0; j < 4 * H; ++j) g[j] = kk * tau_row[j];
-    for (i = 0; i < NV; ++i) {
+    /* Four rows a pass, added in the order of one row at a time (the same bits), with a quarter
+       of the loads and stores of g. */
+    for (i = 0; i + 4 <= NV; i += 4) {
+        const double v0 = v[i], v1 = v[i + 1], v2 = v[i + 2], v3 = v[i + 3];
+        const double *r0 = gate + i * 4 * H, *r1 = r0 + 4 * H, *r2 = r1 + 4 * H, *r3 = r2 + 4 * H;
+        for (j = 0; j < 4 * H; ++j) g[j] = (((g[j] + v0 * r0[j]) + v1 * r1[j]) + v2 * r2[j]) + v3 * r3[j];
+    }
+    for (; i < NV; ++i) {
         const double vi = v[i], *row = gate + i * 4 * H;
         for (j = 0; j < 4 * H; ++j) g[j] += vi * row[j];
     }
     for (j = 0; j < 3 * H; ++j) g[j] = 1.0 / (1.0 + exp(-g[j]));
     for (j = 0; j < H; ++j) {
-        const double cn = g[j] * c[j] + g[H + j] * tanh(g[3 * H + j]);
+        const double cn = g[j] * c[j] + g[H + j] * tanh_exp(g[3 * H + j]);
         s_out[H + j] = cn;
-        s_out[j] = g[2 * H + j] * tanh(cn);
+        s_out[j] = g[2 * H + j] * tanh_exp(cn);
     }
     for (o = 0; o < NOUT; ++o) {
         double acc = 0.0;
@@ -203,9 +232,12 @@ def kernel_weights(policy: Any) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts]))
 
 
+_CFLAGS = ("-O3", "-ffp-contract=off", "-shared", "-fPIC")  # no fused multiply-add: the same bits on every CPU
+
+
 def _build(source: str, cc: str) -> Path:
-    """Compile ``source`` to a shared library, cached by the hash of the source and the compiler."""
-    digest = hashlib.sha256((source + cc).encode()).hexdigest()[:16]
+    """Compile ``source`` to a shared library, cached by the hash of the source, the compiler and its flags."""
+    digest = hashlib.sha256((source + cc + " ".join(_CFLAGS)).encode()).hexdigest()[:16]
     lib = _cache_dir() / f"fbsde_policy-{digest}.so"
     if lib.is_file():
         return lib
@@ -213,7 +245,7 @@ def _build(source: str, cc: str) -> Path:
     try:
         (work / "policy.c").write_text(source)
         tmp_lib = work / "policy.so"
-        cmd = [cc, "-O3", "-shared", "-fPIC", "-o", str(tmp_lib), str(work / "policy.c"), "-lm"]
+        cmd = [cc, *_CFLAGS, "-o", str(tmp_lib), str(work / "policy.c"), "-lm"]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if done.returncode != 0:
             raise RuntimeError(f"compiling the policy failed ({' '.join(cmd)}): {done.stderr.strip()[:500]}")
@@ -241,8 +273,9 @@ class CompiledPolicy:
     :func:`policy_function`: expanded to scalars that code is about 400 kB of straight-line
     instructions, fast in a tight loop but two to three times slower once other work between
     calls has evicted it from the instruction cache; the loop kernel is a few kB. Buffers
-    are preallocated and the pointers built once; a call copies ``x`` in and passes the two
-    state buffers in alternating order (no allocation besides the returned copy of ``u``).
+    are preallocated and their pointers packed once into one context array; a call copies ``x``
+    in and says which of the two state buffers holds the input (no allocation besides the
+    returned copy of ``u``).
     """
 
     def __init__(self, weights: np.ndarray, library: Path, nx: int, H: int, nu: int) -> None:
@@ -258,11 +291,9 @@ class CompiledPolicy:
         self.s = [np.zeros(2 * self.H), np.zeros(2 * self.H)]
         self.u = np.zeros(self.nu)
 
-        def p(a: np.ndarray) -> Any:
-            return ctypes.c_void_p(a.ctypes.data)
-
-        self._w_p, self._x_p, self._u_p = p(self.weights), p(self.x), p(self.u)
-        self._s_p = (p(self.s[0]), p(self.s[1]))
+        # The kernel's context: pointers to w, x, s[0], s[1], u (the arrays above stay in place).
+        buffers = (self.weights, self.x, self.s[0], self.s[1], self.u)
+        self._ctx = (ctypes.c_void_p * 5)(*[a.ctypes.data for a in buffers])
         self._cur = 0  # the state buffer holding the current state
         self.started = False
         self.finite = True  # whether the last step's controls are finite
@@ -290,9 +321,8 @@ class CompiledPolicy:
         """
         self.x[...] = x
         cur = self._cur
-        s_in, s_out = self._s_p[cur], self._s_p[1 - cur]
         # The kernel returns 1 where a control is NaN or infinite: the caller needs no test of its own.
-        self.finite = not self._fn(self._w_p, self._x_p, s_in, s_out, self._u_p, int(k), 1 if restart else 0)
+        self.finite = not self._fn(self._ctx, int(k), (cur << 1) | (1 if restart else 0))
         self._cur = 1 - cur
         self.started = True
         return self.u

@@ -27,6 +27,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ocp_toolbox.model.buffered import BufferedFunction
 from ocp_toolbox.model.layout import HorizonLayout
 from ocp_toolbox.model.problem import OCP
 
@@ -124,7 +125,7 @@ class SoftLayout:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    solver: ca.Function | None = None
+    solver: BufferedFunction | None = None
 
 
 @dataclass
@@ -142,10 +143,7 @@ class Layout:
     imposed: np.ndarray  # (H,) bool: terminal rows imposed on the state reached by step j
     values: ca.Function | None = None  # (U, X, P) -> (path rows, terminal rows) at the decisions; extended only
     soft: SoftLayout | None = None
-    solvers: dict[str, ca.Function] = field(default_factory=dict)  # "cold" / "warm" nlpsol instances
-    #: lbx, ubx, lbg, ubg as CasADi matrices, converted once: CasADi takes ~30 us to convert each NumPy vector
-    #: of a solve's arguments, and these four never change.
-    bounds_dm: dict[str, ca.DM] = field(default_factory=dict)
+    solvers: dict[str, BufferedFunction] = field(default_factory=dict)  # "cold" / "warm" nlpsol instances
 
 
 def _pick(v: ca.SX, idx: np.ndarray) -> ca.SX:

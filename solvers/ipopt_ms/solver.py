@@ -26,6 +26,7 @@ from ocp_toolbox.contract.solution import (
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.model.buffered import BufferedFunction
 from ocp_toolbox.model.constraints import violation
 from ocp_toolbox.model.pricing import soft_penalty_of
 from ocp_toolbox.model.problem import OCP
@@ -228,21 +229,22 @@ class IpoptMultipleShooting(Solver):
             self._by_start[start_sample] = lay
         return lay
 
-    def _solver(self, lay: Layout, kind: str) -> ca.Function:
+    def _solver(self, lay: Layout, kind: str) -> BufferedFunction:
         fn = lay.solvers.get(kind)
         if fn is None:
             t0 = time.perf_counter()
             ipopt = self.ipopt_options_warm if kind == "warm" else self.ipopt_options_cold
-            fn = ca.nlpsol(f"ipopt_ms_{kind}", "ipopt", lay.nlp, casadi_options(ipopt))
+            fn = BufferedFunction(ca.nlpsol(f"ipopt_ms_{kind}", "ipopt", lay.nlp, casadi_options(ipopt)))
             self.build_count += 1
             lay.solvers[kind] = fn
             self._log_build(f"the {kind}-start nlpsol of a layout ({len(self._layouts)} layouts so far)", t0)
         return fn
 
-    def _soft_solver(self, soft: SoftLayout) -> ca.Function:
+    def _soft_solver(self, soft: SoftLayout) -> BufferedFunction:
         if soft.solver is None:
             t0 = time.perf_counter()
-            soft.solver = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, casadi_options(self.ipopt_options_soft))
+            nlpsol = ca.nlpsol("ipopt_ms_soft", "ipopt", soft.nlp, casadi_options(self.ipopt_options_soft))
+            soft.solver = BufferedFunction(nlpsol)
             self.build_count += 1
             self._log_build("the softened nlpsol of a layout", t0)
         return soft.solver
@@ -400,10 +402,7 @@ class IpoptMultipleShooting(Solver):
         if self.options.warm_start and isinstance(warm_start, _WarmStart):
             ws = self._shift(warm_start, start_sample)
 
-        bounds = lay.bounds_dm
-        if not bounds:
-            bounds.update(lbx=ca.DM(lay.lbx), ubx=ca.DM(lay.ubx), lbg=ca.DM(lay.lbg), ubg=ca.DM(lay.ubg))
-        args: dict[str, Any] = {"p": P, **bounds}
+        args: dict[str, Any] = {"p": P, "lbx": lay.lbx, "ubx": lay.ubx, "lbg": lay.lbg, "ubg": lay.ubg}
         kind = "cold"
         if ws is not None:
             args["x0"] = ws.w.reshape(-1)
@@ -417,9 +416,9 @@ class IpoptMultipleShooting(Solver):
         stats = solver_stats(iters, ret, t_ipopt, warm_started=ws is not None, dual_warm_started=kind == "warm")
         w = lam_x = lam_g = None
         if res is not None:
-            w = np.array(res["x"]).reshape(H, self._nb)
-            lam_x = np.array(res["lam_x"]).reshape(H, self._nb)
-            lam_g = np.array(res["lam_g"]).reshape(H, -1)  # one constraint block per step
+            w = res["x"].reshape(H, self._nb)
+            lam_x = res["lam_x"].reshape(H, self._nb)
+            lam_g = res["lam_g"].reshape(H, -1)  # one constraint block per step
         return _Attempt(lay, P, ws, ret, iters, t_ipopt, stats, w, lam_x, lam_g)
 
     def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
@@ -513,11 +512,11 @@ class IpoptMultipleShooting(Solver):
         return self._finish(x0, start_sample, lay, P, w, None, None, status, stats, t0)
 
     @staticmethod
-    def _call(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any] | None, str, int, float]:
+    def _call(solver: BufferedFunction, args: dict[str, Any]) -> tuple[dict[str, Any] | None, str, int, float]:
         """Run one ``nlpsol``; return its result (``None`` on an exception), IPOPT status, iterations, wall time."""
         t = time.perf_counter()
         try:
-            res = solver(**args)
+            res = solver.call(**args)
         except RuntimeError:  # an evaluation error inside IPOPT (e.g. NaN in a user function)
             return None, "NonIpopt_Exception_Thrown", 0, time.perf_counter() - t
         t = time.perf_counter() - t
@@ -652,10 +651,18 @@ class IpoptMultipleShooting(Solver):
         res, ret, iters, t = self._call(self._soft_solver(soft), args)
         if res is None:
             return None, ret, iters, t
-        w = np.array(res["x"]).reshape(H, self._nb + rp.n_fallback)
+        w = res["x"].reshape(H, self._nb + rp.n_fallback)
         return w[:, : self._nb].copy(), ret, iters, t
 
     # ------------------------------------------------------------------ closed loop
+    @property
+    def history_free(self) -> bool:
+        """True: every ``nlpsol`` call starts from the point and multipliers it is given (IPOPT keeps nothing).
+
+        Checked bit for bit in ``tests/test_bench.py`` (a solver that ran other closed loops first).
+        """
+        return True
+
     def controller(self, **removed: Any) -> RecedingHorizonController:
         """Receding-horizon feedback: re-solve from the measured state at every call, apply the first control.
 

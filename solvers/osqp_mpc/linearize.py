@@ -36,6 +36,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from ocp_toolbox.model.buffered import BufferedFunction
 from ocp_toolbox.model.problem import OCP
 
 __all__ = ["HorizonModel", "StageValues", "NodeValues", "positive_definite", "HessianKind"]
@@ -109,26 +110,6 @@ def compile_function(name: str, inputs: list[ca.SX], outputs: list[ca.SX], jit: 
         raise
     weakref.finalize(fn, shutil.rmtree, folder, True)
     return fn
-
-
-class _Buffered:
-    """A CasADi function of one flat input and one flat output, evaluated on bound NumPy buffers.
-
-    The buffers are the instance's: one model serves one thread at a time.
-    """
-
-    def __init__(self, fn: ca.Function) -> None:
-        self.fn = fn
-        self.arg = np.zeros(fn.nnz_in(0))
-        self.res = np.zeros(fn.nnz_out(0))
-        self._buffer, self._eval = fn.buffer()
-        self._buffer.set_arg(0, memoryview(self.arg))
-        self._buffer.set_res(0, memoryview(self.res))
-
-    def __call__(self) -> np.ndarray:
-        """Evaluate on :attr:`arg`; a copy of the result (the buffer is reused by the next call)."""
-        self._eval()
-        return self.res.copy()
 
 
 class _Packer:
@@ -322,8 +303,10 @@ class HorizonModel:
 
         stage_in = ("X", "U", "p_stage", "p_term", "nu_y", "lam_r")
         node_in = ("X", "p_state", "p_final")
-        self._linearize = _Buffered(_horizon_function("horizon_linearize", inp, H, stage, stage_in, node, node_in, jit))
-        self._values = _Buffered(
+        self._linearize = BufferedFunction(
+            _horizon_function("horizon_linearize", inp, H, stage, stage_in, node, node_in, jit)
+        )
+        self._values = BufferedFunction(
             _horizon_function("horizon_values", inp, H, stage_plain, stage_in[:4], node_plain, node_in, jit)
         )
         self._stabilise = _riccati_function(H, nx, nu, jit)
@@ -331,7 +314,7 @@ class HorizonModel:
 
     # ------------------------------------------------------------------ evaluation
     def _set_inputs(
-        self, buf: _Buffered, X: np.ndarray, U: np.ndarray, params: tuple[np.ndarray, ...], nu_y=None, lam_r=None
+        self, buf: BufferedFunction, X: np.ndarray, U: np.ndarray, params: tuple[np.ndarray, ...], nu_y=None, lam_r=None
     ) -> None:
         inp, arg = self.inputs, buf.arg
         inp.view(arg, "X")[:] = X
@@ -445,7 +428,7 @@ class HorizonModel:
         return out.view(res, "nu_y"), out.view(res, "lam_r")
 
 
-def _costate_function(H: int, nx: int, jit: bool) -> tuple[_Buffered, _Packer, _Packer]:
+def _costate_function(H: int, nx: int, jit: bool) -> tuple[BufferedFunction, _Packer, _Packer]:
     """The adjoint recursion ``lam_j = g_j + A_j^T nu_j``, ``nu_j = S_j^T lam_{j+1} + t_j``, as one function.
 
     Per step ``j``: ``A`` the step's Jacobian in ``x``, ``S`` the reset's Jacobian (the identity
@@ -477,7 +460,7 @@ def _costate_function(H: int, nx: int, jit: bool) -> tuple[_Buffered, _Packer, _
         lrs: list[ca.SX] = [ca.SX()] * H
         for j in range(H - 1, -1, -1):
             lam, nus[j], lrs[j] = step(lam, A[j], S[j], g[j], t[j], mask[j])
-        return _Buffered(ca.Function("costates", [w], [ca.vertcat(*nus, *lrs)])), inp, out
+        return BufferedFunction(ca.Function("costates", [w], [ca.vertcat(*nus, *lrs)])), inp, out
 
     lam_s = ca.SX.sym("lam", nx)
     col = ca.SX.sym("col", 2 * nx * nx + 2 * nx + 1)
@@ -495,7 +478,7 @@ def _costate_function(H: int, nx: int, jit: bool) -> tuple[_Buffered, _Packer, _
     _, per_step = step_c.mapaccum(H)(block("lamH"), cols)
     per_step = per_step[:, reverse]
     res = ca.vertcat(ca.vec(per_step[:nx, :]), ca.vec(per_step[nx:, :]))
-    return _Buffered(ca.Function("costates", [w], [res])), inp, out
+    return BufferedFunction(ca.Function("costates", [w], [res])), inp, out
 
 
 def _horizon_function(
@@ -544,7 +527,7 @@ def _horizon_function(
     return ca.Function(name, [w], [ca.vertcat(*[ca.vec(o) for o in (*st, *nd)])])
 
 
-def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[_Buffered, _Packer, _Packer]:
+def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[BufferedFunction, _Packer, _Packer]:
     """The Riccati recursion (gains, block Hessians, linear terms) and the closed-loop maps: one function.
 
     Without ``jit``, one SX function with the ``H`` steps inlined; with ``jit``, the backward and the
@@ -598,7 +581,7 @@ def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[_Buffered, _
             select[:, nx + j * nu : nx + (j + 1) * nu] = ca.SX.eye(nu)
             T.append(forward(T[j], A[j], B[j], c[j], K[j], select))
         res = ca.vertcat(*[_rowmajor(m) for m in (*K, *T, *Quus, *qus)])
-        return _Buffered(ca.Function("riccati", [w], [res])), inp, out
+        return BufferedFunction(ca.Function("riccati", [w], [res])), inp, out
 
     # Step functions over row-major columns, compiled; the recursions as mapaccum over the horizon.
     state_b = ca.SX.sym("state", nx * nx + nx)
@@ -657,4 +640,4 @@ def _riccati_function(H: int, nx: int, nu: int, jit: bool) -> tuple[_Buffered, _
         ca.vec(per_step[nu * nx : nu * nx + nu * nu, :]),
         ca.vec(per_step[nu * nx + nu * nu :, :]),
     )
-    return _Buffered(ca.Function("riccati", [w], [res])), inp, out
+    return BufferedFunction(ca.Function("riccati", [w], [res])), inp, out
