@@ -452,3 +452,49 @@ def test_a_sweep_point_that_is_also_a_scenario_runs_once_and_is_reported_under_b
     assert {k: v for k, v in alone.items() if k not in TIMING} == {
         k: v for k, v in twin.items() if k not in TIMING and k != "cell_id"
     }
+
+
+REUSE = """
+[run]
+seeds = [0]
+rollouts = 2
+n_phases = 1
+latency_phases = 1
+
+[problems.wall]
+factory = "point-mass-wall"
+
+[solvers]
+names = ["ipopt-ms", "lqr", "osqp-mpc"]
+
+[[scenarios]]
+name = "noiseless"
+noise_scale = 0.0
+
+[[scenarios]]
+name = "noisy"
+noise_scale = 0.1
+"""
+
+
+def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers(monkeypatch):
+    """A cell run on the solver of an earlier cell of its key gets, bit for bit, what a new solver gives it."""
+    from ocp_toolbox.lab.bench import runner
+
+    cells = load_config(REUSE).cells
+    monkeypatch.setattr(runner, "_REUSABLE", {})
+    alone = []
+    for cell in cells:  # each on a new solver
+        runner._REUSABLE.clear()
+        alone.append(runner.run_rollouts(cell))
+    runner._REUSABLE.clear()
+    built = []
+    real = runner.make_solver
+    monkeypatch.setattr(runner, "make_solver", lambda *a, **k: built.append(a[0]) or real(*a, **k))
+    together = [runner.run_rollouts(cell) for cell in cells]
+    assert all(r["error"] is None for r in together)
+    assert _strip(together) == _strip(alone)
+    # One build for each history-free backend, one per cell for osqp-mpc (its QP workspaces warm start).
+    assert sorted(built) == ["ipopt-ms", "lqr", "osqp-mpc", "osqp-mpc"]
+    kept = {json.loads(key)[2] for key in runner._REUSABLE}
+    assert kept == {"ipopt-ms", "lqr"}

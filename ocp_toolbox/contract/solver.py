@@ -108,6 +108,19 @@ class Solver(abc.ABC):
     #: Where the backend and its controllers log (a child of the ``ocp_toolbox`` logger).
     logger: ClassVar[logging.Logger] = logging.getLogger("ocp_toolbox")
 
+    @property
+    def history_free(self) -> bool:
+        """Whether this solver's answers depend only on each call's inputs, never on what it solved before.
+
+        True where nothing of one solve carries over inside the backend to the next (a
+        controller's warm start from its own last plan is an input of the call): a runner may
+        then reuse one solver for many closed loops and get, bit for bit, the numbers a new
+        solver would give each of them. False (the default) where a solve starts from the
+        solver's own last one (OSQP's and DAQP's workspaces) or from a first set-up's scaling
+        (cvxpy's warm start), and where it was not checked.
+        """
+        return False
+
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         if not isinstance(ocp, OCP):
             raise SolverOptionError(

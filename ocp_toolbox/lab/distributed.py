@@ -49,6 +49,7 @@ __all__ = [
     "PINNED_ENV",
     "SERIAL_TIMING",
     "TIMING",
+    "WORKER_CONFIG",
     "available",
     "check_execution",
     "connect",
@@ -80,6 +81,18 @@ TIMING = (
 )
 #: ... and without one.
 SERIAL_TIMING = "measured serially, one task at a time in this process"
+
+#: Dask configuration of the local cluster's workers (with both, the bench's rollouts took 114 CPU-seconds
+#: against 129 in one run each):
+#: - no statistical profiler (it takes the GIL every 10 ms to walk the running task's stack);
+#: - glibc's own heap trimming: Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (memory back to the
+#:   OS early), and glibc then trims and regrows the heap around every allocation-heavy solve (IPOPT's calls were
+#:   5-12 % slower on a worker than in a plain process, and on a par without it); the thread variables it sets stay.
+#: Workers of a running scheduler get the first with ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``.
+WORKER_CONFIG: dict[str, Any] = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
 
 #: Seconds to wait for the first worker of a scheduler to join before giving up.
 WORKER_WAIT_S = 120.0
@@ -234,13 +247,16 @@ def connect(
             say(f"dask: scheduler {scheduler}, {n} worker(s); " + _dashboard_note(client.dashboard_link))
         else:
             try:
-                cluster = distributed.LocalCluster(
-                    n_workers=workers,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=":0",
-                    env=dict(PINNED_ENV),
-                )
+                import dask
+
+                with dask.config.set(WORKER_CONFIG):  # the nannies pass it on to their workers
+                    cluster = distributed.LocalCluster(
+                        n_workers=workers,
+                        threads_per_worker=1,
+                        processes=True,
+                        dashboard_address=":0",
+                        env=dict(PINNED_ENV),
+                    )
             except (OSError, RuntimeError, TimeoutError) as exc:
                 raise DistributedError(
                     f"the local Dask cluster of {workers} worker(s) did not start ({type(exc).__name__}: {exc}). "

@@ -20,7 +20,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ from .tables import TIMING_KEYS, tidy_table, write_metrics_csv, write_table
 LATENCY_TIMING = (
     "measured serially in this process after every cell's rollouts had finished, one cell at a time, with "
     "OpenMP, BLAS and torch threads pinned to one and the garbage collector frozen (excluded: the solver's set-up, "
-    "its preparation and an untimed first run of the same rollout)"
+    "its preparation and an untimed first phase of the same rollout)"
 )
 
 #: ``workers=AUTO`` (the command's default): a local Dask cluster of a worker process per core.
@@ -64,14 +64,34 @@ def _failed_row(cell: Cell, exc: Exception) -> dict[str, Any]:
     return row
 
 
+#: The history-free solvers (:attr:`~ocp_toolbox.Solver.history_free`) this process built for rollouts, by
+#: :func:`_solver_key`, newest last: a later cell of the key runs on the same one (the same numbers as on a new one)
+#: instead of building and preparing it again. At most :data:`REUSED_SOLVERS` are kept.
+_REUSABLE: dict[str, tuple[Any, Any]] = {}
+REUSED_SOLVERS = 8
+
+
+def _rollout_solver(cell: Cell) -> tuple[Any, Any]:
+    """The problem and solver of ``cell``'s rollouts: the one kept for its key where there is one, else a new one."""
+    key = _solver_key(cell)
+    kept = _REUSABLE.pop(key, None)
+    if kept is None:
+        ocp = make_problem(cell.factory, **cell.problem_options)
+        kept = ocp, make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
+    if getattr(kept[1], "history_free", False):
+        _REUSABLE[key] = kept  # newest last
+        while len(_REUSABLE) > REUSED_SOLVERS:
+            _REUSABLE.pop(next(iter(_REUSABLE)))
+    return kept
+
+
 def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
     """The untimed part of a cell: its row without call times (placeholders), and the problem and solver it ran."""
     row = _cell_row(cell)
     t0 = time.perf_counter()
     ocp = solver = None
     try:
-        ocp = make_problem(cell.factory, **cell.problem_options)
-        solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
+        ocp, solver = _rollout_solver(cell)
         if cell.start == "nominal":
             x0 = np.tile(ocp.initial_state, (cell.rollouts, 1))
         else:
@@ -89,6 +109,7 @@ def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
         row["error"] = None
     except Exception as exc:  # a failed cell is reported, the run goes on
         row = _failed_row(cell, exc)
+        _REUSABLE.pop(_solver_key(cell), None)  # a solver that raised is not reused
         ocp = solver = None
     row["wall_time"] = time.perf_counter() - t0
     return row, ocp, solver
@@ -174,8 +195,9 @@ def _latency_solver(cell: Cell) -> tuple[Any, Any]:
     """A problem and solver for ``cell``'s latency rollouts, set up so that no timed call pays for set-up.
 
     The solver is prepared (:meth:`~ocp_toolbox.Solver.prepare`: every phase offset's NLP, QP
-    workspace or cvxpy problem), then runs the cell's latency rollout once untimed: its first
-    calls, and anything built at first use, are paid for there, and backends that warm start
+    workspace or cvxpy problem), then runs the first phase of the cell's latency rollout untimed:
+    its first calls, and anything built at first use, are paid for there (a phase visits every
+    phase offset), and backends that warm start
     from their own last solve (OSQP, DAQP) start the timed rollout from a history like that of
     a closed loop in progress (as when the cell's batched rollouts ran on the same solver first).
     """
@@ -184,7 +206,7 @@ def _latency_solver(cell: Cell) -> tuple[Any, Any]:
     prepare = getattr(solver, "prepare", None)
     if prepare is not None:
         prepare()
-    latency_metrics(ocp, solver, cell)
+    latency_metrics(ocp, solver, replace(cell, latency_phases=1))
     return ocp, solver
 
 
@@ -341,6 +363,7 @@ def _run_cells(
     parallel = time.perf_counter() - t0  # the cluster (if any) is closed: nothing else runs from here on
     rows = {key: results[key] for key in items}
     rollout_s = {key: row["wall_time"] for key, row in rows.items()}
+    _REUSABLE.clear()  # what a serial run kept here (a cluster's workers have gone with it)
     latency = _time_latencies(rows, items, progress)
     for key, cell in every.items():
         if shared[key] != key:  # the numbers of the cell that did the work, under this cell's own names
