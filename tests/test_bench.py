@@ -455,27 +455,12 @@ def test_a_sweep_point_that_is_also_a_scenario_runs_once_and_is_reported_under_b
     }
 
 
-REUSE = """
-[run]
-seeds = [0]
-rollouts = 2
-n_phases = 1
-latency_phases = 1
-
-[problems.wall]
-factory = "point-mass-wall"
-
-[solvers]
-names = ["ipopt-ms", "lqr", "osqp-mpc"]
-
-[[scenarios]]
-name = "noiseless"
-noise_scale = 0.0
-
-[[scenarios]]
-name = "noisy"
-noise_scale = 0.1
-"""
+# TINY on a problem the reuse was not written for (the wall's rows take ipopt-ms's full judgement path), one phase.
+REUSE = (
+    TINY.replace("n_phases = 2", "n_phases = 1")
+    .replace('[problems.lipm]\nfactory = "lipm"', '[problems.wall]\nfactory = "point-mass-wall"')
+    .replace('names = ["lqr", "osqp-mpc"]', 'names = ["ipopt-ms", "lqr", "osqp-mpc"]')
+)
 
 
 def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers(monkeypatch):
