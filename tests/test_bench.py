@@ -330,7 +330,6 @@ def test_the_default_uses_every_core_and_gives_the_serial_metrics(tmp_path, monk
     breakdown = default["meta"]["time_breakdown"]
     assert breakdown["processes"] == 3
     assert breakdown["solver_builds"] == 2  # the latency rollouts' solvers, here, one per backend
-    assert breakdown["solvers_prebuilt"] == 2  # both built while the last rollouts ran, then only warmed up
     assert serial["meta"]["execution"]["mode"] == "serial"
     report = (out / "report.md").read_text()
     assert "local Dask cluster of 2 worker processes" in report and "measured serially in this process" in report
@@ -419,10 +418,10 @@ def test_a_latency_rollout_that_raises_fails_its_cell_and_the_run_goes_on(monkey
 
     real = runner._latency_solver
 
-    def broken(cell, prepared=None):
+    def broken(cell):
         if cell.solver == "osqp-mpc":
             raise ot.SolverOptionError("no latency today (simulated by the test)")
-        return real(cell, prepared)
+        return real(cell)
 
     monkeypatch.setattr(runner, "_latency_solver", broken)
     rows, _ = runner._run_cells(load_config(TINY).cells, progress=False)
@@ -484,28 +483,3 @@ def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers
     assert sorted(built) == ["ipopt-ms", "lqr", "osqp-mpc", "osqp-mpc"]
     kept = {json.loads(key)[2] for key in runner._REUSABLE}
     assert kept == {"ipopt-ms", "lqr"}
-
-
-def test_a_prebuild_that_raises_leaves_its_solver_to_the_latency_rollout(monkeypatch):
-    """The tail's prebuild keeps what it could build; the latency rollout builds (and reports) the rest as before."""
-    from ocp_toolbox.lab.bench import runner
-
-    cells = load_config(TINY).cells
-    real = runner._prepared_solver
-
-    def broken(cell):
-        if cell.solver == "osqp-mpc":
-            raise ot.SolverOptionError("no prebuild today (simulated by the test)")
-        return real(cell)
-
-    monkeypatch.setattr(runner, "_prepared_solver", broken)
-    prebuilt = runner._Prebuild(cells)
-    prebuilt.finish()  # never started: nothing to wait for
-    prebuilt.start()
-    prebuilt.finish()
-    assert {json.loads(key)[2] for key in prebuilt.ready} == {"lqr"}
-    monkeypatch.setattr(runner, "_prepared_solver", real)
-    rows = {c.key: {"error": None, "wall_time": 0.0} for c in cells}
-    done = runner._time_latencies(rows, dict(zip(rows, cells)), False, prebuilt)
-    assert done["builds"] == 2 and done["prebuilt"] == 1  # lqr's taken, osqp-mpc's built here
-    assert all(r["call_times"] for r in rows.values())

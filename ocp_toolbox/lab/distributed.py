@@ -388,7 +388,6 @@ def run_tasks(
     on_error: Callable[[str, BaseException], T] | None = None,
     label: Callable[[str, Any], str] | None = None,
     announce: Callable[[str], None] | None = None,
-    on_result: Callable[[str, int], None] | None = None,
 ) -> dict[str, T]:
     """``{id: func(item)}`` for every ``id, item`` of ``items``: serially, or on Dask (see the module docstring).
 
@@ -413,8 +412,6 @@ def run_tasks(
         ``label(id, item)``: the text shown after the bar while a task runs serially.
     announce : callable, optional
         Receives the line about the cluster (default: printed to stderr).
-    on_result : callable, optional
-        ``on_result(id, left)`` after each result, with the number of tasks still to finish.
 
     Returns
     -------
@@ -435,10 +432,8 @@ def run_tasks(
                     bar.set_postfix_str(label(key, items[key])[:60])
                 results[key] = _frozen_heap(func, items[key])
                 bar.update()
-                if on_result is not None:
-                    on_result(key, len(ids) - len(results))
         else:
-            results = _run_on_cluster(func, items, workers, scheduler, bar, retries, on_error, announce, on_result)
+            results = _run_on_cluster(func, items, workers, scheduler, bar, retries, on_error, announce)
     finally:
         bar.close()
     return {key: results[key] for key in ids}
@@ -453,7 +448,6 @@ def _run_on_cluster(
     retries: int,
     on_error: Callable[[str, BaseException], T] | None,
     announce: Callable[[str], None] | None,
-    on_result: Callable[[str, int], None] | None = None,
 ) -> dict[str, T]:
     distributed = require()
     token = uuid.uuid4().hex[:8]  # this run's keys: a cancelled earlier run's tasks are never mistaken for ours
@@ -477,8 +471,6 @@ def _run_on_cluster(
                     results[key] = on_error(key, exc)
                 future.release()
                 bar.update()
-                if on_result is not None:
-                    on_result(key, len(items) - len(results))
         except BaseException:
             try:  # Ctrl-C or an error: leave nothing running on the cluster
                 client.cancel(futures)

@@ -201,16 +201,9 @@ def time_breakdown(rows: list[dict[str, Any]], breakdown: dict[str, Any], markdo
         if workers or processes is None
         else ""
     )
-    prebuilt = breakdown.get("solvers_prebuilt") or 0
     built = (
         f"{breakdown.get('solver_builds', 0)} solvers built, prepared and warmed up in "
         f"{breakdown.get('solver_build_s', 0.0):.1f} s of it"
-        + (
-            f"; {prebuilt} of them built and prepared beforehand, in this process while the last rollouts ran "
-            f"({breakdown.get('prebuild_s') or 0.0:.1f} s), and only warmed up here"
-            if prebuilt
-            else ""
-        )
     )
     start = breakdown.get("cluster_start_s")
     started = f", {start:.1f} s of it starting the cluster" if start is not None else ""

@@ -17,7 +17,6 @@ from __future__ import annotations
 import gc
 import json
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -192,17 +191,7 @@ def _work_key(cell: Cell) -> str:
     return json.dumps({k: v for k, v in asdict(cell).items() if k not in _NAMES}, sort_keys=True, default=repr)
 
 
-def _prepared_solver(cell: Cell) -> tuple[Any, Any]:
-    """A new problem and solver for ``cell``, prepared (:meth:`~ocp_toolbox.Solver.prepare`)."""
-    ocp = make_problem(cell.factory, **cell.problem_options)
-    solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
-    prepare = getattr(solver, "prepare", None)
-    if prepare is not None:
-        prepare()
-    return ocp, solver
-
-
-def _latency_solver(cell: Cell, prepared: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
+def _latency_solver(cell: Cell) -> tuple[Any, Any]:
     """A problem and solver for ``cell``'s latency rollouts, set up so that no timed call pays for set-up.
 
     The solver is prepared (:meth:`~ocp_toolbox.Solver.prepare`: every phase offset's NLP, QP
@@ -211,70 +200,21 @@ def _latency_solver(cell: Cell, prepared: tuple[Any, Any] | None = None) -> tupl
     phase offset), and backends that warm start
     from their own last solve (OSQP, DAQP) start the timed rollout from a history like that of
     a closed loop in progress (as when the cell's batched rollouts ran on the same solver first).
-    ``prepared``: the solver built and prepared already (by :class:`_Prebuild`), else a new one.
     """
-    ocp, solver = prepared if prepared is not None else _prepared_solver(cell)
+    ocp = make_problem(cell.factory, **cell.problem_options)
+    solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
+    prepare = getattr(solver, "prepare", None)
+    if prepare is not None:
+        prepare()
     latency_metrics(ocp, solver, replace(cell, latency_phases=1))
     return ocp, solver
 
 
-def _latency_keys(items: dict[str, Cell]) -> list[str]:
-    """The cells in the order the latency rollouts take them: grouped by solver key, in the config's order within."""
-    order = {key: i for i, key in enumerate(items)}
-    return sorted(items, key=lambda key: (_solver_key(items[key]), order[key]))
-
-
 def _latency_order(rows: dict[str, dict[str, Any]], items: dict[str, Cell]) -> list[str]:
-    """The cells to time (those without an error), in :func:`_latency_keys`' order."""
-    return [key for key in _latency_keys(items) if rows[key].get("error") is None]
-
-
-class _Prebuild:
-    """The latency rollouts' solvers built and prepared in a thread of this process during the rollouts' tail.
-
-    Started (:meth:`start`) once no rollout is left waiting for a worker: from then this
-    process dispatches nothing (the thread cannot hold up the scheduler it hosts), and a core
-    frees up as each of the last rollouts ends; the set-up done there is not done serially
-    afterwards. One solver per :func:`_solver_key`, in the order the latency rollouts take
-    them; a build that raises is left out (the latency rollout builds it again and reports
-    the error as before). Results are unchanged: these solvers give call times only.
-    """
-
-    def __init__(self, cells: list[Cell]) -> None:
-        self.first: dict[str, Cell] = {}
-        for cell in cells:
-            self.first.setdefault(_solver_key(cell), cell)
-        self.ready: dict[str, tuple[Any, Any]] = {}
-        self.seconds = 0.0
-        self.started = False
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="bench-prebuild", daemon=True)
-
-    def _run(self) -> None:
-        t0 = time.perf_counter()
-        for key, cell in self.first.items():
-            if self._stop.is_set():
-                break
-            try:
-                self.ready[key] = _prepared_solver(cell)
-            except Exception:  # built again (and reported) by the latency rollout
-                pass
-        self.seconds = time.perf_counter() - t0
-
-    def start(self) -> None:
-        if not self.started:
-            self.started = True
-            self._thread.start()
-
-    def finish(self, stop: bool = False) -> None:
-        """Wait for the thread (``stop``: after the build under way, skipping the rest); never started: nothing."""
-        if stop:
-            self._stop.set()
-        if self.started:
-            self._thread.join()
-
-    def take(self, key: str) -> tuple[Any, Any] | None:
-        return self.ready.pop(key, None)
+    """The cells to time (those without an error), grouped by solver key, in the config's order within a key."""
+    order = {key: i for i, key in enumerate(items)}
+    todo = [key for key in items if rows[key].get("error") is None]
+    return sorted(todo, key=lambda key: (_solver_key(items[key]), order[key]))
 
 
 class _LatencySolvers:
@@ -286,14 +226,12 @@ class _LatencySolvers:
     what the earlier ones left in reference cycles.
     """
 
-    def __init__(self, prebuilt: _Prebuild | None = None) -> None:
+    def __init__(self) -> None:
         self.key: str | None = None
         self.ocp: Any = None
         self.solver: Any = None
         self.builds = 0
-        self.prebuilt_used = 0
         self.build_seconds = 0.0
-        self.prebuilt = prebuilt
 
     def drop(self) -> None:
         self.key = self.ocp = self.solver = None
@@ -309,10 +247,8 @@ class _LatencySolvers:
             gc.collect()
             gc.freeze()
         self.builds += 1
-        ready = None if self.prebuilt is None else self.prebuilt.take(key)
-        self.prebuilt_used += ready is not None
         try:
-            ocp, solver = _latency_solver(cell, ready)
+            ocp, solver = _latency_solver(cell)
         finally:
             gc.collect()  # a short pass: only what the build made is not frozen
             gc.freeze()
@@ -322,19 +258,13 @@ class _LatencySolvers:
 
 
 def _time_latencies(
-    rows: dict[str, dict[str, Any]],
-    items: dict[str, Cell],
-    progress: bool | str | None,
-    prebuilt: _Prebuild | None = None,
+    rows: dict[str, dict[str, Any]], items: dict[str, Cell], progress: bool | str | None
 ) -> dict[str, Any]:
-    """Fill in the call times of every row without an error, serially here; return how long it took, per cell.
-
-    ``prebuilt``: solvers built and prepared already (see :class:`_Prebuild`), used where there is one.
-    """
+    """Fill in the call times of every row without an error, serially here; return how long it took, per cell."""
     from ..distributed import pinned_threads
 
     todo = _latency_order(rows, items)  # a solver per key, built once
-    solvers = _LatencySolvers(prebuilt)
+    solvers = _LatencySolvers()
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     bar = progress_bar(total=len(todo), desc="bench latency", unit="cell", progress=progress)
@@ -368,7 +298,6 @@ def _time_latencies(
     return {
         "serial_s": time.perf_counter() - t0,
         "builds": solvers.builds,
-        "prebuilt": solvers.prebuilt_used,
         "build_s": solvers.build_seconds,
         "pinned": {"torch": pinned.torch, "blas": pinned.blas},
         "latency_s": seconds,
@@ -426,30 +355,16 @@ def _run_cells(
         started.append(time.perf_counter())
         print(line, file=sys.stderr, flush=True)
 
-    # On a local cluster this process idles while the workers run the rollouts; once none is left to dispatch it
-    # sets up the latency solvers (where the number of workers is known: a local cluster's).
-    prebuilt = None if workers is None else _Prebuild([items[key] for key in _latency_keys(items)])
-
-    def on_result(key: str, left: int) -> None:
-        if prebuilt is not None and left <= workers:
-            prebuilt.start()
-
     t0 = time.perf_counter()
-    if prebuilt is not None and len(schedule) <= workers:
-        prebuilt.start()
-    try:
-        results = run_tasks(
-            run_rollouts, schedule, workers=workers, scheduler=scheduler, progress=progress, desc="bench",
-            unit="cell", on_error=lost, label=lambda key, cell: cell.key, announce=announce, on_result=on_result,
-        )  # fmt: skip
-    finally:
-        if prebuilt is not None:
-            prebuilt.finish(stop=sys.exc_info()[0] is not None)
+    results = run_tasks(
+        run_rollouts, schedule, workers=workers, scheduler=scheduler, progress=progress, desc="bench", unit="cell",
+        on_error=lost, label=lambda key, cell: cell.key, announce=announce,
+    )  # fmt: skip
     parallel = time.perf_counter() - t0  # the cluster (if any) is closed: nothing else runs from here on
     rows = {key: results[key] for key in items}
     rollout_s = {key: row["wall_time"] for key, row in rows.items()}
     _REUSABLE.clear()  # what a serial run kept here (a cluster's workers have gone with it)
-    latency = _time_latencies(rows, items, progress, prebuilt)
+    latency = _time_latencies(rows, items, progress)
     for key, cell in every.items():
         if shared[key] != key:  # the numbers of the cell that did the work, under this cell's own names
             rows[key] = {**rows[shared[key]], **{name: getattr(cell, name) for name in _NAMES}, "wall_time": 0.0}
@@ -462,8 +377,6 @@ def _run_cells(
         "cluster_start_s": started[0] - t0 if started else None,
         "serial_s": latency["serial_s"],
         "solver_builds": latency["builds"],
-        "solvers_prebuilt": latency["prebuilt"],
-        "prebuild_s": None if prebuilt is None else prebuilt.seconds,
         "solver_build_s": latency["build_s"],
         "pinned": latency["pinned"],
         "cells": {
