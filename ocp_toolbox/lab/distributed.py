@@ -83,12 +83,11 @@ TIMING = (
 SERIAL_TIMING = "measured serially, one task at a time in this process"
 
 #: Dask configuration of the local cluster's workers (with both, the bench's rollouts took 114 CPU-seconds
-#: against 129 in one run each):
-#: - no statistical profiler (it takes the GIL every 10 ms to walk the running task's stack);
-#: - glibc's own heap trimming: Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (memory back to the
-#:   OS early), and glibc then trims and regrows the heap around every allocation-heavy solve (IPOPT's calls were
-#:   5-12 % slower on a worker than in a plain process, and on a par without it); the thread variables it sets stay.
-#: Workers of a running scheduler get the first with ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``.
+#: against 129 in one run each). No statistical profiler: it takes the GIL every 10 ms to walk the running task's
+#: stack. glibc's own heap trimming: Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (memory back
+#: to the OS early), and glibc then trims and regrows the heap around every allocation-heavy solve (IPOPT's calls
+#: were 5-12 % slower on a worker than in a plain process, and on a par without it); the thread variables it sets
+#: stay. Workers of a running scheduler get the first with ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``.
 WORKER_CONFIG: dict[str, Any] = {
     "distributed.worker.profile.enabled": False,
     "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
