@@ -483,3 +483,17 @@ def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers
     assert sorted(built) == ["ipopt-ms", "lqr", "osqp-mpc", "osqp-mpc"]
     kept = {json.loads(key)[2] for key in runner._REUSABLE}
     assert kept == {"ipopt-ms", "lqr"}
+
+
+def test_a_kept_solver_serves_only_the_same_problem(monkeypatch):
+    """Every cell builds its problem; where the factory gave another problem, the kept solver is not used."""
+    from ocp_toolbox.lab.bench import runner
+
+    cell = next(c for c in load_config(REUSE).cells if c.solver == "lqr")
+    walls = iter([1.0, 1.0, 0.9])  # a factory that gives another wall the third time
+    monkeypatch.setattr(runner, "make_problem", lambda name, **kw: ot.make_problem(name, wall=next(walls)))
+    monkeypatch.setattr(runner, "_REUSABLE", {})
+    first = runner._rollout_solver(cell)
+    assert runner._rollout_solver(cell)[1] is first[1]  # the same problem: the kept solver
+    third = runner._rollout_solver(cell)
+    assert third[1] is not first[1] and third[0].fingerprint() != first[0].fingerprint()

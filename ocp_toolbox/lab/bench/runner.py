@@ -72,11 +72,15 @@ REUSED_SOLVERS = 8
 
 
 def _rollout_solver(cell: Cell) -> tuple[Any, Any]:
-    """The problem and solver of ``cell``'s rollouts: the one kept for its key where there is one, else a new one."""
+    """The problem and solver of ``cell``'s rollouts: the one kept for its key where there is one, else a new one.
+
+    Every cell still builds its problem (a factory may do more than return it); the kept solver
+    serves it only where the two problems have the same fingerprint.
+    """
     key = _solver_key(cell)
+    ocp = make_problem(cell.factory, **cell.problem_options)
     kept = _REUSABLE.pop(key, None)
-    if kept is None:
-        ocp = make_problem(cell.factory, **cell.problem_options)
+    if kept is None or kept[0].fingerprint() != ocp.fingerprint():
         kept = ocp, make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
     if getattr(kept[1], "history_free", False):
         _REUSABLE[key] = kept  # newest last
