@@ -1,7 +1,9 @@
 """Comparative benchmark: problems x solvers x scenarios x seeds, from a TOML config.
 
-Every cell builds its OCP by problem name, makes the solver by name, simulates the
-controller with the shared simulator and scores it with the shared evaluator; the suite
+Every cell builds its OCP by problem name, makes the solver by name (or, for a history-free
+backend, takes the one an earlier cell of the same problem and options built in that process:
+see :attr:`ocp_toolbox.Solver.history_free`), simulates the controller with the shared
+simulator and scores it with the shared evaluator; the suite
 itself knows no backend and no problem by name: configs list them as data. The default
 config (``ocp-toolbox bench`` without ``--config``) is the one a problem package registers
 as ``default`` in the ``ocp_toolbox.configs`` entry points (``ocp-toolbox bench
