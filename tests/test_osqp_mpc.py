@@ -306,6 +306,55 @@ def test_noisy_closed_loop_with_state_constraint_never_needs_the_safe_fallback()
     assert "safe fallback" not in statuses
 
 
+def test_osqp_polishing_notes_are_not_printed_and_stdout_comes_back(capfd):
+    """OSQP prints "Polishing not needed ..." even when not verbose (here on most calls): none may reach the user.
+
+    ``capfd`` sees both ``sys.stdout`` and file descriptor 1; a print after the closed loop must get through.
+    """
+    ocp = lipm.walking_ocp()
+    ctrl = ot.make_solver("osqp-mpc", ocp, horizon=60).controller()
+    traj = ot.simulate(ocp, ctrl, ocp.initial_state, n_phases=1, noise_scale=0.0, seed=0)
+    assert traj.success[0]
+    print("after the loop")
+    out = capfd.readouterr().out
+    assert "olish" not in out and out == "after the loop\n"
+
+
+@pytest.mark.skipif("daqp" not in DIRECT_BACKENDS, reason="daqp is not installed")
+def test_daqp_without_a_linear_term_answers_as_with_a_zero_one_and_refuses_a_new_one():
+    """Set up with ``q=None``, DAQP keeps no linear term: the same answers as with ``q = 0``, bit for bit.
+
+    A random box-and-rows QP (not a problem of this repository), 50 random bounds; ``solve``
+    with a linear term must then refuse (DAQP would ignore it), and an adapter without
+    ``bounds_form`` must refuse ``q=None`` at set-up.
+    """
+    from ocp_toolbox.errors import SolverOptionError
+    from solvers.osqp_mpc.backends import make_backend
+
+    rng = np.random.default_rng(7)
+    n, m = 12, 5
+    L = rng.standard_normal((n, n))
+    P, C = L @ L.T + n * np.eye(n), rng.standard_normal((m, n))
+    lb, ub, l, u = -np.ones(n), np.ones(n), -np.ones(m), np.ones(m)
+    args = (lb, ub, C, l, u, 1e-9, 100, {})
+    zero = make_backend("daqp", "direct", P, np.zeros(n), *args)
+    none = make_backend("daqp", "direct", P, None, *args)
+    solved = 0
+    for _ in range(50):
+        lower = rng.uniform(-1.0, 0.5, n + m)  # mostly feasible, with several bounds binding
+        upper = lower + rng.uniform(0.2, 1.5, n + m)
+        a, b = zero.solve_bounds(lower, upper), none.solve_bounds(lower, upper)
+        assert a.status is b.status and a.iterations == b.iterations
+        if a.z is not None:
+            np.testing.assert_array_equal(a.z, b.z)
+            solved += 1
+    assert solved >= 25
+    with pytest.raises(SolverOptionError, match="solve_bounds"):
+        none.solve(rng.standard_normal(n), l, u)
+    with pytest.raises(SolverOptionError, match="bounds_form"):
+        make_backend("osqp", "direct", P, None, *args)
+
+
 @pytest.mark.parametrize("problem", ["lipm-vmin", "point-mass-wall"])
 def test_daqp_about_the_minimiser_equals_the_plain_qp(problem, monkeypatch):
     """DAQP's QPs posed about the unconstrained minimiser (bounds only move) give the plain QP's closed loop.

@@ -31,11 +31,7 @@ class Status(enum.Enum):
     # Appended last: codes are positions, and stored arrays of codes keep their meaning.
     REAL_TIME_ITERATE = "real-time iterate"
 
-    @property
-    def success(self) -> bool:
-        """Whether the answer can be used as it is."""
-        return self in _USABLE
-
+    success: bool  # whether the answer can be used as it is (set below)
     code: int  # a small integer, stable across runs, for compact arrays of statuses (set below)
 
     @classmethod
@@ -50,4 +46,7 @@ class Status(enum.Enum):
 _USABLE = frozenset({Status.SOLVED, Status.SOLVED_INACCURATE, Status.SOFT_FALLBACK, Status.REAL_TIME_ITERATE})
 _BY_CODE = dict(enumerate(Status))
 for _i, _status in _BY_CODE.items():
-    _status.code = _i  # a plain attribute: read on every controller call of every rollout
+    # Plain attributes: read on every controller call of every rollout (a property hashing the
+    # member into a set costs a Python-level Enum.__hash__ each time).
+    _status.code = _i
+    _status.success = _status in _USABLE

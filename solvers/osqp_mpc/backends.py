@@ -14,12 +14,8 @@ sets the problem up at every call (its interface offers nothing else).
 from __future__ import annotations
 
 import abc
-import contextlib
-import io
-import os
 import sys
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,8 +53,9 @@ class QPBackend(abc.ABC):
     ----------
     P : ndarray, shape (n, n)
         Positive-definite Hessian.
-    q : ndarray, shape (n,)
-        Initial linear term.
+    q : ndarray, shape (n,), or None
+        Initial linear term; ``None`` (adapters with :attr:`bounds_form` only) for a QP without one,
+        posed about its unconstrained minimiser: only :meth:`solve_bounds` may be called then.
     lb, ub : ndarray, shape (n,)
         Variable bounds (``-inf``/``inf`` for none).
     C : ndarray, shape (m, n)
@@ -85,7 +82,7 @@ class QPBackend(abc.ABC):
     def __init__(
         self,
         P: np.ndarray,
-        q: np.ndarray,
+        q: np.ndarray | None,
         lb: np.ndarray,
         ub: np.ndarray,
         C: np.ndarray,
@@ -96,6 +93,8 @@ class QPBackend(abc.ABC):
         options: dict[str, Any],
         dense_pattern: bool = False,
     ) -> None:
+        if q is None and not self.bounds_form:
+            raise SolverOptionError(f"{self.name}: a QP without a linear term needs an adapter with bounds_form.")
         self.dense_pattern = bool(dense_pattern)
         self.n, self.m = P.shape[0], C.shape[0]
         self.eps, self.max_iter, self.options = float(eps), int(max_iter), dict(options)
@@ -132,24 +131,32 @@ class QPBackend(abc.ABC):
         """Adapter-specific part of :meth:`update_matrices`."""
 
 
-@contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """Silence C-level prints on stdout (OSQP prints a polishing note even when not verbose)."""
+class _Discard:
+    """A ``sys.stdout`` that drops what it is given."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+_DISCARD = _Discard()
+
+
+def _quietly(solve: Any) -> Any:
+    """``solve(raise_error=False)`` with ``sys.stdout`` dropped: OSQP prints a polishing note even when not verbose.
+
+    OSQP's Python builds (>= 1.0) print through ``PySys_WriteStdout``, that is through
+    ``sys.stdout``, so swapping the object silences them; redirecting file descriptor 1, as
+    this did before, cost about 12 us of system calls per solve.
+    """
+    saved = sys.stdout
+    sys.stdout = _DISCARD
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, ValueError, io.UnsupportedOperation):
-        with contextlib.redirect_stdout(io.StringIO()):  # no file behind sys.stdout (sphinx-gallery, Jupyter)
-            yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), fd)
-            yield
+        return solve(raise_error=False)
     finally:
-        os.dup2(saved, fd)
-        os.close(saved)
+        sys.stdout = saved
 
 
 #: OSQP's settings here unless ``solver_options`` say otherwise: OSQP's own defaults (``rho`` 0.1, termination
@@ -233,11 +240,7 @@ class OSQPBackend(QPBackend):
             self._prob.update(q=q)
         if guess is not None:
             self._prob.warm_start(x=guess)
-        if self._polish:
-            with _quiet_stdout():
-                res = self._prob.solve(raise_error=False)
-        else:
-            res = self._prob.solve(raise_error=False)
+        res = _quietly(self._prob.solve) if self._polish else self._prob.solve(raise_error=False)
         code = self._osqp.SolverStatus(res.info.status_val)
         if code in self._ok:
             status = Status.SOLVED
@@ -253,11 +256,16 @@ class OSQPBackend(QPBackend):
         return QPResult(z, status, int(res.info.iter), str(res.info.status))
 
 
+#: DAQP's exit flags (``daqp/csrc/include/constants.h``); any other is a numerical error.
+_DAQP_STATUS = {1: Status.SOLVED, 2: Status.SOLVED, -1: Status.INFEASIBLE, -4: Status.ITERATION_LIMIT}
+
+
 class DAQPBackend(QPBackend):
     """DAQP's reusable ``Model``: dual active set, hot started from the working set of its last solve.
 
     A new linear term costs DAQP two triangular products (its least-distance form), new bounds
-    one: :meth:`solve_bounds` serves QPs posed with a constant linear term.
+    one: :meth:`solve_bounds` serves QPs posed with a constant linear term. Set up without a linear
+    term (``q=None``), DAQP keeps none, and new bounds are a copy (no product at all).
     """
 
     name = "daqp"
@@ -269,9 +277,10 @@ class DAQPBackend(QPBackend):
         self._model = daqp.Model()
         self._bu = np.ascontiguousarray(np.concatenate([ub, u]))
         self._bl = np.ascontiguousarray(np.concatenate([lb, l]))
-        flag, _ = self._model.setup(
-            np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(C), self._bu, self._bl
-        )
+        # No linear term (f = NULL in DAQP): DAQP then skips the product R^-T f in every bounds update.
+        self._linear = q is not None
+        q = np.ascontiguousarray(q) if self._linear else None
+        flag, _ = self._model.setup(np.ascontiguousarray(P), q, np.ascontiguousarray(C), self._bu, self._bl)
         if flag == -1 and self.m:
             # Infeasible at the set-up vectors (DAQP's presolve checks a row that no decision moves, e.g. a
             # terminal row on a state the controls do not reach yet): set up with the rows free instead; every
@@ -279,9 +288,7 @@ class DAQPBackend(QPBackend):
             free_u, free_l = self._bu.copy(), self._bl.copy()
             free_u[self.n :], free_l[self.n :] = np.inf, -np.inf
             self._model = daqp.Model()
-            flag, _ = self._model.setup(
-                np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(C), free_u, free_l
-            )
+            flag, _ = self._model.setup(np.ascontiguousarray(P), q, np.ascontiguousarray(C), free_u, free_l)
         if flag < 0:
             raise SolverOptionError(
                 f"daqp could not set up the QP (exit flag {flag}); its Hessian must be positive definite."
@@ -296,6 +303,9 @@ class DAQPBackend(QPBackend):
             raise SolverOptionError(f"daqp could not take the new QP matrices (exit flag {flag}).")
 
     def solve(self, q, l, u, guess=None):  # noqa: D102
+        if not self._linear:
+            # DAQP would ignore the new linear term (it keeps none), so this would answer the wrong QP.
+            raise SolverOptionError("daqp: this QP was set up without a linear term; use solve_bounds().")
         if self.m:
             self._bu[self.n :] = u
             self._bl[self.n :] = l
@@ -310,14 +320,7 @@ class DAQPBackend(QPBackend):
 
     def _solve(self) -> QPResult:
         z, _, flag, info = self._model.solve()
-        if flag == 1 or flag == 2:
-            status = Status.SOLVED
-        elif flag == -1:
-            status = Status.INFEASIBLE
-        elif flag == -4:
-            status = Status.ITERATION_LIMIT
-        else:
-            status = Status.NUMERICAL_ERROR
+        status = _DAQP_STATUS.get(flag, Status.NUMERICAL_ERROR)
         return QPResult(z if status.success else None, status, int(info["iterations"]), f"exitflag {flag}")
 
 
@@ -503,7 +506,7 @@ def make_backend(
     solver: str,
     interface: str,
     P: np.ndarray,
-    q: np.ndarray,
+    q: np.ndarray | None,
     lb: np.ndarray,
     ub: np.ndarray,
     C: np.ndarray,

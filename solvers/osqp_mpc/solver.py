@@ -26,6 +26,8 @@ from .sqp import Iterate
 
 __all__ = ["CondensedMPC"]
 
+_largest = np.maximum.reduce  # NaN-propagating, as ndarray.max
+
 
 #: What osqp-mpc takes: every problem whose expressions are twice differentiable (affine-quadratic ones
 #: by the exact condensed QP, the others by SQP and the real-time iteration on the same QPs).
@@ -213,9 +215,7 @@ class CondensedMPC(Solver):
         else:
             form.place(x0)
             n = qp.n
-            hard = self._backend(
-                qp.P, np.zeros(n), form.lower[:n], form.upper[:n], qp.C, form.lower[n:], form.upper[n:]
-            )
+            hard = self._backend(qp.P, None, form.lower[:n], form.upper[:n], qp.C, form.lower[n:], form.upper[n:])
         return QPOffset(qp, hard, q, l, u, np.empty(qp.m), minimiser=form)
 
     def _minimiser_form(self, qp: CondensedQP) -> MinimiserForm | None:
@@ -331,7 +331,9 @@ class CondensedMPC(Solver):
         # Clip into the box; the clipping distance is NaN for NaN or infinite entries, so one test covers all.
         V = np.maximum(U, lb)
         np.minimum(V, ub, out=V)
-        if not np.abs(U - V).max() <= self._box_tolerance:
+        gap = U - V
+        np.absolute(gap, out=gap)
+        if not _largest(gap) <= self._box_tolerance:  # the ufunc's reduce: ndarray.max's wrapper costs a microsecond
             return None, np.inf, np.inf
         U = V
         viol = soft = 0.0
