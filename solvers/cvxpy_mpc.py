@@ -501,6 +501,21 @@ class CvxpyMPC(Solver):
             prob = self._problems[key] = self._build(i, soft, key[2])
         return prob
 
+    def forget_history(self) -> bool:
+        """Drop every problem's cached solver object: the next solve of each sets a new one up, as a new solver's would.
+
+        cvxpy's warm start keeps the QP solver object of a problem's first solve and updates its
+        data at later ones (Clarabel keeps the scaling of that first set-up), so answers depend
+        on where each problem was first solved; the canonicalisations (the expensive part) depend
+        on nothing solved and are kept. False where this cvxpy keeps no ``_solver_cache``.
+        """
+        problems = [prob.problem for prob in self._problems.values()]
+        if not all(isinstance(getattr(problem, "_solver_cache", None), dict) for problem in problems):
+            return False
+        for problem in problems:
+            problem._solver_cache.clear()
+        return True
+
     def _prepare(self, offsets: list[int]) -> str:
         """Build and canonicalise every problem a later call from ``offsets`` may need.
 

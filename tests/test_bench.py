@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import importlib.util
 import json
 import math
 import re
@@ -455,15 +456,22 @@ def test_a_sweep_point_that_is_also_a_scenario_runs_once_and_is_reported_under_b
 
 
 # TINY on a problem the reuse was not written for (the wall's rows take ipopt-ms's full judgement path), one phase.
+HAS_CVXPY = importlib.util.find_spec("cvxpy") is not None
+REUSED = ["cvxpy-mpc", "ipopt-ms", "lqr"] if HAS_CVXPY else ["ipopt-ms", "lqr"]
 REUSE = (
     TINY.replace("n_phases = 2", "n_phases = 1")
     .replace('[problems.lipm]\nfactory = "lipm"', '[problems.wall]\nfactory = "point-mass-wall"')
-    .replace('names = ["lqr", "osqp-mpc"]', 'names = ["ipopt-ms", "lqr", "osqp-mpc"]')
+    .replace('names = ["lqr", "osqp-mpc"]', f"names = {json.dumps(REUSED + ['osqp-mpc'])}")
+    .replace("[solvers.options.osqp-mpc]", "[solvers.options.cvxpy-mpc]\nhorizon = 20\n\n[solvers.options.osqp-mpc]")
 )
 
 
 def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers(monkeypatch):
-    """A cell run on the solver of an earlier cell of its key gets, bit for bit, what a new solver gives it."""
+    """A cell run on the solver of an earlier cell of its key gets, bit for bit, what a new solver gives it.
+
+    ``cvxpy-mpc`` is not history-free (cvxpy keeps a problem's first QP solver object), but forgets
+    its history (:meth:`~ocp_toolbox.Solver.forget_history`) and so is reused too.
+    """
     from ocp_toolbox.lab.bench import runner
 
     cells = load_config(REUSE).cells
@@ -479,10 +487,10 @@ def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers
     together = [runner.run_rollouts(cell) for cell in cells]
     assert all(r["error"] is None for r in together)
     assert _strip(together) == _strip(alone)
-    # One build for each history-free backend, one per cell for osqp-mpc (its QP workspaces warm start).
-    assert sorted(built) == ["ipopt-ms", "lqr", "osqp-mpc", "osqp-mpc"]
+    # One build for each backend that forgets, one per cell for osqp-mpc (its QP workspaces warm start).
+    assert sorted(built) == [*REUSED, "osqp-mpc", "osqp-mpc"]
     kept = {json.loads(key)[2] for key in runner._REUSABLE}
-    assert kept == {"ipopt-ms", "lqr"}
+    assert kept == set(REUSED)
 
 
 def test_a_kept_solver_serves_only_the_same_problem(monkeypatch):

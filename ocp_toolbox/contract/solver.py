@@ -121,6 +121,17 @@ class Solver(abc.ABC):
         """
         return False
 
+    def forget_history(self) -> bool:
+        """Drop what earlier solves left inside the backend, so that later calls give what a new solver's would.
+
+        Returns whether that holds now: the calls from here on give, bit for bit, the numbers of
+        a new solver of the same problem and options. The default drops nothing and answers
+        :attr:`history_free`; a backend whose carried-over state can be dropped (cvxpy's cached
+        solver objects) overrides it. A runner reuses a solver for another closed loop only where
+        this returns True.
+        """
+        return self.history_free
+
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         if not isinstance(ocp, OCP):
             raise SolverOptionError(

@@ -1,8 +1,8 @@
 """Comparative benchmark: problems x solvers x scenarios x seeds, from a TOML config.
 
-Every cell builds its OCP by problem name, makes the solver by name (or, for a history-free
-backend, takes the one an earlier cell of the same problem and options built in that process:
-see :attr:`ocp_toolbox.Solver.history_free`), simulates the controller with the shared
+Every cell builds its OCP by problem name, makes the solver by name (or, for a backend that can
+forget its history, takes the one an earlier cell of the same problem and options built in that
+process: see :meth:`ocp_toolbox.Solver.forget_history`), simulates the controller with the shared
 simulator and scores it with the shared evaluator; the suite
 itself knows no backend and no problem by name: configs list them as data. The default
 config (``ocp-toolbox bench`` without ``--config``) is the one a problem package registers

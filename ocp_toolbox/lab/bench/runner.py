@@ -64,9 +64,10 @@ def _failed_row(cell: Cell, exc: Exception) -> dict[str, Any]:
     return row
 
 
-#: The history-free solvers (:attr:`~ocp_toolbox.Solver.history_free`) this process built for rollouts, by
-#: :func:`_solver_key`, newest last: a later cell of the key runs on the same one (the same numbers as on a new one)
-#: instead of building and preparing it again. At most :data:`REUSED_SOLVERS` are kept.
+#: The solvers this process built for rollouts that can forget their history
+#: (:meth:`~ocp_toolbox.Solver.forget_history`), by :func:`_solver_key`, newest last: a later cell of the key runs
+#: on the same one (the same numbers as on a new one) instead of building and preparing it again. At most
+#: :data:`REUSED_SOLVERS` are kept.
 _REUSABLE: dict[str, tuple[Any, Any]] = {}
 REUSED_SOLVERS = 8
 
@@ -80,13 +81,19 @@ def _rollout_solver(cell: Cell) -> tuple[Any, Any]:
     key = _solver_key(cell)
     ocp = make_problem(cell.factory, **cell.problem_options)
     kept = _REUSABLE.pop(key, None)
-    if kept is None or kept[0].fingerprint() != ocp.fingerprint():
+    if kept is None or kept[0].fingerprint() != ocp.fingerprint() or not _forgets(kept[1]):
         kept = ocp, make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
-    if getattr(kept[1], "history_free", False):
+    if _forgets(kept[1]):
         _REUSABLE[key] = kept  # newest last
         while len(_REUSABLE) > REUSED_SOLVERS:
             _REUSABLE.pop(next(iter(_REUSABLE)))
     return kept
+
+
+def _forgets(solver: Any) -> bool:
+    """Whether ``solver`` can be kept for a later closed loop (a solver of another package may lack the method)."""
+    forget = getattr(solver, "forget_history", None)
+    return bool(forget()) if forget is not None else bool(getattr(solver, "history_free", False))
 
 
 def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
