@@ -41,7 +41,7 @@ from .tables import TIMING_KEYS, tidy_table, write_metrics_csv, write_table
 LATENCY_TIMING = (
     "measured serially in this process after every cell's rollouts had finished, one cell at a time, with "
     "OpenMP, BLAS and torch threads pinned to one and the garbage collector frozen (excluded: the solver's set-up, "
-    "its preparation and an untimed first phase of the same rollout)"
+    "its preparation and an untimed run of the same rollout, its first phase only for a history-free solver)"
 )
 
 #: ``workers=AUTO`` (the command's default): a local Dask cluster of a worker process per core.
@@ -206,18 +206,21 @@ def _latency_solver(cell: Cell) -> tuple[Any, Any]:
     """A problem and solver for ``cell``'s latency rollouts, set up so that no timed call pays for set-up.
 
     The solver is prepared (:meth:`~ocp_toolbox.Solver.prepare`: every phase offset's NLP, QP
-    workspace or cvxpy problem), then runs the first phase of the cell's latency rollout untimed:
-    its first calls, and anything built at first use, are paid for there (a phase visits every
-    phase offset), and backends that warm start
-    from their own last solve (OSQP, DAQP) start the timed rollout from a history like that of
-    a closed loop in progress (as when the cell's batched rollouts ran on the same solver first).
+    workspace or cvxpy problem), then runs the cell's latency rollout once untimed: its first
+    calls, and anything built at first use, are paid for there. A history-free solver
+    (:attr:`~ocp_toolbox.Solver.history_free`) runs its first phase only (a phase visits every
+    phase offset); any other runs it whole, so that backends that warm start from their own last
+    solve (OSQP, DAQP) start the timed rollout from the same closed loop's history at every
+    sample, as ``benchmarks/bench_mpc.py``'s repeated loops do. (After the first phase alone,
+    DAQP's later phases would start from the transient's working sets: about 1.3x the time.)
     """
     ocp = make_problem(cell.factory, **cell.problem_options)
     solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
     prepare = getattr(solver, "prepare", None)
     if prepare is not None:
         prepare()
-    latency_metrics(ocp, solver, replace(cell, latency_phases=1))
+    warm = 1 if getattr(solver, "history_free", False) else cell.latency_phases
+    latency_metrics(ocp, solver, replace(cell, latency_phases=warm))
     return ocp, solver
 
 
