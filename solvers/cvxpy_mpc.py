@@ -516,6 +516,17 @@ class CvxpyMPC(Solver):
             problem._solver_cache.clear()
         return True
 
+    @property
+    def starts_from_last_solve(self) -> bool:
+        """False with Clarabel: an interior-point method starts every solve from its own initial point.
+
+        cvxpy's warm start keeps Clarabel's set-up and updates its data (see :meth:`forget_history`),
+        but no iterate: the iterations, and so the time, of a call do not depend on the calls before.
+        True for any other ``qp_solver`` with ``warm_start`` (OSQP, SCS and ProxQP start from the last
+        solution; the others were not checked).
+        """
+        return self._warm_start and self.qp_solver != "CLARABEL"
+
     def _prepare(self, offsets: list[int]) -> str:
         """Build and canonicalise every problem a later call from ``offsets`` may need.
 

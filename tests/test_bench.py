@@ -493,6 +493,21 @@ def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers
     assert kept == set(REUSED)
 
 
+def test_the_latency_warm_up_runs_a_whole_rollout_only_for_solvers_that_start_from_their_last_solve(monkeypatch):
+    """osqp-mpc (its QP workspaces warm start) is warmed up over the whole latency rollout, the others over a phase."""
+    from ocp_toolbox.lab.bench import runner
+
+    warm_ups = {}
+    monkeypatch.setattr(runner, "latency_metrics", lambda ocp, solver, cell: warm_ups.update({cell.solver: cell}))
+    for cell in load_config(REUSE).cells:
+        runner._latency_solver(dataclasses.replace(cell, n_phases=3, latency_phases=3))
+    assert {name: cell.latency_phases for name, cell in warm_ups.items()} == {
+        **{name: 1 for name in REUSED},
+        "osqp-mpc": 3,
+    }
+    assert ot.make_solver("osqp-mpc", ot.make_problem("point-mass-wall")).starts_from_last_solve
+
+
 def test_a_kept_solver_serves_only_the_same_problem(monkeypatch):
     """Every cell builds its problem; where the factory gave another problem, the kept solver is not used."""
     from ocp_toolbox.lab.bench import runner

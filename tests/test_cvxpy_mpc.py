@@ -152,3 +152,25 @@ def test_bad_options(options: dict, fragment: str) -> None:
 def test_no_retry_with_the_same_solver() -> None:
     assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp()).retry_qp_solver is None  # CLARABEL, then CLARABEL: no
     assert ot.make_solver("cvxpy-mpc", lipm.walking_ocp(), qp_solver="osqp").retry_qp_solver == "CLARABEL"
+
+
+@pytest.mark.parametrize("problem", ["point-mass-wall", "lipm"])
+def test_clarabel_iterations_do_not_depend_on_the_solves_before(problem: str) -> None:
+    """``starts_from_last_solve`` is False with Clarabel: a solve takes the iterations it takes on a new solver.
+
+    cvxpy's warm start keeps Clarabel's set-up but no iterate, so the bench may warm such a solver up
+    over one phase only; another ``qp_solver`` (OSQP) starts from the last solution and says so.
+    """
+    make, horizon, _ = PROBLEMS[problem]
+    ocp = make()
+    starts = [(x * f, k) for x in ocp.sample_initial_states(3, rng=3) for f in (1.0, 3.0) for k in (0, 7)]
+    fresh = [ot.make_solver("cvxpy-mpc", ocp, horizon=horizon).solve(x, k) for x, k in starts]
+    solver = ot.make_solver("cvxpy-mpc", ocp, horizon=horizon)
+    after_others = [solver.solve(x, k) for x, k in starts[::-1]][::-1]
+    assert all(s.status.success for s in fresh + after_others)
+    counts = [s.stats["iterations"] for s in fresh]
+    assert len(set(counts)) > 1  # the starts discriminate: their iteration counts differ
+    assert [s.stats["iterations"] for s in after_others] == counts
+    assert not solver.starts_from_last_solve
+    assert ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, qp_solver="osqp").starts_from_last_solve
+    assert ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, warm_start=False).starts_from_last_solve is False

@@ -132,6 +132,19 @@ class Solver(abc.ABC):
         """
         return self.history_free
 
+    @property
+    def starts_from_last_solve(self) -> bool:
+        """Whether a solve starts from the backend's own last solve, so that its time depends on the loop so far.
+
+        True where the backend's workspace carries iterates from one solve to the next (OSQP's
+        ADMM iterates, DAQP's working set): how long a call takes then depends on what the solver
+        solved before, and a runner that times calls first runs such a solver through a whole
+        closed loop of the same kind. False where every solve starts from its inputs alone (IPOPT
+        from the point it is given, an interior-point method from its own initial point). The
+        default is ``not history_free``: a backend not known to start afresh is taken to carry over.
+        """
+        return not self.history_free
+
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         if not isinstance(ocp, OCP):
             raise SolverOptionError(

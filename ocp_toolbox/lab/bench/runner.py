@@ -41,7 +41,8 @@ from .tables import TIMING_KEYS, tidy_table, write_metrics_csv, write_table
 LATENCY_TIMING = (
     "measured serially in this process after every cell's rollouts had finished, one cell at a time, with "
     "OpenMP, BLAS and torch threads pinned to one and the garbage collector frozen (excluded: the solver's set-up, "
-    "its preparation and an untimed run of the same rollout, its first phase only for a history-free solver)"
+    "its preparation and an untimed run of the same rollout, its first phase only for a solver whose solves do not "
+    "start from its last one)"
 )
 
 #: ``workers=AUTO`` (the command's default): a local Dask cluster of a worker process per core.
@@ -207,19 +208,19 @@ def _latency_solver(cell: Cell) -> tuple[Any, Any]:
 
     The solver is prepared (:meth:`~ocp_toolbox.Solver.prepare`: every phase offset's NLP, QP
     workspace or cvxpy problem), then runs the cell's latency rollout once untimed: its first
-    calls, and anything built at first use, are paid for there. A history-free solver
-    (:attr:`~ocp_toolbox.Solver.history_free`) runs its first phase only (a phase visits every
-    phase offset); any other runs it whole, so that backends that warm start from their own last
-    solve (OSQP, DAQP) start the timed rollout from the same closed loop's history at every
-    sample, as ``benchmarks/bench_mpc.py``'s repeated loops do. (After the first phase alone,
-    DAQP's later phases would start from the transient's working sets: about 1.3x the time.)
+    calls, and anything built at first use, are paid for there. A solver whose solves start from
+    its own last one (:attr:`~ocp_toolbox.Solver.starts_from_last_solve`: OSQP, DAQP) runs it whole,
+    so that it starts the timed rollout from the same closed loop's history at every sample, as
+    ``benchmarks/bench_mpc.py``'s repeated loops do (after the first phase alone, DAQP's later
+    phases would start from the transient's working sets: about 1.3x the time). Any other runs
+    its first phase only (a phase visits every phase offset).
     """
     ocp = make_problem(cell.factory, **cell.problem_options)
     solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
     prepare = getattr(solver, "prepare", None)
     if prepare is not None:
         prepare()
-    warm = 1 if getattr(solver, "history_free", False) else cell.latency_phases
+    warm = cell.latency_phases if getattr(solver, "starts_from_last_solve", True) else 1
     latency_metrics(ocp, solver, replace(cell, latency_phases=warm))
     return ocp, solver
 
