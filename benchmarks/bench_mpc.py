@@ -10,9 +10,13 @@ each median. The first control of every call is checked against ``cvxpy-mpc``'s.
 controller (precomputed gains, no constraints: a floor for the cost of a call through the
 same loop) is timed the same way and reported below the table.
 
+With ``--osqp-profile``, the default OSQP's timed loops are run once more with OSQP's own timers
+read after every solve (``res.info``: ADMM, polishing, data update, iterations), and the table is
+followed by where each call's time goes; the timers are read outside the table's timings.
+
 Usage::
 
-    python benchmarks/bench_mpc.py [--steps 140] [--horizon 60] [--repeats 3] [--v-min 1.0]
+    python benchmarks/bench_mpc.py [--steps 140] [--horizon 60] [--repeats 3] [--v-min 1.0] [--osqp-profile]
 """
 
 from __future__ import annotations
@@ -53,6 +57,48 @@ def run_loop(ocp: ot.OCP, ctrl: ot.Controller, steps: int) -> tuple[np.ndarray, 
     return times, controls, statuses
 
 
+#: OSQP's ``info.status_polish`` codes (osqp >= 1.0, ``osqp_api_constants.h``).
+POLISH_STATUS = {1: "polished", 0: "not performed", -1: "polish failed", -2: "linear system error",
+                 2: "no active set found"}  # fmt: skip
+
+
+def osqp_profile(ocp: ot.OCP, ctrl: ot.Controller, steps: int) -> None:
+    """Print where the default OSQP's calls spend their time, from OSQP's own timers of one more timed loop."""
+    import osqp
+
+    infos = []
+    solve = osqp.OSQP.solve
+
+    def recording(self, *args, **kwargs):
+        result = solve(self, *args, **kwargs)
+        infos.append(result.info)
+        return result
+
+    osqp.OSQP.solve = recording
+    try:
+        times = run_loop(ocp, ctrl, steps)[0]
+    finally:
+        osqp.OSQP.solve = solve
+    us = lambda values: float(np.median(values)) * 1e6  # noqa: E731
+    run_time = [i.run_time for i in infos]
+    iters = np.array([i.iter for i in infos])
+    polish = {}
+    for i in infos:
+        name = POLISH_STATUS.get(int(i.status_polish), str(i.status_polish))
+        polish[name] = polish.get(name, 0) + 1
+    print(f"\nwhere the default OSQP's calls go ({len(infos)} solves in {steps} calls; medians, OSQP's own timers):")
+    print(f"  controller call            {us(times):8.1f} us")
+    print(f"  OSQP run_time              {us(run_time):8.1f} us")
+    print(f"    ADMM (solve_time)        {us([i.solve_time for i in infos]):8.1f} us")
+    print(f"    polishing                {us([i.polish_time for i in infos]):8.1f} us  ({polish})")
+    print(f"    data update              {us([i.update_time for i in infos]):8.1f} us")
+    print(f"  outside OSQP               {us(times) - us(run_time):8.1f} us  (the state's QP data, warm start, checks)")
+    print(
+        f"  iterations                 median {np.median(iters):.0f} (min {iters.min()}, max {iters.max()}), "
+        f"{us([i.solve_time / max(i.iter, 1) for i in infos]):.2f} us each"
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -61,6 +107,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--v-min", type=float, default=None, help="add the velocity constraint v >= V_MIN")
     parser.add_argument("--solvers", nargs="*", default=None, help="QP solvers to time (default: all here)")
+    parser.add_argument(
+        "--osqp-profile", action="store_true", help="after the table, where the default OSQP's call time goes"
+    )
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore")
 
@@ -75,6 +124,7 @@ def main(argv: list[str] | None = None) -> None:
 
     rows = []
     reference = None
+    profiled = None
     for label, name, opts in configs:
         solver = ot.make_solver(name, ocp, horizon=args.horizon, **opts)
         setup = solver.prepare()
@@ -89,6 +139,8 @@ def main(argv: list[str] | None = None) -> None:
         rows.append([label, setup, np.median(t), np.percentile(t, 99), controls, statuses])
         if name == "cvxpy-mpc":
             reference = controls
+        if args.osqp_profile and opts.get("qp_solver") == "osqp":
+            profiled = (ctrl, label)
         print(f"  done: {label}: median {np.median(t) * 1e6:.0f} us", flush=True)
 
     lqr = ot.make_solver("lqr", ocp, horizon=args.horizon)
@@ -127,6 +179,10 @@ def main(argv: list[str] | None = None) -> None:
         print(f", {cvx_median / best[2]:.1f}x faster than cvxpy-mpc (target >= 30x)")
     else:
         print()
+    if profiled is not None:
+        osqp_profile(ocp, profiled[0], args.steps)
+    elif args.osqp_profile:
+        print("\n--osqp-profile: the default OSQP was not timed (add osqp to --solvers)")
 
 
 if __name__ == "__main__":
