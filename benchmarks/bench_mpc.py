@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
         if name == "cvxpy-mpc":
             reference = controls
         if args.osqp_profile and opts.get("qp_solver") == "osqp":
-            profiled = (ctrl, label)
+            profiled = ctrl
         print(f"  done: {label}: median {np.median(t) * 1e6:.0f} us", flush=True)
 
     lqr = ot.make_solver("lqr", ocp, horizon=args.horizon)
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     else:
         print()
     if profiled is not None:
-        osqp_profile(ocp, profiled[0], args.steps)
+        osqp_profile(ocp, profiled, args.steps)
     elif args.osqp_profile:
         print("\n--osqp-profile: the default OSQP was not timed (add osqp to --solvers)")
 

@@ -522,8 +522,8 @@ class CvxpyMPC(Solver):
 
         cvxpy's warm start keeps Clarabel's set-up and updates its data (see :meth:`forget_history`),
         but no iterate: the iterations, and so the time, of a call do not depend on the calls before.
-        True for any other ``qp_solver`` with ``warm_start`` (OSQP, SCS and ProxQP start from the last
-        solution; the others were not checked).
+        True for any other ``qp_solver`` with ``warm_start`` (cvxpy starts OSQP from its last solution;
+        the others were not checked).
         """
         return self._warm_start and self.qp_solver != "CLARABEL"
 
