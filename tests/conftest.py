@@ -7,7 +7,10 @@ symbols, so a test may change or solve what it gets without affecting another.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -29,6 +32,19 @@ SAME_STEPS = 1e-14  # a rollout of the model's own steps redone by hand in the s
 # The LIPM's nominal orbit is unstable: under the fixed-start reset an error grows by cosh(w T) ~ 4.53 a phase.
 PHASE_ROUND_OFF = 1e-14  # the round-off of one phase of exact steps along the orbit, before it grows
 EARLY_PHASES = 1e-9  # what that round-off stays below over the first six phases
+
+
+ROOT = Path(__file__).resolve().parents[1]  # the repository
+
+
+def run_benchmark(script: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    """Run ``benchmarks/<script>`` with ``args`` in a new process from the repository root, its output as text.
+
+    A new process, because the benchmarks set BLAS thread variables before numpy is imported,
+    which must not leak into the test process.
+    """
+    command = [sys.executable, str(ROOT / "benchmarks" / script), *args]
+    return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
 # ---------------------------------------------------------------------- problems

@@ -8,22 +8,12 @@ from __future__ import annotations
 
 import ast
 import re
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "benchmarks" / "bench_mpc.py"
+from conftest import run_benchmark
 
 
 def test_osqp_profile_accounts_for_every_solve():
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--steps", "10", "--repeats", "1", "--solvers", "osqp", "--osqp-profile"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    proc = run_benchmark("bench_mpc.py", "--steps", "10", "--repeats", "1", "--solvers", "osqp", "--osqp-profile")
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = proc.stdout
     assert "| osqp-mpc qp_solver=osqp (direct)" in text and "| solved" in text

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT, run_benchmark
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "bench_peers.py"
 
 #: Peer row -> (module that must import, control tolerance against ipopt-ms; see the module docstring).
@@ -51,13 +51,7 @@ TOOLBOX_ROWS = {"osqp-mpc", "osqp-mpc qp_solver=daqp", "ipopt-ms", "lqr"}
 def quick_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, dict, Path]:
     """One ``--quick`` run of the script: its process, its peers.json and its output folder."""
     out = tmp_path_factory.mktemp("bench-peers")
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--out", str(out)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    proc = run_benchmark("bench_peers.py", "--quick", "--out", str(out))
     data = json.loads((out / "peers.json").read_text()) if (out / "peers.json").exists() else {}
     return proc, data, out
 

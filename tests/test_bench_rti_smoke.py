@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "benchmarks" / "bench_rti.py"
+from conftest import run_benchmark
+
 USABLE = {"solved", "solved-inaccurate", "soft-constraint fallback", "real-time iterate"}
 CONTROLLERS = {"RTI DAQP", "RTI OSQP", "SQP/call<=20 DAQP", "ipopt-ms"}
 
@@ -26,13 +23,7 @@ def finite(v) -> bool:
 
 def test_quick_run_reports_finite_figures_and_statuses(tmp_path):
     out = tmp_path / "rti.json"
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--json", str(out)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=180,
-    )
+    proc = run_benchmark("bench_rti.py", "--quick", "--json", str(out), timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = proc.stdout
     assert "machine:" in text and "cpu_count" in text

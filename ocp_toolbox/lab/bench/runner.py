@@ -82,9 +82,12 @@ def _rollout_solver(cell: Cell) -> tuple[Any, Any]:
     key = _solver_key(cell)
     ocp = make_problem(cell.factory, **cell.problem_options)
     kept = _REUSABLE.pop(key, None)
-    if kept is None or kept[0].fingerprint() != ocp.fingerprint() or not _forgets(kept[1]):
+    # A kept solver forgets its history here, once, before it serves this cell; a new one has none to forget.
+    keep = kept is not None and kept[0].fingerprint() == ocp.fingerprint() and _forgets(kept[1])
+    if not keep:
         kept = ocp, make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
-    if _forgets(kept[1]):
+        keep = _forgets(kept[1])
+    if keep:
         _REUSABLE[key] = kept  # newest last
         while len(_REUSABLE) > REUSED_SOLVERS:
             _REUSABLE.pop(next(iter(_REUSABLE)))
