@@ -6,7 +6,9 @@ start, every configuration driven through the same loop. Set-up (condensing, sol
 workspaces, cvxpy canonicalisation) is done for every phase offset before the timed loop
 (``prepare``) and reported apart. Each configuration runs ``--repeats`` loops; the table
 gives the median and p99 over all timed calls, and the ratio of ``cvxpy-mpc``'s median to
-each median. The first control of every call is checked against ``cvxpy-mpc``'s. The ``lqr``
+each median. The first control of every call is checked against ``cvxpy-mpc``'s. ``cvxpy-mpc`` runs
+twice: with ``direct_resolve=False`` (cvxpy's ``Problem.solve`` at every call) and on its defaults
+(direct re-solves, the same answers bit for bit: its ``max |du0|`` is 0.0). The ``lqr``
 controller (precomputed gains, no constraints: a floor for the cost of a call through the
 same loop) is timed the same way and reported below the table.
 
@@ -120,7 +122,10 @@ def main(argv: list[str] | None = None) -> None:
         configs.append((f"osqp-mpc qp_solver={qp} ({interface})", "osqp-mpc", {"qp_solver": qp}))
     has_cvxpy = importlib.util.find_spec("cvxpy") is not None
     if has_cvxpy:
-        configs.append(("cvxpy-mpc (CLARABEL, parameterised, warm)", "cvxpy-mpc", {}))
+        # cvxpy's Problem.solve at every call first (the baseline of the default's direct re-solves), then the
+        # default, the last row: the reference of the ratio and du0 columns (0.0 on the row above: the same answers).
+        configs.append(("cvxpy-mpc (CLARABEL, Problem.solve)", "cvxpy-mpc", {"direct_resolve": False}))
+        configs.append(("cvxpy-mpc (CLARABEL, direct re-solves)", "cvxpy-mpc", {}))
 
     rows = []
     reference = None
@@ -137,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
             statuses |= st
         t = np.concatenate(times)
         rows.append([label, setup, np.median(t), np.percentile(t, 99), controls, statuses])
-        if name == "cvxpy-mpc":
+        if name == "cvxpy-mpc" and not opts:
             reference = controls
         if args.osqp_profile and opts.get("qp_solver") == "osqp":
             profiled = ctrl
@@ -168,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
             f"| {label:44s} | {setup:7.2f} | {med * 1e6:9.1f} | {p99 * 1e6:8.1f} | {ratio} | {diff} | "
             f"{', '.join(sorted(statuses))}"
         )
-    best = min(rows[:-1] if has_cvxpy else rows, key=lambda r: r[2])
+    best = min((row for row, (_, name, _) in zip(rows, configs) if name == "osqp-mpc"), key=lambda r: r[2])
     print()
     print(
         f"lqr controller (gains only, ignores the box): median {np.median(lqr_times) * 1e6:.1f} us, "

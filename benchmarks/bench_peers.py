@@ -175,7 +175,7 @@ def toolbox_entries(spec: ProblemSpec, ocp: ot.OCP, notes: list[str]) -> list[En
         Entry(
             "cvxpy-mpc",
             "toolbox",
-            "parameterised cvxpy, CLARABEL",
+            "parameterised cvxpy, CLARABEL, direct re-solves",
             f"{tb} (cvxpy {_version('cvxpy')})",
             linear,
             solver("cvxpy-mpc"),

@@ -15,6 +15,13 @@ constraints and phase resets as ``osqp-mpc``, but in cvxpy's modelling layer, wi
   once by :meth:`CvxpyMPC.prepare` (each compilation is logged at INFO on the
   ``ocp_toolbox.solvers.cvxpy_mpc`` logger with its time);
 - warm starts (``warm_start=True``: cvxpy re-uses the solver's set-up and updates its data);
+- direct re-solves (``direct_resolve=True``): after a problem's first solve, a call updates only
+  the rows of Clarabel's right-hand side that the measured state enters and reads the controls
+  from Clarabel's solution, where ``Problem.solve`` recomputes every matrix from the parameters
+  and maps the whole solution back (about 60 % of a call on the LIPM). The rows are found from
+  cvxpy's own data (:func:`_direct_data`), and a problem re-solves directly only once a check
+  has given ``Problem.solve``'s answer to the bit (:meth:`CvxpyMPC._check_direct`); any other
+  problem, solver, or Clarabel error goes through ``Problem.solve``;
 - an interior-point solver, CLARABEL (it ships with cvxpy), by default. OSQP's ADMM on this
   sparse formulation stops at its iteration limit (10^4) at ``eps = 1e-7`` once a state
   constraint is active (the point mass against the wall), whatever its rho, scaling or sigma.
@@ -82,6 +89,14 @@ class CvxpyMPCOptions(SolverOptions):
     """Options of ``cvxpy-mpc`` (see :class:`CvxpyMPC`)."""
 
     warm_start: bool = doc(True, "cvxpy's warm_start: re-use the solver's set-up and its last solution.")
+    direct_resolve: bool = doc(
+        True,
+        "With CLARABEL and warm_start: re-solve a compiled problem by updating only the rows of Clarabel's data "
+        "that the measured state enters, and read the controls from its solution, instead of cvxpy's "
+        "Problem.solve (which recomputes all the problem data from the parameters and maps the whole solution "
+        "back at every call). The same answers bit for bit: checked on each problem at its first solve, which "
+        "keeps Problem.solve where they are not; False: Problem.solve at every call.",
+    )
     solver_options: Mapping[str, Any] | None = doc(
         None, "Extra keywords of cvxpy's Problem.solve with qp_solver (not passed to retry_qp_solver)."
     )
@@ -157,6 +172,16 @@ _CVX_STATUS: dict[str, Status] = {
 }
 
 
+def _clarabel_status_map() -> dict[str, str]:
+    """cvxpy's reading of Clarabel's statuses (its interface's ``STATUS_MAP``); empty where this cvxpy has none."""
+    try:
+        from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
+    except ImportError:  # pragma: no cover - another cvxpy layout: Problem.solve at every call
+        return {}
+    table = getattr(CLARABEL, "STATUS_MAP", None)
+    return {str(key): str(value) for key, value in table.items()} if isinstance(table, dict) else {}
+
+
 def _factor(H: np.ndarray) -> np.ndarray:
     """``L`` with ``L L^T = H`` for a symmetric positive semi-definite ``H`` (columns of zero weight dropped)."""
     w, V = np.linalg.eigh(0.5 * (H + H.T))
@@ -176,6 +201,104 @@ def _tracking(L: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray | No
     return t, (rest if np.abs(rest).max(initial=0.0) > 1e-12 * scale else None)
 
 
+@dataclass(frozen=True)
+class _DirectData:
+    """One compiled problem's Clarabel data, and where the measured state enters it and the controls come out.
+
+    Between calls only the equality rows ``x_0 = x0`` of Clarabel's right-hand side ``b`` move
+    (the references change only through ``set_parameter_values``), so a re-solve needs those rows
+    of ``b`` and the controls' slice of Clarabel's primal solution, not cvxpy's recomputation of
+    every matrix from the parameters and its mapping of the whole solution back. ``P``, ``q`` and
+    ``A`` are cvxpy's, as its Clarabel interface hands them over, for the one full update a
+    Clarabel object needs after its set-up (see :meth:`CvxpyMPC._clarabel_solve`).
+    """
+
+    P: Any  # the upper triangle, as cvxpy gives it to Clarabel
+    q: np.ndarray
+    A: Any
+    rhs: np.ndarray  # Clarabel's b with the measured state at zero
+    rows: np.ndarray  # the rows of b that are an entry of the measured state ...
+    entries: np.ndarray  # ... which entry ...
+    signs: np.ndarray  # ... times +1 or -1, exactly (so b is the same to the bit as cvxpy's)
+    controls: slice  # U in Clarabel's primal vector, where cvxpy stacks it (column-major)
+    shape: tuple[int, ...]
+
+    def rhs_at(self, x0: np.ndarray) -> np.ndarray:
+        """Clarabel's ``b`` at the measured state ``x0``."""
+        b = self.rhs.copy()
+        b[self.rows] = self.signs * x0[self.entries]
+        return b
+
+    def controls_of(self, primal: Any) -> np.ndarray:
+        """The controls, shaped as cvxpy's ``U``, from Clarabel's primal solution."""
+        return np.asarray(primal[self.controls], dtype=float).reshape(self.shape, order="F")
+
+
+def _probe_state(nx: int) -> np.ndarray:
+    """A measured state whose entries (in (1, 1.125], all different) no other entry, sum or half of them equals.
+
+    A row of ``b`` that is not exactly one entry times +-1 then cannot pass for one.
+    """
+    return 1.0 + (np.arange(nx) + 1.0) / (8.0 * nx)
+
+
+def _same_matrix(a: Any, b: Any) -> bool:
+    """Whether two of cvxpy's problem data (sparse matrices, arrays or None) are equal, entry for entry."""
+    if a is None or b is None:
+        return a is b
+    if hasattr(a, "tocsc"):
+        return a.shape == b.shape and (a != b).nnz == 0
+    return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+
+
+def _direct_data(problem: Any, x0: Any, U: Any, solver: str) -> _DirectData | None:
+    """``problem``'s data for ``solver``, and the rows of it that the measured state ``x0`` enters (cvxpy's own data).
+
+    ``get_problem_data`` at the state zero and at a probe: everything but ``b`` must be the
+    same, and each row of ``b`` that moves must be 0 at zero and exactly one entry of the probe
+    times +-1. None where that does not hold or the controls cannot be found in the primal vector.
+    """
+    import scipy.sparse as sp
+
+    kept = x0.value
+    try:
+        x0.value = np.zeros(x0.shape)
+        at_zero, _, inverse = problem.get_problem_data(solver)
+        probe = _probe_state(x0.shape[0])
+        x0.value = probe
+        at_probe, _, _ = problem.get_problem_data(solver)
+    finally:
+        x0.value = kept
+    fixed = ("P", "c", "A", "lower_bounds", "upper_bounds")
+    if set(at_zero) != set(at_probe) or any(not _same_matrix(at_zero[k], at_probe[k]) for k in fixed if k in at_zero):
+        return None
+    rhs = np.asarray(at_zero["b"], dtype=float)
+    moved = np.asarray(at_probe["b"], dtype=float) - rhs
+    rows = np.flatnonzero(moved)
+    entries = np.empty(rows.size, dtype=int)
+    for n, row in enumerate(rows):
+        match = np.flatnonzero(np.abs(moved[row]) == probe)
+        if match.size != 1 or rhs[row] != 0.0:
+            return None
+        entries[n] = match[0]
+    # The variables' offsets in Clarabel's x are those of cvxpy's matrix stuffing (its inverse data).
+    offsets = [d.var_offsets for d in inverse if isinstance(getattr(d, "var_offsets", None), dict)]
+    if "P" not in at_zero or not offsets or U.id not in offsets[-1]:
+        return None
+    start = int(offsets[-1][U.id])
+    return _DirectData(
+        P=sp.triu(at_zero["P"]).tocsc(),
+        q=np.asarray(at_zero["c"]),
+        A=at_zero["A"],
+        rhs=rhs,
+        rows=rows,
+        entries=entries,
+        signs=np.sign(moved[rows]),
+        controls=slice(start, start + int(np.prod(U.shape))),
+        shape=tuple(U.shape),
+    )
+
+
 @dataclass
 class _Problem:
     """One compiled cvxpy problem (one phase offset, hard or soft) and the parameters the reference enters."""
@@ -187,6 +310,12 @@ class _Problem:
     layout: HorizonLayout
     references: dict[str, Any]
     compiled: bool = False  # whether cvxpy has canonicalised it (at its first solve)
+    # Direct re-solves (the option direct_resolve): the data (None: Problem.solve at every call), whether they
+    # were looked for under the current parameter values, and the Clarabel object whose data a full update
+    # has set since its set-up (cvxpy's, or the first direct re-solve's).
+    direct: _DirectData | None = None
+    direct_checked: bool = False
+    direct_updated: Any = None
 
 
 class CvxpyMPC(Solver):
@@ -249,6 +378,14 @@ class CvxpyMPC(Solver):
             for soft in (False, True)
         }
         self._warm_start = bool(opts.warm_start)
+        # Direct re-solves update the Clarabel object cvxpy's warm start keeps (without one cvxpy sets a new one
+        # up at every call); accept_unknown changes cvxpy's reading of Clarabel's status, so it keeps Problem.solve.
+        self._clarabel_status: dict[str, str] = _clarabel_status_map() if opts.direct_resolve else {}
+        self._direct = bool(
+            self._clarabel_status
+            and self._warm_start
+            and "accept_unknown" not in self._solve_kwargs.get(("CLARABEL", False), {})
+        )
         self.data: LinearQuadraticData = linear_quadratic_data(ocp, self.name)
         # The costs in tracking form (see the class notes): factors, targets per parameter row, remainders.
         self._Lr = _factor(ocp.dt * self.data.running.hessian)
@@ -324,6 +461,7 @@ class CvxpyMPC(Solver):
             self._problems = {}  # the new table changes the model's structure, not only its numbers
             return
         for prob in self._problems.values():
+            prob.direct, prob.direct_checked = None, False  # b and q move: found again at the next solve
             for name, value in self._reference_values(prob.layout).items():
                 if value is not None:
                     prob.references[name].value = value
@@ -552,39 +690,118 @@ class CvxpyMPC(Solver):
         """
         cp = self._cp
         t = time.perf_counter()
-        try:
-            prob.problem.solve(solver=solver, warm_start=self._warm_start, **self._solve_kwargs[solver, prob.soft])
-        except cp.error.SolverError as exc:
-            stats["solver_time"] += time.perf_counter() - t
-            stats["solver_status"] = f"SolverError: {exc}"
-            return None, Status.NUMERICAL_ERROR, stats["solver_status"]
-        wall = time.perf_counter() - t
-        if not prob.compiled:
-            prob.compiled = True
-            self.logger.info(
-                "%s: compiled the %s problem of phase offset %d for %s (first solve) in %.3f s",
-                self.name,
-                "soft" if prob.soft else "hard",
-                prob.layout.start_sample,
-                solver,
-                wall,
-            )
-        info = prob.problem.solver_stats
-        stats["iterations"] += int(info.num_iters or 0) if info is not None else 0
-        inside = info.solve_time if info is not None else None
-        stats["solver_time"] += wall if inside is None else float(inside)
-        status = prob.problem.status
+        direct = self._clarabel_solve(prob) if solver == "CLARABEL" else None
+        if direct is not None:
+            status, U, iterations, inside = direct
+        else:
+            before = self._clarabel(prob) if solver == "CLARABEL" else None
+            try:
+                prob.problem.solve(solver=solver, warm_start=self._warm_start, **self._solve_kwargs[solver, prob.soft])
+            except cp.error.SolverError as exc:
+                stats["solver_time"] += time.perf_counter() - t
+                stats["solver_status"] = f"SolverError: {exc}"
+                return None, Status.NUMERICAL_ERROR, stats["solver_status"]
+            wall = time.perf_counter() - t
+            if not prob.compiled:
+                prob.compiled = True
+                self.logger.info(
+                    "%s: compiled the %s problem of phase offset %d for %s (first solve) in %.3f s",
+                    self.name,
+                    "soft" if prob.soft else "hard",
+                    prob.layout.start_sample,
+                    solver,
+                    wall,
+                )
+            info = prob.problem.solver_stats
+            iterations = int(info.num_iters or 0) if info is not None else 0
+            inside = wall if info is None or info.solve_time is None else float(info.solve_time)
+            status, U = prob.problem.status, prob.U.value
+            if before is not None and self._clarabel(prob) is before:  # cvxpy updated all of its data
+                prob.direct_updated = before
+            if solver == "CLARABEL" and not prob.direct_checked and status == "optimal":
+                self._check_direct(prob)
+        stats["iterations"] += iterations
+        stats["solver_time"] += inside
         stats["solver_status"] = str(status)
         # Only a converged answer is used: cvxpy's inaccurate statuses (optimal_inaccurate, user_limit, ...)
         # are unverified, so they are failures here (and a reason to retry), never a success.
         result = _CVX_STATUS.get(status, Status.NUMERICAL_ERROR)
-        if not result.success or prob.U.value is None:
+        if not result.success or U is None:
             return None, result if not result.success else Status.NUMERICAL_ERROR, str(status)
-        U = np.asarray(prob.U.value, dtype=float)
+        U = np.asarray(U, dtype=float)
         V = np.clip(U, self.ocp.u_lb, self.ocp.u_ub)
         if not np.abs(U - V).max() <= self.options.box_tolerance:
             return None, Status.NUMERICAL_ERROR, f"{status} (answer outside the control box)"
         return V, result, str(status)
+
+    def _clarabel(self, prob: _Problem) -> Any:
+        """The Clarabel object cvxpy keeps for ``prob`` (None before its first solve or after forget_history)."""
+        cache = getattr(prob.problem, "_solver_cache", None)
+        return cache.get("CLARABEL") if isinstance(cache, dict) else None
+
+    def _clarabel_solve(self, prob: _Problem) -> tuple[str, np.ndarray | None, int, float] | None:
+        """A direct re-solve at ``prob.x0``'s value: cvxpy's (status, U, iterations, solve time) from Clarabel itself.
+
+        Only ``b`` is updated, except at the first re-solve of a Clarabel object since its set-up:
+        then ``P``, ``q``, ``A`` and ``b`` are, as cvxpy's update does (an update scales the data in
+        one pass, the set-up iteratively, so the two differ in the last bits). None where
+        ``prob`` has no direct data or no Clarabel object (before its first solve, after
+        ``forget_history``), or Clarabel reports an error (cvxpy raises then, and ``Problem.solve``
+        gives its message).
+        """
+        data, solver = prob.direct, self._clarabel(prob)
+        if data is None or solver is None:
+            return None
+        b = data.rhs_at(np.asarray(prob.x0.value, dtype=float))
+        if solver is prob.direct_updated:
+            solver.update(b=b)
+        else:
+            solver.update(P=data.P, q=data.q, A=data.A, b=b)
+            prob.direct_updated = solver
+        answer = solver.solve()
+        status = self._clarabel_status.get(str(answer.status), "solver_error")
+        if status == "solver_error":
+            return None
+        U = data.controls_of(answer.x) if status in ("optimal", "optimal_inaccurate") else None
+        return status, U, int(answer.iterations), float(answer.solve_time)
+
+    def _check_direct(self, prob: _Problem) -> None:
+        """Look for ``prob``'s direct data after an optimal ``Problem.solve``; keep them if they re-solve it exactly.
+
+        The check solves the same state once more with ``Problem.solve`` (a full update) and then
+        directly (``b`` alone): the same status, iterations and controls to the bit, or ``prob``
+        stays on ``Problem.solve``.
+        """
+        prob.direct_checked = True
+        solver = self._clarabel(prob)
+        if not self._direct or solver is None or not solver.is_data_update_allowed():
+            return
+        data = _direct_data(prob.problem, prob.x0, prob.U, "CLARABEL")
+        if data is None:
+            self.logger.debug(
+                "%s: no direct re-solve for the problem of offset %d", self.name, prob.layout.start_sample
+            )
+            return
+        prob.problem.solve(solver="CLARABEL", warm_start=True, **self._solve_kwargs["CLARABEL", prob.soft])
+        info, U = prob.problem.solver_stats, prob.U.value
+        prob.direct = data
+        prob.direct_updated = solver if self._clarabel(prob) is solver else None
+        again = self._clarabel_solve(prob)
+        if (
+            again is None
+            or again[0] != prob.problem.status
+            or info is None
+            or again[2] != int(info.num_iters or 0)
+            or U is None
+            or not np.array_equal(again[1], U)
+        ):
+            prob.direct = None
+            self.logger.debug(
+                "%s: the %s problem of offset %d re-solves through Problem.solve (a direct re-solve is not exact)",
+                self.name,
+                "soft" if prob.soft else "hard",
+                prob.layout.start_sample,
+            )
 
     def _attempt(self, x0: np.ndarray, i: int, soft: bool, stats: dict[str, Any]) -> tuple[np.ndarray | None, Status]:
         """The hard (or soft) problem with ``qp_solver``, then with ``retry_qp_solver`` unless certified infeasible."""

@@ -174,3 +174,63 @@ def test_clarabel_iterations_do_not_depend_on_the_solves_before(problem: str) ->
     assert not solver.starts_from_last_solve
     assert ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, qp_solver="osqp").starts_from_last_solve
     assert ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, warm_start=False).starts_from_last_solve is False
+
+
+def _direct_count(solver: ot.Solver) -> int:
+    """How many of the solver's compiled problems re-solve directly (see ``direct_resolve``)."""
+    return sum(prob.direct is not None for prob in solver._problems.values())
+
+
+@pytest.mark.parametrize("problem", ["lipm", "lipm-v_min", "point-mass-wall"])
+def test_direct_resolves_answer_as_problem_solve_does_to_the_bit(problem: str) -> None:
+    """``direct_resolve`` (the default) against cvxpy's ``Problem.solve`` at every call: the same numbers, bit for bit.
+
+    A closed loop with noise (on ``lipm-v_min`` the hard problem is infeasible at some calls and the
+    soft one answers), then open-loop solves from spread starts with the history forgotten halfway.
+    """
+    make, horizon, _ = PROBLEMS[problem]
+    ocp = make()
+    starts = ocp.sample_initial_states(2, rng=5)
+    runs = {}
+    for direct in (True, False):
+        solver = ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, direct_resolve=direct)
+        traj = ot.simulate(ocp, solver.controller(), starts, n_phases=1, noise_scale=0.3, seed=2)
+        solves = []
+        for n, (x, k) in enumerate((x, k) for x in ocp.sample_initial_states(3, rng=8) for k in (0, 5, 11)):
+            if n == 4:
+                assert solver.forget_history()
+            solves.append(solver.solve(x, k))
+        runs[direct] = (solver, traj, solves)
+    (direct, traj, solves), (plain, traj_plain, solves_plain) = runs[True], runs[False]
+    assert _direct_count(direct) > 0 and _direct_count(plain) == 0
+    np.testing.assert_array_equal(traj.x, traj_plain.x)
+    np.testing.assert_array_equal(traj.u, traj_plain.u)
+    np.testing.assert_array_equal(traj.status, traj_plain.status)
+    if problem == "lipm-v_min":  # the soft re-solve's branch ran
+        assert ot.Status.SOFT_FALLBACK.code in traj.status
+    for sol, ref in zip(solves, solves_plain, strict=True):
+        assert sol.status is ref.status and sol.stats["iterations"] == ref.stats["iterations"]
+        np.testing.assert_array_equal(sol.u, ref.u)
+
+
+def test_a_state_row_that_is_not_one_entry_of_the_state_gets_no_direct_resolve() -> None:
+    """``_direct_data`` finds the rows of Clarabel's ``b`` that are the measured state (times +-1), and no other form.
+
+    ``b = 2 x0`` is refused: another coefficient would need a product, which may round otherwise than cvxpy's.
+    """
+    import cvxpy as cp
+
+    from solvers.cvxpy_mpc import _direct_data
+
+    for scale, found in ((1.0, True), (-1.0, True), (2.0, False)):
+        x0 = cp.Parameter(3, value=np.array([0.3, -0.2, 0.1]))
+        z, u = cp.Variable(3), cp.Variable((2, 2))
+        problem = cp.Problem(cp.Minimize(cp.sum_squares(z) + cp.sum_squares(u - 1)), [z == scale * x0, z[0] <= 4])
+        problem.solve(solver="CLARABEL")
+        data = _direct_data(problem, x0, u, "CLARABEL")
+        assert (data is not None) is found, scale
+        assert np.array_equal(x0.value, [0.3, -0.2, 0.1])  # the probes leave the parameter as it was
+        if found:
+            b = data.rhs_at(np.array([0.7, 0.5, -0.25]))
+            x0.value = np.array([0.7, 0.5, -0.25])
+            assert np.array_equal(b, problem.get_problem_data("CLARABEL")[0]["b"])
