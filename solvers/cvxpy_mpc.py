@@ -644,8 +644,10 @@ class CvxpyMPC(Solver):
 
         cvxpy's warm start keeps the QP solver object of a problem's first solve and updates its
         data at later ones (Clarabel keeps the scaling of that first set-up), so answers depend
-        on where each problem was first solved; the canonicalisations (the expensive part) depend
-        on nothing solved and are kept. False where this cvxpy keeps no ``_solver_cache``.
+        on where each problem was first solved; the canonicalisations (the expensive part) and
+        the direct re-solves' data depend on nothing solved and are kept (the next solve of each
+        problem goes through ``Problem.solve``, as a new solver's does). False where this cvxpy
+        keeps no ``_solver_cache``.
         """
         problems = [prob.problem for prob in self._problems.values()]
         if not all(isinstance(getattr(problem, "_solver_cache", None), dict) for problem in problems):
@@ -782,7 +784,10 @@ class CvxpyMPC(Solver):
                 "%s: no direct re-solve for the problem of offset %d", self.name, prob.layout.start_sample
             )
             return
-        prob.problem.solve(solver="CLARABEL", warm_start=True, **self._solve_kwargs["CLARABEL", prob.soft])
+        try:
+            prob.problem.solve(solver="CLARABEL", warm_start=True, **self._solve_kwargs["CLARABEL", prob.soft])
+        except self._cp.error.SolverError:  # pragma: no cover - it has just solved this state: keep Problem.solve
+            return
         info, U = prob.problem.solver_stats, prob.U.value
         prob.direct = data
         prob.direct_updated = solver if self._clarabel(prob) is solver else None

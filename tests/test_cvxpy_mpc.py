@@ -234,3 +234,19 @@ def test_a_state_row_that_is_not_one_entry_of_the_state_gets_no_direct_resolve()
             b = data.rhs_at(np.array([0.7, 0.5, -0.25]))
             x0.value = np.array([0.7, 0.5, -0.25])
             assert np.array_equal(b, problem.get_problem_data("CLARABEL")[0]["b"])
+
+
+def test_a_direct_resolve_that_is_not_exact_is_not_kept(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The check at a problem's first solve keeps ``Problem.solve`` where a direct answer differs in any bit."""
+    from solvers import cvxpy_mpc
+
+    exact = cvxpy_mpc._DirectData.rhs_at
+    monkeypatch.setattr(cvxpy_mpc._DirectData, "rhs_at", lambda self, x0: exact(self, x0) * (1.0 + 1e-9))
+    ocp = point_mass.wall_ocp()
+    solver = ot.make_solver("cvxpy-mpc", ocp)
+    plain = ot.make_solver("cvxpy-mpc", ocp, direct_resolve=False)
+    for x in ocp.sample_initial_states(3, rng=4):
+        sol, ref = solver.solve(x), plain.solve(x)
+        assert sol.status is ot.Status.SOLVED and sol.stats["iterations"] == ref.stats["iterations"]
+        np.testing.assert_array_equal(sol.u, ref.u)
+    assert _direct_count(solver) == 0 and all(prob.direct_checked for prob in solver._problems.values())
