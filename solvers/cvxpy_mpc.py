@@ -696,9 +696,8 @@ class CvxpyMPC(Solver):
         if direct is not None:
             status, U, iterations, inside = direct
         else:
-            before = self._clarabel(prob) if solver == "CLARABEL" else None
             try:
-                prob.problem.solve(solver=solver, warm_start=self._warm_start, **self._solve_kwargs[solver, prob.soft])
+                status, U, iterations, inside = self._solve_through_cvxpy(prob, solver)
             except cp.error.SolverError as exc:
                 stats["solver_time"] += time.perf_counter() - t
                 stats["solver_status"] = f"SolverError: {exc}"
@@ -714,13 +713,8 @@ class CvxpyMPC(Solver):
                     solver,
                     wall,
                 )
-            info = prob.problem.solver_stats
-            iterations = int(info.num_iters or 0) if info is not None else 0
-            inside = wall if info is None or info.solve_time is None else float(info.solve_time)
-            status, U = prob.problem.status, prob.U.value
-            if before is not None and self._clarabel(prob) is before:  # cvxpy updated all of its data
-                prob.direct_updated = before
-            if solver == "CLARABEL" and not prob.direct_checked and status == "optimal":
+            inside = wall if inside is None else inside
+            if self._direct and solver == "CLARABEL" and not prob.direct_checked and status == "optimal":
                 self._check_direct(prob)
         stats["iterations"] += iterations
         stats["solver_time"] += inside
@@ -735,6 +729,21 @@ class CvxpyMPC(Solver):
         if not np.abs(U - V).max() <= self.options.box_tolerance:
             return None, Status.NUMERICAL_ERROR, f"{status} (answer outside the control box)"
         return V, result, str(status)
+
+    def _solve_through_cvxpy(self, prob: _Problem, solver: str) -> tuple[str, Any, int, float | None]:
+        """``Problem.solve`` with ``solver``: cvxpy's (status, U, iterations, solve time or None); raises SolverError.
+
+        Where cvxpy updated the Clarabel object it already had (rather than setting a new one
+        up), that object's data are fully set: ``prob.direct_updated`` records it.
+        """
+        before = self._clarabel(prob) if solver == "CLARABEL" else None
+        prob.problem.solve(solver=solver, warm_start=self._warm_start, **self._solve_kwargs[solver, prob.soft])
+        if before is not None and self._clarabel(prob) is before:
+            prob.direct_updated = before
+        info = prob.problem.solver_stats
+        iterations = int(info.num_iters or 0) if info is not None else 0
+        inside = None if info is None or info.solve_time is None else float(info.solve_time)
+        return prob.problem.status, prob.U.value, iterations, inside
 
     def _clarabel(self, prob: _Problem) -> Any:
         """The Clarabel object cvxpy keeps for ``prob`` (None before its first solve or after forget_history)."""
@@ -770,13 +779,15 @@ class CvxpyMPC(Solver):
     def _check_direct(self, prob: _Problem) -> None:
         """Look for ``prob``'s direct data after an optimal ``Problem.solve``; keep them if they re-solve it exactly.
 
+        Called only with direct re-solves on (``self._direct``).
+
         The check solves the same state once more with ``Problem.solve`` (a full update) and then
         directly (``b`` alone): the same status, iterations and controls to the bit, or ``prob``
         stays on ``Problem.solve``.
         """
         prob.direct_checked = True
         solver = self._clarabel(prob)
-        if not self._direct or solver is None or not solver.is_data_update_allowed():
+        if solver is None or not solver.is_data_update_allowed():
             return
         data = _direct_data(prob.problem, prob.x0, prob.U, "CLARABEL")
         if data is None:
@@ -785,18 +796,15 @@ class CvxpyMPC(Solver):
             )
             return
         try:
-            prob.problem.solve(solver="CLARABEL", warm_start=True, **self._solve_kwargs["CLARABEL", prob.soft])
+            status, U, iterations, _ = self._solve_through_cvxpy(prob, "CLARABEL")
         except self._cp.error.SolverError:  # pragma: no cover - it has just solved this state: keep Problem.solve
             return
-        info, U = prob.problem.solver_stats, prob.U.value
         prob.direct = data
-        prob.direct_updated = solver if self._clarabel(prob) is solver else None
         again = self._clarabel_solve(prob)
         if (
             again is None
-            or again[0] != prob.problem.status
-            or info is None
-            or again[2] != int(info.num_iters or 0)
+            or again[0] != status
+            or again[2] != iterations
             or U is None
             or not np.array_equal(again[1], U)
         ):
