@@ -325,7 +325,7 @@ def main() -> None:
     ocp = fb.ocp
     X0 = ocp.sample_initial_states(32, args.seed)
     v_fb = fb.value(X0)
-    v_lqr = LQRSolver(ocp).value(X0, 0, noise_scale=fb.options.train_noise)
+    v_lqr = LQRSolver(ocp).value(X0, 0, noise_scale=fb.options.sampling.train_noise)
     rel = np.abs(v_fb / v_lqr - 1)
     print(
         f"  max relative error {rel.max() * 100:.3f}%  mean {rel.mean() * 100:.3f}%  "

@@ -191,7 +191,7 @@ def run_problem(name: str, spec: dict[str, Any], seed: int) -> dict[str, Any]:
         "problem": ocp.describe(),
         "iterations": info["iterations"],
         "train_s": train_s,
-        "training_rollouts_per_s": info["iterations"] * fb.options.batch_size / train_s,
+        "training_rollouts_per_s": info["iterations"] * fb.options.schedule.batch_size / train_s,
         "skip_start": info["skip_start"],
         "box_relaxation": info.get("box_relaxation", 1.0),
         "lr": info["lr"],
@@ -232,7 +232,7 @@ def gpu_throughput(seed: int) -> dict[str, Any]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ot.TrainingWarning)
             fb.train(iterations=20, seed=seed, device=device, progress=False)
-        rates[device] = 20 * fb.options.batch_size / (time.perf_counter() - t0)
+        rates[device] = 20 * fb.options.schedule.batch_size / (time.perf_counter() - t0)
     return {"device": torch.cuda.get_device_name(0), "rollouts_per_s": rates}
 
 

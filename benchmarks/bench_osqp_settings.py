@@ -40,9 +40,9 @@ def closed_loop(ocp: ot.OCP, settings: dict, noise: float, steps: int, reference
         x = ocp.initial_state.copy()
         for k in range(steps):
             i = k % ocp.N
-            off = solver._offset(i)
+            off = solver.qp_offset(i)
             t0 = time.thread_time_ns()
-            U, status, stats = solver.solve_offset(off, x, None)
+            U, status, stats = solver.qp_workspace.solve_elastic(off, x)
             t = time.thread_time_ns() - t0
             if U is None:
                 raise RuntimeError(f"OSQP failed at sample {k} with {settings}: {status}")

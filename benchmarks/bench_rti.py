@@ -400,7 +400,7 @@ def run_problem(name: str, horizon: int | None, args: argparse.Namespace, checks
         entry = {"backend": cfg.backend, "options": {k: v for k, v in cfg.options.items()}, "build": made}
         entry["prepare"] = setup
         if cfg.backend == "osqp-mpc":
-            entry["hessian"] = solver._sqp.hessian if getattr(solver, "_sqp", None) is not None else None
+            entry["hessian"] = solver.hessian
         res["controllers"][cfg.label] = entry
         log(f"{name}: built {cfg.label} in {made:.2f} s (+ prepare {setup:.2f} s)")
 

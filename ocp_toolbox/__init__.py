@@ -9,6 +9,8 @@
 
 import logging
 
+from . import errors
+from .contract import registry
 from .contract.capabilities import Capabilities
 from .contract.controllers import (
     ConstantController,
@@ -17,34 +19,12 @@ from .contract.controllers import (
     RecedingHorizonController,
 )
 from .contract.options import SolverOptions
-from .contract.registry import (
-    available_problems,
-    available_solvers,
-    declared_solvers,
-    make_problem,
-    make_solver,
-    problem_factory,
-    refused_solvers,
-    register_problem,
-    register_solver,
-    solver_class,
-)
+from .contract.pipeline import Attempt, PipelineSolver, PricedPlan, WarmStart
+from .contract.registry import *  # noqa: F403 - its functions are the toolbox's front door
 from .contract.solution import Solution, safe_control
 from .contract.solver import Solver
 from .contract.status import Status
-from .errors import (
-    BridgeError,
-    CheckpointError,
-    ConfigError,
-    InvalidInputError,
-    OCPToolboxError,
-    ProblemDefinitionError,
-    SolverOptionError,
-    TrainingWarning,
-    UnknownProblemError,
-    UnknownSolverError,
-    UnsupportedProblemError,
-)
+from .errors import *  # noqa: F403 - every typed error, under OCPToolboxError
 from .harness.evaluation import evaluate, rollout_costs
 from .harness.simulation import Trajectory, draw_noise, simulate
 from .model.layout import HorizonLayout
@@ -56,11 +36,14 @@ __version__ = "0.1.0"
 # Quiet unless the application configures logging: backends log builds and fallbacks under "ocp_toolbox".
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
+#: Names of the torch bridge, imported on first use (see ``__getattr__``).
+_TORCH_NAMES = ("to_torch", "TorchFunction")
+
 
 def __getattr__(name: str):
     # torch and matplotlib are imported only when used: importing torch eagerly puts ~170k objects
     # under the garbage collector, whose full passes then land inside timed control calls.
-    if name in ("to_torch", "TorchFunction"):
+    if name in _TORCH_NAMES:
         from .model import torch_bridge
 
         return getattr(torch_bridge, name)
@@ -73,46 +56,30 @@ def __getattr__(name: str):
 
 __all__ = [
     "OCP",
-    "TrainingWarning",
     "AffineModel",
     "HorizonLayout",
     "QuadraticCost",
     "Status",
     "Solution",
     "Solver",
+    "PipelineSolver",
+    "Attempt",
+    "PricedPlan",
+    "WarmStart",
     "SolverOptions",
     "Controller",
     "ControlPlan",
     "Capabilities",
     "RecedingHorizonController",
     "safe_control",
-    "make_solver",
-    "available_solvers",
-    "refused_solvers",
-    "declared_solvers",
-    "register_solver",
-    "solver_class",
-    "make_problem",
-    "available_problems",
-    "register_problem",
-    "problem_factory",
-    "to_torch",
+    *registry.__all__,
+    *_TORCH_NAMES,
     "simulate",
     "evaluate",
     "rollout_costs",
     "Trajectory",
     "draw_noise",
     "ConstantController",
-    "TorchFunction",
-    "OCPToolboxError",
-    "ProblemDefinitionError",
-    "UnknownSolverError",
-    "UnknownProblemError",
-    "UnsupportedProblemError",
-    "SolverOptionError",
-    "InvalidInputError",
-    "CheckpointError",
-    "ConfigError",
-    "BridgeError",
+    *errors.__all__,
     "__version__",
 ]

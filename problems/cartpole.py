@@ -24,7 +24,7 @@ which contain the force's channel ``G(x) = [0, 0, 1/D, -cos(theta)/(l D)]``, as 
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -62,30 +62,43 @@ def cartpole_dynamics(
     return ca.vertcat(v, omega, acc, alpha)
 
 
+@dataclass(frozen=True)
+class _Task:
+    """What tells the two cart-pole problems apart: the start, its spread and the running weight on the angle."""
+
+    name: str
+    initial_state: tuple[float, float, float, float]
+    initial_spread: tuple[float, float, float, float]
+    angle_weight: float
+
+
+#: The swing-up from hanging down at rest; its running weight on the angle is half the stabilisation's.
+_SWING_UP = _Task("cartpole-swing-up", (0.0, np.pi, 0.0, 0.0), (0.1, 0.1, 0.1, 0.1), angle_weight=10.0)
+
+
 def _ocp(
-    name: str,
-    initial_state: Any,
-    initial_spread: Any,
-    weights: tuple[float, float, float, float, float],
-    terminal_weights: tuple[float, float, float, float],
+    task: _Task,
     force_limit: float,
     duration: float,
     dt: float,
     noise_scale: float,
     discretization: str,
-    physics: dict[str, float],
+    g: float,
+    cart_mass: float,
+    pole_mass: float,
+    length: float,
 ) -> OCP:
     x = ca.SX.sym("x", 4)
     u = ca.SX.sym("u", 1)
     p, theta, v, omega = x[0], x[1], x[2], x[3]
-    wp, wt, wv, ww, wu = weights
+    wp, wt, wv, ww, wu = 1.0, task.angle_weight, 0.1, 0.1, 0.01
     running = wp * p**2 + wt * (1 - ca.cos(theta)) + wv * v**2 + ww * omega**2 + wu * u[0] ** 2
-    tp, tt, tv, tw = terminal_weights
+    tp, tt, tv, tw = 10.0, 100.0, 1.0, 1.0
     terminal = tp * p**2 + tt * (1 - ca.cos(theta)) + tv * v**2 + tw * omega**2
     return OCP(
         states=x,
         controls=u,
-        dynamics=cartpole_dynamics(x, u, **physics),
+        dynamics=cartpole_dynamics(x, u, g=g, cart_mass=cart_mass, pole_mass=pole_mass, length=length),
         dt=dt,
         phase_duration=duration,
         running_cost=running,
@@ -93,13 +106,13 @@ def _ocp(
         control_bounds=([-force_limit], [force_limit]),
         diffusion=np.diag([0.0, 0.0, float(noise_scale), float(noise_scale)]),
         discretization=discretization,
-        initial_state=initial_state,
-        initial_spread=initial_spread,
+        initial_state=task.initial_state,
+        initial_spread=task.initial_spread,
         state_names=("cart position", "pole angle from upright", "cart velocity", "pole angular velocity"),
         state_units=("m", "rad", "m/s", "rad/s"),
         control_names=("force",),
         control_units=("N",),
-        name=name,
+        name=task.name,
     )
 
 
@@ -140,19 +153,9 @@ def stabilization_ocp(
     -------
     OCP
     """
-    return _ocp(
-        "cartpole-stabilization",
-        [0.0, float(initial_angle), 0.0, 0.0],
-        [0.1, float(angle_spread), 0.2, 0.2],
-        (1.0, 20.0, 0.1, 0.1, 0.01),
-        (10.0, 100.0, 1.0, 1.0),
-        force_limit,
-        duration,
-        dt,
-        noise_scale,
-        discretization,
-        {"g": g, "cart_mass": cart_mass, "pole_mass": pole_mass, "length": length},
-    )
+    start, spread = (0.0, float(initial_angle), 0.0, 0.0), (0.1, float(angle_spread), 0.2, 0.2)
+    task = _Task("cartpole-stabilization", start, spread, angle_weight=20.0)
+    return _ocp(task, force_limit, duration, dt, noise_scale, discretization, g, cart_mass, pole_mass, length)
 
 
 def swing_up_ocp(
@@ -170,30 +173,11 @@ def swing_up_ocp(
 
     Parameters
     ----------
-    force_limit : float
-        Box on the force in N.
-    duration, dt : float
-        Horizon (one phase) and sample time in s.
-    noise_scale : float
-        Diffusion ``diag(0, 0, noise_scale, noise_scale)`` on ``[p, theta, v, omega]``.
-    discretization : {"rk4", "euler"}
-    g, cart_mass, pole_mass, length : float
-        See :func:`cartpole_dynamics`.
+    force_limit, duration, dt, noise_scale, discretization, g, cart_mass, pole_mass, length
+        As in :func:`stabilization_ocp`; the horizon is 3 s by default (2 s there).
 
     Returns
     -------
     OCP
     """
-    return _ocp(
-        "cartpole-swing-up",
-        [0.0, np.pi, 0.0, 0.0],
-        [0.1, 0.1, 0.1, 0.1],
-        (1.0, 10.0, 0.1, 0.1, 0.01),
-        (10.0, 100.0, 1.0, 1.0),
-        force_limit,
-        duration,
-        dt,
-        noise_scale,
-        discretization,
-        {"g": g, "cart_mass": cart_mass, "pole_mass": pole_mass, "length": length},
-    )
+    return _ocp(_SWING_UP, force_limit, duration, dt, noise_scale, discretization, g, cart_mass, pole_mass, length)

@@ -187,11 +187,6 @@ class LQRSolver(Solver):
         """A ``NUMERICAL_ERROR`` solution: the safe plan (see :func:`~ocp_toolbox.contract.solution.safe_solution`)."""
         return safe_solution(self, x0, start_sample, Status.NUMERICAL_ERROR, why, stats, t0)
 
-    @property
-    def history_free(self) -> bool:
-        """True: the gains are one Riccati pass per offset (cached), the same whatever was solved before."""
-        return True
-
     def controller(self) -> LQRController:
         """Time-varying linear feedback (vectorised over a batch)."""
         return LQRController(self)

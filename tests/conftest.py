@@ -53,6 +53,15 @@ def _time(T: float, time_invariant: bool) -> dict[str, Any]:
     return {"phase_duration": None, "horizon": T} if time_invariant else {"phase_duration": T}
 
 
+def double_integrator_model(x: ca.SX, u: ca.SX) -> dict[str, ca.SX]:
+    """The constructor's ``states``, ``controls`` and ``dynamics`` of the double integrator on ``x = [p, v]``, ``u``.
+
+    ``p' = v``, ``v' = u``: a test writes its own costs, rows and time on the same symbols,
+    ``ot.OCP(**double_integrator_model(x, u), dt=..., running_cost=..., ...)``.
+    """
+    return {"states": x, "controls": u, "dynamics": ca.vertcat(x[1], u)}
+
+
 def double_integrator(
     dt: float = 0.1,
     T: float = 1.0,
@@ -94,15 +103,7 @@ def double_integrator(
     for key, value in (("diffusion", diffusion), ("initial_state", initial_state), ("name", name)):
         if value is not None:
             kw[key] = value
-    return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        dt=dt,
-        **_time(T, time_invariant),
-        running_cost=running,
-        **kw,
-    )
+    return ot.OCP(**double_integrator_model(x, u), dt=dt, **_time(T, time_invariant), running_cost=running, **kw)
 
 
 def _quadratic(weight: float | np.ndarray, x: ca.SX) -> ca.SX:

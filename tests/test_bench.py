@@ -24,41 +24,9 @@ from ocp_toolbox.lab.bench import available_configs, config_text, load_config, r
 from ocp_toolbox.lab.files import atomic_folder
 
 CSV_ROUND_TRIP = 1e-12  # metrics.csv writes repr(float), which reads back exactly: round-off at most
+BENCH_CONFIGS = Path(__file__).resolve().parent / "configs"  # the bench configs these tests run, as TOML files
 
-SMALL = """
-[run]
-seeds = [0, 1]
-rollouts = 3
-n_phases = 2
-latency_phases = 1
-
-[problems.lipm]
-factory = "lipm"
-
-[problems.wide]
-factory = "lipm"
-options = { cop_limit = 0.15 }
-
-[solvers]
-names = ["lqr"]
-
-[solvers.options.lqr]
-mode = "shrinking"
-
-[solvers.variants."lqr receding"]
-solver = "lqr"
-options = { mode = "receding", horizon = 60 }
-
-[[scenarios]]
-name = "noisy"
-noise_scale = 0.1
-
-[[sweeps]]
-name = "robustness"
-parameter = "noise_scale"
-values = [0.0, 0.2]
-problems = ["lipm"]
-"""
+SMALL = (BENCH_CONFIGS / "small.toml").read_text()  # 2 problems, 2 variants of lqr, a scenario and a sweep
 
 TIMING = {"wall_time", "call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean",
           "call_times"}  # fmt: skip
@@ -260,30 +228,7 @@ def test_a_nonlinear_config_cell_cut_short_runs_with_finite_metrics():
 
 
 # ------------------------------------------------------------------------------------------- rollouts / latency split
-TINY = """
-[run]
-seeds = [0]
-rollouts = 2
-n_phases = 2
-latency_phases = 1
-
-[problems.lipm]
-factory = "lipm"
-
-[solvers]
-names = ["lqr", "osqp-mpc"]
-
-[solvers.options.osqp-mpc]
-horizon = 20
-
-[[scenarios]]
-name = "noiseless"
-noise_scale = 0.0
-
-[[scenarios]]
-name = "noisy"
-noise_scale = 0.1
-"""
+TINY = (BENCH_CONFIGS / "tiny.toml").read_text()  # lipm under lqr and osqp-mpc, noiseless and noisy
 
 
 def _strip(rows):
@@ -415,16 +360,16 @@ def test_serial_with_workers_is_refused(tmp_path, capsys):
 
 
 def test_a_latency_rollout_that_raises_fails_its_cell_and_the_run_goes_on(monkeypatch):
-    from ocp_toolbox.lab.bench import runner
+    from ocp_toolbox.lab.bench import latency, runner
 
-    real = runner._latency_solver
+    real = latency.latency_solver
 
     def broken(cell):
         if cell.solver == "osqp-mpc":
             raise ot.SolverOptionError("no latency today (simulated by the test)")
         return real(cell)
 
-    monkeypatch.setattr(runner, "_latency_solver", broken)
+    monkeypatch.setattr(latency, "latency_solver", broken)
     rows, _ = runner._run_cells(load_config(TINY).cells, progress=False)
     bad = [r for r in rows if r["solver"] == "osqp-mpc"]
     assert len(bad) == 2 and all(r["error"].startswith("SolverOptionError: no latency today") for r in bad)
@@ -455,68 +400,38 @@ def test_a_sweep_point_that_is_also_a_scenario_runs_once_and_is_reported_under_b
     }
 
 
-# TINY on a problem the reuse was not written for (the wall's rows take ipopt-ms's full judgement path), one phase.
+# TINY on the wall (its rows take ipopt-ms's full judgement path), one phase, with a backend of each kind.
 HAS_CVXPY = importlib.util.find_spec("cvxpy") is not None
-REUSED = ["cvxpy-mpc", "ipopt-ms", "lqr"] if HAS_CVXPY else ["ipopt-ms", "lqr"]
-REUSE = (
+BACKENDS = ["cvxpy-mpc", "ipopt-ms", "lqr", "osqp-mpc"] if HAS_CVXPY else ["ipopt-ms", "lqr", "osqp-mpc"]
+WALL = (
     TINY.replace("n_phases = 2", "n_phases = 1")
     .replace('[problems.lipm]\nfactory = "lipm"', '[problems.wall]\nfactory = "point-mass-wall"')
-    .replace('names = ["lqr", "osqp-mpc"]', f"names = {json.dumps(REUSED + ['osqp-mpc'])}")
+    .replace('names = ["lqr", "osqp-mpc"]', f"names = {json.dumps(BACKENDS)}")
     .replace("[solvers.options.osqp-mpc]", "[solvers.options.cvxpy-mpc]\nhorizon = 20\n\n[solvers.options.osqp-mpc]")
 )
 
 
-def test_history_free_solvers_are_reused_across_cells_with_a_new_solvers_numbers(monkeypatch):
-    """A cell run on the solver of an earlier cell of its key gets, bit for bit, what a new solver gives it.
-
-    ``cvxpy-mpc`` is not history-free (cvxpy keeps a problem's first QP solver object), but forgets
-    its history (:meth:`~ocp_toolbox.Solver.forget_history`) and so is reused too.
-    """
+def test_every_cell_builds_its_own_solver_and_gets_a_new_solvers_numbers(monkeypatch):
+    """Cells of one solver key run one after another, each on a solver of its own: the numbers of each alone."""
     from ocp_toolbox.lab.bench import runner
 
-    cells = load_config(REUSE).cells
-    monkeypatch.setattr(runner, "_REUSABLE", {})
-    alone = []
-    for cell in cells:  # each on a new solver
-        runner._REUSABLE.clear()
-        alone.append(runner.run_rollouts(cell))
-    runner._REUSABLE.clear()
+    cells = load_config(WALL).cells
+    alone = [runner.run_rollouts(cell) for cell in reversed(cells)][::-1]  # another order: nothing carried over
     built = []
     real = runner.make_solver
     monkeypatch.setattr(runner, "make_solver", lambda *a, **k: built.append(a[0]) or real(*a, **k))
     together = [runner.run_rollouts(cell) for cell in cells]
     assert all(r["error"] is None for r in together)
     assert _strip(together) == _strip(alone)
-    # One build for each backend that forgets, one per cell for osqp-mpc (its QP workspaces warm start).
-    assert sorted(built) == [*REUSED, "osqp-mpc", "osqp-mpc"]
-    kept = {json.loads(key)[2] for key in runner._REUSABLE}
-    assert kept == set(REUSED)
+    assert sorted(built) == sorted(cell.solver for cell in cells)  # one build per cell
 
 
-def test_the_latency_warm_up_runs_a_whole_rollout_only_for_solvers_that_start_from_their_last_solve(monkeypatch):
-    """osqp-mpc (its QP workspaces warm start) is warmed up over the whole latency rollout, the others over a phase."""
-    from ocp_toolbox.lab.bench import runner
+def test_the_latency_warm_up_runs_the_whole_latency_rollout_for_every_solver(monkeypatch):
+    """Every latency solver is prepared, then runs the cell's whole latency rollout once untimed."""
+    from ocp_toolbox.lab.bench import latency
 
     warm_ups = {}
-    monkeypatch.setattr(runner, "latency_metrics", lambda ocp, solver, cell: warm_ups.update({cell.solver: cell}))
-    for cell in load_config(REUSE).cells:
-        runner._latency_solver(dataclasses.replace(cell, n_phases=3, latency_phases=3))
-    assert {name: cell.latency_phases for name, cell in warm_ups.items()} == {
-        **{name: 1 for name in REUSED},
-        "osqp-mpc": 3,
-    }
-    assert ot.make_solver("osqp-mpc", ot.make_problem("point-mass-wall")).starts_from_last_solve
-
-
-def test_a_kept_solver_serves_only_the_same_problem(monkeypatch):
-    """Every cell builds its problem; where the factory gave another problem, the kept solver is not used."""
-    from ocp_toolbox.lab.bench import runner
-
-    cell = next(c for c in load_config(REUSE).cells if c.solver == "lqr")
-    walls = iter([1.0, 1.0, 0.9])  # a factory that gives another wall the third time
-    monkeypatch.setattr(runner, "make_problem", lambda name, **kw: ot.make_problem(name, wall=next(walls)))
-    monkeypatch.setattr(runner, "_REUSABLE", {})
-    first = runner._rollout_solver(cell)
-    assert runner._rollout_solver(cell)[1] is first[1]  # the same problem: the kept solver
-    third = runner._rollout_solver(cell)
-    assert third[1] is not first[1] and third[0].fingerprint() != first[0].fingerprint()
+    monkeypatch.setattr(latency, "latency_metrics", lambda ocp, solver, cell: warm_ups.update({cell.solver: cell}))
+    for cell in load_config(WALL).cells:
+        latency.latency_solver(dataclasses.replace(cell, n_phases=3, latency_phases=3))
+    assert {name: cell.latency_phases for name, cell in warm_ups.items()} == dict.fromkeys(BACKENDS, 3)

@@ -117,9 +117,9 @@ def test_inaccurate_answers_are_never_a_success() -> None:
 
 
 def test_status_table_has_no_inaccurate_success() -> None:
-    from solvers.cvxpy_mpc import _CVX_STATUS
+    from solvers.cvxpy_mpc.status import CVX_STATUS
 
-    assert [name for name, status in _CVX_STATUS.items() if status.success] == ["optimal"]
+    assert [name for name, status in CVX_STATUS.items() if status.success] == ["optimal"]
 
 
 def test_objective_value_is_the_plan_cost() -> None:
@@ -129,7 +129,7 @@ def test_objective_value_is_the_plan_cost() -> None:
     x0 = with_velocity(ocp, 0, dv=0.1)
     sol = cvx.solve(x0)
     _, cost = ocp.plan_cost(x0, sol.u)
-    assert cvx._get(0).problem.value == pytest.approx(cost, rel=QP_TOL)
+    assert cvx.problem(0).value == pytest.approx(cost, rel=QP_TOL)
 
 
 @pytest.mark.parametrize(
@@ -139,8 +139,8 @@ def test_objective_value_is_the_plan_cost() -> None:
         ({"qp_solver": "NO_SUCH_SOLVER"}, "qp_solver 'NO_SUCH_SOLVER' is not installed"),
         ({"max_iter": 0}, "max_iter"),
         ({"retry_qp_sovler": "OSQP"}, "Did you mean 'retry_qp_solver'"),
-        ({"cvx_solver": "OSQP"}, "'cvx_solver' is now called 'qp_solver'"),
-        ({"retry_solver": None}, "'retry_solver' is now called 'retry_qp_solver'"),
+        ({"cvx_solver": "OSQP"}, "has no option 'cvx_solver'"),  # an old name is an unknown option, as any other
+        ({"retry_solver": None}, "has no option 'retry_solver'.* Did you mean 'retry_qp_solver'"),
         ({"solver_options": 3}, "solver_options"),
     ],
 )
@@ -156,10 +156,10 @@ def test_no_retry_with_the_same_solver() -> None:
 
 @pytest.mark.parametrize("problem", ["point-mass-wall", "lipm"])
 def test_clarabel_iterations_do_not_depend_on_the_solves_before(problem: str) -> None:
-    """``starts_from_last_solve`` is False with Clarabel: a solve takes the iterations it takes on a new solver.
+    """With Clarabel a solve takes the iterations it takes on a new solver, whatever was solved before.
 
-    cvxpy's warm start keeps Clarabel's set-up but no iterate, so the bench may warm such a solver up
-    over one phase only; another ``qp_solver`` (OSQP) starts from the last solution and says so.
+    cvxpy's warm start keeps Clarabel's set-up but no iterate: an interior-point method starts every
+    solve from its own initial point.
     """
     make, horizon, _ = PROBLEMS[problem]
     ocp = make()
@@ -171,14 +171,11 @@ def test_clarabel_iterations_do_not_depend_on_the_solves_before(problem: str) ->
     counts = [s.stats["iterations"] for s in fresh]
     assert len(set(counts)) > 1  # the starts discriminate: their iteration counts differ
     assert [s.stats["iterations"] for s in after_others] == counts
-    assert not solver.starts_from_last_solve
-    assert ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, qp_solver="osqp").starts_from_last_solve
-    assert ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, warm_start=False).starts_from_last_solve is False
 
 
 def _direct_count(solver: ot.Solver) -> int:
     """How many of the solver's compiled problems re-solve directly (see ``direct_resolve``)."""
-    return sum(prob.direct is not None for prob in solver._problems.values())
+    return sum(direct is True for direct in solver.direct_resolves.values())
 
 
 @pytest.mark.parametrize("problem", ["lipm", "lipm-v_min", "point-mass-wall"])
@@ -186,7 +183,7 @@ def test_direct_resolves_answer_as_problem_solve_does_to_the_bit(problem: str) -
     """``direct_resolve`` (the default) against cvxpy's ``Problem.solve`` at every call: the same numbers, bit for bit.
 
     A closed loop with noise (on ``lipm-v_min`` the hard problem is infeasible at some calls and the
-    soft one answers), then open-loop solves from spread starts with the history forgotten halfway.
+    soft one answers), then open-loop solves from spread starts on the same solvers.
     """
     make, horizon, _ = PROBLEMS[problem]
     ocp = make()
@@ -196,10 +193,8 @@ def test_direct_resolves_answer_as_problem_solve_does_to_the_bit(problem: str) -
         solver = ot.make_solver("cvxpy-mpc", ocp, horizon=horizon, direct_resolve=direct)
         traj = ot.simulate(ocp, solver.controller(), starts, n_phases=1, noise_scale=0.3, seed=2)
         solves = []
-        for n, (x, k) in enumerate((x, k) for x in ocp.sample_initial_states(3, rng=8) for k in (0, 5, 11)):
-            if n == 4:
-                assert solver.forget_history()
-            solves.append(solver.solve(x, k))
+        for x in ocp.sample_initial_states(3, rng=8):
+            solves += [solver.solve(x, k) for k in (0, 5, 11)]
         runs[direct] = (solver, traj, solves)
     (direct, traj, solves), (plain, traj_plain, solves_plain) = runs[True], runs[False]
     assert _direct_count(direct) > 0 and _direct_count(plain) == 0
@@ -214,20 +209,20 @@ def test_direct_resolves_answer_as_problem_solve_does_to_the_bit(problem: str) -
 
 
 def test_a_state_row_that_is_not_one_entry_of_the_state_gets_no_direct_resolve() -> None:
-    """``_direct_data`` finds the rows of Clarabel's ``b`` that are the measured state (times +-1), and no other form.
+    """``direct_data`` finds the rows of Clarabel's ``b`` that are the measured state (times +-1), and no other form.
 
     ``b = 2 x0`` is refused: another coefficient would need a product, which may round otherwise than cvxpy's.
     """
     import cvxpy as cp
 
-    from solvers.cvxpy_mpc import _direct_data
+    from solvers.cvxpy_mpc.clarabel_direct import direct_data
 
     for scale, found in ((1.0, True), (-1.0, True), (2.0, False)):
         x0 = cp.Parameter(3, value=np.array([0.3, -0.2, 0.1]))
         z, u = cp.Variable(3), cp.Variable((2, 2))
         problem = cp.Problem(cp.Minimize(cp.sum_squares(z) + cp.sum_squares(u - 1)), [z == scale * x0, z[0] <= 4])
         problem.solve(solver="CLARABEL")
-        data = _direct_data(problem, x0, u, "CLARABEL")
+        data = direct_data(problem, x0, u)
         assert (data is not None) is found, scale
         assert np.array_equal(x0.value, [0.3, -0.2, 0.1])  # the probes leave the parameter as it was
         if found:
@@ -238,10 +233,10 @@ def test_a_state_row_that_is_not_one_entry_of_the_state_gets_no_direct_resolve()
 
 def test_a_direct_resolve_that_is_not_exact_is_not_kept(monkeypatch: pytest.MonkeyPatch) -> None:
     """The check at a problem's first solve keeps ``Problem.solve`` where a direct answer differs in any bit."""
-    from solvers import cvxpy_mpc
+    from solvers.cvxpy_mpc.clarabel_direct import DirectData
 
-    exact = cvxpy_mpc._DirectData.rhs_at
-    monkeypatch.setattr(cvxpy_mpc._DirectData, "rhs_at", lambda self, x0: exact(self, x0) * (1.0 + 1e-9))
+    exact = DirectData.rhs_at
+    monkeypatch.setattr(DirectData, "rhs_at", lambda self, x0: exact(self, x0) * (1.0 + 1e-9))
     ocp = point_mass.wall_ocp()
     solver = ot.make_solver("cvxpy-mpc", ocp)
     plain = ot.make_solver("cvxpy-mpc", ocp, direct_resolve=False)
@@ -249,4 +244,5 @@ def test_a_direct_resolve_that_is_not_exact_is_not_kept(monkeypatch: pytest.Monk
         sol, ref = solver.solve(x), plain.solve(x)
         assert sol.status is ot.Status.SOLVED and sol.stats["iterations"] == ref.stats["iterations"]
         np.testing.assert_array_equal(sol.u, ref.u)
-    assert _direct_count(solver) == 0 and all(prob.direct_checked for prob in solver._problems.values())
+    checked = solver.direct_resolves
+    assert checked and _direct_count(solver) == 0 and None not in checked.values()

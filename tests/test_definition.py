@@ -10,6 +10,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import double_integrator_model
 
 import ocp_toolbox as ot
 from ocp_toolbox.model.discretization import expm
@@ -178,9 +179,7 @@ def soft_problem() -> ot.OCP:
     """The double integrator pushed past a soft wall, a soft mixed row and a soft arrival, with a hard box."""
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
     return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
+        **double_integrator_model(x, u),
         dt=0.1,
         phase_duration=1.0,
         running_cost=(x[0] - 1.0) ** 2 + 0.1 * u**2,
@@ -220,9 +219,7 @@ def tracking_ocp(table: np.ndarray, horizon: float = 1.0) -> ot.OCP:
     """A time-invariant double integrator tracking a position reference ``r`` (one row, or a trajectory)."""
     x, u, r = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("r")
     return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
+        **double_integrator_model(x, u),
         dt=0.05,
         phase_duration=None,
         horizon=horizon,
@@ -274,9 +271,7 @@ def _with(**over) -> ot.OCP:
     """The double integrator of this file's soft problem, with keywords replaced."""
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
     kw = dict(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
+        **double_integrator_model(x, u),
         dt=0.1,
         phase_duration=1.0,
         running_cost=ca.sumsqr(x) + u**2,

@@ -62,20 +62,18 @@ def test_option_table_lists_exactly_the_options_the_backend_accepts(name: str) -
     cls = tables.options_class(name)
     assert name not in ot.available_solvers() or cls is ot.solver_class(name).Options
     rows = tables.option_rows(name)
-    assert [r[0] for r in rows] == [f.name for f in dataclasses.fields(cls)]
+    assert [r[0] for r in rows] == list(cls.names())
     assert all(r[1] and r[3] for r in rows)  # a type and a meaning for every option
-    for option, _, default, _ in rows:  # each default as the table shows it is the field's default
-        field = next(f for f in dataclasses.fields(cls) if f.name == option)
-        value = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        assert default == tables.format_default(value)
+    defaults = cls.from_kwargs(name, {}).as_dict()
+    for option, _, default, _ in rows:  # each default as the table shows it is the option's default
+        assert default == tables.format_default(defaults[option])
     # What the table lists is what the backend accepts: every listed option passes the options check,
     # and a name that is not listed is refused (checks that need the backend's optional dependencies).
     if name not in ot.available_solvers():
         pytest.skip(f"{name} is not installed here; its table was checked against its options class only")
-    opts = cls.from_kwargs(name, {})
     for option, *_ in rows:
         if option not in cls.unsupported:
-            cls.from_kwargs(name, {option: getattr(opts, option)})
+            cls.from_kwargs(name, {option: defaults[option]})
     with pytest.raises(ot.SolverOptionError, match="has no option"):
         cls.from_kwargs(name, {"not_an_option": 1})
 
@@ -187,5 +185,5 @@ def test_generated_pages_build_without_warnings(tmp_path: Path) -> None:
             r"<tr class=\"row-\w+\"><td><p><code class=\"docutils literal[^\"]*\"><span class=\"pre\">([^<]+)</span>"
         )
         listed = re.findall(first, section)  # the first cell of each row: the options, then the capabilities
-        options = [f.name for f in dataclasses.fields(tables.options_class(name))]
+        options = list(tables.options_class(name).names())
         assert listed == options + [r[0] for r in tables.capability_rows(name)], name

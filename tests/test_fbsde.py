@@ -20,7 +20,7 @@ from solvers.fbsde import (
     shipped_checkpoints,
     train_cli,
 )
-from solvers.fbsde.learner import rollout
+from solvers.fbsde.rollout import rollout
 
 TINY = {"iterations": 3, "batch_size": 8, "progress": False, "value_fit_iterations": 3, "value_fit_samples": 32}
 HAMILTONIAN = 1e-14  # the clipped Hamiltonian minimiser against the same formula in numpy: a few products
@@ -60,7 +60,11 @@ def test_options_are_typed_documented_and_refuse_what_a_policy_cannot_use(ocp: o
         DEFAULT_OPTIONS["hidden"] = 8  # a read-only view
     fb = ot.make_solver("fbsde", ocp, horizon=70, dtype=torch.float32, iterations=np.int64(5))
     assert isinstance(fb.options, FBSDEOptions) and fb.horizon == fb.options.horizon == 70
-    assert fb.options.dtype == "float32" and fb.options.iterations == 5 and type(fb.options.iterations) is int
+    assert (
+        fb.options.compute.dtype == "float32"
+        and fb.options.schedule.iterations == 5
+        and type(fb.options.schedule.iterations) is int
+    )
     for key, value in (("warm_start", False), ("solver_options", {"tol": 1e-3})):
         assert rows[key].doc.startswith("Not used")
         with pytest.raises(ot.SolverOptionError, match=f"does not use option '{key}'"):
@@ -101,7 +105,7 @@ def test_old_checkpoint_header_unknown_dropped_missing_defaulted(ocp: ot.OCP, tm
     old = save_checkpoint(tmp_path / "old.npz", arrays, {**meta, "options": options})
     with caplog.at_level("WARNING", logger="ocp_toolbox.solvers.fbsde"):
         fb = ot.make_solver("fbsde", ocp, checkpoint=old)
-    assert fb.options.near_scale == FBSDEOptions().near_scale
+    assert fb.options.sampling.near_scale == FBSDEOptions().sampling.near_scale
     assert len(fb.checkpoint_notes) == 1 and "retired_option=3" in fb.checkpoint_notes[0]
     assert "retired_option" in caplog.text
     shipped = ot.make_solver("fbsde", ocp, pretrained=True)
@@ -110,7 +114,7 @@ def test_old_checkpoint_header_unknown_dropped_missing_defaulted(ocp: ot.OCP, tm
     # Before the option existed, checkpoints held the paper's head: a header without it means "lstm".
     options.pop("head")
     older = save_checkpoint(tmp_path / "older.npz", arrays, {**meta, "options": options})
-    assert ot.make_solver("fbsde", ocp, checkpoint=older).options.head == "lstm"
+    assert ot.make_solver("fbsde", ocp, checkpoint=older).options.network.head == "lstm"
 
 
 def _default_checkpoint(ocp: ot.OCP) -> str:
@@ -264,7 +268,7 @@ def test_pretrained_lookup(ocp: ot.OCP) -> None:
     # A shipped default for the paper's problem must exist: a missing match is a failure, never a skip.
     assert any(e["fingerprint"] == ocp.fingerprint() and e["default"] for e in shipped_checkpoints())
     fb = ot.make_solver("fbsde", ocp, pretrained=True)
-    assert fb.trained and fb.options.loss == "cost"
+    assert fb.trained and fb.options.objective.loss == "cost"
     with pytest.raises(ot.CheckpointError, match="lipm-box0.075"):
         ot.make_solver("fbsde", lipm.walking_ocp(step_time=0.6), pretrained=True)
 
@@ -285,7 +289,7 @@ def test_float32_and_nonlinear_problem() -> None:
     pend = swing_up_ocp()
     fb = ot.make_solver("fbsde", pend)
     fb.train(seed=0, dtype="float32", **TINY)
-    assert fb.options.dtype == "float32"
+    assert fb.options.compute.dtype == "float32"
     sol = fb.solve(pend.initial_state)
     assert np.isfinite(sol.cost)
     traj = ot.simulate(pend, fb.controller(), np.tile(pend.initial_state, (2, 1)), n_phases=1, noise_scale=0.1)
@@ -306,7 +310,7 @@ def test_riccati_start_is_the_lqr_policy() -> None:
     """With the LSTM head silenced, the Riccati-started skip is exactly the LQR feedback (no box here)."""
     ocp = lipm.walking_ocp(cop_limit=float("inf"))
     fb = FBSDESolver(ocp, lr=1e-12, value_fit_iterations=0)
-    assert fb.options.skip_init == "auto"
+    assert fb.options.network.skip_init == "auto"
     fb.train(seed=0, iterations=1, batch_size=8, progress=False)
     with torch.no_grad():
         fb.network.head.weight.zero_()

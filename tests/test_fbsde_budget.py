@@ -17,9 +17,11 @@ import torch
 import ocp_toolbox as ot
 from problems import cartpole
 from solvers.fbsde import FBSDEOptions, FBSDESolver
-from solvers.fbsde.learner import RELAXATIONS, AutoBudget, choose_relaxation, rollout
+from solvers.fbsde.calibration import RELAXATIONS, choose_relaxation
+from solvers.fbsde.learner import AutoBudget
 from solvers.fbsde.model import TorchProblem
 from solvers.fbsde.report import budget_figures, make_reference
+from solvers.fbsde.rollout import rollout
 from solvers.fbsde.training import skip_start
 
 QUICK = {"batch_size": 32, "value_fit_iterations": 0, "report_rollouts": 64, "report_starts": 8}
@@ -83,10 +85,10 @@ def test_relaxation_widens_the_box_only_where_the_start_law_needs_it() -> None:
         _, opts, prob, law = _law_pieces(ocp)
         ref = make_reference(ocp, opts, 0)
         assert ref.usable.all()
-        factor, ratios = choose_relaxation(prob, law, ref.starts, ref.mean, opts.far_ratio)
+        factor, ratios = choose_relaxation(prob, law, ref.starts, ref.mean, opts.report.far_ratio)
         assert factor in RELAXATIONS
         if widened:  # the true box loses the starts beyond 1; the widening chosen is the first that holds them
-            assert factor > 1.0 and ratios["ratio_at_1"] > opts.far_ratio >= ratios[f"ratio_at_{factor:g}"]
+            assert factor > 1.0 and ratios["ratio_at_1"] > opts.report.far_ratio >= ratios[f"ratio_at_{factor:g}"]
         else:
             assert factor == 1.0 and list(ratios) == ["ratio_at_1"]
     # Nothing to judge the law against: no homotopy.
@@ -174,7 +176,7 @@ def test_iterations_auto_trains_until_the_target_and_says_why_it_stopped() -> No
     fb.train(seed=0, progress=False)
     info, rep = fb.training_info, fb.training_report
     assert 1 <= info["iterations"] < 200 and "target" in info["stop_reason"]
-    assert fb.history["reference_ratio"][-1] <= fb.options.target_ratio
+    assert fb.history["reference_ratio"][-1] <= fb.options.schedule.target_ratio
     assert rep["iterations_to_1.02"] is not None and rep["iterations_to_1.02"] <= info["iterations"]
     # A budget that cannot reach its target stops at the most iterations it is given.
     capped = FBSDESolver(ocp, **QUICK, iterations="auto", max_iterations=3, target_ratio=0.5)

@@ -29,8 +29,8 @@ def test_tvlqr_start_on_a_linear_quadratic_problem_is_the_riccati_start() -> Non
     """About the reference solver's plan, the time-varying LQR is the Riccati feedback (to IPOPT's tolerance)."""
     ocp = lipm.walking_ocp()
     fb = FBSDESolver(ocp)
-    riccati = skip_start(ocp, FBSDEOptions(skip_init="riccati"), fb._control)
-    tvlqr = skip_start(ocp, FBSDEOptions(skip_init="tvlqr"), fb._control)
+    riccati = skip_start(ocp, FBSDEOptions.from_kwargs("fbsde", dict(skip_init="riccati")), fb._control)
+    tvlqr = skip_start(ocp, FBSDEOptions.from_kwargs("fbsde", dict(skip_init="tvlqr")), fb._control)
     assert riccati.kind == "riccati" and tvlqr.kind == "tvlqr"
     np.testing.assert_allclose(tvlqr.K, riccati.K, rtol=TVLQR_GAINS, atol=TVLQR_GAINS * np.abs(riccati.K).max())
     np.testing.assert_allclose(tvlqr.k, riccati.k, rtol=0, atol=TVLQR_FEEDFORWARD * np.abs(riccati.k).max())

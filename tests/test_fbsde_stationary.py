@@ -12,29 +12,32 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
 import pytest
 import torch
+from conftest import double_integrator_model
 
 import ocp_toolbox as ot
 from ocp_toolbox.errors import SolverOptionError
 from solvers.fbsde import FBSDESolver, learner
+from solvers.fbsde.calibration import calibrate
 from solvers.fbsde.checkpoint import read_checkpoint, save_checkpoint
 from solvers.fbsde.controller import FBSDEController
-from solvers.fbsde.learner import calibrate
 from solvers.fbsde.model import TorchProblem, control_map
 from solvers.fbsde.network import FBSDENetwork
 from solvers.fbsde.options import FBSDEOptions
+from solvers.fbsde.rollout import training_starts
 from solvers.fbsde.stationary import (
-    StationaryController,
     StationaryNetwork,
     phased_twin,
     stationary_skip,
     stationary_start,
     training_ocp,
 )
+from solvers.fbsde.stationary_policy import StationaryController
 
 DT, T = 0.1, 1.5
 Q, R, QF = 1.0, 0.5, 5.0
@@ -64,9 +67,7 @@ def ti_double_integrator(target: float | None = None, **kw) -> ot.OCP:
         params = {"parameters": tgt, "parameter_values": [target]}
         e = x[0] - tgt
     return ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
+        **double_integrator_model(x, u),
         dt=DT,
         phase_duration=None,
         horizon=T,
@@ -97,9 +98,11 @@ def started_network(ocp: ot.OCP, opts: FBSDEOptions) -> tuple[StationaryNetwork,
     tocp = training_ocp(ocp, opts)
     start = stationary_start(tocp, opts, control_map(tocp))
     assert start is not None and start.kind == "riccati"
-    net = StationaryNetwork(tocp.nx, opts.hidden, opts.value_hidden, tocp.N, opts.head).to(torch.float64)
+    net = StationaryNetwork(tocp.nx, opts.network.hidden, opts.network.value_hidden, tocp.N, opts.network.head).to(
+        torch.float64
+    )
     prob = TorchProblem(tocp, torch.float64, "cpu")
-    calibrate(net, tocp, prob, 64, opts.train_noise, np.random.default_rng(1), opts.skip_scale, start)
+    calibrate(net, tocp, prob, 64, opts.sampling.train_noise, np.random.default_rng(1), opts.network.skip_scale, start)
     stationary_skip(net, start)
     return net, prob
 
@@ -129,7 +132,7 @@ def test_start_is_the_riccati_law_at_sample_0() -> None:
 
 def test_parameter_input_start_is_the_law_about_the_target() -> None:
     ocp = ti_double_integrator(target=0.0)
-    opts = FBSDEOptions(parameter_spread=0.5)
+    opts = FBSDEOptions.from_kwargs("fbsde", dict(parameter_spread=0.5))
     net, prob = started_network(ocp, opts)
     assert net.nx == 3  # [x; p]
     K = hand_gain()
@@ -264,7 +267,7 @@ def test_parameter_input_checkpoint_keeps_its_box(tmp_path: Path) -> None:
     fb = FBSDESolver(ocp, **MLP, parameter_spread=0.5, **FAST)
     fb.train(iterations=3, seed=0, progress=False)
     loaded = FBSDESolver(ocp, checkpoint=fb.save(tmp_path / "p.npz"))
-    assert loaded.options.parameter_spread == 0.5
+    assert loaded.options.network.parameter_spread == 0.5
     loaded.set_parameter_values([0.3])
     fb.set_parameter_values([0.3])
     np.testing.assert_array_equal(loaded.controller()([0.1, 0.0], 0), fb.controller()([0.1, 0.0], 0))
@@ -287,37 +290,34 @@ def test_refusals_say_what_to_use(trained: FBSDESolver, tmp_path: Path) -> None:
         FBSDESolver(ti_double_integrator(target=0.0), **MLP, parameter_spread=(0.5, 0.5))
 
 
-def test_refuses_a_parameter_trajectory_and_spread_with_phases() -> None:
-    ocp = ti_double_integrator(target=0.0)
-    moving = ti_double_integrator(target=0.0)
-    moving = ot.OCP(
-        states=moving.x,
-        controls=moving.u,
-        dynamics=moving.dynamics_expr,
-        dt=DT,
-        phase_duration=None,
-        horizon=T,
-        running_cost=moving.running_cost_expr,
-        terminal_cost=moving.terminal_cost_expr,
-        parameters=moving.p,
-        parameter_values=np.linspace(0.0, 1.0, 5)[:, None],
-        control_bounds=([-BOX], [BOX]),
-        diffusion=np.array([[0.0], [1.0]]),
-    )
-    with pytest.raises(ot.UnsupportedProblemError, match="parameter trajectory"):
-        FBSDESolver(moving, **MLP)
-    phased = ot.OCP(
+def _rewritten(ocp: ot.OCP, **keywords: Any) -> ot.OCP:
+    """``ocp``'s model, running cost and parameter with this file's box and noise, and ``keywords`` (time, table)."""
+    return ot.OCP(
         states=ocp.x,
         controls=ocp.u,
         dynamics=ocp.dynamics_expr,
         dt=DT,
-        phase_duration=T,
         running_cost=ocp.running_cost_expr,
         parameters=ocp.p,
-        parameter_values=[0.0],
         control_bounds=([-BOX], [BOX]),
         diffusion=np.array([[0.0], [1.0]]),
+        **keywords,
     )
+
+
+def test_refuses_a_parameter_trajectory_and_spread_with_phases() -> None:
+    ocp = ti_double_integrator(target=0.0)
+    moving = ti_double_integrator(target=0.0)
+    moving = _rewritten(
+        moving,
+        phase_duration=None,
+        horizon=T,
+        terminal_cost=moving.terminal_cost_expr,
+        parameter_values=np.linspace(0.0, 1.0, 5)[:, None],
+    )
+    with pytest.raises(ot.UnsupportedProblemError, match="parameter trajectory"):
+        FBSDESolver(moving, **MLP)
+    phased = _rewritten(ocp, phase_duration=T, parameter_values=[0.0])
     with pytest.raises(ot.SolverOptionError, match="time-invariant"):
         FBSDESolver(phased, parameter_spread=0.5)
 
@@ -330,16 +330,16 @@ def test_capabilities_take_time_invariant_problems() -> None:
 
 # ------------------------------------------------------------------ on-policy starts (visited_fraction)
 def test_visited_starts_are_rows_of_the_visited_states() -> None:
-    ocp, opts = ti_double_integrator(), FBSDEOptions(visited_fraction=0.25)
+    ocp, opts = ti_double_integrator(), FBSDEOptions.from_kwargs("fbsde", dict(visited_fraction=0.25))
     visited = np.full((50, 2), 100.0) + np.arange(50.0)[:, None]  # far from any start the law draws
     visited[::2] = np.nan  # never drawn
-    starts = learner.training_starts(ocp, opts, 40, np.random.default_rng(3), visited=visited)
-    fresh = learner.training_starts(ocp, opts, 30, np.random.default_rng(3))
+    starts = training_starts(ocp, opts, 40, np.random.default_rng(3), visited=visited)
+    fresh = training_starts(ocp, opts, 30, np.random.default_rng(3))
     np.testing.assert_array_equal(starts[:30], fresh)  # the others are drawn as without visited states
     finite_rows = {tuple(r) for r in visited[1::2]}
     assert all(tuple(r) in finite_rows for r in starts[30:])
-    same = learner.training_starts(ocp, opts, 40, np.random.default_rng(3))
-    np.testing.assert_array_equal(learner.training_starts(ocp, opts, 40, np.random.default_rng(3), visited=None), same)
+    same = training_starts(ocp, opts, 40, np.random.default_rng(3))
+    np.testing.assert_array_equal(training_starts(ocp, opts, 40, np.random.default_rng(3), visited=None), same)
 
 
 def _batch_starts(monkeypatch: pytest.MonkeyPatch, net: torch.nn.Module, ocp: ot.OCP, fraction: float) -> list:
@@ -353,7 +353,7 @@ def _batch_starts(monkeypatch: pytest.MonkeyPatch, net: torch.nn.Module, ocp: ot
         return r
 
     monkeypatch.setattr(learner, "rollout", spy)
-    opts = FBSDEOptions(visited_fraction=fraction, batch_size=16)
+    opts = FBSDEOptions.from_kwargs("fbsde", dict(visited_fraction=fraction, batch_size=16))
     prob = TorchProblem(ocp, torch.float64, "cpu")
     learner.train_network(
         net, ocp, prob, opts, iterations=3, batch_size=16, seed=0, progress=False, lr=1e-3, relaxation=1.0
@@ -394,7 +394,7 @@ def test_default_time_invariant_policy_is_the_first_sample_law_of_the_phased_pol
     """The phased policy trained on the horizon as one phase; its controller restarts at every call."""
     ocp = ti_double_integrator()
     fb = FBSDESolver(ocp, **FAST)
-    assert fb.first_sample and not fb.stationary and fb.options.time_invariant_policy == "first_sample"
+    assert fb.first_sample and not fb.stationary and fb.options.network.time_invariant_policy == "first_sample"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ot.TrainingWarning)
         fb.train(iterations=5, seed=0, progress=False)

@@ -139,7 +139,7 @@ def test_infeasible_start_soft_fallback(vmin_ocp: ot.OCP, vmin_solver: ot.Solver
     x0 = start_with_velocity(vmin_ocp, 1.368)
     sol = vmin_solver.solve(x0)
     assert sol.status is ot.Status.SOFT_FALLBACK and sol.success
-    assert sol.stats["hard_status"] == "Infeasible_Problem_Detected"
+    assert sol.stats["hard_solver_status"] == "Infeasible_Problem_Detected"
     assert sol.stats["violation"] > 1e-3 and sol.stats["violation_sum"] >= sol.stats["violation"]
     assert sol.stats["violated_samples"] >= 1
     assert np.isclose(sol.stats["violation"], max(0.0, 1.0 - sol.x[1:, 2:4].min()), atol=RECOMPUTED)
@@ -154,7 +154,8 @@ def test_infeasible_start_soft_fallback(vmin_ocp: ot.OCP, vmin_solver: ot.Solver
 def test_soft_penalty_is_exact_when_feasible(vmin_ocp: ot.OCP, vmin_solver: ot.Solver) -> None:
     x0 = start_with_velocity(vmin_ocp, 1.468)
     hard, soft = vmin_solver.solve(x0), vmin_solver.solve_soft(x0)
-    assert soft.status is ot.Status.SOFT_FALLBACK
+    # The soft answer meets every hard row: the pipeline calls that the hard optimum reached the long way round.
+    assert soft.status is ot.Status.SOLVED_INACCURATE and soft.success
     assert soft.stats["violation"] < IPOPT_FEASIBLE
     assert np.abs(hard.u - soft.u).max() < SOFT_U
     assert abs(hard.cost - soft.cost) <= SOFT_COST * hard.cost
@@ -237,8 +238,8 @@ def test_ipopt_options_accepted(box_ocp: ot.OCP) -> None:
 def test_warm_start_is_an_option_not_a_controller_argument(box_ocp: ot.OCP) -> None:
     solver = ot.make_solver("ipopt-ms", box_ocp, warm_start=False)
     assert solver.options.warm_start is False
-    with pytest.raises(ot.SolverOptionError, match="warm_start is an option of the solver"):
-        solver.controller(warm_start=True)
+    with pytest.raises(TypeError):
+        solver.controller(warm_start=True)  # an option of the solver, not of its controller
     # With warm starts off, a warm start handed to solve() is not used either.
     first = solver.solve(box_ocp.initial_state)
     again = solver.solve(box_ocp.initial_state, warm_start=first.warm_start)
@@ -304,7 +305,7 @@ def test_receding_horizon_keeps_running_when_infeasible(vmin_ocp: ot.OCP, option
     solver = ot.make_solver("ipopt-ms", vmin_ocp, horizon=35, **options)
     us, statuses, sols = manual_loop(vmin_ocp, solver.controller(), start_with_velocity(vmin_ocp, 1.368), 40)
     assert statuses[0] is ot.Status.SOFT_FALLBACK
-    assert sols[0].stats["hard_status"] in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded")
+    assert sols[0].stats["hard_solver_status"] in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded")
     assert all(s.success for s in statuses)
     assert np.isfinite(us).all() and (np.abs(us) <= 0.075 + IPOPT_BOUND_RELAX).all()
 
@@ -320,10 +321,10 @@ def test_hard_iteration_limit_falls_back_to_the_soft_plan(vmin_ocp: ot.OCP) -> N
     assert soft.status is ot.Status.SOFT_FALLBACK and soft.stats["violation"] > 1e-2
 
     sol = solver.solve(x0)
-    assert sol.stats["hard_status"] == "Maximum_Iterations_Exceeded" and sol.stats["hard_iterations"] == 3
-    assert sol.stats["hard_result"] == ot.Status.ITERATION_LIMIT.value
+    assert sol.stats["hard_solver_status"] == "Maximum_Iterations_Exceeded" and sol.stats["hard_iterations"] == 3
+    assert sol.stats["hard_status"] == ot.Status.ITERATION_LIMIT.value
     assert sol.status is ot.Status.SOFT_FALLBACK and sol.success
-    assert sol.stats["soft_status"] == sol.stats["solver_status"] == "Solve_Succeeded"
+    assert sol.stats["soft_solver_status"] == sol.stats["solver_status"] == "Solve_Succeeded"
     assert sol.stats["iterations"] == 3 + sol.stats["soft_iterations"]
     assert np.isfinite(sol.x).all() and np.isfinite(sol.u).all() and np.isfinite(sol.cost)
     assert (np.abs(sol.u) <= 0.075 + IPOPT_BOUND_RELAX).all()

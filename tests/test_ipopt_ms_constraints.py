@@ -408,7 +408,7 @@ def test_hard_infeasible_rows_fall_back_to_the_exact_penalty(label: str) -> None
     H, start = 12, 5
     ocp, solver, sol = solve(spec, x0, H, start)
     assert sol.status is ot.Status.SOFT_FALLBACK and sol.success, sol.stats
-    assert sol.stats["hard_result"] != ot.Status.SOLVED.value
+    assert sol.stats["hard_status"] != ot.Status.SOLVED.value
     hard, _ = plan_violations(ocp, sol.x, sol.u, start)
     assert sol.stats["violation"] > 1e-2 and abs(sol.stats["violation"] - hard) <= ROUND_OFF
     assert sol.stats["violation_sum"] >= sol.stats["violation"] and sol.stats["violated_samples"] >= 1

@@ -84,7 +84,7 @@ def lipm_fb() -> Any:
 
 def test_pretrained_lipm_policy_matches_the_controller_over_two_phases(lipm_fb: Any, tmp_path: Path) -> None:
     model = export(lipm_fb, tmp_path, "lipm")
-    assert model.N == lipm_fb.ocp.N and model.hidden == lipm_fb.options.hidden
+    assert model.N == lipm_fb.ocp.N and model.hidden == lipm_fb.options.network.hidden
     traj = check_against_controller(lipm_fb, model, n_states=6, n_phases=2)
     box = lipm_fb.ocp.u_ub
     assert np.isclose(np.abs(traj.u_requested), box).mean() > 0.1  # the clip to the box is exercised

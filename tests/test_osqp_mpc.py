@@ -277,7 +277,7 @@ def test_control_plan_is_the_plan_without_its_states(vmin_ocp: ot.OCP) -> None:
     assert sol.status is ot.Status.SOFT_FALLBACK
     # The shared stats keys, and the soft re-solve's own beside them.
     assert sol.stats["iterations"] == sol.stats["hard_iterations"] + sol.stats["soft_iterations"]
-    assert sol.stats["solver_status"] == sol.stats["soft_qp_status"] and sol.stats["solver_time"] > 0
+    assert sol.stats["solver_status"] == sol.stats["soft_solver_status"] and sol.stats["solver_time"] > 0
 
 
 def test_a_failed_solve_is_the_safe_plan(box_ocp: ot.OCP) -> None:
@@ -329,16 +329,16 @@ def test_daqp_without_a_linear_term_answers_as_with_a_zero_one_and_refuses_a_new
     ``bounds_form`` must refuse ``q=None`` at set-up.
     """
     from ocp_toolbox.errors import SolverOptionError
-    from solvers.osqp_mpc.backends import make_backend
+    from solvers.osqp_mpc.backends import QPData, QPSettings, make_backend
 
     rng = np.random.default_rng(7)
     n, m = 12, 5
     L = rng.standard_normal((n, n))
     P, C = L @ L.T + n * np.eye(n), rng.standard_normal((m, n))
     lb, ub, l, u = -np.ones(n), np.ones(n), -np.ones(m), np.ones(m)
-    args = (lb, ub, C, l, u, 1e-9, 100, {})
-    zero = make_backend("daqp", "direct", P, np.zeros(n), *args)
-    none = make_backend("daqp", "direct", P, None, *args)
+    settings = QPSettings(eps=1e-9, max_iter=100, options={})
+    zero = make_backend("daqp", "direct", QPData(P, np.zeros(n), lb, ub, C, l, u), settings)
+    none = make_backend("daqp", "direct", QPData(P, None, lb, ub, C, l, u), settings)
     solved = 0
     for _ in range(50):
         lower = rng.uniform(-1.0, 0.5, n + m)  # mostly feasible, with several bounds binding
@@ -352,7 +352,7 @@ def test_daqp_without_a_linear_term_answers_as_with_a_zero_one_and_refuses_a_new
     with pytest.raises(SolverOptionError, match="solve_bounds"):
         none.solve(rng.standard_normal(n), l, u)
     with pytest.raises(SolverOptionError, match="bounds_form"):
-        make_backend("osqp", "direct", P, None, *args)
+        make_backend("osqp", "direct", QPData(P, None, lb, ub, C, l, u), settings)
 
 
 @pytest.mark.parametrize("problem", ["lipm-vmin", "point-mass-wall"])
@@ -363,16 +363,17 @@ def test_daqp_about_the_minimiser_equals_the_plain_qp(problem, monkeypatch):
     plain form is the same solver with the minimiser form switched off.
     """
     from problems import point_mass
-    from solvers.osqp_mpc.solver import CondensedMPC
+    from solvers.osqp_mpc.qp_workspace import QPWorkspace
 
     ocp = lipm.walking_ocp(v_min=1.0) if problem == "lipm-vmin" else point_mass.wall_ocp()
     x0 = ocp.sample_initial_states(3, 1)
     shifted = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp")
     traj = ot.simulate(ocp, shifted.controller(), x0, n_phases=2, noise_scale=0.1, seed=3)
-    assert all(off.minimiser is not None for off in shifted._offsets.values())
-    monkeypatch.setattr(CondensedMPC, "_minimiser_form", lambda self, qp: None)
+    offsets = range(ocp.n_offsets)
+    assert all(shifted.qp_offset(i).minimiser is not None for i in offsets)
+    monkeypatch.setattr(QPWorkspace, "_minimiser_form", lambda self, qp: None)
     plain = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp")
     ref = ot.simulate(ocp, plain.controller(), x0, n_phases=2, noise_scale=0.1, seed=3)
-    assert all(off.minimiser is None for off in plain._offsets.values())
+    assert all(plain.qp_offset(i).minimiser is None for i in offsets)
     np.testing.assert_allclose(traj.u, ref.u, atol=1e-9)
     assert [list(s) for s in traj.status] == [list(s) for s in ref.status]

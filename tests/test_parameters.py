@@ -11,7 +11,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import IPOPT_TOL, QP_TOL, ROUND_OFF, planar_point_mass
+from conftest import IPOPT_TOL, QP_TOL, ROUND_OFF, double_integrator_model, planar_point_mass
 
 import ocp_toolbox as ot
 from problems import lipm
@@ -21,6 +21,8 @@ RICCATI_AGAIN = 1e-11  # the Riccati recursion on the new table and on a fresh s
 # Agreement between two solves of the same problem: exact for the Riccati recursion, else the solvers' tolerance.
 TOL = {"lqr": RICCATI_AGAIN, "ipopt-ms": IPOPT_TOL, "osqp-mpc": QP_TOL, "cvxpy-mpc": QP_TOL}
 WALL_BINDS = 1e-5  # the plan reaches the moved wall to within the solvers' tolerance on the constraint
+# The constructor's keywords that an OCP keeps as given, under the same names: rebuilt() passes them on as they are.
+KEPT_AS_GIVEN = ("dt", "diffusion", "discretization", "initial_state", "initial_spread", "name")
 
 
 def rebuilt(ocp: ot.OCP, table: np.ndarray) -> ot.OCP:
@@ -30,7 +32,6 @@ def rebuilt(ocp: ot.OCP, table: np.ndarray) -> ot.OCP:
         states=ocp.x,
         controls=ocp.u,
         dynamics=ocp.dynamics_expr,
-        dt=ocp.dt,
         **time,
         running_cost=ocp.running_cost_expr,
         terminal_cost=ocp.terminal_cost_expr,
@@ -39,12 +40,8 @@ def rebuilt(ocp: ot.OCP, table: np.ndarray) -> ot.OCP:
         control_bounds=(ocp.u_lb, ocp.u_ub),
         path_constraints=ocp.path_expr if ocp.nh else None,
         path_bounds=(ocp.h_lb, ocp.h_ub) if ocp.nh else None,
-        diffusion=ocp.diffusion,
         reset=ocp.reset_expr,
-        discretization=ocp.discretization,
-        initial_state=ocp.initial_state,
-        initial_spread=ocp.initial_spread,
-        name=ocp.name,
+        **{key: getattr(ocp, key) for key in KEPT_AS_GIVEN},
     )
 
 
@@ -138,9 +135,7 @@ def test_the_path_constraint_may_depend_on_the_parameters() -> None:
     """A wall that is a parameter: the QP's row bounds and cvxpy's offset parameter follow the table."""
     x, u, w = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("wall", 1)
     ocp = ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
+        **double_integrator_model(x, u),
         dt=0.1,
         phase_duration=None,
         horizon=1.5,

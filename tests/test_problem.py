@@ -354,3 +354,23 @@ def test_well_formed_custom_problem():
     assert ocp.N == 20 and ocp.is_linear() and ocp.np == 0
     sol = ot.make_solver("lqr", ocp).solve([1.0, 0.0])
     assert sol.success and abs(sol.x[-1]).max() < 0.2
+
+
+def test_the_problem_caches_its_own_tables_and_refuses_backend_state() -> None:
+    ocp = lipm.walking_ocp()
+    assert ocp.cached(("model", "probe"), lambda: 42) == 42 == ocp.cached(("model", "probe"), lambda: 0)
+    with pytest.raises(ValueError, match="backend keeps its compilations itself"):
+        ocp.cached(("osqp-mpc", "horizon model"), object)
+    with pytest.raises(TypeError, match="tuple key"):
+        ocp.cached("features", object)
+
+
+def test_one_index_map_per_concept_with_phases() -> None:
+    ocp = lipm.walking_ocp()
+    N = ocp.N
+    # A plan from global sample k starts at phase sample k % N and gets that offset's horizon rule.
+    assert [ocp.plan_start(k) for k in (0, N - 1, N, 2 * N + 3)] == [0, N - 1, 0, 3]
+    assert [ocp.horizon_offset(k) for k in (0, N - 1, N, 2 * N + 3)] == [0, N - 1, 0, 3]
+    # Global sample N is row 0 of the next phase; the phase end (phase sample N) reads row N.
+    assert ocp.sample_row(N) == 0 and ocp.end_row == N
+    np.testing.assert_array_equal(ocp.parameter(N), ocp.parameter_values[N])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -85,12 +86,8 @@ def test_bounds_accepted_iff_ordered(nu, lb, width):
         ocp = ot.OCP(**d)
         np.testing.assert_array_equal(ocp.u_lb, lo)
     else:
-        try:
+        with pytest.raises(ot.ProblemDefinitionError, match="exceeds upper bound"):
             ot.OCP(**d)
-        except ot.ProblemDefinitionError as exc:
-            assert "exceeds upper bound" in str(exc)
-        else:  # pragma: no cover
-            raise AssertionError("disordered bounds accepted")
 
 
 @settings(max_examples=60, deadline=None)
@@ -101,12 +98,8 @@ def test_phase_must_be_whole_samples(samples, dt, extra):
     if extra == 0:
         assert ot.OCP(**d).N == samples
     else:
-        try:
+        with pytest.raises(ot.ProblemDefinitionError, match="whole number of samples"):
             ot.OCP(**d)
-        except ot.ProblemDefinitionError as exc:
-            assert "whole number of samples" in str(exc)
-        else:  # pragma: no cover
-            raise AssertionError("fractional phase accepted")
 
 
 @settings(max_examples=30, deadline=None)
@@ -119,9 +112,5 @@ def test_non_finite_numbers_are_refused(bad, where):
         d["initial_state"] = [0.0, bad]
     else:
         d["dt"] = bad
-    try:
+    with pytest.raises(ot.ProblemDefinitionError):
         ot.OCP(**d)
-    except ot.ProblemDefinitionError:
-        pass
-    else:  # pragma: no cover
-        raise AssertionError(f"non-finite {where} accepted")

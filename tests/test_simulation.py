@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import EARLY_PHASES, FEW_OPERATIONS, PHASE_ROUND_OFF, ROUND_OFF
+from conftest import EARLY_PHASES, FEW_OPERATIONS, PHASE_ROUND_OFF, QP_TOL, ROUND_OFF
 
 import ocp_toolbox as ot
 from problems import lipm
@@ -147,6 +147,64 @@ def test_raising_controller_fails_only_its_rollout_per_rollout_mode(ocp):
     assert "RuntimeError: solver exploded" in traj.failure[1]
     batched = ot.simulate(ocp, RaisesOnState(ocp), x0[1], n_phases=1)
     assert not batched.success[0] and batched.failed_at[0] == 5
+
+
+# The backends whose solvers carry their last solve into the next one (OSQP's workspace warm-starts from it, cvxpy
+# keeps Clarabel's set-up): a rollout's solves follow the other rollout's (or another simulation's) on the shared
+# solver, so they agree with a rollout alone to the QP tolerance; every other backend's agree bit for bit.
+CARRIES_LAST_SOLVE = {"osqp-mpc": QP_TOL, "cvxpy-mpc": QP_TOL}
+PER_ROLLOUT = [(name, problem) for problem in ("lipm", "point-mass-wall")
+               for name in ("lqr", "osqp-mpc", "ipopt-ms", "cvxpy-mpc", "fbsde")]  # fmt: skip
+
+
+def _solver(name: str, problem: str) -> ot.Solver:
+    """The backend on ``problem``: short horizons; fbsde's shipped policy on the LIPM, else its untrained one."""
+    ocp = ot.make_problem(problem)
+    if name == "fbsde":
+        return ot.make_solver(name, ocp, **({"pretrained": True} if problem == "lipm" else {}))
+    return ot.make_solver(name, ocp, **({} if name == "lqr" else {"horizon": 10}))
+
+
+@pytest.mark.parametrize(("name", "problem"), PER_ROLLOUT)
+def test_per_rollout_simulation_works_for_every_backend_and_matches_a_rollout_alone(name, problem):
+    """``batched=False`` gives each rollout a :meth:`~ocp_toolbox.Controller.fresh` controller of the same solver.
+
+    It used to deep-copy the controller with its solver, which CasADi's objects refuse (lqr and
+    osqp-mpc always, ipopt-ms after ``prepare()`` or ``solve()``). Each rollout equals the batched
+    simulation of its start alone (``B = 1``, a new controller of the solver) with the same noise.
+    """
+    if name == "cvxpy-mpc":
+        pytest.importorskip("cvxpy")
+    solver = _solver(name, problem)
+    ocp = solver.ocp
+    if name == "ipopt-ms":  # what used to break the copy: the compiled NLPs and a solve's results on the solver
+        solver.prepare()
+        solver.solve(ocp.initial_state)
+    x0 = np.stack([ocp.initial_state, ocp.initial_state * 1.02 + 0.01])
+    noise = ot.draw_noise(5, 2, ocp.N, ocp.nw)
+    per = ot.simulate(ocp, solver.controller(), x0, 1, 0.3, noise=noise, batched=False)
+    for b in range(2):
+        alone = ot.simulate(ocp, solver.controller(), x0[b], 1, 0.3, noise=noise[b : b + 1])
+        assert per.success[b] == alone.success[0]
+        assert np.array_equal(per.status[b], alone.status[0])
+        tol = CARRIES_LAST_SOLVE.get(name, 0.0)
+        np.testing.assert_allclose(per.x[b], alone.x[0], rtol=0, atol=tol)
+        np.testing.assert_allclose(per.u[b], alone.u[0], rtol=0, atol=tol)
+
+
+def test_fresh_controllers_share_the_solver_and_no_rollout_state(ocp):
+    """A fresh receding-horizon controller shares its solver, not the warm starts and plans of the original."""
+    ctrl = ot.make_solver("ipopt-ms", ocp, horizon=10).controller()
+    ctrl(ocp.initial_state, 0)
+    plan = ctrl.last_plans[0].u.copy()
+    twin = ctrl.fresh()
+    assert twin.solver is ctrl.solver and type(twin) is type(ctrl)
+    assert twin.last_status == () and twin.last_plans == [] and ctrl.last_status != ()
+    twin(ocp.initial_state + 0.01, 0)
+    assert np.array_equal(ctrl.last_plans[0].u, plan)  # the original's plans are its own
+    assert not np.array_equal(twin.last_plans[0].u, plan)
+    lqr = ot.make_solver("lqr", ocp).controller()
+    assert lqr.fresh().solver is lqr.solver and lqr.fresh().K is not lqr.K  # the default: all but solver and problem
 
 
 def test_divergence_is_a_recorded_failure(ocp):

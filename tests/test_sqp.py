@@ -91,7 +91,7 @@ def test_sqp_finds_the_optimum_ipopt_finds(build, horizon, hessian) -> None:
     guess = _same_guess(ocp, H)
     sqp = ot.make_solver("osqp-mpc", ocp, horizon=H, qp_solver="daqp", initial_guess=guess)
     ref = ot.make_solver("ipopt-ms", ocp, horizon=H, initial_guess=guess, solver_options=IPOPT_TIGHT)
-    assert sqp.nonlinear and sqp._sqp.hessian == hessian
+    assert sqp.nonlinear and sqp.hessian == hessian
     sol, want = sqp.solve(ocp.initial_state), ref.solve(ocp.initial_state)
     assert want.status is Status.SOLVED
     assert sol.status is Status.SOLVED, sol.stats

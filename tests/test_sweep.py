@@ -383,11 +383,11 @@ TRAIN = ["--problem", "point-mass-wall", "--kw", "duration=0.25", "--seeds", "0-
 
 @pytest.mark.skipif("fbsde" not in ot.available_solvers(), reason="needs the fbsde backend")
 def test_train_one_policy_per_seed_serially_and_on_the_cluster(cluster, tmp_path, capsys):
-    from solvers.fbsde.cli import train_cli
+    from ocp_toolbox.lab.training import train_command
 
     address, _client = cluster
-    assert train_cli([*TRAIN, "--out", str(tmp_path / "serial")]) == 0
-    assert train_cli([*TRAIN, "--out", str(tmp_path / "cluster"), "--scheduler", address]) == 0
+    assert train_command("fbsde", [*TRAIN, "--out", str(tmp_path / "serial")]) == 0
+    assert train_command("fbsde", [*TRAIN, "--out", str(tmp_path / "cluster"), "--scheduler", address]) == 0
     printed = capsys.readouterr().out
     assert printed.count("best: seed") == 2
     summaries = [json.loads((tmp_path / n / "summary.json").read_text()) for n in ("serial", "cluster")]
@@ -424,8 +424,8 @@ def test_train_one_policy_per_seed_serially_and_on_the_cluster(cluster, tmp_path
 )
 @pytest.mark.skipif("fbsde" not in ot.available_solvers(), reason="needs the fbsde backend")
 def test_bad_training_sweeps_exit_2_with_the_reason(extra, pattern, capsys, tmp_path):
-    from solvers.fbsde.cli import train_cli
+    from ocp_toolbox.lab.training import train_command
 
-    assert train_cli(["--problem", "point-mass-wall", "--out", str(tmp_path / "x"), *extra]) == 2
+    assert train_command("fbsde", ["--problem", "point-mass-wall", "--out", str(tmp_path / "x"), *extra]) == 2
     err = capsys.readouterr().err
     assert "error:" in err and re.search(pattern, err), err

@@ -247,3 +247,14 @@ def test_fbsde_takes_time_invariant_problems_and_refuses_for_the_noise(ti_wall: 
 def test_lqr_shrinking_mode_needs_phases(ti_wall: ot.OCP) -> None:
     with pytest.raises(ot.SolverOptionError, match="receding"):
         ot.make_solver("lqr", ti_wall, mode="shrinking")
+
+
+def test_the_index_maps_without_phases() -> None:
+    still, moving = wall_ocp(), wall_ocp(goal=np.zeros((21, 2)))
+    # One row: every horizon alike (one offset), but a plan's start (a warm start's shift) still counts k % N.
+    assert [still.horizon_offset(k) for k in (0, 7, 45)] == [0, 0, 0]
+    assert [still.plan_start(k) for k in (0, 7, 45)] == [0, 7, 45 % still.N]
+    assert [still.sample_row(k) for k in (0, 7, 45)] == [0, 0, 0]
+    # A trajectory of K rows: the rows a horizon reads move with k, held at the last past the end.
+    for k, expected in ((0, 0), (7, 7), (45, 20)):
+        assert moving.horizon_offset(k) == moving.plan_start(k) == moving.sample_row(k) == expected

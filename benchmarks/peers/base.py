@@ -136,7 +136,7 @@ def horizon_signals(ocp: ot.OCP, k: int, horizon: int, table: np.ndarray | None 
     HorizonSignals
     """
     table = ocp.parameter_values if table is None else table
-    layout = ocp.horizon_layout(ocp.phase_sample(k), int(horizon))
+    layout = ocp.horizon_layout(ocp.horizon_offset(k), int(horizon))
     ends = (layout.terminal_row >= 0).astype(float)
     terminal_rows = np.where(layout.terminal_row >= 0, layout.terminal_row, 0)
     final = float(layout.final_row >= 0)

@@ -34,7 +34,11 @@ HOW = "Opti (IPOPT), opti.solve() per call"
 
 
 class OptiController(PeerController):
-    """Receding-horizon MPC with one CasADi ``Opti`` problem, solved by ``opti.solve()`` at each call."""
+    """Receding-horizon MPC with one CasADi ``Opti`` problem, solved by ``opti.solve()`` at each call.
+
+    The horizon's phase data are Opti parameters, set at every call; the warm start is the previous
+    answer's variables and constraint multipliers (none after a failed solve).
+    """
 
     name = NAME
 

@@ -43,7 +43,11 @@ HOW = "Model('discrete') + MPC (IPOPT), make_step"
 
 
 class DoMPCController(PeerController):
-    """Receding-horizon MPC with a do-mpc ``MPC`` object, one ``make_step`` per call."""
+    """Receding-horizon MPC with a do-mpc ``MPC`` object, one ``make_step`` per call.
+
+    do-mpc keeps its own clock and warm start between calls; :meth:`reset` clears both, and a call
+    at another sample than its clock's puts the clock there first.
+    """
 
     name = NAME
 
@@ -104,7 +108,7 @@ class DoMPCController(PeerController):
 
         def tvp_fun(t_now: float):
             k = int(round(float(np.asarray(t_now).reshape(-1)[0]) / dt))
-            return templates[ocp.phase_sample(k)]
+            return templates[ocp.horizon_offset(k)]
 
         mpc.set_tvp_fun(tvp_fun)
         mpc.setup()

@@ -48,16 +48,17 @@ MINIMIZE_OPTIONS = {"ftol": 1e-10}
 
 
 def cannot_express(ocp: ot.OCP) -> str | None:
-    """Why this peer cannot take the problem.
+    """What keeps python-control's MPC example from writing ``ocp``: time variation, a non-LQ model or costs.
 
     Parameters
     ----------
     ocp : ot.OCP
+        A problem of the comparison.
 
     Returns
     -------
     str or None
-        The reason, or None when it can.
+        The reasons, joined by ``"; "`` (None: the adapter writes ``ocp`` with ``ss`` and ``quadratic_cost``).
     """
     why = []
     if not ocp.time_invariant:

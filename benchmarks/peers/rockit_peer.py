@@ -39,7 +39,11 @@ HOW = "Ocp + MultipleShooting (IPOPT), ocp.to_function"
 
 
 class RockitController(PeerController):
-    """Receding-horizon MPC with one rockit ``Ocp``, called through its ``to_function`` CasADi function."""
+    """Receding-horizon MPC with one rockit ``Ocp``, called through its ``to_function`` CasADi function.
+
+    The function takes the phase data and the guess as inputs; the guess is the previous answer
+    (after a failed solve, the measured state held over the horizon and zero controls).
+    """
 
     name = NAME
 

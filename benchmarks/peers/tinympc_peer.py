@@ -57,7 +57,7 @@ VARIANTS: dict[str, tuple[dict[str, Any], str]] = {
 
 
 def cannot_express(ocp: ot.OCP) -> str | None:
-    """Why this peer cannot take the problem.
+    """What TinyMPC's ``setup(A, B, Q, R, N)`` cannot take from ``ocp`` (None where it takes all of it).
 
     Parameters
     ----------
@@ -66,7 +66,8 @@ def cannot_express(ocp: ot.OCP) -> str | None:
     Returns
     -------
     str or None
-        The reason, or None when it can.
+        Every reason that applies, ``"; "`` between them: a horizon that is not one LTI model, a
+        nonlinear model, non-quadratic or non-diagonal costs, a reference or model offset.
     """
     why = []
     if not ocp.time_invariant:

@@ -44,7 +44,7 @@ __all__ = [
 #: Backend -> (module, attribute, what its keys are): the backends whose status mapping is a table.
 STATUS_MAPPINGS: dict[str, tuple[str, str, str]] = {
     "ipopt-ms": ("solvers.ipopt_ms.status", "IPOPT_STATUS", "IPOPT return status (as CasADi reports it)"),
-    "cvxpy-mpc": ("solvers.cvxpy_mpc", "_CVX_STATUS", "cvxpy problem status"),
+    "cvxpy-mpc": ("solvers.cvxpy_mpc.status", "CVX_STATUS", "cvxpy problem status"),
 }
 
 
@@ -83,9 +83,9 @@ def option_rows(name: str) -> list[tuple[str, str, str, str]]:
     """``(option, type, default, meaning)`` of every option backend ``name`` accepts, base options first."""
     cls = options_class(name)
     rows = [(r.name, r.type, format_default(r.default), r.doc) for r in cls.describe()]
-    fields = [f.name for f in dataclasses.fields(cls)]
-    if [r[0] for r in rows] != fields:  # describe() is the documented view of the fields; never fewer
-        raise RuntimeError(f"{name}: Options.describe() lists {[r[0] for r in rows]}, the fields are {fields}")
+    names = list(cls.names())
+    if [r[0] for r in rows] != names:  # describe() is the documented view of the keywords; never fewer
+        raise RuntimeError(f"{name}: Options.describe() lists {[r[0] for r in rows]}, the keywords are {names}")
     return rows
 
 

@@ -17,6 +17,7 @@ reported ``Status.SAFE_FALLBACK``; it never hands out a NaN.
 from __future__ import annotations
 
 import abc
+import copy
 import logging
 import math
 from typing import Any, ClassVar, NamedTuple, Protocol
@@ -80,6 +81,41 @@ class Controller(abc.ABC):
 
     def reset(self) -> None:  # noqa: B027 - stateless controllers need nothing
         """Forget any state kept between calls (warm starts, hidden states). Call before a rollout."""
+
+    def fresh(self) -> Controller:
+        """An independent controller of the same policy for another rollout, already :meth:`reset`.
+
+        It shares the solver and the problem (``self.solver`` and ``self.ocp`` where the controller
+        has them), so their compiled workspaces are built once; everything else is copied, so no
+        state of one rollout reaches another (:func:`~ocp_toolbox.simulate` with ``batched=False``
+        gives each rollout one). A deep copy, not a shallow one, is the default because a
+        controller may keep its per-rollout state in objects of its own (a policy evaluator's
+        buffers) that :meth:`reset` only rewinds; the solver and the problem are left out of it
+        because they hold CasADi objects that cannot be copied. A controller that knows which of
+        its attributes are per-rollout state overrides this with something cheaper.
+
+        Returns
+        -------
+        Controller
+            A controller of the same type, not yet called.
+
+        Raises
+        ------
+        TypeError
+            Where an attribute other than the solver and the problem cannot be copied; the
+            message says to override :meth:`fresh`.
+        """
+        shared = (getattr(self, name, None) for name in ("solver", "ocp"))
+        memo: dict[int, Any] = {id(obj): obj for obj in shared if obj is not None}
+        try:
+            twin = copy.deepcopy(self, memo)
+        except TypeError as exc:  # a CasADi or other extension object held outside the solver and the problem
+            raise TypeError(
+                f"{type(self).__name__} cannot be copied for another rollout ({exc}); give it a fresh() method "
+                "that builds an independent controller."
+            ) from exc
+        twin.reset()
+        return twin
 
     @abc.abstractmethod
     def __call__(self, x: Any, k: int) -> np.ndarray:
@@ -166,6 +202,24 @@ class RecedingHorizonController(Controller):
         self._kept: dict[int, tuple[int, np.ndarray, Any]] = {}  # row -> (sample, controls, warm start)
         self.last_status = ()
         self._last: list[tuple[Any, ...]] = []
+
+    def fresh(self) -> RecedingHorizonController:
+        """A controller of the same solver for another rollout: a shallow copy, then :meth:`reset`.
+
+        Its per-rollout state (warm starts, kept plans, the last plans and statuses) is exactly
+        what :meth:`reset` replaces with new containers, so a shallow copy shares nothing of a
+        rollout's; it shares the solver, whose compiled workspaces (and CasADi objects, which
+        cannot be copied) serve every rollout.
+
+        Returns
+        -------
+        RecedingHorizonController
+        """
+        twin = copy.copy(self)
+        if "_fallbacks_logged" in self.__dict__:  # the log's record of this controller, not shared with the twin
+            twin._fallbacks_logged = set(self.__dict__["_fallbacks_logged"])
+        twin.reset()
+        return twin
 
     def prepare(self, k: int) -> None:
         """Between samples: do now the part of the next call at global sample ``k`` that needs no measurement.

@@ -169,6 +169,11 @@ class SolverOptions:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """The option keywords, in :meth:`describe` order (grouped options list their fields flat)."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
     def describe(cls) -> list[OptionInfo]:
         """Every option with its type, default and documentation, base fields first."""
         hints = typing.get_type_hints(cls)

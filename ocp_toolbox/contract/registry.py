@@ -4,7 +4,8 @@ Backends come from the ``ocp_toolbox.solvers`` entry points, problems from the
 ``ocp_toolbox.problems`` entry points (both declared in the ``pyproject.toml`` of whatever
 distribution provides them, loaded by :mod:`ocp_toolbox.contract.plugins`), or are registered in
 process with :func:`register_solver` / :func:`register_problem`. Wherever a problem name is
-accepted, a ``module:function`` reference to a factory works too.
+accepted, a ``module:function`` reference to a factory works too. The entry-point group names are
+``ENTRY_POINT_GROUP`` and ``PROBLEM_GROUP``; the functions of ``__all__`` are re-exported as ``ocp_toolbox.*``.
 """
 
 from __future__ import annotations
@@ -31,13 +32,12 @@ __all__ = [
     "refused_solvers",
     "declared_solvers",
     "register_solver",
+    "unregister_solver",
     "solver_class",
     "make_problem",
     "available_problems",
     "register_problem",
     "problem_factory",
-    "ENTRY_POINT_GROUP",
-    "PROBLEM_GROUP",
 ]
 
 ENTRY_POINT_GROUP = plugins.SOLVERS
@@ -54,6 +54,11 @@ def register_solver(cls: type[Solver], name: str | None = None) -> type[Solver]:
         raise TypeError(f"register_solver expects a Solver subclass; got {cls!r}.")
     _registered[name or cls.name] = cls
     return cls
+
+
+def unregister_solver(name: str) -> None:
+    """Forget a backend registered in this process by :func:`register_solver` (entry-point backends stay)."""
+    _registered.pop(name, None)
 
 
 def _targets() -> dict[str, str | type[Solver]]:

@@ -30,7 +30,6 @@ application configures logging): backends log at INFO what they build and how lo
 from __future__ import annotations
 
 import abc
-import dataclasses
 import importlib.util
 import logging
 import time
@@ -108,43 +107,6 @@ class Solver(abc.ABC):
     #: Where the backend and its controllers log (a child of the ``ocp_toolbox`` logger).
     logger: ClassVar[logging.Logger] = logging.getLogger("ocp_toolbox")
 
-    @property
-    def history_free(self) -> bool:
-        """Whether this solver's answers depend only on each call's inputs, never on what it solved before.
-
-        True where nothing of one solve carries over inside the backend to the next (a
-        controller's warm start from its own last plan is an input of the call): a runner may
-        then reuse one solver for many closed loops and get, bit for bit, the numbers a new
-        solver would give each of them. False (the default) where a solve starts from the
-        solver's own last one (OSQP's and DAQP's workspaces) or from a first set-up's scaling
-        (cvxpy's warm start), and where it was not checked.
-        """
-        return False
-
-    def forget_history(self) -> bool:
-        """Drop what earlier solves left inside the backend, so that later calls give what a new solver's would.
-
-        Returns whether that holds now: the calls from here on give, bit for bit, the numbers of
-        a new solver of the same problem and options. The default drops nothing and answers
-        :attr:`history_free`; a backend whose carried-over state can be dropped (cvxpy's cached
-        solver objects) overrides it. A runner reuses a solver for another closed loop only where
-        this returns True.
-        """
-        return self.history_free
-
-    @property
-    def starts_from_last_solve(self) -> bool:
-        """Whether a solve starts from the backend's own last solve, so that its time depends on the loop so far.
-
-        True where the backend's workspace carries iterates from one solve to the next (OSQP's
-        ADMM iterates, DAQP's working set): how long a call takes then depends on what the solver
-        solved before, and a runner that times calls first runs such a solver through a whole
-        closed loop of the same kind. False where every solve starts from its inputs alone (IPOPT
-        from the point it is given, an interior-point method from its own initial point). The
-        default is ``not history_free``: a backend not known to start afresh is taken to carry over.
-        """
-        return not self.history_free
-
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         if not isinstance(ocp, OCP):
             raise SolverOptionError(
@@ -175,8 +137,9 @@ class Solver(abc.ABC):
     def keywords(cls) -> tuple[frozenset[str], dict[str, str]]:
         """The keywords ``make_solver`` takes for this backend, and the base options it refuses (with the reason).
 
-        Read from the declarations (the fields of :attr:`Options` and :attr:`extra_keywords`),
-        never from a signature, so configs can be checked without building a solver.
+        Read from the declarations (:meth:`SolverOptions.names` of :attr:`Options` and
+        :attr:`extra_keywords`), never from a signature, so configs can be checked without building
+        a solver.
 
         Returns
         -------
@@ -185,7 +148,7 @@ class Solver(abc.ABC):
             Base option name -> why this backend does not use it.
         """
         refused = dict(cls.Options.unsupported)
-        names = {f.name for f in dataclasses.fields(cls.Options)} | set(cls.extra_keywords)
+        names = set(cls.Options.names()) | set(cls.extra_keywords)
         return frozenset(names - set(refused)), refused
 
     @classmethod
@@ -232,7 +195,7 @@ class Solver(abc.ABC):
             Wall time spent, in seconds.
         """
         t0 = time.perf_counter()
-        which = range(self.ocp.n_offsets) if offsets is None else [self.ocp.phase_sample(i) for i in offsets]
+        which = range(self.ocp.n_offsets) if offsets is None else [self.ocp.horizon_offset(i) for i in offsets]
         what = self._prepare(list(which))
         elapsed = time.perf_counter() - t0
         if what:

@@ -32,7 +32,7 @@ from ..model.pricing import cost_terms, map_rows
 from ..model.problem import OCP
 from .simulation import Trajectory
 
-__all__ = ["evaluate", "rollout_costs", "VIOLATION_TOLERANCE"]
+__all__ = ["evaluate", "rollout_costs", "call_time_metrics", "VIOLATION_TOLERANCE"]
 
 VIOLATION_TOLERANCE = 1e-4
 """A bound is *counted* as violated when exceeded by more than this (QP and NLP solvers meet their
@@ -175,48 +175,18 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         ``_p95`` / ``_p99`` / ``_max`` / ``_mean`` (seconds), ``statuses`` and
         ``fallback_rate`` (share of calls answered by a fallback or failure rather than a solve).
     """
-    B, N, P = traj.batch_size, traj.phase_length, traj.n_phases
+    B, P = traj.batch_size, traj.n_phases
     ok = traj.success  # ran to the end: finite and bounded
     table = ocp.check_parameter_values(parameter_values)
     total, per_phase = rollout_costs(ocp, traj, table)
-
-    # Control box, on what the controller asked for (the applied controls are clipped); NaN where not simulated.
-    u_viol_all = np.nan_to_num(violation(traj.u_requested, ocp.u_lb, ocp.u_ub), nan=0.0, posinf=0.0).max(axis=-1)
-    u_viol = u_viol_all * ok[:, None]
-
-    # Path constraints: the rows of the states alone on every visited state (after the start) and every
-    # pre-reset phase end; the rows that involve the controls on every state with the control requested there.
-    # Hard rows decide success; soft rows may be violated at their price (in the cost), their worst is reported.
-    h_viol_samples, h_viol_ends = _path_worst(ocp, traj, table, ~ocp.path_rows.soft)
-    soft_samples, soft_ends = _path_worst(ocp, traj, table, ocp.path_rows.soft)
-    # Terminal constraints where the terminal cost is charged: each phase end (before the reset), or the
-    # rollout's final state for a time-invariant problem (in its last block).
-    t_viol = _terminal_worst_per_phase(ocp, traj, table, ~ocp.terminal_rows.soft)
-    soft_terminal = _terminal_worst_per_phase(ocp, traj, table, ocp.terminal_rows.soft)
+    constraints_met, violations = _constraint_metrics(ocp, traj, table)
     # Success, part by part (see the module docstring); constraints are judged on the samples simulated.
     diverged = traj.diverged if traj.diverged is not None else np.zeros(B, dtype=bool)
     bounded = ~diverged
     finite_rollout = ok | diverged
-    worst = np.maximum(
-        np.maximum(h_viol_samples.max(axis=1, initial=0.0), h_viol_ends.max(axis=1, initial=0.0)),
-        np.maximum(u_viol_all.max(axis=1, initial=0.0), t_viol.max(axis=1, initial=0.0)),
-    )
-    constraints_met = worst <= VIOLATION_TOLERANCE
     success = ok & constraints_met  # ok (ran to the end) is finite and bounded: a diverged rollout is stopped
-    # The max_* and count figures are for completed rollouts; a diverged one is counted in success_rate.
-    h_viol_samples *= ok[:, None]
-    h_viol_ends *= ok[:, None]
-    t_viol *= ok[:, None]
-    phase_viol = np.maximum(h_viol_samples.reshape(B, P, N).max(axis=2), h_viol_ends)
-    completed = np.isfinite(traj.phase_end).all(axis=2) & ok[:, None]
-
-    times = traj.call_time[traj.call_time > 0]
-    pct = (lambda q: float(np.percentile(times, q))) if times.size else (lambda q: None)
     starts = traj.phase_start[success].reshape(-1, ocp.nx)
     ends = traj.phase_end[success].reshape(-1, ocp.nx)
-    statuses = traj.statuses()
-    n_calls = sum(statuses.values())
-    plain = sum(statuses.get(str(s), 0) for s in (Status.SOLVED, Status.SOLVED_INACCURATE, Status.REAL_TIME_ITERATE))
 
     def per_state(values: np.ndarray, fn: Any) -> list[float] | None:
         return [float(v) for v in fn(values, axis=0)] if values.shape[0] else None
@@ -240,6 +210,49 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         "cost_std": float(np.std(total[success])) if success.any() else None,
         "cost": [float(c) if np.isfinite(c) else None for c in total],
         "cost_per_phase_mean": [_stat(per_phase[success, p]) for p in range(P)],
+        **violations,
+        "state_names": list(ocp.state_names),
+        "phase_start_mean": per_state(starts, np.mean),
+        "phase_start_std": per_state(starts, np.std),
+        "phase_end_mean": per_state(ends, np.mean),
+        "phase_end_std": per_state(ends, np.std),
+        **call_time_metrics(traj),
+        **_status_metrics(traj),
+        "failures": sorted({f for f in traj.failure if f}),
+    }
+
+
+def _constraint_metrics(ocp: OCP, traj: Trajectory, table: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """Which rollouts met every hard constraint, and the violation figures of :func:`evaluate`.
+
+    The control box is judged on what the controller asked for (the applied controls are
+    clipped); path constraints on every visited state (after the start) and every pre-reset
+    phase end for the rows of the states alone, on every state with the control requested
+    there for the rows that involve the controls; terminal constraints where the terminal cost
+    is charged. Hard rows decide success; soft rows may be violated at their price (in the
+    cost), their worst is reported. The figures are for the rollouts that ran to the end.
+    """
+    B, N, P = traj.batch_size, traj.phase_length, traj.n_phases
+    ok = traj.success[:, None]
+    # NaN where not simulated.
+    u_viol_all = np.nan_to_num(violation(traj.u_requested, ocp.u_lb, ocp.u_ub), nan=0.0, posinf=0.0).max(axis=-1)
+    u_viol = u_viol_all * ok
+    h_viol_samples, h_viol_ends = _path_worst(ocp, traj, table, ~ocp.path_rows.soft)
+    soft_samples, soft_ends = _path_worst(ocp, traj, table, ocp.path_rows.soft)
+    # Each phase end (before the reset), or the rollout's final state for a time-invariant problem (its last block).
+    t_viol = _terminal_worst_per_phase(ocp, traj, table, ~ocp.terminal_rows.soft)
+    soft_terminal = _terminal_worst_per_phase(ocp, traj, table, ocp.terminal_rows.soft)
+    worst = np.maximum(
+        np.maximum(h_viol_samples.max(axis=1, initial=0.0), h_viol_ends.max(axis=1, initial=0.0)),
+        np.maximum(u_viol_all.max(axis=1, initial=0.0), t_viol.max(axis=1, initial=0.0)),
+    )
+    # The max_* and count figures are for completed rollouts; a diverged one is counted in success_rate.
+    h_viol_samples *= ok
+    h_viol_ends *= ok
+    t_viol *= ok
+    phase_viol = np.maximum(h_viol_samples.reshape(B, P, N).max(axis=2), h_viol_ends)
+    completed = np.isfinite(traj.phase_end).all(axis=2) & ok
+    return worst <= VIOLATION_TOLERANCE, {
         "max_control_violation": float(u_viol.max(initial=0.0)),
         "control_violation_count": int((u_viol > VIOLATION_TOLERANCE).sum()),
         "max_state_violation": float(max(h_viol_samples.max(initial=0.0), h_viol_ends.max(initial=0.0))),
@@ -248,25 +261,44 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
         "terminal_violation_count": int((t_viol > VIOLATION_TOLERANCE).sum()),
         "max_soft_violation": float(
             max(
-                (soft_samples * ok[:, None]).max(initial=0.0),
-                (soft_ends * ok[:, None]).max(initial=0.0),
-                (soft_terminal * ok[:, None]).max(initial=0.0),
+                (soft_samples * ok).max(initial=0.0),
+                (soft_ends * ok).max(initial=0.0),
+                (soft_terminal * ok).max(initial=0.0),
             )
         ),
         "state_violation_phase_rate": float((phase_viol[completed] > VIOLATION_TOLERANCE).mean())
         if completed.any()
         else 0.0,
-        "state_names": list(ocp.state_names),
-        "phase_start_mean": per_state(starts, np.mean),
-        "phase_start_std": per_state(starts, np.std),
-        "phase_end_mean": per_state(ends, np.mean),
-        "phase_end_std": per_state(ends, np.std),
-        "call_time_median": pct(50),
-        "call_time_p95": pct(95),
-        "call_time_p99": pct(99),
-        "call_time_max": float(times.max()) if times.size else None,
-        "call_time_mean": float(times.mean()) if times.size else None,
-        "statuses": statuses,
-        "fallback_rate": float(1.0 - plain / n_calls) if n_calls else 0.0,
-        "failures": sorted({f for f in traj.failure if f}),
     }
+
+
+def call_time_metrics(traj: Trajectory) -> dict[str, float | None]:
+    """The call-time figures of ``traj``'s controller calls (seconds; ``None`` without a timed call).
+
+    Parameters
+    ----------
+    traj : Trajectory
+
+    Returns
+    -------
+    dict
+        ``call_time_median``, ``call_time_p95``, ``call_time_p99``, ``call_time_max``, ``call_time_mean``.
+    """
+    times = traj.call_time[traj.call_time > 0]
+    if not times.size:
+        return dict.fromkeys(("call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean"))
+    return {
+        "call_time_median": float(np.percentile(times, 50)),
+        "call_time_p95": float(np.percentile(times, 95)),
+        "call_time_p99": float(np.percentile(times, 99)),
+        "call_time_max": float(times.max()),
+        "call_time_mean": float(times.mean()),
+    }
+
+
+def _status_metrics(traj: Trajectory) -> dict[str, Any]:
+    """The statuses of the calls, and the share answered by a fallback or failure rather than a solve."""
+    statuses = traj.statuses()
+    n_calls = sum(statuses.values())
+    plain = sum(statuses.get(str(s), 0) for s in (Status.SOLVED, Status.SOLVED_INACCURATE, Status.REAL_TIME_ITERATE))
+    return {"statuses": statuses, "fallback_rate": float(1.0 - plain / n_calls) if n_calls else 0.0}

@@ -284,6 +284,9 @@ def world_path(
 ) -> Figure:
     """Path of two position states in the world frame (frame origins moved by the resets), one box per phase.
 
+    The world frame is the problem's frame moved by the offsets the resets accumulate
+    (:meth:`~ocp_toolbox.Trajectory.world_states`): for the LIPM, the footsteps' positions.
+
     Parameters
     ----------
     ocp : OCP
@@ -344,11 +347,14 @@ def constraint_band(
 ) -> Figure:
     """States over the phase, every phase of every rollout overlaid: min/max band, a few samples, the bounds dashed.
 
+    A state's bounds are those of the path constraints that are the state itself (``h_j(x) = x_i``),
+    the constraints a reader can check by eye on the plot.
+
     Parameters
     ----------
     ocp : OCP
     runs : Trajectory, Solution, or dict of label -> either
-        A Solution contributes the phases that lie wholly inside its plan.
+        What :func:`phase_map` takes, drawn one colour per run.
     states : int or sequence of int, optional
         One panel per state (default: the states a path constraint bounds directly, else state 0).
     bound : float, optional

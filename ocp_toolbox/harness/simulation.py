@@ -184,6 +184,7 @@ def simulate(
     Parameters
     ----------
     ocp : OCP
+        The plant: its discrete model, reset map and diffusion.
     controller : Controller
         Called as ``controller(x, k)`` with ``x`` the batch ``(B, nx)`` (or one state per
         call with ``batched=False``) and ``k`` the global sample index; ``reset()`` first.
@@ -205,9 +206,11 @@ def simulate(
     divergence_bound : float
         A rollout whose state leaves ``|x_i| <= divergence_bound`` is marked failed and stopped.
     batched : bool
-        One controller call per sample on the whole batch (default), or a deep copy of the
-        controller per rollout called on single states (isolates failures and per-rollout state;
-        ``call_time`` is then the mean single-state call time).
+        One controller call per sample on the whole batch (default), or a controller of its own
+        per rollout (:meth:`~ocp_toolbox.Controller.fresh`: it shares the solver, not the
+        per-rollout state; a callable that is not a Controller is deep-copied) called on single
+        states (isolates failures and per-rollout state; ``call_time`` is then the mean
+        single-state call time). The ``controller`` itself is then not called.
     stop_on_failure : bool
         End a rollout (as failed) when the controller reports a status that is not usable
         (e.g. ``SAFE_FALLBACK`` after a failed solve); by default the closed loop goes on with
@@ -239,153 +242,242 @@ def simulate(
         raise InvalidInputError(f"n_phases must be a positive integer; got {n_phases!r}.")
     if not np.isfinite(noise_scale) or noise_scale < 0:
         raise InvalidInputError(f"noise_scale must be a non-negative number; got {noise_scale!r}.")
-    B, nx, nu, N = X0.shape[0], ocp.nx, ocp.nu, ocp.N
     P = int(n_phases)
-    K = P * N
-    sigma = ocp.diffusion * float(noise_scale) * np.sqrt(ocp.dt)
-    if noise is not None:
-        noise = np.asarray(noise, dtype=float)
-        if noise.shape != (B, K, ocp.nw):
-            raise InvalidInputError(f"noise must have shape (B, K, nw) = {(B, K, ocp.nw)}; got {noise.shape}.")
-    elif noise_scale > 0 and np.any(sigma):
-        noise = draw_noise(seed, B, K, ocp.nw)
     solver = getattr(controller, "solver", None)
     if parameter_values is None and getattr(solver, "ocp", None) is ocp:  # the table the controller was given
         parameter_values = solver.parameter_values
-    plant = ocp.check_parameter_values(parameter_values)
-    step, reset = _model(ocp, plant)
-
-    # Time-major buffers: each sample writes one contiguous slab (transposed once at the end).
-    x = np.full((K + 1, B, nx), np.nan)
-    u_app = np.full((K, B, nu), np.nan)
-    u_req = np.full((K, B, nu), np.nan)
-    status = np.full((K, B), -1, dtype=np.int16)
-    call_time = np.zeros(K)
-    phase_start = np.full((P, B, nx), np.nan)
-    phase_end = np.full((P, B, nx), np.nan)
-    offset = np.zeros((P + 1, B, nx))
-    failed_at = np.full(B, -1)
-    failure: list[str | None] = [None] * B
-    active = np.ones(B, dtype=bool)
-    left_bound = np.zeros(B, dtype=bool)
-    noise_t = None if noise is None else np.swapaxes(noise, 0, 1) @ sigma.T
-
-    controllers = [copy.deepcopy(controller) for _ in range(B)] if not batched else [controller]
-    for c in controllers:
-        if hasattr(c, "reset"):
-            c.reset()
-
-    def fail(rows: np.ndarray, k: int, why: str) -> None:
-        for b in np.flatnonzero(rows & active):
-            active[b] = False
-            failed_at[b] = k
-            failure[b] = why
-
-    current = X0.copy()
-    x[0] = current
-    iterator = progress_bar(
-        range(K), desc=f"simulate {type(controller).__name__}", unit="sample", leave=False, progress=progress
+    plant = _Plant.of(ocp, X0.shape[0], P, noise_scale, seed, noise, parameter_values)
+    plant.clip_controls, plant.divergence_bound = clip_controls, float(divergence_bound)
+    loop = _Loop.empty(X0.shape[0], P, ocp.N, ocp.nx, ocp.nu)
+    samples = progress_bar(
+        range(P * ocp.N), desc=f"simulate {type(controller).__name__}", unit="sample", leave=False, progress=progress
     )
-    solved = Status.SOLVED.code
-    single = np.eye(B, dtype=bool) if not batched else None
-    for k in iterator:
-        if k % N == 0:
-            phase_start[k // N, active] = current[active]
-        # Failed rows keep their last finite state, so batched controllers keep row identities.
-        if batched:
-            t0 = time.perf_counter()
-            try:
-                out = np.asarray(controller(current, k), dtype=float)
-            except Exception as exc:  # a faulty controller fails its rollouts, not the run
-                call_time[k] = time.perf_counter() - t0
-                fail(active, k, f"controller raised {type(exc).__name__}: {exc}")
-                break
-            call_time[k] = time.perf_counter() - t0
-            if out.shape != (B, nu):
-                fail(active, k, f"controller returned shape {out.shape}, expected {(B, nu)}")
-                break
-            codes = getattr(controller, "last_status", ())
-            if len(codes) == B:
-                first = codes[0]
-                status[k] = first.code if codes.count(first) == B else [c.code for c in codes]
-            else:
-                status[k] = solved
-        else:
-            out = np.full((B, nu), np.nan)
-            times = []
-            for b in np.flatnonzero(active):
-                t0 = time.perf_counter()
-                try:
-                    ub = np.asarray(controllers[b](current[b], k), dtype=float)
-                except Exception as exc:
-                    times.append(time.perf_counter() - t0)
-                    fail(single[b], k, f"controller raised {type(exc).__name__}: {exc}")
-                    continue
-                times.append(time.perf_counter() - t0)
-                if ub.shape != (nu,):
-                    fail(single[b], k, f"controller returned shape {ub.shape}, expected {(nu,)}")
-                    continue
-                out[b] = ub
-                codes = getattr(controllers[b], "last_status", ())
-                status[k, b] = codes[0].code if len(codes) == 1 else solved
-            call_time[k] = float(np.mean(times)) if times else 0.0
-        finite = np.isfinite(out).all(axis=1)
-        if not finite.all():
-            fail(~finite, k, "controller returned a non-finite control")
-        if stop_on_failure:
-            unusable = ~np.isin(status[k], _USABLE_CODES) & (status[k] >= 0)
-            for code in np.unique(status[k][unusable & active]):
-                fail(unusable & (status[k] == code), k, f"controller reported '{Status.from_code(code)}'")
-        if not active.any():
-            break
-        rows: Any = slice(None) if active.all() else np.flatnonzero(active)
-        applied = np.clip(out, ocp.u_lb, ocp.u_ub) if clip_controls else out
-        u_req[k, rows] = out[rows]
-        u_app[k, rows] = applied[rows]
-        moved = step(current[rows], applied[rows], ocp.sample_row(k))
-        if noise_t is not None:
-            moved += noise_t[k, rows]
-        if (k + 1) % N == 0:
-            p = k // N
-            phase_end[p, rows] = moved
-            if not ocp.time_invariant:  # a block of a time-invariant problem ends without a reset
-                after = reset(moved)
-                offset[p + 1, rows] = offset[p, rows] + (moved - after)
-                moved = after
-        x[k + 1, rows] = moved
-        diverged = ~(np.abs(moved) <= divergence_bound).all(axis=1)
-        if diverged.any():
-            mask = np.zeros(B, dtype=bool)
-            mask[np.arange(B)[rows][diverged]] = True
-            left_bound |= mask & active
-            fail(mask, k + 1, f"state left |x| <= {divergence_bound:g} (diverged)")
-        current[rows] = np.where(diverged[:, None], current[rows], moved)
-        if not active.any():
-            break
-    iterator.close()  # a loop left by break would leave a forced bar open
-
-    def batch_major(a: np.ndarray) -> np.ndarray:
-        return np.swapaxes(a, 0, 1)  # a view: copying ~100 MB here would cost more than the loop
-
-    return Trajectory(
-        x=batch_major(x),
-        u=batch_major(u_app),
-        u_requested=batch_major(u_req),
-        success=active.copy(),
-        call_time=call_time,
-        phase_start=batch_major(phase_start),
-        phase_end=batch_major(phase_end),
-        frame_offset=batch_major(offset),
-        status=batch_major(status),
-        failed_at=failed_at,
-        failure=failure,
+    loop.run(plant, _callers(controller, X0.shape[0], batched), X0.copy(), samples, stop_on_failure)
+    return loop.trajectory(
         n_phases=P,
-        phase_length=N,
+        phase_length=ocp.N,
         dt=ocp.dt,
         noise_scale=float(noise_scale),
         seed=seed,
         controller_name=getattr(controller, "name", type(controller).__name__),
-        diverged=left_bound,
         divergence_bound=float(divergence_bound),
-        parameter_values=plant,
+        parameter_values=plant.table,
     )
+
+
+#: Who answers which rows of a sample: a controller, the index of its rows, and their mask.
+_Caller = tuple[Any, Any, np.ndarray]
+
+
+def _callers(controller: Any, B: int, batched: bool) -> list[_Caller]:
+    """The controller for the whole batch (reset), or a controller of its own for each rollout."""
+    if batched:
+        if hasattr(controller, "reset"):
+            controller.reset()
+        return [(controller, slice(None), np.ones(B, dtype=bool))]
+    single = np.eye(B, dtype=bool)
+    return [(_fresh(controller), b, single[b]) for b in range(B)]
+
+
+def _fresh(controller: Any) -> Any:
+    """An independent, reset controller for one rollout (:meth:`Controller.fresh`)."""
+    fresh = getattr(controller, "fresh", None)
+    if fresh is not None:
+        return fresh()
+    twin = copy.deepcopy(controller)  # a plain callable cannot say what it shares: all of it is copied
+    if hasattr(twin, "reset"):
+        twin.reset()
+    return twin
+
+
+def _codes(codes: tuple[Status, ...], rows: int) -> int | list[int]:
+    """The status codes of one call on ``rows`` rows (``SOLVED`` where the controller reports none per row)."""
+    if len(codes) != rows:
+        return Status.SOLVED.code
+    first = codes[0]
+    return first.code if codes.count(first) == rows else [c.code for c in codes]
+
+
+@dataclass
+class _Plant:
+    """What the closed loop steps: the OCP's model at the plant's parameter table, its noise, its limits."""
+
+    ocp: OCP
+    table: np.ndarray
+    step: Callable[[np.ndarray, np.ndarray, int], np.ndarray]
+    reset: Callable[[np.ndarray], np.ndarray]
+    noise: np.ndarray | None  # time-major scaled increments (K, B, nx), or None for the noiseless system
+    clip_controls: bool = True
+    divergence_bound: float = 100.0
+
+    @classmethod
+    def of(
+        cls, ocp: OCP, B: int, P: int, noise_scale: float, seed: int | None, noise: Any, parameter_values: Any
+    ) -> _Plant:
+        """The plant of ``B`` rollouts over ``P`` phases: the given draws, or ``seed``'s where there is noise."""
+        K = P * ocp.N
+        sigma = ocp.diffusion * float(noise_scale) * np.sqrt(ocp.dt)
+        if noise is not None:
+            noise = np.asarray(noise, dtype=float)
+            if noise.shape != (B, K, ocp.nw):
+                raise InvalidInputError(f"noise must have shape (B, K, nw) = {(B, K, ocp.nw)}; got {noise.shape}.")
+        elif noise_scale > 0 and np.any(sigma):
+            noise = draw_noise(seed, B, K, ocp.nw)
+        table = ocp.check_parameter_values(parameter_values)
+        step, reset = _model(ocp, table)
+        return cls(ocp, table, step, reset, None if noise is None else np.swapaxes(noise, 0, 1) @ sigma.T)
+
+
+@dataclass
+class _Loop:
+    """The closed loop's time-major buffers (each sample writes one contiguous slab) and its failures."""
+
+    x: np.ndarray
+    u_app: np.ndarray
+    u_req: np.ndarray
+    status: np.ndarray
+    call_time: np.ndarray
+    phase_start: np.ndarray
+    phase_end: np.ndarray
+    offset: np.ndarray
+    failed_at: np.ndarray
+    failure: list[str | None]
+    active: np.ndarray
+    left_bound: np.ndarray
+
+    @classmethod
+    def empty(cls, B: int, P: int, N: int, nx: int, nu: int) -> _Loop:
+        """Buffers for ``B`` rollouts of ``P`` phases of ``N`` samples, nothing written yet."""
+        K = P * N
+        return cls(
+            x=np.full((K + 1, B, nx), np.nan),
+            u_app=np.full((K, B, nu), np.nan),
+            u_req=np.full((K, B, nu), np.nan),
+            status=np.full((K, B), -1, dtype=np.int16),
+            call_time=np.zeros(K),
+            phase_start=np.full((P, B, nx), np.nan),
+            phase_end=np.full((P, B, nx), np.nan),
+            offset=np.zeros((P + 1, B, nx)),
+            failed_at=np.full(B, -1),
+            failure=[None] * B,
+            active=np.ones(B, dtype=bool),
+            left_bound=np.zeros(B, dtype=bool),
+        )
+
+    def fail(self, rows: np.ndarray, k: int, why: str) -> None:
+        """End the active rollouts among ``rows`` (a mask) at sample ``k``, saying ``why``."""
+        for b in np.flatnonzero(rows & self.active):
+            self.active[b] = False
+            self.failed_at[b] = k
+            self.failure[b] = why
+
+    def run(
+        self,
+        plant: _Plant,
+        callers: list[_Caller],
+        current: np.ndarray,
+        samples: Any,
+        stop_on_failure: bool,
+    ) -> None:
+        """Over ``samples`` (a bar over ``range(K)``): the controls (:meth:`controls`), their checks, the step."""
+        N = plant.ocp.N
+        self.x[0] = current
+        for k in samples:
+            if k % N == 0:
+                self.phase_start[k // N, self.active] = current[self.active]
+            out = self.controls(callers, current, k)
+            finite = np.isfinite(out).all(axis=1)
+            if not finite.all():
+                self.fail(~finite, k, "controller returned a non-finite control")
+            if stop_on_failure:
+                codes = self.status[k]
+                unusable = ~np.isin(codes, _USABLE_CODES) & (codes >= 0)
+                for code in np.unique(codes[unusable & self.active]):
+                    self.fail(unusable & (codes == code), k, f"controller reported '{Status.from_code(code)}'")
+            if not self.active.any():
+                break
+            self.advance(plant, out, current, k)
+            if not self.active.any():
+                break
+        samples.close()  # a loop left by break would leave a forced bar open
+
+    def controls(self, callers: list[_Caller], current: np.ndarray, k: int) -> np.ndarray:
+        """The controls of sample ``k``, NaN where a caller failed; records statuses, call time and failures.
+
+        Every caller is asked the same way, the one controller on the whole batch or a rollout's
+        own controller on its state. Failed rows of a batch are still asked (with their last finite
+        state), so that batched controllers keep row identities; a failed rollout's own controller
+        is not. A controller that raises, or answers in the wrong shape, fails its rows, not the run.
+        """
+        out = np.full(self.u_app.shape[1:], np.nan)
+        times = []
+        for ctrl, rows, mask in callers:
+            if not self.active[mask].any():
+                continue
+            x = current[rows]
+            expected = (*x.shape[:-1], out.shape[1])
+            t0 = time.perf_counter()
+            try:
+                u = np.asarray(ctrl(x, k), dtype=float)
+            except Exception as exc:  # a faulty controller fails its rollouts, not the run
+                times.append(time.perf_counter() - t0)
+                self.fail(mask, k, f"controller raised {type(exc).__name__}: {exc}")
+                continue
+            times.append(time.perf_counter() - t0)
+            if u.shape != expected:
+                self.fail(mask, k, f"controller returned shape {u.shape}, expected {expected}")
+                continue
+            out[rows] = u
+            self.status[k, rows] = _codes(getattr(ctrl, "last_status", ()), 1 if x.ndim == 1 else x.shape[0])
+        self.call_time[k] = float(np.mean(times)) if times else 0.0
+        return out
+
+    def advance(self, plant: _Plant, out: np.ndarray, current: np.ndarray, k: int) -> None:
+        """Apply sample ``k``'s controls to the active rollouts: step, noise, reset at a phase end, divergence."""
+        ocp, N = plant.ocp, plant.ocp.N
+        active = self.active
+        rows: Any = slice(None) if active.all() else np.flatnonzero(active)
+        applied = np.clip(out, ocp.u_lb, ocp.u_ub) if plant.clip_controls else out
+        self.u_req[k, rows] = out[rows]
+        self.u_app[k, rows] = applied[rows]
+        moved = plant.step(current[rows], applied[rows], ocp.sample_row(k))
+        if plant.noise is not None:
+            moved += plant.noise[k, rows]
+        if (k + 1) % N == 0:
+            p = k // N
+            self.phase_end[p, rows] = moved
+            if not ocp.time_invariant:  # a block of a time-invariant problem ends without a reset
+                after = plant.reset(moved)
+                self.offset[p + 1, rows] = self.offset[p, rows] + (moved - after)
+                moved = after
+        self.x[k + 1, rows] = moved
+        bound = plant.divergence_bound
+        diverged = ~(np.abs(moved) <= bound).all(axis=1)
+        if diverged.any():
+            mask = np.zeros(active.shape[0], dtype=bool)
+            mask[np.arange(active.shape[0])[rows][diverged]] = True
+            self.left_bound |= mask & active
+            self.fail(mask, k + 1, f"state left |x| <= {bound:g} (diverged)")
+        current[rows] = np.where(diverged[:, None], current[rows], moved)
+
+    def trajectory(self, **meta: Any) -> Trajectory:
+        """The :class:`Trajectory` of these buffers (batch-major views), with its descriptive fields ``meta``."""
+
+        def batch_major(a: np.ndarray) -> np.ndarray:
+            return np.swapaxes(a, 0, 1)  # a view: copying ~100 MB here would cost more than the loop
+
+        return Trajectory(
+            x=batch_major(self.x),
+            u=batch_major(self.u_app),
+            u_requested=batch_major(self.u_req),
+            success=self.active.copy(),
+            call_time=self.call_time,
+            phase_start=batch_major(self.phase_start),
+            phase_end=batch_major(self.phase_end),
+            frame_offset=batch_major(self.offset),
+            status=batch_major(self.status),
+            failed_at=self.failed_at,
+            failure=self.failure,
+            diverged=self.left_bound,
+            **meta,
+        )

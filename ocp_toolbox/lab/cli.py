@@ -117,22 +117,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from ..contract.registry import solver_class
+    from .training import train_command
 
-    cls = solver_class(args.solver)
-    # A learned backend exposes train_cli(argv, prog) on its class or in its package.
-    train_cli = getattr(cls, "train_cli", None)
-    if train_cli is None and "." in cls.__module__:
-        import importlib
-
-        train_cli = getattr(importlib.import_module(cls.__module__.rsplit(".", 1)[0]), "train_cli", None)
-    if train_cli is None:
-        from ..errors import SolverOptionError
-
-        raise SolverOptionError(
-            f"solver {args.solver!r} has nothing to train; only learned backends (those with train_cli) do."
-        )
-    return int(train_cli(args.args, prog=f"ocp-toolbox train {args.solver}") or 0)
+    # A learned backend's class declares its training command (training_command()); the lab runs it.
+    return train_command(args.solver, args.args, prog=f"ocp-toolbox train {args.solver}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -176,7 +176,7 @@ class LQApproximation:
             If the gains or value forms leave the finite range (:data:`DIVERGED`); the recursion stops
             there, before any product with such numbers is formed.
         """
-        key = (self.ocp.phase_sample(start_sample), int(horizon))
+        key = (self.ocp.horizon_offset(start_sample), int(horizon))
         if key in self._cache:
             return self._cache[key]
         ocp, A, B, c = self.ocp, self.model.A, self.model.B, self.model.c

@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import ProblemDefinitionError
 from .validation import bounds_pair, expression
 
-__all__ = ["ConstraintRows", "constraint_rows", "violation"]
+__all__ = ["ConstraintRows", "Constraints", "constraint_rows", "violation"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,54 @@ class ConstraintRows:
     def any_soft(self) -> bool:
         """Whether any row is soft."""
         return bool(self.soft.any())
+
+
+@dataclass(frozen=True, eq=False)
+class Constraints:
+    """The constraint part of a problem: the control box, the path and terminal rows, compiled.
+
+    Attributes
+    ----------
+    u_lb, u_ub : ndarray, shape (nu,)
+        The control box (``-inf``/``inf`` for none).
+    path_rows, terminal_rows : ConstraintRows
+    path_constraints : casadi.Function
+        ``(x, u, p) -> h``.
+    terminal_constraints : casadi.Function
+        ``(x, p) -> h_T``.
+    """
+
+    u_lb: np.ndarray
+    u_ub: np.ndarray
+    path_rows: ConstraintRows
+    terminal_rows: ConstraintRows
+    path_constraints: ca.Function
+    terminal_constraints: ca.Function
+
+    @classmethod
+    def compile(
+        cls,
+        bounds: tuple[np.ndarray, np.ndarray],
+        path: ConstraintRows,
+        terminal: ConstraintRows,
+        x: ca.SX,
+        u: ca.SX,
+        p: ca.SX,
+    ) -> Constraints:
+        """The part of checked bounds and rows, with their CasADi functions of ``(x, u, p)`` and ``(x, p)``."""
+        return cls(
+            bounds[0],
+            bounds[1],
+            path,
+            terminal,
+            ca.Function("h", [x, u, p], [path.expr], ["x", "u", "p"], ["h"]),
+            ca.Function("h_T", [x, p], [terminal.expr], ["x", "p"], ["h_T"]),
+        )
+
+    @property
+    def has_control_bounds(self) -> bool:
+        """Whether any control bound is finite."""
+        return bool(np.isfinite(self.u_lb).any() or np.isfinite(self.u_ub).any())
 
 
 def _soft_prices(soft: Any, n: int, what: str, keyword: str) -> tuple[np.ndarray, np.ndarray]:

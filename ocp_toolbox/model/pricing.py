@@ -21,7 +21,7 @@ import numpy as np
 from .constraints import ConstraintRows, violation
 from .layout import HorizonLayout
 
-__all__ = ["map_rows", "cost_terms", "row_violations", "soft_penalty_of", "PricedProblem"]
+__all__ = ["map_rows", "cost_terms", "row_violations", "soft_penalty_of", "priced_walk", "PricedProblem"]
 
 
 class PricedProblem(Protocol):
@@ -30,6 +30,7 @@ class PricedProblem(Protocol):
     nx: int
     nu: int
     step: ca.Function
+    reset: ca.Function
     stage_cost: ca.Function
     terminal_cost: ca.Function
     path_constraints: ca.Function
@@ -102,17 +103,11 @@ def cost_terms(
         ocp.stage_cost, X[:, :H].reshape(B * H, nx), U.reshape(B * H, -1), np.tile(table[layout.stage_row], (B, 1))
     ).reshape(B, H)
     terminal = np.zeros((B, H + 1))
-    charged = np.flatnonzero(layout.terminal_row >= 0)
-    if charged.size:
-        if ends is None:
-            reached = _reached(ocp, layout, X, U, table).reshape(-1, nx)
-        else:
-            reached = np.asarray(ends, dtype=float).reshape(-1, nx)
-        rows = np.tile(table[layout.terminal_row[charged]], (B, 1))
-        terminal[:, charged] = map_rows(ocp.terminal_cost, reached, rows).reshape(B, charged.size)
-    if layout.final_row >= 0:
-        final = np.tile(table[layout.final_row], (B, 1))
-        terminal[:, H] = map_rows(ocp.terminal_cost, X[:, H], final).reshape(B)
+    charged, at_ends, at_final = _at_terminals(ocp, ocp.terminal_cost, layout, X, U, table, ends)
+    if at_ends is not None:
+        terminal[:, charged] = at_ends[..., 0]
+    if at_final is not None:
+        terminal[:, H] = at_final[:, 0]
     if ocp.path_rows.any_soft or ocp.terminal_rows.any_soft:  # the declared prices of the soft rows
         path, term = row_violations(ocp, layout, X, U, table, ends)
         stage = stage + soft_penalty_of(path, ocp.path_rows)
@@ -124,6 +119,33 @@ def soft_penalty_of(amounts: np.ndarray, rows: ConstraintRows) -> np.ndarray:
     """``sum l1 * s + l2 * s**2`` over the soft rows of violation amounts ``s`` ``(..., n)``, shape ``(...)``."""
     s = amounts * rows.soft
     return s @ rows.l1 + (s * s) @ rows.l2
+
+
+def _at_terminals(
+    ocp: PricedProblem,
+    fun: ca.Function,
+    layout: HorizonLayout,
+    X: np.ndarray,
+    U: np.ndarray,
+    table: np.ndarray,
+    ends: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``fun`` of ``(x, p)`` (the terminal cost or constraints) wherever the rule charges the terminal cost.
+
+    Returns the steps ``charged`` after which a phase ends, ``fun`` on the states reached there
+    (``(B, E, n_out)``, ``None`` without any) and on the final state (``(B, n_out)``, ``None`` where
+    ``final_row < 0``); the states reached are ``ends`` where given, else the noiseless step.
+    """
+    B = X.shape[0]
+    charged = np.flatnonzero(layout.terminal_row >= 0)
+    at_ends = at_final = None
+    if charged.size:
+        reached = _reached(ocp, layout, X, U, table) if ends is None else np.asarray(ends, dtype=float)
+        rows = np.tile(table[layout.terminal_row[charged]], (B, 1))
+        at_ends = map_rows(fun, reached.reshape(-1, ocp.nx), rows).reshape(B, charged.size, -1)
+    if layout.final_row >= 0:
+        at_final = map_rows(fun, X[:, layout.horizon], np.tile(table[layout.final_row], (B, 1)))
+    return charged, at_ends, at_final
 
 
 def _reached(ocp: PricedProblem, layout: HorizonLayout, X: np.ndarray, U: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -181,14 +203,55 @@ def row_violations(
             values = np.where(path_rows.mixed, pairs, states)
         path = violation(values, path_rows.lb, path_rows.ub)
     if term_rows.n:
-        charged = np.flatnonzero(layout.terminal_row >= 0)
-        if charged.size:
-            reached = _reached(ocp, layout, X, U, table) if ends is None else np.asarray(ends, dtype=float)
-            rows = np.tile(table[layout.terminal_row[charged]], (B, 1))
-            h = map_rows(ocp.terminal_constraints, reached.reshape(-1, ocp.nx), rows).reshape(B, charged.size, -1)
-            terminal[:, charged] = violation(h, term_rows.lb, term_rows.ub)
-        if layout.final_row >= 0:
-            final = np.tile(table[layout.final_row], (B, 1))
-            h = map_rows(ocp.terminal_constraints, X[:, H], final)
-            terminal[:, H] = violation(h, term_rows.lb, term_rows.ub)
+        charged, at_ends, at_final = _at_terminals(ocp, ocp.terminal_constraints, layout, X, U, table, ends)
+        if at_ends is not None:
+            terminal[:, charged] = violation(at_ends, term_rows.lb, term_rows.ub)
+        if at_final is not None:
+            terminal[:, H] = violation(at_final, term_rows.lb, term_rows.ub)
     return path, terminal
+
+
+def priced_walk(
+    ocp: PricedProblem, layout: HorizonLayout, x0: np.ndarray, control: Any, table: np.ndarray, link: Any = None
+) -> tuple[np.ndarray, float]:
+    """One horizon simulated by the rule from a checked ``x0`` under ``u_j = control(j, x_j)``, and its cost.
+
+    The states come from one walk of the rule (:meth:`HorizonLayout.walk`) on the discrete model
+    without noise, the cost from their terms (:func:`cost_terms`) added in the rule's order
+    (:meth:`HorizonLayout.total`); what :meth:`ocp_toolbox.OCP.rollout` returns.
+
+    Parameters
+    ----------
+    ocp : OCP
+    layout : HorizonLayout
+    x0 : ndarray, shape (nx,)
+    control : callable ``(j, x_j) -> u_j``
+    table : ndarray
+        Checked parameter table.
+    link : callable ``(j, y) -> x_{j+1}``, optional
+        Called on each state the walk goes on from (e.g. to stop a diverging plan by raising).
+
+    Returns
+    -------
+    x : ndarray, shape (H + 1, nx)
+    cost : float
+    """
+    H, nu = layout.horizon, ocp.nu
+    step, reset = ocp.step, ocp.reset
+    controls: list[np.ndarray] = []
+
+    def applied(j: int, x: np.ndarray) -> np.ndarray:
+        controls.append(np.asarray(control(j, x), dtype=float).reshape(nu))
+        return controls[-1]
+
+    srow, trow = layout.stage_row, layout.terminal_row
+    states, _ = layout.walk(
+        x0,
+        control=applied,
+        step=lambda j, x, uj: np.array(step(x, uj, table[srow[j]])).reshape(-1),
+        reset=lambda j, x: np.array(reset(x, table[trow[j]])).reshape(-1),
+        link=link,
+    )
+    X = np.array(states).reshape(H + 1, ocp.nx)
+    stage, terminal = cost_terms(ocp, layout, X[None], np.array(controls).reshape(1, H, nu), table)
+    return X, layout.total(stage[0], terminal[0])

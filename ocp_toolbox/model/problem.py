@@ -1,11 +1,16 @@
 """The problem definition: one optimal-control problem, written once in CasADi symbols.
 
 An :class:`OCP` holds the continuous-time model and the costs as CasADi expressions,
-validates them, compiles them to CasADi ``Function`` objects (the discrete step, the costs,
-the path constraints, the reset map between phases), simulates and prices plans by the
-horizon rule, and answers the structural questions the backends ask (inherited from
-:class:`~ocp_toolbox.model.structure.StructureQueries`). Backends consume an OCP only through
-this interface, so one definition serves all of them.
+validates them and assembles them from parts, as acados composes a model, a cost, constraints
+and options: the time layout with the parameter table (:class:`~ocp_toolbox.model.timing.TimeLayout`,
+``ocp.timing``), the model with its reset and noise (:class:`~ocp_toolbox.model.dynamics.Dynamics`,
+``ocp.model``), the costs (:class:`~ocp_toolbox.model.costs.Costs`, ``ocp.costs``) and the
+constraint rows (:class:`~ocp_toolbox.model.constraints.Constraints`, ``ocp.constraints``). Each
+part compiles its CasADi ``Function`` objects and answers the structural questions about what
+it holds; the OCP reads their members through (``ocp.step``, ``ocp.path_rows``, ...), asks them
+the questions for a backend (``ocp.affine_dynamics(who)``, ``ocp.features``), and simulates and
+prices plans by the horizon rule. Backends consume an OCP only through this interface, so one
+definition serves all of them.
 
 Time comes in one of two structures:
 
@@ -33,27 +38,23 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..errors import InvalidInputError, ProblemDefinitionError
-from .constraints import constraint_rows
-from .discretization import DISCRETIZATIONS, discrete_step
+from ..errors import ProblemDefinitionError
+from .constraints import Constraints, constraint_rows
+from .costs import Costs, costs_part
+from .dynamics import Dynamics, dynamics_part
 from .identity import problem_fingerprint
-from .layout import HorizonLayout, horizon_layout
-from .pricing import cost_terms
-from .structure import StructureQueries
-from .validation import (
-    bounds_pair,
-    disjoint_symbols,
-    expression,
-    finite_array,
-    labels,
-    parameter_table,
-    symbol_vector,
-)
+from .layout import HorizonLayout
+from .least_squares import LeastSquaresSplit
+from .parts import TORCH_FUNCTIONS, PartAttribute, cache_key_error
+from .pricing import priced_walk
+from .structure import AffineModel, ProblemFeatures, QuadraticCost, problem_features
+from .timing import TimeLayout, time_grid
+from .validation import bounds_pair, disjoint_symbols, expression, finite_array, labels, state_array, symbol_vector
 
 __all__ = ["OCP"]
 
 
-class OCP(StructureQueries):
+class OCP:
     """An optimal-control problem in CasADi symbols, compiled for every backend.
 
     Parameters
@@ -125,6 +126,44 @@ class OCP(StructureQueries):
         A short name of the problem.
     """
 
+    # The parts (see the module docstring); the OCP reads their public members through these.
+    timing: TimeLayout
+    model: Dynamics
+    costs: Costs
+    constraints: Constraints
+
+    parameter_values = PartAttribute("timing", "parameter_values", "The read-only ``(n_rows, np)`` parameter table.")
+    n_rows = PartAttribute("timing", "n_rows", "Rows of the parameter table (``N + 1`` with phases).")
+    end_row = PartAttribute("timing", "end_row", "Parameter row of a phase end (``N``; else ``0``).")
+    parameter_trajectory = PartAttribute(
+        "timing", "parameter_trajectory", "A time-invariant problem with a table of one row per global sample."
+    )
+    n_offsets = PartAttribute("timing", "n_offsets", "Distinct horizon rules (see :meth:`horizon_offset`).")
+    dynamics_expr = PartAttribute("model", "dynamics_expr", "The dynamics as given (``f(x, u, p)``, or ``F``).")
+    discretization = PartAttribute("model", "discretization", "How the dynamics become the discrete step.")
+    continuous_time = PartAttribute("model", "continuous_time", "The dynamics are continuous in time.")
+    continuous_dynamics = PartAttribute("model", "continuous_dynamics", "``xdot = f(x, u, p)`` (``None`` if discrete).")
+    step = PartAttribute("model", "step", "The discrete step, CasADi ``(x, u, p) -> x_next``.")
+    reset_expr = PartAttribute("model", "reset_expr", "The reset map as an SX expression in ``x`` and ``p``.")
+    reset = PartAttribute("model", "reset", "The reset map, CasADi ``(x, p) -> x_reset``.")
+    diffusion = PartAttribute("model", "diffusion", "The read-only ``(nx, nw)`` diffusion ``Sigma``.")
+    nw = PartAttribute("model", "nw", "Number of noise channels.")
+    running_cost_expr = PartAttribute("costs", "running_cost_expr", "The running cost rate ``l(x, u, p)``.")
+    terminal_cost_expr = PartAttribute("costs", "terminal_cost_expr", "The terminal cost ``g(x, p)``.")
+    running_cost = PartAttribute("costs", "running_cost", "CasADi ``(x, u, p) -> l``.")
+    stage_cost = PartAttribute("costs", "stage_cost", "CasADi ``(x, u, p) -> dt * l``.")
+    terminal_cost = PartAttribute("costs", "terminal_cost", "CasADi ``(x, p) -> g``.")
+    u_lb = PartAttribute("constraints", "u_lb", "Lower control bounds.")
+    u_ub = PartAttribute("constraints", "u_ub", "Upper control bounds.")
+    path_rows = PartAttribute("constraints", "path_rows", "Path-constraint rows (:mod:`.constraints`).")
+    terminal_rows = PartAttribute("constraints", "terminal_rows", "Terminal-constraint rows.")
+    path_constraints = PartAttribute("constraints", "path_constraints", "CasADi ``(x, u, p) -> h``.")
+    terminal_constraints = PartAttribute("constraints", "terminal_constraints", "CasADi ``(x, p) -> h_T``.")
+    path_expr = PartAttribute("constraints", "path_rows.expr", "The path constraints ``h(x, u, p)``.")
+    h_lb = PartAttribute("constraints", "path_rows.lb", "Lower path-constraint bounds.")
+    h_ub = PartAttribute("constraints", "path_rows.ub", "Upper path-constraint bounds.")
+    nh = PartAttribute("constraints", "path_rows.n", "Number of path-constraint rows.")
+
     def __init__(
         self,
         *,
@@ -156,209 +195,87 @@ class OCP(StructureQueries):
         name: str = "ocp",
         horizon: float | None = None,
     ) -> None:
+        # Each keyword is checked in this order, so that of two mistakes the same one is named as before.
         self.name = str(name)
         self.x = symbol_vector(states, "states")
         self.u = symbol_vector(controls, "controls")
         self.nx, self.nu = self.x.size1(), self.u.size1()
         if self.nx == 0:
             raise ProblemDefinitionError("states is empty; declare at least one state symbol.")
-        if parameters is None:
-            parameters = ca.SX.sym("p", 0)
-        self.p = symbol_vector(parameters, "parameters")
+        self.p = symbol_vector(ca.SX.sym("p", 0) if parameters is None else parameters, "parameters")
         self.np = self.p.size1()
-        disjoint_symbols({"states": self.x, "controls": self.u, "parameters": self.p})
-
-        # Time grid.
-        self.dt = float(finite_array(dt, "dt"))
-        if not self.dt > 0:
-            raise ProblemDefinitionError(f"dt must be positive; got {dt}.")
-        if phase_duration is None and horizon is None:
-            raise ProblemDefinitionError(
-                "give phase_duration= (seconds per phase, for a problem with phases and resets such as walking) "
-                "or, for a time-invariant problem, phase_duration=None and horizon= (its default horizon in seconds)."
-            )
-        if phase_duration is not None and horizon is not None:
-            raise ProblemDefinitionError(
-                "horizon= is for time-invariant problems (phase_duration=None); a phased problem's default horizon is "
-                "one phase. Drop horizon= and give the solver horizon= in samples, or set phase_duration=None."
-            )
-        #: No phases: no reset, the terminal cost only at a horizon's end, parameters by global sample.
-        self.time_invariant = phase_duration is None
-        what = "horizon" if self.time_invariant else "phase_duration"
-        duration = float(finite_array(horizon if self.time_invariant else phase_duration, what))
-        samples = duration / self.dt
-        self.N = int(round(samples))
-        if self.N < 1 or abs(samples - self.N) > 1e-9 * max(1.0, samples):
-            raise ProblemDefinitionError(
-                f"{what} {duration} s is not a whole number of samples of dt = {self.dt} s "
-                f"({samples:.6g} samples); choose dt so that {what} / dt is an integer, "
-                f"e.g. dt = {duration / max(1, round(samples)):.6g}."
-            )
-        self.phase_duration: float | None = None if self.time_invariant else duration
-        self.horizon_duration: float | None = duration if self.time_invariant else None
-        #: Rows of the parameter table (``N + 1``; a time-invariant problem's: set by the table it is given).
-        self.n_rows = None if self.time_invariant else self.N + 1
-        #: Parameter row of the terminal cost at a phase end (``N``; ``0`` for a time-invariant problem).
-        self.end_row = 0 if self.time_invariant else self.N
-
-        # Expressions.
-        of_x_u_p = {"states": self.x, "controls": self.u, "parameters": self.p}
-        of_x_p = {"states": self.x, "parameters": self.p}
-        self.dynamics_expr = expression(dynamics, "dynamics", (self.nx, 1), of_x_u_p)
-        self.running_cost_expr = expression(running_cost, "running_cost", (1, 1), of_x_u_p)
-        terminal_cost = ca.SX(0) if terminal_cost is None else terminal_cost
-        self.terminal_cost_expr = expression(terminal_cost, "terminal_cost", (1, 1), of_x_p, of_x_u_p)
-
-        # Parameters table (a problem without parameters ignores a table given to it).
-        self.parameter_values = self._table(None if self.np == 0 else parameter_values, ProblemDefinitionError)
-        self.n_rows = self.parameter_values.shape[0]
-        #: A time-invariant problem given more than one row: row ``i`` is the parameter of global sample ``i``
-        #: (held at the last row past the end), so a horizon sees the reference coming.
-        self.parameter_trajectory = self.time_invariant and self.n_rows > 1
-        #: Distinct starts that fix a horizon's rule: phase samples ``0..N-1``; one for a time-invariant
-        #: problem, or one per row of its parameter trajectory.
-        self.n_offsets = self.n_rows if self.parameter_trajectory else (1 if self.time_invariant else self.N)
-
-        # Bounds.
-        self.u_lb, self.u_ub = bounds_pair(control_bounds, self.nu, "control_bounds")
-        #: Path-constraint rows (state rows, mixed rows, soft prices): see ocp_toolbox.model.constraints.
-        self.path_rows = constraint_rows(
-            path_constraints, path_bounds, path_soft, ("path_constraints", "path_bounds", "path_soft"), of_x_u_p, self.u
-        )
-        self.path_expr, self.h_lb, self.h_ub = self.path_rows.expr, self.path_rows.lb, self.path_rows.ub
-        self.nh = self.path_rows.n
-        #: Terminal-constraint rows, imposed where the terminal cost is charged.
-        self.terminal_rows = constraint_rows(
-            terminal_constraints,
-            terminal_bounds,
-            terminal_soft,
-            ("terminal_constraints", "terminal_bounds", "terminal_soft"),
-            of_x_p,
-            declared=of_x_u_p,
-        )
-
-        # Noise.
-        if diffusion is None:
-            diffusion = np.zeros((self.nx, 1))
-        sigma = finite_array(diffusion, "diffusion")
-        if sigma.ndim == 1:
-            sigma = np.diag(sigma) if sigma.shape[0] == self.nx else sigma
-        if sigma.ndim != 2 or sigma.shape[0] != self.nx:
-            raise ProblemDefinitionError(
-                f"diffusion must be an (nx, nw) = ({self.nx}, nw) matrix or a length-{self.nx} diagonal; "
-                f"got shape {np.shape(diffusion)}."
-            )
-        self.diffusion = sigma
-        self.diffusion.setflags(write=False)
-        self.nw = sigma.shape[1]
-
-        # Discretization and compiled functions.
-        if discretization not in DISCRETIZATIONS:
-            raise ProblemDefinitionError(
-                f"unknown discretization {discretization!r}; use one of {', '.join(DISCRETIZATIONS)}."
-            )
-        self.discretization = discretization
-        #: The dynamics are continuous in time (``discretization`` other than ``"discrete"``).
-        self.continuous_time = discretization != "discrete"
         x, u, p = self.x, self.u, self.p
-        #: ``xdot = f(x, u, p)`` of a continuous-time model (``None`` for a discrete one).
-        self.continuous_dynamics = (
-            ca.Function("f", [x, u, p], [self.dynamics_expr], ["x", "u", "p"], ["xdot"])
-            if self.continuous_time
-            else None
-        )
-        step = discrete_step(x, u, p, self.dynamics_expr, self.dt, discretization)
-        self.step = ca.Function("step", [x, u, p], [step], ["x", "u", "p"], ["x_next"])
-        self.running_cost = ca.Function("l", [x, u, p], [self.running_cost_expr], ["x", "u", "p"], ["l"])
-        self.stage_cost = ca.Function(
-            "stage_cost", [x, u, p], [self.dt * self.running_cost_expr], ["x", "u", "p"], ["cost"]
-        )
-        self.terminal_cost = ca.Function("g", [x, p], [self.terminal_cost_expr], ["x", "p"], ["g"])
-        self.path_constraints = ca.Function("h", [x, u, p], [self.path_expr], ["x", "u", "p"], ["h"])
-        self.terminal_constraints = ca.Function("h_T", [x, p], [self.terminal_rows.expr], ["x", "p"], ["h_T"])
-        self.reset_expr = self._reset_expression(reset)
-        self.reset = ca.Function("reset", [x, p], [self.reset_expr], ["x", "p"], ["x_reset"])
+        disjoint_symbols({"states": x, "controls": u, "parameters": p})
 
-        # Initial-state distribution.
+        grid = time_grid(dt, phase_duration, horizon)
+        self.dt, self.N = grid.dt, grid.N
+        #: No phases: no reset, the terminal cost only at a horizon's end, parameters by global sample.
+        self.time_invariant = grid.time_invariant
+        self.phase_duration: float | None = None if grid.time_invariant else grid.duration
+        self.horizon_duration: float | None = grid.duration if grid.time_invariant else None
+
+        of_x_u_p = {"states": x, "controls": u, "parameters": p}
+        of_x_p = {"states": x, "parameters": p}
+        f = expression(dynamics, "dynamics", (self.nx, 1), of_x_u_p)
+        running = expression(running_cost, "running_cost", (1, 1), of_x_u_p)
+        terminal = ca.SX(0) if terminal_cost is None else terminal_cost
+        terminal = expression(terminal, "terminal_cost", (1, 1), of_x_p, of_x_u_p)
+        self.timing = TimeLayout(grid, self.np, parameter_values, self.name)
+
+        box = bounds_pair(control_bounds, self.nu, "control_bounds")
+        path = constraint_rows(
+            path_constraints, path_bounds, path_soft, ("path_constraints", "path_bounds", "path_soft"), of_x_u_p, u
+        )
+        names = ("terminal_constraints", "terminal_bounds", "terminal_soft")
+        end = constraint_rows(terminal_constraints, terminal_bounds, terminal_soft, names, of_x_p, declared=of_x_u_p)
+        self.model = dynamics_part(self.name, x, u, p, f, grid.dt, diffusion, discretization, reset)
+        self.costs = costs_part(self.name, x, u, p, running, terminal, grid.dt)
+        self.constraints = Constraints.compile(box, path, end, x, u, p)
+
+        zeros = np.zeros(self.nx)
         self.initial_state = (
-            np.zeros(self.nx) if initial_state is None else finite_array(initial_state, "initial_state", (self.nx,))
+            zeros if initial_state is None else finite_array(initial_state, "initial_state", (self.nx,))
         )
         self.initial_spread = (
-            np.zeros(self.nx) if initial_spread is None else finite_array(initial_spread, "initial_spread", (self.nx,))
+            zeros.copy() if initial_spread is None else finite_array(initial_spread, "initial_spread", (self.nx,))
         )
         if (self.initial_spread < 0).any():
             raise ProblemDefinitionError("initial_spread holds half-widths and must be non-negative.")
-
         self.state_names = labels(state_names, self.nx, "state_names", "x")
         self.state_units = labels(state_units, self.nx, "state_units", "")
         self.control_names = labels(control_names, self.nu, "control_names", "u")
         self.control_units = labels(control_units, self.nu, "control_units", "")
         self._fingerprint: str | None = None
-        # What other layers derive from this definition (see cached()); the OCP is not changed after this point.
+        # What the core derives from this definition (see cached()); the OCP is not changed after this point.
         self._derived: dict[Any, Any] = {}
 
-    # ------------------------------------------------------------------ validation helpers
-    def _table(self, value: Any, error: type[Exception]) -> np.ndarray:
-        return parameter_table(value, self.n_rows, self.np, self.time_invariant, self.name, error)
+    # ------------------------------------------------------------------ derived tables
+    def cached(self, key: tuple[Any, ...], build: Callable[[], Any]) -> Any:
+        """The value the core derives from this problem under ``key``, computed by ``build()`` on first use and kept.
 
-    def check_parameter_values(self, table: Any = None) -> np.ndarray:
-        """Validate a parameter table for this problem; return it as a read-only ``(n_rows, np)`` array.
-
-        The shapes are those :class:`OCP` takes: ``(N + 1, np)`` per phase sample, or one
-        ``(np,)`` row broadcast to every sample; a time-invariant problem takes a table of the
-        shape it was defined with (one row, or its trajectory's ``K`` rows). ``None`` means the
-        OCP's own table. A table this method
-        returned before (read-only, of the full shape) comes back as the same object, so
-        layers that pass a checked table down neither check nor copy it again.
+        The problem's own derived tables live here (linear-quadratic tables, expansions, torch
+        functions, horizon layouts, structural answers); since an OCP is not changed after
+        construction, nothing in it goes stale. ``key`` is a hashable tuple whose first element
+        names the core layer that derives the value (:data:`~ocp_toolbox.model.parts.CORE_LAYERS`).
 
         Raises
         ------
-        InvalidInputError
-            On a wrong shape or non-finite entries, saying which shape is expected.
+        TypeError
+            If ``key`` is not a tuple.
+        ValueError
+            If its first element names no core layer: a backend keeps its compilations itself, on
+            the solver or in a :class:`ocp_toolbox.contract.workspace.ProblemCache` keyed weakly by
+            the problem, never on the problem.
         """
-        if table is None:
-            return self.parameter_values
-        if (
-            isinstance(table, np.ndarray)
-            and not table.flags.writeable
-            and table.dtype == np.float64
-            and table.shape == (self.n_rows, self.np)
-            and np.isfinite(table).all()
-        ):
-            return table
-        return self._table(table, InvalidInputError)
-
-    def _time_structure(self) -> str:
-        if self.time_invariant:
-            return f"time-invariant, default horizon N={self.N} samples"
-        return f"phase of N={self.N} samples"
-
-    def _reset_expression(self, reset: Any) -> ca.SX:
-        if reset is None:
-            return ca.SX(self.x)
-        if isinstance(reset, tuple) and len(reset) == 2:
-            S = finite_array(reset[0], "reset matrix S", None)
-            s = finite_array(reset[1], "reset offset s", (self.nx,))
-            if S.shape != (self.nx, self.nx):
-                raise ProblemDefinitionError(f"reset matrix S must be ({self.nx}, {self.nx}); got {S.shape}.")
-            return ca.mtimes(ca.DM(S), self.x) + ca.DM(s)
-        if isinstance(reset, ca.SX):
-            declared = {"states": self.x, "controls": self.u, "parameters": self.p}
-            return expression(reset, "reset", (self.nx, 1), {"states": self.x, "parameters": self.p}, declared)
-        raise ProblemDefinitionError(
-            "reset must be None (identity), a pair (S, s) for x+ = S x + s, or a CasADi SX expression in the "
-            "states (and parameters)."
-        )
-
-    _TORCH_FUNCTIONS = (
-        "step",
-        "running_cost",
-        "stage_cost",
-        "terminal_cost",
-        "path_constraints",
-        "terminal_constraints",
-        "reset",
-    )
+        try:
+            return self._derived[key]
+        except KeyError:
+            pass
+        refused = cache_key_error(key)
+        if refused is not None:
+            raise refused
+        value = self._derived[key] = build()
+        return value
 
     def torch_function(self, name: str) -> Any:
         """One of the compiled CasADi functions as a batched torch callable (built once, cached).
@@ -366,77 +283,127 @@ class OCP(StructureQueries):
         Parameters
         ----------
         name : str
-            One of the names above (``step``, ``stage_cost``, ``path_constraints``, ...).
+            One of :data:`~ocp_toolbox.model.parts.TORCH_FUNCTIONS` (``step``, ``stage_cost``, ...).
         """
         from .torch_bridge import to_torch
 
-        if name not in self._TORCH_FUNCTIONS:
-            raise ProblemDefinitionError(f"no function {name!r}; use one of {', '.join(self._TORCH_FUNCTIONS)}.")
+        if name not in TORCH_FUNCTIONS:
+            raise ProblemDefinitionError(f"no function {name!r}; use one of {', '.join(TORCH_FUNCTIONS)}.")
         return self.cached(("torch", name), lambda: to_torch(getattr(self, name)))
 
-    def cached(self, key: Any, build: Callable[[], Any]) -> Any:
-        """The value derived from this problem under ``key``, computed by ``build()`` on first use and kept.
-
-        Layers above the problem keep what they derive from it here (linear-quadratic tables,
-        expansions, torch functions, structural answers): the problem owns the cache, and since
-        an OCP is not changed after construction, nothing in it goes stale. ``key`` must be
-        hashable and name its layer, e.g. ``("lq", "costs", True)``.
-        """
-        try:
-            return self._derived[key]
-        except KeyError:
-            value = self._derived[key] = build()
-            return value
-
-    # ------------------------------------------------------------------ time layout and evaluation
+    # ------------------------------------------------------------------ time layout and index maps
     @property
     def default_horizon(self) -> int:
         """Horizon in samples a solver gets by default: one phase, or ``horizon / dt`` for a time-invariant problem."""
         return self.N
 
-    def phase_sample(self, k: int) -> int:
-        """The start that fixes the rule of a horizon at global sample ``k``.
-
-        ``k % N`` for a phased problem; ``0`` for a time-invariant one, or ``min(k, K - 1)`` where
-        it has a parameter trajectory of ``K`` rows (the rows a horizon sees move with ``k``).
-        """
-        if self.parameter_trajectory:
-            return min(int(k), self.n_rows - 1)
-        return int(k) % self.n_offsets
-
     def plan_start(self, k: int) -> int:
-        """The start sample a plan from global sample ``k`` is posed at (what ``Solution.start_sample`` holds).
+        """The start sample of a plan posed at global sample ``k`` (:meth:`TimeLayout.plan_start`)."""
+        return self.timing.plan_start(k)
 
-        :meth:`phase_sample` of ``k``, except for a time-invariant problem without a parameter
-        trajectory: ``k % N``, which its horizon's rule ignores but a warm start is shifted by.
-        """
-        if self.time_invariant and not self.parameter_trajectory:
-            return int(k) % self.N
-        return self.phase_sample(k)
-
-    def parameter_row(self, sample: int) -> int:
-        """Row of the parameter table used at ``sample``.
-
-        A phased problem's phase sample ``0..N`` is its row; a time-invariant problem's global
-        sample maps to ``min(sample, K - 1)`` (``0`` with one row).
-        """
-        return min(int(sample), self.n_rows - 1) if self.time_invariant else int(sample)
+    def horizon_offset(self, k: int) -> int:
+        """Which of the :attr:`n_offsets` horizon rules a plan from global sample ``k`` gets (see :mod:`.timing`)."""
+        return self.timing.horizon_offset(k)
 
     def sample_row(self, k: int) -> int:
-        """Row of the parameter table at global sample ``k`` (``k % N`` with phases; see :meth:`parameter_row`)."""
-        return self.parameter_row(int(k) if self.time_invariant else int(k) % self.N)
+        """The parameter row global sample ``k`` reads (a phase end reads :attr:`end_row`; see :mod:`.timing`)."""
+        return self.timing.sample_row(k)
+
+    def parameter(self, sample: int) -> np.ndarray:
+        """Parameter vector at a phase sample ``0..N`` (``N`` the phase end), or a time-invariant global sample."""
+        return self.timing.parameter(sample)
 
     def horizon_layout(self, start_sample: int, horizon: int) -> HorizonLayout:
         """The horizon rule (:class:`~ocp_toolbox.model.layout.HorizonLayout`) of ``horizon`` steps from a sample."""
         H = int(horizon)
-        start = self.phase_sample(start_sample)
-        rows = self.n_rows if self.parameter_trajectory else 1
-        return self.cached(("layout", start, H), lambda: horizon_layout(self.N, self.time_invariant, start, H, rows))
+        key = ("layout", self.timing.horizon_offset(start_sample), H)
+        return self.cached(key, lambda: self.timing.horizon_layout(start_sample, H))
 
-    def parameter(self, sample: int) -> np.ndarray:
-        """Parameter vector at ``sample`` (a phase sample ``0..N``, ``N`` the phase end; see :meth:`parameter_row`)."""
-        return self.parameter_values[self.parameter_row(sample)]
+    def check_parameter_values(self, table: Any = None) -> np.ndarray:
+        """Validate a parameter table for this problem; return it as a read-only ``(n_rows, np)`` array.
 
+        ``None`` means the OCP's own table; the shapes taken and the errors are those of
+        :meth:`TimeLayout.check <ocp_toolbox.model.timing.TimeLayout.check>`.
+        """
+        return self.timing.check(table)
+
+    # ------------------------------------------------------------------ structural questions (asked of the parts)
+    @property
+    def has_affine_dynamics(self) -> bool:
+        """Whether the discrete step is affine in ``(x, u)``."""
+        return self.model.has_affine_dynamics
+
+    @property
+    def has_affine_reset(self) -> bool:
+        """Whether the reset map is affine in ``x``."""
+        return self.model.has_affine_reset
+
+    def is_linear(self) -> bool:
+        """Whether dynamics and reset are affine (a linear(-affine) problem)."""
+        return self.model.has_affine_dynamics and self.model.has_affine_reset
+
+    def affine_dynamics(self, who: str = "this backend") -> AffineModel:
+        """Matrices of the discrete step ``x+ = A x + B u + c``."""
+        return self.model.affine_dynamics(who)
+
+    def parameter_free_model_check(self, who: str = "this backend") -> None:
+        """Check that neither the dynamics nor the reset use the parameters."""
+        self.model.parameter_free_model_check(who)
+
+    def linearize(self, x: Any, u: Any, p: Any = None) -> AffineModel:
+        """First-order model of the discrete step around ``(x, u)``: ``x+ ~ A x + B u + c``."""
+        x = self.check_state(x, "linearization state")
+        u = np.asarray(u, dtype=float).reshape(self.nu)
+        return self.model.linearize(x, u, self._parameter_vector(p))
+
+    def affine_reset(self, who: str = "this backend") -> AffineModel:
+        """The reset as ``x+ = S x + s``, returned as ``AffineModel(S, B=(nx, 0), s)``."""
+        return self.model.affine_reset(who, self.parameter_values[0])
+
+    def linearize_reset(self, x: Any, p: Any = None) -> AffineModel:
+        """First-order model of the reset around ``x``: ``x+ ~ S x + s`` (exact for affine resets)."""
+        return self.model.linearize_reset(self.check_state(x, "linearization state"), self._parameter_vector(p))
+
+    def control_affine(self, who: str = "this backend") -> tuple[ca.Function, ca.Function]:
+        """Continuous dynamics as ``xdot = f(x) + G(x) u``; returns CasADi functions ``f(x)`` and ``G(x)``."""
+        return self.model.control_affine(who)
+
+    def controls_in_noise_range(self, who: str = "this backend") -> None:
+        """Check that the control channels ``G(x)`` lie in the range of the diffusion ``Sigma``."""
+        self.model.controls_in_noise_range(who, [self.initial_state] + list(self.sample_initial_states(4, 0)))
+
+    def control_cost_matrix(self, who: str = "this backend") -> np.ndarray:
+        """``R`` such that the running cost is ``q(x, p) + u^T R u``, ``R`` symmetric positive definite."""
+        return self.costs.control_cost_matrix(who)
+
+    def quadratic_running_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
+        """The running cost *rate* as ``1/2 z^T H z + h(p)^T z + c0(p)`` with ``z = [x; u]``."""
+        return self.costs.quadratic(False, who, psd)
+
+    def quadratic_terminal_cost(self, who: str = "this backend", psd: bool = True) -> QuadraticCost:
+        """The terminal cost as ``1/2 x^T H x + h(p)^T x + c0(p)``."""
+        return self.costs.quadratic(True, who, psd)
+
+    def quadratic_expansion(self, x: Any, u: Any, parameter_values: Any = None) -> tuple[QuadraticCost, QuadraticCost]:
+        """Second-order Taylor expansions of running and terminal cost around ``(x, u)``, in absolute coordinates."""
+        table = self.check_parameter_values(parameter_values)
+        xs = self.check_state(x, "expansion state")
+        return self.costs.expansion(xs, np.asarray(u, dtype=float).reshape(self.nu), table[0])
+
+    def least_squares_costs(self) -> tuple[LeastSquaresSplit, LeastSquaresSplit]:
+        """The running and terminal costs split into ``sum(residuals**2) + rest`` (read from their expressions)."""
+        return self.cached(("structure", "least squares"), self.costs.least_squares)
+
+    @property
+    def features(self) -> ProblemFeatures:
+        """Which structures the problem has (:class:`~.structure.ProblemFeatures`), answered once and kept."""
+        return self.cached(("structure", "features"), lambda: problem_features(self))
+
+    def _parameter_vector(self, p: Any) -> np.ndarray:
+        """``p`` as an ``(np,)`` vector, the table's first row where it is ``None``."""
+        return self.parameter_values[0] if p is None else np.asarray(p, dtype=float).reshape(self.np)
+
+    # ------------------------------------------------------------------ simulation and pricing
     def plan_cost(
         self, x0: Any, u: Any, start_sample: int = 0, parameter_values: Any = None
     ) -> tuple[np.ndarray, float]:
@@ -477,50 +444,14 @@ class OCP(StructureQueries):
     ) -> tuple[np.ndarray, float]:
         """Simulate ``u_j = control(j, x_j)`` over ``horizon`` steps on the discrete model and price it.
 
-        The states come from one walk of the horizon rule (:meth:`HorizonLayout.walk`), the cost
-        from their terms (:func:`~ocp_toolbox.model.pricing.cost_terms`) added in the rule's order;
-        :meth:`plan_cost` is this with a fixed control sequence, a feedback plan (``lqr``,
-        ``fbsde``) passes its law.
-
-        Parameters
-        ----------
-        x0 : array_like, shape (nx,)
-        control : callable ``(j, x_j) -> u_j``
-        start_sample : int
-            Phase sample index of ``x0``.
-        horizon : int
-        parameter_values : array_like, optional
-            Parameter table to price with (default :attr:`parameter_values`).
-        link : callable ``(j, y) -> x_{j+1}``, optional
-            Called on each state the walk goes on from (e.g. to stop a diverging plan by raising).
-
-        Returns
-        -------
-        x : ndarray, shape (horizon + 1, nx)
-        cost : float
+        One walk of the horizon rule from phase sample ``start_sample``, priced term by term with
+        ``parameter_values`` (default :attr:`parameter_values`); the arguments and results are
+        those of :func:`~ocp_toolbox.model.pricing.priced_walk`. :meth:`plan_cost` is this with
+        a fixed control sequence; a feedback plan (``lqr``, ``fbsde``) passes its law.
         """
         x0 = self.check_state(x0)
-        P = self.check_parameter_values(parameter_values)
-        H = int(horizon)
-        layout = self.horizon_layout(start_sample, H)
-        step, reset, nu = self.step, self.reset, self.nu
-        controls: list[np.ndarray] = []
-
-        def applied(j: int, x: np.ndarray) -> np.ndarray:
-            controls.append(np.asarray(control(j, x), dtype=float).reshape(nu))
-            return controls[-1]
-
-        srow, trow = layout.stage_row, layout.terminal_row
-        states, _ = layout.walk(
-            x0,
-            control=applied,
-            step=lambda j, x, uj: np.array(step(x, uj, P[srow[j]])).reshape(-1),
-            reset=lambda j, x: np.array(reset(x, P[trow[j]])).reshape(-1),
-            link=link,
-        )
-        X = np.array(states).reshape(H + 1, self.nx)
-        stage, terminal = cost_terms(self, layout, X[None], np.array(controls).reshape(1, H, nu), P)
-        return X, layout.total(stage[0], terminal[0])
+        table = self.check_parameter_values(parameter_values)
+        return priced_walk(self, self.horizon_layout(start_sample, int(horizon)), x0, control, table, link)
 
     def check_state(self, x: Any, what: str = "x0", batch: bool = False) -> np.ndarray:
         """Validate a state: shape ``(nx,)`` (or ``(B, nx)`` with ``batch=True``), finite values.
@@ -530,20 +461,7 @@ class OCP(StructureQueries):
         InvalidInputError
             On a wrong shape or non-finite entries, saying which.
         """
-        try:
-            arr = np.asarray(x, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"{what} must be numeric; got {type(x).__name__}.") from exc
-        ok = arr.shape == (self.nx,) or (batch and arr.ndim == 2 and arr.shape[1] == self.nx and arr.shape[0] > 0)
-        if not ok:
-            expected = f"({self.nx},)" + (f" or (B, {self.nx})" if batch else "")
-            raise InvalidInputError(
-                f"{what} must have shape {expected} for {self.name!r} (states {', '.join(self.state_names)}); "
-                f"got {arr.shape}."
-            )
-        if not np.isfinite(arr).all():
-            raise InvalidInputError(f"{what} contains NaN or inf; give a finite state.")
-        return arr
+        return state_array(x, self.nx, what, batch, self.name, self.state_names)
 
     def sample_initial_states(self, n: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
         """``n`` start states drawn uniformly from ``initial_state +- initial_spread``."""
@@ -566,11 +484,14 @@ class OCP(StructureQueries):
 
     def describe(self) -> str:
         """A short human-readable summary."""
+        timing = f"phase of N={self.N} samples"
+        if self.time_invariant:
+            timing = f"time-invariant, default horizon N={self.N} samples"
         box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(self.control_names, self.u_lb, self.u_ub))
         path = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(self.h_lb, self.h_ub)) or "none"
         return (
             f"OCP {self.name!r}: nx={self.nx} ({', '.join(self.state_names)}), nu={self.nu}, "
-            f"dt={self.dt:g} s, {self._time_structure()} ({self.discretization}), "
+            f"dt={self.dt:g} s, {timing} ({self.discretization}), "
             f"controls {box}, path constraints {path}, noise channels {self.nw}"
         )
 

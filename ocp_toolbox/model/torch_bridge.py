@@ -26,51 +26,48 @@ from ..errors import BridgeError
 
 __all__ = ["TorchFunction", "to_torch", "SUPPORTED_OPERATIONS"]
 
-# CasADi opcode -> (name, arity, Python expression template over a, b).
+
+def _torch_namesakes(names: str, arity: int) -> dict[int, tuple[str, str]]:
+    """The opcodes ``OP_<NAME>`` whose torch function has the same name: ``torch.<name>`` of ``arity`` arguments.
+
+    Parameters
+    ----------
+    names : str
+        The operation names (lower case), separated by spaces.
+    arity : int
+        1 (templates over ``a``) or 2 (over ``a`` and ``b``).
+
+    Returns
+    -------
+    dict
+        Opcode -> ``(name, Python expression template)``.
+    """
+    args = ", ".join(("{a}", "{b}")[:arity])
+    return {getattr(ca, f"OP_{name.upper()}"): (name, f"torch.{name}({args})") for name in names.split()}
+
+
+# CasADi opcode -> (name, Python expression template over a, b): the torch namesakes, then the rest.
 _UNARY: dict[int, tuple[str, str]] = {
+    **_torch_namesakes(
+        "exp log sqrt sin cos tan asin acos atan sinh cosh tanh asinh acosh atanh sign floor ceil erf erfinv "
+        "log1p expm1",
+        1,
+    ),
     ca.OP_ASSIGN: ("assign", "{a}"),
     ca.OP_NEG: ("neg", "-{a}"),
-    ca.OP_EXP: ("exp", "torch.exp({a})"),
-    ca.OP_LOG: ("log", "torch.log({a})"),
-    ca.OP_SQRT: ("sqrt", "torch.sqrt({a})"),
     ca.OP_SQ: ("sq", "({a} * {a})"),
     ca.OP_TWICE: ("twice", "(2.0 * {a})"),
     ca.OP_INV: ("inv", "torch.reciprocal({a})"),
-    ca.OP_SIN: ("sin", "torch.sin({a})"),
-    ca.OP_COS: ("cos", "torch.cos({a})"),
-    ca.OP_TAN: ("tan", "torch.tan({a})"),
-    ca.OP_ASIN: ("asin", "torch.asin({a})"),
-    ca.OP_ACOS: ("acos", "torch.acos({a})"),
-    ca.OP_ATAN: ("atan", "torch.atan({a})"),
-    ca.OP_SINH: ("sinh", "torch.sinh({a})"),
-    ca.OP_COSH: ("cosh", "torch.cosh({a})"),
-    ca.OP_TANH: ("tanh", "torch.tanh({a})"),
-    ca.OP_ASINH: ("asinh", "torch.asinh({a})"),
-    ca.OP_ACOSH: ("acosh", "torch.acosh({a})"),
-    ca.OP_ATANH: ("atanh", "torch.atanh({a})"),
     ca.OP_FABS: ("fabs", "torch.abs({a})"),
-    ca.OP_SIGN: ("sign", "torch.sign({a})"),
-    ca.OP_FLOOR: ("floor", "torch.floor({a})"),
-    ca.OP_CEIL: ("ceil", "torch.ceil({a})"),
-    ca.OP_ERF: ("erf", "torch.erf({a})"),
-    ca.OP_ERFINV: ("erfinv", "torch.erfinv({a})"),
-    ca.OP_LOG1P: ("log1p", "torch.log1p({a})"),
-    ca.OP_EXPM1: ("expm1", "torch.expm1({a})"),
     ca.OP_NOT: ("not", "({a} == 0).to({a}.dtype)"),
 }
 _BINARY: dict[int, tuple[str, str]] = {
+    **_torch_namesakes("pow fmin fmax atan2 hypot copysign fmod", 2),
     ca.OP_ADD: ("add", "({a} + {b})"),
     ca.OP_SUB: ("sub", "({a} - {b})"),
     ca.OP_MUL: ("mul", "({a} * {b})"),
     ca.OP_DIV: ("div", "({a} / {b})"),
-    ca.OP_POW: ("pow", "torch.pow({a}, {b})"),
     ca.OP_CONSTPOW: ("constpow", "torch.pow({a}, {b})"),
-    ca.OP_FMIN: ("fmin", "torch.fmin({a}, {b})"),
-    ca.OP_FMAX: ("fmax", "torch.fmax({a}, {b})"),
-    ca.OP_ATAN2: ("atan2", "torch.atan2({a}, {b})"),
-    ca.OP_HYPOT: ("hypot", "torch.hypot({a}, {b})"),
-    ca.OP_COPYSIGN: ("copysign", "torch.copysign({a}, {b})"),
-    ca.OP_FMOD: ("fmod", "torch.fmod({a}, {b})"),
     # C's remainder(): x - n y with n = x / y rounded to nearest (ties to even), as torch.round does.
     ca.OP_REMAINDER: ("remainder", "({a} - torch.round({a} / {b}) * {b})"),
     ca.OP_LT: ("lt", "({a} < {b}).to(_dtype)"),

@@ -13,7 +13,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..errors import ProblemDefinitionError
+from ..errors import InvalidInputError, ProblemDefinitionError
 
 __all__ = [
     "as_sx",
@@ -24,6 +24,7 @@ __all__ = [
     "expression",
     "disjoint_symbols",
     "parameter_table",
+    "state_array",
 ]
 
 
@@ -238,3 +239,28 @@ def parameter_table(
         raise error("parameter_values contains inf; give finite numbers.")
     table.setflags(write=False)
     return table
+
+
+def state_array(x: Any, nx: int, what: str, batch: bool, name: str, state_names: Sequence[str]) -> np.ndarray:
+    """``x`` checked to be a state ``(nx,)`` (or, with ``batch``, ``(B, nx)``) of finite numbers.
+
+    ``name`` and ``state_names`` (of the problem) are for the message.
+
+    Raises
+    ------
+    InvalidInputError
+        On a wrong shape or non-finite entries, saying which.
+    """
+    try:
+        arr = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{what} must be numeric; got {type(x).__name__}.") from exc
+    ok = arr.shape == (nx,) or (batch and arr.ndim == 2 and arr.shape[1] == nx and arr.shape[0] > 0)
+    if not ok:
+        expected = f"({nx},)" + (f" or (B, {nx})" if batch else "")
+        raise InvalidInputError(
+            f"{what} must have shape {expected} for {name!r} (states {', '.join(state_names)}); got {arr.shape}."
+        )
+    if not np.isfinite(arr).all():
+        raise InvalidInputError(f"{what} contains NaN or inf; give a finite state.")
+    return arr

@@ -297,15 +297,18 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run the paper's experiments and write figures, ``summary.md`` and ``numbers.json`` to ``out`` (atomically).
 
+    The entry point ``ocp-toolbox reproduce`` calls (registered as the ``dai2021`` reproduction), with
+    the parameters of :func:`ocp_toolbox.lab.reproduce.reproduce` but ``paper``.
+
     Parameters
     ----------
     out : path
-    retrain : bool
-        Train the policies from scratch (seed ``seed``) instead of loading the shipped checkpoints.
-    iterations : int, optional
-        Training iterations with ``retrain`` (default: the backend's).
+        The folder the figures, ``summary.md`` and ``numbers.json`` replace.
+    retrain, iterations
+        Train the policies from scratch (seed ``seed``; ``iterations`` of them, default the
+        backend's) instead of loading the shipped checkpoints.
     seed : int
-        Seed of the simulated noise (and of training).
+        Seeds the simulated noise, and the training with ``retrain``.
     progress : bool, "auto" or None
         A bar over the figures: ``None``/``"auto"`` only on a terminal, ``True`` always, ``False`` never.
 

@@ -5,7 +5,7 @@ value gradient ``Vx_k``, and the control is the box-saturated Hamiltonian minimi
 ``u_k = clip(-1/2 R^{-1} G(x_k)^T Vx_k, lb, ub)`` (the OCP's running cost is
 ``q + u^T R u``, without a 1/2). ``V(x0)`` and the LSTM's initial hidden state are functions
 of the sampled initial state. Training simulates the forward SDE on the OCP's discrete model
-and the importance-sampled value process (:mod:`solvers.fbsde.learner` writes both out), with
+and the importance-sampled value process (:mod:`solvers.fbsde.rollout` writes both out), with
 state constraints as an adaptively weighted penalty on the running cost. What it takes, its
 options, the defaults and the measurements behind them: ``docs/backends/fbsde.rst``.
 
@@ -18,8 +18,9 @@ controllers; a controller needs only its policy):
     :class:`FBSDESolver`: options, checkpoint loading and saving, training, plans.
 ``training.py``
     One training run: the network's start (``skip_init``), the policy phase, the value fit.
-``learner.py``
-    The algorithms it runs: rollouts, losses, calibration, the value fit.
+``rollout.py`` / ``calibration.py`` / ``learner.py``
+    The forward and value processes and the training starts / the network's start (normalisation,
+    skip, box homotopy) / the training loop (losses, schedule, penalty) and the value fit.
 ``reference.py``
     The reference solver (``reference_solver``) and its plan from the nominal start.
 ``report.py``
@@ -31,14 +32,15 @@ controllers; a controller needs only its policy):
     (``fused.py``: numpy and torch; ``export.py``: CasADi and C; ``onnx_export.py``: ONNX).
 ``controller.py``
     :class:`FBSDEController`: stateful feedback over a :class:`TrainedPolicy`.
-``stationary.py``
+``stationary.py`` / ``stationary_policy.py``
     The stationary policy of a time-invariant problem: :class:`StationaryNetwork` (an MLP, no
-    phase clock), its training, :class:`StationaryPolicy` and :class:`StationaryController`.
+    phase clock), its problem and start / :class:`StationaryPolicy` and :class:`StationaryController`.
 ``checkpoint.py`` / ``pretrained.py``
     The checkpoint file format / the shipped checkpoints, their index and their lookup.
-``cli.py`` / ``seeds.py``
-    ``ocp-toolbox train fbsde`` (``python -m solvers.fbsde``): the command line / one policy
-    per seed (``--seeds``), serially or on Dask, ranked on held-out rollouts.
+``cli.py``
+    ``ocp-toolbox train fbsde``: the backend's training arguments and one training
+    (:class:`~solvers.fbsde.cli.FBSDETraining`, reached through
+    :meth:`FBSDESolver.training_command`); the lab runs the ``--seeds`` sweep, serially or on Dask.
 
 >>> import ocp_toolbox as ot
 >>> from problems import lipm
@@ -56,7 +58,8 @@ from .options import DEFAULT_OPTIONS, FBSDEOptions
 from .policy import TrainedPolicy
 from .pretrained import CHECKPOINT_DIR, find_pretrained, shipped_checkpoints
 from .solver import FBSDESolver
-from .stationary import StationaryController, StationaryNetwork, StationaryPolicy
+from .stationary import StationaryNetwork
+from .stationary_policy import StationaryController, StationaryPolicy
 
 __all__ = [
     "FBSDESolver",

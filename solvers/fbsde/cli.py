@@ -1,16 +1,20 @@
-"""The FBSDE training command (``ocp-toolbox train fbsde ...``, ``python -m solvers.fbsde ...``): its arguments.
+"""The FBSDE training command (``ocp-toolbox train fbsde ...``): the backend's arguments and one training.
 
-:func:`build_parser` declares the arguments and :func:`train_cli` runs the command: one
-training, saved as a checkpoint (``--ship``: into the shipped checkpoints, recorded by
-:func:`~solvers.fbsde.pretrained.record_checkpoint`), or with ``--seeds`` one policy per seed,
-trained and ranked by :func:`solvers.fbsde.seeds.train_seeds` after the arguments are checked here.
+:class:`FBSDETraining` is this backend's plug-in point for the lab's ``train`` command
+(:meth:`FBSDESolver.training_command <solvers.fbsde.solver.FBSDESolver.training_command>`):
+:func:`add_arguments` declares the arguments, :meth:`FBSDETraining.run` trains one policy and
+saves its checkpoint (``--ship``: into the shipped checkpoints, recorded by
+:func:`~solvers.fbsde.pretrained.record_checkpoint`), and :meth:`FBSDETraining.train_one`
+trains one seed of the lab's ``--seeds`` sweep, which the lab runs serially or on Dask
+(:mod:`ocp_toolbox.lab.training`). :func:`train_cli` (``python -m solvers.fbsde``) is the
+single training on its own, without the sweep.
 
 Examples
 --------
 Train the paper's default scenario and write a checkpoint::
 
-    python -m solvers.fbsde --problem lipm --seed 0 --out lipm.npz
-    python -m solvers.fbsde --problem lipm --kw cop_limit=0.15 --kw v_min=1.0 --out lipm_vmin.npz
+    ocp-toolbox train fbsde --problem lipm --seed 0 --out lipm.npz
+    ocp-toolbox train fbsde --problem lipm --kw cop_limit=0.15 --kw v_min=1.0 --out lipm_vmin.npz
 
 Re-make a shipped checkpoint (written to ``solvers/fbsde/checkpoints`` and recorded in its index)::
 
@@ -30,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import re
 import shlex
 import sys
 from collections.abc import Iterator, Mapping, Sequence
@@ -38,18 +41,23 @@ from pathlib import Path
 from typing import Any
 
 from ocp_toolbox.contract import plugins
-from ocp_toolbox.contract.registry import available_problems, problem_factory
+from ocp_toolbox.contract.registry import available_problems, problem_factory, solver_class
 from ocp_toolbox.contract.registry import make_problem as _make_problem
-from ocp_toolbox.errors import DistributedError, OCPToolboxError, SolverOptionError
-from ocp_toolbox.lab.arguments import add_cluster_arguments
-from ocp_toolbox.lab.distributed import check_execution
+from ocp_toolbox.errors import OCPToolboxError, SolverOptionError
 from ocp_toolbox.model.problem import OCP
 
 from .pretrained import CHECKPOINT_DIR, record_checkpoint
-from .seeds import train_seeds
-from .solver import FBSDESolver
 
-__all__ = ["train_cli", "build_parser", "SCENARIOS", "scenarios", "make_problem", "parse_seeds"]
+__all__ = [
+    "FBSDETraining",
+    "TRAINING",
+    "train_cli",
+    "build_parser",
+    "add_arguments",
+    "SCENARIOS",
+    "scenarios",
+    "make_problem",
+]
 
 _SOLVER = "fbsde"  # this backend's registry name: the scenarios it trains are those registered for it
 
@@ -134,39 +142,8 @@ def _default_problem(table: Mapping[str, plugins.Scenario]) -> str | None:
     return problems.pop() if len(problems) == 1 else None
 
 
-_EVAL_SEED = 1_000_003  # the held-out rollouts' seed: far from the small training seeds
-
-
-def parse_seeds(text: str) -> list[int]:
-    """The seeds of ``--seeds``: comma-separated non-negative integers and ranges ``a-b`` (both ends included).
-
-    Raises
-    ------
-    SolverOptionError
-        For anything else, an empty list, a range that runs backwards, or a seed given twice.
-    """
-    seeds: list[int] = []
-    for part in str(text).split(","):
-        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
-        if not match:
-            raise SolverOptionError(
-                f"--seeds takes non-negative integers and ranges, e.g. '0-7' or '0,3,5-6'; got {text!r}."
-            )
-        first, last = int(match.group(1)), int(match.group(2) or match.group(1))
-        if last < first:
-            raise SolverOptionError(f"--seeds: the range {part.strip()!r} runs backwards; write {last}-{first}.")
-        seeds += range(first, last + 1)
-    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
-    if repeated:
-        raise SolverOptionError(f"--seeds gives seed(s) {repeated} more than once; give each once.")
-    return seeds
-
-
-def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentParser:
-    """Arguments of :func:`train_cli`."""
-    p = argparse.ArgumentParser(
-        prog=prog, description="Train the deep FBSDE policy for a problem and save a checkpoint."
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Declare the backend's training arguments on ``p`` (the lab adds ``--seeds`` and the cluster's)."""
     table = scenarios()
     default = _default_problem(table)
     p.add_argument(
@@ -186,33 +163,6 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     )
     p.add_argument("--batch-size", type=int, default=None, help="rollouts per iteration (default 256)")
     p.add_argument("--seed", type=int, default=None, help="seed of weights, starts and noise (default 0)")
-    p.add_argument(
-        "--seeds",
-        default=None,
-        metavar="LIST",
-        help="train one policy per seed (e.g. 0-7 or 0,3,5-6), evaluate each on held-out noisy rollouts, keep "
-        "every checkpoint in the --out folder and name the best by that cost",
-    )
-    add_cluster_arguments(p, "the seeds' trainings", prefix="with --seeds: ")
-    p.add_argument(
-        "--eval-rollouts", type=int, default=32, help="with --seeds: held-out rollouts per policy (default 32)"
-    )
-    p.add_argument(
-        "--eval-phases", type=int, default=4, help="with --seeds: phases of each held-out rollout (default 4)"
-    )
-    p.add_argument(
-        "--eval-noise",
-        type=float,
-        default=0.1,
-        help="with --seeds: noise scale of the held-out rollouts (ocp_toolbox.simulate's noise_scale; default 0.1)",
-    )
-    p.add_argument(
-        "--eval-seed",
-        type=int,
-        default=None,
-        help=f"with --seeds: seed of the held-out starts and noise, not one of the training seeds "
-        f"(default {_EVAL_SEED})",
-    )
     p.add_argument("--device", default=None, help="cpu or cuda (default cpu)")
     p.add_argument("--dtype", default=None, choices=["float64", "float32"], help="training dtype (default float64)")
     p.add_argument("--threads", type=int, default=None, help="torch threads during training")
@@ -229,11 +179,21 @@ def build_parser(prog: str = "ocp-toolbox train fbsde") -> argparse.ArgumentPars
     bar = p.add_mutually_exclusive_group()
     bar.add_argument("--progress", action="store_true", help="a tqdm bar even when stderr is no terminal")
     bar.add_argument("--no-progress", action="store_true", help="no tqdm bar (default: one only on a terminal)")
+
+
+def build_parser(prog: str = "python -m solvers.fbsde") -> argparse.ArgumentParser:
+    """The arguments of :func:`train_cli`: one training (the sweep's are the lab's, ``ocp-toolbox train fbsde``)."""
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="Train the deep FBSDE policy for a problem and save a checkpoint (one policy per seed on a "
+        "cluster: ocp-toolbox train fbsde --seeds).",
+    )
+    add_arguments(p)
     return p
 
 
-def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train fbsde") -> int:
-    """Train an FBSDE policy from the command line; returns the exit status.
+def train_cli(argv: Sequence[str] | None = None, prog: str = "python -m solvers.fbsde") -> int:
+    """Train one FBSDE policy from the command line; returns the exit status (2 for bad arguments).
 
     Parameters
     ----------
@@ -245,35 +205,34 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
     args_list = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(prog).parse_args(args_list)
     try:
-        if args.seeds is not None:
-            return _train_seeds(args, args_list, prog)
-        if args.workers is not None or args.scheduler is not None:
-            raise SolverOptionError(
-                "--workers and --scheduler train one policy per seed on a cluster: give --seeds too (e.g. --seeds 0-7)."
-            )
-        args.seed = 0 if args.seed is None else args.seed
-        table = scenarios()
+        return TRAINING.run(args, args_list, prog)
+    except OCPToolboxError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _train_keywords(args: argparse.Namespace) -> dict[str, Any]:
+    """The keywords of :meth:`FBSDESolver.train` the arguments give (those given only)."""
+    given = (("iterations", args.iterations), ("batch_size", args.batch_size), ("device", args.device),
+             ("dtype", args.dtype), ("threads", args.threads))  # fmt: skip
+    return {k: v for k, v in given if v is not None}
+
+
+class FBSDETraining:
+    """The ``fbsde`` backend's training command, as the lab's ``train`` command takes it (its plug-in point)."""
+
+    add_arguments = staticmethod(add_arguments)
+
+    def run(self, args: argparse.Namespace, args_list: list[str], prog: str) -> int:
+        """Train one policy (``--seed``, default 0), save its checkpoint, print what it did; the exit status."""
+        seed = 0 if args.seed is None else args.seed
         problem, keywords, options = _resolve_problem(args)
         ocp = make_problem(problem, keywords)
-        solver = FBSDESolver(ocp, **options)
-        if args.threads is not None:
-            options_train = {"threads": args.threads}
-        else:
-            options_train = {}
-        history = solver.train(
-            iterations=args.iterations,
-            batch_size=args.batch_size,
-            seed=args.seed,
-            device=args.device,
-            dtype=args.dtype,
-            progress=True if args.progress else False if args.no_progress else None,
-            **options_train,
-        )
-        name = args.scenario or problem.replace(":", "_").replace(".", "_")
-        if args.ship:
-            out = CHECKPOINT_DIR / f"{name}.npz"
-        else:
-            out = Path(args.out or f"{name}.npz")
+        solver = _solver(ocp, options)
+        progress = True if args.progress else False if args.no_progress else None
+        history = solver.train(seed=seed, progress=progress, **_train_keywords(args))
+        name = _name(args, problem)
+        out = CHECKPOINT_DIR / f"{name}.npz" if args.ship else Path(args.out or f"{name}.npz")
         command = " ".join([prog] + [shlex.quote(a) for a in args_list])
         path = solver.save(out, command=command, problem_call=_call_text(problem, keywords))
         info = solver.training_info
@@ -282,16 +241,9 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
             f"({info['device']}, {info['dtype']}, {info['torch_threads']} threads); final batch cost "
             f"{history['cost'][-1]:.4f}; saved {path}"
         )
-        rep = solver.training_report
-        if rep:
-            print(
-                f"report: held-out noisy cost {rep['policy_cost_mean']:.5g} (V(x0) {rep['value_mean']:.5g}, "
-                f"{100 * rep['value_error']:+.2f}%); noiseless {rep['cost_ratio']:.4g}x the "
-                f"{rep['reference_solver'] or 'no'} reference on {rep['reference_starts']} held-out starts; "
-                f"worst violation {rep['worst_violation']:.3g}"
-                + ("; POOR: " + "; ".join(rep["warnings"]) if rep["far"] else "")
-            )
+        _print_report(solver.training_report)
         if args.ship:
+            default = scenarios()[args.scenario].default if args.scenario else True
             record_checkpoint(
                 {
                     "scenario": name,
@@ -299,19 +251,59 @@ def train_cli(argv: Sequence[str] | None = None, prog: str = "ocp-toolbox train 
                     "problem": _call_text(problem, keywords),
                     "fingerprint": ocp.fingerprint(),
                     "command": command,
-                    "seed": args.seed,
-                    "loss": solver.options.loss,
-                    "default": table[args.scenario].default if args.scenario else True,
+                    "seed": seed,
+                    "loss": solver.options.objective.loss,
+                    "default": default,
                     "iterations": info["iterations"],
                     "wall_time_s": round(info["wall_time_s"], 1),
                     "torch_threads": info["torch_threads"],
                 },
                 CHECKPOINT_DIR,
             )
-    except OCPToolboxError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    def sweep(self, args: argparse.Namespace) -> dict[str, Any]:
+        """Check the arguments of a ``--seeds`` sweep; the spec every seed's task trains from (picklable)."""
+        if args.ship:
+            raise SolverOptionError(
+                "--ship writes one shipped checkpoint; train the seeds first, then ship the best with --seed N --ship."
+            )
+        problem, keywords, options = _resolve_problem(args)
+        make_problem(problem, keywords)  # a bad problem or keyword fails here, before any task is sent
+        return {"problem": problem, "keywords": keywords, "options": options, "train": _train_keywords(args),
+                "name": _name(args, problem), "problem_call": _call_text(problem, keywords)}  # fmt: skip
+
+    def train_one(self, spec: dict[str, Any], seed: int, command: str) -> tuple[OCP, Any, dict[str, Any]]:
+        """Train seed ``seed``'s policy from a :meth:`sweep` spec (on a worker): the problem, solver, history."""
+        ocp = make_problem(spec["problem"], spec["keywords"])
+        solver = _solver(ocp, spec["options"])
+        history = solver.train(seed=seed, progress=False, **spec["train"])
+        return ocp, solver, history
+
+
+#: The instance :meth:`FBSDESolver.training_command` hands the lab.
+TRAINING = FBSDETraining()
+
+
+def _solver(ocp: OCP, options: dict[str, Any]) -> Any:
+    """This backend's solver, found by its registered name (the solver module reaches this one, not back)."""
+    return solver_class(_SOLVER)(ocp, **options)
+
+
+def _name(args: argparse.Namespace, problem: str) -> str:
+    """The scenario's name, or the problem's made file-safe: the default output's name."""
+    return args.scenario or problem.replace(":", "_").replace(".", "_")
+
+
+def _print_report(rep: dict[str, Any]) -> None:
+    if rep:
+        print(
+            f"report: held-out noisy cost {rep['policy_cost_mean']:.5g} (V(x0) {rep['value_mean']:.5g}, "
+            f"{100 * rep['value_error']:+.2f}%); noiseless {rep['cost_ratio']:.4g}x the "
+            f"{rep['reference_solver'] or 'no'} reference on {rep['reference_starts']} held-out starts; "
+            f"worst violation {rep['worst_violation']:.3g}"
+            + ("; POOR: " + "; ".join(rep["warnings"]) if rep["far"] else "")
+        )
 
 
 def _resolve_problem(args: argparse.Namespace) -> tuple[str, dict[str, Any], dict[str, Any]]:
@@ -330,64 +322,3 @@ def _resolve_problem(args: argparse.Namespace) -> tuple[str, dict[str, Any], dic
                 f"(one of {', '.join(available_problems())}, or module:function) or --scenario NAME."
             )
     return problem, keywords, {**extra, **_pairs(args.option, "--option")}
-
-
-def _train_seeds(args: argparse.Namespace, args_list: list[str], prog: str) -> int:
-    """``--seeds``: check the arguments, train one policy per seed (:func:`~solvers.fbsde.seeds.train_seeds`), print."""
-    seeds = parse_seeds(args.seeds)
-    if args.seed is not None:
-        raise SolverOptionError("give --seed (one policy) or --seeds (one per seed), not both.")
-    if args.ship:
-        raise SolverOptionError(
-            "--ship writes one shipped checkpoint; train the seeds first, then ship the best with --seed N --ship."
-        )
-    for name in ("eval_rollouts", "eval_phases"):
-        if getattr(args, name) < 1:
-            raise SolverOptionError(
-                f"--{name.replace('_', '-')} must be a positive integer; got {getattr(args, name)}."
-            )
-    if not args.eval_noise >= 0:
-        raise SolverOptionError(f"--eval-noise must be a non-negative number; got {args.eval_noise}.")
-    eval_seed = _EVAL_SEED if args.eval_seed is None else args.eval_seed
-    if eval_seed in seeds:
-        raise SolverOptionError(
-            f"--eval-seed {eval_seed} is one of the training seeds; the held-out rollouts need another seed."
-        )
-    try:
-        check_execution(args.workers, args.scheduler)
-    except DistributedError as exc:
-        raise SolverOptionError(f"--workers / --scheduler: {exc}") from exc
-    problem, keywords, options = _resolve_problem(args)
-    make_problem(problem, keywords)  # a bad problem or keyword fails here, before any task is sent
-    train = {k: v for k, v in (("iterations", args.iterations), ("batch_size", args.batch_size),
-                               ("device", args.device), ("dtype", args.dtype), ("threads", args.threads))
-             if v is not None}  # fmt: skip
-    name = args.scenario or problem.replace(":", "_").replace(".", "_")
-    out = Path(args.out or f"{name}-seeds")
-    command = " ".join([prog] + [shlex.quote(a) for a in args_list])
-    evaluation = {"rollouts": args.eval_rollouts, "phases": args.eval_phases, "noise_scale": args.eval_noise,
-                  "seed": eval_seed}  # fmt: skip
-    summary = train_seeds(
-        problem, keywords, options, seeds, out, train=train, evaluation=evaluation, command=command,
-        problem_call=_call_text(problem, keywords), workers=args.workers, scheduler=args.scheduler,
-        progress=True if args.progress else False if args.no_progress else None,
-    )  # fmt: skip
-    for r in summary["policies"]:
-        if r["error"]:
-            print(f"seed {r['seed']}: failed: {r['error']}", file=sys.stderr)
-            continue
-        ev = r["evaluation"]
-        cost = "-" if ev["cost_mean"] is None else f"{ev['cost_mean']:.4f}"
-        print(
-            f"seed {r['seed']}: held-out cost {cost}, success {ev['success_rate']:.0%} "
-            f"({args.eval_rollouts} rollouts x {args.eval_phases} phases, noise {args.eval_noise:g}); "
-            f"trained in {r['wall_time']:.1f} s"
-        )
-    failed = [r for r in summary["policies"] if r["error"]]
-    best = summary["best"]
-    if best is not None:
-        print(f"best: seed {best['seed']} (copied to {out / 'best.npz'}); all in {out}/, summary.json")
-    if failed:
-        print(f"{prog}: {len(failed)} of {len(seeds)} seeds failed (see {out}/summary.json)", file=sys.stderr)
-        return 1
-    return 0

@@ -28,11 +28,6 @@ try:  # one C ufunc for the logistic function; numpy's exp-based fallback otherw
 except ImportError:  # pragma: no cover - scipy comes with qpsolvers
     _expit = None
 
-try:  # the clip ufunc itself (np.clip adds a Python-level wrapper costing microseconds)
-    _clip = np._core.umath.clip  # type: ignore[attr-defined]
-except AttributeError:  # pragma: no cover - numpy < 2
-    _clip = None
-
 
 def fused_arrays(arrays: dict[str, np.ndarray], N: int, M: np.ndarray | None) -> dict[str, np.ndarray]:
     """Fold normalisation, phase time, biases, the affine skip and ``M`` into per-sample matrices.
@@ -208,12 +203,14 @@ class NumpyPolicy:
             g += 1.0
             np.reciprocal(g, out=g)
 
-    def _clip(self, out: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
-        if _clip is not None:
-            _clip(out, lb, ub, out=out)
-        else:  # pragma: no cover
-            np.minimum(out, ub, out=out)
-            np.maximum(out, lb, out=out)
+    @staticmethod
+    def _clip(out: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+        """``out = clip(out, lb, ub)`` in place, as ``min(max(out, lb), ub)``: numpy's clip, bit for bit.
+
+        Two ufunc calls: ``np.clip`` adds a Python-level wrapper that costs microseconds per call.
+        """
+        np.maximum(out, lb, out=out)
+        np.minimum(out, ub, out=out)
 
     def step1(self, x: np.ndarray, k: int) -> np.ndarray:
         """One sample ``k`` (in ``[0, N)``) for a single state ``x`` ``(nx,)``; returns ``u`` ``(nu,)`` (a buffer)."""
@@ -233,11 +230,9 @@ class NumpyPolicy:
         np.dot(v, self.Wout[k], out=out)
         if self.M_fun is not None:
             out = np.asarray(self.M_fun(x), dtype=float).reshape(self.nu, self.nx) @ out
-        if self.bounded:
-            if _clip is not None:
-                _clip(out, self.lb, self.ub, out=out)
-            else:  # pragma: no cover
-                self._clip(out, self.lb, self.ub)
+        if self.bounded:  # inlined _clip: the step is ~15 us
+            np.maximum(out, self.lb, out=out)
+            np.minimum(out, self.ub, out=out)
         return out
 
     def step(self, x: np.ndarray, k: int) -> np.ndarray:

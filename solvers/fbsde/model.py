@@ -32,7 +32,7 @@ _WHO = "fbsde"
 
 def horizon_rows(ocp: OCP) -> list[int]:
     """The parameter row of each sample ``0..N`` of a horizon from sample 0 (``N`` its end)."""
-    return [ocp.parameter_row(i) for i in range(ocp.N + 1)]
+    return [int(r) for r in ocp.horizon_layout(0, ocp.N).state_row]
 
 
 def control_map(ocp: OCP) -> tuple[ca.Function, bool]:
@@ -148,11 +148,17 @@ class TorchProblem:
         return torch.as_tensor(np.array(value, dtype=float), dtype=self.dtype, device=self.device)
 
     # ------------------------------------------------------------------ pieces
+    def control_matrix(self, x: torch.Tensor) -> torch.Tensor:
+        """The control map ``M(x) = -1/2 R^{-1} G(x)^T`` at each state of ``x`` ``(B, nx)``: ``(B, nu, nx)``."""
+        if self.constant_control_map:
+            return self.M.expand(x.shape[0], *self.M.shape)
+        return self._M(x)
+
     def unclipped_control(self, x: torch.Tensor, Vx: torch.Tensor) -> torch.Tensor:
         """Unconstrained Hamiltonian minimiser ``-1/2 R^{-1} G(x)^T Vx``."""
         if self.constant_control_map:
             return Vx @ self.M.T
-        return (self._M(x) @ Vx.unsqueeze(-1)).squeeze(-1)
+        return (self.control_matrix(x) @ Vx.unsqueeze(-1)).squeeze(-1)
 
     def control(self, x: torch.Tensor, Vx: torch.Tensor) -> torch.Tensor:
         """Box-saturated Hamiltonian minimiser ``clip(-1/2 R^{-1} G(x)^T Vx, lb, ub)``."""

@@ -12,7 +12,7 @@ affine in ``x_k`` with a time-varying gain (the Riccati matrix), which the skip 
 exactly; the LSTM then only learns the nonlinear part (box saturation, constraints).
 The head's output (LSTM part and skip) is multiplied by a per-component scale ``vx_scale``
 (a buffer set by the calibration from the problem's magnitudes, see
-:func:`~solvers.fbsde.learner.calibrate`), so that its parameters work in units of order
+:func:`~solvers.fbsde.calibration.calibrate`), so that its parameters work in units of order
 one: a step of the optimiser changes the control by a similar fraction on every problem.
 ``head="lstm"`` is the paper-literal linear head on ``h_k`` alone (unscaled).
 
@@ -110,6 +110,48 @@ class PolicyNetwork(nn.Module):
         a = torch.tanh(self.value2(a))
         quad = ((z @ self.value_quad) * z).sum(-1) + z @ self.value_lin
         return (self.value3(a).squeeze(-1) + quad) * self.value_scale + self.value_offset
+
+    # ------------------------------------------------------------------ the value fit's surface
+    def value_parameters(self) -> list[nn.Parameter]:
+        """The parameters of ``V(x0)`` alone (what a value fit trains), in registration order."""
+        return [p for name, p in self.named_parameters() if name.startswith("value")]
+
+    @torch.no_grad()
+    def restart_value(self, offset: float, scale: float) -> None:
+        """Restart ``V(x0)`` at the constant ``offset``, its output in units of ``scale``.
+
+        The last layer and the quadratic skip are zeroed, so ``V`` is exactly ``offset`` until trained.
+        """
+        self.value_offset.fill_(offset)
+        self.value_scale.fill_(scale)
+        self.value3.weight.zero_()
+        self.value3.bias.zero_()
+        self.value_quad.zero_()
+        self.value_lin.zero_()
+
+    @torch.no_grad()
+    def fit_value_readout(self, x0: torch.Tensor, target: torch.Tensor, ridge: float = 1e-6) -> None:
+        """Set ``V``'s readout (last layer, quadratic skip) to its least-squares fit of ``target`` at ``x0``.
+
+        ``V`` is linear in them given the hidden layers, so this is one ridge-regularised linear
+        solve; the ridge (``ridge`` times the number of samples) keeps it well posed, and
+        deterministic, when there are few samples or constant inputs (states without spread).
+        """
+        z = self.normalise(x0)
+        a = torch.tanh(self.value2(torch.tanh(self.value1(z))))
+        iu = torch.triu_indices(z.shape[1], z.shape[1], device=z.device)
+        monomials = z[:, iu[0]] * z[:, iu[1]]
+        F = torch.cat([a, monomials, z, torch.ones_like(a[:, :1])], 1)
+        rhs = ((target - self.value_offset) / self.value_scale).unsqueeze(1)
+        gram = F.T @ F + ridge * F.shape[0] * torch.eye(F.shape[1], dtype=F.dtype, device=F.device)
+        sol = torch.linalg.solve(gram, F.T @ rhs).squeeze(1)
+        Hv, nq, nx = a.shape[1], monomials.shape[1], z.shape[1]
+        self.value3.weight.copy_(sol[:Hv].unsqueeze(0))
+        quad = torch.zeros(nx, nx, dtype=sol.dtype, device=sol.device)
+        quad[iu[0], iu[1]] = sol[Hv : Hv + nq]
+        self.value_quad.copy_(quad)
+        self.value_lin.copy_(sol[Hv + nq : Hv + nq + nx])
+        self.value3.bias.copy_(sol[-1:])
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every parameter and buffer as a float64 numpy array (checkpoint layout)."""

@@ -30,7 +30,7 @@ def reference_solver(ocp: OCP, opts: FBSDEOptions) -> Any:
     UnsupportedProblemError
         If no reference solver is set, or it is not installed or refuses the problem.
     """
-    name = opts.reference_solver
+    name = opts.report.reference_solver
     if not name:
         raise UnsupportedProblemError("no reference_solver is set")
     try:
@@ -47,7 +47,7 @@ def nominal_plan(ocp: OCP, opts: FBSDEOptions, solver: Any = None) -> Any:
     UnsupportedProblemError
         If no reference solver can be used (see :func:`reference_solver`), or its plan is not usable.
     """
-    name = opts.reference_solver
+    name = opts.report.reference_solver
     solver = solver if solver is not None else reference_solver(ocp, opts)
     sol = solver.solve(ocp.initial_state)
     if not sol.status.success or not np.isfinite(sol.x).all():

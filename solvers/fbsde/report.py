@@ -35,11 +35,11 @@ from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import TrainingWarning, UnsupportedProblemError
 from ocp_toolbox.model.problem import OCP
 
-from .learner import rollout
 from .model import TorchProblem
 from .network import FBSDENetwork
 from .options import FBSDEOptions
 from .reference import reference_solver
+from .rollout import rollout
 
 __all__ = [
     "BUDGET_RATIOS",
@@ -88,14 +88,14 @@ class Reference:
 
 
 def make_reference(ocp: OCP, opts: FBSDEOptions, seed: int) -> Reference:
-    """Draw the held-out reference starts and solve each open loop with ``opts.reference_solver``."""
-    n = int(opts.report_starts)
+    """Draw the held-out reference starts and solve each open loop with ``opts.report.reference_solver``."""
+    n = int(opts.report.report_starts)
     starts = ocp.sample_initial_states(n, np.random.default_rng(int(seed) + HELD_OUT_SEED))
     try:
         solver = reference_solver(ocp, opts)
     except UnsupportedProblemError as exc:
         return Reference("", starts, np.full(n, math.nan), str(exc))
-    name = opts.reference_solver
+    name = opts.report.reference_solver
     if not n:
         return Reference("", starts, np.full(0, math.nan), "report_starts=0", solver)
     costs = np.full(n, math.nan)
@@ -203,8 +203,8 @@ def training_report(
     value_floor : float
         The lower bound the solver applies to ``V(x0)`` (0 where no sampled cost term was negative).
     """
-    n = int(opts.report_rollouts)
-    noise = float(opts.train_noise)
+    n = int(opts.report.report_rollouts)
+    noise = float(opts.sampling.train_noise)
     rng = np.random.default_rng(int(seed) + HELD_OUT_SEED + 1)
     starts = ocp.sample_initial_states(n, rng)
     held = policy_costs(net, prob, starts, noise, int(seed) + HELD_OUT_SEED + 2)
@@ -234,7 +234,7 @@ def training_report(
         report["policy_cost_noiseless_mean"] = math.nan
         report["cost_ratio"] = math.nan
         report["reference_note"] = reference.note
-    report.update(budget_figures(history, float(opts.far_violation)))
+    report.update(budget_figures(history, float(opts.report.far_violation)))
     loss = [v for v in history.get("loss", []) if math.isfinite(v)]
     w = max(1, len(loss) // 10)
     report["loss_first"] = float(np.mean(loss[:w])) if loss else math.nan
@@ -247,17 +247,17 @@ def training_report(
         reasons.append(f"none of the {n} held-out rollouts stayed finite")
     if ratio == math.inf:
         reasons.append(f"the noiseless policy diverged from starts the {reference.solver} reference solved")
-    elif ratio > float(opts.far_ratio):
+    elif ratio > float(opts.report.far_ratio):
         reasons.append(
             f"its noiseless cost is {ratio:.3g}x the {reference.solver} open-loop reference on "
-            f"{report['reference_starts']} held-out starts (threshold far_ratio={opts.far_ratio:g})"
+            f"{report['reference_starts']} held-out starts (threshold far_ratio={opts.report.far_ratio:g})"
         )
     worst_clean = report.get("noiseless_worst_violation", 0.0)
-    if worst_clean > float(opts.far_violation):
+    if worst_clean > float(opts.report.far_violation):
         # A cost below the reference's means little where the policy cuts through a constraint the reference keeps.
         reasons.append(
             f"without noise it violates the path constraints by {worst_clean:.3g} on held-out starts the "
-            f"{reference.solver} reference solves within them (threshold far_violation={opts.far_violation:g})"
+            f"{reference.solver} reference solves within them (threshold far_violation={opts.report.far_violation:g})"
         )
     if loss and not report["loss_decreased"] and not ratio <= 1.1:
         reasons.append(

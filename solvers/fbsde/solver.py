@@ -24,12 +24,13 @@ from ocp_toolbox.contract.capabilities import Capabilities
 from ocp_toolbox.contract.solution import Solution, plan_violation, safe_solution, solver_stats
 from ocp_toolbox.contract.solver import Solver
 from ocp_toolbox.contract.status import Status
-from ocp_toolbox.errors import CheckpointError, SolverOptionError, UnsupportedProblemError
+from ocp_toolbox.errors import CheckpointError, SolverOptionError
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption, show_progress
 
-from .checkpoint import read_checkpoint, read_meta, save_checkpoint
+from .checkpoint import read_meta, save_checkpoint
 from .controller import FBSDEController, FirstSampleController
+from .loading import load_for
 from .model import TorchProblem, control_map
 from .network import FBSDENetwork
 from .options import ARCHITECTURE, BASE_FIELDS, DEFAULT_OPTIONS, FBSDEOptions
@@ -39,14 +40,15 @@ from .report import warn_if_poor
 from .stationary import (
     NETWORK_KIND,
     STATIONARY,
-    StationaryController,
     StationaryNetwork,
-    StationaryPolicy,
     check_stationary_problem,
+    checked_parameter_row,
     parameter_box,
+    parameter_refusal,
     phased_twin,
     training_ocp,
 )
+from .stationary_policy import StationaryController, StationaryPolicy
 from .training import PHASED, train_policy
 
 __all__ = ["FBSDESolver", "DEFAULT_OPTIONS", "CHECKPOINT_DIR", "shipped_checkpoints", "find_pretrained"]
@@ -145,6 +147,13 @@ class FBSDESolver(Solver):
         "pretrained": "True (or a checkpoint name) loads the policy shipped for this problem",
     }
 
+    @classmethod
+    def training_command(cls) -> Any:
+        """This backend's training command, the lab's plug-in point (:class:`~solvers.fbsde.cli.FBSDETraining`)."""
+        from .cli import TRAINING  # here, not at the top: the command module is a client of this one
+
+        return TRAINING
+
     def __init__(
         self,
         ocp: OCP,
@@ -163,9 +172,9 @@ class FBSDESolver(Solver):
         super().__init__(ocp, horizon, **options)  # checks the problem, then _parse_options
         opts = self.options
         #: A time-invariant problem's policy: the phased one's first-sample law (first_sample), or the MLP.
-        self.first_sample = ocp.time_invariant and opts.time_invariant_policy == "first_sample"
+        self.first_sample = ocp.time_invariant and opts.network.time_invariant_policy == "first_sample"
         self.stationary = ocp.time_invariant and not self.first_sample
-        if self.first_sample and opts.parameter_spread is not None:
+        if self.first_sample and opts.network.parameter_spread is not None:
             raise SolverOptionError(
                 "fbsde: parameter_spread (the parameters as an input of the policy) is for the stationary MLP; "
                 "use time_invariant_policy='stationary' with it."
@@ -180,7 +189,7 @@ class FBSDESolver(Solver):
             self._policy_ocp = phased_twin(ocp) if self.first_sample else ocp
         #: The parameter vector a stationary policy that takes p reads (changed in place by set_parameter_values).
         self._parameter: np.ndarray | None = None
-        self._parameter_box = parameter_box(ocp, opts.parameter_spread) if self.stationary else None
+        self._parameter_box = parameter_box(ocp, opts.network.parameter_spread) if self.stationary else None
         if self._parameter_box is not None:
             self._parameter = np.array(ocp.parameter_values[0], dtype=float)
         self.network: FBSDENetwork | StationaryNetwork = self._kind.build(self._policy_ocp, opts).to(torch.float64)
@@ -194,7 +203,7 @@ class FBSDESolver(Solver):
             self.trained = bool(self.training_info.get("iterations", 1))
         self._arrays = None
         self._control = control_map(self._policy_ocp)
-        if opts.skip_init == "riccati" and not self.trained:
+        if opts.network.skip_init == "riccati" and not self.trained:
             self._kind.start(self._policy_ocp, opts, self._control)  # refuse an impossible Riccati start now
         self._policy: TrainedPolicy | StationaryPolicy | None = None
 
@@ -207,75 +216,21 @@ class FBSDESolver(Solver):
             checkpoint = find_pretrained(self.ocp, pretrained)
         if checkpoint is None:
             return FBSDEOptions.from_kwargs(self.name, given)
-        arrays, meta = read_checkpoint(checkpoint)
-        ocp = self.ocp
-        if meta.get("fingerprint") != ocp.fingerprint():
-            raise CheckpointError(
-                f"fbsde: checkpoint {str(checkpoint)!r} was trained for another problem "
-                f"({meta.get('problem', '?')}, fingerprint {meta.get('fingerprint')}); this problem is "
-                f"{ocp.describe()} (fingerprint {ocp.fingerprint()})."
-            )
-        base, notes = FBSDEOptions.from_checkpoint(meta.get("options", {}), self.name)
-        for note in notes:
-            self.logger.warning("%s (%s)", note, checkpoint)
-        for key in ARCHITECTURE:
-            if key in given and given[key] != getattr(base, key):
-                raise SolverOptionError(
-                    f"fbsde: option {key}={given[key]!r} contradicts the checkpoint's {getattr(base, key)!r}; "
-                    "the architecture comes from the checkpoint."
-                )
-        kind = meta.get("network", "lstm")  # checkpoints from before the stationary network are LSTM ones
-        wanted = NETWORK_KIND if ocp.time_invariant and base.time_invariant_policy == "stationary" else "lstm"
-        if kind != wanted:
-            raise CheckpointError(
-                f"fbsde: checkpoint {str(checkpoint)!r} holds a {kind} network; this problem needs a {wanted} one "
-                f"({'time-invariant' if ocp.time_invariant else 'phased'})."
-            )
-        self._arrays = arrays
-        self.training_info = dict(meta.get("training", {}))
-        self.checkpoint_path = str(checkpoint)
-        self.checkpoint_notes = notes
-        return FBSDEOptions.from_kwargs(self.name, given, base)
+        loaded = load_for(self.ocp, checkpoint, given, self.name, self.logger)
+        self._arrays = loaded.arrays
+        self.training_info = loaded.training_info
+        self.checkpoint_path = loaded.path
+        self.checkpoint_notes = loaded.notes
+        return FBSDEOptions.from_kwargs(self.name, given, loaded.options)
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
         """A stationary policy that takes ``p`` reads the new row; refused otherwise (trained for the OCP's table)."""
         if self.stationary and self._parameter is not None:
-            box = self._parameter_box
-            assert box is not None
-            if table.shape[0] != 1:
-                raise UnsupportedProblemError(
-                    f"fbsde's stationary policy takes one parameter row; got a trajectory of {table.shape[0]} rows, "
-                    "which a policy that does not know the sample cannot follow. Give one row."
-                )
-            row = table[0]
-            tol = 1e-9 * np.maximum(1.0, np.abs(row))
-            if (row < box[0] - tol).any() or (row > box[1] + tol).any():
-                raise UnsupportedProblemError(
-                    f"fbsde: the stationary policy was trained for parameters in [{box[0].tolist()}, "
-                    f"{box[1].tolist()}] (the OCP's row +- parameter_spread); {row.tolist()} is outside, where it "
-                    "would extrapolate. Build a solver with a wider parameter_spread and train it."
-                )
-            self._parameter[...] = row  # in place: the policy and every controller made from it read this vector
+            assert self._parameter_box is not None
+            # In place: the policy and every controller made from it read this vector.
+            self._parameter[...] = checked_parameter_row(table, self._parameter_box)
             return
-        if self.stationary:
-            raise UnsupportedProblemError(
-                "fbsde cannot change its parameter table at run time: this stationary policy does not take the "
-                "parameters as an input (it was built without parameter_spread, so it was trained for the OCP's own "
-                "row). Build FBSDESolver(ocp, parameter_spread=...) and train it: its policy takes p as an input and "
-                "follows set_parameter_values within that box without retraining."
-            )
-        if self.first_sample:
-            raise UnsupportedProblemError(
-                "fbsde cannot change its parameter table at run time: this time-invariant problem's policy (the "
-                "first-sample law of the phased policy) was trained for the OCP's own row. Build "
-                "FBSDESolver(ocp, time_invariant_policy='stationary', parameter_spread=...) and train it: its "
-                "policy takes p as an input and follows set_parameter_values within that box."
-            )
-        raise UnsupportedProblemError(
-            "fbsde cannot change its parameter table at run time: the policy (and V(x0)) was trained for the "
-            "reference of the OCP it was built on, and would not track another. Build a solver per reference, "
-            "FBSDESolver(OCP(..., parameter_values=table)), and train it (or load a checkpoint made for it)."
-        )
+        raise parameter_refusal(self.stationary, self.first_sample)
 
     # ------------------------------------------------------------------ training
     def train(
@@ -321,14 +276,11 @@ class FBSDESolver(Solver):
             ``box_widening`` (the box homotopy's widening of that iteration, 1 on the true box);
             plus ``wall_time``, ``final_penalty_weight`` and ``iterations_run``.
         """
-        given = dict(overrides)
-        for key, value in (("iterations", iterations), ("batch_size", batch_size), ("device", device)):
-            if value is not None:
-                given[key] = value
-        if dtype is not None:
-            given["dtype"] = dtype
+        named = {"iterations": iterations, "batch_size": batch_size, "device": device, "dtype": dtype}
+        given = {**overrides, **{k: v for k, v in named.items() if v is not None}}
+        current = self.options.as_dict()
         for key in ARCHITECTURE + BASE_FIELDS:
-            if key in given and given[key] != getattr(self.options, key):
+            if key in given and given[key] != current[key]:
                 raise SolverOptionError(f"fbsde: {key} is fixed when the solver is built; make a new solver.")
         opts = FBSDEOptions.from_kwargs(self.name, given, self.options)
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
@@ -408,28 +360,16 @@ class FBSDESolver(Solver):
                 if not self.trained
                 else (Status.SOLVED_INACCURATE if report.get("far") else Status.SOLVED)
             )
-            floor = float(self.training_info.get("value_floor", -math.inf))
+            judged = {"status": status, "value_floor": float(self.training_info.get("value_floor", -math.inf))}
+            evaluation = self.options.compute.evaluation
             if self.stationary:
                 assert isinstance(self.network, StationaryNetwork)
                 self._policy = StationaryPolicy(
-                    self.network,
-                    self.ocp,
-                    self._policy_ocp,
-                    self.options.evaluation,
-                    self._parameter,
-                    status=status,
-                    value_floor=floor,
+                    self.network, self.ocp, self._policy_ocp, evaluation, self._parameter, **judged
                 )
             else:
                 assert isinstance(self.network, FBSDENetwork)
-                self._policy = TrainedPolicy(
-                    self.network,
-                    self._policy_ocp,
-                    self.options.evaluation,
-                    self._control,
-                    status=status,
-                    value_floor=floor,
-                )
+                self._policy = TrainedPolicy(self.network, self._policy_ocp, evaluation, self._control, **judged)
         return self._policy
 
     def numpy_policy(self) -> Any:

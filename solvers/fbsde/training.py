@@ -5,7 +5,7 @@ it builds (or copies) the network, on a first training calibrates its normalisat
 starts the affine skip at the Riccati or time-varying LQR feedback (:func:`skip_start`), trains
 the policy (:func:`~solvers.fbsde.learner.train_network`) and fits ``V(x0)``
 (:func:`~solvers.fbsde.learner.fit_value`), all under the requested torch thread count. The
-algorithms themselves are in :mod:`solvers.fbsde.learner`.
+algorithms themselves are in :mod:`solvers.fbsde.learner` and :mod:`solvers.fbsde.calibration`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from ocp_toolbox.lq.tvlqr import trajectory_lqr
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.progress import ProgressOption
 
-from .learner import AutoBudget, calibrate, choose_relaxation, fit_value, riccati_skip, train_network
+from .calibration import calibrate, choose_relaxation, riccati_skip
+from .learner import AutoBudget, fit_value, train_network
 from .model import TORCH_DTYPES, TorchProblem, constant_control_matrix
 from .network import FBSDENetwork
 from .options import FBSDEOptions
@@ -107,12 +108,14 @@ def _tvlqr(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any
     else:
         # The control map at the plan's states: the skip reproduces the law exactly along the plan.
         M = np.stack([np.array(fun(x), dtype=float).reshape(ocp.nu, ocp.nx) for x in sol.x[: ocp.N]])
-    note = f"time-varying LQR about the {opts.reference_solver} plan from the nominal start (cost {sol.cost:.6g})"
+    note = (
+        f"time-varying LQR about the {opts.report.reference_solver} plan from the nominal start (cost {sol.cost:.6g})"
+    )
     return SkipStart(law.K, law.k, M, "tvlqr", note)
 
 
 def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner: Any = None) -> SkipStart | None:
-    """The law the affine skip starts at (:func:`~solvers.fbsde.learner.riccati_skip`), or ``None`` for zero.
+    """The law the affine skip starts at (:func:`~solvers.fbsde.calibration.riccati_skip`), or ``None`` for zero.
 
     ``skip_init="riccati"`` needs an exactly linear-quadratic problem with a constant control
     map; ``"tvlqr"`` a usable plan of ``reference_solver`` from the nominal start; ``"auto"``
@@ -135,10 +138,10 @@ def skip_start(ocp: OCP, opts: FBSDEOptions, control: tuple[Any, bool], planner:
         For ``skip_init="riccati"`` or ``"tvlqr"`` on a problem where it cannot apply, saying which
         condition fails and what to use instead.
     """
-    mode = opts.skip_init
-    if mode == "zero" or (mode == "auto" and opts.head != "affine"):
+    mode = opts.network.skip_init
+    if mode == "zero" or (mode == "auto" and opts.network.head != "affine"):
         return None
-    if opts.head != "affine":
+    if opts.network.head != "affine":
         raise UnsupportedProblemError(
             f"fbsde: skip_init={mode!r} needs head='affine' (the paper's head has no skip). Use skip_init='zero'."
         )
@@ -187,7 +190,7 @@ class NetworkKind:
 
 
 def _phased_network(ocp: OCP, opts: FBSDEOptions) -> FBSDENetwork:
-    return FBSDENetwork(ocp.nx, opts.hidden, opts.value_hidden, ocp.N, opts.head)
+    return FBSDENetwork(ocp.nx, opts.network.hidden, opts.network.value_hidden, ocp.N, opts.network.head)
 
 
 def _phased_skip(net: FBSDENetwork, start: SkipStart) -> None:
@@ -196,6 +199,19 @@ def _phased_skip(net: FBSDENetwork, start: SkipStart) -> None:
 
 #: The LSTM over the samples of a phase (the seed paper's network).
 PHASED = NetworkKind("lstm", _phased_network, skip_start, _phased_skip)
+
+
+def _relaxation(opts: FBSDEOptions, first: bool, start: Any, prob: TorchProblem, reference: Any) -> tuple[float, dict]:
+    """The box homotopy's first widening: the option's number, or for ``"auto"`` the least the start law needs.
+
+    Only a first training from a law on a bounded box chooses (:func:`~solvers.fbsde.calibration.choose_relaxation`).
+    """
+    if opts.sampling.box_relaxation != "auto":
+        return float(opts.sampling.box_relaxation), {}
+    if first and start is not None and prob.bounded:
+        ok = reference.usable
+        return choose_relaxation(prob, start, reference.starts[ok], reference.mean, float(opts.report.far_ratio))
+    return 1.0, {}
 
 
 def _iterations_run(history: dict[str, list[float]]) -> int:
@@ -232,10 +248,10 @@ def train_policy(
     kind : NetworkKind
         The network's kind (default the phased LSTM; :data:`solvers.fbsde.stationary.STATIONARY`).
     """
-    tdtype, tdevice = TORCH_DTYPES[opts.dtype], torch.device(opts.device)
+    tdtype, tdevice = TORCH_DTYPES[opts.compute.dtype], torch.device(opts.compute.device)
     old_threads = torch.get_num_threads()
-    if opts.threads:
-        torch.set_num_threads(int(opts.threads))
+    if opts.compute.threads:
+        torch.set_num_threads(int(opts.compute.threads))
     t0, c0 = time.perf_counter(), time.process_time()
     start_note = "continued from the given weights" if network is not None else "zero"
     zero_start = False  # a trained policy or a law's start is refined
@@ -248,52 +264,31 @@ def train_policy(
         else:
             net = copy.deepcopy(network)
         net = net.to(device=tdevice, dtype=tdtype)
-        prob = TorchProblem(ocp, tdtype, tdevice, opts.evaluation)
+        prob = TorchProblem(ocp, tdtype, tdevice, opts.compute.evaluation)
         reference = make_reference(ocp, opts, int(seed))  # its solver also plans the "tvlqr" start
         if network is None:
             start = kind.start(ocp, opts, control, reference.planner)
-            calibrate(
-                net,
-                ocp,
-                prob,
-                opts.batch_size,
-                opts.train_noise,
-                np.random.default_rng(seed + 1),
-                opts.skip_scale,
-                start,
-            )
+            rng = np.random.default_rng(seed + 1)
+            calibrate(net, ocp, prob, opts.schedule.batch_size, opts.sampling.train_noise, rng, opts.network.skip_scale,
+                      start)  # fmt: skip
             if start is not None:
                 kind.apply_start(net, start)
                 start_note = start.note
             else:
                 zero_start = True  # from nothing: the gains are to be learned (lr, docs/backends/fbsde.rst)
-        relaxation, relaxation_info = 1.0, {}
-        if opts.box_relaxation != "auto":
-            relaxation = float(opts.box_relaxation)
-        elif network is None and start is not None and prob.bounded:
-            ok = reference.usable
-            relaxation, relaxation_info = choose_relaxation(
-                prob, start, reference.starts[ok], reference.mean, float(opts.far_ratio)
-            )
+        relaxation, relaxation_info = _relaxation(opts, network is None, start, prob, reference)
         lr = opts.peak_lr(zero_start, relaxation > 1.0)
-        auto = opts.iterations == "auto"
+        auto = opts.schedule.iterations == "auto"
+        sched = opts.schedule
+        budget = AutoBudget(float(sched.target_ratio), float(sched.time_limit), int(sched.patience)) if auto else None
+        monitor = (lambda: reference_ratio(net, prob, reference)) if reference.usable.any() else None
+        iterations = int(sched.max_iterations) if auto else int(sched.iterations)
         history = train_network(
-            net,
-            ocp,
-            prob,
-            opts,
-            iterations=int(opts.max_iterations) if auto else int(opts.iterations),
-            batch_size=int(opts.batch_size),
-            seed=int(seed),
-            progress=progress,
-            callback=callback,
-            monitor=(lambda: reference_ratio(net, prob, reference)) if reference.usable.any() else None,
-            lr=lr,
-            budget=AutoBudget(float(opts.target_ratio), float(opts.time_limit), int(opts.patience)) if auto else None,
-            relaxation=relaxation,
-        )
+            net, ocp, prob, opts, iterations=iterations, batch_size=int(sched.batch_size), seed=int(seed),
+            progress=progress, callback=callback, monitor=monitor, lr=lr, budget=budget, relaxation=relaxation,
+        )  # fmt: skip
         fit: dict[str, float] = {}
-        if int(opts.value_fit_iterations) > 0:
+        if int(opts.schedule.value_fit_iterations) > 0:
             fit = fit_value(net, ocp, prob, opts, seed=int(seed), penalty_weight=history["final_penalty_weight"][0])
         report = training_report(
             net, ocp, prob, opts, reference, history, int(seed), fit.get("value_floor", -float("inf"))
@@ -306,8 +301,8 @@ def train_policy(
         "wall_time_s": time.perf_counter() - t0,
         "cpu_time_s": time.process_time() - c0,
         "device": str(tdevice),
-        "dtype": opts.dtype,
-        "torch_threads": int(opts.threads or old_threads),
+        "dtype": opts.compute.dtype,
+        "torch_threads": int(opts.compute.threads or old_threads),
         "final_cost": history["cost"][-1] if history["cost"] else float("nan"),
         "final_penalty_weight": history["final_penalty_weight"][0],
         "skip_start": start_note,

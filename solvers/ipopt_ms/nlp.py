@@ -21,6 +21,7 @@ state and the parameter table enter only as numbers.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -151,6 +152,209 @@ def _pick(v: ca.SX, idx: np.ndarray) -> ca.SX:
     return v[[int(i) for i in idx]] if idx.size else ca.SX(0, 1)
 
 
+class _HorizonSymbols:
+    """The symbols of one layout's NLP and the pieces of the OCP its two walks evaluate on them.
+
+    The multiple-shooting walk (the NLP) and the single-shooting walk (the plan function) share
+    these callables, so both read the parameter columns by the same rule.
+
+    Parameters
+    ----------
+    ocp : OCP
+        The problem.
+    horizon : int
+        Samples ``H`` of the horizon.
+    start_sample : int
+        The phase sample the horizon starts at (it fixes the layout).
+    """
+
+    def __init__(self, ocp: OCP, horizon: int, start_sample: int) -> None:
+        H = horizon
+        nx, nu, npar = ocp.nx, ocp.nu, ocp.np
+        self.ocp, self.H = ocp, H
+        self.layout = ocp.horizon_layout(start_sample, H)
+        self.rows = row_plan(ocp)
+        self.prows, self.trows = ocp.path_rows, ocp.terminal_rows
+        self.imposed = terminal_places(self.layout)
+        # The symbols are made in the order of the NLP's parameter and decision vectors.
+        self.x0 = ca.SX.sym("x0", nx)
+        self.Pst = ca.SX.sym("p_stage", npar, H)
+        self.pN = ca.SX.sym("p_end", npar)
+        self.pfin = ca.SX.sym("p_final", npar)
+        self.P = ca.vertcat(self.x0, ca.vec(self.Pst), self.pN, self.pfin)
+        self.U = ca.SX.sym("u", nu, H)
+        self.X = ca.SX.sym("x", nx, H)  # x_1..x_H
+        self.S = ca.SX.sym("s_soft", self.rows.n_slacks, H)  # slacks of the declared soft rows
+        blocks = (self.U, self.X, self.S) if self.rows.n_slacks else (self.U, self.X)
+        self.w = ca.vec(ca.vertcat(*blocks))  # blocks [u_j; x_{j+1}; s_j]
+        self.no_u = ca.DM.zeros(nu)  # the rows of the states alone do not read u
+
+    def state_parameter(self, j: int) -> ca.SX:
+        """Parameters of the state x_j (j = 1..H)."""
+        return self.Pst[:, j] if j < self.H else self.pfin
+
+    def recording(self, reached: dict[int, ca.SX]) -> Callable[[int, ca.SX, ca.SX], ca.SX]:
+        """The walk's step, keeping the state each step reaches (before any reset) in ``reached``."""
+
+        def stepped(j: int, x: ca.SX, u: ca.SX) -> ca.SX:
+            reached[j] = self.ocp.step(x, u, self.Pst[:, j])
+            return reached[j]
+
+        return stepped
+
+    def reset(self, j: int, y: ca.SX) -> ca.SX:
+        """The reset map at a phase end, on the end's parameters."""
+        return self.ocp.reset(y, self.pN)
+
+    def stage(self, j: int, x: ca.SX, u: ca.SX, row: int) -> ca.SX:
+        """The stage cost of step j, on its parameter column."""
+        return self.ocp.stage_cost(x, u, self.Pst[:, j])
+
+    def terminal(self, j: int, x: ca.SX, row: int) -> ca.SX:
+        """The terminal cost at a phase end (``p_end``) or at the horizon's end (``p_final``)."""
+        return self.ocp.terminal_cost(x, self.pN if j < self.H else self.pfin)
+
+    def path_values(self, j: int, x: Any, u: ca.SX, x_next: ca.SX) -> ca.SX:
+        """The path rows at step j: those of the states alone on x_{j+1}, the mixed ones on (x_j, u_j)."""
+        mixed = self.prows.mixed
+        h = self.ocp.path_constraints(x_next, self.no_u, self.state_parameter(j + 1))
+        if mixed.any():
+            pair = self.ocp.path_constraints(x, u, self.Pst[:, j])
+            h = ca.vertcat(*[pair[i] if mixed[i] else h[i] for i in range(self.prows.n)])
+        return h
+
+    def terminal_values(self, j: int, y: ca.SX, x_next: ca.SX) -> ca.SX:
+        """The terminal rows on the state reached by step j (before the reset), zeros where none is imposed."""
+        nT = self.trows.n
+        if not nT:
+            return ca.SX(0, 1)
+        if self.layout.terminal_row[j] >= 0:
+            return self.ocp.terminal_constraints(y, self.pN)
+        if self.imposed[j]:  # the horizon's end, not a phase end
+            return self.ocp.terminal_constraints(x_next, self.pfin)
+        return ca.SX.zeros(nT)
+
+
+def _hard_section(hz: _HorizonSymbols, j: int, h: ca.SX, t: ca.SX) -> tuple[ca.SX, np.ndarray, np.ndarray]:
+    """The hard path rows and hard terminal rows of block j, with their bounds (free where not imposed)."""
+    rp, prows, trows = hz.rows, hz.prows, hz.trows
+    if not rp.extended:
+        return h, prows.lb, prows.ub
+    hp, ht = rp.hard_path, rp.hard_terminal
+    free = np.full(ht.size, np.inf)
+    t_lb, t_ub = (trows.lb[ht], trows.ub[ht]) if hz.imposed[j] else (-free, free)
+    rows = ca.vertcat(_pick(h, hp), _pick(t, ht))
+    return rows, np.concatenate([prows.lb[hp], t_lb]), np.concatenate([prows.ub[hp], t_ub])
+
+
+def _soft_section(hz: _HorizonSymbols, j: int, h: ca.SX, t: ca.SX) -> tuple[ca.SX, np.ndarray, np.ndarray]:
+    """One row per finite side of each declared soft row of block j, relaxed by its slack."""
+    rows, lb, ub = [], [], []
+    for kind, i, k, side in hz.rows.sides:
+        bounds = hz.prows if kind == "path" else hz.trows
+        if kind == "terminal" and not hz.imposed[j]:
+            rows.append(ca.SX.zeros(1))
+            lb.append(-np.inf)
+            ub.append(np.inf)
+            continue
+        v = h[i] if kind == "path" else t[i]
+        rows.append(v + hz.S[k, j] if side == "lo" else v - hz.S[k, j])
+        lb.append(bounds.lb[i] if side == "lo" else -np.inf)
+        ub.append(np.inf if side == "lo" else bounds.ub[i])
+    return ca.vertcat(*rows) if rows else ca.SX(0, 1), np.array(lb), np.array(ub)
+
+
+@dataclass
+class _ShootingRows:
+    """The constraint rows of the multiple-shooting NLP, block by block in the walk's order.
+
+    ``dyn``, ``path``, ``term`` and ``declared`` keep each block's pieces apart (the softened NLP
+    and the row values are built from them); ``g``, ``lbg`` and ``ubg`` are the blocks as stacked.
+    """
+
+    dyn: list[ca.SX] = field(default_factory=list)
+    path: list[ca.SX] = field(default_factory=list)
+    term: list[ca.SX] = field(default_factory=list)
+    declared: list[tuple[ca.SX, np.ndarray, np.ndarray]] = field(default_factory=list)
+    g: list[ca.SX] = field(default_factory=list)
+    lbg: list[np.ndarray] = field(default_factory=list)
+    ubg: list[np.ndarray] = field(default_factory=list)
+
+
+def _multiple_shooting(hz: _HorizonSymbols) -> tuple[ca.SX, _ShootingRows]:
+    """Walk the layout on the decisions: the objective before the slack prices, and every block's rows.
+
+    Block j is ``[defect; hard path and terminal rows; declared soft rows]`` (the defect and the
+    path rows on ``x_{j+1}`` alone when the problem has no rows beyond those).
+    """
+    nx, X, U = hz.ocp.nx, hz.X, hz.U
+    out = _ShootingRows()
+    reached: dict[int, ca.SX] = {}
+
+    def link(j: int, y: ca.SX) -> ca.SX:
+        # Multiple shooting: the walk goes on from the decision variable; the defect is a constraint.
+        d = y - X[:, j]
+        h = hz.path_values(j, hz.x0 if j == 0 else X[:, j - 1], U[:, j], X[:, j])
+        t = hz.terminal_values(j, reached[j], X[:, j])
+        rows, lb, ub = _hard_section(hz, j, h, t)
+        soft_rows, soft_lb, soft_ub = _soft_section(hz, j, h, t)
+        out.dyn.append(d)
+        out.path.append(h)
+        out.term.append(t)
+        out.declared.append((soft_rows, soft_lb, soft_ub))
+        out.g.append(ca.vertcat(d, rows, soft_rows) if hz.rows.sides else ca.vertcat(d, rows))
+        out.lbg.append(np.concatenate([np.zeros(nx), lb, soft_lb]))
+        out.ubg.append(np.concatenate([np.zeros(nx), ub, soft_ub]))
+        return X[:, j]
+
+    _, f = hz.layout.walk(
+        hz.x0, lambda j, x: U[:, j], hz.recording(reached), hz.reset, hz.stage, hz.terminal, link=link, zero=ca.SX(0)
+    )
+    return f, out
+
+
+def _priced_slacks(hz: _HorizonSymbols, f: ca.SX) -> ca.SX:
+    """``f`` plus the declared prices ``l1 s + l2 s**2``, per place where a soft row is imposed."""
+    rp, prows, trows = hz.rows, hz.prows, hz.trows
+    if not rp.n_slacks:
+        return f
+    ns_path = rp.soft_path.size
+    for k, i in enumerate(rp.soft_path):
+        s = hz.S[k, :]
+        f = f + float(prows.l1[i]) * ca.sum2(s) + float(prows.l2[i]) * ca.sumsqr(s)
+    for k, i in enumerate(rp.soft_terminal):
+        s = hz.S[ns_path + k, [int(j) for j in np.flatnonzero(hz.imposed)]]
+        f = f + float(trows.l1[i]) * ca.sum2(s) + float(trows.l2[i]) * ca.sumsqr(s)
+    return f
+
+
+def _decision_bounds(hz: _HorizonSymbols) -> tuple[np.ndarray, np.ndarray]:
+    """``lbx, ubx`` of the blocks ``[u_j; x_{j+1}; s_j]``: the control box, free states, slacks ``>= 0``."""
+    ocp, H, nx, nu, ns = hz.ocp, hz.H, hz.ocp.nx, hz.ocp.nu, hz.rows.n_slacks
+    lbx_b = np.concatenate([ocp.u_lb, np.full(nx, -np.inf), np.zeros(ns)])
+    ubx_b = np.concatenate([ocp.u_ub, np.full(nx, np.inf), np.full(ns, np.inf)])
+    lbx, ubx = np.tile(lbx_b, H), np.tile(ubx_b, H).reshape(H, -1)
+    ubx[~hz.imposed, nu + nx + hz.rows.soft_path.size :] = 0.0  # no soft terminal row there: its slack is fixed at 0
+    return lbx, ubx.reshape(-1)
+
+
+def _plan_function(hz: _HorizonSymbols) -> ca.Function:
+    """``(U, P) -> (X, cost, path rows, terminal rows)``: the plan's own simulation and cost.
+
+    Exactly as :meth:`OCP.plan_cost` computes them (the same walk, single shooting), with the
+    rows where the rule imposes them (the prices of the soft ones are added from these numbers).
+    """
+    H = hz.H
+    Us = ca.SX.sym("U", hz.ocp.nu, H)
+    reached: dict[int, ca.SX] = {}
+    xs, cost = hz.layout.walk(
+        hz.x0, lambda j, x: Us[:, j], hz.recording(reached), hz.reset, hz.stage, hz.terminal, zero=ca.SX(0)
+    )
+    hs = [hz.path_values(j, xs[j], Us[:, j], xs[j + 1]) for j in range(H)]
+    ts = [hz.terminal_values(j, reached[j], xs[j + 1]) for j in range(H)]
+    return ca.Function("plan", [Us, hz.P], [ca.horzcat(*xs), cost, ca.horzcat(*hs), ca.horzcat(*ts)])
+
+
 def layout_expressions(ocp: OCP, horizon: int, start_sample: int) -> dict[str, Any]:
     """Symbolic multiple-shooting NLP (hard constraints, declared soft rows priced) for the layout of ``start_sample``.
 
@@ -159,158 +363,33 @@ def layout_expressions(ocp: OCP, horizon: int, start_sample: int) -> dict[str, A
     alone on ``x_{j+1}`` the column of that state (``p_final`` for ``x_H``), and the terminal
     cost and rows on the final state ``p_final``.
     """
-    H = horizon
-    nx, nu, npar = ocp.nx, ocp.nu, ocp.np
-    layout = ocp.horizon_layout(start_sample, H)
-    rp = row_plan(ocp)
-    prows, trows = ocp.path_rows, ocp.terminal_rows
-    nh, nT = prows.n, trows.n
-    mixed = prows.mixed
-    imposed = terminal_places(layout)
-    x0 = ca.SX.sym("x0", nx)
-    Pst = ca.SX.sym("p_stage", npar, H)
-    pN = ca.SX.sym("p_end", npar)
-    pfin = ca.SX.sym("p_final", npar)
-    P = ca.vertcat(x0, ca.vec(Pst), pN, pfin)
-    U = ca.SX.sym("u", nu, H)
-    X = ca.SX.sym("x", nx, H)  # x_1..x_H
-    S = ca.SX.sym("s_soft", rp.n_slacks, H)  # slacks of the declared soft rows
-    w = ca.vec(ca.vertcat(U, X, S)) if rp.n_slacks else ca.vec(ca.vertcat(U, X))  # blocks [u_j; x_{j+1}; s_j]
-
-    def state_parameter(j: int) -> ca.SX:
-        """Parameters of the state x_j (j = 1..H)."""
-        return Pst[:, j] if j < H else pfin
-
-    no_u = ca.DM.zeros(nu)  # the rows of the states alone do not read u
-
-    def step(j: int, x: ca.SX, u: ca.SX) -> ca.SX:
-        return ocp.step(x, u, Pst[:, j])
-
-    def reset(j: int, y: ca.SX) -> ca.SX:
-        return ocp.reset(y, pN)
-
-    def stage(j: int, x: ca.SX, u: ca.SX, row: int) -> ca.SX:
-        return ocp.stage_cost(x, u, Pst[:, j])
-
-    def terminal(j: int, x: ca.SX, row: int) -> ca.SX:
-        return ocp.terminal_cost(x, pN if j < H else pfin)
-
-    def path_values(j: int, x: Any, u: ca.SX, x_next: ca.SX) -> ca.SX:
-        """The path rows at step j: those of the states alone on x_{j+1}, the mixed ones on (x_j, u_j)."""
-        h = ocp.path_constraints(x_next, no_u, state_parameter(j + 1))
-        if mixed.any():
-            pair = ocp.path_constraints(x, u, Pst[:, j])
-            h = ca.vertcat(*[pair[i] if mixed[i] else h[i] for i in range(nh)])
-        return h
-
-    def terminal_values(j: int, y: ca.SX, x_next: ca.SX) -> ca.SX:
-        """The terminal rows on the state reached by step j (before the reset), zeros where none is imposed."""
-        if not nT:
-            return ca.SX(0, 1)
-        if layout.terminal_row[j] >= 0:
-            return ocp.terminal_constraints(y, pN)
-        if imposed[j]:  # the horizon's end, not a phase end
-            return ocp.terminal_constraints(x_next, pfin)
-        return ca.SX.zeros(nT)
-
-    def recording(reached: dict[int, ca.SX]) -> Any:
-        def stepped(j: int, x: ca.SX, u: ca.SX) -> ca.SX:
-            reached[j] = step(j, x, u)
-            return reached[j]
-
-        return stepped
-
-    def hard_section(j: int, h: ca.SX, t: ca.SX) -> tuple[ca.SX, np.ndarray, np.ndarray]:
-        """The hard path rows and hard terminal rows of block j, with their bounds (free where not imposed)."""
-        if not rp.extended:
-            return h, prows.lb, prows.ub
-        hp, ht = rp.hard_path, rp.hard_terminal
-        free = np.full(ht.size, np.inf)
-        t_lb, t_ub = (trows.lb[ht], trows.ub[ht]) if imposed[j] else (-free, free)
-        rows = ca.vertcat(_pick(h, hp), _pick(t, ht))
-        return rows, np.concatenate([prows.lb[hp], t_lb]), np.concatenate([prows.ub[hp], t_ub])
-
-    def soft_section(j: int, h: ca.SX, t: ca.SX) -> tuple[ca.SX, np.ndarray, np.ndarray]:
-        """One row per finite side of each declared soft row of block j, relaxed by its slack."""
-        rows, lb, ub = [], [], []
-        for kind, i, k, side in rp.sides:
-            bounds = prows if kind == "path" else trows
-            if kind == "terminal" and not imposed[j]:
-                rows.append(ca.SX.zeros(1))
-                lb.append(-np.inf)
-                ub.append(np.inf)
-                continue
-            v = h[i] if kind == "path" else t[i]
-            rows.append(v + S[k, j] if side == "lo" else v - S[k, j])
-            lb.append(bounds.lb[i] if side == "lo" else -np.inf)
-            ub.append(np.inf if side == "lo" else bounds.ub[i])
-        return ca.vertcat(*rows) if rows else ca.SX(0, 1), np.array(lb), np.array(ub)
-
-    dyn, path, term, declared, g_blocks = [], [], [], [], []
-    lbg_blocks, ubg_blocks = [], []
-    reached_ms: dict[int, ca.SX] = {}
-
-    def link(j: int, y: ca.SX) -> ca.SX:
-        # Multiple shooting: the walk goes on from the decision variable; the defect is a constraint.
-        d = y - X[:, j]
-        h = path_values(j, x0 if j == 0 else X[:, j - 1], U[:, j], X[:, j])
-        t = terminal_values(j, reached_ms[j], X[:, j])
-        rows, lb, ub = hard_section(j, h, t)
-        soft_rows, soft_lb, soft_ub = soft_section(j, h, t)
-        dyn.append(d)
-        path.append(h)
-        term.append(t)
-        declared.append((soft_rows, soft_lb, soft_ub))
-        g_blocks.append(ca.vertcat(d, rows, soft_rows) if rp.sides else ca.vertcat(d, rows))
-        lbg_blocks.append(np.concatenate([np.zeros(nx), lb, soft_lb]))
-        ubg_blocks.append(np.concatenate([np.zeros(nx), ub, soft_ub]))
-        return X[:, j]
-
-    _, f = layout.walk(
-        x0, lambda j, x: U[:, j], recording(reached_ms), reset, stage, terminal, link=link, zero=ca.SX(0)
-    )
-    if rp.n_slacks:  # the declared prices l1 s + l2 s^2, per place where a soft row is imposed
-        ns_path = rp.soft_path.size
-        for k, i in enumerate(rp.soft_path):
-            s = S[k, :]
-            f = f + float(prows.l1[i]) * ca.sum2(s) + float(prows.l2[i]) * ca.sumsqr(s)
-        for k, i in enumerate(rp.soft_terminal):
-            s = S[ns_path + k, [int(j) for j in np.flatnonzero(imposed)]]
-            f = f + float(trows.l1[i]) * ca.sum2(s) + float(trows.l2[i]) * ca.sumsqr(s)
-    g = ca.vertcat(*g_blocks)
-    lbx_b = np.concatenate([ocp.u_lb, np.full(nx, -np.inf), np.zeros(rp.n_slacks)])
-    ubx_b = np.concatenate([ocp.u_ub, np.full(nx, np.inf), np.full(rp.n_slacks, np.inf)])
-    lbx, ubx = np.tile(lbx_b, H), np.tile(ubx_b, H).reshape(H, -1)
-    ubx[~imposed, nu + nx + rp.soft_path.size :] = 0.0  # no soft terminal row there: its slack is fixed at 0
-    ubx = ubx.reshape(-1)
-    lbg = np.concatenate(lbg_blocks) if H else np.zeros(0)
-    ubg = np.concatenate(ubg_blocks) if H else np.zeros(0)
-
-    # The plan's own simulation and cost, exactly as OCP.plan_cost computes them (the same walk, single shooting),
-    # with the rows where the rule imposes them (the prices of the soft ones are added from these numbers).
-    Us = ca.SX.sym("U", nu, H)
-    reached_ss: dict[int, ca.SX] = {}
-    xs, cost = layout.walk(x0, lambda j, x: Us[:, j], recording(reached_ss), reset, stage, terminal, zero=ca.SX(0))
-    hs = [path_values(j, xs[j], Us[:, j], xs[j + 1]) for j in range(H)]
-    ts = [terminal_values(j, reached_ss[j], xs[j + 1]) for j in range(H)]
-    plan = ca.Function("plan", [Us, P], [ca.horzcat(*xs), cost, ca.horzcat(*hs), ca.horzcat(*ts)])
-    values = ca.Function("rows", [U, X, P], [ca.horzcat(*path), ca.horzcat(*term)]) if rp.extended else None
+    hz = _HorizonSymbols(ocp, horizon, start_sample)
+    f, rows = _multiple_shooting(hz)
+    f = _priced_slacks(hz, f)
+    g = ca.vertcat(*rows.g)
+    lbx, ubx = _decision_bounds(hz)
+    lbg = np.concatenate(rows.lbg) if horizon else np.zeros(0)
+    ubg = np.concatenate(rows.ubg) if horizon else np.zeros(0)
+    plan = _plan_function(hz)
+    values = None
+    if hz.rows.extended:
+        values = ca.Function("rows", [hz.U, hz.X, hz.P], [ca.horzcat(*rows.path), ca.horzcat(*rows.term)])
     return {
-        "layout": layout,
-        "key": layout.key,
-        "nlp": {"x": w, "p": P, "f": f, "g": g},
-        "X": X,
-        "U": U,
-        "S": S,
-        "P": P,
-        "x0": x0,
-        "path": path,
-        "term": term,
-        "declared": declared,
-        "dyn": dyn,
+        "layout": hz.layout,
+        "key": hz.layout.key,
+        "nlp": {"x": hz.w, "p": hz.P, "f": f, "g": g},
+        "X": hz.X,
+        "U": hz.U,
+        "S": hz.S,
+        "P": hz.P,
+        "x0": hz.x0,
+        "path": rows.path,
+        "term": rows.term,
+        "declared": rows.declared,
+        "dyn": rows.dyn,
         "f": f,
-        "rows": rp,
-        "imposed": imposed,
+        "rows": hz.rows,
+        "imposed": hz.imposed,
         "bounds": (lbx, ubx, lbg, ubg),
         "plan": plan,
         "values": values,

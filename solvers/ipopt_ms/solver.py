@@ -12,18 +12,9 @@ import casadi as ca
 import numpy as np
 
 from ocp_toolbox.contract.capabilities import Capabilities
-from ocp_toolbox.contract.controllers import ControlPlan, RecedingHorizonController
 from ocp_toolbox.contract.options import SolverOptions
-from ocp_toolbox.contract.solution import (
-    Solution,
-    check_finite,
-    guessed_plan,
-    plan_violations,
-    safe_control,
-    safe_solution,
-    solver_stats,
-)
-from ocp_toolbox.contract.solver import Solver
+from ocp_toolbox.contract.pipeline import Attempt, AttemptKind, PipelineSolver, PricedPlan
+from ocp_toolbox.contract.solution import Solution, check_finite
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.model.buffered import BufferedFunction
@@ -44,42 +35,24 @@ from .options import (
     own_option_names,
     unknown_keyword_message,
 )
+from .starts import NLPWarmStart, StartPoints
 from .status import NO_SOFTEN, ipopt_status
 
-__all__ = ["IpoptMultipleShooting"]
-
-# Stats that describe an IPOPT iterate's plan; a failed solve answers with the safe plan instead, so they go.
-_ITERATE_STATS = ("defect", "violation_per_sample", "violation_sum", "violated_samples")
+__all__ = ["IpoptMultipleShooting", "NLPWarmStart"]
 
 
 @dataclass
-class _WarmStart:
-    """What a later solve starts from: the plan (hard layout) and, if known, its multipliers."""
-
-    start_sample: int
-    horizon: int
-    w: np.ndarray  # (H, nb) blocks [u_j, x_{j+1}, s_j] (s_j: slacks of the declared soft rows, if any)
-    lam_x: np.ndarray | None  # (H, nb)
-    lam_g: np.ndarray | None  # (H, ngb): one constraint block per step
-
-
-@dataclass
-class _Attempt:
-    """One run of the hard NLP: its layout and parameters, the shifted warm start, IPOPT's answer and figures."""
+class _Context:
+    """An attempt's NLP: its layout and parameters, the shifted warm start it started from, its iterate."""
 
     lay: Layout
     P: np.ndarray
-    ws: _WarmStart | None
-    ret: str
-    iters: int
-    t_ipopt: float
-    stats: dict[str, Any]
+    ws: NLPWarmStart | None
     w: np.ndarray | None
-    lam_x: np.ndarray | None
-    lam_g: np.ndarray | None
+    soft: bool = False
 
 
-class IpoptMultipleShooting(Solver):
+class IpoptMultipleShooting(PipelineSolver):
     """Multiple shooting with IPOPT over a horizon that may cross phase resets.
 
     Parameters
@@ -127,10 +100,11 @@ class IpoptMultipleShooting(Solver):
     largest violation of a hard row), ``warm_started``, ``dual_warm_started``, ``defect`` (the
     largest gap between that simulation and IPOPT's own state iterate), ``violation_per_sample``
     (of the hard rows imposed at each step); on a problem with soft rows ``soft_violation`` (the
-    largest violation of a soft row); after a soft re-solve also ``hard_status``,
-    ``hard_result``, ``hard_iterations``, ``soft_status``, ``soft_iterations``,
-    ``violation_sum`` and ``violated_samples``. A solve without a usable answer returns the
-    safe plan (:func:`~ocp_toolbox.contract.solution.safe_solution`).
+    largest violation of a soft row); after a soft re-solve also the plan pipeline's
+    ``hard_status`` (the toolbox status of the hard solve), ``hard_solver_status`` (IPOPT's),
+    ``hard_iterations``, ``soft_solver_status``, ``soft_iterations``, and ``violation_sum`` and
+    ``violated_samples``. The steps from IPOPT's answer to the returned plan (acceptance, soft
+    re-solve, statuses, the safe plan) are those of :mod:`ocp_toolbox.contract.pipeline`.
     """
 
     name = "ipopt-ms"
@@ -139,6 +113,9 @@ class IpoptMultipleShooting(Solver):
     # Any model (nonlinear, discrete-time, using the parameters), with or without phases; every kind of row.
     capabilities = Capabilities()
     logger = logging.getLogger("ocp_toolbox.solvers.ipopt_ms")
+    WarmStart = NLPWarmStart
+    # IPOPT's variable bounds hold the box up to its relaxation (~1e-8): its controls are clipped, never refused.
+    box_tolerance = math.inf
     options: IpoptOptions
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
@@ -148,20 +125,18 @@ class IpoptMultipleShooting(Solver):
         self.soft_penalty = float(opts.soft_penalty)
         self.initial_guess = opts.initial_guess
         self.user_ipopt_options: dict[str, Any] = ipopt_names(opts.solver_options)
-        self._targets: dict[int, np.ndarray | None] = {}
-        self._target_solver: tuple[ca.Function | None] | None = None
 
         ocp = self.ocp
         self._rows = row_plan(ocp)
         self._nb = ocp.nu + ocp.nx + self._rows.n_slacks  # variables per block [u_j, x_{j+1}, s_j]
+        self.starts = StartPoints(ocp, self.horizon, self.initial_guess, self._rows, (self.name, self._built))
         self._layouts: dict[tuple[int, ...], Layout] = {}
         self._by_start: dict[int, Layout] = {}
         self._params: dict[int, np.ndarray] = {}
-        self._guess_u = safe_control(ocp)
         self._preparing = False
         bounds = np.concatenate([ocp.h_lb, ocp.h_ub, ocp.terminal_rows.lb, ocp.terminal_rows.ub])
         # A returned plan may break a hard row by at most this (IPOPT relaxes bounds by ~1e-8).
-        self._viol_tol = 1e-6 * (1.0 + float(np.abs(bounds[np.isfinite(bounds)]).max(initial=0.0)))
+        self.row_tolerance = 1e-6 * (1.0 + float(np.abs(bounds[np.isfinite(bounds)]).max(initial=0.0)))
 
         # Build the layout of sample 0 now: structure detection, option checks, first errors early.
         t0 = time.perf_counter()
@@ -185,6 +160,9 @@ class IpoptMultipleShooting(Solver):
         self.ipopt_options_soft = {**self.ipopt_options_cold, "max_iter": self.soft_max_iter}
         self._add_layout(0, first, t0)
 
+    def _built(self) -> None:
+        self.build_count += 1
+
     def _parse_options(self, given: dict[str, Any]) -> SolverOptions:
         # A keyword that is one of IPOPT's own options is refused with where it goes (solver_options={...}).
         own = set(own_option_names())
@@ -196,7 +174,7 @@ class IpoptMultipleShooting(Solver):
     def _apply_parameter_values(self, table: np.ndarray) -> None:
         """Only numbers change: the NLPs take the table through their parameter vector."""
         self._params.clear()
-        self._targets.clear()
+        self.starts.set_table(table)
 
     # ------------------------------------------------------------------ NLPs per layout
     def _add_layout(self, start_sample: int, expr: dict[str, Any] | None = None, t0: float | None = None) -> Layout:
@@ -267,7 +245,7 @@ class IpoptMultipleShooting(Solver):
                 if self.soft_fallback and lay.soft is not None:
                     self._soft_solver(lay.soft)
                 if self.initial_guess == "terminal":
-                    self._terminal_target(self.ocp.horizon_layout(i, self.horizon).final_sample)
+                    self.starts.terminal_target(self.ocp.horizon_layout(i, self.horizon).final_sample)
         finally:
             self._preparing = False
         return f"{len(self._layouts)} layouts ({self.build_count} nlpsol instances)"
@@ -288,198 +266,111 @@ class IpoptMultipleShooting(Solver):
             self._params[start_sample] = tail
         return np.concatenate([x0, tail])
 
-    # ------------------------------------------------------------------ warm starts
-    def _terminal_target(self, row: int) -> np.ndarray | None:
-        """Minimiser of the terminal cost with the parameter row ``row`` (``None`` if there is none)."""
-        if row in self._targets:
-            return self._targets[row]
-        ocp = self.ocp
-        if self._target_solver is None:
-            # One NLP in (z; p), compiled once: a new parameter table only changes the numbers passed.
-            z = ca.SX.sym("z", ocp.nx)
-            g = ocp.terminal_cost(z, ocp.p)
-            fn = None
-            if ca.depends_on(g, z):
-                nlp = {"x": z, "p": ocp.p, "f": g}
-                fn = ca.nlpsol("ipopt_ms_target", "ipopt", nlp, casadi_options(dict(IPOPT_DEFAULTS)))
-                self.build_count += 1
-            self._target_solver = (fn,)
-        (fn,) = self._target_solver
-        target = None
-        if fn is not None:
-            try:
-                res = fn(x0=np.zeros(ocp.nx), p=self.parameter_values[int(row)])
-                if fn.stats().get("success", False):
-                    target = np.array(res["x"]).reshape(-1)
-            except RuntimeError:
-                target = None
-            if target is not None and not np.isfinite(target).all():
-                target = None
-        self._targets[row] = target
-        return target
-
-    def _initial_guess(self, x0: np.ndarray, start_sample: int) -> np.ndarray:
-        """Cold-start primal guess, blocks ``[u_j, x_{j+1}]`` flattened."""
-        ocp, H = self.ocp, self.horizon
-        U = np.tile(self._guess_u, (H, 1))
-        X = np.tile(x0, (H, 1))
-        if callable(self.initial_guess):
-            X, U = guessed_plan(self.name, self.initial_guess, ocp, x0, start_sample, H)
-        elif self.initial_guess == "terminal":
-            target = self._terminal_target(ocp.horizon_layout(start_sample, H).final_sample)
-            if target is not None:
-                s = (np.arange(1, H + 1) / H)[:, None]
-                X = (1.0 - s) * x0 + s * target
-        return np.concatenate([U, X], axis=1).reshape(-1)
-
-    def _cold_start(self, lay: Layout, P: np.ndarray, x0: np.ndarray, start_sample: int) -> np.ndarray:
-        """Cold-start primal point, blocks ``(H, nb)``: :meth:`_initial_guess` and the slacks of the declared soft rows.
-
-        Each slack starts at its row's violation by the guess (0 where its row is not imposed).
-        """
-        guess = self._initial_guess(x0, start_sample).reshape(self.horizon, -1)
-        rp = self._rows
-        if not rp.n_slacks:
-            return guess
-        hv, tv = self._row_values(lay, P, guess)
-        ocp = self.ocp
-        prows, trows = ocp.path_rows, ocp.terminal_rows
-        s_path = violation(hv[:, rp.soft_path], prows.lb[rp.soft_path], prows.ub[rp.soft_path])
-        s_term = violation(tv[:, rp.soft_terminal], trows.lb[rp.soft_terminal], trows.ub[rp.soft_terminal])
-        s_term[~lay.imposed] = 0.0
-        return np.concatenate([guess, s_path, s_term], axis=1)
-
-    def _row_values(self, lay: Layout, P: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The path rows ``(H, nh)`` and terminal rows ``(H, nT)`` at the decisions ``blocks`` (as the NLP has them)."""
-        ocp = self.ocp
-        U, X = blocks[:, : ocp.nu], blocks[:, ocp.nu : ocp.nu + ocp.nx]
-        hv, tv = lay.values(U.T, X.T, P)
-        return np.array(hv).T.reshape(self.horizon, -1), np.array(tv).T.reshape(self.horizon, -1)
-
-    def _shift(self, ws: _WarmStart, start_sample: int) -> _WarmStart | None:
-        """The warm start moved to ``start_sample`` (the plan shifted, its tail extended by the last control)."""
-        ocp, H, N = self.ocp, self.horizon, self.ocp.N
-        if ws.horizon != H or ws.w.shape != (H, self._nb):
-            return None
-        d = int(start_sample) - ws.start_sample
-        if not ocp.parameter_trajectory:  # starts are phase samples: the shift wraps around the phase
-            d %= N
-        if d == 0:
-            return ws
-        if not 0 < d < H:
-            return None
-        w = ws.w.copy()
-        lam_x = None if ws.lam_x is None else ws.lam_x.copy()
-        lam_g = None if ws.lam_g is None else ws.lam_g.copy()
-        nu, table = ocp.nu, self.parameter_values
-        xs = slice(nu, nu + ocp.nx)  # the state in a block (the slacks of the new last block are the old last's)
-        s = ws.start_sample
-        for _ in range(d):
-            ends = ocp.horizon_layout(s, H).ends_on_phase_end
-            w[:-1] = w[1:]
-            u_last = w[-1, :nu].copy()
-            x_prev = w[-1, xs].copy()
-            if ends and H > 1:
-                x_prev = np.array(ocp.reset(x_prev, table[ocp.end_row])).reshape(-1)
-                w[-2, xs] = x_prev
-            w[-1, :nu] = u_last
-            last_row = ocp.horizon_layout(s + 1, H).stage_row[-1]  # the new last step's parameter row
-            w[-1, xs] = np.array(ocp.step(x_prev, u_last, table[last_row])).reshape(-1)
-            if lam_x is not None:
-                lam_x[:-1] = lam_x[1:]
-            if lam_g is not None:
-                lam_g[:-1] = lam_g[1:]
-            s = ocp.phase_sample(s + 1)
-        return _WarmStart(int(start_sample), H, w, lam_x, lam_g)
-
-    # ------------------------------------------------------------------ solve
-    def _attempt(self, x0: np.ndarray, start_sample: int, warm_start: Any) -> _Attempt:
-        """The hard NLP from ``x0`` at plan start ``start_sample``, started from the shifted warm start or cold."""
+    # ------------------------------------------------------------------ the pipeline's attempt
+    def attempt(
+        self,
+        kind: AttemptKind,
+        x0: np.ndarray,
+        start: int,
+        guess: Any,
+        hard: Attempt | None = None,
+        sample: int | None = None,
+    ) -> Attempt:
+        """The hard NLP from ``x0`` (started from the shifted warm start, or cold), or the softened one after it."""
+        if hard is not None:
+            return self._soft_attempt(x0, start, hard.context)
         H = self.horizon
-        lay = self._layout(start_sample)
-        P = self._parameters(x0, start_sample)
-        ws = None
-        if self.options.warm_start and isinstance(warm_start, _WarmStart):
-            ws = self._shift(warm_start, start_sample)
-
+        lay = self._layout(start)
+        P = self._parameters(x0, start)
+        ws = self.starts.shift(guess, start) if guess is not None else None
         args: dict[str, Any] = {"p": P, "lbx": lay.lbx, "ubx": lay.ubx, "lbg": lay.lbg, "ubg": lay.ubg}
-        kind = "cold"
+        kind_of_start = "cold"
         if ws is not None:
             args["x0"] = ws.w.reshape(-1)
             if ws.lam_x is not None and ws.lam_g is not None:
                 args["lam_x0"] = ws.lam_x.reshape(-1)
                 args["lam_g0"] = ws.lam_g.reshape(-1)
-                kind = "warm"
+                kind_of_start = "warm"
         else:
-            args["x0"] = self._cold_start(lay, P, x0, start_sample).reshape(-1)
-        res, ret, iters, t_ipopt = self._call(self._solver(lay, kind), args)
-        stats = solver_stats(iters, ret, t_ipopt, warm_started=ws is not None, dual_warm_started=kind == "warm")
-        w = lam_x = lam_g = None
+            args["x0"] = self.starts.cold_start(lay, P, x0, start).reshape(-1)
+        res, ret, iters, t_ipopt = self._call(self._solver(lay, kind_of_start), args)
+        stats = {"warm_started": ws is not None, "dual_warm_started": kind_of_start == "warm"}
+        warm = w = None
         if res is not None:
             w = res["x"].reshape(H, self._nb)
-            lam_x = res["lam_x"].reshape(H, self._nb)
-            lam_g = res["lam_g"].reshape(H, -1)  # one constraint block per step
-        return _Attempt(lay, P, ws, ret, iters, t_ipopt, stats, w, lam_x, lam_g)
+            warm = NLPWarmStart(start, H, w, res["lam_x"].reshape(H, self._nb), res["lam_g"].reshape(H, -1))
+        return self._answer(w, ret, iters, t_ipopt, warm, stats, _Context(lay, P, ws, w))
 
-    def _solve_one(self, x0: np.ndarray, start_sample: int, warm_start: Any = None) -> Solution:
-        t0 = time.perf_counter()
-        start_sample = self.ocp.plan_start(start_sample)
-        return self._conclude(x0, start_sample, self._attempt(x0, start_sample, warm_start), t0)
-
-    def _conclude(self, x0: np.ndarray, start_sample: int, att: _Attempt, t0: float) -> Solution:
-        """The Solution of an attempt: judged (plan simulated, priced, rows checked), else the soft problem's."""
-        lay, P, ws, ret, iters, t_ipopt = att.lay, att.P, att.ws, att.ret, att.iters, att.t_ipopt
-        stats, w, lam_x, lam_g = att.stats, att.w, att.lam_x, att.lam_g
+    def _answer(
+        self,
+        w: np.ndarray | None,
+        ret: str,
+        iters: int,
+        seconds: float,
+        warm: NLPWarmStart | None,
+        stats: dict[str, Any],
+        context: _Context,
+    ) -> Attempt:
+        """An IPOPT answer as an :class:`Attempt`: its controls only where the whole iterate is finite."""
         status = ipopt_status(ret)
-        base = dict(stats)
-        verdict = self._judge(lay, P, w, status, stats)
-        if verdict[1] is None or not self.soft_fallback or lay.soft is None or ret in NO_SOFTEN:
-            return self._pack(x0, start_sample, w, lam_x, lam_g, verdict, stats, t0)
-        # No usable hard answer (its final status, after the plan's own constraint check): the soft problem.
-        guess = ws.w if ws is not None else w
-        w_soft, ret_soft, it_soft, t_soft = self._solve_soft(lay, lay.soft, P, x0, guess, start_sample)
-        base.update(
-            iterations=iters + it_soft,
-            solver_status=ret_soft,
-            solver_time=t_ipopt + t_soft,
-            hard_status=ret,
-            hard_result=verdict[0].value,
-            hard_iterations=iters,
-            soft_status=ret_soft,
-            soft_iterations=it_soft,
-        )
-        status = Status.SOFT_FALLBACK if ipopt_status(ret_soft).success else ipopt_status(ret_soft)
-        return self._finish(x0, start_sample, lay, P, w_soft, None, None, status, base, t0)
+        finite = w is not None and all(map(math.isfinite, w.ravel().tolist()))
+        note = f"IPOPT stopped without a usable answer ({ret})"
+        if not finite:
+            note = f"IPOPT gave no finite iterate ({ret})"
+            status = Status.NUMERICAL_ERROR if status.success else status
+        U = w[:, : self.ocp.nu] if finite else None
+        return Attempt(U, status, ret, iters, seconds, warm, stats, note, ret not in NO_SOFTEN, context=context)
 
-    def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> Any:
-        """The controller's hot path: IPOPT's controls where it succeeded on a problem without rows to check.
+    def has_soft_problem(self, hard: Attempt) -> bool:
+        return bool(self.soft_fallback) and hard.context.lay.soft is not None
 
-        With no hard path or terminal rows there is nothing for :meth:`plan`'s judgement to find in a
-        finite answer of a successful solve, so the controls are taken as they are (clipped into the
-        box, as the plan's are); the plan's states, cost and defect are not computed. Any other case
-        (rows to check, a failed or non-finite solve) goes the whole way of :meth:`plan`, from this
-        same attempt.
+    def _soft_attempt(self, x0: np.ndarray, start: int, hard: _Context) -> Attempt:
+        """The softened NLP of the hard attempt's layout, from the warm start it had (or its own iterate)."""
+        lay, P = hard.lay, hard.P
+        guess = hard.ws.w if hard.ws is not None else hard.w
+        w, ret, iters, t = self._solve_soft(lay, lay.soft, P, x0, guess, start)
+        warm = None if w is None else NLPWarmStart(start, self.horizon, w.copy(), None, None)
+        return self._answer(w, ret, iters, t, warm, {}, _Context(lay, P, None, w, soft=True))
+
+    def price(self, x0: np.ndarray, start: int, U: np.ndarray, attempt: Attempt) -> PricedPlan:
+        """The controls simulated and priced by the layout's own function (the soft rows' prices included).
+
+        ``stats``: ``defect`` (the largest gap to IPOPT's state iterate) and, with rows,
+        ``violation_per_sample``; for a soft answer also ``violation_sum`` and ``violated_samples``.
         """
-        ocp = self.ocp
+        ocp, H, rp = self.ocp, self.horizon, self._rows
+        ctx: _Context = attempt.context
+        Xp, cost, hv, tv = ctx.lay.plan(U.T, ctx.P)
+        X = np.array(Xp).T
+        stats: dict[str, Any] = {"defect": float(np.abs(X[1:] - ctx.w[:, ocp.nu : ocp.nu + ocp.nx]).max())}
+        worst = soft_worst = 0.0
         if ocp.nh or ocp.terminal_rows.n:
-            return super().control_plan(x, k, warm_start)
-        t0 = time.perf_counter()
-        start = ocp.plan_start(k)
-        att = self._attempt(x, start, warm_start)
-        status = ipopt_status(att.ret)
-        w = att.w
-        if status.success and w is not None and all(map(math.isfinite, w.ravel().tolist())):
-            U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
-            att.stats["violation"] = 0.0
-            return U, status, att.stats, _WarmStart(start, self.horizon, w, att.lam_x, att.lam_g)
-        return ControlPlan.of(check_finite(self._conclude(x, start, att, t0), self, x))
+            prows, trows = ocp.path_rows, ocp.terminal_rows
+            path = violation(np.array(hv).T.reshape(H, ocp.nh), prows.lb, prows.ub)
+            term = violation(np.array(tv).T.reshape(H, trows.n), trows.lb, trows.ub)
+            term[~ctx.lay.imposed] = 0.0
+            hard = (path[:, rp.hard_path], term[:, rp.hard_terminal])
+            viol_all = np.concatenate(hard, axis=1) if rp.extended else path
+            viol = viol_all.max(axis=1, initial=0.0)
+            worst = float(viol.max(initial=0.0))
+            stats["violation_per_sample"] = viol
+            if rp.n_slacks:  # the declared soft rows: their prices are part of the plan's cost
+                soft_worst = float(
+                    max(path[:, rp.soft_path].max(initial=0.0), term[:, rp.soft_terminal].max(initial=0.0))
+                )
+                cost = float(cost) + float(soft_penalty_of(path, prows).sum() + soft_penalty_of(term, trows).sum())
+            if ctx.soft:
+                stats["violation_sum"] = float(viol_all.sum())
+                stats["violated_samples"] = int(np.count_nonzero(viol > self.row_tolerance))
+        return PricedPlan(X, float(cost), worst, soft_worst, stats)
 
     def solve_soft(self, x0: Any, start_sample: int = 0) -> Solution:
         """Solve the softened problem directly (every finite side of every hard row under the L1 exact penalty).
 
         What :meth:`solve` falls back to when the hard solve gives no usable answer; from a start
         where the hard problem is feasible (and ``soft_penalty`` exceeds its multipliers) the
-        two plans coincide and the reported violation is zero.
+        two plans coincide and the reported violation is zero (then the status is
+        ``SOLVED_INACCURATE``, as for any soft answer that meets the hard rows).
 
         Parameters
         ----------
@@ -489,14 +380,14 @@ class IpoptMultipleShooting(Solver):
         Returns
         -------
         Solution
-            Status :attr:`Status.SOFT_FALLBACK` when IPOPT converged; the violation in ``stats``.
+            Status :attr:`Status.SOFT_FALLBACK` when IPOPT converged to a plan that relaxes a row;
+            the violation in ``stats``.
 
         Raises
         ------
         SolverOptionError
             If the problem has no hard constraint row with a finite bound (nothing to soften).
         """
-        t0 = time.perf_counter()
         x0 = self.ocp.check_state(x0)
         start_sample = self.ocp.plan_start(start_sample)
         lay = self._layout(start_sample)
@@ -505,11 +396,9 @@ class IpoptMultipleShooting(Solver):
                 f"ipopt-ms: {self.ocp.name!r} has no hard path or terminal constraint row with a finite bound, so "
                 "there is nothing to soften (declared soft rows are priced in solve() already); use solve()."
             )
-        P = self._parameters(x0, start_sample)
-        w, ret, iters, t_ipopt = self._solve_soft(lay, lay.soft, P, x0, None, start_sample)
-        status = Status.SOFT_FALLBACK if ipopt_status(ret).success else ipopt_status(ret)
-        stats = solver_stats(iters, ret, t_ipopt, soft_status=ret)
-        return self._finish(x0, start_sample, lay, P, w, None, None, status, stats, t0)
+        context = _Context(lay, self._parameters(x0, start_sample), None, None)
+        hard = Attempt(None, Status.NOT_SOLVED, context=context)
+        return check_finite(self.solve_softened(x0, start_sample, hard), self, x0)
 
     @staticmethod
     def _call(solver: BufferedFunction, args: dict[str, Any]) -> tuple[dict[str, Any] | None, str, int, float]:
@@ -523,100 +412,6 @@ class IpoptMultipleShooting(Solver):
         st = solver.stats()
         return res, str(st.get("return_status", "")), int(st.get("iter_count", 0)), t
 
-    def _finish(
-        self,
-        x0: np.ndarray,
-        start_sample: int,
-        lay: Layout,
-        P: np.ndarray,
-        w: np.ndarray | None,
-        lam_x: np.ndarray | None,
-        lam_g: np.ndarray | None,
-        status: Status,
-        stats: dict[str, Any],
-        t0: float,
-    ) -> Solution:
-        """Simulate and price the plan's controls, check the hard constraints, pack the Solution (or the safe plan)."""
-        return self._pack(x0, start_sample, w, lam_x, lam_g, self._judge(lay, P, w, status, stats), stats, t0)
-
-    def _judge(
-        self, lay: Layout, P: np.ndarray, w: np.ndarray | None, status: Status, stats: dict[str, Any]
-    ) -> tuple[Status, str | None, Any, Any, float]:
-        """The final status of an IPOPT answer, and why it is not usable (``None`` if it is), with its plan.
-
-        Simulates and prices the controls (the soft rows' prices included) and checks the hard
-        rows where the horizon rule imposes them (filling ``stats``), but builds no safe plan: a
-        caller that goes on to the soft problem needs none. Returns ``(status, why, X, U, cost)``;
-        ``X``, ``U``, ``cost`` are ``None``/NaN when not usable.
-        """
-        ocp, H, rp = self.ocp, self.horizon, self._rows
-        if w is None or not np.isfinite(w).all():
-            status = Status.NUMERICAL_ERROR if status.success else status
-            return status, f"IPOPT gave no finite iterate ({stats['solver_status']})", None, None, np.nan
-        U = np.clip(w[:, : ocp.nu], ocp.u_lb, ocp.u_ub)
-        Xp, cost, hv, tv = lay.plan(U.T, P)
-        X = np.array(Xp).T
-        stats["violation"] = 0.0
-        stats["defect"] = float(np.abs(X[1:] - w[:, ocp.nu : ocp.nu + ocp.nx]).max())
-        if ocp.nh or ocp.terminal_rows.n:
-            prows, trows = ocp.path_rows, ocp.terminal_rows
-            path = violation(np.array(hv).T.reshape(H, ocp.nh), prows.lb, prows.ub)
-            term = violation(np.array(tv).T.reshape(H, trows.n), trows.lb, trows.ub)
-            term[~lay.imposed] = 0.0
-            hard = (path[:, rp.hard_path], term[:, rp.hard_terminal])
-            viol_all = np.concatenate(hard, axis=1) if rp.extended else path
-            viol = viol_all.max(axis=1, initial=0.0)
-            stats["violation"] = float(viol.max(initial=0.0))
-            stats["violation_per_sample"] = viol
-            if rp.n_slacks:  # the declared soft rows: their prices are part of the plan's cost
-                stats["soft_violation"] = float(
-                    max(path[:, rp.soft_path].max(initial=0.0), term[:, rp.soft_terminal].max(initial=0.0))
-                )
-                cost = float(cost) + float(soft_penalty_of(path, prows).sum() + soft_penalty_of(term, trows).sum())
-            if status is Status.SOFT_FALLBACK:
-                stats["violation_sum"] = float(viol_all.sum())
-                stats["violated_samples"] = int(np.count_nonzero(viol > self._viol_tol))
-            elif status.success and stats["violation"] > self._viol_tol:
-                # IPOPT converged (perhaps only to its acceptable level) but the plan breaks a hard constraint.
-                kind = "constraint row" if rp.extended else "path constraint"
-                why = (
-                    f"IPOPT reported {stats['solver_status']} but the plan breaks a hard {kind} by "
-                    f"{stats['violation']:.3g}"
-                )
-                return Status.NUMERICAL_ERROR, why, None, None, np.nan
-        if not status.success:
-            return status, f"IPOPT stopped without a usable answer ({stats['solver_status']})", None, None, np.nan
-        return status, None, X, U, float(cost)
-
-    def _pack(
-        self,
-        x0: np.ndarray,
-        start_sample: int,
-        w: np.ndarray | None,
-        lam_x: np.ndarray | None,
-        lam_g: np.ndarray | None,
-        verdict: tuple[Status, str | None, Any, Any, float],
-        stats: dict[str, Any],
-        t0: float,
-    ) -> Solution:
-        """The Solution of a judged answer: its plan with a warm start, or the safe plan where it is not usable."""
-        status, why, X, U, cost = verdict
-        if why is not None:
-            return self._failed(x0, start_sample, status, why, stats, t0)
-        warm = _WarmStart(start_sample, self.horizon, w.copy(), lam_x, lam_g)
-        return Solution(X, U, cost, status, time.perf_counter() - t0, stats, warm, start_sample)
-
-    def _failed(
-        self, x0: np.ndarray, start_sample: int, status: Status, why: str, stats: dict[str, Any], t0: float
-    ) -> Solution:
-        """The safe plan, with the failed attempt's solver figures (not those of its iterate)."""
-        kept = {k: v for k, v in stats.items() if k not in _ITERATE_STATS}
-        sol = safe_solution(self, x0, start_sample, status, why, kept, t0)
-        if self._rows.n_slacks:  # the safe plan's own violation of the soft rows
-            _, soft = plan_violations(self.ocp, sol.x, sol.u, start_sample, self.parameter_values)
-            sol.stats["soft_violation"] = soft
-        return sol
-
     def _solve_soft(
         self, lay: Layout, soft: SoftLayout, P: np.ndarray, x0: np.ndarray, guess: np.ndarray | None, start_sample: int
     ) -> tuple[np.ndarray | None, str, int, float]:
@@ -627,10 +422,10 @@ class IpoptMultipleShooting(Solver):
         """
         ocp, H, rp = self.ocp, self.horizon, self._rows
         if guess is None or not np.isfinite(guess).all():
-            guess = self._cold_start(lay, P, x0, start_sample)
+            guess = self.starts.cold_start(lay, P, x0, start_sample)
         # Slacks start at the guess's violation plus a margin, so that IPOPT starts inside the softened rows.
         if rp.extended:
-            hv, tv = self._row_values(lay, P, guess)
+            hv, tv = self.starts.row_values(lay, P, guess)
             prows, trows, hp, ht = ocp.path_rows, ocp.terminal_rows, rp.hard_path, rp.hard_terminal
             s_term = violation(tv[:, ht], trows.lb[ht], trows.ub[ht]) + 1e-3
             s_term[~lay.imposed] = 0.0  # no terminal row there: the slack is fixed at 0
@@ -653,32 +448,3 @@ class IpoptMultipleShooting(Solver):
             return None, ret, iters, t
         w = res["x"].reshape(H, self._nb + rp.n_fallback)
         return w[:, : self._nb].copy(), ret, iters, t
-
-    # ------------------------------------------------------------------ closed loop
-    @property
-    def history_free(self) -> bool:
-        """True: every ``nlpsol`` call starts from the point and multipliers it is given (IPOPT keeps nothing).
-
-        Checked bit for bit in ``tests/test_bench.py`` (a solver that ran other closed loops first).
-        """
-        return True
-
-    def controller(self, **removed: Any) -> RecedingHorizonController:
-        """Receding-horizon feedback: re-solve from the measured state at every call, apply the first control.
-
-        Warm starts follow the solver's option ``warm_start`` (the shifted previous plan, primal
-        and dual; ``make_solver("ipopt-ms", ocp, warm_start=False)`` starts IPOPT cold at every call).
-
-        Returns
-        -------
-        RecedingHorizonController
-        """
-        if removed:
-            name = next(iter(removed))
-            hint = (
-                " warm_start is an option of the solver now: make_solver('ipopt-ms', ocp, warm_start=False)."
-                if name == "warm_start"
-                else ""
-            )
-            raise SolverOptionError(f"ipopt-ms: controller() takes no argument {name!r}.{hint}")
-        return RecedingHorizonController(self)

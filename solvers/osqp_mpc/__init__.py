@@ -28,7 +28,7 @@ each set-up is logged at INFO on the ``ocp_toolbox.solvers.osqp_mpc`` logger wit
 and a control call only evaluates ``q = F x0 + q0`` and the row bounds into preallocated
 buffers, hands them to the set-up solver and warm starts it: no matrix is rebuilt and
 nothing is refactorized. The receding-horizon controller calls
-:meth:`CondensedMPC.control_plan`, the plan's controls without its states and cost.
+:meth:`CondensedMPC.control_plan` (the plan pipeline's), the plan's controls without its states and cost.
 
 Infeasibility. When the hard QP has no solution (e.g. a velocity constraint that cannot
 be met from the measured state), the same solver re-solves a soft QP in which every hard row

@@ -36,9 +36,10 @@ import numpy as np
 
 from ocp_toolbox.lq.tables import LinearQuadraticData
 from ocp_toolbox.model.constraints import ConstraintRows
+from ocp_toolbox.model.layout import HorizonLayout
 from ocp_toolbox.model.problem import OCP
 
-__all__ = ["CondensedQP", "condense", "condensed_qp"]
+__all__ = ["CondensedQP", "CondensedRows", "CondensedParts", "condense", "condensed_qp"]
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,62 @@ class CondensedQP:
         return (self.states @ w).reshape(self.horizon + 1, self.nx), cost
 
 
+@dataclass(frozen=True)
+class CondensedRows:
+    """The rows of a condensed horizon over its controls, in the order imposed: ``l0 - Lx x0 <= C U <= u0 - Lx x0``.
+
+    Attributes
+    ----------
+    C : ndarray, shape (m, n)
+        The rows' columns of the decisions (the controls, or ``v`` of the SQP's QPs).
+    Lx : ndarray, shape (m, nx)
+        Their columns of the start state.
+    l0, u0 : ndarray, shape (m,)
+        Their bounds at ``x0 = 0``.
+    soft : ndarray of bool, shape (m,)
+        Which rows are declared soft (they get a slack each in :func:`condensed_qp`).
+    l1, l2 : ndarray, shape (m,)
+        The declared prices of the soft rows (read where ``soft``).
+    """
+
+    C: np.ndarray
+    Lx: np.ndarray
+    l0: np.ndarray
+    u0: np.ndarray
+    soft: np.ndarray
+    l1: np.ndarray
+    l2: np.ndarray
+
+
+@dataclass(frozen=True)
+class CondensedParts:
+    """What :func:`condensed_qp` makes a :class:`CondensedQP` of: the QP over ``n = horizon * nu`` decisions.
+
+    The linear MPC's condensing (:func:`condense`) and the SQP's
+    (:func:`~solvers.osqp_mpc.sqp_condense.condense_model`) both end here. The fields are
+    :class:`CondensedQP`'s before any slack (``P``, ``F``, ``q0``, ``lb``, ``ub`` over the decisions;
+    ``states``, ``M``, ``controls``, ``fixed_rows`` as they are), with every row, hard and soft,
+    and its prices in ``rows``.
+    """
+
+    start_sample: int
+    horizon: int
+    nx: int
+    nu: int
+    # the plan and its cost, as maps of w
+    states: np.ndarray
+    M: np.ndarray
+    # the QP: cost, box, rows
+    P: np.ndarray
+    F: np.ndarray
+    q0: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    rows: CondensedRows
+    controls: np.ndarray | None = None
+    fixed_rows: int = 0
+
+
 def _add_quadratic(M: np.ndarray, Z: np.ndarray, hess: np.ndarray, lin: np.ndarray, const: float) -> None:
     """``M += `` the form of ``1/2 z^T hess z + lin^T z + const`` with ``z = Z w`` (``w`` ending in 1)."""
     M += Z.T @ hess @ Z
@@ -193,12 +250,14 @@ class _Rows:
         self.l1.append(rows.l1[mask])
         self.l2.append(rows.l2[mask])
 
-    def stacked(self) -> tuple[np.ndarray, ...]:
-        """``C, Lx, l, u, soft, l1, l2`` of every row imposed, in order."""
+    def stacked(self) -> CondensedRows:
+        """Every row imposed, in order."""
         if not self.C:
             empty = np.zeros(0)
-            return np.zeros((0, self.n)), np.zeros((0, self.nx)), empty, empty, empty.astype(bool), empty, empty
-        return (
+            return CondensedRows(
+                np.zeros((0, self.n)), np.zeros((0, self.nx)), empty, empty, empty.astype(bool), empty, empty
+            )
+        return CondensedRows(
             np.vstack(self.C),
             np.vstack(self.Lx),
             np.concatenate(self.l),
@@ -234,10 +293,6 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
     S, s = data.reset.A, data.reset.c
     Hr = dt * data.running.hessian
     Hn = data.terminal.hessian
-    path, term = ocp.path_rows, ocp.terminal_rows
-    keep = np.isfinite(path.lb) | np.isfinite(path.ub)
-    state_rows, mixed_rows = keep & ~path.mixed, keep & path.mixed
-    keep_terminal = np.isfinite(term.lb) | np.isfinite(term.ub)
 
     # The walk runs on affine maps of w = [x0; U; 1]: a state is T with x = T w, a control E with u = E w.
     # Costs accumulate into M in place (the order of the rule), so the walk's own cost sum stays unused.
@@ -273,8 +328,43 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
     states, _ = layout.walk(T0, control, step, reset, stage, terminal)
     M = 0.5 * (M + M.T)
 
-    # Every row where the rule imposes it, step by step: the mixed rows on (x_j, u_j), the terminal rows
-    # on the state reached by step j where it charges the terminal cost, the state rows on x_{j+1}.
+    u_idx = slice(nx, nx + n)
+    parts = CondensedParts(
+        start_sample=int(layout.start_sample),
+        horizon=H,
+        nx=nx,
+        nu=nu,
+        P=np.ascontiguousarray(M[u_idx, u_idx]),
+        F=np.ascontiguousarray(M[u_idx, :nx]),
+        q0=np.ascontiguousarray(M[u_idx, -1]),
+        lb=np.tile(ocp.u_lb, H),
+        ub=np.tile(ocp.u_ub, H),
+        rows=_imposed_rows(ocp, data, layout, states, charged),
+        states=np.vstack(states),
+        M=M,
+    )
+    return condensed_qp(parts)
+
+
+def _imposed_rows(
+    ocp: OCP,
+    data: LinearQuadraticData,
+    layout: HorizonLayout,
+    states: list[np.ndarray],
+    charged: dict[int, tuple[np.ndarray, int]],
+) -> CondensedRows:
+    """Every row where the horizon rule imposes it, over ``w = [x0; U; 1]`` (``states``: the walk's maps).
+
+    Step by step: the mixed rows on ``(x_j, u_j)``, the terminal rows on the state reached by step
+    ``j`` where it charges the terminal cost (``charged``: step, or ``H`` for the final state, to the
+    state's map and its parameter row), the state rows on ``x_{j+1}``.
+    """
+    nx, nu, H = ocp.nx, ocp.nu, len(states) - 1
+    n = H * nu
+    path, term = ocp.path_rows, ocp.terminal_rows
+    keep = np.isfinite(path.lb) | np.isfinite(path.ub)
+    state_rows, mixed_rows = keep & ~path.mixed, keep & path.mixed
+    keep_terminal = np.isfinite(term.lb) | np.isfinite(term.ub)
     rows = _Rows(nx, n)
     path_lq, term_lq = data.path, data.terminal_constraints
     for j in range(H):
@@ -293,61 +383,33 @@ def condense(ocp: OCP, data: LinearQuadraticData, start_sample: int, horizon: in
     if H in charged and keep_terminal.any():
         T, row = charged[H]
         rows.impose(term_lq.jacobian[row] @ T, term_lq.offset[row], term, keep_terminal)
-    C, Lx, l0, u0, soft, l1, l2 = rows.stacked()
-
-    u_idx = slice(nx, nx + n)
-    P = np.ascontiguousarray(M[u_idx, u_idx])
-    F = np.ascontiguousarray(M[u_idx, :nx])
-    q0 = np.ascontiguousarray(M[u_idx, -1])
-    lb, ub = np.tile(ocp.u_lb, H), np.tile(ocp.u_ub, H)
-    return condensed_qp(
-        int(layout.start_sample), H, nx, nu, P, F, q0, lb, ub, C, Lx, l0, u0, soft, l1, l2, np.vstack(states), M
-    )
+    return rows.stacked()
 
 
-def condensed_qp(
-    start_sample: int,
-    horizon: int,
-    nx: int,
-    nu: int,
-    P: np.ndarray,
-    F: np.ndarray,
-    q0: np.ndarray,
-    lb: np.ndarray,
-    ub: np.ndarray,
-    C: np.ndarray,
-    Lx: np.ndarray,
-    l0: np.ndarray,
-    u0: np.ndarray,
-    soft: np.ndarray,
-    l1: np.ndarray,
-    l2: np.ndarray,
-    states: np.ndarray,
-    M: np.ndarray,
-    controls: np.ndarray | None = None,
-    fixed_rows: int = 0,
-) -> CondensedQP:
+#: The fields of a :class:`CondensedQP` that it takes from its :class:`CondensedParts` as they are.
+_AS_IN_PARTS = ("start_sample", "horizon", "nx", "nu", "states", "M", "controls", "fixed_rows")
+
+
+def condensed_qp(parts: CondensedParts) -> CondensedQP:
     """A :class:`CondensedQP` from its parts over the controls, with a slack per declared soft row added.
 
-    ``C``, ``Lx``, ``l0``, ``u0`` hold every row in order (hard, then soft); ``soft``, ``l1``, ``l2``
-    flag and price them. The linear MPC's condensing and the SQP's both end here.
+    ``parts.rows`` holds every row in order (hard, then soft), flagged and priced. The linear
+    MPC's condensing and the SQP's both end here.
     """
-    n = horizon * nu
+    n = parts.horizon * parts.nu
+    rows = parts.rows
+    C, Lx, l0, u0 = rows.C, rows.Lx, rows.l0, rows.u0
+    P, F, q0, lb, ub = parts.P, parts.F, parts.q0, parts.lb, parts.ub
     m_hard = C.shape[0]
     slack_of_row = np.zeros(0, dtype=int)
     soft_l1 = soft_l2 = np.zeros(0)
     C_controls = C = np.ascontiguousarray(C)
-    if soft.any():
-        C, Lx, l0, u0, P, F, q0, lb, ub, slack_of_row, soft_l1, soft_l2 = _with_slacks(
-            C, Lx, l0, u0, soft, l1, l2, P, F, q0, lb, ub
-        )
-        m_hard = int((~soft).sum())
+    if rows.soft.any():
+        C, Lx, l0, u0, P, F, q0, lb, ub, slack_of_row, soft_l1, soft_l2 = _with_slacks(parts)
+        m_hard = int((~rows.soft).sum())
         C_controls = np.ascontiguousarray(C[:, :n])
     return CondensedQP(
-        start_sample=start_sample,
-        horizon=horizon,
-        nx=nx,
-        nu=nu,
+        **{name: getattr(parts, name) for name in _AS_IN_PARTS},
         P=P,
         F=F,
         q0=q0,
@@ -357,32 +419,15 @@ def condensed_qp(
         Lx=np.ascontiguousarray(Lx),
         l0=l0,
         u0=u0,
-        states=states,
-        M=M,
         m_hard=m_hard,
         C_controls=C_controls,
         slack_of_row=slack_of_row,
         soft_l1=soft_l1,
         soft_l2=soft_l2,
-        controls=controls,
-        fixed_rows=fixed_rows,
     )
 
 
-def _with_slacks(
-    C: np.ndarray,
-    Lx: np.ndarray,
-    l0: np.ndarray,
-    u0: np.ndarray,
-    soft: np.ndarray,
-    l1: np.ndarray,
-    l2: np.ndarray,
-    P: np.ndarray,
-    F: np.ndarray,
-    q0: np.ndarray,
-    lb: np.ndarray,
-    ub: np.ndarray,
-) -> tuple[np.ndarray, ...]:
+def _with_slacks(parts: CondensedParts) -> tuple[np.ndarray, ...]:
     """The QP over ``z = [U; s]`` with a slack per soft row: hard rows first, then a row per finite soft side.
 
     A soft place ``lb <= h <= ub`` with slack ``k`` becomes ``h + s_k >= lb`` and ``h - s_k <= ub``
@@ -394,8 +439,11 @@ def _with_slacks(
     tuple
         ``C, Lx, l0, u0, P, F, q0, lb, ub, slack_of_row, soft_l1, soft_l2``.
     """
+    rows = parts.rows
+    C, Lx, l0, u0, l1, l2 = np.ascontiguousarray(rows.C), rows.Lx, rows.l0, rows.u0, rows.l1, rows.l2
+    P, F = parts.P, parts.F
     n = C.shape[1]
-    hard, places = np.flatnonzero(~soft), np.flatnonzero(soft)
+    hard, places = np.flatnonzero(~rows.soft), np.flatnonzero(rows.soft)
     ns = places.size
     lower = np.flatnonzero(np.isfinite(l0[places]))  # slacks with a finite lower side
     upper = np.flatnonzero(np.isfinite(u0[places]))
@@ -417,9 +465,9 @@ def _with_slacks(
     P_z[:n, :n] = P
     P_z[n:, n:] = np.diag(2.0 * l2[places])
     F_z = np.vstack([F, np.zeros((ns, F.shape[1]))])
-    q0_z = np.concatenate([q0, l1[places]])
-    lb_z = np.concatenate([lb, np.zeros(ns)])
-    ub_z = np.concatenate([ub, np.full(ns, np.inf)])
+    q0_z = np.concatenate([parts.q0, l1[places]])
+    lb_z = np.concatenate([parts.lb, np.zeros(ns)])
+    ub_z = np.concatenate([parts.ub, np.full(ns, np.inf)])
     slack_of_row = np.concatenate([lower, upper])
     return (
         np.ascontiguousarray(C_z),

@@ -3,30 +3,40 @@
 :class:`SQPDriver` owns the compiled horizon model (:class:`~solvers.osqp_mpc.linearize.HorizonModel`,
 one per solver), one :class:`~solvers.osqp_mpc.sqp.SQPWorkspace` per phase offset and one set-up QP
 adapter per offset whose matrices are replaced at each iteration (``update_matrices``: no new
-workspace). The QP itself is solved by the solver's own ``solve_offset``, so a QP that fails takes the
-same soft re-solve as the linear MPC's, and a plan leaves only with finite controls in the box.
+workspace). Each QP is solved by the solver's :class:`~solvers.osqp_mpc.qp_workspace.QPWorkspace`
+(``solve_elastic``: a QP that fails takes the soft QP the linear MPC falls back to), and a plan leaves
+only with finite controls in the box.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from ocp_toolbox.contract.solution import guessed_plan, safe_control
 from ocp_toolbox.contract.status import Status
+from ocp_toolbox.contract.workspace import ProblemCache
 from ocp_toolbox.errors import SolverOptionError
+from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.model.targets import terminal_minimizer
 
 from .linearize import HessianKind, HorizonModel
 from .offsets import QPOffset
-from .sqp import HorizonRows, Iterate, Linearization, SQPWorkspace
+from .options import OSQPMPCOptions
+from .qp_workspace import QPWorkspace
+from .sqp import Iterate, Linearization, SQPWorkspace
+from .sqp_condense import HorizonRows
 
 __all__ = ["SQPDriver", "resolve_hessian"]
 
 logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
+
+#: The compiled horizon models of osqp-mpc, per problem, by (horizon, Hessian, jit): shared by its solvers.
+HORIZON_MODELS: ProblemCache[HorizonModel] = ProblemCache("osqp-mpc")
 
 # Line search: Armijo constant, smallest step, backtracking factor, the merit's relative round-off.
 _ARMIJO, _MIN_STEP, _BACKTRACK, _ROUNDOFF = 1e-4, 1e-6, 0.5, 1e-13
@@ -43,16 +53,36 @@ def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
 
 
 class SQPDriver:
-    """SQP to convergence, and the real-time iteration, on the condensed QPs of ``solver``'s problem.
+    """SQP to convergence, and the real-time iteration, on the condensed QPs of a problem's linearisations.
 
-    ``solver`` is the :class:`~solvers.osqp_mpc.solver.CondensedMPC` that owns the driver: its
-    options, parameter table and QP machinery (``setup_qp``, ``solve_offset``) are used here.
+    Parameters
+    ----------
+    ocp : OCP
+    horizon : int
+    options : OSQPMPCOptions
+        The solver's options (Hessian, tolerances, iteration limits, cold start, ``jit``).
+    qp : QPWorkspace
+        Sets up and solves the QPs (the solver's, shared with nothing else).
+    name : str
+        The backend's name, for messages and log lines.
+    count_build : callable
+        Called once for each compiled object (the solver's ``build_count``).
     """
 
-    def __init__(self, solver: Any) -> None:
-        self.solver = solver
-        ocp, opts = solver.ocp, solver.options
-        self.ocp, self.H = ocp, solver.horizon
+    def __init__(
+        self,
+        ocp: OCP,
+        horizon: int,
+        options: OSQPMPCOptions,
+        qp: QPWorkspace,
+        name: str,
+        count_build: Callable[[], None],
+    ) -> None:
+        self.ocp, self.H, self.name = ocp, int(horizon), name
+        self.qp = qp
+        self.initial_guess = options.initial_guess
+        self.parameter_values: np.ndarray = ocp.parameter_values
+        opts = options
         self.hessian: HessianKind = resolve_hessian(opts.hessian, ocp)
         running, terminal = ocp.least_squares_costs()
         # A Gauss-Newton model of residuals and a convex quadratic rest is positive semi-definite as it is.
@@ -73,10 +103,10 @@ class SQPDriver:
                     f"osqp-mpc: jit=True could not compile the horizon model with gcc ({exc}); "
                     "put gcc on PATH, or use jit=False."
                 ) from exc
-            solver.build_count += 1
+            count_build()
             logger.info(
                 "%s: compiled the horizon model of %r (H = %d, %s Hessian%s) in %.3f s",
-                solver.name,
+                name,
                 ocp.name,
                 self.H,
                 self.hessian,
@@ -85,8 +115,8 @@ class SQPDriver:
             )
             return model
 
-        # Kept on the OCP: later solvers of the same horizon and Hessian reuse the compiled functions.
-        self.model: HorizonModel = ocp.cached(("osqp-mpc", "horizon model", self.H, self.hessian, jit), build)
+        # Kept per problem by the backend: later solvers of the same horizon and Hessian reuse the compiled functions.
+        self.model: HorizonModel = HORIZON_MODELS.get(ocp, (self.H, self.hessian, jit), build)
         self.kkt_tol = float(opts.kkt_tol)
         self.max_iter = int(opts.sqp_max_iter)
         self.per_call = int(opts.sqp_iterations_per_call)
@@ -109,6 +139,7 @@ class SQPDriver:
     def set_table(self, table: np.ndarray) -> None:
         """Follow a new parameter table (the workspaces read their rows from it; nothing is recompiled)."""
         self._table = table
+        self.parameter_values = table
         self._targets = {}
         for ws in self._workspaces.values():
             ws.set_table(table)
@@ -124,7 +155,7 @@ class SQPDriver:
                 off.hard.update_matrices(qp.P, qp.C)
                 off.qp, off.soft = qp, None  # the soft QP is set up again from these matrices if it is needed
             else:
-                off = self.solver.setup_qp(qp, dense_pattern=True)
+                off = self.qp.setup(qp, self.ocp.initial_state, dense_pattern=True)
                 self._qps[i] = off
         except SolverOptionError as exc:  # the QP solver refused these matrices: a failed QP, not an error
             self._qps.pop(i, None)
@@ -137,13 +168,13 @@ class SQPDriver:
     def cold_start(self, x0: np.ndarray, start_sample: int) -> tuple[np.ndarray, np.ndarray]:
         """The cold-start plan ``(X, U)`` of the option ``initial_guess``."""
         ocp, H = self.ocp, self.H
-        guess = self.solver.options.initial_guess
+        guess = self.initial_guess
         U = np.tile(self._safe, (H, 1))
         if callable(guess):
-            Xg, Ug = guessed_plan(self.solver.name, guess, ocp, x0, start_sample, H)
+            Xg, Ug = guessed_plan(self.name, guess, ocp, x0, start_sample, H)
             return np.vstack([x0, Xg]), Ug
         if guess == "rollout":
-            X, _ = ocp.plan_cost(x0, U, start_sample, self.solver.parameter_values)
+            X, _ = ocp.plan_cost(x0, U, start_sample, self.parameter_values)
             if np.isfinite(X).all():
                 return X, U
         if guess == "terminal":
@@ -151,7 +182,7 @@ class SQPDriver:
             row = layout.final_sample if layout.final_row >= 0 else int(layout.state_row[-1])
             target = self._targets.get(row, False)
             if target is False:
-                target = self._targets[row] = terminal_minimizer(ocp, self.solver.parameter_values[row])
+                target = self._targets[row] = terminal_minimizer(ocp, self.parameter_values[row])
             if target is not None:
                 s = (np.arange(H + 1) / H)[:, None]
                 return (1.0 - s) * x0 + s * target, U
@@ -181,7 +212,7 @@ class SQPDriver:
         off = None if lin.unusable else self._qp_offset(lin)
         if off is None:
             return None, None, Status.NUMERICAL_ERROR, {"note": lin.unusable, "iterations": 0, "violation": np.inf}
-        V, status, stats = self.solver.solve_offset(off, x0, None)
+        V, status, stats = self.qp.solve_elastic(off, x0)
         if V is None:
             return None, None, status, stats
         qp = lin.qp
@@ -200,7 +231,7 @@ class SQPDriver:
         QP's status, or ``ITERATION_LIMIT``) and the stats (``sqp_iterations``, ``qp_iterations``,
         ``kkt_residual``, ``line_search_steps``, ``merit_penalty``, times).
         """
-        i = self.ocp.phase_sample(k)
+        i = self.ocp.horizon_offset(k)
         ws = self.workspace(i)
         X = np.array(X, dtype=float)
         X[0] = x0
@@ -259,7 +290,7 @@ class SQPDriver:
                 logger.debug(
                     "%s SQP iteration %d: cost %.10g, KKT %.3g (stationarity %.3g, defect %.3g, rows %.3g), "
                     "step %.3g, rho %.3g",
-                    self.solver.name,
+                    self.name,
                     stats["sqp_iterations"],
                     cost,
                     kkt,
@@ -292,7 +323,7 @@ class SQPDriver:
 
     def cold_iterate(self, x0: np.ndarray, k: int) -> tuple[Iterate, Status, dict[str, Any]]:
         """SQP to convergence from the cold-start plan."""
-        X, U = self.cold_start(x0, self.ocp.phase_sample(k))
+        X, U = self.cold_start(x0, self.ocp.horizon_offset(k))
         zero = np.zeros((self.H, self.ocp.nx))
         return self.sqp(x0, k, X, U, zero, zero.copy(), self.max_iter)
 
@@ -316,7 +347,7 @@ class SQPDriver:
             moved = self.shifted(it, k)
             assert moved is not None
         X, U, nu_y, lam_r = moved
-        ws = self.workspace(self.ocp.phase_sample(k))
+        ws = self.workspace(self.ocp.horizon_offset(k))
         lin = ws.linearize(X, U, nu_y, lam_r)
         if not lin.unusable:
             self._qp_offset(lin)  # the QP matrices go to the adapter now, not in the feedback

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from .backends import QPBackend
 from .condense import CondensedQP
+from .qp_base import QPBackend
 
 __all__ = ["MinimiserForm", "QPOffset"]
 
@@ -18,7 +18,7 @@ class MinimiserForm:
 
     In ``d`` the linear term is zero whatever ``x0``; only the bounds move (``lb - z_c``,
     ``ub - z_c``, and the rows' ``l - C z_c``, ``u - C z_c``), which is what an adapter with
-    :attr:`~.backends.QPBackend.bounds_form` updates cheaply. All of ``[z_c; lower; upper]`` is
+    :attr:`~.qp_base.QPBackend.bounds_form` updates cheaply. All of ``[z_c; lower; upper]`` is
     one affine map of ``x0``, applied by one product (the hot path pays per NumPy call, not per
     multiply-add).
 

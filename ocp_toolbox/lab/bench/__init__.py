@@ -1,13 +1,11 @@
 """Comparative benchmark: problems x solvers x scenarios x seeds, from a TOML config.
 
-Every cell builds its OCP by problem name, makes the solver by name (or, for a backend that can
-forget its history, takes the one an earlier cell of the same problem and options built in that
-process: see :meth:`ocp_toolbox.Solver.forget_history`), simulates the controller with the shared
-simulator and scores it with the shared evaluator; the suite
-itself knows no backend and no problem by name: configs list them as data. The default
-config (``ocp-toolbox bench`` without ``--config``) is the one a problem package registers
-as ``default`` in the ``ocp_toolbox.configs`` entry points (``ocp-toolbox bench
---print-config`` shows it). Results are written whole or not at all: everything goes to a
+Every cell builds its OCP by problem name, makes its own solver by name (so its numbers are a
+new solver's wherever it runs), simulates the controller with the shared simulator and scores
+it with the shared evaluator; the suite itself knows no backend and no problem by name:
+configs list them as data. The default config (``ocp-toolbox bench`` without ``--config``) is
+the one a problem package registers as ``default`` in the ``ocp_toolbox.configs`` entry points
+(``ocp-toolbox bench --print-config`` shows it). Results are written whole or not at all: everything goes to a
 hidden temporary folder beside ``out`` that replaces ``out`` in one rename at the end.
 
 Config keys (all optional; without ``[problems]``, the default config's problems)::
@@ -33,12 +31,12 @@ come out as one tidy table too, one row per cell with every axis value and every
 serially in this process, or on Dask (``workers=`` a local cluster, ``scheduler=`` a running
 one; see :mod:`ocp_toolbox.lab.distributed`) with the same metrics, timings aside; ``ocp-toolbox
 bench`` by default runs them on a local cluster of a worker process per core. Wherever the
-rollouts ran, the call times are measured afterwards, serially in this process (see :mod:`.runner`).
+rollouts ran, the call times are measured afterwards, serially in this process (see :mod:`.latency`).
 
 The modules: :mod:`.source` (the config's TOML text, errors pointing at its lines),
 :mod:`.axes` (sweep axes), :mod:`.config` (the config parsed into cells), :mod:`.runner`
-(running the cells, :func:`.run_bench`), :mod:`.report` (``report.md`` and figures) and
-:mod:`.tables` (``metrics.csv``, the tidy table as CSV and Parquet).
+(running the cells, :func:`.run_bench`), :mod:`.latency` (the call times), :mod:`.report`
+(``report.md`` and figures) and :mod:`.tables` (``metrics.csv``, the tidy table as CSV and Parquet).
 """
 
 from __future__ import annotations

@@ -88,6 +88,54 @@ def _default_problems(source: str | Path | None) -> dict[str, Any]:
     return default
 
 
+def _check_problems(text: str, problems: dict[str, Any]) -> None:
+    """Check the ``[problems.NAME]`` tables: their keys, a known factory, options as a table."""
+    for name, spec in problems.items():
+        if not isinstance(spec, dict):
+            raise config_error(text, f"problems.{name}", "must be a table with 'factory' and 'options'.")
+        check_keys(text, spec, {"factory", "options"}, f"problems.{name}")
+        factory = spec.get("factory", name)
+        try:
+            problem_factory(factory)
+        except UnknownProblemError as exc:
+            raise config_error(text, f"problems.{name}.factory", f"unknown problem factory {factory!r}: {exc}") from exc
+        if not isinstance(spec.get("options", {}), dict):
+            raise config_error(text, f"problems.{name}.options", "must be a table of keyword arguments.")
+
+
+def _solver_entries(text: str, solvers: dict[str, Any]) -> dict[str, tuple[str, dict[str, Any]]]:
+    """The ``[solvers]`` table as ``label -> (backend, options)``: the named backends, then the variants.
+
+    A variant of a backend that is not installed here is left out, like the backend.
+    """
+    check_keys(text, solvers, {"names", "options", "variants"}, "solvers")
+    names = solvers.get("names", "all")
+    here = available_solvers()
+    if names == "all":
+        names = here
+    elif not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise config_error(text, "solvers.names", f'must be "all" or a list of solver names; got {names!r}.')
+    else:
+        missing = [n for n in names if n not in here]
+        if missing:
+            raise config_error(text, "solvers.names", f"solver(s) {missing} not available here; available: {here}.")
+    options = solvers.get("options", {})
+    if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
+        raise config_error(text, "solvers.options", "must hold one table of options per solver name.")
+    entries = {name: (name, dict(options.get(name, {}))) for name in names}
+    for label, spec in solvers.get("variants", {}).items():
+        if not isinstance(spec, dict):
+            raise config_error(text, f"solvers.variants.{label}", "must be a table with 'solver' and 'options'.")
+        check_keys(text, spec, {"solver", "options"}, f"solvers.variants.{label}")
+        backend = spec.get("solver")
+        if backend not in here:
+            continue
+        if not isinstance(spec.get("options", {}), dict):
+            raise config_error(text, f"solvers.variants.{label}.options", "must be a table of backend options.")
+        entries[label] = (backend, dict(spec.get("options", {})))
+    return entries
+
+
 def load_config(source: str | Path | None = None) -> BenchConfig:
     """Parse a TOML benchmark config (see :func:`.config_text`: ``None`` is the registered default).
 
@@ -118,44 +166,8 @@ def load_config(source: str | Path | None = None) -> BenchConfig:
     problems = raw["problems"] if "problems" in raw else _default_problems(source)
     if not isinstance(problems, dict) or not problems:
         raise config_error(text, "problems", "must be a table of [problems.NAME] entries.")
-    for name, spec in problems.items():
-        if not isinstance(spec, dict):
-            raise config_error(text, f"problems.{name}", "must be a table with 'factory' and 'options'.")
-        check_keys(text, spec, {"factory", "options"}, f"problems.{name}")
-        factory = spec.get("factory", name)
-        try:
-            problem_factory(factory)
-        except UnknownProblemError as exc:
-            raise config_error(text, f"problems.{name}.factory", f"unknown problem factory {factory!r}: {exc}") from exc
-        if not isinstance(spec.get("options", {}), dict):
-            raise config_error(text, f"problems.{name}.options", "must be a table of keyword arguments.")
-
-    solvers = raw.get("solvers", {})
-    check_keys(text, solvers, {"names", "options", "variants"}, "solvers")
-    names = solvers.get("names", "all")
-    here = available_solvers()
-    if names == "all":
-        names = here
-    elif not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-        raise config_error(text, "solvers.names", f'must be "all" or a list of solver names; got {names!r}.')
-    else:
-        missing = [n for n in names if n not in here]
-        if missing:
-            raise config_error(text, "solvers.names", f"solver(s) {missing} not available here; available: {here}.")
-    options = solvers.get("options", {})
-    if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
-        raise config_error(text, "solvers.options", "must hold one table of options per solver name.")
-    entries = {name: (name, dict(options.get(name, {}))) for name in names}
-    for label, spec in solvers.get("variants", {}).items():
-        if not isinstance(spec, dict):
-            raise config_error(text, f"solvers.variants.{label}", "must be a table with 'solver' and 'options'.")
-        check_keys(text, spec, {"solver", "options"}, f"solvers.variants.{label}")
-        backend = spec.get("solver")
-        if backend not in here:
-            continue  # a variant of a backend that is not installed here is left out, like the backend
-        if not isinstance(spec.get("options", {}), dict):
-            raise config_error(text, f"solvers.variants.{label}.options", "must be a table of backend options.")
-        entries[label] = (backend, dict(spec.get("options", {})))
+    _check_problems(text, problems)
+    entries = _solver_entries(text, raw.get("solvers", {}))
 
     scenarios: list[tuple[dict[str, Any], str | None, dict[str, Any]]] = []
     for i, sc in enumerate(raw.get("scenarios", [])):

@@ -340,9 +340,10 @@ def write_figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
     Parameters
     ----------
     rows : list of dict
-        The rows of a run (as in ``metrics.json``).
+        A run's rows, those of ``metrics.json``: the figures read their sweep, noise scale,
+        success rate and call times.
     folder : Path
-        The folder to write into.
+        Where the PNG files go.
 
     Returns
     -------

@@ -2,14 +2,14 @@
 
 A cell's work has two parts. Its rollouts (the batched closed loops of ``rollouts`` starts
 over ``n_phases`` phases, and their evaluation: all its metrics but the call times) are
-untimed: :func:`run_rollouts` runs them, cells in parallel where a run has worker processes
-(:func:`ocp_toolbox.lab.distributed.run_tasks`; workers import :func:`run_rollouts` by its
-module path). Its latency rollout (one start, ``latency_phases`` phases, every call timed)
-gives the call-time metrics; :func:`run_bench` runs those after every cell's rollouts have
-finished, serially in this process, one cell at a time, with threads pinned to one and the
-garbage collector frozen, so that the times are those of one single-threaded core with
-nothing else running. :func:`run_bench` then writes every output into a temporary folder
-that replaces ``out`` in one rename.
+untimed: :func:`run_rollouts` runs them on a problem and solver of the cell's own, so that its
+numbers are a new solver's wherever and after whatever it runs, cells in parallel where a run
+has worker processes (:func:`ocp_toolbox.lab.distributed.run_tasks`; workers import
+:func:`run_rollouts` by its module path). Its latency rollout (one start, ``latency_phases``
+phases, every call timed) gives the call-time metrics; :func:`run_bench` runs those after every
+cell's rollouts have finished, serially in this process (:func:`.latency.time_latencies`).
+:func:`run_bench` then writes every output into a temporary folder that replaces ``out`` in one
+rename.
 """
 
 from __future__ import annotations
@@ -18,95 +18,39 @@ import gc
 import json
 import sys
 import time
-import traceback
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ...contract.registry import make_problem, make_solver
-from ...errors import ConfigError, DistributedError, OCPToolboxError
+from ...errors import ConfigError, DistributedError
 from ...harness.evaluation import evaluate
 from ...harness.simulation import simulate
-from ...progress import progress_bar
-from ..distributed import FULL_COLLECT_EVERY
 from ..files import atomic_folder
 from .config import BenchConfig, Cell, cell_ids, load_config
+from .latency import LATENCY_TIMING, latency_metrics, time_latencies
 from .report import report_text, write_figures
-from .tables import TIMING_KEYS, tidy_table, write_metrics_csv, write_table
-
-#: How the bench's call times are measured (``meta.execution.timing``, and the report's words).
-LATENCY_TIMING = (
-    "measured serially in this process after every cell's rollouts had finished, one cell at a time, with "
-    "OpenMP, BLAS and torch threads pinned to one and the garbage collector frozen (excluded: the solver's set-up, "
-    "its preparation and an untimed run of the same rollout, its first phase only for a solver whose solves do not "
-    "start from its last one)"
-)
+from .tables import TIMING_KEYS, cell_row, failed_row, tidy_table, write_metrics_csv, write_table
 
 #: ``workers=AUTO`` (the command's default): a local Dask cluster of a worker process per core.
 AUTO = "auto"
 
 
-def _cell_row(cell: Cell) -> dict[str, Any]:
-    """The values that define a cell, as the first entries of its row (options as sorted JSON)."""
-    row: dict[str, Any] = {k: v for k, v in asdict(cell).items() if k not in ("problem_options", "solver_options")}
-    row["problem_options"] = json.dumps(cell.problem_options, sort_keys=True)
-    row["solver_options"] = json.dumps(cell.solver_options, sort_keys=True)
-    return row
-
-
-def _failed_row(cell: Cell, exc: Exception) -> dict[str, Any]:
-    """The row of a cell that raised: what defines it and the error (its wall time follows)."""
-    row = _cell_row(cell)
-    kind = "" if isinstance(exc, OCPToolboxError) else f" ({traceback.format_exc(limit=3).splitlines()[-1]})"
-    row["error"] = f"{type(exc).__name__}: {exc}{kind}"
-    return row
-
-
-#: The solvers this process built for rollouts that can forget their history
-#: (:meth:`~ocp_toolbox.Solver.forget_history`), by :func:`_solver_key`, newest last: a later cell of the key runs
-#: on the same one (the same numbers as on a new one) instead of building and preparing it again. At most
-#: :data:`REUSED_SOLVERS` are kept.
-_REUSABLE: dict[str, tuple[Any, Any]] = {}
-REUSED_SOLVERS = 8
-
-
-def _rollout_solver(cell: Cell) -> tuple[Any, Any]:
-    """The problem and solver of ``cell``'s rollouts: the one kept for its key where there is one, else a new one.
-
-    Every cell still builds its problem (a factory may do more than return it); the kept solver
-    serves it only where the two problems have the same fingerprint.
-    """
-    key = _solver_key(cell)
-    ocp = make_problem(cell.factory, **cell.problem_options)
-    kept = _REUSABLE.pop(key, None)
-    # A kept solver forgets its history here, once, before it serves this cell; a new one has none to forget.
-    keep = kept is not None and kept[0].fingerprint() == ocp.fingerprint() and _forgets(kept[1])
-    if not keep:
-        kept = ocp, make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
-        keep = _forgets(kept[1])
-    if keep:
-        _REUSABLE[key] = kept  # newest last
-        while len(_REUSABLE) > REUSED_SOLVERS:
-            _REUSABLE.pop(next(iter(_REUSABLE)))
-    return kept
-
-
-def _forgets(solver: Any) -> bool:
-    """Whether ``solver`` can be kept for a later closed loop (a solver of another package may lack the method)."""
-    forget = getattr(solver, "forget_history", None)
-    return bool(forget()) if forget is not None else bool(getattr(solver, "history_free", False))
-
-
 def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
-    """The untimed part of a cell: its row without call times (placeholders), and the problem and solver it ran."""
-    row = _cell_row(cell)
+    """The untimed part of a cell: its row without call times (placeholders), and the problem and solver it ran.
+
+    The problem and the solver are built here, for this cell alone: a solver that served an
+    earlier cell could carry that cell's last solves into this one's.
+    """
+    row = cell_row(cell)
     t0 = time.perf_counter()
     ocp = solver = None
     try:
-        ocp, solver = _rollout_solver(cell)
+        ocp = make_problem(cell.factory, **cell.problem_options)
+        solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
         if cell.start == "nominal":
             x0 = np.tile(ocp.initial_state, (cell.rollouts, 1))
         else:
@@ -123,8 +67,7 @@ def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
         row["rollout_cost"] = metrics["cost"]
         row["error"] = None
     except Exception as exc:  # a failed cell is reported, the run goes on
-        row = _failed_row(cell, exc)
-        _REUSABLE.pop(_solver_key(cell), None)  # a solver that raised is not reused
+        row = failed_row(cell, exc)
         ocp = solver = None
     row["wall_time"] = time.perf_counter() - t0
     return row, ocp, solver
@@ -137,33 +80,6 @@ def run_rollouts(cell: Cell) -> dict[str, Any]:
     with its error; ``wall_time`` is the seconds this part took.
     """
     return _rollouts(cell)[0]
-
-
-def latency_metrics(ocp: Any, solver: Any, cell: Cell) -> dict[str, Any]:
-    """The call-time metrics of ``cell`` from one latency rollout of ``solver`` (every call timed).
-
-    One rollout alone from the nominal start, so each call computes one control (batched calls
-    would amortise), of ``min(n_phases, latency_phases)`` phases with the cell's noise and seed,
-    on a new controller of ``solver``. The caller sets the scene (collector frozen, threads pinned).
-
-    Returns
-    -------
-    dict
-        ``call_time_median``, ``_p95``, ``_p99``, ``_max``, ``_mean`` (seconds; ``None`` without a
-        call) and ``call_times`` (every call's seconds).
-    """
-    lat = simulate(
-        ocp, solver.controller(), ocp.initial_state, min(cell.n_phases, cell.latency_phases), cell.noise_scale,
-        cell.seed, divergence_bound=cell.divergence_bound,
-    )  # fmt: skip
-    times = lat.call_time[lat.call_time > 0]
-    metrics: dict[str, Any] = {}
-    for key, q in zip(TIMING_KEYS[:3], (50, 95, 99)):
-        metrics[key] = float(np.percentile(times, q)) if times.size else None
-    metrics["call_time_max"] = float(times.max()) if times.size else None
-    metrics["call_time_mean"] = float(times.mean()) if times.size else None
-    metrics["call_times"] = times.tolist()
-    return metrics
 
 
 def run_cell(cell: Cell) -> dict[str, Any]:
@@ -184,17 +100,9 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         finally:
             gc.unfreeze()
     except Exception as exc:
-        row = _failed_row(cell, exc) | {"wall_time": row["wall_time"]}
+        row = failed_row(cell, exc) | {"wall_time": row["wall_time"]}
     row["wall_time"] += time.perf_counter() - t0
     return row
-
-
-def _solver_key(cell: Cell) -> str:
-    """Cells of one key can share a solver: the same problem factory and options, the same backend and options."""
-    return json.dumps(
-        [cell.factory, cell.problem_options, cell.backend or cell.solver, cell.solver_options], sort_keys=True,
-        default=repr,
-    )  # fmt: skip
 
 
 #: What names a cell without changing its work: a scenario's or sweep's name, the axes a sweep gave it.
@@ -204,122 +112,6 @@ _NAMES = ("scenario", "sweep", "axes")
 def _work_key(cell: Cell) -> str:
     """Cells of one key do the same work (every value that defines it but the names) and get the same numbers."""
     return json.dumps({k: v for k, v in asdict(cell).items() if k not in _NAMES}, sort_keys=True, default=repr)
-
-
-def _latency_solver(cell: Cell) -> tuple[Any, Any]:
-    """A problem and solver for ``cell``'s latency rollouts, set up so that no timed call pays for set-up.
-
-    The solver is prepared (:meth:`~ocp_toolbox.Solver.prepare`: every phase offset's NLP, QP
-    workspace or cvxpy problem), then runs the cell's latency rollout once untimed: its first
-    calls, and anything built at first use, are paid for there. A solver whose solves start from
-    its own last one (:attr:`~ocp_toolbox.Solver.starts_from_last_solve`: OSQP, DAQP) runs it whole,
-    so that it starts the timed rollout from the same closed loop's history at every sample, as
-    ``benchmarks/bench_mpc.py``'s repeated loops do (after the first phase alone, DAQP's later
-    phases would start from the transient's working sets: about 1.3x the time). Any other runs
-    its first phase only (a phase visits every phase offset).
-    """
-    ocp = make_problem(cell.factory, **cell.problem_options)
-    solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
-    prepare = getattr(solver, "prepare", None)
-    if prepare is not None:
-        prepare()
-    warm = cell.latency_phases if getattr(solver, "starts_from_last_solve", True) else 1
-    latency_metrics(ocp, solver, replace(cell, latency_phases=warm))
-    return ocp, solver
-
-
-def _latency_order(rows: dict[str, dict[str, Any]], items: dict[str, Cell]) -> list[str]:
-    """The cells to time (those without an error), grouped by solver key, in the config's order within a key."""
-    order = {key: i for i, key in enumerate(items)}
-    todo = [key for key in items if rows[key].get("error") is None]
-    return sorted(todo, key=lambda key: (_solver_key(items[key]), order[key]))
-
-
-class _LatencySolvers:
-    """The solver of the latency rollouts now being timed here, one per :func:`_solver_key`.
-
-    Built by :func:`_latency_solver` for the first cell of its key; the previous key's solver
-    is dropped (the cells come grouped by key). Call with the collector frozen; the new solver
-    is left frozen too, and every :data:`FULL_COLLECT_EVERY` solvers a full collection frees
-    what the earlier ones left in reference cycles.
-    """
-
-    def __init__(self) -> None:
-        self.key: str | None = None
-        self.ocp: Any = None
-        self.solver: Any = None
-        self.builds = 0
-        self.build_seconds = 0.0
-
-    def drop(self) -> None:
-        self.key = self.ocp = self.solver = None
-
-    def get(self, cell: Cell) -> tuple[Any, Any]:
-        key = _solver_key(cell)
-        if key == self.key:
-            return self.ocp, self.solver
-        self.drop()
-        t0 = time.perf_counter()
-        if self.builds and self.builds % FULL_COLLECT_EVERY == 0:  # what earlier solvers left in reference cycles
-            gc.unfreeze()
-            gc.collect()
-            gc.freeze()
-        self.builds += 1
-        try:
-            ocp, solver = _latency_solver(cell)
-        finally:
-            gc.collect()  # a short pass: only what the build made is not frozen
-            gc.freeze()
-            self.build_seconds += time.perf_counter() - t0
-        self.key, self.ocp, self.solver = key, ocp, solver
-        return ocp, solver
-
-
-def _time_latencies(
-    rows: dict[str, dict[str, Any]], items: dict[str, Cell], progress: bool | str | None
-) -> dict[str, Any]:
-    """Fill in the call times of every row without an error, serially here; return how long it took, per cell."""
-    from ..distributed import pinned_threads
-
-    todo = _latency_order(rows, items)  # a solver per key, built once
-    solvers = _LatencySolvers()
-    seconds: dict[str, float] = {}
-    t0 = time.perf_counter()
-    bar = progress_bar(total=len(todo), desc="bench latency", unit="cell", progress=progress)
-    with pinned_threads() as pinned:
-        gc.collect()
-        gc.freeze()
-        try:
-            for key in todo:
-                cell = items[key]
-                if not bar.disable:
-                    bar.set_postfix_str(cell.key[:60])
-                t_cell = time.perf_counter()
-                try:
-                    ocp, solver = solvers.get(cell)
-                    pinned.pin()  # torch, where this build imported it
-                    gc.collect()  # what is not frozen: what the last rollout left (a short pass)
-                    gc.freeze()  # then the timed calls' collections walk only what they make
-                    timing = latency_metrics(ocp, solver, cell)
-                except Exception as exc:  # as when a cell's rollouts fail: the row says why, the run goes on
-                    rows[key] = _failed_row(cell, exc) | {"wall_time": rows[key]["wall_time"]}
-                    solvers.drop()  # a solver that raised is not reused
-                else:
-                    rows[key].update(timing)
-                seconds[key] = time.perf_counter() - t_cell
-                rows[key]["wall_time"] += seconds[key]
-                bar.update()
-        finally:
-            solvers.drop()
-            gc.unfreeze()
-            bar.close()
-    return {
-        "serial_s": time.perf_counter() - t0,
-        "builds": solvers.builds,
-        "build_s": solvers.build_seconds,
-        "pinned": {"torch": pinned.torch, "blas": pinned.blas},
-        "latency_s": seconds,
-    }
 
 
 def _previous_seconds(out: Path | None) -> dict[str, float]:
@@ -343,7 +135,7 @@ def _run_cells(
 
     The rollouts (:func:`run_rollouts`) run serially or on Dask (:func:`.distributed.run_tasks`),
     the longest first by the run already in ``out`` (else in the config's order); then the
-    latency rollouts serially here (:func:`_time_latencies`). Neither order changes a result.
+    latency rollouts serially here (:func:`.latency.time_latencies`). Neither order changes a result.
     """
     from ..distributed import run_tasks
 
@@ -362,7 +154,7 @@ def _run_cells(
     schedule = {key: items[key] for key in sorted(items, key=expected)}
 
     def lost(key: str, exc: BaseException) -> dict[str, Any]:  # the task itself failed (its workers kept dying)
-        row = _cell_row(items[key])
+        row = cell_row(items[key])
         row["error"] = f"{type(exc).__name__}: {exc} (the cell's task failed on the cluster)"
         row["wall_time"] = None
         return row
@@ -381,8 +173,7 @@ def _run_cells(
     parallel = time.perf_counter() - t0  # the cluster (if any) is closed: nothing else runs from here on
     rows = {key: results[key] for key in items}
     rollout_s = {key: row["wall_time"] for key, row in rows.items()}
-    _REUSABLE.clear()  # what a serial run kept here (a cluster's workers have gone with it)
-    latency = _time_latencies(rows, items, progress)
+    latency = time_latencies(rows, items, progress)
     for key, cell in every.items():
         if shared[key] != key:  # the numbers of the cell that did the work, under this cell's own names
             rows[key] = {**rows[shared[key]], **{name: getattr(cell, name) for name in _NAMES}, "wall_time": 0.0}

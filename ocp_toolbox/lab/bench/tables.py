@@ -10,9 +10,14 @@ from __future__ import annotations
 import csv
 import io
 import json
+import traceback
 from collections.abc import Iterable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
+
+from ...errors import OCPToolboxError
+from .config import Cell
 
 #: The call-time metrics of a cell's row (seconds): median, p95, p99, max and mean of its control calls.
 TIMING_KEYS = ("call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean")
@@ -31,6 +36,26 @@ _TIDY_METRICS = (
     "max_state_violation", "state_violation_count", "state_violation_phase_rate", "max_control_violation",
     "control_violation_count", "fallback_rate", "violation_tolerance", *TIMING_KEYS, "wall_time", "error",
 )  # fmt: skip
+
+
+def cell_row(cell: Cell) -> dict[str, Any]:
+    """The values that define ``cell``, as the first entries of its row (its options as sorted JSON)."""
+    row: dict[str, Any] = {k: v for k, v in asdict(cell).items() if k not in ("problem_options", "solver_options")}
+    row["problem_options"] = json.dumps(cell.problem_options, sort_keys=True)
+    row["solver_options"] = json.dumps(cell.solver_options, sort_keys=True)
+    return row
+
+
+def failed_row(cell: Cell, exc: Exception) -> dict[str, Any]:
+    """The row of a cell that raised ``exc``: what defines it and the error (its wall time is the caller's).
+
+    Call it in the ``except`` block: an error that is not the toolbox's own gets the last line of
+    its traceback too, which says where it came from.
+    """
+    row = cell_row(cell)
+    kind = "" if isinstance(exc, OCPToolboxError) else f" ({traceback.format_exc(limit=3).splitlines()[-1]})"
+    row["error"] = f"{type(exc).__name__}: {exc}{kind}"
+    return row
 
 
 def _options(value: Any) -> dict[str, Any]:
