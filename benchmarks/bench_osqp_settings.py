@@ -42,7 +42,7 @@ def closed_loop(ocp: ot.OCP, settings: dict, noise: float, steps: int, reference
             i = k % ocp.N
             off = solver.qp_offset(i)
             t0 = time.thread_time_ns()
-            U, status, stats = solver.qp_workspace.solve_elastic(off, x)
+            U, status, stats, _ = solver.qp_workspace.solve_elastic(off, x)
             t = time.thread_time_ns() - t0
             if U is None:
                 raise RuntimeError(f"OSQP failed at sample {k} with {settings}: {status}")

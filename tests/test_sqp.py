@@ -21,14 +21,20 @@ CONTROL_TOL = 1e-4
 IPOPT_TIGHT = {"tol": 1e-12, "acceptable_tol": 1e-12}
 
 
-def unicycle_around_a_disc(horizon: float = 2.0) -> ot.OCP:
-    """A unicycle driving to (2, 0) past a disc of radius 0.3 at (1, 0.05): a non-convex path constraint.
+def unicycle_around_a_disc(
+    horizon: float = 2.0,
+    radius: float = 0.3,
+    centre: tuple[float, float] = (1.0, 0.05),
+    goal: tuple[float, float] = (2.0, 0.0),
+    name: str = "unicycle-disc",
+) -> ot.OCP:
+    """A unicycle to ``goal`` past a disc of ``radius`` at ``centre``: a non-convex path constraint.
 
     Least-squares costs (Gauss-Newton), time-invariant, speed and turn rate in a box.
     """
     x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
-    goal = ca.DM([2.0, 0.0])
-    clearance = (x[0] - 1.0) ** 2 + (x[1] - 0.05) ** 2
+    target = ca.DM(goal)
+    clearance = (x[0] - centre[0]) ** 2 + (x[1] - centre[1]) ** 2
     return ot.OCP(
         states=x,
         controls=u,
@@ -36,14 +42,14 @@ def unicycle_around_a_disc(horizon: float = 2.0) -> ot.OCP:
         dt=0.1,
         phase_duration=None,
         horizon=horizon,
-        running_cost=ca.sumsqr(x[:2] - goal) + 0.1 * ca.sumsqr(u),
-        terminal_cost=10 * ca.sumsqr(x[:2] - goal),
+        running_cost=ca.sumsqr(x[:2] - target) + 0.1 * ca.sumsqr(u),
+        terminal_cost=10 * ca.sumsqr(x[:2] - target),
         control_bounds=([0.0, -2.0], [1.5, 2.0]),
         path_constraints=clearance,
-        path_bounds=([0.3**2], [np.inf]),
+        path_bounds=([radius**2], [np.inf]),
         discretization="rk4",
         initial_state=[0.0, 0.0, 0.0],
-        name="unicycle-disc",
+        name=name,
     )
 
 
@@ -81,15 +87,19 @@ def _same_guess(ocp: ot.OCP, H: int):
 
 
 @pytest.mark.parametrize(
-    ("build", "horizon", "hessian"),
-    [(unicycle_around_a_disc, None, "gauss-newton"), (van_der_pol_with_a_reset, 15, "exact")],
-    ids=["unicycle-disc", "van-der-pol-reset"],
+    ("build", "horizon", "asked", "hessian"),
+    [
+        (unicycle_around_a_disc, None, "auto", "exact"),  # least squares, but a curved row: exact
+        (unicycle_around_a_disc, None, "gauss-newton", "gauss-newton"),
+        (van_der_pol_with_a_reset, 15, "auto", "exact"),  # a cost that is not least squares
+    ],
+    ids=["unicycle-disc", "unicycle-disc-gauss-newton", "van-der-pol-reset"],
 )
-def test_sqp_finds_the_optimum_ipopt_finds(build, horizon, hessian) -> None:
+def test_sqp_finds_the_optimum_ipopt_finds(build, horizon, asked, hessian) -> None:
     ocp = build()
     H = horizon or ocp.default_horizon
     guess = _same_guess(ocp, H)
-    sqp = ot.make_solver("osqp-mpc", ocp, horizon=H, qp_solver="daqp", initial_guess=guess)
+    sqp = ot.make_solver("osqp-mpc", ocp, horizon=H, qp_solver="daqp", initial_guess=guess, hessian=asked)
     ref = ot.make_solver("ipopt-ms", ocp, horizon=H, initial_guess=guess, solver_options=IPOPT_TIGHT)
     assert sqp.nonlinear and sqp.hessian == hessian
     sol, want = sqp.solve(ocp.initial_state), ref.solve(ocp.initial_state)

@@ -108,6 +108,7 @@ class CondensedQP:
         object.__setattr__(self, "m", self.C.shape[0])
         box = (self.lb, self.ub) if not self.n_slacks else (self.lb[: self.n_controls], self.ub[: self.n_controls])
         object.__setattr__(self, "control_box", box)
+        object.__setattr__(self, "box_free", not (np.isfinite(box[0]).any() or np.isfinite(box[1]).any()))
 
     #: Number of decision variables ``H * nu + n_slacks``.
     n: int = field(init=False)
@@ -119,6 +120,8 @@ class CondensedQP:
     m: int = field(init=False)
     #: The box of the controls ``(lb, ub)`` (the first ``n_controls`` bounds).
     control_box: tuple[np.ndarray, np.ndarray] = field(init=False)
+    #: Whether the decisions are unbounded (the SQP's ``v``: its box is the rows): nothing to clip.
+    box_free: bool = field(init=False)
 
     def linear_term(self, x0: np.ndarray) -> np.ndarray:
         """``q = F x0 + q0``."""

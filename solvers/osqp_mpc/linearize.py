@@ -38,7 +38,7 @@ from ocp_toolbox.model.problem import OCP
 from .codegen import Packer, horizon_function
 from .riccati import costate_function, riccati_function
 
-__all__ = ["HorizonModel", "StageValues", "NodeValues", "positive_definite", "HessianKind"]
+__all__ = ["HorizonModel", "StageValues", "NodeValues", "RowMultipliers", "positive_definite", "HessianKind"]
 
 HessianKind = Literal["gauss-newton", "exact"]
 
@@ -74,6 +74,42 @@ class NodeValues:
     term_hess: np.ndarray  # (H + 1, nx, nx)
     term_rows: np.ndarray  # (H + 1, n_term)
     term_rows_jac: np.ndarray  # (H + 1, n_term, nx)
+
+
+@dataclass
+class RowMultipliers:
+    """Multipliers of a horizon's rows, by where the rows sit (the QP's duals, ``L = f + mu^T h``).
+
+    ``mu > 0`` where a row presses on its upper bound, ``< 0`` on its lower one. The step arrays
+    have a leading axis of ``H``, the node arrays of ``H + 1`` (so a shift moves them all alike).
+    """
+
+    mixed: np.ndarray  # (H, n_mixed) the mixed path rows on (x_j, u_j)
+    term: np.ndarray  # (H, n_term) the terminal rows on y_j, where a phase end charges them (zeros elsewhere)
+    state: np.ndarray  # (H + 1, n_state) the path rows of the states alone on x_j (node 0 unused)
+    final: np.ndarray  # (H + 1, n_term) the terminal rows on x_j (node H only, where the horizon's end charges them)
+
+    BLOCKS = ("mixed", "term", "state", "final")
+
+    def shifted(self, s: int) -> RowMultipliers:
+        """Moved ``s`` samples forward (the last entries repeated), as the plan is."""
+        if s == 0:
+            return self
+
+        def move(a: np.ndarray) -> np.ndarray:
+            return np.concatenate([a[s:], np.repeat(a[-1:], s, axis=0)]) if a.shape[0] else a
+
+        return RowMultipliers(*(move(a) for a in self.values()))
+
+    def toward(self, other: RowMultipliers, alpha: float) -> RowMultipliers:
+        """``self + alpha (other - self)``: the multipliers after a step of length ``alpha``."""
+        if alpha == 1.0:
+            return other
+        return RowMultipliers(*(a + alpha * (b - a) for a, b in zip(self.values(), other.values())))
+
+    def values(self) -> tuple[np.ndarray, ...]:
+        """The four arrays, in :attr:`BLOCKS` order."""
+        return self.mixed, self.term, self.state, self.final
 
 
 #: The fields of :class:`StageValues` and :class:`NodeValues`: the linearisation's outputs of the same names
@@ -281,6 +317,13 @@ class HorizonModel:
         stage = StageValues(**{name: view(res, name) for name in _STAGE_FIELDS})
         node = NodeValues(**{name: view(res, f"n_{name}") for name in _NODE_FIELDS})
         return stage, node
+
+    def zero_multipliers(self) -> RowMultipliers:
+        """Row multipliers of this horizon, all zero (a cold start)."""
+        H, nt = self.H, self.n_term
+        return RowMultipliers(
+            np.zeros((H, self.n_mixed)), np.zeros((H, nt)), np.zeros((H + 1, self.n_state)), np.zeros((H + 1, nt))
+        )
 
     def values(self, X: np.ndarray, U: np.ndarray, params: tuple[np.ndarray, ...]) -> dict[str, np.ndarray]:
         """The values of the horizon at ``(X, U)`` without derivatives (keys as :class:`StageValues`; nodes ``n_*``)."""

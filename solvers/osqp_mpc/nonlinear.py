@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from ocp_toolbox.contract.solution import guessed_plan, safe_control
@@ -24,7 +25,7 @@ from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.model.targets import terminal_minimizer
 
-from .linearize import HessianKind, HorizonModel
+from .linearize import HessianKind, HorizonModel, RowMultipliers
 from .offsets import QPOffset
 from .options import OSQPMPCOptions
 from .qp_workspace import QPWorkspace
@@ -45,11 +46,24 @@ _NONMONOTONE = 5  # iterates the line search's reference merit looks back over
 
 
 def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
-    """The Hessian model ``"auto"`` means for ``ocp``: Gauss-Newton where both costs are least squares."""
+    """The Hessian model ``"auto"`` means for ``ocp``.
+
+    Gauss-Newton where both costs are least squares and every constraint row is affine in the states
+    and controls; else the exact Hessian of the Lagrangian. A curved row (an obstacle's clearance)
+    that binds carries a multiplier, and the costates it feeds weigh the dynamics' curvature, which
+    Gauss-Newton leaves out: there it converges slowly or stalls (``benchmarks/check_curved_rows.py``).
+    """
     if solver_hessian != "auto":
         return solver_hessian  # type: ignore[return-value]
     running, terminal = ocp.least_squares_costs()
-    return "gauss-newton" if running.is_least_squares and terminal.is_least_squares else "exact"
+    least_squares = running.is_least_squares and terminal.is_least_squares
+    return "gauss-newton" if least_squares and not _curved_rows(ocp) else "exact"
+
+
+def _curved_rows(ocp: Any) -> bool:
+    """Whether a path or terminal constraint row is not affine in the states and controls."""
+    z = ca.vertcat(ocp.x, ocp.u)
+    return any(rows.expr.size1() > 0 and not ca.is_linear(rows.expr, z) for rows in (ocp.path_rows, ocp.terminal_rows))
 
 
 class SQPDriver:
@@ -91,6 +105,9 @@ class SQPDriver:
         self.rows = HorizonRows.of(ocp)
         jit = bool(opts.jit)
         rows = self.rows
+        has_rows = bool(rows.state.size or rows.mixed.size or rows.terminal.size)
+        # The QP's duals are read where they enter the costates (the exact Hessian's).
+        self.uses_multipliers = has_rows and self.hessian == "exact"
 
         def build() -> HorizonModel:
             t0 = time.perf_counter()
@@ -188,48 +205,66 @@ class SQPDriver:
                 return (1.0 - s) * x0 + s * target, U
         return np.tile(x0, (H + 1, 1)), U
 
-    def shifted(self, it: Iterate, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """The iterate moved to start at global sample ``k`` (its last node and control repeated), or ``None``."""
+    def shifted(self, it: Iterate, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Any] | None:
+        """The iterate moved to start at global sample ``k`` (its last node and control repeated), or ``None``.
+
+        Returns ``(X, U, nu_y, lam_r, mu)``, the arguments :meth:`sqp` takes after ``x0, k``.
+        """
         s = int(k) - it.sample
         if not 0 <= s < self.H:
             return None
         if s == 0:
-            return it.X, it.U, it.nu_y, it.lam_r
+            return it.X, it.U, it.nu_y, it.lam_r, it.mu
 
         def move(a: np.ndarray) -> np.ndarray:
             return np.concatenate([a[s:], np.repeat(a[-1:], s, axis=0)])
 
-        return move(it.X), move(it.U), move(it.nu_y), move(it.lam_r)
+        mu = None if it.mu is None else it.mu.shifted(s)
+        return move(it.X), move(it.U), move(it.nu_y), move(it.lam_r), mu
 
     # ------------------------------------------------------------------ one QP about a plan
     def solve_qp(
         self, lin: Linearization, x0: np.ndarray
-    ) -> tuple[np.ndarray | None, np.ndarray | None, Status, dict[str, Any]]:
-        """The QP of ``lin`` from ``x0``: its states and controls ``(X, U)`` (``None`` on failure), status, stats.
+    ) -> tuple[np.ndarray | None, np.ndarray | None, Status, dict[str, Any], RowMultipliers | None]:
+        """The QP of ``lin`` from ``x0``: its states and controls ``(X, U)`` (``None`` on failure), status, stats,
+        and the rows' multipliers (``None`` where the QP solver gives no duals).
 
         The controls are clipped into the box (the QP holds it as rows, met to ``row_tolerance``).
         """
         off = None if lin.unusable else self._qp_offset(lin)
         if off is None:
-            return None, None, Status.NUMERICAL_ERROR, {"note": lin.unusable, "iterations": 0, "violation": np.inf}
-        V, status, stats = self.qp.solve_elastic(off, x0)
+            stats = {"note": lin.unusable, "iterations": 0, "violation": np.inf}
+            return None, None, Status.NUMERICAL_ERROR, stats, None
+        V, status, stats, duals = self.qp.solve_elastic(off, x0)
         if V is None:
-            return None, None, status, stats
+            return None, None, status, stats, None
         qp = lin.qp
         w = qp.augmented(x0, V)
-        U = np.clip((qp.controls @ w).reshape(self.H, self.ocp.nu), self.ocp.u_lb, self.ocp.u_ub)
+        U = np.maximum((qp.controls @ w).reshape(self.H, self.ocp.nu), self.ocp.u_lb)
+        np.minimum(U, self.ocp.u_ub, out=U)  # into the box (np.clip's wrapper costs microseconds a call)
         X = (qp.states @ w).reshape(self.H + 1, self.ocp.nx)
-        return X, U, status, stats
+        mu = self.workspace(lin.start_sample).row_multipliers(lin, duals) if self.uses_multipliers else None
+        return X, U, status, stats, mu
 
     # ------------------------------------------------------------------ SQP
     def sqp(
-        self, x0: np.ndarray, k: int, X: np.ndarray, U: np.ndarray, nu_y: np.ndarray, lam_r: np.ndarray, max_iter: int
+        self,
+        x0: np.ndarray,
+        k: int,
+        X: np.ndarray,
+        U: np.ndarray,
+        nu_y: np.ndarray,
+        lam_r: np.ndarray,
+        mu: RowMultipliers | None,
+        max_iter: int,
     ) -> tuple[Iterate, Status, dict[str, Any]]:
         """SQP from the plan ``(X, U)`` with ``X[0]`` set to ``x0``, at most ``max_iter`` iterations.
 
-        Returns the last iterate, ``SOLVED`` when its KKT residual is below ``kkt_tol`` (or a failed
-        QP's status, or ``ITERATION_LIMIT``) and the stats (``sqp_iterations``, ``qp_iterations``,
-        ``kkt_residual``, ``line_search_steps``, ``merit_penalty``, times).
+        ``nu_y``, ``lam_r`` and ``mu`` are the multiplier estimates to start from (the costates, the
+        rows'; ``mu=None``: zero). Returns the last iterate, ``SOLVED`` when its KKT residual is below
+        ``kkt_tol`` (or a failed QP's status, or ``ITERATION_LIMIT``) and the stats
+        (``sqp_iterations``, ``qp_iterations``, ``kkt_residual``, ``kkt_history`` (the residual of
+        each iterate), ``line_search_steps``, ``merit_penalty``, times).
         """
         i = self.ocp.horizon_offset(k)
         ws = self.workspace(i)
@@ -239,13 +274,14 @@ class SQPDriver:
         rho = _RHO_MIN
         history: list[tuple[float, float]] = []  # (cost, infeasibility) of the last iterates
         stats: dict[str, Any] = {"sqp_iterations": 0, "qp_iterations": 0, "line_search_steps": 0}
+        kkt_history: list[float] = []
         t_lin = t_qp = 0.0
         status, kkt, soft = Status.ITERATION_LIMIT, np.inf, False
         lin = ws.linearize(X, U, nu_y, lam_r)
         for _ in range(max_iter):
             t_lin += lin.seconds
             t = time.perf_counter()
-            Xq, Uq, qp_status, qp_stats = self.solve_qp(lin, x0)
+            Xq, Uq, qp_status, qp_stats, mu_qp = self.solve_qp(lin, x0)
             t_qp += time.perf_counter() - t
             stats["sqp_iterations"] += 1
             stats["qp_iterations"] += int(qp_stats.get("iterations", 0))
@@ -257,6 +293,7 @@ class SQPDriver:
             cost, defects, hard, defect_max, hard_max = lin.merit_parts
             model_change, stationarity = ws.step_model(lin, Xq, Uq)
             kkt = max(stationarity, defect_max, hard_max)
+            kkt_history.append(float(kkt))
             if kkt <= self.kkt_tol and not soft:
                 status = Status.SOLVED
                 break
@@ -302,14 +339,17 @@ class SQPDriver:
                 )
             X_new, U_new = X + alpha * dX, U + alpha * dU
             if self.hessian == "exact":
-                nu_new, lam_new = ws.multipliers(lin, Xq, Uq)
+                nu_new, lam_new = ws.multipliers(lin, Xq, Uq, mu_qp)
                 nu_y = nu_y + alpha * (nu_new - nu_y)
                 lam_r = lam_r + alpha * (lam_new - lam_r)
+            if mu_qp is not None:
+                mu = mu_qp if mu is None else mu.toward(mu_qp, alpha)
             X, U = X_new, U_new
             lin = ws.linearize(X, U, nu_y, lam_r)
         stats.update(
             {
                 "kkt_residual": float(kkt),
+                "kkt_history": kkt_history,
                 "merit_penalty": float(rho),
                 "linearize_time": t_lin,
                 "qp_time": t_qp,
@@ -318,14 +358,14 @@ class SQPDriver:
         )
         if soft and status is Status.ITERATION_LIMIT:
             stats["note"] = "the last QPs needed the soft re-solve: the hard problem may be infeasible from x0"
-        it = Iterate(int(k), X, U, nu_y, lam_r)
+        it = Iterate(int(k), X, U, nu_y, lam_r, mu)
         return it, status, stats
 
     def cold_iterate(self, x0: np.ndarray, k: int) -> tuple[Iterate, Status, dict[str, Any]]:
         """SQP to convergence from the cold-start plan."""
         X, U = self.cold_start(x0, self.ocp.horizon_offset(k))
         zero = np.zeros((self.H, self.ocp.nx))
-        return self.sqp(x0, k, X, U, zero, zero.copy(), self.max_iter)
+        return self.sqp(x0, k, X, U, zero, zero.copy(), None, self.max_iter)
 
     # ------------------------------------------------------------------ the real-time iteration
     def prepare(self, it: Iterate, k: int) -> Iterate:
@@ -342,11 +382,11 @@ class SQPDriver:
             _, stationarity = ws_src.step_model(src, it.X, it.U)
             it.kkt_residual = max(stationarity, src.merit_parts[3], src.merit_parts[4])
             if self.hessian == "exact":
-                it.nu_y, it.lam_r = ws_src.multipliers(src, it.X, it.U)
+                it.nu_y, it.lam_r = ws_src.multipliers(src, it.X, it.U, it.mu)
             it.source = None
             moved = self.shifted(it, k)
             assert moved is not None
-        X, U, nu_y, lam_r = moved
+        X, U, nu_y, lam_r, mu = moved
         ws = self.workspace(self.ocp.horizon_offset(k))
         lin = ws.linearize(X, U, nu_y, lam_r)
         if not lin.unusable:
@@ -367,7 +407,7 @@ class SQPDriver:
         if lin is None:
             return None, Status.NOT_SOLVED, {"note": "no plan to shift to this sample"}
         t1 = time.perf_counter()
-        X, U, qp_status, stats = self.solve_qp(lin, x)
+        X, U, qp_status, stats, mu = self.solve_qp(lin, x)
         stats["feedback_time"] = time.perf_counter() - t1
         stats["preparation_time"] = t_prep if prepared_here else lin.seconds
         stats["prepared_in_call"] = prepared_here
@@ -375,13 +415,13 @@ class SQPDriver:
         it.prepared, it.prepared_for = None, -1
         if U is None or X is None:
             return None, qp_status, stats
-        new = Iterate(int(k), X, U, it.nu_y, it.lam_r, source=lin)
+        new = Iterate(int(k), X, U, it.nu_y, it.lam_r, mu if mu is not None else it.mu, source=lin)
         status = Status.REAL_TIME_ITERATE if qp_status is not Status.SOFT_FALLBACK else Status.SOFT_FALLBACK
         if self.per_call > 1:
             if self.hessian == "exact":
-                new.nu_y, new.lam_r = self.workspace(lin.start_sample).multipliers(lin, X, U)
+                new.nu_y, new.lam_r = self.workspace(lin.start_sample).multipliers(lin, X, U, new.mu)
             new.source = None
-            more, sqp_status, sqp_stats = self.sqp(x, k, X, U, new.nu_y, new.lam_r, self.per_call - 1)
+            more, sqp_status, sqp_stats = self.sqp(x, k, X, U, new.nu_y, new.lam_r, new.mu, self.per_call - 1)
             stats.update({f"sqp_{key}" if key in stats else key: v for key, v in sqp_stats.items()})
             if sqp_status is Status.SOLVED:
                 status = Status.SOLVED

@@ -80,12 +80,57 @@ class QPSettings:
 
 @dataclass
 class QPResult:
-    """What a QP solve returned: primal solution (``None`` if there is none), status, iterations."""
+    """What a QP solve returned: primal solution (``None`` if there is none), status, iterations.
+
+    ``duals`` are the multipliers of the rows of ``C`` (``P z + q + C^T y + (box terms) = 0``: ``y > 0``
+    where a row is at its upper bound, ``< 0`` at its lower one), or ``None`` where the adapter
+    does not return them.
+    """
 
     z: np.ndarray | None
     status: Status
     iterations: int
     raw_status: str
+    duals: np.ndarray | None = None
+
+
+def polish(
+    P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray, z: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """An iterative solver's answer of ``min 1/2 z'Pz + q'z, l <= Cz <= u`` made exact on its active set.
+
+    The rows it holds at a bound (as OSQP's polish guesses them: within the multiplier's size of the
+    bound) are solved as equalities with the stationarity condition, one dense KKT system. Returns
+    ``(z, y)``, or ``None`` where the guess is not confirmed (a row violated, a multiplier of the
+    wrong sign, a singular system): the caller keeps the solver's answer. Why: a tolerance on the
+    KKT residual leaves an error of that over the smallest curvature, which on the near-singular
+    QPs of an exact-Hessian SQP is far above the SQP's own tolerance.
+    """
+    n = P.shape[0]
+    Cz = C @ z
+    lower = (Cz - l) < -y
+    upper = (u - Cz) < y
+    active = lower | upper
+    A = C[active]
+    b = np.where(upper[active], u[active], l[active])
+    k = A.shape[0]
+    K = np.zeros((n + k, n + k))
+    K[:n, :n], K[:n, n:], K[n:, :n] = P, A.T, A
+    try:
+        sol = np.linalg.solve(K, np.concatenate([-q, b]))
+    except np.linalg.LinAlgError:
+        return None
+    if not np.isfinite(sol).all():
+        return None
+    z_new, y_active = sol[:n], sol[n:]
+    y_new = np.zeros_like(y)
+    y_new[active] = y_active
+    scale = 1.0 + np.abs(Cz)
+    tol = 1e-9 * scale
+    Cz_new = C @ z_new
+    feasible = bool(np.all(Cz_new >= l - tol) and np.all(Cz_new <= u + tol))
+    signs = bool(np.all(y_new[upper] >= -1e-12) and np.all(y_new[lower] <= 1e-12))
+    return (z_new, y_new) if feasible and signs else None
 
 
 class QPBackend(abc.ABC):

@@ -54,6 +54,13 @@ class DAQPBackend(QPBackend):
 
     def _update_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
         flag = self._model.update(H=P, A=C) if self.m else self._model.update(H=P)
+        if flag == -1 and self.m:
+            # Infeasible at the bounds it holds (the check of setup above, now against the last solve's bounds
+            # with the new matrices): free the rows and take the matrices again; every solve passes its bounds.
+            free_u, free_l = self._upper.copy(), self._lower.copy()
+            free_u[self.n :], free_l[self.n :] = np.inf, -np.inf
+            self._model.update(bupper=free_u, blower=free_l)
+            flag = self._model.update(H=P, A=C)
         if flag is not None and flag < 0:
             raise SolverOptionError(f"daqp could not take the new QP matrices (exit flag {flag}).")
 
@@ -75,4 +82,8 @@ class DAQPBackend(QPBackend):
     def _solve(self) -> QPResult:
         z, _, flag, info = self._model.solve()
         status = _DAQP_STATUS.get(flag, Status.NUMERICAL_ERROR)
-        return QPResult(z if status.success else None, status, int(info["iterations"]), f"exitflag {flag}")
+        if not status.success:
+            return QPResult(None, status, int(info["iterations"]), f"exitflag {flag}")
+        lam = info.get("lam")  # the multipliers of [I; C]: the box's, then the rows'
+        duals = np.asarray(lam[self.n :], dtype=float) if lam is not None and len(lam) == self.n + self.m else None
+        return QPResult(z, status, int(info["iterations"]), f"exitflag {flag}", duals)

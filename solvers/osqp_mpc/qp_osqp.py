@@ -140,5 +140,6 @@ class OSQPBackend(QPBackend):
             status = Status.ITERATION_LIMIT
         else:
             status = Status.NUMERICAL_ERROR
-        z = res.x if status.success else None
-        return QPResult(z, status, int(res.info.iter), str(res.info.status))
+        if not status.success:
+            return QPResult(None, status, int(res.info.iter), str(res.info.status))
+        return QPResult(res.x, status, int(res.info.iter), str(res.info.status), res.y[self.n :])  # y of [I; C]

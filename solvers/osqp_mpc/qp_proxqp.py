@@ -6,7 +6,7 @@ import numpy as np
 
 from ocp_toolbox.contract.status import Status
 
-from .qp_base import QPBackend, QPData, QPResult
+from .qp_base import QPBackend, QPData, QPResult, polish
 
 __all__ = ["ProxQPBackend"]
 
@@ -27,6 +27,9 @@ class ProxQPBackend(QPBackend):
 
         P, q, lb, ub, C, l, u = data.P, data.q, data.lb, data.ub, data.C, data.l, data.u
         self._proxqp = proxqp
+        # Decisions without a box (the SQP's): the answer is polished on its active rows (see polish).
+        self._P, self._C = np.array(P, dtype=float), np.array(C, dtype=float)
+        self._polishes = bool(self.m) and not (np.isfinite(lb).any() or np.isfinite(ub).any())
         self._qp = proxqp.dense.QP(self.n, 0, self.m, True)
         self._qp.settings.eps_abs = self.eps
         self._qp.settings.eps_rel = 0.0
@@ -44,6 +47,7 @@ class ProxQPBackend(QPBackend):
             self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
     def _update_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
+        self._P, self._C = np.array(P, dtype=float), np.array(C, dtype=float)
         if self.m:
             self._qp.update(H=P, C=C)
         else:
@@ -65,5 +69,12 @@ class ProxQPBackend(QPBackend):
             status = Status.ITERATION_LIMIT
         else:
             status = Status.NUMERICAL_ERROR
-        z = self._qp.results.x.copy() if status.success else None
-        return QPResult(z, status, int(info.iter), str(info.status))
+        if not status.success:
+            return QPResult(None, status, int(info.iter), str(info.status))
+        z = self._qp.results.x.copy()
+        duals = self._qp.results.z[: self.m].copy()  # ProxQP's z: C's rows, then the box's
+        if self._polishes:
+            exact = polish(self._P, q, self._C, l, u, z, duals)
+            if exact is not None:
+                z, duals = exact
+        return QPResult(z, status, int(info.iter), str(info.status), duals)

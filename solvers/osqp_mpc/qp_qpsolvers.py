@@ -98,6 +98,18 @@ class QPSolversBackend(QPBackend):
         self._kwargs = dict(self.options)
         self._bounds = (lb, ub)
 
+    def _row_duals(self, z: np.ndarray | None) -> np.ndarray | None:
+        """The rows' multipliers from qpsolvers' ``z`` of ``G = [C[hi]; -C[lo]]`` (``None`` where it gives none)."""
+        if self._G is None:
+            return np.zeros(self.m)
+        if z is None or len(z) != self._G.shape[0]:
+            return None
+        y = np.zeros(self.m)
+        n_hi = int(np.count_nonzero(self._hi))
+        y[self._hi] += z[:n_hi]
+        y[self._lo] -= z[n_hi:]
+        return y
+
     def _update_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
         lb, ub = self._bounds
         l, u = np.where(self._lo, 0.0, -np.inf), np.where(self._hi, 0.0, np.inf)
@@ -119,5 +131,5 @@ class QPSolversBackend(QPBackend):
             except Exception as exc:  # solver-specific failures are reported as a status, never raised mid-loop
                 return QPResult(None, Status.NUMERICAL_ERROR, 0, f"{type(exc).__name__}: {exc}")
         if sol.found and sol.x is not None and np.isfinite(sol.x).all():
-            return QPResult(np.asarray(sol.x, dtype=float), Status.SOLVED, 0, "found")
+            return QPResult(np.asarray(sol.x, dtype=float), Status.SOLVED, 0, "found", self._row_duals(sol.z))
         return QPResult(None, Status.INFEASIBLE, 0, "not found")

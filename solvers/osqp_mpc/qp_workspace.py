@@ -11,6 +11,7 @@ the hard and the soft QP as the two attempts of the plan pipeline
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +27,9 @@ from .condense import CondensedQP
 from .offsets import MinimiserForm, QPOffset
 from .options import OSQPMPCOptions
 from .qp_base import QPBackend, QPData, QPResult, QPSettings
+
+#: NaN-propagating maximum without ``np.max``'s wrapper (microseconds on the controller's path).
+_largest = np.maximum.reduce
 
 __all__ = ["QPAnswer", "QPWorkspace"]
 
@@ -231,25 +235,31 @@ class QPWorkspace:
         r = qp.C_controls @ U
         mh = qp.m_hard
         if mh == qp.m:
-            return max(0.0, float(np.max(off.l - r)), float(np.max(r - off.u))), 0.0
-        viol = max(0.0, float(np.max(off.l[:mh] - r[:mh], initial=0.0)))
-        viol = max(viol, float(np.max(r[:mh] - off.u[:mh], initial=0.0)))
+            return max(0.0, float(_largest(off.l - r)), float(_largest(r - off.u))), 0.0
+        viol = max(0.0, float(_largest(off.l[:mh] - r[:mh], initial=0.0)))
+        viol = max(viol, float(_largest(r[:mh] - off.u[:mh], initial=0.0)))
         # Each soft row bounds one side of its place (the other is infinite): what its slack must cover.
-        soft = max(0.0, float(np.max(off.l[mh:] - r[mh:])), float(np.max(r[mh:] - off.u[mh:])))
+        soft = max(0.0, float(_largest(off.l[mh:] - r[mh:])), float(_largest(r[mh:] - off.u[mh:])))
         return viol, soft
 
     def in_box(self, off: QPOffset, z: np.ndarray | None) -> np.ndarray | None:
         """The controls ``z`` clipped into the box, or ``None`` when not finite or further than ``box_tolerance``."""
         if z is None:
             return None
+        if off.qp.box_free:  # nothing to clip: refuse only what is not finite
+            return z if math.isfinite(_largest(np.absolute(z), axis=None)) else None
         lb, ub = off.qp.control_box
         V, distance = clip_into_box(z, lb, ub)
         return V if distance <= self.options.box_tolerance else None  # NaN compares False: refused
 
-    def solve_elastic(self, off: QPOffset, x0: np.ndarray) -> tuple[np.ndarray | None, Status, dict[str, Any]]:
-        """An SQP subproblem: the hard QP, else its soft QP; ``(controls in the box or None, status, stats)``.
+    def solve_elastic(
+        self, off: QPOffset, x0: np.ndarray
+    ) -> tuple[np.ndarray | None, Status, dict[str, Any], np.ndarray | None]:
+        """An SQP subproblem: the hard QP, else its soft QP; ``(controls in the box or None, status, stats, duals)``.
 
-        The statuses are the plan pipeline's (:func:`~ocp_toolbox.contract.pipeline.soft_answer_status`).
+        The statuses are the plan pipeline's (:func:`~ocp_toolbox.contract.pipeline.soft_answer_status`);
+        ``duals`` are the multipliers of the hard QP's rows (the soft QP's mapped back onto them), or
+        ``None`` where the QP solver gives none.
         """
         hard = self.solve_hard(off, x0, None)
         U = self.in_box(off, hard.z) if hard.result.status.success else None
@@ -261,10 +271,10 @@ class QPWorkspace:
             "violation": viol,
         }
         if U is not None and viol <= self.row_tolerance:
-            return U, hard.result.status, stats
+            return U, hard.result.status, stats, hard.result.duals
         status = hard.result.status if not hard.result.status.success else Status.NUMERICAL_ERROR
         if not self.has_soft(off):
-            return None, status, stats
+            return None, status, stats, None
         soft = self.solve_soft(off, x0, None)
         U = self.in_box(off, soft.z) if soft.result.status.success else None
         viol = self.row_violations(off, U)[0] if U is not None else np.inf
@@ -276,5 +286,13 @@ class QPWorkspace:
             hard_status=status.value,
         )
         if U is None:
-            return None, soft.result.status if not soft.result.status.success else Status.NUMERICAL_ERROR, stats
-        return U, soft_answer_status(viol, self.row_tolerance), stats
+            return None, soft.result.status if not soft.result.status.success else Status.NUMERICAL_ERROR, stats, None
+        return U, soft_answer_status(viol, self.row_tolerance), stats, self.soft_duals(off, soft.result.duals)
+
+    @staticmethod
+    def soft_duals(off: QPOffset, y: np.ndarray | None) -> np.ndarray | None:
+        """The soft QP's row multipliers on the hard QP's rows (each relaxed row is two rows there, one per side)."""
+        if y is None:
+            return None
+        f, mh = off.qp.fixed_rows, off.qp.m_hard - off.qp.fixed_rows
+        return np.concatenate([y[:f], y[f : f + mh] + y[f + mh : f + 2 * mh], y[f + 2 * mh :]])

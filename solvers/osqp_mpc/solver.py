@@ -340,7 +340,7 @@ class CondensedMPC(PipelineSolver):
                 # that plan (or, where it is not finite, from the cold start, as the first call of a loop does).
                 failed = {"rti_qp_status": str(status), "rti_feedback_time": stats.get("feedback_time")}
                 moved = sqp.shifted(warm_start, k)
-                if moved is not None and all(np.isfinite(a).all() for a in moved):
+                if moved is not None and all(np.isfinite(a).all() for a in moved[:4]):
                     it, status, stats = sqp.sqp(x, k, *moved, sqp.max_iter)
                 else:
                     it, status, stats = sqp.cold_iterate(x, k)

@@ -46,7 +46,7 @@ from ocp_toolbox.contract.pipeline import WarmStart
 from ocp_toolbox.model.problem import OCP
 
 from .condense import CondensedQP
-from .linearize import HessianKind, HorizonModel, NodeValues, StageValues, positive_definite
+from .linearize import HessianKind, HorizonModel, NodeValues, RowMultipliers, StageValues, positive_definite
 from .sqp_condense import HorizonRows, condense_model
 from .sqp_condense import batched_matvec as _bmv
 
@@ -67,6 +67,8 @@ class Iterate(WarmStart):
         Multipliers of the steps' values ``y_j = F(x_j, u_j)`` (exact Hessian only; zeros otherwise).
     lam_r : ndarray, shape (H, nx)
         Multipliers of ``x_{j+1} = R(y_j)`` where a reset follows step ``j`` (exact Hessian only).
+    mu : RowMultipliers or None
+        Multipliers of the rows (the last QP's duals); ``None``: zero (a cold start).
     prepared : Linearization or None
         The linearisation about this plan shifted to ``prepared_for`` (the RTI's preparation).
     """
@@ -76,6 +78,7 @@ class Iterate(WarmStart):
     U: np.ndarray
     nu_y: np.ndarray
     lam_r: np.ndarray
+    mu: RowMultipliers | None = None
     prepared: Linearization | None = None
     prepared_for: int = -1
     #: The linearisation whose QP gave this plan (the real-time iteration's; for the next preparation).
@@ -152,6 +155,7 @@ class SQPWorkspace:
         self.ocp, self.H, self.model, self.rows = ocp, int(horizon), model, rows
         self.layout = ocp.horizon_layout(start_sample, self.H)
         self.hessian, self.pd_floor = hessian, pd_floor
+        self.zero_mu = model.zero_multipliers()  # the layout of the rows' multipliers
         self._static: dict[str, Any] = {}  # what condense_model derives from the layout alone
         self.set_table(None)
 
@@ -197,6 +201,39 @@ class SQPWorkspace:
         lin.merit_parts = self.merit_parts(st.cost, st.term, st.y, st.reset, st.mixed, st.term_rows, nd, X)
         lin.seconds = time.perf_counter() - t0
         return lin
+
+    def row_multipliers(self, lin: Linearization, duals: np.ndarray | None) -> RowMultipliers | None:
+        """The QP's row duals placed by row (``None`` where the QP solver gives none).
+
+        The condensed rows are, in this order before the hard rows are put first: the control box
+        (linear in ``v``: no curvature, dropped), the mixed rows per step, the state rows on
+        ``x_1..x_H``, the terminal rows on each charged step's value and on ``x_H`` where the end
+        charges them (:func:`~solvers.osqp_mpc.sqp_condense.condense_model`).
+        """
+        if duals is None or duals.shape[0] != lin.qp.m or not np.isfinite(duals).all():
+            return None
+        order, fixed = self._static["rows"][5], self._static["rows"][6]
+        y = duals
+        if order is not None:
+            y = np.empty_like(duals)
+            y[order] = duals
+        H, lay, m = self.H, self.layout, self.model
+        nm, ns, nt = m.n_mixed, m.n_state, m.n_term
+        mu = RowMultipliers(*(np.zeros_like(a) for a in self.zero_mu.values()))
+        at = fixed
+        if self.rows.mixed.size:
+            mu.mixed[:] = y[at : at + H * nm].reshape(H, nm)
+            at += H * nm
+        if self.rows.state.size:
+            mu.state[1:] = y[at : at + H * ns].reshape(H, ns)
+            at += H * ns
+        if self.rows.terminal.size:
+            charged = np.flatnonzero(lay.terminal_row >= 0)
+            mu.term[charged] = y[at : at + charged.size * nt].reshape(charged.size, nt)
+            at += charged.size * nt
+            if lay.final_row >= 0:
+                mu.final[H] = y[at : at + nt]
+        return mu
 
     def merit_parts(
         self,
@@ -277,17 +314,22 @@ class SQPWorkspace:
             stat = max(stat, float(np.abs(Hx).max(initial=0.0)))
         return change, stat
 
-    def multipliers(self, lin: Linearization, X_new: np.ndarray, U_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def multipliers(
+        self, lin: Linearization, X_new: np.ndarray, U_new: np.ndarray, mu: RowMultipliers | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Costate estimates at the QP's answer, by the adjoint recursion of the linearised model.
 
         ``nu_y[j]`` multiplies ``y_j = F(x_j, u_j)``, ``lam_r[j]`` the reset's ``x_{j+1} = R(y_j)``.
-        Row multipliers are not included (the QP adapters do not return them), so where rows are
-        active the exact Hessian misses their share of the costates.
+        The rows' multipliers ``mu`` (the QP's duals) add their rows' gradients; without them
+        (``None``: a QP solver that gives no duals) the costates miss the active rows' share.
         """
         st, nd, lay = lin.stages, lin.nodes, self.layout
         H, nx = self.H, self.ocp.nx
         dz = np.concatenate([X_new[:H] - lin.X[:H], U_new - lin.U], axis=1)
         g = st.cost_grad[:, :nx] + _bmv(st.cost_hess[:, :nx], dz)
+        if mu is not None:
+            g += _bmv(np.swapaxes(st.mixed_jac[:, :, :nx], 1, 2), mu.mixed)
+            g += _bmv(np.swapaxes(nd.state_jac[:H], 1, 2), mu.state[:H])
         if "costate_static" not in self._static:
             charged = lay.terminal_row >= 0
             eye = np.broadcast_to(np.eye(nx), (H, nx, nx))
@@ -297,8 +339,14 @@ class SQPWorkspace:
         t = np.zeros((H, nx))
         if charged.any():
             t[charged] = st.term_grad[charged] + _bmv(st.term_hess[charged], _bmv(st.jac[charged], dz[charged]))
+            if mu is not None:
+                t[charged] += _bmv(np.swapaxes(st.term_rows_jac[charged], 1, 2), mu.term[charged])
         lamH = np.zeros(nx)
         if lay.final_row >= 0:
             lamH = nd.term_grad[H] + nd.term_hess[H] @ (X_new[H] - lin.X[H])
+            if mu is not None:
+                lamH = lamH + nd.term_rows_jac[H].T @ mu.final[H]
+        if mu is not None:
+            lamH = lamH + nd.state_jac[H].T @ mu.state[H]
         nu_y, lam_r = self.model.costates(st.jac[:, :, :nx], S, g, t, mask, lamH)
         return nu_y, lam_r
