@@ -26,6 +26,7 @@ the check keeps ``Problem.solve`` for that problem: the answers stay cvxpy's.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -34,7 +35,7 @@ import numpy as np
 
 __all__ = ["ClarabelDirect", "DirectData", "available", "direct_data", "status_map"]
 
-#: A solve's outcome as cvxpy states it: (cvxpy status, controls or None, iterations, seconds inside Clarabel).
+#: A solve's outcome as cvxpy states it: (cvxpy status, controls or None, iterations, seconds in the solve).
 Outcome = tuple[str, "np.ndarray | None", int, float]
 
 
@@ -220,12 +221,14 @@ class ClarabelDirect:
         else:
             solver.update(P=data.P, q=data.q, A=data.A, b=b)
             self._updated = solver
+        t = time.perf_counter()
         answer = solver.solve()
+        seconds = time.perf_counter() - t  # our clock: Clarabel's own solve_time was seen above the whole call's
         status = self._statuses.get(str(answer.status), "solver_error")
         if status == "solver_error":
             return None
         U = data.controls_of(answer.x) if status in ("optimal", "optimal_inaccurate") else None
-        return status, U, int(answer.iterations), float(answer.solve_time)
+        return status, U, int(answer.iterations), seconds
 
     def check(self, solve: Callable[[], Outcome]) -> str:
         """After an optimal ``Problem.solve``: find the direct data and keep them if they re-solve it exactly.

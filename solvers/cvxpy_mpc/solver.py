@@ -226,8 +226,8 @@ class CvxpyMPC(PipelineSolver):
                     solver,
                     wall,
                 )
-            if outcome[3] is None:
-                outcome = (*outcome[:3], wall)
+            # The solver's own time where cvxpy states it, never more than the wall time around it.
+            outcome = (*outcome[:3], wall if outcome[3] is None else min(outcome[3], wall))
             if direct is not None and not direct.checked and outcome[0] == "optimal":
                 self._check_direct(prob)
         raw, U, iterations, seconds = outcome
