@@ -43,6 +43,8 @@ HORIZON_MODELS: ProblemCache[HorizonModel] = ProblemCache("osqp-mpc")
 _ARMIJO, _MIN_STEP, _BACKTRACK, _ROUNDOFF = 1e-4, 1e-6, 0.5, 1e-13
 _RHO_MIN = 1.0  # the merit's smallest penalty on defects and violations
 _NONMONOTONE = 5  # iterates the line search's reference merit looks back over
+#: The cold starts of ``initial_guess`` written here; any other string names a backend whose plan starts SQP.
+PLAIN_GUESSES = ("terminal", "hold", "rollout")
 
 
 def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
@@ -95,6 +97,13 @@ class SQPDriver:
         self.ocp, self.H, self.name = ocp, int(horizon), name
         self.qp = qp
         self.initial_guess = options.initial_guess
+        self.restart_from: str | None = options.restart_from
+        self.restart_after = int(options.restart_after)
+        self.guessers: dict[str, Any] = {}  # the backends whose plans start SQP, by name (built once)
+        if isinstance(self.initial_guess, str) and self.initial_guess not in PLAIN_GUESSES:
+            # Built here, so a backend that refuses the problem says so when this solver is built.
+            self.guessers[self.initial_guess] = self._guesser(self.initial_guess)
+        self.last_guess: dict[str, Any] = {}  # how that backend's last solve went, for the stats
         self.parameter_values: np.ndarray = ocp.parameter_values
         opts = options
         self.hessian: HessianKind = resolve_hessian(opts.hessian, ocp)
@@ -187,6 +196,11 @@ class SQPDriver:
         ocp, H = self.ocp, self.H
         guess = self.initial_guess
         U = np.tile(self._safe, (H, 1))
+        if isinstance(guess, str) and guess not in PLAIN_GUESSES:
+            plan = self._backend_plan(guess, x0, start_sample)
+            if plan is not None:
+                return plan
+            guess = "terminal"
         if callable(guess):
             Xg, Ug = guessed_plan(self.name, guess, ocp, x0, start_sample, H)
             return np.vstack([x0, Xg]), Ug
@@ -204,6 +218,38 @@ class SQPDriver:
                 s = (np.arange(H + 1) / H)[:, None]
                 return (1.0 - s) * x0 + s * target, U
         return np.tile(x0, (H + 1, 1)), U
+
+    def _guesser(self, name: str) -> Any:
+        """Backend ``name`` on this problem and horizon, with its defaults (through the registry: no backend imports
+        another)."""
+        from ocp_toolbox.contract.registry import make_solver
+
+        return make_solver(name, self.ocp, horizon=self.H)
+
+    def _backend_plan(self, name: str, x0: np.ndarray, start_sample: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The plan of backend ``name``'s ``solve()`` of this problem and horizon from ``x0``, ``None`` where it fails.
+
+        A plan it reports as an answer (solved, inaccurate, its soft re-solve) and finite is taken;
+        ``last_guess`` says how its solve went (for the stats) and, where no plan is taken, why.
+        """
+        solver = self.guessers.get(name)
+        if solver is None:
+            try:
+                solver = self.guessers[name] = self._guesser(name)
+            except Exception as exc:  # a backend that refuses the problem: no plan, and the reason
+                self.last_guess = {"guess_solver": name, "note": f"{name} could not be built: {exc}"}
+                return None
+        if solver.parameter_values is not self.parameter_values:
+            solver.set_parameter_values(self.parameter_values)
+        t0 = time.perf_counter()
+        sol = solver.solve(x0, start_sample)
+        seconds = time.perf_counter() - t0
+        usable = sol.status.success and np.isfinite(sol.x).all() and np.isfinite(sol.u).all()
+        self.last_guess = {"guess_solver": name, "guess_status": str(sol.status), "guess_time": seconds}
+        if not usable:
+            self.last_guess["note"] = f"the {name} plan ended {sol.status}: not taken"
+            return None
+        return np.asarray(sol.x, dtype=float), np.asarray(sol.u, dtype=float)
 
     def shifted(self, it: Iterate, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Any] | None:
         """The iterate moved to start at global sample ``k`` (its last node and control repeated), or ``None``.
@@ -363,9 +409,45 @@ class SQPDriver:
 
     def cold_iterate(self, x0: np.ndarray, k: int) -> tuple[Iterate, Status, dict[str, Any]]:
         """SQP to convergence from the cold-start plan."""
-        X, U = self.cold_start(x0, self.ocp.horizon_offset(k))
+        self.last_guess = {}
+        i = self.ocp.horizon_offset(k)
+        X, U = self.cold_start(x0, i)
         zero = np.zeros((self.H, self.ocp.nx))
-        return self.sqp(x0, k, X, U, zero, zero.copy(), None, self.max_iter)
+        restart = self.restart_from if self.restart_from != self.initial_guess else None
+        first_budget = min(self.max_iter, self.restart_after) if restart is not None else self.max_iter
+        it, status, stats = self.sqp(x0, k, X, U, zero, zero.copy(), None, first_budget)
+        notes = [self.last_guess.pop("note")] if "note" in self.last_guess else []
+        left = self.max_iter - stats["sqp_iterations"]
+        if status is not Status.SOLVED and restart is not None and left > 0:
+            # SQP has not converged from the cold start: once more from the restart backend's plan (an interior-point
+            # solve finds the basin that the first plan missed, as acados users do by hand); where there is no such
+            # plan, the first run goes on.
+            first = f"SQP from the {self._guess_name()} guess ended {status} after {stats['sqp_iterations']} iterations"
+            plan = self._backend_plan(restart, x0, i)
+            if "note" in self.last_guess:
+                notes.append(self.last_guess.pop("note"))
+            if plan is not None:
+                notes.append(f"{first}; restarted from the {restart} plan")
+                stats["restarted_from"] = restart
+                start = (*plan, zero, zero.copy(), None)
+            else:
+                start = (it.X, it.U, it.nu_y, it.lam_r, it.mu)
+            counted = ("sqp_iterations", "qp_iterations", "line_search_steps", "linearize_time", "qp_time")
+            done = {key: stats[key] for key in counted if key in stats}
+            stats.pop("note", None)  # the first run's; the notes above say how it ended
+            it, status, more = self.sqp(x0, k, *start, left)
+            stats.update({key: value for key, value in more.items() if key != "kkt_history"})
+            stats["kkt_history"] = stats.get("kkt_history", []) + more.get("kkt_history", [])
+            for key, value in done.items():
+                stats[key] += value
+        stats.update(self.last_guess)
+        if notes:
+            stats["note"] = "; ".join(([stats["note"]] if "note" in stats else []) + notes)
+        return it, status, stats
+
+    def _guess_name(self) -> str:
+        """The option ``initial_guess`` in words."""
+        return repr(self.initial_guess) if isinstance(self.initial_guess, str) else "user's"
 
     # ------------------------------------------------------------------ the real-time iteration
     def prepare(self, it: Iterate, k: int) -> Iterate:

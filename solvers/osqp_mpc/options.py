@@ -85,12 +85,27 @@ class OSQPMPCOptions(SolverOptions):
         "(CasADi's shell JIT; gcc must be on PATH): 2-4x faster preparations, about a second of compilation when "
         "the solver is built (kept on the OCP for later solvers of the same horizon).",
     )
-    initial_guess: Literal["terminal", "hold", "rollout"] | Callable[..., Any] = doc(
+    initial_guess: Literal["terminal", "hold", "rollout"] | str | Callable[..., Any] = doc(
         "terminal",
         "Nonlinear problems: cold-start plan. 'terminal': states interpolated from x0 to the minimiser of the "
         "terminal cost (found by Newton's method from 0; 'hold' where there is none), controls at the safe control, "
-        "as ipopt-ms starts; 'hold': x0 at every node; 'rollout': the safe control simulated by the model; or a "
-        "callable f(x0, start_sample) -> (X, U) with X (H, nx) the states x_1..x_H and U (H, nu).",
+        "as ipopt-ms starts; 'hold': x0 at every node; 'rollout': the safe control simulated by the model; the "
+        "name of another backend, e.g. 'ipopt-ms': the plan of its solve() of the same problem and horizon (an "
+        "interior-point cold start, as acados users do by hand; 'terminal' where it fails); or a callable "
+        "f(x0, start_sample) -> (X, U) with X (H, nx) the states x_1..x_H and U (H, nu).",
+    )
+
+    restart_from: str | None = doc(
+        "ipopt-ms",
+        "Nonlinear problems: where SQP from initial_guess has not converged on a cold start within restart_after "
+        "iterations (or a QP failed), it starts once more from this backend's plan of the same problem (as "
+        "initial_guess=<name>), with what is left of sqp_max_iter; the stats say restarted_from, guess_status, "
+        "guess_time, and sqp_iterations counts both runs. None: one run of sqp_max_iter iterations.",
+    )
+    restart_after: int = doc(
+        30,
+        "Nonlinear problems: SQP iterations of a cold start before restart_from's plan is tried (SQP from a "
+        "good guess converged within 27 on every problem of benchmarks/bench_sqp_cold_starts.py).",
     )
 
     def validate(self, who: str) -> None:
@@ -116,14 +131,26 @@ class OSQPMPCOptions(SolverOptions):
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise SolverOptionError(f"{who}: {key} must be a positive finite number; got {value!r}.")
-        for key in ("sqp_max_iter", "sqp_iterations_per_call"):
+        for key in ("sqp_max_iter", "sqp_iterations_per_call", "restart_after"):
             value = getattr(self, key)
             if not (isinstance(value, int) and value >= 1):
                 raise SolverOptionError(f"{who}: {key} must be a positive integer; got {value!r} (1 = one QP).")
         if self.hessian not in ("auto", "gauss-newton", "exact"):
             raise SolverOptionError(f"{who}: hessian must be 'auto', 'gauss-newton' or 'exact'; got {self.hessian!r}.")
-        if not (callable(self.initial_guess) or self.initial_guess in ("terminal", "hold", "rollout")):
-            raise SolverOptionError(
-                f"{who}: initial_guess must be 'terminal', 'hold', 'rollout' or a callable "
-                f"f(x0, start_sample) -> (X, U); got {self.initial_guess!r}."
-            )
+        plain = ("terminal", "hold", "rollout")
+        guess_ok = callable(self.initial_guess) or self.initial_guess in plain
+        if not guess_ok or self.restart_from is not None:
+            from ocp_toolbox.contract.registry import available_solvers
+
+            others = [n for n in available_solvers() if n != "osqp-mpc"]
+            if not (guess_ok or (isinstance(self.initial_guess, str) and self.initial_guess in others)):
+                raise SolverOptionError(
+                    f"{who}: initial_guess must be 'terminal', 'hold', 'rollout', the name of another backend "
+                    f"installed here ({', '.join(others)}; e.g. 'ipopt-ms') or a callable "
+                    f"f(x0, start_sample) -> (X, U); got {self.initial_guess!r}."
+                )
+            if self.restart_from is not None and self.restart_from not in others:
+                raise SolverOptionError(
+                    f"{who}: restart_from must be the name of another backend installed here "
+                    f"({', '.join(others)}; e.g. 'ipopt-ms') or None; got {self.restart_from!r}."
+                )
