@@ -229,7 +229,8 @@ class SQPDriver:
     def _backend_plan(self, name: str, x0: np.ndarray, start_sample: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The plan of backend ``name``'s ``solve()`` of this problem and horizon from ``x0``, ``None`` where it fails.
 
-        A plan it reports as an answer (solved, inaccurate, its soft re-solve) and finite is taken;
+        A plan it reports as an answer of the hard problem (solved, solved inaccurately) and finite
+        is taken;
         ``last_guess`` says how its solve went (for the stats) and, where no plan is taken, why.
         """
         solver = self.guessers.get(name)
@@ -244,7 +245,8 @@ class SQPDriver:
         t0 = time.perf_counter()
         sol = solver.solve(x0, start_sample)
         seconds = time.perf_counter() - t0
-        usable = sol.status.success and np.isfinite(sol.x).all() and np.isfinite(sol.u).all()
+        answered = sol.status in (Status.SOLVED, Status.SOLVED_INACCURATE)  # not a softened problem's plan
+        usable = answered and np.isfinite(sol.x).all() and np.isfinite(sol.u).all()
         self.last_guess = {"guess_solver": name, "guess_status": str(sol.status), "guess_time": seconds}
         if not usable:
             self.last_guess["note"] = f"the {name} plan ended {sol.status}: not taken"
