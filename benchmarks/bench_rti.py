@@ -36,6 +36,10 @@ horizon model):
 4. **Pendulum swing-up.** Of part 2's pendulum rollouts, the share that stand up: pole within
    0.1 rad of upright (angle wrapped to [-pi, pi)) at the end of the phase, and the share that
    stay within it over the last 0.5 s (10 samples).
+5. **Horizon sweep.** ``RTI DAQP`` and receding ``ipopt-ms`` on the cart-pole stabilisation at
+   H = 25, 50, 100, 200 (``--horizon-sweep``), timed as in part 1 (interleaved per horizon):
+   per-call medians, each over its value at the first horizon, and the exponent of a
+   least-squares fit of log time on log H.
 
 A list of checks closes the run: any non-finite number, unusable status, preparation done
 inside the call after ``ctrl.prepare``, SQP not converged, or a plan whose solver-reported cost
@@ -88,6 +92,8 @@ from ocp_toolbox.lab.files import atomic_file, plain_json  # noqa: E402
 PROBLEMS: dict[str, int | None] = {"cartpole-stabilization": 50, "pendulum": None, "planar-quadrotor": None}
 #: Part 3 only (solve from the nominal start).
 SOLVE_ONLY: dict[str, int | None] = {"cartpole-swing-up": None}
+#: Part 5: the cart-pole stabilisation's per-call time against the horizon.
+SWEEP_PROBLEM, SWEEP_HORIZONS = "cartpole-stabilization", (25, 50, 100, 200)
 #: --quick: short horizons, so that nothing takes long to build.
 QUICK_HORIZONS: dict[str, int] = {
     "cartpole-stabilization": 20,
@@ -480,6 +486,59 @@ def solve_only(name: str, horizon: int | None, args: argparse.Namespace, checks:
     return res
 
 
+def horizon_sweep(name: str, horizons: list[int], args: argparse.Namespace, checks: list[str]) -> dict[str, Any]:
+    """Part 5: RTI DAQP and receding ipopt-ms on ``name`` at each horizon, timed loops interleaved per horizon."""
+    ocp = ot.make_problem(name)
+    steps = args.steps or ocp.N
+    noise = fixed_noise(ocp, steps, args.seed, args.timing_noise)
+    configs = [controller_configs(args.jit, args.sqp_per_call)[0], Config(IPOPT, IPOPT, {})]
+    rows = []
+    for H in horizons:
+        ctrls = {}
+        for cfg in configs:
+            solver, made, setup = build(ocp, cfg, H, prepare=True)
+            ctrls[cfg.label] = solver.controller()
+            log(f"{name} H = {H}: built {cfg.label} in {made:.2f} s (+ prepare {setup:.2f} s)")
+        records: dict[str, list[LoopRecord]] = {label: [] for label in ctrls}
+        for ctrl in ctrls.values():
+            timed_loop(ocp, ctrl, noise)  # untimed, as in part 1
+        for _ in range(args.repeats):
+            for label, ctrl in ctrls.items():
+                records[label].append(timed_loop(ocp, ctrl, noise))
+        row: dict[str, Any] = {"horizon": H}
+        for label, recs in records.items():
+            row[label] = summarise_timing(recs)
+            if not row[label]["finite"]:
+                checks.append(f"{name} H = {H} / {label}: timed loop stopped: {'; '.join(row[label]['notes'])}")
+        rows.append(row)
+    return {"problem": name, "horizons": horizons, "rows": rows, "rti": configs[0].label}
+
+
+def print_sweep(sweep: dict[str, Any]) -> None:
+    """Part 5's table: per-call medians against the horizon, and each over its value at the first horizon."""
+    rti = sweep["rti"]
+    print(f"\n=== {sweep['problem']}: horizon sweep (part 5) ===")
+    print(
+        f"5. per control call, us ({rti}: call = prepare + feedback; x H0: over the row of H = {sweep['horizons'][0]})"
+    )
+    print("|    H | RTI call | RTI prep |   RTI fb | RTI call x H0 | ipopt call | ipopt x H0 | RTI/ipopt")
+    print("|------|----------|----------|----------|---------------|------------|------------|----------")
+    first = sweep["rows"][0]
+    for row in sweep["rows"]:
+        a, b = row[rti], row[IPOPT]
+        print(
+            f"| {row['horizon']:>4} | {us(a['call_median']):>8} | {us(a['prep_median']):>8} | "
+            f"{us(a['feedback_median']):>8} | {a['call_median'] / first[rti]['call_median']:>13.2f} | "
+            f"{us(b['call_median']):>10} | {b['call_median'] / first[IPOPT]['call_median']:>10.2f} | "
+            f"{a['call_median'] / b['call_median']:>9.3f}"
+        )
+    hs = np.log([row["horizon"] for row in sweep["rows"]])
+    if hs.size >= 2:
+        for label in (rti, IPOPT):
+            slope = np.polyfit(hs, np.log([row[label]["call_median"] for row in sweep["rows"]]), 1)[0]
+            print(f"   {label}: per-call time ~ H^{slope:.2f} (least-squares fit of log time on log H)")
+
+
 def _usable() -> set[str]:
     return {str(s) for s in ot.Status if s.success}
 
@@ -675,8 +734,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS), help="timed problems (default all)"
     )
     parser.add_argument("--no-swing-up", dest="swing_up", action="store_false", help="skip cartpole-swing-up")
+    parser.add_argument(
+        "--horizon-sweep",
+        type=int,
+        nargs="*",
+        default=list(SWEEP_HORIZONS),
+        metavar="H",
+        help=f"part 5's horizons on {SWEEP_PROBLEM} (default {' '.join(map(str, SWEEP_HORIZONS))}; none: skipped)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
+        args.horizon_sweep = [h for h in args.horizon_sweep if h <= 50][:2]
         args.jit = False
         args.repeats = min(args.repeats, 1)
         args.rollouts = min(args.rollouts, 2)
@@ -701,9 +769,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.swing_up:
         for name, horizon in SOLVE_ONLY.items():
             extra.append(solve_only(name, QUICK_HORIZONS[name] if args.quick else horizon, args, checks))
+    sweep = horizon_sweep(SWEEP_PROBLEM, args.horizon_sweep, args, checks) if args.horizon_sweep else None
     info["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     info["wall_seconds"] = time.perf_counter() - t_start
     print_report(results, extra, info, args, checks)
+    if sweep is not None:
+        print_sweep(sweep)
     print(f"total wall time {info['wall_seconds']:.0f} s")
     data = {
         "benchmark": "bench_rti",
@@ -711,6 +782,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "arguments": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "problems": results,
         "solve_only": extra,
+        "horizon_sweep": sweep,
         "checks": checks,
     }
     if args.json is not None:

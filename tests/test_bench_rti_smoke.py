@@ -33,6 +33,12 @@ def test_quick_run_reports_finite_figures_and_statuses(tmp_path):
     assert data["machine"]["blas_threads"]["OPENBLAS_NUM_THREADS"] is not None
     assert [p["problem"] for p in data["problems"]] == ["cartpole-stabilization", "pendulum", "planar-quadrotor"]
     assert [p["problem"] for p in data["solve_only"]] == ["cartpole-swing-up"]
+    sweep = data["horizon_sweep"]  # --quick: the two horizons <= 50 of part 5
+    assert "horizon sweep (part 5)" in text and "per-call time ~ H^" in text
+    assert [row["horizon"] for row in sweep["rows"]] == [25, 50]
+    for row in sweep["rows"]:
+        for label in ("RTI DAQP", "ipopt-ms"):
+            assert finite(row[label]["call_median"]) and row[label]["call_median"] > 0
 
     for p in data["problems"]:
         ctrls = p["controllers"]
