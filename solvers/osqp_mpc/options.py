@@ -138,19 +138,26 @@ class OSQPMPCOptions(SolverOptions):
         if self.hessian not in ("auto", "gauss-newton", "exact"):
             raise SolverOptionError(f"{who}: hessian must be 'auto', 'gauss-newton' or 'exact'; got {self.hessian!r}.")
         plain = ("terminal", "hold", "rollout")
-        guess_ok = callable(self.initial_guess) or self.initial_guess in plain
-        if not guess_ok or self.restart_from is not None:
-            from ocp_toolbox.contract.registry import available_solvers
+        if not (callable(self.initial_guess) or isinstance(self.initial_guess, str)):
+            raise SolverOptionError(
+                f"{who}: initial_guess must be 'terminal', 'hold', 'rollout', the name of another backend (e.g. "
+                f"'ipopt-ms') or a callable f(x0, start_sample) -> (X, U); got {self.initial_guess!r}."
+            )
+        named = {"initial_guess": self.initial_guess if self.initial_guess not in plain else None}
+        named["restart_from"] = self.restart_from
+        for key, name in named.items():
+            if name is not None and not callable(name):
+                _check_backend_name(who, key, name)
 
-            others = [n for n in available_solvers() if n != "osqp-mpc"]
-            if not (guess_ok or (isinstance(self.initial_guess, str) and self.initial_guess in others)):
-                raise SolverOptionError(
-                    f"{who}: initial_guess must be 'terminal', 'hold', 'rollout', the name of another backend "
-                    f"installed here ({', '.join(others)}; e.g. 'ipopt-ms') or a callable "
-                    f"f(x0, start_sample) -> (X, U); got {self.initial_guess!r}."
-                )
-            if self.restart_from is not None and self.restart_from not in others:
-                raise SolverOptionError(
-                    f"{who}: restart_from must be the name of another backend installed here "
-                    f"({', '.join(others)}; e.g. 'ipopt-ms') or None; got {self.restart_from!r}."
-                )
+
+def _check_backend_name(who: str, key: str, name: Any) -> None:
+    """``name`` names another backend installed here (only that one is loaded: cheap where it is)."""
+    from ocp_toolbox.contract.registry import solver_class
+    from ocp_toolbox.errors import UnknownSolverError
+
+    if not isinstance(name, str) or name == "osqp-mpc":
+        raise SolverOptionError(f"{who}: {key} must name another backend, e.g. 'ipopt-ms'; got {name!r}.")
+    try:
+        solver_class(name)
+    except UnknownSolverError as exc:
+        raise SolverOptionError(f"{who}: {key} must name another backend, e.g. 'ipopt-ms': {exc}") from exc
