@@ -230,8 +230,8 @@ class SQPDriver:
         """The plan of backend ``name``'s ``solve()`` of this problem and horizon from ``x0``, ``None`` where it fails.
 
         A plan it reports as an answer of the hard problem (solved, solved inaccurately) and finite
-        is taken;
-        ``last_guess`` says how its solve went (for the stats) and, where no plan is taken, why.
+        is taken; ``last_guess`` says how its solve went (for the stats) and, where no plan is
+        taken, why.
         """
         solver = self.guessers.get(name)
         if solver is None:
@@ -433,6 +433,7 @@ class SQPDriver:
                 stats["restarted_from"] = restart
                 start = (*plan, zero, zero.copy(), None)
             else:
+                notes.append(f"{first}; went on from its last iterate")
                 start = (it.X, it.U, it.nu_y, it.lam_r, it.mu)
             counted = ("sqp_iterations", "qp_iterations", "line_search_steps", "linearize_time", "qp_time")
             done = {key: stats[key] for key in counted if key in stats}
