@@ -70,7 +70,9 @@ def main() -> None:
     for hessian in ("gauss-newton", "exact"):
         for guess in ("terminal", "hold", "rollout"):
             for limit in (100, 300):
+                # SQP's own convergence from each guess: no restart from ipopt-ms's plan (restart_from=None).
                 opts = {"qp_solver": "daqp", "hessian": hessian, "initial_guess": guess, "sqp_max_iter": limit}
+                opts["restart_from"] = None
                 sol = ot.make_solver("osqp-mpc", ocp, **opts).solve(ocp.initial_state)
                 print(
                     f"  {hessian}, {guess}, {limit}: {sol.status}, {sol.stats['sqp_iterations']}, "

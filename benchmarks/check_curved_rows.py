@@ -3,7 +3,8 @@
 Three obstacle problems (the unicycle of ``tests/test_sqp.py``, the unicycle past a larger disc of
 ``tests/test_sqp_curved_rows.py``, the car of ``check_car_obstacle.py``), each from the default
 cold start: ``ipopt-ms`` (tight tolerance) as the reference, then ``osqp-mpc`` under each Hessian
-model with each QP solver. Prints the status, SQP iterations, cost minus IPOPT's, the last KKT
+model with each QP solver, without the restart from ipopt-ms's plan (``restart_from=None``: SQP's
+own convergence). Prints the status, SQP iterations, cost minus IPOPT's, the last KKT
 residuals and the wall time of one solve (after a warm-up solve; times are one machine's)::
 
     python benchmarks/check_curved_rows.py
@@ -12,7 +13,6 @@ residuals and the wall time of one solve (after a warm-up solve; times are one m
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # the problems are the tests' (
 from test_sqp import unicycle_around_a_disc  # noqa: E402
 from test_sqp_curved_rows import unicycle_past_a_larger_disc  # noqa: E402
 
+from benchmarks.bench_sqp_cold_starts import timed_solve  # noqa: E402
 from benchmarks.check_car_obstacle import car_ocp  # noqa: E402
 
 PROBLEMS = {
@@ -45,11 +46,9 @@ def main() -> None:
         print(f"{name}: ipopt-ms {want.status}, cost {want.cost:.8f}, {want.stats.get('iterations')} iterations")
         for hessian in ("gauss-newton", "exact"):
             for qp in available:
-                solver = ot.make_solver("osqp-mpc", ocp, qp_solver=qp, hessian=hessian)
-                solver.solve(ocp.initial_state)  # warm-up: the first call sets the QP solvers up
-                t0 = time.perf_counter()
-                sol = solver.solve(ocp.initial_state)
-                seconds = time.perf_counter() - t0
+                # SQP's own convergence under each Hessian model: no restart from ipopt-ms's plan.
+                solver = ot.make_solver("osqp-mpc", ocp, qp_solver=qp, hessian=hessian, restart_from=None)
+                sol, seconds = timed_solve(solver, np.asarray(ocp.initial_state, dtype=float))
                 kkt = " ".join(f"{v:.0e}" for v in sol.stats.get("kkt_history", [])[-3:])
                 gap = sol.cost - want.cost if np.isfinite(sol.cost) else np.nan
                 print(

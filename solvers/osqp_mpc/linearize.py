@@ -38,7 +38,15 @@ from ocp_toolbox.model.problem import OCP
 from .codegen import Packer, horizon_function
 from .riccati import costate_function, riccati_function
 
-__all__ = ["HorizonModel", "StageValues", "NodeValues", "RowMultipliers", "positive_definite", "HessianKind"]
+__all__ = [
+    "HorizonModel",
+    "StageValues",
+    "NodeValues",
+    "RowMultipliers",
+    "shift_rows",
+    "positive_definite",
+    "HessianKind",
+]
 
 HessianKind = Literal["gauss-newton", "exact"]
 
@@ -76,6 +84,11 @@ class NodeValues:
     term_rows_jac: np.ndarray  # (H + 1, n_term, nx)
 
 
+def shift_rows(a: np.ndarray, s: int) -> np.ndarray:
+    """Per-sample rows ``a`` moved ``s`` samples forward, the last row repeated into the tail (as a plan shifts)."""
+    return np.concatenate([a[s:], np.repeat(a[-1:], s, axis=0)]) if a.shape[0] else a
+
+
 @dataclass
 class RowMultipliers:
     """Multipliers of a horizon's rows, by where the rows sit (the QP's duals, ``L = f + mu^T h``).
@@ -95,11 +108,7 @@ class RowMultipliers:
         """Moved ``s`` samples forward (the last entries repeated), as the plan is."""
         if s == 0:
             return self
-
-        def move(a: np.ndarray) -> np.ndarray:
-            return np.concatenate([a[s:], np.repeat(a[-1:], s, axis=0)]) if a.shape[0] else a
-
-        return RowMultipliers(*(move(a) for a in self.values()))
+        return RowMultipliers(*(shift_rows(a, s) for a in self.values()))
 
     def toward(self, other: RowMultipliers, alpha: float) -> RowMultipliers:
         """``self + alpha (other - self)``: the multipliers after a step of length ``alpha``."""

@@ -25,9 +25,9 @@ from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.model.targets import terminal_minimizer
 
-from .linearize import HessianKind, HorizonModel, RowMultipliers
+from .linearize import HessianKind, HorizonModel, RowMultipliers, shift_rows
 from .offsets import QPOffset
-from .options import OSQPMPCOptions
+from .options import PLAIN_GUESSES, OSQPMPCOptions
 from .qp_workspace import QPWorkspace
 from .sqp import Iterate, Linearization, SQPWorkspace
 from .sqp_condense import HorizonRows
@@ -43,8 +43,6 @@ HORIZON_MODELS: ProblemCache[HorizonModel] = ProblemCache("osqp-mpc")
 _ARMIJO, _MIN_STEP, _BACKTRACK, _ROUNDOFF = 1e-4, 1e-6, 0.5, 1e-13
 _RHO_MIN = 1.0  # the merit's smallest penalty on defects and violations
 _NONMONOTONE = 5  # iterates the line search's reference merit looks back over
-#: The cold starts of ``initial_guess`` written here; any other string names a backend whose plan starts SQP.
-PLAIN_GUESSES = ("terminal", "hold", "rollout")
 
 
 def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
@@ -264,11 +262,8 @@ class SQPDriver:
         if s == 0:
             return it.X, it.U, it.nu_y, it.lam_r, it.mu
 
-        def move(a: np.ndarray) -> np.ndarray:
-            return np.concatenate([a[s:], np.repeat(a[-1:], s, axis=0)])
-
         mu = None if it.mu is None else it.mu.shifted(s)
-        return move(it.X), move(it.U), move(it.nu_y), move(it.lam_r), mu
+        return shift_rows(it.X, s), shift_rows(it.U, s), shift_rows(it.nu_y, s), shift_rows(it.lam_r, s), mu
 
     # ------------------------------------------------------------------ one QP about a plan
     def solve_qp(

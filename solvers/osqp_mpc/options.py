@@ -15,6 +15,10 @@ from .backends import qp_solver_names
 __all__ = ["OSQPMPCOptions"]
 
 
+#: The cold starts of ``initial_guess`` written here; any other string names a backend whose plan starts SQP.
+PLAIN_GUESSES = ("terminal", "hold", "rollout")
+
+
 @dataclass(frozen=True)
 class OSQPMPCOptions(SolverOptions):
     """Options of ``osqp-mpc`` (see :class:`CondensedMPC`)."""
@@ -137,13 +141,12 @@ class OSQPMPCOptions(SolverOptions):
                 raise SolverOptionError(f"{who}: {key} must be a positive integer; got {value!r} (1 = one QP).")
         if self.hessian not in ("auto", "gauss-newton", "exact"):
             raise SolverOptionError(f"{who}: hessian must be 'auto', 'gauss-newton' or 'exact'; got {self.hessian!r}.")
-        plain = ("terminal", "hold", "rollout")
         if not (callable(self.initial_guess) or isinstance(self.initial_guess, str)):
             raise SolverOptionError(
                 f"{who}: initial_guess must be 'terminal', 'hold', 'rollout', the name of another backend (e.g. "
                 f"'ipopt-ms') or a callable f(x0, start_sample) -> (X, U); got {self.initial_guess!r}."
             )
-        named = {"initial_guess": self.initial_guess if self.initial_guess not in plain else None}
+        named = {"initial_guess": self.initial_guess if self.initial_guess not in PLAIN_GUESSES else None}
         named["restart_from"] = self.restart_from
         for key, name in named.items():
             if name is not None and not callable(name):

@@ -27,9 +27,10 @@ class ProxQPBackend(QPBackend):
 
         P, q, lb, ub, C, l, u = data.P, data.q, data.lb, data.ub, data.C, data.l, data.u
         self._proxqp = proxqp
-        # Decisions without a box (the SQP's): the answer is polished on its active rows (see polish).
-        self._P, self._C = np.array(P, dtype=float), np.array(C, dtype=float)
+        # Decisions without a box (the SQP's): the answer is polished on its active rows (see polish), which needs
+        # the matrices; only then are they kept.
         self._polishes = bool(self.m) and not (np.isfinite(lb).any() or np.isfinite(ub).any())
+        self._keep_matrices(P, C)
         self._qp = proxqp.dense.QP(self.n, 0, self.m, True)
         self._qp.settings.eps_abs = self.eps
         self._qp.settings.eps_rel = 0.0
@@ -46,8 +47,12 @@ class ProxQPBackend(QPBackend):
         if not self.m:
             self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
+    def _keep_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
+        if self._polishes:
+            self._P, self._C = np.array(P, dtype=float), np.array(C, dtype=float)
+
     def _update_matrices(self, P: np.ndarray, C: np.ndarray) -> None:
-        self._P, self._C = np.array(P, dtype=float), np.array(C, dtype=float)
+        self._keep_matrices(P, C)
         if self.m:
             self._qp.update(H=P, C=C)
         else:

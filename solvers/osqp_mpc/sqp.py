@@ -212,7 +212,7 @@ class SQPWorkspace:
         """
         if duals is None or duals.shape[0] != lin.qp.m or not np.isfinite(duals).all():
             return None
-        order, fixed = self._static["rows"][5], self._static["rows"][6]
+        *_, order, fixed = self._static["rows"]  # as condense_model unpacks it: lb, ub, soft, l1, l2, order, fixed
         y = duals
         if order is not None:
             y = np.empty_like(duals)
