@@ -44,7 +44,8 @@ def test_the_adapters_row_multipliers_satisfy_the_qps_kkt_conditions(qp_solver, 
     checked = 0
     for seed in range(5):
         data = _random_qp(seed)
-        backend = make_backend(qp_solver, interface, data, QPSettings(eps=1e-9, max_iter=10000, options={}))
+        settings = QPSettings(eps=1e-9, max_iter=10000, options={}, duals=True)
+        backend = make_backend(qp_solver, interface, data, settings)
         res = backend.solve(data.q, data.l, data.u)
         assert res.status is Status.SOLVED and res.duals is not None
         z, y = res.z, res.duals
@@ -55,11 +56,14 @@ def test_the_adapters_row_multipliers_satisfy_the_qps_kkt_conditions(qp_solver, 
         assert np.all(y[~at_upper] <= 1e-6 * scale) and np.all(y[~at_lower] >= -1e-6 * scale)
         checked += int(np.count_nonzero(np.abs(y) > 1e-3))
     assert checked >= 5  # rows did bind: the signs were tested
+    # Not asked for (the linear MPC's adapters): none are returned.
+    plain = make_backend(qp_solver, interface, data, QPSettings(eps=1e-9, max_iter=10000, options={}))
+    assert plain.solve(data.q, data.l, data.u).duals is None
 
 
 def test_polish_gives_the_active_set_answer_and_refuses_a_wrong_guess() -> None:
     data = _random_qp(7)
-    exact = make_backend("daqp", "direct", data, QPSettings(eps=1e-12, max_iter=1000, options={}))
+    exact = make_backend("daqp", "direct", data, QPSettings(eps=1e-12, max_iter=1000, options={}, duals=True))
     want = exact.solve(data.q, data.l, data.u)
     # A perturbed answer with the right active set is put back on it to round-off.
     rng = np.random.default_rng(0)

@@ -115,6 +115,7 @@ class SQPDriver:
         has_rows = bool(rows.state.size or rows.mixed.size or rows.terminal.size)
         # The QP's duals are read where they enter the costates (the exact Hessian's).
         self.uses_multipliers = has_rows and self.hessian == "exact"
+        qp.wants_duals = self.uses_multipliers  # before any adapter is set up: they are built on first use
 
         def build() -> HorizonModel:
             t0 = time.perf_counter()

@@ -70,12 +70,16 @@ class QPSettings:
     dense_pattern : bool
         Set up so that :meth:`QPBackend.update_matrices` may change any entry (see
         :attr:`QPBackend.dense_pattern`).
+    duals : bool
+        Return the rows' multipliers (:attr:`QPResult.duals`; the SQP's costates read them). Off,
+        the controller's path does not pay for them.
     """
 
     eps: float
     max_iter: int
     options: dict[str, Any]
     dense_pattern: bool = False
+    duals: bool = False
 
 
 @dataclass
@@ -84,7 +88,7 @@ class QPResult:
 
     ``duals`` are the multipliers of the rows of ``C`` (``P z + q + C^T y + (box terms) = 0``: ``y > 0``
     where a row is at its upper bound, ``< 0`` at its lower one), or ``None`` where the adapter
-    does not return them.
+    does not return them (or was not asked to, :attr:`QPSettings.duals`).
     """
 
     z: np.ndarray | None
@@ -155,6 +159,7 @@ class QPBackend(abc.ABC):
         if data.q is None and not self.bounds_form:
             raise SolverOptionError(f"{self.name}: a QP without a linear term needs an adapter with bounds_form.")
         self.dense_pattern = bool(settings.dense_pattern)
+        self.returns_duals = bool(settings.duals)
         self.n, self.m = data.P.shape[0], data.C.shape[0]
         self.eps, self.max_iter, self.options = float(settings.eps), int(settings.max_iter), dict(settings.options)
         self.setup(data)

@@ -84,6 +84,6 @@ class DAQPBackend(QPBackend):
         status = _DAQP_STATUS.get(flag, Status.NUMERICAL_ERROR)
         if not status.success:
             return QPResult(None, status, int(info["iterations"]), f"exitflag {flag}")
-        lam = info.get("lam")  # the multipliers of [I; C]: the box's, then the rows'
+        lam = info.get("lam") if self.returns_duals else None  # the multipliers of [I; C]: the box's, the rows'
         duals = np.asarray(lam[self.n :], dtype=float) if lam is not None and len(lam) == self.n + self.m else None
         return QPResult(z, status, int(info["iterations"]), f"exitflag {flag}", duals)

@@ -142,4 +142,5 @@ class OSQPBackend(QPBackend):
             status = Status.NUMERICAL_ERROR
         if not status.success:
             return QPResult(None, status, int(res.info.iter), str(res.info.status))
-        return QPResult(res.x, status, int(res.info.iter), str(res.info.status), res.y[self.n :])  # y of [I; C]
+        duals = res.y[self.n :] if self.returns_duals else None  # y of [I; C]: the rows'
+        return QPResult(res.x, status, int(res.info.iter), str(res.info.status), duals)

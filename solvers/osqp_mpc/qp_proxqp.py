@@ -77,9 +77,11 @@ class ProxQPBackend(QPBackend):
         if not status.success:
             return QPResult(None, status, int(info.iter), str(info.status))
         z = self._qp.results.x.copy()
+        if not (self._polishes or self.returns_duals):
+            return QPResult(z, status, int(info.iter), str(info.status))
         duals = self._qp.results.z[: self.m].copy()  # ProxQP's z: C's rows, then the box's
         if self._polishes:
             exact = polish(self._P, q, self._C, l, u, z, duals)
             if exact is not None:
                 z, duals = exact
-        return QPResult(z, status, int(info.iter), str(info.status), duals)
+        return QPResult(z, status, int(info.iter), str(info.status), duals if self.returns_duals else None)

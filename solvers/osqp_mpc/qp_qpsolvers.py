@@ -131,5 +131,6 @@ class QPSolversBackend(QPBackend):
             except Exception as exc:  # solver-specific failures are reported as a status, never raised mid-loop
                 return QPResult(None, Status.NUMERICAL_ERROR, 0, f"{type(exc).__name__}: {exc}")
         if sol.found and sol.x is not None and np.isfinite(sol.x).all():
-            return QPResult(np.asarray(sol.x, dtype=float), Status.SOLVED, 0, "found", self._row_duals(sol.z))
+            duals = self._row_duals(sol.z) if self.returns_duals else None
+            return QPResult(np.asarray(sol.x, dtype=float), Status.SOLVED, 0, "found", duals)
         return QPResult(None, Status.INFEASIBLE, 0, "not found")

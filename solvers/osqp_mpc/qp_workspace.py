@@ -73,6 +73,8 @@ class QPWorkspace:
         self.row_tolerance = float(options.row_tolerance)
         self._solver_options: dict[str, Any] = dict(options.solver_options or {})
         self._count_build = count_build
+        #: Whether the adapters return their rows' multipliers (set by the SQP driver where its costates read them).
+        self.wants_duals = False
 
     # ------------------------------------------------------------------ set-up
     def _adapter(self, data: QPData, solver: str | None = None, dense_pattern: bool = False) -> QPBackend:
@@ -82,7 +84,7 @@ class QPWorkspace:
         options = dict(self._solver_options) if solver == self.qp_solver else {}
         if solver == "osqp" and self.interface == "direct" and not self.options.warm_start:
             options.setdefault("warm_starting", False)
-        settings = QPSettings(self.options.eps, self.options.max_iter, options, dense_pattern)
+        settings = QPSettings(self.options.eps, self.options.max_iter, options, dense_pattern, self.wants_duals)
         return make_backend(solver, self.interface, data, settings)
 
     def setup(self, qp: CondensedQP, x0: np.ndarray, dense_pattern: bool = False) -> QPOffset:
