@@ -46,6 +46,7 @@ __all__ = [
     "shift_rows",
     "positive_definite",
     "HessianKind",
+    "resolve_hessian",
 ]
 
 HessianKind = Literal["gauss-newton", "exact"]
@@ -134,6 +135,27 @@ def positive_definite(H: np.ndarray, floor: float) -> np.ndarray:
         return H
     np.maximum(w, floor, out=w)
     return (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def resolve_hessian(solver_hessian: str, ocp: OCP) -> HessianKind:
+    """The Hessian model ``"auto"`` means for ``ocp``.
+
+    Gauss-Newton where both costs are least squares and every constraint row is affine in the states
+    and controls; else the exact Hessian of the Lagrangian. A curved row (an obstacle's clearance)
+    that binds carries a multiplier, and the costates it feeds weigh the dynamics' curvature, which
+    Gauss-Newton leaves out: there it converges slowly or stalls (``benchmarks/check_curved_rows.py``).
+    """
+    if solver_hessian != "auto":
+        return solver_hessian  # type: ignore[return-value]
+    running, terminal = ocp.least_squares_costs()
+    least_squares = running.is_least_squares and terminal.is_least_squares
+    return "gauss-newton" if least_squares and not _curved_rows(ocp) else "exact"
+
+
+def _curved_rows(ocp: OCP) -> bool:
+    """Whether a path or terminal constraint row is not affine in the states and controls."""
+    z = ca.vertcat(ocp.x, ocp.u)
+    return any(rows.expr.size1() > 0 and not ca.is_linear(rows.expr, z) for rows in (ocp.path_rows, ocp.terminal_rows))
 
 
 def _cost_hessian(expr: ca.SX, z: ca.SX, residuals: ca.SX, rest: ca.SX, kind: HessianKind) -> ca.SX:

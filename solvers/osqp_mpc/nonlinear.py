@@ -15,7 +15,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
 from ocp_toolbox.contract.solution import guessed_plan, safe_control
@@ -25,14 +24,14 @@ from ocp_toolbox.errors import SolverOptionError
 from ocp_toolbox.model.problem import OCP
 from ocp_toolbox.model.targets import terminal_minimizer
 
-from .linearize import HessianKind, HorizonModel, RowMultipliers, shift_rows
+from .linearize import HessianKind, HorizonModel, RowMultipliers, resolve_hessian, shift_rows
 from .offsets import QPOffset
 from .options import PLAIN_GUESSES, OSQPMPCOptions
 from .qp_workspace import QPWorkspace
 from .sqp import Iterate, Linearization, SQPWorkspace
 from .sqp_condense import HorizonRows
 
-__all__ = ["SQPDriver", "resolve_hessian"]
+__all__ = ["SQPDriver"]
 
 logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
@@ -43,27 +42,6 @@ HORIZON_MODELS: ProblemCache[HorizonModel] = ProblemCache("osqp-mpc")
 _ARMIJO, _MIN_STEP, _BACKTRACK, _ROUNDOFF = 1e-4, 1e-6, 0.5, 1e-13
 _RHO_MIN = 1.0  # the merit's smallest penalty on defects and violations
 _NONMONOTONE = 5  # iterates the line search's reference merit looks back over
-
-
-def resolve_hessian(solver_hessian: str, ocp: Any) -> HessianKind:
-    """The Hessian model ``"auto"`` means for ``ocp``.
-
-    Gauss-Newton where both costs are least squares and every constraint row is affine in the states
-    and controls; else the exact Hessian of the Lagrangian. A curved row (an obstacle's clearance)
-    that binds carries a multiplier, and the costates it feeds weigh the dynamics' curvature, which
-    Gauss-Newton leaves out: there it converges slowly or stalls (``benchmarks/check_curved_rows.py``).
-    """
-    if solver_hessian != "auto":
-        return solver_hessian  # type: ignore[return-value]
-    running, terminal = ocp.least_squares_costs()
-    least_squares = running.is_least_squares and terminal.is_least_squares
-    return "gauss-newton" if least_squares and not _curved_rows(ocp) else "exact"
-
-
-def _curved_rows(ocp: Any) -> bool:
-    """Whether a path or terminal constraint row is not affine in the states and controls."""
-    z = ca.vertcat(ocp.x, ocp.u)
-    return any(rows.expr.size1() > 0 and not ca.is_linear(rows.expr, z) for rows in (ocp.path_rows, ocp.terminal_rows))
 
 
 class SQPDriver:
