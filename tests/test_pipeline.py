@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import ocp_toolbox as ot
+from ocp_toolbox.contract.solution import plan_violations
 from ocp_toolbox.lq.riccati import LQApproximation
 from problems import lipm
 
@@ -146,6 +147,41 @@ def test_the_toy_in_closed_loop_matches_receding_lqr_and_reports_its_fallbacks(t
     run = ot.simulate(vmin, hard.controller(), slow, n_phases=1, noise_scale=0.0, seed=0)
     statuses = ot.evaluate(vmin, run)["statuses"]
     assert statuses.get("safe fallback", 0) > 0 and np.isfinite(run.u).all()
+
+
+def test_an_attempt_that_measures_its_rows_is_judged_as_the_priced_one(toys) -> None:
+    """The controller takes an attempt with its own ``violations`` without pricing it: the same judgement.
+
+    A toy that measures its rows (as the condensed QP does) and the one priced by the template run
+    the same closed loops on the constrained LIPM, slow starts included (its plans break the row
+    there: soft attempts, and a row broken by less than the tolerance accepted): same controls,
+    statuses and reported violations, and a measured violation over the tolerance is never taken.
+    """
+
+    class MeasuresItsRows(ClippedRiccati):
+        name = "toy-measures-rows"
+
+        def attempt(self, *args: Any, **kwargs: Any) -> ot.Attempt:
+            answer = super().attempt(*args, **kwargs)
+            x0, start = args[1], args[2]
+            X, _ = self.ocp.plan_cost(x0, answer.U, start, self.parameter_values)
+            answer.in_box = True
+            answer.violations = plan_violations(self.ocp, X, answer.U, start, self.parameter_values)
+            return answer
+
+    vmin = lipm.walking_ocp(v_min=0.9)  # the nominal orbit dips to 0.944 m/s: met from the nominal start
+    starts = np.stack([vmin.initial_state, start_with_velocity(vmin, 0.7), start_with_velocity(vmin, 1.5)])
+    measured, priced = MeasuresItsRows(vmin), ClippedRiccati(vmin)
+    runs = [ot.simulate(vmin, s.controller(), starts, n_phases=2, noise_scale=0.1, seed=3) for s in (measured, priced)]
+    np.testing.assert_array_equal(runs[0].u, runs[1].u)
+    statuses = [ot.evaluate(vmin, run)["statuses"] for run in runs]
+    assert statuses[0] == statuses[1]
+    assert statuses[0].get("solved", 0) > 0 and statuses[0].get("soft-constraint fallback", 0) > 0  # both seen
+    # One call whose measured violation is over the tolerance: refused as the priced plan is, never taken.
+    ctrl = measured.controller()
+    ctrl(start_with_velocity(vmin, 0.7), 0)
+    (plan,) = ctrl.last_plans
+    assert plan.status is ot.Status.SOFT_FALLBACK and plan.stats["hard_status"] == ot.Status.NUMERICAL_ERROR.value
 
 
 def test_the_toy_runs_in_the_bench(toys, tmp_path) -> None:

@@ -12,8 +12,8 @@ template's, written once here:
 2. the hard attempt;
 3. its acceptance: finite controls, clipped into the control box within
    :attr:`PipelineSolver.box_tolerance`, the hard rows met within
-   :attr:`PipelineSolver.row_tolerance` (checked by the backend's cheap
-   :meth:`PipelineSolver.check_rows` where it has one, else on the priced plan);
+   :attr:`PipelineSolver.row_tolerance` (as the backend measured them, :attr:`Attempt.violations`,
+   where it has a cheap check, else on the priced plan);
 4. the soft attempt where the hard answer is not usable and the backend has a softened problem
    (:meth:`PipelineSolver.has_soft_problem`); its answer is ``SOFT_FALLBACK``, or
    ``SOLVED_INACCURATE`` where it meets the hard rows after all (the exact penalty's answer is
@@ -96,9 +96,13 @@ class Attempt:
     in_box : bool
         Whether ``U`` is already finite and inside the control box (the backend clipped it), so the
         template's own clipping is skipped.
+    violations : (float, float) or None
+        The largest hard and soft row violations of ``U`` where the backend measured them cheaply
+        (the linear MPC, in its condensed QP; only with ``in_box``: they are those of the controls
+        returned). ``None``: the template measures them on the priced plan where it must.
     context : object
-        The backend's own data of this attempt, for its :meth:`~PipelineSolver.check_rows`,
-        :meth:`~PipelineSolver.price` and soft attempt (the layout solved, the set-up QP, ...).
+        The backend's own data of this attempt, for its :meth:`~PipelineSolver.price` and soft
+        attempt (the layout solved, the set-up QP, ...).
     """
 
     U: np.ndarray | None
@@ -113,6 +117,7 @@ class Attempt:
     resumable: bool = False
     context: Any = None
     in_box: bool = False
+    violations: tuple[float, float] | None = None
 
 
 @dataclass
@@ -150,8 +155,14 @@ def clip_into_box(U: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[np.nda
     V = np.maximum(U, lb)
     np.minimum(V, ub, out=V)
     gap = U - V
+    if gap.ndim != 1:
+        gap = gap.reshape(-1)
+    # The sum of squares is 0 exactly where nothing moved (the common case) and NaN or infinite where U has such
+    # entries; a dot product is a third of a reduction's time on a short plan. (Moves below 1e-154 square to 0.)
+    if gap.dot(gap) == 0.0:
+        return V, 0.0
     np.absolute(gap, out=gap)
-    return V, float(_largest(gap, axis=None))
+    return V, float(_largest(gap))
 
 
 def soft_answer_status(violation: float, tolerance: float) -> Status:
@@ -179,8 +190,8 @@ class PipelineSolver(Solver):
     """A solver that re-solves its problem at every call, through the one plan pipeline.
 
     Subclasses implement :meth:`attempt` (and declare :attr:`WarmStart`); they may override
-    :meth:`has_soft_problem`, :meth:`check_rows` and :meth:`price` where they know a cheaper
-    or more precise way, and set :attr:`box_tolerance`, :attr:`row_tolerance` and
+    :meth:`has_soft_problem` and :meth:`price` where they know a cheaper or more precise way,
+    and set :attr:`box_tolerance`, :attr:`row_tolerance` and
     :attr:`certifies_rows` in their constructor. See the module notes for the steps.
     """
 
@@ -192,7 +203,7 @@ class PipelineSolver(Solver):
     #: How far a usable answer may break a hard row (IPOPT, OSQP relax their rows by about their tolerance).
     row_tolerance: float = 1e-6
     #: Whether a converged answer is taken to meet the hard rows without a check in the closed loop
-    #: (where :meth:`check_rows` has no cheap check); :meth:`solve` always checks.
+    #: (where the attempt brings no :attr:`Attempt.violations`); :meth:`solve` always checks.
     certifies_rows: ClassVar[bool] = False
 
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
@@ -243,17 +254,6 @@ class PipelineSolver(Solver):
         """Whether a softened problem can follow the failed ``hard`` attempt (default: none)."""
         return False
 
-    def check_rows(self, U: np.ndarray, attempt: Attempt) -> tuple[float, float] | None:
-        """Largest hard and soft row violations of the controls ``U`` (in the box), where the backend checks cheaply.
-
-        ``None`` (the default): the template checks them on the priced plan where it must.
-        """
-        return None
-
-    def warm_start_of(self, U: np.ndarray, start: int, attempt: Attempt) -> Any:
-        """What a later solve starts from after the accepted controls ``U`` of ``attempt`` (default: its warm start)."""
-        return attempt.warm_start
-
     def price(self, x0: np.ndarray, start: int, U: np.ndarray, attempt: Attempt) -> PricedPlan:
         """States, cost and violations of the plan of ``U`` from ``x0`` (default: the OCP's own pricing)."""
         X, cost = self.ocp.plan_cost(x0, U, start, self.parameter_values)
@@ -282,38 +282,26 @@ class PipelineSolver(Solver):
         if U is None or not att.status.success:
             status = att.status if not att.status.success else Status.NUMERICAL_ERROR
             return None, status, math.inf, math.inf, None, att.note
+        checked = None
         if att.in_box:
-            return self._rows_checked(x0, start, att, U, must_price, relaxed)
-        # Into the box (the controls as the solver answered may lie outside it by its tolerance).
-        if type(U) is not np.ndarray or U.dtype != np.float64:
-            U = np.asarray(U, dtype=float)
-        box = self._box_tiles
-        lb, ub = box if box is not None and box[0].shape == U.shape else self._box_of(U.shape)
-        V, distance = clip_into_box(U, lb, ub)
-        if not math.isfinite(distance):  # NaN or infinite entries: refused even with no tolerance
-            return None, Status.NUMERICAL_ERROR, math.inf, math.inf, None, "the answer is not finite"
-        if distance > self.box_tolerance:
-            why = f"the answer lies outside the control box by {distance:.3g}"
-            return None, Status.NUMERICAL_ERROR, math.inf, math.inf, None, why
-        return self._rows_checked(x0, start, att, V, must_price, relaxed)
-
-    def _rows_checked(
-        self, x0: np.ndarray, start: int, att: Attempt, U: np.ndarray, must_price: bool, relaxed: bool
-    ) -> tuple[np.ndarray | None, Status, float, float, PricedPlan | None, str]:
-        """The second half of :meth:`_judge`: the hard rows of controls in the box, checked or priced."""
-        checked = self.check_rows(U, att)
+            checked = att.violations
+        else:  # into the box (the controls as the solver answered may lie outside it by its tolerance)
+            if type(U) is not np.ndarray or U.dtype != np.float64:
+                U = np.asarray(U, dtype=float)
+            box = self._box_tiles
+            lb, ub = box if box is not None and box[0].shape == U.shape else self._box_of(U.shape)
+            U, distance = clip_into_box(U, lb, ub)
+            if not math.isfinite(distance):  # NaN or infinite entries: refused even with no tolerance
+                return None, Status.NUMERICAL_ERROR, math.inf, math.inf, None, "the answer is not finite"
+            if distance > self.box_tolerance:
+                why = f"the answer lies outside the control box by {distance:.3g}"
+                return None, Status.NUMERICAL_ERROR, math.inf, math.inf, None, why
         priced = None
         if checked is None and (must_price or self._loop_prices):
             priced = self.price(x0, start, U, att)
             if not (math.isfinite(priced.cost) and np.isfinite(priced.X).all()):
-                return (
-                    None,
-                    Status.NUMERICAL_ERROR,
-                    math.inf,
-                    math.inf,
-                    None,
-                    "the plan's states or cost are not finite",
-                )
+                why = "the plan's states or cost are not finite"
+                return None, Status.NUMERICAL_ERROR, math.inf, math.inf, None, why
             checked = priced.violation, priced.soft_violation
         violation, soft = checked if checked is not None else (0.0, 0.0)
         if violation > self.row_tolerance and not relaxed:
@@ -322,12 +310,19 @@ class PipelineSolver(Solver):
             return None, Status.NUMERICAL_ERROR, violation, soft, priced, why
         return U, att.status, violation, soft, priced, ""
 
+    def _usable_guess(self, warm_start: Any) -> Any:
+        """Step 1: ``warm_start`` where it is of the declared type and warm starts are on, else ``None`` (cold)."""
+        if warm_start is not None and self.options.warm_start and isinstance(warm_start, self.WarmStart):
+            return warm_start
+        return None
+
     def _run(self, x0: np.ndarray, start: int, warm_start: Any, sample: int | None) -> _Verdict:
-        """Steps 2-5 of the pipeline (see the module notes); ``sample`` is the controller's (``None``: solve)."""
-        guess = warm_start
-        if guess is not None and not (self.options.warm_start and isinstance(guess, self.WarmStart)):
-            guess = None  # a warm start of another kind, or warm starts off: cold
-        hard = self.attempt("hard", x0, start, guess, None, sample)
+        """Steps 1-5 of the pipeline (see the module notes); ``sample`` is the controller's (``None``: solve)."""
+        guess = self._usable_guess(warm_start)
+        return self._conclude(x0, start, guess, self.attempt("hard", x0, start, guess, None, sample), sample)
+
+    def _conclude(self, x0: np.ndarray, start: int, guess: Any, hard: Attempt, sample: int | None) -> _Verdict:
+        """Steps 3-5 after the hard attempt: its acceptance, else the soft attempt."""
         stats = hard.stats
         stats["iterations"] = hard.iterations
         stats["solver_status"] = hard.raw_status
@@ -390,7 +385,7 @@ class PipelineSolver(Solver):
             verdict.status,
             time.perf_counter() - t0,
             stats=stats,
-            warm_start=self.warm_start_of(verdict.U, start, verdict.final),
+            warm_start=verdict.final.warm_start,
             start_sample=start,
         )
 
@@ -409,8 +404,24 @@ class PipelineSolver(Solver):
         rows checked as the module notes say), or ``None`` when nothing is usable.
         """
         start = self._plan_start(k)
-        verdict = self._run(x, start, warm_start, k)
+        guess = warm_start  # step 1 (as _usable_guess, inlined on the closed loop's path)
+        if guess is not None and not (self.options.warm_start and isinstance(guess, self.WarmStart)):
+            guess = None
+        hard = self.attempt("hard", x, start, guess, None, k)
+        checked = hard.violations
+        if checked is not None and hard.in_box and hard.status.success and checked[0] <= self.row_tolerance:
+            # Step 3 in short, the common case of the closed loop: a converged answer in the box whose rows the
+            # backend measured (the linear MPC): _judge would take it as it is; here without its calls.
+            stats = hard.stats
+            stats["iterations"] = hard.iterations
+            stats["solver_status"] = hard.raw_status
+            stats["solver_time"] = hard.seconds
+            stats["violation"] = checked[0]
+            if self._declares_soft_rows:
+                stats["soft_violation"] = checked[1]
+            # tuple.__new__: the named tuple without its Python-level __new__ (a quarter microsecond a call).
+            return tuple.__new__(ControlPlan, (hard.U, hard.status, stats, hard.warm_start))
+        verdict = self._conclude(x, start, guess, hard, k)
         if verdict.U is None:
             return ControlPlan(None, verdict.status, verdict.stats, None)
-        warm = self.warm_start_of(verdict.U, start, verdict.final)
-        return ControlPlan(verdict.U, verdict.status, verdict.stats, warm)
+        return ControlPlan(verdict.U, verdict.status, verdict.stats, verdict.final.warm_start)

@@ -14,7 +14,6 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,13 +35,9 @@ __all__ = ["QPAnswer", "QPWorkspace"]
 logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
 
-@dataclass(slots=True)
-class QPAnswer:
-    """One QP solve: the solver's primal answer's controls (``None`` if none), its result and seconds."""
-
-    z: np.ndarray | None
-    result: QPResult
-    seconds: float
+#: One QP solve: the controls of the solver's primal answer (``None`` if none), its result and seconds (a plain
+#: tuple: a dataclass's construction was a fifth of the Python time of the linear MPC's controller call).
+QPAnswer = tuple[np.ndarray | None, QPResult, float]
 
 
 class QPWorkspace:
@@ -165,7 +160,7 @@ class QPWorkspace:
     @staticmethod
     def update_linear(off: QPOffset, x0: np.ndarray) -> None:
         """``q = F x0 + q0`` into the offset's buffer."""
-        np.matmul(off.qp.F, x0, out=off.q)
+        off.qp.F.dot(x0, out=off.q)
         off.q += off.qp.q0
 
     @staticmethod
@@ -173,7 +168,7 @@ class QPWorkspace:
         """The rows' bounds ``l0 - Lx x0``, ``u0 - Lx x0`` into the offset's buffers."""
         qp = off.qp
         if qp.m:
-            np.matmul(qp.Lx, x0, out=off.shift)
+            qp.Lx.dot(x0, out=off.shift)  # ndarray.dot: np.matmul's numbers, without its microsecond
             np.subtract(qp.l0, off.shift, out=off.l)
             np.subtract(qp.u0, off.shift, out=off.u)
 
@@ -182,7 +177,7 @@ class QPWorkspace:
         qp = off.qp
         form = off.minimiser
         if form is None:
-            np.matmul(qp.F, x0, out=off.q)
+            qp.F.dot(x0, out=off.q)
             off.q += qp.q0
             self.update_rows(off, x0)
             if guess is not None and qp.n_slacks:
@@ -191,14 +186,15 @@ class QPWorkspace:
             res = off.hard.solve(off.q, off.l, off.u, guess)
             t = time.perf_counter() - t
         else:
-            self.update_rows(off, x0)
+            if qp.m:  # (the test inlined: the controller's path of a box-only QP)
+                self.update_rows(off, x0)
             form.place(x0)
             t = time.perf_counter()
             res = off.hard.solve_bounds(form.lower, form.upper)
             t = time.perf_counter() - t
             if res.z is not None:
                 res.z += form.zc
-        return QPAnswer(None if res.z is None else res.z[: qp.n_controls], res, t)
+        return None if res.z is None else res.z[: qp.n_controls], res, t
 
     def solve_soft(self, off: QPOffset, x0: np.ndarray, guess: np.ndarray | None) -> QPAnswer:
         """The soft QP of ``off`` after :meth:`solve_hard` from the same ``x0`` (its row bounds are set)."""
@@ -221,7 +217,7 @@ class QPWorkspace:
         t = time.perf_counter()
         res = soft.solve(off.soft_q, off.soft_l, off.soft_u, sguess)
         t = time.perf_counter() - t
-        return QPAnswer(None if res.z is None else res.z[: qp.n_controls], res, t)
+        return None if res.z is None else res.z[: qp.n_controls], res, t
 
     @staticmethod
     def has_soft(off: QPOffset) -> bool:
@@ -244,15 +240,26 @@ class QPWorkspace:
         soft = max(0.0, float(_largest(off.l[mh:] - r[mh:])), float(_largest(r[mh:] - off.u[mh:])))
         return viol, soft
 
-    def in_box(self, off: QPOffset, z: np.ndarray | None) -> np.ndarray | None:
-        """The controls ``z`` clipped into the box, or ``None`` when not finite or further than ``box_tolerance``."""
+    def accepted(self, off: QPOffset, z: np.ndarray | None) -> tuple[np.ndarray | None, float, float]:
+        """The controls ``z`` clipped into the box, with their largest hard and soft row violations.
+
+        ``(None, inf, inf)`` where ``z`` is none, not finite, or further than ``box_tolerance`` from the box.
+        """
         if z is None:
-            return None
-        if off.qp.box_free:  # nothing to clip: refuse only what is not finite
-            return z if math.isfinite(_largest(np.absolute(z), axis=None)) else None
-        lb, ub = off.qp.control_box
-        V, distance = clip_into_box(z, lb, ub)
-        return V if distance <= self.options.box_tolerance else None  # NaN compares False: refused
+            return None, math.inf, math.inf
+        qp = off.qp
+        if qp.box_free:  # nothing to clip: refuse only what is not finite
+            if not math.isfinite(_largest(np.absolute(z), axis=None)):
+                return None, math.inf, math.inf
+            U = z
+        else:
+            lb, ub = qp.control_box
+            U, distance = clip_into_box(z, lb, ub)
+            if not distance <= self.options.box_tolerance:  # NaN compares False: refused
+                return None, math.inf, math.inf
+        if not qp.m:
+            return U, 0.0, 0.0
+        return (U, *self.row_violations(off, U))
 
     def solve_elastic(
         self, off: QPOffset, x0: np.ndarray
@@ -263,33 +270,31 @@ class QPWorkspace:
         ``duals`` are the multipliers of the hard QP's rows (the soft QP's mapped back onto them), or
         ``None`` where the QP solver gives none.
         """
-        hard = self.solve_hard(off, x0, None)
-        U = self.in_box(off, hard.z) if hard.result.status.success else None
-        viol = self.row_violations(off, U)[0] if U is not None else np.inf
+        hard_z, hard, hard_seconds = self.solve_hard(off, x0, None)
+        U, viol, _ = self.accepted(off, hard_z if hard.status.success else None)
         stats: dict[str, Any] = {
-            "iterations": hard.result.iterations,
-            "solver_status": hard.result.raw_status,
-            "solver_time": hard.seconds,
+            "iterations": hard.iterations,
+            "solver_status": hard.raw_status,
+            "solver_time": hard_seconds,
             "violation": viol,
         }
         if U is not None and viol <= self.row_tolerance:
-            return U, hard.result.status, stats, hard.result.duals
-        status = hard.result.status if not hard.result.status.success else Status.NUMERICAL_ERROR
+            return U, hard.status, stats, hard.duals
+        status = hard.status if not hard.status.success else Status.NUMERICAL_ERROR
         if not self.has_soft(off):
             return None, status, stats, None
-        soft = self.solve_soft(off, x0, None)
-        U = self.in_box(off, soft.z) if soft.result.status.success else None
-        viol = self.row_violations(off, U)[0] if U is not None else np.inf
+        soft_z, soft, soft_seconds = self.solve_soft(off, x0, None)
+        U, viol, _ = self.accepted(off, soft_z if soft.status.success else None)
         stats.update(
-            iterations=hard.result.iterations + soft.result.iterations,
-            solver_status=soft.result.raw_status,
-            solver_time=hard.seconds + soft.seconds,
+            iterations=hard.iterations + soft.iterations,
+            solver_status=soft.raw_status,
+            solver_time=hard_seconds + soft_seconds,
             violation=viol,
             hard_status=status.value,
         )
         if U is None:
-            return None, soft.result.status if not soft.result.status.success else Status.NUMERICAL_ERROR, stats, None
-        return U, soft_answer_status(viol, self.row_tolerance), stats, self.soft_duals(off, soft.result.duals)
+            return None, soft.status if not soft.status.success else Status.NUMERICAL_ERROR, stats, None
+        return U, soft_answer_status(viol, self.row_tolerance), stats, self.soft_duals(off, soft.duals)
 
     @staticmethod
     def soft_duals(off: QPOffset, y: np.ndarray | None) -> np.ndarray | None:

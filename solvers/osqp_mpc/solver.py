@@ -247,35 +247,42 @@ class CondensedMPC(PipelineSolver):
             if off is None:  # the offset fixes the QP; the start, the warm start's shift
                 off = self._by_start[start] = self.qp_offset(self.ocp.horizon_offset(start))
             flat = self._shifted_guess(guess, start) if guess is not None and self.takes_guess else None
-            answer = self.qp_workspace.solve_hard(off, x0, flat)
+            z, res, seconds = self.qp_workspace.solve_hard(off, x0, flat)
         else:
             off, flat = hard.context
-            answer = self.qp_workspace.solve_soft(off, x0, flat)
-        res = answer.result
-        U = None if answer.z is None else answer.z.reshape(self.horizon, -1)
+            z, res, seconds = self.qp_workspace.solve_soft(off, x0, flat)
+        violations = warm = None
+        note = "the QP solve failed"
+        if res.status.success:
+            # The rows are exact in the condensed QP: measured there, not on a priced plan.
+            U, violation, soft_violation = self.qp_workspace.accepted(off, z)
+            if U is None:
+                note = "the QP's answer is not finite, or lies outside the control box by more than box_tolerance"
+            else:
+                U = U.reshape(self.horizon, -1)
+                violations = violation, soft_violation
+                warm = QPWarmStart(start, U)
+        else:
+            U = None
         stats = {"qp_solver": self.qp_solver} if hard is None else {"soft_qp_solver": self.soft_qp_solver}
+        # The first eight fields by position (U, status, raw_status, iterations, seconds, warm_start, stats, note):
+        # keywords cost a fifth of the construction on the controller's path.
         return Attempt(
             U,
             res.status,
             res.raw_status,
             res.iterations,
-            answer.seconds,
-            stats=stats,
-            note="the QP solve failed",
+            seconds,
+            warm,
+            stats,
+            note,
             context=(off, flat),
+            in_box=U is not None,
+            violations=violations,
         )
 
     def has_soft_problem(self, hard: Attempt) -> bool:
         return self.sqp is None and QPWorkspace.has_soft(hard.context[0])
-
-    def check_rows(self, U: np.ndarray, attempt: Attempt) -> tuple[float, float] | None:
-        """The linear MPC's rows are exact in the condensed QP: checked there (SQP's on the priced plan)."""
-        if self.sqp is not None:
-            return None
-        off = attempt.context[0]
-        if not off.qp.m:  # the box alone: nothing to check
-            return 0.0, 0.0
-        return QPWorkspace.row_violations(off, U.reshape(-1))
 
     def price(self, x0: np.ndarray, start: int, U: np.ndarray, attempt: Attempt) -> PricedPlan:
         """The linear MPC's plan from the condensed QP (``X = Phi x0 + Gamma U + e``); SQP's by the OCP's pricing."""
@@ -353,14 +360,3 @@ class CondensedMPC(PipelineSolver):
         if self.sqp is not None and isinstance(warm_start, Iterate):
             return self.sqp.prepare(warm_start, k)
         return warm_start
-
-    def warm_start_of(self, U: np.ndarray, start: int, attempt: Attempt) -> Any:
-        """The linear MPC's warm start: the accepted controls (the controller shifts them by a sample as the guess).
-
-        Where the QP solver takes a guess, a plan from the next sample starts from these controls
-        shifted by one step (the direct adapters warm start from their own last solve anyway).
-        Nonlinear problems: the SQP iterate (see the class notes).
-        """
-        if self.sqp is not None:
-            return attempt.warm_start
-        return QPWarmStart(start, U)
