@@ -2,7 +2,7 @@
 
 One run, one machine, everything side by side: cart-pole stabilisation at horizon 50, the
 pendulum swing-up and the planar quadrotor at their default horizons (one phase / 2 s), each
-with four controllers built on the same OCP object (so the osqp-mpc ones share one compiled
+with five controllers built on the same OCP object (so the osqp-mpc ones share one compiled
 horizon model):
 
 - ``RTI DAQP`` / ``RTI OSQP``: ``osqp-mpc`` (``sqp_iterations_per_call=1``, the real-time
@@ -10,7 +10,9 @@ horizon model):
 - ``SQP/call DAQP``: ``osqp-mpc`` with ``sqp_iterations_per_call=20`` (SQP at every call,
   stopping early at ``kkt_tol``);
 - ``ipopt-ms``: receding IPOPT multiple shooting, the baseline (``prepare()``d: every layout built
-  before the timed loop).
+  before the timed loop);
+- ``fatrop-ms``: the same NLP solved by fatrop, a full structure-exploiting interior-point solve
+  per call (the peer built from CasADi's parts that scales linearly in the horizon).
 
 ``osqp-mpc`` is built with ``jit=True`` unless ``--no-jit`` (``--quick`` implies it).
 
@@ -36,7 +38,7 @@ horizon model):
 4. **Pendulum swing-up.** Of part 2's pendulum rollouts, the share that stand up: pole within
    0.1 rad of upright (angle wrapped to [-pi, pi)) at the end of the phase, and the share that
    stay within it over the last 0.5 s (10 samples).
-5. **Horizon sweep.** ``RTI DAQP`` and receding ``ipopt-ms`` on the cart-pole stabilisation at
+5. **Horizon sweep.** ``RTI DAQP``, receding ``ipopt-ms`` and ``fatrop-ms`` on the cart-pole stabilisation at
    H = 25, 50, 100, 200 (``--horizon-sweep``), timed as in part 1 (interleaved per horizon):
    per-call medians, each over its value at the first horizon, and the exponent of a
    least-squares fit of log time on log H.
@@ -102,6 +104,7 @@ QUICK_HORIZONS: dict[str, int] = {
     "cartpole-swing-up": 20,
 }
 IPOPT = "ipopt-ms"
+FATROP = "fatrop-ms"  # the same NLP by fatrop: a full solve per call, the structure-exploiting peer of ipopt-ms
 UPRIGHT_TOL = 0.1  # rad: the pendulum "stands up" within this of upright
 HOLD_SAMPLES = 10  # ... and "holds" when it stays within it over the last samples (0.5 s at dt 0.05)
 COST_AGREEMENT = 1e-5  # relative: above this an SQP optimum is flagged as not ipopt-ms's
@@ -129,6 +132,7 @@ def controller_configs(jit: bool, sqp_per_call: int) -> list[Config]:
             True,
         ),
         Config(IPOPT, IPOPT, {}),
+        Config(FATROP, FATROP, {}),
     ]
 
 
@@ -491,7 +495,7 @@ def horizon_sweep(name: str, horizons: list[int], args: argparse.Namespace, chec
     ocp = ot.make_problem(name)
     steps = args.steps or ocp.N
     noise = fixed_noise(ocp, steps, args.seed, args.timing_noise)
-    configs = [controller_configs(args.jit, args.sqp_per_call)[0], Config(IPOPT, IPOPT, {})]
+    configs = [controller_configs(args.jit, args.sqp_per_call)[0], Config(IPOPT, IPOPT, {}), Config(FATROP, FATROP, {})]
     rows = []
     for H in horizons:
         ctrls = {}
@@ -521,20 +525,27 @@ def print_sweep(sweep: dict[str, Any]) -> None:
     print(
         f"5. per control call, us ({rti}: call = prepare + feedback; x H0: over the row of H = {sweep['horizons'][0]})"
     )
-    print("|    H | RTI call | RTI prep |   RTI fb | RTI call x H0 | ipopt call | ipopt x H0 | RTI/ipopt")
-    print("|------|----------|----------|----------|---------------|------------|------------|----------")
+    print(
+        "|    H | RTI call | RTI prep |   RTI fb | RTI call x H0 | ipopt call | ipopt x H0 | fatrop call | fatrop x H0 "
+        "| RTI/ipopt | fatrop/ipopt"
+    )
+    print(
+        "|------|----------|----------|----------|---------------|------------|------------|-------------|------------"
+        "|-----------|-------------"
+    )
     first = sweep["rows"][0]
     for row in sweep["rows"]:
-        a, b = row[rti], row[IPOPT]
+        a, b, c = row[rti], row[IPOPT], row[FATROP]
         print(
             f"| {row['horizon']:>4} | {us(a['call_median']):>8} | {us(a['prep_median']):>8} | "
             f"{us(a['feedback_median']):>8} | {a['call_median'] / first[rti]['call_median']:>13.2f} | "
             f"{us(b['call_median']):>10} | {b['call_median'] / first[IPOPT]['call_median']:>10.2f} | "
-            f"{a['call_median'] / b['call_median']:>9.3f}"
+            f"{us(c['call_median']):>11} | {c['call_median'] / first[FATROP]['call_median']:>11.2f} | "
+            f"{a['call_median'] / b['call_median']:>9.3f} | {c['call_median'] / b['call_median']:>12.3f}"
         )
     hs = np.log([row["horizon"] for row in sweep["rows"]])
     if hs.size >= 2:
-        for label in (rti, IPOPT):
+        for label in (rti, IPOPT, FATROP):
             slope = np.polyfit(hs, np.log([row[label]["call_median"] for row in sweep["rows"]]), 1)[0]
             print(f"   {label}: per-call time ~ H^{slope:.2f} (least-squares fit of log time on log H)")
 

@@ -14,7 +14,7 @@ import math
 from conftest import run_benchmark
 
 USABLE = {"solved", "solved-inaccurate", "soft-constraint fallback", "real-time iterate"}
-CONTROLLERS = {"RTI DAQP", "RTI OSQP", "SQP/call<=20 DAQP", "ipopt-ms"}
+CONTROLLERS = {"RTI DAQP", "RTI OSQP", "SQP/call<=20 DAQP", "ipopt-ms", "fatrop-ms"}
 
 
 def finite(v) -> bool:

@@ -112,7 +112,7 @@ def test_the_problems_here_exercise_every_answer():
         assert labels, name
         if name == "lqr":  # it ignores every constraint; only a model that uses the parameters it refuses
             assert labels == set(PROBLEMS) - {"mass as a parameter"}, name
-        elif name == "ipopt-ms":  # the general backend takes every problem here
+        elif name in ("ipopt-ms", "fatrop-ms"):  # the general backends (one NLP) take every problem here
             assert labels == set(PROBLEMS), name
         else:
             assert labels != set(PROBLEMS), name

@@ -140,6 +140,7 @@ def test_stats_hold_the_shared_keys(name: str, problem: str) -> None:
 # How to make each backend fail (a starved iteration budget where it has one), on which problem.
 STARVED: dict[str, tuple[str, dict[str, Any]]] = {
     "ipopt-ms": ("point-mass-wall", {"solver_options": {"max_iter": 1}, "soft_fallback": False}),
+    "fatrop-ms": ("point-mass-wall", {"solver_options": {"max_iter": 1}, "soft_fallback": False}),
     "osqp-mpc": ("lipm", {"max_iter": 1, "eps": 1e-12}),
     "cvxpy-mpc": ("lipm", {"qp_solver": "OSQP", "max_iter": 1, "retry_qp_solver": None}),
     "lqr": ("cartpole-swing-up", {}),  # no budget: the upright LQR policy diverges from hanging down

@@ -44,6 +44,7 @@ __all__ = [
 #: Backend -> (module, attribute, what its keys are): the backends whose status mapping is a table.
 STATUS_MAPPINGS: dict[str, tuple[str, str, str]] = {
     "ipopt-ms": ("solvers.ipopt_ms.status", "IPOPT_STATUS", "IPOPT return status (as CasADi reports it)"),
+    "fatrop-ms": ("solvers.fatrop_ms.status", "FATROP_STATUS", "fatrop return status (as CasADi reports it)"),
     "cvxpy-mpc": ("solvers.cvxpy_mpc.status", "CVX_STATUS", "cvxpy problem status"),
 }
 

@@ -42,8 +42,11 @@ vector, so :meth:`IpoptMultipleShooting.set_parameter_values` compiles nothing: 
 numbers passed at the next solve (and the cold-start targets, from one parameterised NLP).
 
 The package, one job per module: :mod:`.status` (IPOPT's return statuses), :mod:`.options`
-(the options and their checks), :mod:`.nlp` (the NLP of a layout, hard and softened),
-:mod:`.solver` (:class:`IpoptMultipleShooting`; its controller is the toolbox's receding-horizon controller).
+(the options and their checks), :mod:`.solver` (:class:`IpoptMultipleShooting`: IPOPT's part;
+its controller is the toolbox's receding-horizon controller). The NLP of a layout, hard and
+softened, is the contract's (:mod:`ocp_toolbox.model.shooting`), as are its starts and the
+pipeline's attempt (:class:`ocp_toolbox.contract.shooting.MultipleShootingSolver`): shared with
+the other NLP backends.
 """
 
 from __future__ import annotations

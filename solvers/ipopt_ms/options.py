@@ -8,15 +8,15 @@ culprit rather than an ``Invalid_Option`` status at the first solve.
 from __future__ import annotations
 
 import difflib
-import math
 import re
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import casadi as ca
 
-from ocp_toolbox.contract.options import SolverOptions, doc
+from ocp_toolbox.contract.options import doc
+from ocp_toolbox.contract.shooting import ShootingOptions
 from ocp_toolbox.errors import SolverOptionError
 
 __all__ = [
@@ -24,17 +24,11 @@ __all__ = [
     "IPOPT_DEFAULTS",
     "IPOPT_WARM",
     "IPOPT_LQ",
-    "SOFT_MAX_ITER",
     "casadi_options",
     "check_ipopt_options",
     "is_ipopt_option",
-    "own_option_names",
-    "ipopt_names",
     "unknown_keyword_message",
 ]
-
-#: The soft solve's iteration limit when ``soft_max_iter`` is None: at least this, and at least the hard one's.
-SOFT_MAX_ITER = 500
 
 #: IPOPT options set by default (``solver_options`` override them).
 IPOPT_DEFAULTS: dict[str, Any] = {
@@ -88,7 +82,7 @@ _IPOPT_DOCS = "https://coin-or.github.io/Ipopt/OPTIONS.html"
 
 
 @dataclass(frozen=True)
-class IpoptOptions(SolverOptions):
+class IpoptOptions(ShootingOptions):
     """Options of ``ipopt-ms`` (see :class:`~solvers.ipopt_ms.IpoptMultipleShooting`)."""
 
     warm_start: bool = doc(
@@ -108,49 +102,16 @@ class IpoptOptions(SolverOptions):
         "not after User_Requested_Stop); the answer is flagged SOFT_FALLBACK. Declared soft rows are priced in "
         "every solve, not by this.",
     )
-    soft_penalty: float = doc(
-        1e3,
-        "Weight of the L1 penalty on the slack of each hard row at each place it is imposed; it must exceed the hard "
-        "problem's multipliers for the penalty to be exact.",
-    )
     soft_max_iter: int | None = doc(
         None,
         "IPOPT's max_iter for the soft solve, so that a small max_iter on the hard solve does not starve the "
         "fallback; None: the larger of 500 and the hard solve's max_iter.",
-    )
-    initial_guess: Literal["terminal", "hold"] | Callable[..., Any] = doc(
-        "terminal",
-        "Cold-start guess: 'terminal' (states interpolated from x0 to the minimiser of the terminal cost, "
-        "controls at the safe control), 'hold' (x0 at every sample), or a callable f(x0, start_sample) -> (X, U) "
-        "with X (H, nx) the states x_1..x_H and U (H, nu).",
     )
     linear_quadratic: Literal["auto"] | bool = doc(
         "auto",
         "Tell IPOPT that its Hessian and constraint Jacobians are constant (and switch off MUMPS's scaling "
         "passes); 'auto' checks it on the NLP with CasADi.",
     )
-
-    def validate(self, who: str) -> None:
-        """A positive finite penalty, a positive soft iteration limit, IPOPT option names as strings."""
-        if not (math.isfinite(self.soft_penalty) and self.soft_penalty > 0):
-            raise SolverOptionError(f"{who}: soft_penalty must be a positive number; got {self.soft_penalty!r}.")
-        if self.soft_max_iter is not None and self.soft_max_iter < 1:
-            raise SolverOptionError(
-                f"{who}: soft_max_iter must be a positive integer or None; got {self.soft_max_iter!r}."
-            )
-        for key in self.solver_options or {}:
-            if not isinstance(key, str):
-                raise SolverOptionError(f"{who}: solver_options must map IPOPT option names (strings); got {key!r}.")
-
-
-def own_option_names() -> tuple[str, ...]:
-    """The keywords of ``ipopt-ms`` itself (every other option is IPOPT's, under ``solver_options``)."""
-    return tuple(f.name for f in fields(IpoptOptions))
-
-
-def ipopt_names(given: Mapping[str, Any] | None) -> dict[str, Any]:
-    """``solver_options`` as IPOPT option names (a leading ``"ipopt."`` dropped)."""
-    return {(k[6:] if k.startswith("ipopt.") else k): v for k, v in (given or {}).items()}
 
 
 def casadi_options(ipopt: Mapping[str, Any]) -> dict[str, Any]:
@@ -184,7 +145,7 @@ def is_ipopt_option(name: str, value: Any) -> bool:
 
 def unknown_keyword_message(who: str, key: str, value: Any) -> str:
     """The message for a keyword that is not an option of the backend, saying where IPOPT's options go."""
-    own = own_option_names()
+    own = IpoptOptions.names()
     name = key[6:] if key.startswith("ipopt.") else key
     if key == "ipopt_options":
         return (
@@ -229,7 +190,7 @@ def check_ipopt_options(who: str, ipopt: Mapping[str, Any], user: Mapping[str, A
         return
     kind, detail = failure
     if kind == "unknown":
-        own = own_option_names()
+        own = IpoptOptions.names()
         if detail in own:
             raise SolverOptionError(
                 f"{who}: {detail!r} is an option of {who} itself, not of IPOPT: give {detail}=... as a keyword, "

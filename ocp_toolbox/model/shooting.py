@@ -28,9 +28,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.model.buffered import BufferedFunction
-from ocp_toolbox.model.layout import HorizonLayout
-from ocp_toolbox.model.problem import OCP
+from .layout import HorizonLayout
+from .problem import OCP
 
 __all__ = [
     "Layout",
@@ -126,7 +125,7 @@ class SoftLayout:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    solver: BufferedFunction | None = None
+    solver: Any = None  # its compiled nlpsol, made on demand by the solver
 
 
 @dataclass
@@ -144,7 +143,7 @@ class Layout:
     imposed: np.ndarray  # (H,) bool: terminal rows imposed on the state reached by step j
     values: ca.Function | None = None  # (U, X, P) -> (path rows, terminal rows) at the decisions; extended only
     soft: SoftLayout | None = None
-    solvers: dict[str, BufferedFunction] = field(default_factory=dict)  # "cold" / "warm" nlpsol instances
+    solvers: dict[str, Any] = field(default_factory=dict)  # "cold" / "warm": the solver's compiled nlpsol instances
 
 
 def _pick(v: ca.SX, idx: np.ndarray) -> ca.SX:
@@ -292,8 +291,9 @@ def _multiple_shooting(hz: _HorizonSymbols) -> tuple[ca.SX, _ShootingRows]:
     reached: dict[int, ca.SX] = {}
 
     def link(j: int, y: ca.SX) -> ca.SX:
-        # Multiple shooting: the walk goes on from the decision variable; the defect is a constraint.
-        d = y - X[:, j]
+        # Multiple shooting: the walk goes on from the decision variable; the defect is a constraint, written
+        # x_{j+1} - F(x_j, u_j) (the gap-closing form a structure-exploiting solver detects the stages by).
+        d = X[:, j] - y
         h = hz.path_values(j, hz.x0 if j == 0 else X[:, j - 1], U[:, j], X[:, j])
         t = hz.terminal_values(j, reached[j], X[:, j])
         rows, lb, ub = _hard_section(hz, j, h, t)

@@ -1,4 +1,7 @@
-"""Where ``ipopt-ms``'s NLPs start: the cold-start point of the option ``initial_guess``, and shifted warm starts."""
+"""Where a multiple-shooting NLP starts: the cold-start point of the option ``initial_guess``, and shifted warm starts.
+
+Shared by the backends on :class:`~ocp_toolbox.contract.shooting.MultipleShootingSolver`.
+"""
 
 from __future__ import annotations
 
@@ -9,15 +12,21 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp_toolbox.contract.pipeline import WarmStart
-from ocp_toolbox.contract.solution import guessed_plan, safe_control
-from ocp_toolbox.model.constraints import violation
-from ocp_toolbox.model.problem import OCP
-
-from .nlp import Layout, RowPlan
-from .options import IPOPT_DEFAULTS, casadi_options
+from ..model.constraints import violation
+from ..model.problem import OCP
+from ..model.shooting import Layout, RowPlan
+from .pipeline import WarmStart
+from .solution import guessed_plan, safe_control
 
 __all__ = ["NLPWarmStart", "StartPoints"]
+
+#: CasADi's IPOPT for the small NLP of the terminal target (CasADi's own plugin, whichever backend asks): quiet,
+#: failures answered as a status.
+_TARGET_OPTIONS: dict[str, Any] = {
+    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 500},
+    "print_time": False,
+    "error_on_fail": False,
+}
 
 #: The solver a :class:`StartPoints` serves: its name (for messages) and its build-count hook.
 Owner = tuple[str, Callable[[], None]]
@@ -77,7 +86,7 @@ class StartPoints:
             fn = None
             if ca.depends_on(g, z):
                 nlp = {"x": z, "p": ocp.p, "f": g}
-                fn = ca.nlpsol("ipopt_ms_target", "ipopt", nlp, casadi_options(dict(IPOPT_DEFAULTS)))
+                fn = ca.nlpsol("shooting_target", "ipopt", nlp, _TARGET_OPTIONS)
                 self._count_build()
             self._target_solver = (fn,)
         (fn,) = self._target_solver
