@@ -35,6 +35,21 @@ def test_the_optimum_is_ipopts(name: str) -> None:
     assert sol.stats["violation"] <= 1e-6 and sol.stats["solver_status"] == "0"
 
 
+def test_a_binding_non_convex_row_on_a_time_invariant_problem() -> None:
+    """A unicycle past a disc (held out: not a problem fatrop-ms was tuned on): the obstacle row binds."""
+    from test_sqp_curved_rows import unicycle_past_a_larger_disc
+
+    ocp = unicycle_past_a_larger_disc()
+    sol, ref = (ot.make_solver(name, ocp).solve(ocp.initial_state) for name in ("fatrop-ms", "ipopt-ms"))
+    assert sol.status is ot.Status.SOLVED and ref.status is ot.Status.SOLVED
+    assert sol.cost == pytest.approx(ref.cost, rel=COST)
+    h = np.array(
+        [np.array(ocp.path_constraints(x, u, ocp.parameter_values[0])).ravel() for x, u in zip(sol.x[1:], sol.u)]
+    )
+    assert np.abs(h - ocp.h_lb).min() < 1e-6  # on the disc's edge somewhere: the row shapes the plan
+    assert sol.stats["violation"] <= 1e-6
+
+
 def test_a_closed_loop_across_resets_and_an_infeasible_start_fall_back_as_ipopts() -> None:
     """The constrained LIPM (vx, vy >= 1): warm-started loops over two phases, and the soft fallback."""
     ocp = lipm.walking_ocp(v_min=1.0)
