@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .axes import SWEEP_AXES
+from .scaling import scaling_lines, write_scaling_figure
 from .tables import tidy_table
 
 
@@ -126,7 +127,9 @@ def report_text(
             lines.append(f"| {solver} | " + " | ".join(cells) + " |")
         lines += ["", "![robustness](robustness.png)", ""]
     lines += _sweep_sections([r for r in rows if r.get("sweep") and not _noise_sweep(r)])
-    lines += ["![call times](call_times.png)", ""]
+    lines += scaling_lines(rows)
+    if any(not r.get("sweep") and r.get("call_times") for r in rows):  # what write_figures draws it from
+        lines += ["![call times](call_times.png)", ""]
     if breakdown is not None:
         lines += time_breakdown(rows, breakdown) + [""]
     return "\n".join(lines)
@@ -335,7 +338,7 @@ def _name_failed(fig: Any, rows: list[dict[str, Any]]) -> None:
 
 
 def write_figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
-    """Write the figures of a run into ``folder``: ``robustness.png`` (noise sweeps) and ``call_times.png``.
+    """Write a run's figures into ``folder``: ``robustness.png`` (noise sweeps), ``call_times.png``, ``scaling.png``.
 
     Parameters
     ----------
@@ -382,4 +385,4 @@ def write_figures(rows: list[dict[str, Any]], folder: Path) -> list[str]:
         _name_failed(fig, [r for r in rows if r["scenario"] == first_scenario])
         fig.savefig(folder / "call_times.png", dpi=110)
         written.append("call_times.png")
-    return written
+    return written + write_scaling_figure(rows, folder)

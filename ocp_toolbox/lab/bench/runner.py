@@ -60,6 +60,8 @@ def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
             divergence_bound=cell.divergence_bound,
         )  # fmt: skip
         metrics = evaluate(ocp, traj)
+        # The sizes a scaling study reads (lab/bench/scaling.py): the problem's states, the solver's horizon.
+        metrics.update(nx=ocp.nx, nu=ocp.nu, horizon=getattr(solver, "horizon", None))
         # The call times of batched calls would amortise over the batch: the latency rollout's replace them
         # (None until then; the keys keep their places in the row).
         metrics.update(dict.fromkeys(TIMING_KEYS), call_times=None)

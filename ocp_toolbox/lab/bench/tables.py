@@ -32,7 +32,8 @@ _TIDY_FIRST = (
     "rollouts", "start", "latency_phases", "divergence_bound",
 )  # fmt: skip
 _TIDY_METRICS = (
-    "success_rate", "finite_rate", "bounded_rate", "constraints_met_rate", "cost_mean", "cost_std",
+    "nx", "nu", "horizon", "success_rate", "finite_rate", "bounded_rate", "constraints_met_rate", "cost_mean",
+    "cost_std",
     "max_state_violation", "state_violation_count", "state_violation_phase_rate", "max_control_violation",
     "control_violation_count", "fallback_rate", "violation_tolerance", *TIMING_KEYS, "wall_time", "error",
 )  # fmt: skip
