@@ -30,7 +30,7 @@ from .qp_base import QPBackend, QPData, QPResult, QPSettings
 #: NaN-propagating maximum without ``np.max``'s wrapper (microseconds on the controller's path).
 _largest = np.maximum.reduce
 
-__all__ = ["QPAnswer", "QPWorkspace"]
+__all__ = ["QPWorkspace"]
 
 logger = logging.getLogger("ocp_toolbox.solvers.osqp_mpc")
 
