@@ -12,7 +12,11 @@ horizon model):
 - ``ipopt-ms``: receding IPOPT multiple shooting, the baseline (``prepare()``d: every layout built
   before the timed loop);
 - ``fatrop-ms``: the same NLP solved by fatrop, a full structure-exploiting interior-point solve
-  per call (the peer built from CasADi's parts that scales linearly in the horizon).
+  per call;
+- the peers built from CasADi's parts (``benchmarks/peers/casadi_parts.py``, unless
+  ``--no-peers``; problems with rows are refused, as by every peer): ``nlpsol ipopt`` and
+  ``nlpsol fatrop`` with their defaults, and ``sqpmethod RTI`` (qrqp, one SQP iteration per
+  call), each warm started from its shifted previous answer.
 
 ``osqp-mpc`` is built with ``jit=True`` unless ``--no-jit`` (``--quick`` implies it).
 
@@ -89,6 +93,9 @@ import numpy as np  # noqa: E402
 import ocp_toolbox as ot  # noqa: E402
 from ocp_toolbox.harness.simulation import draw_noise  # noqa: E402
 from ocp_toolbox.lab.files import atomic_file, plain_json  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the peers package beside this script
+from peers import casadi_parts  # noqa: E402
 
 #: The timed problems and their horizons (None: the problem's default, one phase / its horizon).
 PROBLEMS: dict[str, int | None] = {"cartpole-stabilization": 50, "pendulum": None, "planar-quadrotor": None}
@@ -414,10 +421,24 @@ def run_problem(name: str, horizon: int | None, args: argparse.Namespace, checks
         res["controllers"][cfg.label] = entry
         log(f"{name}: built {cfg.label} in {made:.2f} s (+ prepare {setup:.2f} s)")
 
+    # The peers built from CasADi's parts, on the same horizon (problems with rows are refused, as by every peer).
+    peers: dict[str, Any] = {}
+    if args.peers:
+        for label in casadi_parts.VARIANTS:
+            t0 = time.perf_counter()
+            try:
+                peers[label] = casadi_parts.build(ocp, res["horizon"], label)
+            except ot.UnsupportedProblemError as exc:
+                log(f"{name}: no {label} peer ({exc})")
+                continue
+            res["controllers"][label] = {"backend": "casadi-parts", "options": {}, "build": time.perf_counter() - t0}
+            res["controllers"][label]["prepare"] = 0.0
+            log(f"{name}: built the {label} peer in {time.perf_counter() - t0:.2f} s")
+
     # Part 1: interleaved timed loops.
     steps = args.steps or ocp.N
     noise = fixed_noise(ocp, steps, args.seed, args.timing_noise)
-    ctrls = {label: s.controller() for label, s in solvers.items()}
+    ctrls = {label: s.controller() for label, s in solvers.items()} | peers
     records: dict[str, list[LoopRecord]] = {label: [] for label in ctrls}
     for ctrl in ctrls.values():
         timed_loop(ocp, ctrl, noise)  # untimed: caches and warm starts as in steady use
@@ -428,7 +449,7 @@ def run_problem(name: str, horizon: int | None, args: argparse.Namespace, checks
     for label, recs in records.items():
         t = summarise_timing(recs)
         res["controllers"][label]["timing"] = t
-        cfg = next(c for c in configs if c.label == label)
+        cfg = next((c for c in configs if c.label == label), Config(label, "casadi-parts", {}))
         if not t["finite"]:
             checks.append(f"{name} / {label}: timed loop stopped: {'; '.join(t['notes'])}")
         bad = {s: n for s, n in t["statuses"].items() if s not in _usable()}
@@ -449,8 +470,8 @@ def run_problem(name: str, horizon: int | None, args: argparse.Namespace, checks
 
     # Part 2 (and 4): closed-loop cost on shared noise draws.
     starts = ocp.sample_initial_states(args.rollouts, args.seed)
-    for label, solver in solvers.items():
-        cl = closed_loop(ocp, solver.controller(), starts, args)
+    for label, ctrl in ({label: s.controller() for label, s in solvers.items()} | peers).items():
+        cl = closed_loop(ocp, ctrl, starts, args)
         res["controllers"][label]["closed_loop"] = cl
         log(f"{name}: closed loop {label}: cost mean {cl['cost_mean']}, success {cl['success_rate']:.2f}")
         if cl["success_rate"] < 1:
@@ -459,7 +480,7 @@ def run_problem(name: str, horizon: int | None, args: argparse.Namespace, checks
         if bad:
             checks.append(f"{name} / {label}: closed-loop statuses not usable: {bad}")
     ref = res["controllers"][IPOPT]["closed_loop"]
-    for label in solvers:
+    for label in [*solvers, *peers]:
         cl = res["controllers"][label]["closed_loop"]
         cm, rm = cl["cost_mean"], ref["cost_mean"]
         cl["cost_mean_ratio"] = cm / rm if cm is not None and rm else None
@@ -745,6 +766,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS), help="timed problems (default all)"
     )
     parser.add_argument("--no-swing-up", dest="swing_up", action="store_false", help="skip cartpole-swing-up")
+    parser.add_argument(
+        "--no-peers", dest="peers", action="store_false", help="skip the peers built from CasADi's parts"
+    )
     parser.add_argument(
         "--horizon-sweep",
         type=int,

@@ -15,6 +15,7 @@ from conftest import run_benchmark
 
 USABLE = {"solved", "solved-inaccurate", "soft-constraint fallback", "real-time iterate"}
 CONTROLLERS = {"RTI DAQP", "RTI OSQP", "SQP/call<=20 DAQP", "ipopt-ms", "fatrop-ms"}
+PEERS = {"nlpsol ipopt", "nlpsol fatrop", "sqpmethod RTI"}  # built from CasADi's parts; not on problems with rows
 
 
 def finite(v) -> bool:
@@ -42,7 +43,8 @@ def test_quick_run_reports_finite_figures_and_statuses(tmp_path):
 
     for p in data["problems"]:
         ctrls = p["controllers"]
-        assert set(ctrls) == CONTROLLERS
+        has_rows = p["problem"] == "planar-quadrotor"  # its path row: the peers refuse it
+        assert set(ctrls) == (CONTROLLERS if has_rows else CONTROLLERS | PEERS), p["problem"]
         for label, c in ctrls.items():
             t = c["timing"]
             assert t["finite"], (p["problem"], label, t["notes"])

@@ -32,6 +32,8 @@ def test_exponents_of_known_power_laws() -> None:
     text = "\n".join(scaling_lines(rows))
     assert "| states | a | states | 9: 81, 15: 225, 21: 441, 39: 1521 | 2.00 |" in text
     assert scaling_lines([_row("a", "noise", 4, 20, 1e-3)]) == []  # nothing varies: no section
+    # Solvers with horizons of their own in a noise sweep: no solver's horizon varies, so no scaling either.
+    assert scaling_lines([_row("a", "noise", 4, 20, 1e-3), _row("b", "noise", 4, 35, 1e-3)]) == []
 
 
 def test_the_figure_is_written_only_for_a_scaling_sweep(tmp_path) -> None:

@@ -51,8 +51,11 @@ def scaling_series(rows: list[dict[str, Any]]) -> list[ScalingSeries]:
             by_sweep.setdefault(r["sweep"], []).append(r)
     for sweep, group in by_sweep.items():
         for key, against in _SIZES:
-            if len({r.get(key) for r in group}) < 2:
-                continue
+            sizes_of: dict[str, set[Any]] = {}
+            for r in group:
+                sizes_of.setdefault(r["solver"], set()).add(r.get(key))
+            if all(len(sizes) < 2 for sizes in sizes_of.values()):
+                continue  # no solver's cells differ in this size (solvers' own horizons may differ: not a sweep)
             other = "horizon" if key == "nx" else "nx"
             held = min((r.get(other) or 0) for r in group)  # the other size at its smallest value in the sweep
             for solver in sorted({r["solver"] for r in group}):
