@@ -321,12 +321,18 @@ class PipelineSolver(Solver):
         guess = self._usable_guess(warm_start)
         return self._conclude(x0, start, guess, self.attempt("hard", x0, start, guess, None, sample), sample)
 
-    def _conclude(self, x0: np.ndarray, start: int, guess: Any, hard: Attempt, sample: int | None) -> _Verdict:
-        """Steps 3-5 after the hard attempt: its acceptance, else the soft attempt."""
+    @staticmethod
+    def _hard_stats(hard: Attempt) -> dict[str, Any]:
+        """The hard attempt's own figures with its shared keys (``iterations``, ``solver_status``, ``solver_time``)."""
         stats = hard.stats
         stats["iterations"] = hard.iterations
         stats["solver_status"] = hard.raw_status
         stats["solver_time"] = hard.seconds
+        return stats
+
+    def _conclude(self, x0: np.ndarray, start: int, guess: Any, hard: Attempt, sample: int | None) -> _Verdict:
+        """Steps 3-5 after the hard attempt: its acceptance, else the soft attempt."""
+        stats = self._hard_stats(hard)
         U, status, violation, soft_violation, priced, why = self._judge(x0, start, hard, sample is None)
         if U is None and hard.soften and self.has_soft_problem(hard):
             soft = self.attempt("soft", x0, start, guess, hard, sample)
@@ -404,18 +410,13 @@ class PipelineSolver(Solver):
         rows checked as the module notes say), or ``None`` when nothing is usable.
         """
         start = self._plan_start(k)
-        guess = warm_start  # step 1 (as _usable_guess, inlined on the closed loop's path)
-        if guess is not None and not (self.options.warm_start and isinstance(guess, self.WarmStart)):
-            guess = None
+        guess = self._usable_guess(warm_start)
         hard = self.attempt("hard", x, start, guess, None, k)
         checked = hard.violations
         if checked is not None and hard.in_box and hard.status.success and checked[0] <= self.row_tolerance:
             # Step 3 in short, the common case of the closed loop: a converged answer in the box whose rows the
             # backend measured (the linear MPC): _judge would take it as it is; here without its calls.
-            stats = hard.stats
-            stats["iterations"] = hard.iterations
-            stats["solver_status"] = hard.raw_status
-            stats["solver_time"] = hard.seconds
+            stats = self._hard_stats(hard)
             stats["violation"] = checked[0]
             if self._declares_soft_rows:
                 stats["soft_violation"] = checked[1]

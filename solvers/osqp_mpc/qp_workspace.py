@@ -186,8 +186,7 @@ class QPWorkspace:
             res = off.hard.solve(off.q, off.l, off.u, guess)
             t = time.perf_counter() - t
         else:
-            if qp.m:  # (the test inlined: the controller's path of a box-only QP)
-                self.update_rows(off, x0)
+            self.update_rows(off, x0)
             form.place(x0)
             t = time.perf_counter()
             res = off.hard.solve_bounds(form.lower, form.upper)
@@ -257,8 +256,6 @@ class QPWorkspace:
             U, distance = clip_into_box(z, lb, ub)
             if not distance <= self.options.box_tolerance:  # NaN compares False: refused
                 return None, math.inf, math.inf
-        if not qp.m:
-            return U, 0.0, 0.0
         return (U, *self.row_violations(off, U))
 
     def solve_elastic(

@@ -294,7 +294,8 @@ class CondensedMPC(PipelineSolver):
             return priced
         off = attempt.context[0]
         X, cost = off.qp.plan(x0, U.reshape(-1))
-        violation, soft = QPWorkspace.row_violations(off, U.reshape(-1))
+        # The attempt measured its rows on these controls already (QPWorkspace.accepted).
+        violation, soft = attempt.violations or QPWorkspace.row_violations(off, U.reshape(-1))
         return PricedPlan(X, cost, violation, soft)
 
     def _sqp_attempt(self, x0: np.ndarray, start: int, guess: Any, sample: int | None) -> Attempt:
