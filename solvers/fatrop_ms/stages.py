@@ -54,34 +54,37 @@ def stage_order(nlp: dict[str, Any], horizon: int, nu: int, nx: int) -> tuple[np
     block, offset = np.divmod(np.arange(n), nb)
     # u_j is stage j's control, x_{j+1} stage j + 1's state; a slack (-1 here) takes the stage of its rows.
     var_stage = np.where(offset < nu, block, np.where(offset < nu + nx, block + 1, -1))
-    jac = ca.jacobian(nlp["g"], nlp["x"]).sparsity()
-    rows_of, cols_of = (np.asarray(v, dtype=int) for v in jac.get_triplet())
-    cols_by_row: list[list[int]] = [[] for _ in range(m)]
-    for r, c in zip(rows_of.tolist(), cols_of.tolist()):
-        cols_by_row[r].append(c)
-    row_stage = np.full(m, -1)
-    for r in range(m):
-        j, k = divmod(r, mb)
-        if k < nx:
-            continue  # a gap: stage j's, placed before the rows of stage j
-        cols = np.asarray(cols_by_row[r], dtype=int)
-        fixed = np.unique(var_stage[cols[var_stage[cols] >= 0]]) if cols.size else np.zeros(0, dtype=int)
-        if fixed.size > 1:
-            raise StageError(f"row {k} of step {j} reads the variables of stages {fixed.tolist()}")
-        row_stage[r] = int(fixed[0]) if fixed.size else j
-        for c in cols[var_stage[cols] < 0].tolist():
-            slack_stage = var_stage[c]
-            if slack_stage == -1 or slack_stage == -2 - row_stage[r]:
-                var_stage[c] = -2 - row_stage[r]  # claimed by this stage (kept negative until every row is seen)
-            else:
-                raise StageError(f"slack {offset[c] - nu - nx} of step {block[c]} is read by rows of two stages")
-    claimed = var_stage < -1
-    var_stage[claimed] = -2 - var_stage[claimed]
-    var_stage[var_stage == -1] = block[var_stage == -1]  # a slack no row reads (none is built so): its block's
+    # The sparsity alone (ca.jacobian_sparsity: 17 ms on the 39-state chain at H = 80, the Jacobian 1.1 s).
+    rows_of, cols_of = (np.asarray(v, dtype=int) for v in ca.jacobian_sparsity(nlp["g"], nlp["x"]).get_triplet())
+    gap = np.arange(m) % mb < nx  # the first nx rows of each block: x_{j+1} - F(x_j, u_j), stage j's
+    entry = ~gap[rows_of]  # the Jacobian's entries of the rows other than the gaps
+    r, c = rows_of[entry], cols_of[entry]
+    fixed = var_stage[c] >= 0  # entries on a state or a control (their stage is known)
+    lowest, highest = np.full(m, H + 1), np.full(m, -1)
+    np.minimum.at(lowest, r[fixed], var_stage[c[fixed]])
+    np.maximum.at(highest, r[fixed], var_stage[c[fixed]])
+    two = np.flatnonzero(highest > lowest)
+    if two.size:
+        j, k = divmod(int(two[0]), mb)
+        raise StageError(
+            f"row {k} of step {j} reads the variables of stages {int(lowest[two[0]])} to {int(highest[two[0]])}"
+        )
+    # A row on no state or control (slacks alone, or a constant) belongs to its own block's stage.
+    row_stage = np.where(highest >= 0, highest, np.arange(m) // mb)
+    # Each slack takes the stage of the rows that read it, which must be one.
+    slack = ~fixed
+    low, high = np.full(n, H + 1), np.full(n, -1)
+    np.minimum.at(low, c[slack], row_stage[r[slack]])
+    np.maximum.at(high, c[slack], row_stage[r[slack]])
+    split = np.flatnonzero(high > low)
+    if split.size:
+        v = int(split[0])
+        raise StageError(f"slack {offset[v] - nu - nx} of step {block[v]} is read by rows of two stages")
+    unread = (var_stage < 0) & (high < 0)
+    var_stage = np.where(var_stage >= 0, var_stage, np.where(unread, block, high))  # an unread slack: its block's
     # Stage k's variables: its state, then its controls and slacks, each in the NLP's order.
     is_state = (offset >= nu) & (offset < nu + nx)
     columns = np.lexsort((np.arange(n), ~is_state, var_stage))
-    gap = np.arange(m) % mb < nx
     key = np.where(gap, 2 * (np.arange(m) // mb), 2 * row_stage + 1)  # gap_k (key 2k) before rows_k (key 2k+1)
     rows = np.lexsort((np.arange(m), key))
     return columns, rows
