@@ -75,6 +75,11 @@ def test_the_iteration_limit_is_told_from_other_failures() -> None:
     sol = ot.make_solver("fatrop-ms", ocp, solver_options={"max_iter": 3}, soft_fallback=False).solve(ocp.initial_state)
     assert sol.status is ot.Status.ITERATION_LIMIT and not sol.success
     np.testing.assert_array_equal(sol.u, np.tile(ot.safe_control(ocp), (sol.u.shape[0], 1)))  # the safe plan
+    # Each solve against its own limit: the soft solve has soft_max_iter (500 here), not the hard solve's 3.
+    starved = ot.make_solver("fatrop-ms", ocp, solver_options={"max_iter": 3})
+    assert starved.status_of("1", 10, soft=False) is ot.Status.ITERATION_LIMIT
+    assert starved.status_of("1", 10, soft=True) is ot.Status.NUMERICAL_ERROR
+    assert starved.status_of("1", 500, soft=True) is ot.Status.ITERATION_LIMIT
     assert fatrop_status("1", 3, 500) is ot.Status.NUMERICAL_ERROR  # stopped early: not the limit
     assert fatrop_status("0", 9, 500) is ot.Status.SOLVED and fatrop_status("?", 0, 500) is ot.Status.NOT_SOLVED
     assert set(FATROP_STATUS) == {"0", "1", "exception"}

@@ -19,11 +19,9 @@ A backend names its plugin and says what is its own: the ``nlpsol`` options per 
 from __future__ import annotations
 
 import abc
-import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
@@ -36,13 +34,14 @@ from ..model.constraints import violation
 from ..model.pricing import soft_penalty_of
 from ..model.problem import OCP
 from ..model.shooting import Layout, SoftLayout, build_layout, layout_expressions, row_plan
-from .options import SolverOptions, doc
+from .options import SolverOptions
 from .pipeline import Attempt, AttemptKind, PipelineSolver, PricedPlan
+from .shooting_options import ShootingOptions
 from .shooting_starts import NLPWarmStart, StartPoints
 from .solution import Solution, check_finite
 from .status import Status
 
-__all__ = ["CompiledNLP", "MultipleShootingSolver", "NLPKind", "ShootingOptions", "SOFT_MAX_ITER", "plugin_options"]
+__all__ = ["CompiledNLP", "MultipleShootingSolver", "NLPKind"]
 
 #: The ``nlpsol`` instances of a layout: from a cold start, from a warm start with multipliers, the softened NLP.
 NLPKind = Literal["cold", "warm", "soft"]
@@ -59,57 +58,6 @@ class CompiledNLP:
     columns: np.ndarray | None
     rows: np.ndarray | None
     bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-
-
-@dataclass(frozen=True)
-class ShootingOptions(SolverOptions):
-    """Options every multiple-shooting NLP backend takes (a backend adds its own and documents ``solver_options``)."""
-
-    soft_fallback: bool = doc(
-        True,
-        "Re-solve with the hard path and terminal rows softened (L1 exact penalty on slacks) whenever the hard "
-        "solve gives no usable answer (infeasible, iteration or time limit, restoration failure, numerical error; "
-        "not after a user's stop); the answer is flagged SOFT_FALLBACK. Declared soft rows are priced in every "
-        "solve, not by this.",
-    )
-    soft_penalty: float = doc(
-        1e3,
-        "Weight of the L1 penalty on the slack of each hard row at each place it is imposed; it must exceed the hard "
-        "problem's multipliers for the penalty to be exact.",
-    )
-    soft_max_iter: int | None = doc(
-        None,
-        "The NLP solver's iteration limit for the soft solve, so that a small limit on the hard solve does not "
-        "starve the fallback; None: the larger of 500 and the hard solve's.",
-    )
-    initial_guess: Literal["terminal", "hold"] | Callable[..., Any] = doc(
-        "terminal",
-        "Cold-start guess: 'terminal' (states interpolated from x0 to the minimiser of the terminal cost, "
-        "controls at the safe control), 'hold' (x0 at every sample), or a callable f(x0, start_sample) -> (X, U) "
-        "with X (H, nx) the states x_1..x_H and U (H, nu).",
-    )
-
-    def validate(self, who: str) -> None:
-        """A positive finite penalty, a positive soft iteration limit, option names of the NLP solver as strings."""
-        if not (math.isfinite(self.soft_penalty) and self.soft_penalty > 0):
-            raise SolverOptionError(f"{who}: soft_penalty must be a positive number; got {self.soft_penalty!r}.")
-        if self.soft_max_iter is not None and self.soft_max_iter < 1:
-            raise SolverOptionError(
-                f"{who}: soft_max_iter must be a positive integer or None; got {self.soft_max_iter!r}."
-            )
-        for key in self.solver_options or {}:
-            if not isinstance(key, str):
-                raise SolverOptionError(f"{who}: solver_options must map option names (strings); got {key!r}.")
-
-
-def plugin_options(given: Mapping[str, Any] | None, plugin: str) -> dict[str, Any]:
-    """``solver_options`` as the plugin's option names (a leading ``"<plugin>."``, as CasADi writes them, dropped)."""
-    prefix = f"{plugin}."
-    return {(k[len(prefix) :] if k.startswith(prefix) else k): v for k, v in (given or {}).items()}
-
-
-#: The soft solve's iteration limit when ``soft_max_iter`` is None: at least this, and at least the hard one's.
-SOFT_MAX_ITER = 500
 
 
 @dataclass
@@ -203,8 +151,8 @@ class MultipleShootingSolver(PipelineSolver):
         """CasADi's ``nlpsol`` options for one instance of ``kind`` whose constraint rows have bounds ``lbg, ubg``."""
 
     @abc.abstractmethod
-    def status_of(self, raw_status: str, iterations: int) -> Status:
-        """The toolbox status of the plugin's return status after ``iterations`` iterations."""
+    def status_of(self, raw_status: str, iterations: int, soft: bool) -> Status:
+        """The toolbox status of the plugin's return status after ``iterations`` iterations (of the soft solve)."""
 
     def plugin_order(self, nlp: dict[str, Any], kind: NLPKind) -> tuple[np.ndarray, np.ndarray] | None:
         """The orders in which the plugin takes the NLP's decisions and rows (default ``None``: as built).
@@ -220,12 +168,12 @@ class MultipleShootingSolver(PipelineSolver):
 
         A backend says here where the NLP solver's own options go (``solver_options={...}``).
         """
-        names = ", ".join(f.name for f in dataclasses.fields(self.Options))
+        names = ", ".join(self.Options.names())
         return f"{self.name} has no option {key!r}. Its options are: {names}."
 
     def _parse_options(self, given: dict[str, Any]) -> SolverOptions:
         # A keyword that is one of the NLP solver's own options is refused with where it goes (solver_options={...}).
-        own = {f.name for f in dataclasses.fields(self.Options)}
+        own = set(self.Options.names())
         for key, value in given.items():
             if key not in own:
                 raise SolverOptionError(self.misplaced_option_message(str(key), value))
@@ -274,7 +222,9 @@ class MultipleShootingSolver(PipelineSolver):
         compiled = lay.solvers.get(kind)
         if compiled is None:
             t0 = time.perf_counter()
-            compiled = self._compile(lay.nlp, (lay.lbx, lay.ubx, lay.lbg, lay.ubg), kind)
+            sibling = next(iter(lay.solvers.values()), None)  # the cold and warm instances share one NLP, one order
+            order = None if sibling is None else (sibling.columns, sibling.rows)
+            compiled = self._compile(lay.nlp, (lay.lbx, lay.ubx, lay.lbg, lay.ubg), kind, order)
             lay.solvers[kind] = compiled
             self._log_build(f"the {kind}-start nlpsol of a layout ({len(self._layouts)} layouts so far)", t0)
         return compiled
@@ -286,18 +236,26 @@ class MultipleShootingSolver(PipelineSolver):
             self._log_build("the softened nlpsol of a layout", t0)
         return soft.solver
 
-    def _compile(self, nlp: dict[str, Any], bounds: tuple[np.ndarray, ...], kind: NLPKind) -> CompiledNLP:
-        """One ``nlpsol`` of ``nlp`` (bounds ``lbx, ubx, lbg, ubg``), decisions and rows in the plugin's order."""
+    def _compile(
+        self,
+        nlp: dict[str, Any],
+        bounds: tuple[np.ndarray, ...],
+        kind: NLPKind,
+        order: tuple[np.ndarray | None, np.ndarray | None] | None = None,
+    ) -> CompiledNLP:
+        """One ``nlpsol`` of ``nlp`` (bounds ``lbx, ubx, lbg, ubg``), decisions and rows in the plugin's order.
+
+        ``order``: the permutation already found for this NLP (``(None, None)``: as built); else
+        :meth:`plugin_order` finds it.
+        """
         lbx, ubx, lbg, ubg = bounds
-        order = self.plugin_order(nlp, kind)
-        cols = rows = None
-        if order is not None:
-            cols, rows = order
+        cols, rows = order if order is not None else (self.plugin_order(nlp, kind) or (None, None))
+        if cols is not None and rows is not None:
             nlp = {**nlp, "x": nlp["x"][cols.tolist()], "g": nlp["g"][rows.tolist()]}
             lbx, ubx, lbg, ubg = lbx[cols], ubx[cols], lbg[rows], ubg[rows]
         options = self.nlpsol_options(kind, lbg, ubg)
         fn = BufferedFunction(ca.nlpsol(f"{self.plugin}_ms_{kind}", self.plugin, nlp, options))
-        self.build_count += 1
+        self._built()
         return CompiledNLP(fn, cols, rows, (lbx, ubx, lbg, ubg))
 
     def _prepare(self, offsets: list[int]) -> str:
@@ -385,7 +343,7 @@ class MultipleShootingSolver(PipelineSolver):
         context: _Context,
     ) -> Attempt:
         """The plugin's answer as an :class:`Attempt`: its controls only where the whole iterate is finite."""
-        status = self.status_of(ret, iters)
+        status = self.status_of(ret, iters, context.soft)
         finite = w is not None and all(map(math.isfinite, w.ravel().tolist()))
         note = f"{self.solver_label} stopped without a usable answer ({ret})"
         if not finite:

@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from ocp_toolbox.contract.options import doc
-from ocp_toolbox.contract.shooting import ShootingOptions
+from ocp_toolbox.contract.shooting_options import ShootingOptions
 from ocp_toolbox.errors import SolverOptionError
 
 __all__ = [

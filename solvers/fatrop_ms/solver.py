@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from ocp_toolbox.contract.capabilities import Capabilities
-from ocp_toolbox.contract.shooting import SOFT_MAX_ITER, MultipleShootingSolver, NLPKind, plugin_options
+from ocp_toolbox.contract.shooting import MultipleShootingSolver, NLPKind
+from ocp_toolbox.contract.shooting_options import SOFT_MAX_ITER, plugin_options
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.errors import UnsupportedProblemError
 from ocp_toolbox.model.problem import OCP
@@ -105,7 +106,7 @@ class FatropMultipleShooting(MultipleShootingSolver):
             soft_iter = max(SOFT_MAX_ITER, int(hard_iter))
         self.soft_max_iter = int(soft_iter)
         self.fatrop_options_soft = {**self.fatrop_options_cold, "max_iter": self.soft_max_iter}
-        self._max_iter = {"cold": int(hard_iter), "warm": int(hard_iter), "soft": self.soft_max_iter}
+        self.hard_max_iter = int(hard_iter)
 
     def nlpsol_options(self, kind: NLPKind, lbg: np.ndarray, ubg: np.ndarray) -> dict[str, Any]:
         """fatrop's cold, warm or soft options, with the NLP's equality rows flagged for the structure detection."""
@@ -122,9 +123,9 @@ class FatropMultipleShooting(MultipleShootingSolver):
                 f"stages: {exc}; use ipopt-ms, which solves the same NLP without them."
             ) from exc
 
-    def status_of(self, raw_status: str, iterations: int) -> Status:
-        """fatrop's return status through :func:`~solvers.fatrop_ms.status.fatrop_status` (the hard limit)."""
-        return fatrop_status(raw_status, iterations, self._max_iter["cold"])
+    def status_of(self, raw_status: str, iterations: int, soft: bool) -> Status:
+        """fatrop's return status (:func:`~solvers.fatrop_ms.status.fatrop_status`) against that solve's limit."""
+        return fatrop_status(raw_status, iterations, self.soft_max_iter if soft else self.hard_max_iter)
 
     def misplaced_option_message(self, key: str, value: Any) -> str:
         """What to give instead, where the keyword is one of the solver's own options (solver_options={...})."""

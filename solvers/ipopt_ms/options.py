@@ -16,7 +16,7 @@ from typing import Any, Literal
 import casadi as ca
 
 from ocp_toolbox.contract.options import doc
-from ocp_toolbox.contract.shooting import ShootingOptions
+from ocp_toolbox.contract.shooting_options import ShootingOptions
 from ocp_toolbox.errors import SolverOptionError
 
 __all__ = [

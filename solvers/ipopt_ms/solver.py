@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from ocp_toolbox.contract.capabilities import Capabilities
-from ocp_toolbox.contract.shooting import SOFT_MAX_ITER, MultipleShootingSolver, NLPKind, plugin_options
+from ocp_toolbox.contract.shooting import MultipleShootingSolver, NLPKind
+from ocp_toolbox.contract.shooting_options import SOFT_MAX_ITER, plugin_options
 from ocp_toolbox.contract.status import Status
 from ocp_toolbox.model.shooting import is_linear_quadratic
 
@@ -121,7 +122,7 @@ class IpoptMultipleShooting(MultipleShootingSolver):
         ipopt = {"cold": self.ipopt_options_cold, "warm": self.ipopt_options_warm, "soft": self.ipopt_options_soft}
         return casadi_options(ipopt[kind])
 
-    def status_of(self, raw_status: str, iterations: int) -> Status:
+    def status_of(self, raw_status: str, iterations: int, soft: bool) -> Status:
         """IPOPT's return status through :data:`~solvers.ipopt_ms.status.IPOPT_STATUS`."""
         return ipopt_status(raw_status)
 
