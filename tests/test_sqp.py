@@ -350,3 +350,45 @@ def test_compiled_horizon_functions_give_the_same_numbers() -> None:
     fast = ot.make_solver("osqp-mpc", ocp, jit=True, **opts).solve(ocp.initial_state)
     assert fast.status is Status.SOLVED
     assert np.abs(fast.u - plain.u).max() <= 1e-12
+
+
+@pytest.mark.parametrize(("nx", "nu", "H"), [(3, 1, 6), (5, 2, 7)])
+def test_the_numpy_riccati_recursion_equals_the_sx_one(nx: int, nu: int, H: int) -> None:
+    """Both implementations of the gains, Riccati blocks and closed-loop maps give the same numbers."""
+    from ocp_toolbox.model.buffered import BufferedFunction
+    from solvers.osqp_mpc.codegen import FlatFunction
+    from solvers.osqp_mpc.riccati import NumpyRiccati, _riccati_inline, _riccati_layouts
+
+    rng = np.random.default_rng(3)
+    nz = nx + nu
+    M = rng.standard_normal((H + 1, nz, nz))
+    values = {
+        "A": np.eye(nx) + 0.3 * rng.standard_normal((H, nx, nx)),
+        "B": rng.standard_normal((H, nx, nu)),
+        "c": rng.standard_normal((H, nx)),
+        "hess": np.einsum("kij,kil->kjl", M, M) + 0.1 * np.eye(nz),
+        "lin": rng.standard_normal((H + 1, nz)),
+        "floor": 1e-9,
+    }
+    inp, out = _riccati_layouts(H, nx, nu)
+    sx = FlatFunction(BufferedFunction(_riccati_inline(inp, H, nx, nu)), inp, out)(**values)
+    npy = NumpyRiccati(H, nx, nu)(**values)
+    for name in ("K", "T", "Quu", "qu"):
+        want = out.view(sx, name)
+        np.testing.assert_allclose(out.view(npy, name), want, rtol=1e-10, atol=1e-10 * np.abs(want).max(), err_msg=name)
+
+
+def test_the_riccati_recursion_in_numpy_gives_the_same_plan_on_a_problem_with_rows(monkeypatch) -> None:
+    """The unicycle past the disc solved with the recursion forced into NumPy (it is small: SX by default)."""
+    from solvers.osqp_mpc import riccati
+
+    ocp = unicycle_around_a_disc()
+    H = ocp.default_horizon
+    assert not riccati.riccati_in_numpy(H, ocp.nx, ocp.nu)
+    want = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp").solve(ocp.initial_state)
+    monkeypatch.setattr(riccati, "NUMPY_RICCATI_FROM", 0)
+    assert riccati.riccati_in_numpy(H, ocp.nx, ocp.nu)
+    sol = ot.make_solver("osqp-mpc", ocp, qp_solver="daqp").solve(ocp.initial_state)
+    assert sol.status is Status.SOLVED and want.status is Status.SOLVED
+    assert sol.stats["sqp_iterations"] == want.stats["sqp_iterations"]
+    np.testing.assert_allclose(sol.u, want.u, rtol=0, atol=1e-9)

@@ -113,3 +113,33 @@ def test_where_the_restart_has_no_plan_the_first_run_goes_on() -> None:
     assert abs(sol.stats["sqp_iterations"] - plain.stats["sqp_iterations"]) <= 3
     assert sol.cost == pytest.approx(plain.cost, abs=1e-8)
     np.testing.assert_allclose(sol.u, plain.u, atol=1e-4)  # the KKT tolerance 1e-6 on a flat optimum
+
+
+def test_the_soft_qp_is_set_up_once_and_takes_each_linearisation_in_place(monkeypatch) -> None:
+    """Every QP of this start falls back to its soft version: the soft adapter is built once, then updated.
+
+    Against the same SQP with a soft adapter set up afresh at every iteration: the same iterates.
+    """
+    from solvers.osqp_mpc.qp_workspace import QPWorkspace
+
+    ocp = pendulum_brought_to_rest()
+    opts = {"qp_solver": "daqp", "restart_from": None, "sqp_max_iter": 6}
+    reused = ot.make_solver("osqp-mpc", ocp, **opts)
+    built = reused.build_count  # the compiled horizon model, where no earlier solver left it on the problem
+    sol = reused.solve(ocp.initial_state)
+    assert sol.stats["sqp_iterations"] == 6 and sol.status is Status.ITERATION_LIMIT
+    assert reused.build_count - built == 2  # one hard and one soft adapter for all six QPs
+    fresh_soft = QPWorkspace.soft_adapter
+
+    def set_up_afresh(self, off):
+        if off.soft_stale:
+            off.soft = None
+        return fresh_soft(self, off)
+
+    monkeypatch.setattr(QPWorkspace, "soft_adapter", set_up_afresh)
+    fresh = ot.make_solver("osqp-mpc", ocp, **opts)
+    built = fresh.build_count
+    want = fresh.solve(ocp.initial_state)
+    assert fresh.build_count - built == 7
+    np.testing.assert_allclose(sol.u, want.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sol.stats["kkt_history"], want.stats["kkt_history"], rtol=1e-6)

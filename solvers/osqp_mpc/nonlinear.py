@@ -156,7 +156,7 @@ class SQPDriver:
         try:
             if off is not None and off.qp.n == qp.n and off.qp.m == qp.m:
                 off.hard.update_matrices(qp.P, qp.C)
-                off.qp, off.soft = qp, None  # the soft QP is set up again from these matrices if it is needed
+                off.qp, off.soft_stale = qp, True  # the soft QP takes these matrices where it is needed
             else:
                 off = self.qp.setup(qp, self.ocp.initial_state, dense_pattern=True)
                 self._qps[i] = off

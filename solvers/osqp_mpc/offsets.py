@@ -83,3 +83,4 @@ class QPOffset:
     stats: dict[str, Any] = field(default_factory=dict)
     loaded: Any = None  # the SQP linearisation whose matrices the adapter holds
     minimiser: MinimiserForm | None = None  # set where the adapter solves in the minimiser's coordinates
+    soft_stale: bool = False  # the soft adapter holds the matrices of an earlier QP (SQP: new ones per iteration)

@@ -20,6 +20,7 @@ import numpy as np
 
 from ocp_toolbox.contract.pipeline import clip_into_box, soft_answer_status
 from ocp_toolbox.contract.status import Status
+from ocp_toolbox.errors import SolverOptionError
 
 from .backends import backend_class, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP
@@ -123,29 +124,35 @@ class QPWorkspace:
 
         ``t`` costs ``soft_penalty * sum(t) + soft_quadratic / 2 * |t|^2``; the declared soft rows
         keep their own slacks and prices (the rows after the hard ones, unchanged), so they are
-        priced as the problem declares them here too.
+        priced as the problem declares them here too. Where the hard QP's matrices changed since the
+        soft adapter was set up (:attr:`QPOffset.soft_stale`: SQP's next linearisation), the adapter
+        takes the new ones in place (a set-up costs DAQP ~10x an update at 120 decisions).
         """
+        if off.soft is not None and off.soft_stale:
+            t0 = time.perf_counter()
+            off.soft_stale = False
+            P, C = self._soft_matrices(off.qp)
+            try:
+                off.soft.update_matrices(P, C)
+                off.stats["soft_setup_time"] = time.perf_counter() - t0
+                return off.soft
+            except SolverOptionError:  # refused in place (e.g. DAQP): set up afresh below
+                off.soft = None
         if off.soft is None:
             t0 = time.perf_counter()
+            off.soft_stale = False
             qp = off.qp
-            n, m, f = qp.n, qp.m, qp.fixed_rows
+            f = qp.fixed_rows
             mh = qp.m_hard - f  # the relaxed rows: the hard ones after the fixed ones
             hard = slice(f, f + mh)
-            P = np.zeros((n + mh, n + mh))
-            P[:n, :n] = qp.P
-            P[n:, n:] = self.options.soft_quadratic * np.eye(mh)
-            eye = np.eye(mh)
-            C = np.vstack([np.hstack([qp.C[hard], eye]), np.hstack([qp.C[hard], -eye])])
-            if f:
-                C = np.vstack([np.hstack([qp.C[:f], np.zeros((f, mh))]), C])
-            if m > f + mh:
-                C = np.vstack([C, np.hstack([qp.C[f + mh :], np.zeros((m - f - mh, mh))])])
+            P, C = self._soft_matrices(qp)
             off.soft_q = np.concatenate([off.q, np.full(mh, float(self.options.soft_penalty))])
             off.soft_l = np.concatenate([off.l[:f], off.l[hard], np.full(mh, -np.inf), off.l[f + mh :]])
             off.soft_u = np.concatenate([off.u[:f], np.full(mh, np.inf), off.u[hard], off.u[f + mh :]])
             lb = np.concatenate([qp.lb, np.zeros(mh)])
             ub = np.concatenate([qp.ub, np.full(mh, np.inf)])
-            off.soft = self._adapter(QPData(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u), self.soft_qp_solver)
+            data = QPData(P, off.soft_q, lb, ub, C, off.soft_l, off.soft_u)
+            off.soft = self._adapter(data, self.soft_qp_solver, dense_pattern=off.hard.dense_pattern)
             off.stats["soft_setup_time"] = time.perf_counter() - t0
             logger.info(
                 "%s: set up the soft %s QP of phase offset %d in %.3f s",
@@ -155,6 +162,22 @@ class QPWorkspace:
                 off.stats["soft_setup_time"],
             )
         return off.soft
+
+    def _soft_matrices(self, qp: CondensedQP) -> tuple[np.ndarray, np.ndarray]:
+        """The soft QP's ``P`` and ``C`` (see :meth:`soft_adapter`): ``qp``'s, a slack per relaxed hard row."""
+        n, m, f = qp.n, qp.m, qp.fixed_rows
+        mh = qp.m_hard - f
+        hard = slice(f, f + mh)
+        P = np.zeros((n + mh, n + mh))
+        P[:n, :n] = qp.P
+        P[n:, n:] = self.options.soft_quadratic * np.eye(mh)
+        eye = np.eye(mh)
+        C = np.vstack([np.hstack([qp.C[hard], eye]), np.hstack([qp.C[hard], -eye])])
+        if f:
+            C = np.vstack([np.hstack([qp.C[:f], np.zeros((f, mh))]), C])
+        if m > f + mh:
+            C = np.vstack([C, np.hstack([qp.C[f + mh :], np.zeros((m - f - mh, mh))])])
+        return P, C
 
     # ------------------------------------------------------------------ the hot path
     @staticmethod
