@@ -118,6 +118,26 @@ class LQRSolver(Solver):
         self.lq = LQApproximation(ocp, x_op, u_op, who=self.name)
         self.model: AffineModel = self.lq.model
         self.reset_model: AffineModel = self.lq.reset_model
+        given = (
+            "the given operating_point" if self.options.operating_point is not None else "x = 0, u = 0 (the default)"
+        )
+        model = self.model
+        #: Said with a failed solve where the operating point is the likely cause: a linearisation that is not
+        #: finite there (a division by a norm that is zero), or a point where the model is not at rest (F(x, u) != x).
+        self.operating_point_note = ""
+        if not all(np.isfinite(a).all() for a in (model.A, model.B, model.c)):
+            self.operating_point_note = (
+                f" The model's linearisation at {given} has numbers that are not finite (e.g. a division by a norm "
+                f"that is zero there): pass operating_point=(x, u) at a point where {ocp.name!r} is defined, e.g. "
+                "its rest state and the control that holds it there."
+            )
+        else:
+            drift = model.A @ x_op + model.B @ u_op + model.c - x_op  # F(x_op, u_op) - x_op
+            if np.abs(drift).max() > 1e-9 * max(1.0, float(np.abs(x_op).max())):
+                self.operating_point_note = (
+                    f" The model is linearised at {given}, where it is not at rest (largest |F(x, u) - x| = "
+                    f"{np.abs(drift).max():.3g}): pass operating_point=(x, u) of a rest state."
+                )
 
     def _apply_parameter_values(self, table: np.ndarray) -> None:
         """New cost tables, Riccati caches dropped; controllers recompute their gains at their next call."""
@@ -156,7 +176,9 @@ class LQRSolver(Solver):
         try:
             K, kff, _ = self.backward_pass(start_sample, self.horizon)
         except RiccatiDivergenceError as exc:
-            return self._failed(x0, start_sample, t0, str(exc), {"riccati_diverged_at": exc.step})
+            return self._failed(
+                x0, start_sample, t0, str(exc) + self.operating_point_note, {"riccati_diverged_at": exc.step}
+            )
         riccati_time = time.perf_counter() - t0  # the recursion is this backend's solver (cached after prepare)
         U = np.empty((self.horizon, ocp.nu))
 

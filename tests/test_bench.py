@@ -188,11 +188,11 @@ def test_problems_are_found_by_registered_name_or_module_function():
 
 
 NONLINEAR_PROBLEMS = {"cartpole-stabilization", "pendulum", "planar-quadrotor"}
-RECEDING = {"ipopt-ms", "osqp-mpc", "osqp-mpc (daqp)", "lqr", "lqr (hover)"}  # every solver of the config: H = 50
+RECEDING = {"ipopt-ms", "osqp-mpc", "osqp-mpc (osqp)", "lqr", "lqr (hover)"}  # every solver of the config: H = 50
 
 
 def test_nonlinear_config_is_registered_with_its_problems_and_solvers():
-    """``nonlinear``: a registered package data file; each problem against ipopt-ms, osqp-mpc (OSQP, DAQP) and lqr."""
+    """``nonlinear``: a registered package data file; each problem against ipopt-ms, osqp-mpc (DAQP, OSQP) and lqr."""
     assert "nonlinear" in available_configs()
     package, _, filename = plugins.registered(plugins.CONFIGS)["nonlinear"].partition(":")
     from importlib import resources
@@ -205,12 +205,12 @@ def test_nonlinear_config_is_registered_with_its_problems_and_solvers():
     for problem in NONLINEAR_PROBLEMS:
         cells = [c for c in main if c.problem == problem]
         lqr = "lqr (hover)" if problem == "planar-quadrotor" else "lqr"  # the quadrotor's lqr is linearised at hover
-        assert {c.solver for c in cells} == {"ipopt-ms", "osqp-mpc", "osqp-mpc (daqp)", lqr}
+        assert {c.solver for c in cells} == {"ipopt-ms", "osqp-mpc", "osqp-mpc (osqp)", lqr}
         assert {c.noise_scale for c in cells} == {0.0, 1.0}  # a noiseless and a noisy scenario
     assert not any(c.backend == "fbsde" for c in cfg.cells)  # no checkpoint for these problems (see the config)
     assert {c.solver for c in cfg.cells} == RECEDING
     assert all(c.solver_options["horizon"] == 50 for c in cfg.cells)
-    assert {c.solver_options.get("qp_solver") for c in cfg.cells if c.solver == "osqp-mpc (daqp)"} == {"daqp"}
+    assert {c.solver_options.get("qp_solver") for c in cfg.cells if c.solver == "osqp-mpc (osqp)"} == {"osqp"}
     assert any(c.sweep for c in cfg.cells)  # the robustness table and figure
 
 

@@ -392,3 +392,17 @@ def test_the_riccati_recursion_in_numpy_gives_the_same_plan_on_a_problem_with_ro
     assert sol.status is Status.SOLVED and want.status is Status.SOLVED
     assert sol.stats["sqp_iterations"] == want.stats["sqp_iterations"]
     np.testing.assert_allclose(sol.u, want.u, rtol=0, atol=1e-9)
+
+
+def test_the_default_qp_solver_is_osqp_on_linear_problems_and_daqp_on_nonlinear_ones() -> None:
+    from problems import lipm
+    from solvers.osqp_mpc.backends import qp_solver_names
+
+    linear = ot.make_solver("osqp-mpc", lipm.walking_ocp())
+    assert linear.qp_solver == "osqp"
+    ocp = unicycle_around_a_disc()
+    nonlinear = ot.make_solver("osqp-mpc", ocp)
+    assert nonlinear.qp_solver == ("daqp" if "daqp" in qp_solver_names() else "osqp")
+    sol = nonlinear.solve(ocp.initial_state)
+    assert sol.status is Status.SOLVED and sol.stats["qp_solver"] == nonlinear.qp_solver
+    assert ot.make_solver("osqp-mpc", ocp, qp_solver="osqp").qp_solver == "osqp"  # a name is taken as given

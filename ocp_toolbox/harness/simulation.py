@@ -239,7 +239,12 @@ def simulate(
     X0 = ocp.check_state(x0, batch=True)
     X0 = X0.reshape(1, -1) if X0.ndim == 1 else X0
     if isinstance(n_phases, bool) or not isinstance(n_phases, (int, np.integer)) or n_phases < 1:
-        raise InvalidInputError(f"n_phases must be a positive integer; got {n_phases!r}.")
+        block = "phases" if not ocp.time_invariant else "blocks of the default horizon"
+        raise InvalidInputError(
+            f"n_phases must be a positive integer: the number of {block} to simulate ({ocp.N} samples = "
+            f"{ocp.N * ocp.dt:g} s each on {ocp.name!r}); got {n_phases!r}. For another duration, build the OCP "
+            "with a horizon (in seconds) that divides it."
+        )
     if not np.isfinite(noise_scale) or noise_scale < 0:
         raise InvalidInputError(f"noise_scale must be a non-negative number; got {noise_scale!r}.")
     P = int(n_phases)

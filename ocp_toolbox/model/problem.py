@@ -489,10 +489,11 @@ class OCP:
             timing = f"time-invariant, default horizon N={self.N} samples"
         box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(self.control_names, self.u_lb, self.u_ub))
         path = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(self.h_lb, self.h_ub)) or "none"
+        noise = f"noise channels {self.nw}" if np.any(self.diffusion) else "no noise (zero diffusion)"
         return (
             f"OCP {self.name!r}: nx={self.nx} ({', '.join(self.state_names)}), nu={self.nu}, "
             f"dt={self.dt:g} s, {timing} ({self.discretization}), "
-            f"controls {box}, path constraints {path}, noise channels {self.nw}"
+            f"controls {box}, path constraints {path}, {noise}"
         )
 
     def __repr__(self) -> str:

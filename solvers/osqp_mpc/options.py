@@ -12,7 +12,7 @@ from ocp_toolbox.errors import SolverOptionError
 
 from .backends import qp_solver_names
 
-__all__ = ["OSQPMPCOptions"]
+__all__ = ["OSQPMPCOptions", "resolved_qp_solver"]
 
 
 #: The cold starts of ``initial_guess`` written here; any other string names a backend whose plan starts SQP.
@@ -30,12 +30,17 @@ class OSQPMPCOptions(SolverOptions):
         "initvals. False turns OSQP's warm starting off and passes no guess.",
     )
     solver_options: Mapping[str, Any] | None = doc(
-        None, "Settings of the QP solver (qp_solver), passed to it as they are (e.g. {'rho': 0.1} for OSQP)."
+        None,
+        "Settings of the QP solver (qp_solver), passed to it as they are (e.g. {'rho': 0.1} for OSQP); with "
+        "qp_solver='auto' name the solver too, since the settings of one are not the other's.",
     )
     qp_solver: str = doc(
-        "osqp",
+        "auto",
         "QP solver: 'osqp', 'daqp', 'proxqp' (through their own APIs, set up once per phase offset and warm "
-        "started), or any other solver qpsolvers offers here (set up at each call); see qp_solver_names().",
+        "started), or any other solver qpsolvers offers here (set up at each call); see qp_solver_names(). "
+        "'auto': OSQP on linear-quadratic problems (the condensed OSQP MPC), DAQP on nonlinear ones where it is "
+        "installed (each SQP iteration changes the QP's matrices, which DAQP takes in 1.5-2x less time than OSQP "
+        "on every nonlinear problem measured, 4 to 39 states; docs/backends/osqp-mpc.rst), else OSQP.",
     )
     interface: Literal["direct", "qpsolvers"] = doc(
         "direct", "'qpsolvers' routes even osqp/daqp/proxqp through qpsolvers (same formulation)."
@@ -115,10 +120,10 @@ class OSQPMPCOptions(SolverOptions):
     def validate(self, who: str) -> None:
         """Solver names installed here; positive finite tolerances and penalties; a positive iteration limit."""
         names = qp_solver_names()
-        if self.qp_solver not in names:
+        if self.qp_solver != "auto" and self.qp_solver not in names:
             raise SolverOptionError(
-                f"{who}: qp_solver {self.qp_solver!r} is not available here; choose one of {', '.join(names)} "
-                "(install more with pip install 'ocp-toolbox[qp]')."
+                f"{who}: qp_solver {self.qp_solver!r} is not available here; choose 'auto' or one of "
+                f"{', '.join(names)} (install more with pip install 'ocp-toolbox[qp]')."
             )
         if self.soft_qp_solver != "auto" and self.soft_qp_solver not in names:
             raise SolverOptionError(
@@ -164,3 +169,10 @@ def _check_backend_name(who: str, key: str, name: Any) -> None:
         solver_class(name)
     except UnknownSolverError as exc:
         raise SolverOptionError(f"{who}: {key} must name another backend, e.g. 'ipopt-ms': {exc}") from exc
+
+
+def resolved_qp_solver(asked: str, nonlinear: bool) -> str:
+    """The QP solver that ``qp_solver=asked`` names (``"auto"`` resolved; see :class:`OSQPMPCOptions`)."""
+    if asked != "auto":
+        return asked
+    return "daqp" if nonlinear and "daqp" in qp_solver_names() else "osqp"

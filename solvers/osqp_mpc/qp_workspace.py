@@ -25,7 +25,7 @@ from ocp_toolbox.errors import SolverOptionError
 from .backends import backend_class, make_backend, qp_solver_names, takes_guess
 from .condense import CondensedQP
 from .offsets import MinimiserForm, QPOffset
-from .options import OSQPMPCOptions
+from .options import OSQPMPCOptions, resolved_qp_solver
 from .qp_base import QPBackend, QPData, QPResult, QPSettings
 
 #: NaN-propagating maximum without ``np.max``'s wrapper (microseconds on the controller's path).
@@ -52,17 +52,22 @@ class QPWorkspace:
         The backend's name, for log lines.
     count_build : callable
         Called once per adapter set up (the solver's ``build_count``).
+    nonlinear : bool
+        Whether the QPs are SQP's subproblems (what ``qp_solver="auto"`` picks by).
     """
 
-    def __init__(self, options: OSQPMPCOptions, name: str, count_build: Callable[[], None]) -> None:
+    def __init__(
+        self, options: OSQPMPCOptions, name: str, count_build: Callable[[], None], nonlinear: bool = False
+    ) -> None:
+        qp_solver = resolved_qp_solver(options.qp_solver, nonlinear)
         soft = options.soft_qp_solver
         if soft == "auto":
             # OSQP's ADMM needs thousands of iterations (or fails) on the exact-penalty QP, whose slack
             # costs make it nearly an LP; an active-set solver settles it in a few, so prefer DAQP there.
-            soft = "daqp" if options.qp_solver == "osqp" and "daqp" in qp_solver_names() else options.qp_solver
+            soft = "daqp" if qp_solver == "osqp" and "daqp" in qp_solver_names() else qp_solver
         self.options = options
         self.name = name
-        self.qp_solver: str = options.qp_solver
+        self.qp_solver: str = qp_solver
         self.soft_qp_solver: str = soft
         self.interface: str = options.interface
         self.takes_guess: bool = takes_guess(self.qp_solver, self.interface)

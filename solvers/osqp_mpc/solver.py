@@ -115,7 +115,8 @@ class CondensedMPC(PipelineSolver):
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         super().__init__(ocp, horizon, **options)
         opts = self.options
-        self.qp_workspace = QPWorkspace(opts, self.name, self._count_build)
+        self.nonlinear: bool = LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
+        self.qp_workspace = QPWorkspace(opts, self.name, self._count_build, self.nonlinear)
         self.qp_solver: str = self.qp_workspace.qp_solver
         self.soft_qp_solver: str = self.qp_workspace.soft_qp_solver
         self.interface: str = opts.interface
@@ -124,8 +125,7 @@ class CondensedMPC(PipelineSolver):
         self.row_tolerance = float(opts.row_tolerance)
         self._offsets: dict[int, QPOffset] = {}
         self._by_start: dict[int, QPOffset] = {}  # plan start -> its offset's QP (the hot path's look-up)
-        self.WarmStart = Iterate if LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None else QPWarmStart
-        self.nonlinear: bool = LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
+        self.WarmStart = Iterate if self.nonlinear else QPWarmStart
         self.sqp: SQPDriver | None = None
         if self.nonlinear:
             self.data: LinearQuadraticData | None = None
