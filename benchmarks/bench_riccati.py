@@ -27,6 +27,7 @@ from solvers.osqp_mpc.riccati import (
     _riccati_inline,
     _riccati_layouts,
     riccati_in_numpy,
+    riccati_operations,
 )
 
 #: (nx, nu, H): the cart-pole, pendulum and quadrotor sizes, the chain of 3..8 masses at the scale bench's horizons.
@@ -94,7 +95,7 @@ def main() -> None:
         picked = "numpy" if riccati_in_numpy(H, nx, nu) else "sx"
         right = (picked == "numpy") == (t_np < t_sx)
         wrong += not right
-        ops = nx * nx * (2 * nx + nu + H * nu + 1)
+        ops = riccati_operations(H, nx, nu)
         print(
             f"{nx:>3} {nu:>3} {H:>4} {ops:>9} {build:>10.2f} {t_sx * 1e6:>9.1f} {t_np * 1e6:>9.1f} "
             f"{t_np / t_sx:>8.2f} {diff:>9.1e}  {picked}{'' if right else '  (the other is faster)'}"

@@ -23,7 +23,7 @@ from ocp_toolbox.model.buffered import BufferedFunction
 
 from .codegen import FlatFunction, Packer, columns, compile_function, from_rowmajor, rowmajor
 
-__all__ = ["riccati_function", "costate_function", "riccati_in_numpy", "NumpyRiccati"]
+__all__ = ["riccati_function", "costate_function", "riccati_in_numpy", "riccati_operations", "NumpyRiccati"]
 
 
 def _backward(
@@ -52,10 +52,15 @@ def _forward(d: int, T: ca.SX, A: ca.SX, B: ca.SX, c: ca.SX, K: ca.SX, select: c
 NUMPY_RICCATI_FROM = 8000
 
 
+def riccati_operations(H: int, nx: int, nu: int) -> int:
+    """Scalar operations per step of the recursion and the closed-loop maps: ``nx^2 (nx + nu + d)``."""
+    d = nx + H * nu + 1
+    return nx * nx * (nx + nu + d)
+
+
 def riccati_in_numpy(H: int, nx: int, nu: int) -> bool:
     """Whether the Riccati recursion of this size runs faster in NumPy than in CasADi's SX machine."""
-    d = nx + H * nu + 1
-    return nx * nx * (nx + nu + d) >= NUMPY_RICCATI_FROM
+    return riccati_operations(H, nx, nu) >= NUMPY_RICCATI_FROM
 
 
 def _riccati_layouts(H: int, nx: int, nu: int) -> tuple[Packer, Packer]:
