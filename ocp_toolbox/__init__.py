@@ -27,6 +27,7 @@ from .contract.status import Status
 from .errors import *  # noqa: F403 - every typed error, under OCPToolboxError
 from .harness.evaluation import evaluate, rollout_costs
 from .harness.simulation import Trajectory, draw_noise, simulate
+from .harness.viability import Viability, viability
 from .model.layout import HorizonLayout
 from .model.problem import OCP
 from .model.structure import AffineModel, QuadraticCost
@@ -79,6 +80,8 @@ __all__ = [
     "rollout_costs",
     "Trajectory",
     "draw_noise",
+    "viability",
+    "Viability",
     "ConstantController",
     *errors.__all__,
     "__version__",

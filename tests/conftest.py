@@ -47,6 +47,17 @@ def run_benchmark(script: str, *args: str, timeout: float = 300) -> subprocess.C
     return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
+def sphinx_project(tmp_path: Path) -> Path:
+    """A Sphinx source folder under ``tmp_path`` with the docs' extension loaded and no reproduction run."""
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "conf.py").write_text(
+        f"import sys\nsys.path.insert(0, {str(ROOT / 'docs' / '_ext')!r})\n"
+        "extensions = ['ocp_docs']\nocp_docs_reproduce = False\nexclude_patterns = ['generated']\n"
+    )
+    return src
+
+
 # ---------------------------------------------------------------------- problems
 def _time(T: float, time_invariant: bool) -> dict[str, Any]:
     """The constructor's time keywords: phases of ``T`` s, or no phases and a horizon of ``T`` s."""
@@ -54,12 +65,13 @@ def _time(T: float, time_invariant: bool) -> dict[str, Any]:
 
 
 def double_integrator_model(x: ca.SX, u: ca.SX) -> dict[str, ca.SX]:
-    """The constructor's ``states``, ``controls`` and ``dynamics`` of the double integrator on ``x = [p, v]``, ``u``.
+    """The constructor's ``states``, ``controls``, ``dynamics`` and Euler step of the double integrator, ``x = [p, v]``.
 
-    ``p' = v``, ``v' = u``: a test writes its own costs, rows and time on the same symbols,
+    ``p' = v``, ``v' = u`` by forward Euler (``A = [[1, dt], [0, 1]]``, ``B = [0, dt]``, the step the
+    tests' hand recursions write): a test writes its own costs, rows and time on the same symbols,
     ``ot.OCP(**double_integrator_model(x, u), dt=..., running_cost=..., ...)``.
     """
-    return {"states": x, "controls": u, "dynamics": ca.vertcat(x[1], u)}
+    return {"states": x, "controls": u, "dynamics": ca.vertcat(x[1], u), "discretization": "euler"}
 
 
 def double_integrator(

@@ -85,6 +85,7 @@ def make_ocp(
         states=x,
         controls=u,
         dynamics=ca.vertcat(x[1], u),
+        discretization="euler",  # the reference writes Euler's step (A_STEP, B_STEP)
         dt=DT,
         **time,
         running_cost=(x[0] - TARGET) ** 2 + 0.1 * x[1] ** 2 + 0.1 * u**2,

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import sphinx_project
 
 import ocp_toolbox as ot
 
@@ -50,10 +51,10 @@ def test_backend_page_examples_run(name: str, start: int, code: str, tmp_path: P
 
 @pytest.mark.parametrize("name", BACKENDS)
 def test_each_backend_has_a_page_with_its_generated_option_table(name: str) -> None:
-    text = page(name).read_text()
-    assert re.findall(r"^\.\. ocp-options:: (\S+)$", text, flags=re.M) == [name]
-    assert f".. ocp-problem-support:: {name}" in text
-    assert f".. ocp-capabilities:: {name}" in text
+    text = page(name).read_text()  # the tables as committed text (docs/_ext/write_tables.py; tests/test_docs_tables.py)
+    assert re.findall(r"^\.\. BEGIN GENERATED: ocp-options (\S+)$", text, flags=re.M) == [name]
+    assert f".. BEGIN GENERATED: ocp-problem-support {name}\n" in text
+    assert f".. BEGIN GENERATED: ocp-capabilities {name}\n" in text
     assert f"   {name}\n" in (DOCS / "backends" / "index.rst").read_text()  # in the toctree
 
 
@@ -165,12 +166,7 @@ def test_generated_pages_build_without_warnings(tmp_path: Path) -> None:
     pytest.importorskip("sphinx", reason="sphinx is not installed (pip install -e '.[docs]')")
     from sphinx.cmd.build import build_main
 
-    src = tmp_path / "src"
-    src.mkdir()
-    (src / "conf.py").write_text(
-        f"import sys\nsys.path.insert(0, {str(DOCS / '_ext')!r})\n"
-        "extensions = ['ocp_docs']\nocp_docs_reproduce = False\nexclude_patterns = ['generated']\n"
-    )
+    src = sphinx_project(tmp_path)
     lines = ["Backends", "========", "", ".. ocp-statuses::", "", ".. ocp-status-mapping:: ipopt-ms", ""]
     for name in BACKENDS:
         lines += [name, "-" * len(name), "", f".. ocp-options:: {name}", "", f".. ocp-problem-support:: {name}", ""]

@@ -196,6 +196,7 @@ def unreachable_unstable_ocp(a: float = 20.0, dt: float = 0.05, duration: float 
         states=x,
         controls=u,
         dynamics=ca.vertcat(a * x[0], u),
+        discretization="euler",  # the growth (1 + a dt)^2k is Euler's
         dt=dt,
         phase_duration=duration,
         running_cost=x[0] ** 2 + x[1] ** 2 + 0.1 * u**2,

@@ -110,6 +110,7 @@ def build(spec: Spec, table: np.ndarray | None = None) -> ot.OCP:
         states=x,
         controls=u,
         dynamics=ca.vertcat(x[1], u),
+        discretization="euler",  # the reference writes Euler's step (A, B)
         dt=DT,
         **time,
         running_cost=spec.Q * (x[0] - spec.target) ** 2 + spec.Qv * x[1] ** 2 + spec.R * u**2,

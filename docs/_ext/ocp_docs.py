@@ -15,6 +15,14 @@ directly, so the page's markup language does not matter):
     :class:`ocp_toolbox.contract.capabilities.Capabilities`).
 ``ocp-problem-support NAME``
     Whether backend ``NAME`` takes each registered problem, with its refusal message.
+``ocp-solver-defaults NAME``
+    The inner solver's options backend ``NAME`` sets itself (``solver_options`` override them).
+
+The backend pages do not use these directives: they carry the same tables as committed text
+between ``.. BEGIN GENERATED`` / ``.. END GENERATED`` comments, written by
+``python docs/_ext/write_tables.py`` (:mod:`write_tables`), so that they read on GitHub too. At
+``builder-inited`` the extension checks that those tables are current and warns (an error
+under ``-W``) where one is stale, naming the command (``ocp_docs_check_tables = False`` skips it).
 
 At ``builder-inited`` the extension runs ``ocp-toolbox reproduce --out generated/reproduce``
 (about 15 s; ``ocp_docs_reproduce = False`` or ``OCP_DOCS_REUSE_REPRODUCTION=1`` with an
@@ -148,6 +156,41 @@ class ProblemSupportDirective(_Directive):
         return [table_node(["problem", "check_problem's answer"], tables.support_rows(self._name()), set(), [25, 75])]
 
 
+def solver_defaults_table(name: str) -> nodes.table:
+    """The inner solver's options backend ``name`` sets: the constant (as code) and when it applies / option / value."""
+    rows: list[tuple[Any, ...]] = []
+    last = None
+    for constant, when, option, value in tables.solver_settings_rows(name):
+        first = [nodes.literal(constant, constant), nodes.Text(f": {when}")] if constant != last else ""
+        rows.append((first, option, value))
+        last = constant
+    return table_node(["set", "option", "value"], rows, {1, 2}, [50, 30, 20])
+
+
+class SolverDefaultsDirective(_Directive):
+    """``.. ocp-solver-defaults:: NAME``."""
+
+    required_arguments = 1
+
+    def run(self) -> list[nodes.Node]:
+        name = self._name()
+        if name not in tables.SOLVER_SETTINGS:
+            raise self.error(
+                f"{self.name}: {name} keeps no inner-solver settings table ({', '.join(tables.SOLVER_SETTINGS)})"
+            )
+        return [solver_defaults_table(name)]
+
+
+def _check_tables(app: Sphinx) -> None:
+    """Warn for each page of this site whose committed tables (:mod:`write_tables`) are not current."""
+    import write_tables
+
+    if not app.config.ocp_docs_check_tables or Path(app.srcdir).resolve() != write_tables.DOCS:
+        return
+    for line in write_tables.check():
+        logger.warning("ocp_docs: %s", line)
+
+
 def _reproduce(app: Sphinx) -> None:
     """Run the paper's reproduction into ``generated/reproduce`` and write ``generated/paper_claims.md``."""
     src = Path(app.srcdir)
@@ -177,10 +220,13 @@ def _reproduce(app: Sphinx) -> None:
 def setup(app: Sphinx) -> dict[str, Any]:
     """Register the directives, the config value and the reproduction run."""
     app.add_config_value("ocp_docs_reproduce", True, "env", [bool])
+    app.add_config_value("ocp_docs_check_tables", True, "env", [bool])
     app.add_directive("ocp-options", OptionsDirective)
     app.add_directive("ocp-statuses", StatusesDirective)
     app.add_directive("ocp-status-mapping", StatusMappingDirective)
     app.add_directive("ocp-capabilities", CapabilitiesDirective)
     app.add_directive("ocp-problem-support", ProblemSupportDirective)
+    app.add_directive("ocp-solver-defaults", SolverDefaultsDirective)
+    app.connect("builder-inited", _check_tables, priority=390)
     app.connect("builder-inited", _reproduce, priority=400)  # before sphinx-gallery runs the tutorials
     return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}

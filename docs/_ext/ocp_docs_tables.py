@@ -5,6 +5,8 @@
 - :func:`status_rows` / :func:`status_mapping_rows`: the shared status table
   (:class:`ocp_toolbox.Status`) and a backend's mapping of its inner solver's outcomes onto
   it, where the backend keeps one as a table (:data:`STATUS_MAPPINGS`);
+- :func:`solver_settings_rows`: the inner solver's options a backend sets itself (which
+  ``solver_options`` override), where it keeps them as module constants (:data:`SOLVER_SETTINGS`);
 - :func:`capability_rows`: what a backend declares it takes and does
   (:class:`ocp_toolbox.contract.capabilities.Capabilities`), one row per field;
 - :func:`support_rows`: whether a backend takes each registered problem (and a
@@ -12,7 +14,8 @@
 - :func:`paper_claims` / :func:`paper_markdown`: the claim table of an ``ocp-toolbox
   reproduce`` run (``summary.md``), for the paper page.
 
-:mod:`ocp_docs` (the Sphinx extension) turns these rows into tables.
+:mod:`ocp_docs` (the Sphinx extension) turns these rows into tables; :mod:`write_tables` writes
+them into the pages as plain reStructuredText (or Markdown), so that they read on GitHub too.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ __all__ = [
     "status_rows",
     "status_mapping_rows",
     "STATUS_MAPPINGS",
+    "SOLVER_SETTINGS",
+    "solver_settings_rows",
     "capability_rows",
     "format_capability",
     "support_rows",
@@ -46,6 +51,12 @@ STATUS_MAPPINGS: dict[str, tuple[str, str, str]] = {
     "ipopt-ms": ("solvers.ipopt_ms.status", "IPOPT_STATUS", "IPOPT return status (as CasADi reports it)"),
     "fatrop-ms": ("solvers.fatrop_ms.status", "FATROP_STATUS", "fatrop return status (as CasADi reports it)"),
     "cvxpy-mpc": ("solvers.cvxpy_mpc.status", "CVX_STATUS", "cvxpy problem status"),
+}
+
+#: Backend -> (module, its dictionaries of the inner solver's options that the backend sets, in the order applied).
+SOLVER_SETTINGS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "ipopt-ms": ("solvers.ipopt_ms.options", ("IPOPT_DEFAULTS", "IPOPT_WARM", "IPOPT_LQ")),
+    "fatrop-ms": ("solvers.fatrop_ms.options", ("FATROP_DEFAULTS", "FATROP_WARM")),
 }
 
 
@@ -102,6 +113,45 @@ def status_mapping_rows(name: str) -> tuple[str, list[tuple[str, str]]]:
     module, attr, what = STATUS_MAPPINGS[name]
     table = getattr(importlib.import_module(module), attr)
     return what, [(str(key), f"{value.name} ({value.value})") for key, value in table.items()]
+
+
+def _doc_comment(module: Any, attr: str) -> str:
+    """The ``#:`` comment above ``attr``'s assignment in ``module``'s source, as plain text ("" where none)."""
+    lines = inspect.getsource(module).splitlines()
+    for i, line in enumerate(lines):
+        if re.match(rf"{re.escape(attr)}\s*[:=]", line):
+            words: list[str] = []
+            j = i - 1
+            while j >= 0 and lines[j].startswith("#:"):
+                words.insert(0, lines[j][2:].strip())
+                j -= 1
+            return _plain(" ".join(words))
+    raise RuntimeError(f"{module.__name__}.{attr}: no assignment found in its source")
+
+
+def solver_settings_rows(name: str) -> list[tuple[str, str, str, str]]:
+    """``(constant, when it applies, option, value)`` of each inner-solver option backend ``name`` sets.
+
+    Parameters
+    ----------
+    name : str
+        A backend of :data:`SOLVER_SETTINGS`.
+
+    Returns
+    -------
+    list of tuple of str
+        One row per option, the constants in the order the backend applies them and each
+        constant's options in its own order; ``when`` is the constant's ``#:`` comment and
+        ``value`` is written as :func:`format_default` writes a default.
+    """
+    module_name, attrs = SOLVER_SETTINGS[name]
+    module = importlib.import_module(module_name)
+    rows = []
+    for attr in attrs:
+        when = _doc_comment(module, attr)
+        for option, value in getattr(module, attr).items():
+            rows.append((attr, when, str(option), format_default(value)))
+    return rows
 
 
 def _plain(text: str) -> str:

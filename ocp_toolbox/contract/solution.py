@@ -91,6 +91,13 @@ class Solution:
         failed solve's plan is the safe plan.
     warm_start : object
         Opaque data a later solve can start from.
+    start_sample : int
+        Phase sample of ``x[0]``.
+    parameter_values : ndarray or None
+        The parameter table the plan was made and priced with (the solver's
+        :attr:`~ocp_toolbox.Solver.parameter_values` at the solve, which
+        :meth:`~ocp_toolbox.Solver.set_parameter_values` changes): re-price the plan with
+        ``ocp.plan_cost(sol.x[0], sol.u, sol.start_sample, sol.parameter_values)``.
 
     For a batch of start states, ``x``, ``u`` and ``cost`` carry a leading batch axis,
     ``status`` is a tuple, ``success`` a boolean array and ``stats["per_start"]`` the list of
@@ -105,6 +112,7 @@ class Solution:
     stats: dict[str, Any] = field(default_factory=dict)
     warm_start: Any = None
     start_sample: int = 0
+    parameter_values: np.ndarray | None = None
 
     @property
     def success(self) -> Any:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import abc
 import importlib.util
 import logging
+import numbers
 import time
 from collections.abc import Iterable
 from typing import Any, ClassVar
@@ -40,12 +41,18 @@ import numpy as np
 
 from ..errors import SolverOptionError, UnsupportedProblemError
 from ..model.problem import OCP
+from ..model.timing import in_samples, whole_samples
 from .capabilities import Capabilities
 from .controllers import Controller, ControlPlan, RecedingHorizonController
 from .options import SolverOptions
 from .solution import Solution, check_finite
 
 __all__ = ["Solver"]
+
+
+def _in_seconds(value: Any) -> bool:
+    """Whether a horizon was given as a real number that is not an int (seconds, where samples are asked)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (numbers.Integral, bool))
 
 
 class Solver(abc.ABC):
@@ -121,6 +128,15 @@ class Solver(abc.ABC):
         given = dict(options)
         if horizon is not None:
             given["horizon"] = horizon
+        if _in_seconds(given.get("horizon")):
+            value = given["horizon"]
+            n = whole_samples(value, ocp.dt)
+            fix = f"pass horizon={n}" if n is not None else "pass a whole number of samples"
+            raise SolverOptionError(
+                f"{self.name}: a solver's horizon counts samples (an int); horizon={value!r} reads as seconds: "
+                f"{in_samples(value, ocp.dt)}; {fix}. (Time is in seconds where a name says time: "
+                "OCP(horizon=...), simulate(duration=...).)"
+            )
         self.options = self._parse_options(given)
         horizon = getattr(self.options, "horizon", None)
         self.horizon = int(ocp.default_horizon if horizon is None else horizon)
@@ -283,7 +299,12 @@ class Solver(abc.ABC):
             If ``x`` is not one finite state (use :meth:`solve` for a batch).
         """
         x = self.ocp.check_state(x)
-        return check_finite(self._solve_one(x, self.ocp.plan_start(start_sample), warm_start), self, x)
+        return self._stamped(check_finite(self._solve_one(x, self.ocp.plan_start(start_sample), warm_start), self, x))
+
+    def _stamped(self, sol: Solution) -> Solution:
+        """``sol`` with the parameter table it was planned and priced with (every backend's, in one place)."""
+        sol.parameter_values = self.parameter_values
+        return sol
 
     def solve(self, x0: Any, start_sample: int = 0, warm_start: Any = None) -> Solution:
         """Plan open loop over the horizon from ``x0`` at phase sample ``start_sample``.
@@ -305,17 +326,19 @@ class Solver(abc.ABC):
         x0 = self.ocp.check_state(x0, batch=True)
         sample = self.ocp.plan_start(start_sample)
         if x0.ndim == 1:
-            return check_finite(self._solve_one(x0, sample, warm_start), self, x0)
+            return self._stamped(check_finite(self._solve_one(x0, sample, warm_start), self, x0))
         t0 = time.perf_counter()
         sols = [check_finite(self._solve_one(row, sample), self, row) for row in x0]
-        return Solution(
-            x=np.stack([s.x for s in sols]),
-            u=np.stack([s.u for s in sols]),
-            cost=np.array([s.cost for s in sols]),
-            status=tuple(s.status for s in sols),
-            solve_time=time.perf_counter() - t0,
-            stats={"per_start": [s.stats for s in sols]},
-            start_sample=sample,
+        return self._stamped(
+            Solution(
+                x=np.stack([s.x for s in sols]),
+                u=np.stack([s.u for s in sols]),
+                cost=np.array([s.cost for s in sols]),
+                status=tuple(s.status for s in sols),
+                solve_time=time.perf_counter() - t0,
+                stats={"per_start": [s.stats for s in sols]},
+                start_sample=sample,
+            )
         )
 
     def control_plan(self, x: np.ndarray, k: int, warm_start: Any = None) -> ControlPlan:

@@ -46,6 +46,13 @@ def _state_rows(ocp: OCP, samples: np.ndarray) -> np.ndarray:
     return samples % ocp.N
 
 
+def pricing_table(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> np.ndarray:
+    """The parameter table to price ``traj`` with: ``parameter_values``, else the run's own, else the OCP's."""
+    if parameter_values is None:
+        parameter_values = traj.parameter_values
+    return ocp.check_parameter_values(parameter_values)
+
+
 def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Cost of each rollout and of each of its phases, by the horizon rule over the rollout.
 
@@ -59,8 +66,9 @@ def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> t
     ocp : OCP
     traj : Trajectory
     parameter_values : array_like, optional
-        Parameter table to price with (default the OCP's own), e.g. the one a solver was
-        given with :meth:`~ocp_toolbox.Solver.set_parameter_values`.
+        Parameter table to price with; default the one the trajectory was simulated with
+        (``traj.parameter_values``: the controller's solver's table, e.g. one given with
+        :meth:`~ocp_toolbox.Solver.set_parameter_values`), else the OCP's own.
 
     Returns
     -------
@@ -68,7 +76,7 @@ def rollout_costs(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> t
     per_phase : ndarray, shape (B, P)
     """
     B, K, N, P = traj.batch_size, traj.n_samples, traj.phase_length, traj.n_phases
-    table = ocp.check_parameter_values(parameter_values)
+    table = pricing_table(ocp, traj, parameter_values)
     layout = ocp.horizon_layout(0, K)
     ok = traj.success
     stage = np.full((B, K), np.nan)
@@ -151,7 +159,10 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
     traj : Trajectory
         From :func:`ocp_toolbox.simulate`.
     parameter_values : array_like, optional
-        Parameter table of the costs and path constraints (default the OCP's own).
+        Parameter table of the costs and constraints; default the one the trajectory was
+        simulated with (``traj.parameter_values``, see :func:`ocp_toolbox.simulate`), so a run
+        after :meth:`~ocp_toolbox.Solver.set_parameter_values` is priced and checked with the
+        parameters it used; else the OCP's own. Pass a table to price a run under another one.
 
     Returns
     -------
@@ -177,7 +188,7 @@ def evaluate(ocp: OCP, traj: Trajectory, parameter_values: Any = None) -> dict[s
     """
     B, P = traj.batch_size, traj.n_phases
     ok = traj.success  # ran to the end: finite and bounded
-    table = ocp.check_parameter_values(parameter_values)
+    table = pricing_table(ocp, traj, parameter_values)
     total, per_phase = rollout_costs(ocp, traj, table)
     constraints_met, violations = _constraint_metrics(ocp, traj, table)
     # Success, part by part (see the module docstring); constraints are judged on the samples simulated.

@@ -26,6 +26,7 @@ from ..contract.status import Status
 from ..errors import InvalidInputError
 from ..model.pricing import map_rows
 from ..model.problem import OCP
+from ..model.timing import in_samples, whole_samples
 from ..progress import ProgressOption, progress_bar
 
 __all__ = ["Trajectory", "simulate", "draw_noise"]
@@ -167,10 +168,11 @@ def simulate(
     ocp: OCP,
     controller: Controller,
     x0: Any,
-    n_phases: int = 1,
+    n_phases: int | None = None,
     noise_scale: float = 0.0,
     seed: int | None = 0,
     *,
+    duration: float | None = None,
     noise: np.ndarray | None = None,
     clip_controls: bool = True,
     divergence_bound: float = 100.0,
@@ -190,10 +192,15 @@ def simulate(
         call with ``batched=False``) and ``k`` the global sample index; ``reset()`` first.
     x0 : array_like, shape (nx,) or (B, nx)
         Start state(s), at the start of phase 0.
-    n_phases : int
-        Number of phases to simulate. For a time-invariant OCP: number of blocks of its default
-        horizon (``ocp.N`` samples each, so ``K = n_phases * N`` samples), with no reset and no
-        terminal cost between blocks.
+    n_phases : int, optional
+        Number of phases to simulate (default 1, unless ``duration`` is given). For a
+        time-invariant OCP: number of blocks of its default horizon (``ocp.N`` samples each, so
+        ``K = n_phases * N`` samples), with no reset and no terminal cost between blocks.
+    duration : float, optional
+        The closed loop's length in seconds, instead of ``n_phases``: ``K = duration / dt``
+        samples, a whole number. A phased OCP runs whole phases (``duration`` a multiple of
+        ``phase_duration``); a time-invariant one runs ``K`` samples as one block, whatever its
+        default horizon (a 3 s loop of a problem with a 2 s horizon needs no rebuild).
     noise_scale : float
         Multiplies the OCP's diffusion (0: the noiseless system).
     seed : int or None
@@ -238,29 +245,22 @@ def simulate(
         )
     X0 = ocp.check_state(x0, batch=True)
     X0 = X0.reshape(1, -1) if X0.ndim == 1 else X0
-    if isinstance(n_phases, bool) or not isinstance(n_phases, (int, np.integer)) or n_phases < 1:
-        block = "phases" if not ocp.time_invariant else "blocks of the default horizon"
-        raise InvalidInputError(
-            f"n_phases must be a positive integer: the number of {block} to simulate ({ocp.N} samples = "
-            f"{ocp.N * ocp.dt:g} s each on {ocp.name!r}); got {n_phases!r}. For another duration, build the OCP "
-            "with a horizon (in seconds) that divides it."
-        )
+    P, block = loop_blocks(ocp, n_phases, duration)
     if not np.isfinite(noise_scale) or noise_scale < 0:
         raise InvalidInputError(f"noise_scale must be a non-negative number; got {noise_scale!r}.")
-    P = int(n_phases)
     solver = getattr(controller, "solver", None)
     if parameter_values is None and getattr(solver, "ocp", None) is ocp:  # the table the controller was given
         parameter_values = solver.parameter_values
-    plant = _Plant.of(ocp, X0.shape[0], P, noise_scale, seed, noise, parameter_values)
-    plant.clip_controls, plant.divergence_bound = clip_controls, float(divergence_bound)
-    loop = _Loop.empty(X0.shape[0], P, ocp.N, ocp.nx, ocp.nu)
+    plant = _Plant.of(ocp, X0.shape[0], P * block, noise_scale, seed, noise, parameter_values)
+    plant.clip_controls, plant.divergence_bound, plant.block = clip_controls, float(divergence_bound), block
+    loop = _Loop.empty(X0.shape[0], P, block, ocp.nx, ocp.nu)
     samples = progress_bar(
-        range(P * ocp.N), desc=f"simulate {type(controller).__name__}", unit="sample", leave=False, progress=progress
+        range(P * block), desc=f"simulate {type(controller).__name__}", unit="sample", leave=False, progress=progress
     )
     loop.run(plant, _callers(controller, X0.shape[0], batched), X0.copy(), samples, stop_on_failure)
     return loop.trajectory(
         n_phases=P,
-        phase_length=ocp.N,
+        phase_length=block,
         dt=ocp.dt,
         noise_scale=float(noise_scale),
         seed=seed,
@@ -268,6 +268,52 @@ def simulate(
         divergence_bound=float(divergence_bound),
         parameter_values=plant.table,
     )
+
+
+def loop_blocks(ocp: OCP, n_phases: Any, duration: Any) -> tuple[int, int]:
+    """The closed loop's blocks: ``(P, samples per block)`` from ``n_phases`` or ``duration`` (seconds).
+
+    Raises
+    ------
+    InvalidInputError
+        On both given, a count that is not a positive integer, or a duration that is not a
+        whole number of samples (of phases, on a phased problem); the message converts.
+    """
+    unit = "phases" if not ocp.time_invariant else "blocks of the default horizon"
+    each = f"{ocp.N} samples = {ocp.N * ocp.dt:g} s each on {ocp.name!r}"
+    if duration is None:
+        n_phases = 1 if n_phases is None else n_phases
+        if isinstance(n_phases, bool) or not isinstance(n_phases, (int, np.integer)) or n_phases < 1:
+            raise InvalidInputError(
+                f"n_phases must be a positive integer: the number of {unit} to simulate ({each}); got "
+                f"{n_phases!r}. For a length in seconds, pass duration= instead."
+            )
+        return int(n_phases), ocp.N
+    if n_phases is not None:
+        raise InvalidInputError(
+            f"give n_phases= (a count of {unit}) or duration= (seconds), not both; got n_phases={n_phases!r} "
+            f"and duration={duration!r}."
+        )
+    if isinstance(duration, bool) or not isinstance(duration, (int, float, np.integer, np.floating)):
+        raise InvalidInputError(f"duration must be a number of seconds; got {duration!r}.")
+    if not (np.isfinite(duration) and duration > 0):
+        raise InvalidInputError(f"duration must be a positive number of seconds; got {duration!r}.")
+    K = whole_samples(duration, ocp.dt)
+    if K is None or K < 1:
+        nearest = max(1, round(duration / ocp.dt)) * ocp.dt
+        raise InvalidInputError(
+            f"duration must be a whole number of samples: {in_samples(duration, ocp.dt)}; "
+            f"pass e.g. duration={nearest:g}."
+        )
+    if ocp.time_invariant:
+        return 1, K
+    if K % ocp.N:
+        lo, hi = max(1, K // ocp.N), K // ocp.N + 1
+        raise InvalidInputError(
+            f"a phased problem runs whole phases ({each}); duration={float(duration):g} s is {K / ocp.N:.4g} phases: "
+            f"pass duration={lo * ocp.N * ocp.dt:g} or {hi * ocp.N * ocp.dt:g} (n_phases={lo} or {hi})."
+        )
+    return K // ocp.N, ocp.N
 
 
 #: Who answers which rows of a sample: a controller, the index of its rows, and their mask.
@@ -314,13 +360,13 @@ class _Plant:
     noise: np.ndarray | None  # time-major scaled increments (K, B, nx), or None for the noiseless system
     clip_controls: bool = True
     divergence_bound: float = 100.0
+    block: int = 1  # samples per phase (a time-invariant problem's block), where phase ends are recorded
 
     @classmethod
     def of(
-        cls, ocp: OCP, B: int, P: int, noise_scale: float, seed: int | None, noise: Any, parameter_values: Any
+        cls, ocp: OCP, B: int, K: int, noise_scale: float, seed: int | None, noise: Any, parameter_values: Any
     ) -> _Plant:
-        """The plant of ``B`` rollouts over ``P`` phases: the given draws, or ``seed``'s where there is noise."""
-        K = P * ocp.N
+        """The plant of ``B`` rollouts over ``K`` samples: the given draws, or ``seed``'s where there is noise."""
         sigma = ocp.diffusion * float(noise_scale) * np.sqrt(ocp.dt)
         if noise is not None:
             noise = np.asarray(noise, dtype=float)
@@ -385,7 +431,7 @@ class _Loop:
         stop_on_failure: bool,
     ) -> None:
         """Over ``samples`` (a bar over ``range(K)``): the controls (:meth:`controls`), their checks, the step."""
-        N = plant.ocp.N
+        N = plant.block
         self.x[0] = current
         for k in samples:
             if k % N == 0:
@@ -439,7 +485,7 @@ class _Loop:
 
     def advance(self, plant: _Plant, out: np.ndarray, current: np.ndarray, k: int) -> None:
         """Apply sample ``k``'s controls to the active rollouts: step, noise, reset at a phase end, divergence."""
-        ocp, N = plant.ocp, plant.ocp.N
+        ocp, N = plant.ocp, plant.block
         active = self.active
         rows: Any = slice(None) if active.all() else np.flatnonzero(active)
         applied = np.clip(out, ocp.u_lb, ocp.u_ub) if plant.clip_controls else out

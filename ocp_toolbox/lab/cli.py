@@ -55,7 +55,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     import json
 
     from .bench import config_text, failed_cells, run_bench
-    from .bench.report import time_breakdown
+    from .bench.report import success_summary, time_breakdown
 
     if args.print_config:
         print(config_text(args.config), end="")
@@ -78,6 +78,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         data = json.loads((Path(args.out) / "metrics.json").read_text())
         meta = data["meta"]
         print("\n".join(time_breakdown(data["cells"], meta["time_breakdown"], markdown=False)))
+        print()
+        print("\n".join(success_summary(data["cells"])))
         print()
     except (OSError, ValueError, KeyError):  # the outputs are written; only the summary is missing
         pass

@@ -113,10 +113,13 @@ class OCP:
     reset : tuple or casadi.SX, optional
         Map between phases: ``(S, s)`` for ``x+ = S x + s``, or an SX expression in ``states``
         and ``parameters`` (with the phase end's parameter row). ``None`` is the identity.
-    discretization : {"euler", "rk4", "exact", "discrete"}
-        How the continuous dynamics become the discrete step; ``exact`` (zero-order hold)
-        needs affine dynamics whose matrices do not depend on the parameters; ``discrete``:
-        ``dynamics`` is the step itself.
+    discretization : {"rk4", "euler", "exact", "discrete"}
+        How the continuous dynamics become the discrete step, the control held over each
+        sample: ``"rk4"`` (default) one classical Runge-Kutta step of ``dt`` (as rockit's
+        multiple shooting and acados' ERK integrate by default); ``"euler"`` ``x + dt f``
+        (first order: use it only where the model is meant to be Euler's, as the paper's
+        LIPM is); ``"exact"`` the zero-order hold, for affine dynamics whose matrices do not
+        depend on the parameters; ``"discrete"``: ``dynamics`` is the step itself.
     initial_state, initial_spread : array_like, optional
         Nominal start state and half-widths of the uniform box around it that starts are
         sampled from (see :meth:`sample_initial_states`).
@@ -185,7 +188,7 @@ class OCP:
         terminal_soft: Any = None,
         diffusion: Any = None,
         reset: Any = None,
-        discretization: str = "euler",
+        discretization: str = "rk4",
         initial_state: Any = None,
         initial_spread: Any = None,
         state_names: Sequence[str] | None = None,

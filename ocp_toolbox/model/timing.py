@@ -27,7 +27,21 @@ from ..errors import InvalidInputError, ProblemDefinitionError
 from .layout import HorizonLayout, horizon_layout
 from .validation import finite_array, parameter_table
 
-__all__ = ["TimeGrid", "TimeLayout", "time_grid"]
+__all__ = ["TimeGrid", "TimeLayout", "time_grid", "whole_samples", "in_samples"]
+
+
+def whole_samples(seconds: float, dt: float) -> int | None:
+    """The number of samples of ``dt`` in ``seconds``, or ``None`` where it is not a whole number (to 1e-9)."""
+    samples = float(seconds) / float(dt)
+    n = int(round(samples))
+    return n if abs(samples - n) <= 1e-9 * max(1.0, abs(samples)) else None
+
+
+def in_samples(seconds: float, dt: float) -> str:
+    """How ``seconds`` reads in samples of ``dt``, for messages: ``"2 s is 40 samples at dt 0.05 s"``."""
+    n = whole_samples(seconds, dt)
+    count = f"{n} samples" if n is not None else f"{float(seconds) / float(dt):.6g} samples (not a whole number)"
+    return f"{float(seconds):g} s is {count} at dt {float(dt):g} s"
 
 
 @dataclass(frozen=True)
@@ -66,8 +80,8 @@ def time_grid(dt: Any, phase_duration: Any, horizon: Any) -> TimeGrid:
     what = "horizon" if time_invariant else "phase_duration"
     duration = float(finite_array(horizon if time_invariant else phase_duration, what))
     samples = duration / step
-    N = int(round(samples))
-    if N < 1 or abs(samples - N) > 1e-9 * max(1.0, samples):
+    N = whole_samples(duration, step) or 0
+    if N < 1:
         raise ProblemDefinitionError(
             f"{what} {duration} s is not a whole number of samples of dt = {step} s "
             f"({samples:.6g} samples); choose dt so that {what} / dt is an integer, "

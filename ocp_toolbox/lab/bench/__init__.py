@@ -27,7 +27,10 @@ Config keys (all optional; without ``[problems]``, the default config's problems
 Every cell records every value that defines it (its problem and solver options whole, its
 scenario settings, its seed, and ``axes``: the values the sweep gave it), and the results
 come out as one tidy table too, one row per cell with every axis value and every metric
-(``cells.csv``, and ``cells.parquet`` where pandas and pyarrow are installed). Cells run
+(``cells.csv``, and ``cells.parquet`` where pandas and pyarrow are installed). Each row also
+says which of its starts any controller can recover at all (``recoverable``, per start, from the
+clairvoyant check of :mod:`ocp_toolbox.harness.viability`, computed once per distinct problem,
+starts, noise and loop) and the success rate over those (``success_rate_recoverable``). Cells run
 serially in this process, or on Dask (``workers=`` a local cluster, ``scheduler=`` a running
 one; see :mod:`ocp_toolbox.lab.distributed`) with the same metrics, timings aside; ``ocp-toolbox
 bench`` by default runs them on a local cluster of a worker process per core. Wherever the
@@ -44,7 +47,7 @@ from __future__ import annotations
 from .axes import SWEEP_AXES
 from .config import BenchConfig, Cell, cell_ids, load_config
 from .report import cost_ratios
-from .runner import failed_cells, run_bench, run_cell, run_rollouts
+from .runner import failed_cells, recoverable_starts, run_bench, run_cell, run_rollouts
 from .source import DEFAULT, available_configs, config_text
 from .tables import tidy_table, write_table
 
@@ -59,6 +62,7 @@ __all__ = [
     "cost_ratios",
     "failed_cells",
     "load_config",
+    "recoverable_starts",
     "run_bench",
     "run_cell",
     "run_rollouts",

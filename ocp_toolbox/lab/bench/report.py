@@ -1,9 +1,10 @@
 """The Markdown report of a benchmark run (``report.md``) and its figures.
 
 One table per scenario (cost, cost over the best solver's on the rollouts every solver
-succeeds on, success and why not, violations, call times, speed against the baseline), the
-robustness table of the noise sweeps, one table per other sweep (seeds pooled), and the
-figures ``robustness.png`` and ``call_times.png``.
+succeeds on, success and why not, how many starts are recoverable at all and the success over
+those, violations, call times, speed against the baseline), the robustness table of the noise
+sweeps, one table per other sweep (seeds pooled), and the figures ``robustness.png`` and
+``call_times.png``.
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ def report_text(
         f"Speed ratio: {baseline or 'no baseline'} time / solver time. Every cell, with every axis value and "
         "metric, is a row of cells.csv (and of cells.parquet where pandas and pyarrow are installed).",
         "",
+        RECOVERABLE_TEXT,
+        "",
     ]
     scenarios: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for row in rows:
@@ -94,20 +97,22 @@ def report_text(
             f"noise scale {first['noise_scale']:g}, {first['rollouts']} rollouts x {first['n_phases']} phases, "
             f"problem options {first['problem_options']}",
             "",
-            "| solver | cost | / best | success | not succeeding | max state viol. | max box viol. | fallback "
-            "| median [us] | p99 [us] | speed vs baseline |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            *_recoverable_lines(group),
+            "| solver | cost | / best | success | recoverable | success (recov.) | not succeeding | max state viol. "
+            "| max box viol. | fallback | median [us] | p99 [us] | speed vs baseline |",
+            "|" + " --- |" * 13,
         ]
         for r in sorted(group, key=lambda r: (r["solver"], r["seed"])):
             name = r["solver"] + (f" (seed {r['seed']})" if len({g["seed"] for g in group}) > 1 else "")
             if r.get("error"):
-                lines.append(f"| {name} | failed: {r['error'][:160]} | | | | | | | | | |")
+                lines.append(f"| {name} | failed: {r['error'][:160]} | | | {_recoverable_cell(r)} | | | | | | | | |")
                 continue
             med, p99 = r.get("call_time_median"), r.get("call_time_p99")
             speed = base["call_time_median"] / med if base and med else None
             lines.append(
                 f"| {name} | {_fmt(r.get('cost_mean'))} | {_fmt(ratios.get(id(r)), '.3f')} "
-                f"| {_fmt(r['success_rate'], '.0%')} | {_why_not(r)} "
+                f"| {_fmt(r['success_rate'], '.0%')} | {_recoverable_cell(r)} "
+                f"| {_fmt(r.get('success_rate_recoverable'), '.0%')} | {_why_not(r)} "
                 f"| {_fmt(r['max_state_violation'], '.3g')} | {_fmt(r['max_control_violation'], '.3g')} "
                 f"| {_fmt(r['fallback_rate'], '.1%')} | {_fmt(med and med * 1e6, '.1f')} "
                 f"| {_fmt(p99 and p99 * 1e6, '.1f')} | {_fmt(speed, '.1f')} |"
@@ -125,6 +130,8 @@ def report_text(
                 ok = [r["success_rate"] for r in rs if not r.get("error")]
                 cells.append(_fmt(float(np.mean(ok)), ".0%") if ok else "failed")
             lines.append(f"| {solver} | " + " | ".join(cells) + " |")
+        shares = [_recoverable_share([r for r in sweeps if r["noise_scale"] == v]) for v in levels]
+        lines.append("| *recoverable starts* | " + " | ".join(_fmt(v, ".0%") for v in shares) + " |")
         lines += ["", "![robustness](robustness.png)", ""]
     lines += _sweep_sections([r for r in rows if r.get("sweep") and not _noise_sweep(r)])
     lines += scaling_lines(rows)
@@ -216,6 +223,9 @@ def time_breakdown(rows: list[dict[str, Any]], breakdown: dict[str, Any], markdo
         f"cell's seconds: its rollouts{side_by_side} and its latency rollout (here, with the solver's set-up where "
         "the cell built it)."
     )
+    checks = breakdown.get("viability_s")
+    if checks is not None:  # not in the tables: it is per distinct set of starts, not per cell
+        text += f" Which starts are recoverable took {checks:.1f} s more, serially in this process."
     shared = breakdown.get("shared_cells") or 0
     if shared:
         text += (
@@ -262,9 +272,9 @@ def _sweep_sections(rows: list[dict[str, Any]]) -> list[str]:
             + ", ".join(f"{c} {_shown(records[0][c])}" for c in fixed)
             + ".",
             "",
-            "| " + " | ".join(varying) + " | cells | failed | success | cost | max state viol. | max box viol. "
-            "| fallback | median [us] | p99 [us] |",
-            "|" + " --- |" * (len(varying) + 9),
+            "| " + " | ".join(varying) + " | cells | failed | success | recoverable | success (recov.) | cost "
+            "| max state viol. | max box viol. | fallback | median [us] | p99 [us] |",
+            "|" + " --- |" * (len(varying) + 11),
         ]
         points: dict[tuple[str, ...], list[dict[str, Any]]] = {}
         for r in records:
@@ -284,7 +294,8 @@ def _sweep_sections(rows: list[dict[str, Any]]) -> list[str]:
             lines.append(
                 "| " + " | ".join(_shown(group[0].get(c)) for c in varying)
                 + f" | {len(group)} | {len(group) - len(ok)}{': ' + '; '.join(errors) if errors else ''}"
-                f" | {_fmt(pooled('success_rate', np.mean), '.0%')} | {_fmt(pooled('cost_mean', np.mean))}"
+                f" | {_fmt(pooled('success_rate', np.mean), '.0%')} | {_fmt(_recoverable_share(group), '.0%')}"
+                f" | {_fmt(pooled('success_rate_recoverable', np.mean), '.0%')} | {_fmt(pooled('cost_mean', np.mean))}"
                 f" | {_fmt(pooled('max_state_violation', max), '.3g')}"
                 f" | {_fmt(pooled('max_control_violation', max), '.3g')}"
                 f" | {_fmt(pooled('fallback_rate', np.mean), '.1%')} | {_fmt(med and med * 1e6, '.1f')}"
@@ -316,6 +327,87 @@ def cost_ratios(group: list[dict[str, Any]]) -> dict[int, float]:
         for r, m in zip(rows, means):
             ratios[id(r)] = m / best if best > 0 else float("nan")
     return ratios
+
+
+#: What the report's "recoverable" columns mean (its first paragraph).
+RECOVERABLE_TEXT = (
+    "Recoverable: a start that some control sequence in the box keeps within every judged constraint and the "
+    "divergence bound over the whole closed loop, the rollout's noise known in advance (the least worst violation "
+    "of an exact open-loop solve over the loop, with its resets, is within the evaluator's tolerance; "
+    "ocp_toolbox.harness.viability). No causal controller does better than that clairvoyant plan, so a start that "
+    "is not recoverable is one no controller recovers: the problem fails there, not the solver (with noise, a "
+    "recoverable start is one that plan keeps; a controller that does not know the noise may still lose it). Where "
+    "the problem is linear the solve is a linear programme and both verdicts are certain; otherwise a local NLP "
+    "optimum certifies only recoverable starts, and the others count as unknown. 'recoverable': recoverable starts "
+    "of the cell's starts (the same for every solver of a scenario); 'success (recov.)': the success rate over those."
+)
+
+
+def success_summary(rows: list[dict[str, Any]]) -> list[str]:
+    """Plain-text lines for the terminal: per scenario, each solver's success, recoverable starts and success over them.
+
+    The sweeps' cells are left out (the report has their tables).
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows:
+        if not row.get("sweep"):
+            groups.setdefault((row["problem"], row["scenario"]), []).append(row)
+    if not groups:
+        return []
+    width = max(len(r["solver"]) for g in groups.values() for r in g)
+    lines = ["Success per scenario (recoverable: starts some control in the box keeps within the constraints):"]
+    for (problem, scenario), group in groups.items():
+        lines.append(f"  {problem}: {scenario}")
+        lines += [f"    {text}" for text in _recoverable_lines(group) if text]
+        for r in sorted(group, key=lambda r: (r["solver"], r["seed"])):
+            seed = f" (seed {r['seed']})" if len({g["seed"] for g in group}) > 1 else ""
+            if r.get("error"):
+                lines.append(f"    {r['solver'] + seed:<{width}}  failed: {r['error'][:100]}")
+                continue
+            lines.append(
+                f"    {r['solver'] + seed:<{width}}  success {_fmt(r['success_rate'], '.0%'):>4}  recoverable "
+                f"{_recoverable_cell(r):>5}  success over recoverable {_fmt(r.get('success_rate_recoverable'), '.0%')}"
+            )
+    return lines
+
+
+def _recoverable_cell(row: dict[str, Any]) -> str:
+    """``"4/6"`` recoverable starts of a row's starts, with the unknown ones; ``"-"`` where the check did not run."""
+    flags = row.get("recoverable")
+    if not flags:
+        return "-"
+    unknown = sum(f is None for f in flags)
+    return f"{row.get('recoverable_starts')}/{len(flags)}" + (f" ({unknown} unknown)" if unknown else "")
+
+
+def _recoverable_share(rows: list[dict[str, Any]]) -> float | None:
+    """The share of recoverable starts over the starts of ``rows`` whose check ran."""
+    flags = [f for r in rows for f in (r.get("recoverable") or [])]
+    return sum(f is True for f in flags) / len(flags) if flags else None
+
+
+def _starts_named(indices: list[str]) -> str:
+    return f"start{'s' if len(indices) > 1 else ''} {', '.join(indices)}"
+
+
+def _recoverable_lines(group: list[dict[str, Any]]) -> list[str]:
+    """A sentence per seed of a scenario: how many of its starts are recoverable, which no controller recovers."""
+    lines = []
+    by_seed = {r["seed"]: r for r in sorted(group, key=lambda r: r["solver"]) if r.get("recoverable")}
+    for seed, r in sorted(by_seed.items()):
+        flags = r["recoverable"]
+        lost = [str(i) for i, f in enumerate(flags) if f is False]
+        unknown = [str(i) for i, f in enumerate(flags) if f is None]
+        which = f" (seed {seed})" if len(by_seed) > 1 else ""
+        text = f"Recoverable starts{which}: {flags.count(True)} of {len(flags)}"
+        if lost:
+            text += f"; no controller keeps {_starts_named(lost)} within the constraints"
+        if unknown:
+            text += f"; unknown for {_starts_named(unknown)}"
+        lines += [text + ".", ""]
+    errors = sorted({r["recoverable_error"] for r in group if r.get("recoverable_error")})
+    lines += [f"Recoverable starts: the check failed ({e[:160]})." for e in errors] + ([""] if errors else [])
+    return lines
 
 
 def _why_not(row: dict[str, Any]) -> str:

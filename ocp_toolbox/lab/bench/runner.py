@@ -8,8 +8,11 @@ has worker processes (:func:`ocp_toolbox.lab.distributed.run_tasks`; workers imp
 :func:`run_rollouts` by its module path). Its latency rollout (one start, ``latency_phases``
 phases, every call timed) gives the call-time metrics; :func:`run_bench` runs those after every
 cell's rollouts have finished, serially in this process (:func:`.latency.time_latencies`).
-:func:`run_bench` then writes every output into a temporary folder that replaces ``out`` in one
-rename.
+Which of a cell's starts any controller can recover (:func:`recoverable_starts`, the
+clairvoyant check of :mod:`ocp_toolbox.harness.viability`) depends on its problem, starts, noise
+and loop, not on its solver: it is computed once per distinct set of them, serially in this
+process, and added to every row that shares it. :func:`run_bench` then writes every output into
+a temporary folder that replaces ``out`` in one rename.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from ...contract.registry import make_problem, make_solver
 from ...errors import ConfigError, DistributedError
 from ...harness.evaluation import evaluate
 from ...harness.simulation import simulate
+from ...harness.viability import viability
 from ..files import atomic_folder
 from .config import BenchConfig, Cell, cell_ids, load_config
 from .latency import LATENCY_TIMING, latency_metrics, time_latencies
@@ -37,6 +41,13 @@ from .tables import TIMING_KEYS, cell_row, failed_row, tidy_table, write_metrics
 
 #: ``workers=AUTO`` (the command's default): a local Dask cluster of a worker process per core.
 AUTO = "auto"
+
+
+def _starts(cell: Cell, ocp: Any) -> np.ndarray:
+    """The cell's start states: ``rollouts`` times the nominal start, or ``rollouts`` draws by its seed."""
+    if cell.start == "nominal":
+        return np.tile(ocp.initial_state, (cell.rollouts, 1))
+    return ocp.sample_initial_states(cell.rollouts, cell.seed)
 
 
 def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
@@ -51,12 +62,8 @@ def _rollouts(cell: Cell) -> tuple[dict[str, Any], Any, Any]:
     try:
         ocp = make_problem(cell.factory, **cell.problem_options)
         solver = make_solver(cell.backend or cell.solver, ocp, **cell.solver_options)
-        if cell.start == "nominal":
-            x0 = np.tile(ocp.initial_state, (cell.rollouts, 1))
-        else:
-            x0 = ocp.sample_initial_states(cell.rollouts, cell.seed)
         traj = simulate(
-            ocp, solver.controller(), x0, cell.n_phases, cell.noise_scale, cell.seed,
+            ocp, solver.controller(), _starts(cell, ocp), cell.n_phases, cell.noise_scale, cell.seed,
             divergence_bound=cell.divergence_bound,
         )  # fmt: skip
         metrics = evaluate(ocp, traj)
@@ -91,19 +98,104 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     for one cell on its own. A failure is returned as a row with its error.
     """
     row, ocp, solver = _rollouts(cell)
-    if row["error"] is not None:
-        return row
-    t0 = time.perf_counter()
-    try:
-        gc.collect()
-        gc.freeze()  # the collector's full passes (tens of ms with torch loaded) would land in a timed call
+    if row["error"] is None:
+        t0 = time.perf_counter()
         try:
-            row.update(latency_metrics(ocp, solver, cell))
-        finally:
-            gc.unfreeze()
-    except Exception as exc:
-        row = failed_row(cell, exc) | {"wall_time": row["wall_time"]}
-    row["wall_time"] += time.perf_counter() - t0
+            gc.collect()
+            gc.freeze()  # the collector's full passes (tens of ms with torch loaded) would land in a timed call
+            try:
+                row.update(latency_metrics(ocp, solver, cell))
+            finally:
+                gc.unfreeze()
+        except Exception as exc:
+            row = failed_row(cell, exc) | {"wall_time": row["wall_time"]}
+        row["wall_time"] += time.perf_counter() - t0
+    return with_recoverable(row, _recoverable(cell, ocp))
+
+
+#: What decides a cell's starts, their noise and its loop, hence which starts are recoverable: not its solver.
+_VIABILITY_KEYS = ("factory", "problem_options", "start", "rollouts", "seed", "noise_scale", "n_phases",
+                   "divergence_bound")  # fmt: skip
+#: The fields :func:`recoverable_starts` gives a row (:func:`with_recoverable` adds the success rate over them).
+RECOVERABLE_FIELDS = ("recoverable", "recoverable_min_violation", "recoverable_method", "recoverable_starts",
+                      "unrecoverable_starts", "recoverable_error")  # fmt: skip
+
+
+def _viability_key(cell: Cell) -> str:
+    return json.dumps({k: getattr(cell, k) for k in _VIABILITY_KEYS}, sort_keys=True, default=repr)
+
+
+def _recoverable(cell: Cell, ocp: Any = None) -> dict[str, Any]:
+    """The :data:`RECOVERABLE_FIELDS` of ``cell``'s starts (on ``ocp``, else a problem built here); never raises."""
+    try:
+        ocp = make_problem(cell.factory, **cell.problem_options) if ocp is None else ocp
+        v = viability(
+            ocp, _starts(cell, ocp), cell.n_phases, cell.noise_scale, cell.seed, divergence_bound=cell.divergence_bound
+        )
+    except Exception as exc:  # the cell's own row reports a problem that cannot be built; this says why too
+        return dict.fromkeys(RECOVERABLE_FIELDS) | {"recoverable_error": f"{type(exc).__name__}: {exc}"}
+    data = v.as_dict()
+    return {
+        "recoverable": data["recoverable"],
+        "recoverable_min_violation": data["min_violation"],
+        "recoverable_method": v.method,
+        "recoverable_starts": v.n_recoverable,
+        "unrecoverable_starts": v.n_unrecoverable,
+        "recoverable_error": None,
+    }
+
+
+def recoverable_starts(cells: Iterable[Cell]) -> list[dict[str, Any]]:
+    """Which starts of each cell any controller can recover, computed once per distinct problem, starts and loop.
+
+    Every solver of a scenario faces the same starts and noise draws, so the clairvoyant check
+    (:func:`ocp_toolbox.harness.viability.viability`: the least worst violation of the judged
+    constraints over the whole loop, with the rollout's noise known in advance) is run once per
+    distinct factory, problem options, starts, seed, noise scale, loop length and divergence
+    bound, on one problem per factory and options, serially in this process; it is deterministic.
+
+    Parameters
+    ----------
+    cells : iterable of Cell
+
+    Returns
+    -------
+    list of dict
+        Per cell, in order: its :data:`RECOVERABLE_FIELDS`, ``recoverable`` one
+        entry per start (``True``, ``False`` or ``None`` for unknown), ``recoverable_starts`` and
+        ``unrecoverable_starts`` the counts of ``True`` and ``False``, ``recoverable_error`` why
+        the check could not run (the other fields then ``None``).
+    """
+    problems: dict[str, Any] = {}
+    done: dict[str, dict[str, Any]] = {}
+    out: list[dict[str, Any]] = []
+    for cell in cells:
+        key = _viability_key(cell)
+        if key not in done:
+            which = json.dumps([cell.factory, cell.problem_options], sort_keys=True, default=repr)
+            if which not in problems:
+                try:
+                    problems[which] = make_problem(cell.factory, **cell.problem_options)
+                except Exception:  # _recoverable builds it again and says why it fails
+                    problems[which] = None
+            done[key] = _recoverable(cell, problems[which])
+        out.append(done[key])
+    return out
+
+
+def with_recoverable(row: dict[str, Any], fields: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with the :data:`RECOVERABLE_FIELDS` of its starts and ``success_rate_recoverable``.
+
+    ``success_rate_recoverable`` is the share of the starts certified recoverable whose rollout
+    succeeded: ``None`` without such a start, or for a failed cell.
+    """
+    row.update({k: list(v) if isinstance(v, list) else v for k, v in fields.items()})  # rows share no list
+    flags, success = fields.get("recoverable"), row.get("rollout_success")
+    rate = None
+    if flags and success and len(flags) == len(success) and any(f is True for f in flags):
+        chosen = [bool(s) for f, s in zip(flags, success) if f is True]
+        rate = sum(chosen) / len(chosen)
+    row["success_rate_recoverable"] = None if row.get("error") else rate
     return row
 
 
@@ -137,7 +229,8 @@ def _run_cells(
 
     The rollouts (:func:`run_rollouts`) run serially or on Dask (:func:`.distributed.run_tasks`),
     the longest first by the run already in ``out`` (else in the config's order); then the
-    latency rollouts serially here (:func:`.latency.time_latencies`). Neither order changes a result.
+    latency rollouts serially here (:func:`.latency.time_latencies`), then which starts are
+    recoverable (:func:`recoverable_starts`). Neither order changes a result.
     """
     from ..distributed import run_tasks
 
@@ -180,13 +273,17 @@ def _run_cells(
         if shared[key] != key:  # the numbers of the cell that did the work, under this cell's own names
             rows[key] = {**rows[shared[key]], **{name: getattr(cell, name) for name in _NAMES}, "wall_time": 0.0}
             rollout_s[key] = 0.0
-    rows = {key: rows[key] for key in every}
+    t1 = time.perf_counter()
+    recoverable = dict(zip(every, recoverable_starts(every.values())))
+    rows = {key: with_recoverable(rows[key], recoverable[key]) for key in every}
+    viability_s = time.perf_counter() - t1
     breakdown = {
         "workers": workers,
         "processes": None if scheduler is not None else 1 if workers is None else workers + 1,
         "parallel_s": parallel,
         "cluster_start_s": started[0] - t0 if started else None,
         "serial_s": latency["serial_s"],
+        "viability_s": viability_s,
         "solver_builds": latency["builds"],
         "solver_build_s": latency["build_s"],
         "pinned": latency["pinned"],

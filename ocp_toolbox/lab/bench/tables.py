@@ -23,17 +23,17 @@ from .config import Cell
 TIMING_KEYS = ("call_time_median", "call_time_p95", "call_time_p99", "call_time_max", "call_time_mean")
 _CSV_FIELDS = (
     "problem", "scenario", "solver", "seed", "noise_scale", "n_phases", "rollouts", "start", "sweep",
-    "problem_options", "solver_options", "success_rate", "cost_mean", "cost_std", "max_state_violation",
-    "state_violation_count", "state_violation_phase_rate", "max_control_violation", "control_violation_count",
-    "fallback_rate", *TIMING_KEYS, "wall_time", "error",
+    "problem_options", "solver_options", "success_rate", "recoverable_starts", "success_rate_recoverable",
+    "cost_mean", "cost_std", "max_state_violation", "state_violation_count", "state_violation_phase_rate",
+    "max_control_violation", "control_violation_count", "fallback_rate", *TIMING_KEYS, "wall_time", "error",
 )  # fmt: skip
 _TIDY_FIRST = (
     "cell_id", "sweep", "problem", "factory", "solver", "backend", "scenario", "seed", "noise_scale", "n_phases",
     "rollouts", "start", "latency_phases", "divergence_bound",
 )  # fmt: skip
 _TIDY_METRICS = (
-    "nx", "nu", "horizon", "success_rate", "finite_rate", "bounded_rate", "constraints_met_rate", "cost_mean",
-    "cost_std",
+    "nx", "nu", "horizon", "success_rate", "recoverable", "recoverable_starts", "unrecoverable_starts",
+    "success_rate_recoverable", "finite_rate", "bounded_rate", "constraints_met_rate", "cost_mean", "cost_std",
     "max_state_violation", "state_violation_count", "state_violation_phase_rate", "max_control_violation",
     "control_violation_count", "fallback_rate", "violation_tolerance", *TIMING_KEYS, "wall_time", "error",
 )  # fmt: skip
@@ -71,8 +71,13 @@ def tidy_table(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     ``latency_phases``, ``divergence_bound``), ``swept`` (the axes its sweep gave it,
     comma-separated), ``problem.KEYWORD`` for every problem keyword any cell gives and
     ``solver.OPTION`` for every solver option any cell gives (empty where a cell leaves it at
-    its default), then the scalar metrics (success and its parts, cost, violations, fallback
-    rate, call times, wall time, error). Per-rollout lists stay in ``metrics.json``.
+    its default), then the metrics: success; ``recoverable``, one entry per start, ``True`` where
+    some control in the box keeps it within its constraints over the loop, ``False`` where none
+    does, ``None`` where that is unknown (:mod:`ocp_toolbox.harness.viability`; a JSON list in
+    the CSV), their counts ``recoverable_starts`` and ``unrecoverable_starts``, and
+    ``success_rate_recoverable``, the success rate over the recoverable starts; the parts of
+    success, cost, violations, fallback rate, call times, wall time, error. The other per-rollout
+    lists stay in ``metrics.json``.
     """
     rows = list(rows)
     problem = [_options(r.get("problem_options")) for r in rows]
