@@ -28,6 +28,7 @@ from .linearize import HessianKind, HorizonModel, RowMultipliers, resolve_hessia
 from .offsets import QPOffset
 from .options import PLAIN_GUESSES, OSQPMPCOptions
 from .qp_workspace import QPWorkspace
+from .sparse_qp import SparseStageQP
 from .sqp import Iterate, Linearization, SQPWorkspace
 from .sqp_condense import HorizonRows
 
@@ -94,6 +95,10 @@ class SQPDriver:
         # The QP's duals are read where they enter the costates (the exact Hessian's).
         self.uses_multipliers = has_rows and self.hessian == "exact"
         qp.wants_duals = self.uses_multipliers  # before any adapter is set up: they are built on first use
+        #: The stage-wise QP on HPIPM (qp_solver="hpipm"), one per offset; the condensed QP serves what it cannot.
+        self.sparse = opts.qp_solver == "hpipm"
+        self._sparse_qps: dict[int, SparseStageQP] = {}
+        self._hpipm_settings = dict(opts.solver_options or {}) if self.sparse else {}
 
         def build() -> HorizonModel:
             t0 = time.perf_counter()
@@ -245,6 +250,23 @@ class SQPDriver:
         return shift_rows(it.X, s), shift_rows(it.U, s), shift_rows(it.nu_y, s), shift_rows(it.lam_r, s), mu
 
     # ------------------------------------------------------------------ one QP about a plan
+    def _sparse_qp(self, lin: Linearization) -> SparseStageQP:
+        """The stage-wise QP of the linearisation's offset (built on first use)."""
+        i = lin.start_sample
+        sqp = self._sparse_qps.get(i)
+        if sqp is None:
+            sqp = SparseStageQP(self.ocp, self.H, self.workspace(i).layout, self.rows, self._hpipm_settings)
+            self._sparse_qps[i] = sqp
+        return sqp
+
+    def _sparse_data(self, lin: Linearization) -> dict[str, Any]:
+        """The stage-wise QP's data of ``lin`` (assembled once per linearisation)."""
+        data = lin.extra.get("sparse")
+        if data is None:
+            data = self._sparse_qp(lin).assemble(lin.stages, lin.nodes, lin.X, lin.U)
+            lin.extra["sparse"] = data
+        return data
+
     def solve_qp(
         self, lin: Linearization, x0: np.ndarray
     ) -> tuple[np.ndarray | None, np.ndarray | None, Status, dict[str, Any], RowMultipliers | None]:
@@ -253,11 +275,23 @@ class SQPDriver:
 
         The controls are clipped into the box (the QP holds it as rows, met to ``row_tolerance``).
         """
+        note = ""
+        if self.sparse and not lin.unusable:
+            X, U, status, stats = self._sparse_qp(lin).solve(self._sparse_data(lin), x0)
+            if U is not None:
+                return X, U, status, stats, None  # no row duals through this interface (see sparse_qp)
+            # What HPIPM did not solve (an infeasible linearisation, Riccati blocks not positive definite) goes to
+            # the condensed QP, with its soft fallback and regularisation.
+            note = f"HPIPM ended {status} ({stats['solver_status']}); solved condensed"
+        if lin.qp is None and not lin.unusable:
+            self.workspace(lin.start_sample).condense(lin)
         off = None if lin.unusable else self._qp_offset(lin)
         if off is None:
             stats = {"note": lin.unusable, "iterations": 0, "violation": np.inf}
             return None, None, Status.NUMERICAL_ERROR, stats, None
         V, status, stats, duals = self.qp.solve_elastic(off, x0)
+        if note:
+            stats["note"] = note
         if V is None:
             return None, None, status, stats, None
         qp = lin.qp
@@ -299,7 +333,7 @@ class SQPDriver:
         kkt_history: list[float] = []
         t_lin = t_qp = 0.0
         status, kkt, soft = Status.ITERATION_LIMIT, np.inf, False
-        lin = ws.linearize(X, U, nu_y, lam_r)
+        lin = ws.linearize(X, U, nu_y, lam_r, condense=not self.sparse)
         for _ in range(max_iter):
             t_lin += lin.seconds
             t = time.perf_counter()
@@ -367,7 +401,7 @@ class SQPDriver:
             if mu_qp is not None:
                 mu = mu_qp if mu is None else mu.toward(mu_qp, alpha)
             X, U = X_new, U_new
-            lin = ws.linearize(X, U, nu_y, lam_r)
+            lin = ws.linearize(X, U, nu_y, lam_r, condense=not self.sparse)
         stats.update(
             {
                 "kkt_residual": float(kkt),
@@ -447,8 +481,12 @@ class SQPDriver:
             assert moved is not None
         X, U, nu_y, lam_r, mu = moved
         ws = self.workspace(self.ocp.horizon_offset(k))
-        lin = ws.linearize(X, U, nu_y, lam_r)
-        if not lin.unusable:
+        lin = ws.linearize(X, U, nu_y, lam_r, condense=not self.sparse)
+        if lin.unusable:
+            pass
+        elif self.sparse:
+            self._sparse_data(lin)  # the stage-wise QP's matrices now, not in the feedback
+        else:
             self._qp_offset(lin)  # the QP matrices go to the adapter now, not in the feedback
         lin.seconds = time.perf_counter() - t0  # the whole preparation: costates, linearisation, QP matrices loaded
         it.prepared = lin

@@ -40,7 +40,10 @@ class OSQPMPCOptions(SolverOptions):
         "started), or any other solver qpsolvers offers here (set up at each call); see qp_solver_names(). "
         "'auto': OSQP on linear-quadratic problems (the condensed OSQP MPC), DAQP on nonlinear ones where it is "
         "installed (each SQP iteration changes the QP's matrices, which DAQP takes in 1.5-2x less time than OSQP "
-        "on every nonlinear problem measured, 4 to 39 states; docs/backends/osqp-mpc.rst), else OSQP.",
+        "on every nonlinear problem measured, 4 to 39 states; docs/backends/osqp-mpc.rst), else OSQP. 'hpipm': "
+        "the stage-wise (multiple-shooting) QP of each linearisation on HPIPM through casadi.conic, no condensing "
+        "(SQP and the real-time iteration, linear-quadratic problems included; hard rows only; what HPIPM does not "
+        "solve goes to the condensed QP on 'auto''s solver); solver_options are then HPIPM's settings.",
     )
     interface: Literal["direct", "qpsolvers"] = doc(
         "direct", "'qpsolvers' routes even osqp/daqp/proxqp through qpsolvers (same formulation)."
@@ -120,7 +123,7 @@ class OSQPMPCOptions(SolverOptions):
     def validate(self, who: str) -> None:
         """Solver names installed here; positive finite tolerances and penalties; a positive iteration limit."""
         names = qp_solver_names()
-        if self.qp_solver != "auto" and self.qp_solver not in names:
+        if self.qp_solver != "auto" and self.qp_solver not in [*names, "hpipm"]:
             raise SolverOptionError(
                 f"{who}: qp_solver {self.qp_solver!r} is not available here; choose 'auto' or one of "
                 f"{', '.join(names)} (install more with pip install 'ocp-toolbox[qp]')."
@@ -172,7 +175,13 @@ def _check_backend_name(who: str, key: str, name: Any) -> None:
 
 
 def resolved_qp_solver(asked: str, nonlinear: bool) -> str:
-    """The QP solver that ``qp_solver=asked`` names (``"auto"`` resolved; see :class:`OSQPMPCOptions`)."""
+    """The condensed QPs' solver that ``qp_solver=asked`` names (``"auto"`` resolved; see :class:`OSQPMPCOptions`).
+
+    With ``"hpipm"`` (the stage-wise QP) the condensed QP still serves what HPIPM cannot (a soft
+    re-solve, a linearisation it does not solve): on ``"auto"``'s choice for a nonlinear problem.
+    """
+    if asked == "hpipm":
+        return resolved_qp_solver("auto", True)
     if asked != "auto":
         return asked
     return "daqp" if nonlinear and "daqp" in qp_solver_names() else "osqp"

@@ -12,7 +12,7 @@ import numpy as np
 from ocp_toolbox.contract.capabilities import LINEAR_QUADRATIC, Capabilities
 from ocp_toolbox.contract.pipeline import Attempt, AttemptKind, PipelineSolver, PricedPlan, WarmStart
 from ocp_toolbox.contract.status import Status
-from ocp_toolbox.errors import UnsupportedProblemError
+from ocp_toolbox.errors import SolverOptionError, UnsupportedProblemError
 from ocp_toolbox.lq.tables import LinearQuadraticData, linear_quadratic_data
 from ocp_toolbox.model.problem import OCP
 
@@ -21,6 +21,7 @@ from .nonlinear import SQPDriver
 from .offsets import QPOffset
 from .options import OSQPMPCOptions
 from .qp_workspace import QPWorkspace
+from .sparse_qp import refusal as sparse_refusal
 from .sqp import Iterate
 
 __all__ = ["CondensedMPC", "QPWarmStart"]
@@ -115,9 +116,13 @@ class CondensedMPC(PipelineSolver):
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         super().__init__(ocp, horizon, **options)
         opts = self.options
-        self.nonlinear: bool = LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
+        sparse = opts.qp_solver == "hpipm"
+        if sparse and (why := sparse_refusal(ocp)):
+            raise SolverOptionError(f"{self.name}: {why}.")
+        # The stage-wise QP lives in the SQP driver: an affine-quadratic problem takes it too (one SQP iteration).
+        self.nonlinear: bool = sparse or LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
         self.qp_workspace = QPWorkspace(opts, self.name, self._count_build, self.nonlinear)
-        self.qp_solver: str = self.qp_workspace.qp_solver
+        self.qp_solver: str = "hpipm" if sparse else self.qp_workspace.qp_solver
         self.soft_qp_solver: str = self.qp_workspace.soft_qp_solver
         self.interface: str = opts.interface
         self.takes_guess: bool = self.qp_workspace.takes_guess

@@ -96,7 +96,8 @@ class Linearization:
     U: np.ndarray
     stages: StageValues
     nodes: NodeValues
-    qp: CondensedQP
+    #: The condensed QP (``None`` until :meth:`SQPWorkspace.condense`, where the stage-wise QP serves instead).
+    qp: CondensedQP | None
     seconds: float = 0.0
     #: Why its QP cannot be posed (a Riccati block not positive definite, numbers not finite), or "".
     unusable: str = ""
@@ -170,10 +171,31 @@ class SQPWorkspace:
             np.ascontiguousarray(tab[max(lay.final_row, 0)][None]),
         )
 
-    def linearize(self, X: np.ndarray, U: np.ndarray, nu_y: np.ndarray, lam_r: np.ndarray) -> Linearization:
-        """Linearise and condense about the plan ``(X, U)`` (multipliers used by the exact Hessian only)."""
+    def linearize(
+        self, X: np.ndarray, U: np.ndarray, nu_y: np.ndarray, lam_r: np.ndarray, condense: bool = True
+    ) -> Linearization:
+        """Linearise about the plan ``(X, U)`` (multipliers used by the exact Hessian only), and condense.
+
+        ``condense=False`` leaves the condensing to a later :meth:`condense` (the stage-wise QP of
+        ``qp_solver="hpipm"`` needs none); :attr:`Linearization.unusable` then says only whether the
+        model's numbers are finite.
+        """
         t0 = time.perf_counter()
         st, nd = self.model.linearize(X, U, self.params, nu_y, lam_r)
+        lin = Linearization(int(self.layout.start_sample), X, U, st, nd, None)
+        lin.merit_parts = self.merit_parts(st.cost, st.term, st.y, st.reset, st.mixed, st.term_rows, nd, X)
+        if condense:
+            self.condense(lin)
+        elif not all(np.isfinite(a).all() for a in (st.y, st.jac, st.cost_grad, st.cost_hess, nd.term_hess)):
+            lin.unusable = "the linearisation has numbers that are not finite"
+        lin.seconds = time.perf_counter() - t0
+        return lin
+
+    def condense(self, lin: Linearization) -> CondensedQP:
+        """The condensed QP of ``lin`` (set on it, with :attr:`Linearization.unusable`); once per linearisation."""
+        if lin.qp is not None:
+            return lin.qp
+        st, nd, X, U = lin.stages, lin.nodes, lin.X, lin.U
         riccati_floor = 1e-10 if self.pd_floor is None else self.pd_floor
 
         def condensed() -> CondensedQP:
@@ -196,11 +218,8 @@ class SQPWorkspace:
                 nd.term_hess[self.H] = positive_definite(nd.term_hess[self.H], floor)
             qp = condensed()
             why = _unusable(qp)
-        lin = Linearization(int(self.layout.start_sample), X, U, st, nd, qp)
-        lin.unusable = why
-        lin.merit_parts = self.merit_parts(st.cost, st.term, st.y, st.reset, st.mixed, st.term_rows, nd, X)
-        lin.seconds = time.perf_counter() - t0
-        return lin
+        lin.qp, lin.unusable = qp, why
+        return qp
 
     def row_multipliers(self, lin: Linearization, duals: np.ndarray | None) -> RowMultipliers | None:
         """The QP's row duals placed by row (``None`` where the QP solver gives none).

@@ -22,7 +22,7 @@ from ocp_toolbox.model.problem import OCP
 from .condense import CondensedParts, CondensedQP, CondensedRows, condensed_qp
 from .linearize import HorizonModel, NodeValues, StageValues
 
-__all__ = ["HorizonRows", "batched_matvec", "condense_model"]
+__all__ = ["HorizonRows", "affine_steps", "batched_matvec", "condense_model", "quadratic_model"]
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ def batched_matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 _bmv = batched_matvec
 
 
-def _affine_steps(st: StageValues, X: np.ndarray, U: np.ndarray, reset: np.ndarray, nx: int) -> tuple[np.ndarray, ...]:
+def affine_steps(st: StageValues, X: np.ndarray, U: np.ndarray, reset: np.ndarray, nx: int) -> tuple[np.ndarray, ...]:
     """``A_j, B_j, c_j`` of ``x_{j+1} = A_j x_j + B_j u_j + c_j`` and ``c0_j`` of the step's value ``y_j``."""
     H = U.shape[0]
     A, B = st.jac[:, :, :nx], st.jac[:, :, nx:]
@@ -67,7 +67,7 @@ def _affine_steps(st: StageValues, X: np.ndarray, U: np.ndarray, reset: np.ndarr
     return A_hat, B_hat, c_hat, c0
 
 
-def _quadratic_model(
+def quadratic_model(
     st: StageValues, nd: NodeValues, X: np.ndarray, zbar: np.ndarray, c0: np.ndarray, layout: Any
 ) -> tuple[np.ndarray, np.ndarray]:
     """The quadratic model in absolute coordinates: ``1/2 z^T H z + h^T z`` per stage (``h = g - H z_bar``).
@@ -208,9 +208,9 @@ def condense_model(
     d = nx + n + 1
     if static is None:
         static = {}
-    A_hat, B_hat, c_hat, c0 = _affine_steps(st, X, U, layout.reset, nx)
+    A_hat, B_hat, c_hat, c0 = affine_steps(st, X, U, layout.reset, nx)
     zbar = np.concatenate([X[:H], U], axis=1)
-    hess, lin = _quadratic_model(st, nd, X, zbar, c0, layout)
+    hess, lin = quadratic_model(st, nd, X, zbar, c0, layout)
     K, T, Quu, qu = model.stabilise(A_hat, B_hat, c_hat, hess, lin, riccati_floor)
     Ucl = _closed_loop_controls(K, T, nx, nu)  # the QP in v: the block-diagonal Quu, the linear term qu
 
