@@ -5,7 +5,7 @@ For each problem, from its nominal start and its default horizon (the cart-pole 
 (its default-tolerance solve timed beside); ``osqp-mpc`` as a newcomer calls it (default options:
 ``hessian="auto"``, OSQP, the ``"terminal"`` guess), with DAQP, and with
 ``initial_guess="ipopt-ms"`` (SQP from the interior-point plan). By default a cold start that has not
-converged in ``restart_after`` (30) iterations restarts from ``ipopt-ms``'s plan
+converged in ``restart_after`` (20) iterations, or ended sooner unsolved, restarts from ``ipopt-ms``'s plan
 (``restart_from``); the rows say where it did. Prints the status, SQP
 iterations, cost minus the reference's (each plan's controls priced on the model's rollout,
 ``ocp.plan_cost``), the Hessian model ``"auto"`` chose, and one solve's wall

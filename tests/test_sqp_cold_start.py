@@ -48,12 +48,15 @@ def test_from_ipopts_plan_sqp_converges_where_the_default_guess_does_not() -> No
     want = ot.make_solver("ipopt-ms", ocp, solver_options=IPOPT_TIGHT).solve(ocp.initial_state)
     assert want.status is Status.SOLVED
     alone = ot.make_solver("osqp-mpc", ocp, restart_from=None).solve(ocp.initial_state)
-    assert alone.status is not Status.SOLVED  # the status says so: no answer is claimed
-    assert alone.stats["sqp_iterations"] == 100 and "restarted_from" not in alone.stats
-    # The defaults: restarted from ipopt-ms's plan after 30 iterations, converged, and said so.
+    # From the default guess every QP falls back to its soft version, and SQP reaches a point of local infeasibility:
+    # the softened subproblems' fixed point, with the terminal equality broken. Said so, well before the iteration
+    # limit (it ran all 100 iterations before the S-l1-QP line search).
+    assert alone.status is Status.SOFT_FALLBACK and "restarted_from" not in alone.stats
+    assert alone.stats["sqp_iterations"] < 30 and np.abs(alone.x[-1]).max() > 0.1
+    # The defaults: restarted from ipopt-ms's plan when the first run ends unsolved, converged, and said so.
     default = ot.make_solver("osqp-mpc", ocp).solve(ocp.initial_state)
     assert default.status is Status.SOLVED, default.stats
-    assert default.stats["restarted_from"] == "ipopt-ms" and 30 < default.stats["sqp_iterations"] <= 33
+    assert default.stats["restarted_from"] == "ipopt-ms" and default.stats["sqp_iterations"] <= 30
     assert len(default.stats["kkt_history"]) == default.stats["sqp_iterations"]
     assert "restarted from the ipopt-ms plan" in default.stats["note"]
     assert abs(default.cost - want.cost) <= 1e-6 * max(1.0, abs(want.cost))
@@ -131,15 +134,68 @@ def test_the_soft_qp_is_set_up_once_and_takes_each_linearisation_in_place(monkey
     assert reused.build_count - built == 2  # one hard and one soft adapter for all six QPs
     fresh_soft = QPWorkspace.soft_adapter
 
+    soft_qps = []
+
     def set_up_afresh(self, off):
         if off.soft_stale:
             off.soft = None
+        soft_qps.append(off)
         return fresh_soft(self, off)
 
     monkeypatch.setattr(QPWorkspace, "soft_adapter", set_up_afresh)
     fresh = ot.make_solver("osqp-mpc", ocp, **opts)
     built = fresh.build_count
     want = fresh.solve(ocp.initial_state)
-    assert fresh.build_count - built == 7
+    assert len(soft_qps) >= 5 and fresh.build_count - built == 1 + len(soft_qps)  # one hard, a soft one per QP
     np.testing.assert_allclose(sol.u, want.u, rtol=0, atol=1e-9)
     np.testing.assert_allclose(sol.stats["kkt_history"], want.stats["kkt_history"], rtol=1e-6)
+
+
+def test_from_a_start_whose_first_qps_are_infeasible_sqp_reaches_ipopts_optimum() -> None:
+    """S-l1-QP: the first linearisations' hard QPs have no solution (their soft QPs answer), the NLP has one."""
+    ocp = pendulum_brought_to_rest(theta0=1.5, horizon=3.0)
+    solver = ot.make_solver("osqp-mpc", ocp, restart_from=None)
+    statuses = []
+    solve_qp = solver.sqp.solve_qp
+
+    def recorded(lin, x0):
+        out = solve_qp(lin, x0)
+        statuses.append(out[2])
+        return out
+
+    solver.sqp.solve_qp = recorded
+    sol = solver.solve(ocp.initial_state)
+    want = ot.make_solver("ipopt-ms", ocp, solver_options=IPOPT_TIGHT).solve(ocp.initial_state)
+    assert statuses[:3].count(Status.SOFT_FALLBACK) >= 2  # the linearisations about the first iterates are infeasible
+    assert sol.status is Status.SOLVED and sol.stats["sqp_iterations"] <= 30, sol.stats
+    assert abs(sol.cost - want.cost) <= 1e-6 * max(1.0, abs(want.cost))
+    assert np.abs(sol.x[-1]).max() <= 1e-6  # the terminal equality holds
+
+
+def test_where_no_control_meets_the_rows_sqp_stops_at_the_softened_optimum_as_the_linear_mpc_does() -> None:
+    """An affine-quadratic problem from a start past a wall, through SQP (``qp_solver="hpipm"`` takes it that way).
+
+    Every QP falls back to its soft version: SQP takes the soft step whole (the merit prices the rows at the
+    soft QP's penalty) and stops at the fixed point, with the linear MPC's soft answer and status.
+    """
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    wall = ot.OCP(
+        states=x,
+        controls=u,
+        dynamics=ca.vertcat(x[1], u),
+        discretization="euler",
+        dt=0.1,
+        phase_duration=None,
+        horizon=1.0,
+        running_cost=(x[0] - 2.0) ** 2 + u**2,
+        control_bounds=([-1.0], [1.0]),
+        path_constraints=x[0],
+        path_bounds=([-np.inf], [0.5]),
+    )
+    start = [0.8, 1.0]
+    linear = ot.make_solver("osqp-mpc", wall).solve(start)
+    sqp = ot.make_solver("osqp-mpc", wall, qp_solver="hpipm", restart_from=None).solve(start)
+    assert linear.status is Status.SOFT_FALLBACK and sqp.status is Status.SOFT_FALLBACK, sqp.stats
+    assert sqp.stats["sqp_iterations"] <= 3 and sqp.stats["line_search_steps"] == 0
+    np.testing.assert_allclose(sqp.u, linear.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sqp.cost, linear.cost, rtol=1e-9)

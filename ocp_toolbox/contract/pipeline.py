@@ -333,7 +333,9 @@ class PipelineSolver(Solver):
     def _conclude(self, x0: np.ndarray, start: int, guess: Any, hard: Attempt, sample: int | None) -> _Verdict:
         """Steps 3-5 after the hard attempt: its acceptance, else the soft attempt."""
         stats = self._hard_stats(hard)
-        U, status, violation, soft_violation, priced, why = self._judge(x0, start, hard, sample is None)
+        # A hard attempt that answers SOFT_FALLBACK relaxed its rows itself (an SQP of soft subproblems): judged so.
+        relaxed = hard.status is Status.SOFT_FALLBACK
+        U, status, violation, soft_violation, priced, why = self._judge(x0, start, hard, sample is None, relaxed)
         if U is None and hard.soften and self.has_soft_problem(hard):
             soft = self.attempt("soft", x0, start, guess, hard, sample)
             stats.update(soft.stats)

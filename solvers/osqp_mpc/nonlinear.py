@@ -76,6 +76,7 @@ class SQPDriver:
         self.initial_guess = options.initial_guess
         self.restart_from: str | None = options.restart_from
         self.restart_after = int(options.restart_after)
+        self.soft_penalty = float(options.soft_penalty)  # the soft QP's L1 price: the merit's penalty on its steps
         self.guessers: dict[str, Any] = {}  # the backends whose plans start SQP, by name (built once)
         if isinstance(self.initial_guess, str) and self.initial_guess not in PLAIN_GUESSES:
             # Built here, so a backend that refuses the problem says so when this solver is built.
@@ -328,7 +329,7 @@ class SQPDriver:
         X[0] = x0
         U = np.array(U, dtype=float)
         rho = _RHO_MIN
-        history: list[tuple[float, float]] = []  # (cost, infeasibility) of the last iterates
+        history: list[tuple[float, float, float]] = []  # (cost, defects, row violations) of the last iterates
         stats: dict[str, Any] = {"sqp_iterations": 0, "qp_iterations": 0, "line_search_steps": 0}
         kkt_history: list[float] = []
         t_lin = t_qp = 0.0
@@ -357,20 +358,35 @@ class SQPDriver:
             # (not for an infeasibility at round-off, where 2 model_change / infeas would be noise over noise).
             infeas = defects + hard
             roundoff = _ROUNDOFF * (1.0 + abs(cost))
-            if infeas > roundoff and model_change > 0:
-                rho = max(rho, 2.0 * model_change / infeas)
-            predicted = -model_change + rho * infeas
+            rho_dyn = rho_rows = rho  # the merit's penalties on the defects and on the hard rows' violations
+            if soft:
+                # S-l1-QP: the soft QP's step minimises the model of cost + soft_penalty |row violations|_1 with the
+                # linearised dynamics exact, so the merit takes that penalty on the rows and one on the defects large
+                # enough for the step to descend; the predicted reduction counts what the step leaves violated.
+                if max(stationarity, defect_max, float(np.abs(Uq - U).max(initial=0.0))) <= self.kkt_tol:
+                    status = Status.SOFT_FALLBACK  # the softened problem's stationary point: the rows stay violated
+                    break
+                rho = rho_dyn = rho_rows = max(rho, self.soft_penalty)
+                remaining = ws.linearised_violation(lin, Xq, Uq)
+                need = model_change + rho_rows * (remaining - hard)
+                if defects > roundoff and need > 0:
+                    rho_dyn = max(rho_rows, 2.0 * need / defects)
+                predicted = -model_change + rho_rows * (hard - remaining) + rho_dyn * defects
+            else:
+                if infeas > roundoff and model_change > 0:
+                    rho = rho_dyn = rho_rows = max(rho, 2.0 * model_change / infeas)
+                predicted = -model_change + rho * infeas
             # Non-monotone Armijo (Grippo-Lampariello-Lucidi): against the worst merit of the last few iterates,
             # so a full step that raises the merit for a while (the Maratos effect of an exact penalty near a
             # curved constraint or defect) is still taken; convergence of the sequence is kept.
-            history.append((cost, infeas))
+            history.append((cost, defects, hard))
             del history[:-_NONMONOTONE]
-            phi0 = max(c + rho * v for c, v in history)
+            phi0 = max(c + rho_dyn * d + rho_rows * h for c, d, h in history)
             alpha = 1.0
             dX, dU = Xq - X, Uq - U
             while True:
                 c1, d1, h1, _, _ = ws.evaluate(X + alpha * dX, U + alpha * dU)
-                phi = c1 + rho * (d1 + h1)
+                phi = c1 + rho_dyn * d1 + rho_rows * h1
                 # Armijo, with the merit's round-off allowed: a step whose decrease is below it is taken whole
                 # (near the optimum the QP step still shrinks the KKT residual when the cost cannot tell).
                 if np.isfinite(phi) and phi <= phi0 - _ARMIJO * alpha * max(predicted, 0.0) + roundoff:

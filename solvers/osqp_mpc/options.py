@@ -115,9 +115,11 @@ class OSQPMPCOptions(SolverOptions):
         "guess_time, and sqp_iterations counts both runs. None: one run of sqp_max_iter iterations.",
     )
     restart_after: int = doc(
-        30,
-        "Nonlinear problems: SQP iterations of a cold start before restart_from's plan is tried (SQP from a "
-        "good guess converged within 27 on every problem of benchmarks/bench_sqp_cold_starts.py).",
+        20,
+        "Nonlinear problems: SQP iterations of a cold start before restart_from's plan is tried (a cold start ended "
+        "sooner when it is not solved: a QP failure, or the softened subproblems' fixed point). From the default "
+        "guess SQP converged within 14 iterations on 6 of the 8 problems of benchmarks/bench_sqp_cold_starts.py, "
+        "in 27 on the pendulum swing-up, not in 30 on the cart-pole swing-up; restarted after 20, both take 22.",
     )
 
     def validate(self, who: str) -> None:

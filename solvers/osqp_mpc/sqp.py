@@ -270,7 +270,7 @@ class SQPWorkspace:
         ``nd`` holds the node values (a :class:`NodeValues` or the ``n_*`` entries of
         :meth:`HorizonModel.values`).
         """
-        lay, ocp, H = self.layout, self.ocp, self.H
+        lay, H = self.layout, self.H
         get = (lambda k: nd[f"n_{k}"]) if isinstance(nd, dict) else (lambda k: getattr(nd, k))  # noqa: E731
         n_term, n_state, n_term_rows = get("term"), get("state"), get("term_rows")
         charged = lay.terminal_row >= 0
@@ -280,13 +280,25 @@ class SQPWorkspace:
         nxt = np.where(lay.reset[:, None], reset, y)
         gaps = np.abs(nxt - X[1:])
         defects, defect_max = float(gaps.sum()), float(gaps.max(initial=0.0))
+        final = n_term_rows[H:] if lay.final_row >= 0 else n_term_rows[:0]
+        hard, hard_max, soft_price = self._row_violations(mixed, n_state[1:], term_rows[charged], final)
+        return total + soft_price, defects, hard, defect_max, hard_max
+
+    def _row_violations(
+        self, mixed: np.ndarray, state: np.ndarray, charged: np.ndarray, final: np.ndarray
+    ) -> tuple[float, float, float]:
+        """L1 norm and largest entry of the hard rows' violations, and the soft rows' price, of the rows' values.
+
+        The values by place: the mixed rows per step, the state rows on ``x_1..x_H``, the terminal rows
+        on each charged step's value and (``final``, zero or one row) on ``x_H``.
+        """
         hard = hard_max = soft_price = 0.0
-        path, trows = ocp.path_rows, ocp.terminal_rows
+        path, trows = self.ocp.path_rows, self.ocp.terminal_rows
         for values, rows, idx in (
             (mixed, path, self.rows.mixed),
-            (n_state[1:], path, self.rows.state),
-            (term_rows[charged], trows, self.rows.terminal),
-            (n_term_rows[H:] if lay.final_row >= 0 else n_term_rows[:0], trows, self.rows.terminal),
+            (state, path, self.rows.state),
+            (charged, trows, self.rows.terminal),
+            (final, trows, self.rows.terminal),
         ):
             if not idx.size or not values.size:
                 continue
@@ -297,7 +309,27 @@ class SQPWorkspace:
             if s.any():
                 vs = v[:, s]
                 soft_price += float((vs * rows.l1[idx][s]).sum() + (vs * vs * rows.l2[idx][s]).sum())
-        return total + soft_price, defects, hard, defect_max, hard_max
+        return hard, hard_max, soft_price
+
+    def linearised_violation(self, lin: Linearization, X_new: np.ndarray, U_new: np.ndarray) -> float:
+        """L1 norm of the hard rows' violations at a QP answer, on the rows as ``lin`` linearises them.
+
+        What a soft QP's answer leaves violated by its own model: the merit's predicted reduction
+        along it (the linearised dynamics hold exactly at any QP answer; the rows need not).
+        """
+        st, nd, lay, H = lin.stages, lin.nodes, self.layout, self.H
+        dz = np.concatenate([X_new[:H] - lin.X[:H], U_new - lin.U], axis=1)
+        charged = np.flatnonzero(lay.terminal_row >= 0)
+        mixed = st.mixed + _bmv(st.mixed_jac, dz) if self.rows.mixed.size else st.mixed
+        state = nd.state[1:] + _bmv(nd.state_jac[1:], X_new[1:] - lin.X[1:]) if self.rows.state.size else nd.state[1:]
+        term = st.term_rows[charged]
+        final = nd.term_rows[H:] if lay.final_row >= 0 else nd.term_rows[:0]
+        if self.rows.terminal.size:
+            if charged.size:
+                term = term + _bmv(st.term_rows_jac[charged], _bmv(st.jac[charged], dz[charged]))
+            if lay.final_row >= 0:
+                final = final + (nd.term_rows_jac[H] @ (X_new[H] - lin.X[H]))[None]
+        return self._row_violations(mixed, state, term, final)[0]
 
     def evaluate(self, X: np.ndarray, U: np.ndarray) -> tuple[float, float, float, float, float]:
         """:meth:`merit_parts` of a plan (one evaluation of the horizon's values; used by the line search)."""
