@@ -118,6 +118,26 @@ def double_integrator(
     return ot.OCP(**double_integrator_model(x, u), dt=dt, **_time(T, time_invariant), running_cost=running, **kw)
 
 
+def integrator_before_a_wall() -> ot.OCP:
+    """The double integrator driven towards ``p = 2`` past a wall at ``p <= 0.5``, ``|u| <= 1``, 1 s, no phases.
+
+    From ``(0.8, 1.0)`` (past the wall and moving away) no control in the box meets the wall row: every
+    QP of it is infeasible, and its soft QP answers.
+    """
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    return ot.OCP(
+        **double_integrator_model(x, u),
+        dt=0.1,
+        phase_duration=None,
+        horizon=1.0,
+        running_cost=(x[0] - 2.0) ** 2 + u**2,
+        control_bounds=([-1.0], [1.0]),
+        path_constraints=x[0],
+        path_bounds=([-np.inf], [0.5]),
+        name="integrator-before-a-wall",
+    )
+
+
 def _quadratic(weight: float | np.ndarray, x: ca.SX) -> ca.SX:
     """``weight * |x|^2`` for a scalar weight, ``x' W x`` for a matrix."""
     return weight * ca.sumsqr(x) if np.ndim(weight) == 0 else ca.bilin(ca.DM(weight), x, x)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import double_integrator_model
+from conftest import double_integrator_model, integrator_before_a_wall
 from test_sqp import unicycle_around_a_disc
 
 import ocp_toolbox as ot
@@ -164,18 +164,7 @@ def test_an_infeasible_linearisation_falls_back_to_the_condensed_soft_qp() -> No
 
     One QP (the real-time iteration's call), compared with the linear MPC's soft QP from the same state.
     """
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    wall = ot.OCP(
-        **double_integrator_model(x, u),
-        dt=0.1,
-        phase_duration=None,
-        horizon=1.0,
-        running_cost=(x[0] - 2.0) ** 2 + u**2,
-        control_bounds=([-1.0], [1.0]),
-        path_constraints=x[0],
-        path_bounds=([-np.inf], [0.5]),
-        initial_state=[0.0, 0.0],
-    )
+    wall = integrator_before_a_wall()
     ctrl = ot.make_solver("osqp-mpc", wall, qp_solver="hpipm").controller()
     ctrl(np.array([0.0, 0.0]), 0)  # feasible: the plan to shift
     assert ctrl.last_status == (ot.Status.SOLVED,)  # the first call runs SQP to convergence

@@ -12,6 +12,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import integrator_before_a_wall
 
 import ocp_toolbox as ot
 from ocp_toolbox.contract.status import Status
@@ -178,20 +179,7 @@ def test_where_no_control_meets_the_rows_sqp_stops_at_the_softened_optimum_as_th
     Every QP falls back to its soft version: SQP takes the soft step whole (the merit prices the rows at the
     soft QP's penalty) and stops at the fixed point, with the linear MPC's soft answer and status.
     """
-    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
-    wall = ot.OCP(
-        states=x,
-        controls=u,
-        dynamics=ca.vertcat(x[1], u),
-        discretization="euler",
-        dt=0.1,
-        phase_duration=None,
-        horizon=1.0,
-        running_cost=(x[0] - 2.0) ** 2 + u**2,
-        control_bounds=([-1.0], [1.0]),
-        path_constraints=x[0],
-        path_bounds=([-np.inf], [0.5]),
-    )
+    wall = integrator_before_a_wall()
     start = [0.8, 1.0]
     linear = ot.make_solver("osqp-mpc", wall).solve(start)
     sqp = ot.make_solver("osqp-mpc", wall, qp_solver="hpipm", restart_from=None).solve(start)
