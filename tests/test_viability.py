@@ -266,3 +266,27 @@ def test_the_tidy_table_and_the_report_say_which_starts_are_recoverable(tmp_path
     assert {k: alone[k] for k in ("recoverable", "success_rate_recoverable")} == {
         k: row[k] for k in ("recoverable", "success_rate_recoverable")
     }
+
+
+def test_a_loop_in_seconds_is_checked_over_the_samples_simulate_runs() -> None:
+    """``duration=`` as ``simulate`` takes it: a 3 s loop of a problem whose default horizon is 2 s, one block."""
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    ocp = ot.OCP(
+        states=x,
+        controls=u,
+        dynamics=x + 0.1 * u,  # x+ = x + 0.1 u, |u| <= 1: the state moves at most 0.1 a sample
+        dt=0.1,
+        phase_duration=None,
+        horizon=2.0,
+        running_cost=u**2,
+        control_bounds=([-1.0], [1.0]),
+        path_constraints=x,
+        path_bounds=([-np.inf], [0.0]),
+        discretization="discrete",
+    )
+    # From x0 = 2.5 the row x <= 0 holds from sample 25 on at best: broken on x_1..x_25 in any 3 s loop.
+    v = ot.viability(ocp, [[2.5], [-0.1]], duration=3.0)
+    assert v.n_samples == 30 and v.recoverable == [False, True]
+    np.testing.assert_allclose(v.min_violation[0], 2.4, atol=1e-9)  # x_1 = 2.5 - 0.1 at best
+    with pytest.raises(ot.OCPToolboxError, match="not both"):
+        ot.viability(ocp, [0.0], n_phases=1, duration=2.0)

@@ -49,7 +49,7 @@ from ..contract.workspace import ProblemCache
 from ..errors import InvalidInputError
 from ..model.problem import OCP
 from .evaluation import VIOLATION_TOLERANCE, evaluate
-from .simulation import draw_noise, simulate
+from .simulation import draw_noise, loop_blocks, simulate
 
 __all__ = ["Viability", "viability"]
 
@@ -156,13 +156,16 @@ def _state_row(ocp: OCP, k: int) -> int:
     return min(k, ocp.n_rows - 1) if ocp.time_invariant else k % ocp.N
 
 
-def _transcribe(ocp: OCP, K: int, bound: float, table: np.ndarray) -> _Transcription:
+def _transcribe(ocp: OCP, K: int, bound: float, table: np.ndarray, N: int) -> _Transcription:
     """Build the open-loop problem over ``K`` samples, parametric in the start and the noise increments.
+
+    ``N`` is the loop's phase length (a time-invariant problem's block, where ``evaluate`` judges the
+    state rows of the block's end too).
 
     Decisions per sample ``k``: the control ``u_k`` and the state ``z_{k+1}`` the step reaches
     (before any reset), then the slack ``t``; parameters: ``x_0`` and the increments ``w_k``.
     """
-    nx, nu, N = ocp.nx, ocp.nu, ocp.N
+    nx, nu = ocp.nx, ocp.nu
     x0 = ca.SX.sym("x0", nx)
     w = ca.SX.sym("w", nx, K)
     dec = ca.SX.sym("z", (nu + nx) * K + 1)
@@ -253,7 +256,9 @@ def _mid_box(ocp: OCP) -> np.ndarray:
     return np.clip(centre, lb, ub)
 
 
-def _guess(ocp: OCP, tr: _Transcription, x0: np.ndarray, w: np.ndarray, table: np.ndarray, bound: float) -> np.ndarray:
+def _guess(
+    ocp: OCP, tr: _Transcription, x0: np.ndarray, w: np.ndarray, table: np.ndarray, bound: float, N: int
+) -> np.ndarray:
     """An NLP start: the rollout of the mid-box controls (states clipped to the bound), ``t`` at zero."""
     u = _mid_box(ocp)
     x, body = x0, np.zeros((tr.K, tr.nu + tr.nx))
@@ -263,24 +268,19 @@ def _guess(ocp: OCP, tr: _Transcription, x0: np.ndarray, w: np.ndarray, table: n
         z = np.clip(np.nan_to_num(z, nan=0.0), -lim, lim)
         body[k] = np.concatenate([u, z])
         x = z
-        if (k + 1) % ocp.N == 0 and not ocp.time_invariant:
+        if (k + 1) % N == 0 and not ocp.time_invariant:
             x = np.clip(np.asarray(ocp.reset(z, table[ocp.end_row])).ravel(), -lim, lim)
     return np.concatenate([body.ravel(), [0.0]])
-
-
-def _positive_int(value: Any, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise InvalidInputError(f"{what} must be a positive integer; got {value!r}.")
-    return int(value)
 
 
 def viability(
     ocp: OCP,
     x0: Any,
-    n_phases: int = 1,
+    n_phases: int | None = None,
     noise_scale: float = 0.0,
     seed: int | None = 0,
     *,
+    duration: float | None = None,
     noise: Any = None,
     divergence_bound: float = 100.0,
     parameter_values: Any = None,
@@ -298,8 +298,8 @@ def viability(
     ocp : OCP
     x0 : array_like, shape (nx,) or (B, nx)
         Start state(s).
-    n_phases : int
-        As for ``simulate``: ``K = n_phases * ocp.N`` samples.
+    n_phases : int, optional
+        As for ``simulate``: ``K = n_phases * ocp.N`` samples (default 1 phase, unless ``duration``).
     noise_scale : float
         Multiplies the OCP's diffusion, as for ``simulate``.
     seed : int or None
@@ -307,6 +307,8 @@ def viability(
         draws afresh, so the verdict is about draws no rollout saw: give ``noise`` instead.
     noise : ndarray, shape (B, K, nw), optional
         The standard normal draws of the rollouts, as for ``simulate``.
+    duration : float, optional
+        The loop's length in seconds, as for ``simulate`` (instead of ``n_phases``).
     divergence_bound : float
         The bound ``|x_i| <= divergence_bound`` of ``simulate`` (``inf``: none).
     parameter_values : array_like, optional
@@ -327,7 +329,7 @@ def viability(
         raise InvalidInputError(f"viability expects an ocp_toolbox.OCP; got {type(ocp).__name__}.")
     X0 = ocp.check_state(x0, batch=True)
     X0 = X0.reshape(1, -1) if X0.ndim == 1 else X0
-    P = _positive_int(n_phases, "n_phases")
+    P, N = loop_blocks(ocp, n_phases, duration)
     if isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float, np.floating, np.integer)):
         raise InvalidInputError(f"noise_scale must be a non-negative number; got {noise_scale!r}.")
     if not math.isfinite(noise_scale) or noise_scale < 0:
@@ -337,7 +339,7 @@ def viability(
     bound = float(divergence_bound)
     if not bound > 0:
         raise InvalidInputError(f"divergence_bound must be a positive number (inf: none); got {divergence_bound!r}.")
-    B, K = X0.shape[0], P * ocp.N
+    B, K = X0.shape[0], P * N
     table = np.asarray(ocp.check_parameter_values(parameter_values))
     # The increments simulate adds: the draws scaled by the diffusion, noise_scale and sqrt(dt).
     sigma = ocp.diffusion * float(noise_scale) * np.sqrt(ocp.dt)
@@ -352,8 +354,8 @@ def viability(
         draws = draw_noise(seed, B, K, ocp.nw)
     W = np.zeros((B, K, ocp.nx)) if draws is None else draws @ sigma.T
 
-    key = (K, bound, table.shape, table.tobytes())
-    tr = _TRANSCRIPTIONS.get(ocp, key, lambda: _transcribe(ocp, K, bound, table))
+    key = (K, N, bound, table.shape, table.tobytes())
+    tr = _TRANSCRIPTIONS.get(ocp, key, lambda: _transcribe(ocp, K, bound, table, N))
     plan = np.full((B, K, ocp.nu), np.nan)
     t_star = np.full(B, np.nan)
     status: list[str] = []
@@ -361,7 +363,7 @@ def viability(
         args: dict[str, Any] = dict(p=np.concatenate([X0[b], W[b].ravel()]), lbx=tr.lbx, ubx=tr.ubx)
         args.update(lbg=tr.lbg, ubg=tr.ubg)
         if not tr.linear:
-            args["x0"] = _guess(ocp, tr, X0[b], W[b], table, bound)
+            args["x0"] = _guess(ocp, tr, X0[b], W[b], table, bound, N)
         try:
             sol = tr.solver(**args)
             stats = tr.solver.stats()
@@ -380,7 +382,8 @@ def viability(
     within = np.isfinite(t_star) & (t_star <= VIOLATION_TOLERANCE)
     if within.any():  # a plan within the tolerance is a certificate only once it replays as a success
         idx = np.flatnonzero(within)
-        replayed = _replay(ocp, X0[idx], plan[idx], P, noise_scale, None if draws is None else draws[idx], bound, table)
+        picked = None if draws is None else draws[idx]
+        replayed = _replay(ocp, X0[idx], plan[idx], (P, N), noise_scale, picked, bound, table)
         for b, ok in zip(idx, replayed):
             verdict[b] = True if ok else None
     if tr.linear:
@@ -414,7 +417,7 @@ def _replay(
     ocp: OCP,
     X0: np.ndarray,
     plan: np.ndarray,
-    P: int,
+    blocks: tuple[int, int],
     noise_scale: float,
     draws: np.ndarray | None,
     bound: float,
@@ -422,5 +425,17 @@ def _replay(
 ) -> list[bool]:
     """Whether each plan, simulated on its rollout's noise and judged by ``evaluate``, succeeds."""
     scale = noise_scale if draws is not None else 0.0  # no draws: no noise (the seed is never drawn from here)
-    traj = simulate(ocp, _Plan(plan), X0, P, scale, None, noise=draws, divergence_bound=bound, parameter_values=table)
+    P, N = blocks
+    loop = {"n_phases": P} if N == ocp.N else {"duration": P * N * ocp.dt}  # the loop the check ran over
+    traj = simulate(
+        ocp,
+        _Plan(plan),
+        X0,
+        noise_scale=scale,
+        seed=None,
+        noise=draws,
+        divergence_bound=bound,
+        parameter_values=table,
+        **loop,
+    )
     return evaluate(ocp, traj, table)["rollout_success"]
