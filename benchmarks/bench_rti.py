@@ -57,7 +57,7 @@ load, with an earlier condensing: 1.2 ms -> 48 ms per quadrotor linearisation). 
 sets ``OPENBLAS_NUM_THREADS`` / ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` to 1 before numpy is
 imported, unless they are set in the environment (the header says which).
 
-A full default run takes about 1-2 minutes on 2 cores (``--quick``: ~10 s).
+A full default run took about 6 minutes on 2 cores at the last measurement (``--quick``: ~10 s).
 
 Usage::
 

@@ -236,14 +236,18 @@ class SQPDriver:
             return None
         return np.asarray(sol.x, dtype=float), np.asarray(sol.u, dtype=float)
 
+    def reaches(self, it: Iterate, k: int) -> bool:
+        """Whether the iterate's plan covers global sample ``k`` (so that :meth:`shifted` can move it there)."""
+        return 0 <= int(k) - it.sample < self.H
+
     def shifted(self, it: Iterate, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Any] | None:
         """The iterate moved to start at global sample ``k`` (its last node and control repeated), or ``None``.
 
         Returns ``(X, U, nu_y, lam_r, mu)``, the arguments :meth:`sqp` takes after ``x0, k``.
         """
-        s = int(k) - it.sample
-        if not 0 <= s < self.H:
+        if not self.reaches(it, k):
             return None
+        s = int(k) - it.sample
         if s == 0:
             return it.X, it.U, it.nu_y, it.lam_r, it.mu
 
@@ -479,8 +483,7 @@ class SQPDriver:
     # ------------------------------------------------------------------ the real-time iteration
     def prepare(self, it: Iterate, k: int) -> Iterate:
         """Preparation for global sample ``k``: linearise and condense about ``it`` shifted to ``k``."""
-        moved = self.shifted(it, k)
-        if moved is None:
+        if not self.reaches(it, k):
             it.prepared, it.prepared_for = None, -1
             return it
         t0 = time.perf_counter()
@@ -493,8 +496,8 @@ class SQPDriver:
             if self.hessian == "exact":
                 it.nu_y, it.lam_r = ws_src.multipliers(src, it.X, it.U, it.mu)
             it.source = None
-            moved = self.shifted(it, k)
-            assert moved is not None
+        moved = self.shifted(it, k)
+        assert moved is not None
         X, U, nu_y, lam_r, mu = moved
         ws = self.workspace(self.ocp.horizon_offset(k))
         lin = ws.linearize(X, U, nu_y, lam_r, condense=not self.sparse)
