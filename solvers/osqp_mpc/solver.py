@@ -119,7 +119,7 @@ class CondensedMPC(PipelineSolver):
         sparse = opts.qp_solver == "hpipm"
         if sparse and (why := sparse_refusal(ocp)):
             raise SolverOptionError(f"{self.name}: {why}.")
-        # The stage-wise QP lives in the SQP driver: an affine-quadratic problem takes it too (one SQP iteration).
+        # The stage-wise QP lives in the SQP driver: an affine-quadratic problem takes it too (its first QP answers).
         self.nonlinear: bool = sparse or LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
         self.qp_workspace = QPWorkspace(opts, self.name, self._count_build, self.nonlinear)
         self.qp_solver: str = "hpipm" if sparse else self.qp_workspace.qp_solver
