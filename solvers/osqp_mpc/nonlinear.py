@@ -97,7 +97,7 @@ class SQPDriver:
         self.uses_multipliers = has_rows and self.hessian == "exact"
         qp.wants_duals = self.uses_multipliers  # before any adapter is set up: they are built on first use
         #: The stage-wise QP on HPIPM (qp_solver="hpipm"), one per offset; the condensed QP serves what it cannot.
-        self.sparse = opts.qp_solver == "hpipm"
+        self.sparse = opts.stage_wise_qp
         self._sparse_qps: dict[int, SparseStageQP] = {}
         self._hpipm_settings = dict(opts.solver_options or {}) if self.sparse else {}
 

@@ -12,7 +12,10 @@ from ocp_toolbox.errors import SolverOptionError
 
 from .backends import qp_solver_names
 
-__all__ = ["OSQPMPCOptions", "resolved_qp_solver"]
+__all__ = ["OSQPMPCOptions", "STAGE_WISE_QP", "resolved_qp_solver"]
+
+#: The ``qp_solver`` name of the stage-wise (multiple-shooting) QP on HPIPM (:mod:`solvers.osqp_mpc.sparse_qp`).
+STAGE_WISE_QP = "hpipm"
 
 
 #: The cold starts of ``initial_guess`` written here; any other string names a backend whose plan starts SQP.
@@ -122,10 +125,15 @@ class OSQPMPCOptions(SolverOptions):
         "in 27 on the pendulum swing-up, not in 30 on the cart-pole swing-up; restarted after 20, both take 22.",
     )
 
+    @property
+    def stage_wise_qp(self) -> bool:
+        """Whether the QPs are posed stage-wise on HPIPM (``qp_solver="hpipm"``) rather than condensed."""
+        return self.qp_solver == STAGE_WISE_QP
+
     def validate(self, who: str) -> None:
         """Solver names installed here; positive finite tolerances and penalties; a positive iteration limit."""
         names = qp_solver_names()
-        if self.qp_solver != "auto" and self.qp_solver not in [*names, "hpipm"]:
+        if self.qp_solver != "auto" and self.qp_solver not in [*names, STAGE_WISE_QP]:
             raise SolverOptionError(
                 f"{who}: qp_solver {self.qp_solver!r} is not available here; choose 'auto' or one of "
                 f"{', '.join(names)} (install more with pip install 'ocp-toolbox[qp]')."
@@ -182,7 +190,7 @@ def resolved_qp_solver(asked: str, nonlinear: bool) -> str:
     With ``"hpipm"`` (the stage-wise QP) the condensed QP still serves what HPIPM cannot (a soft
     re-solve, a linearisation it does not solve): on ``"auto"``'s choice for a nonlinear problem.
     """
-    if asked == "hpipm":
+    if asked == STAGE_WISE_QP:
         return resolved_qp_solver("auto", True)
     if asked != "auto":
         return asked

@@ -73,9 +73,7 @@ class QPWorkspace:
         self.takes_guess: bool = takes_guess(self.qp_solver, self.interface)
         self.row_tolerance = float(options.row_tolerance)
         # With qp_solver="hpipm" the settings are HPIPM's; the condensed companion runs on its own defaults.
-        self._solver_options: dict[str, Any] = (
-            {} if options.qp_solver == "hpipm" else dict(options.solver_options or {})
-        )
+        self._solver_options: dict[str, Any] = {} if options.stage_wise_qp else dict(options.solver_options or {})
         self._count_build = count_build
         #: Whether the adapters return their rows' multipliers (set by the SQP driver where its costates read them).
         self.wants_duals = False

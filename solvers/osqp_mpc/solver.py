@@ -116,13 +116,13 @@ class CondensedMPC(PipelineSolver):
     def __init__(self, ocp: OCP, horizon: int | None = None, **options: Any) -> None:
         super().__init__(ocp, horizon, **options)
         opts = self.options
-        sparse = opts.qp_solver == "hpipm"
+        sparse = opts.stage_wise_qp
         if sparse and (why := sparse_refusal(ocp)):
             raise SolverOptionError(f"{self.name}: {why}.")
         # The stage-wise QP lives in the SQP driver: an affine-quadratic problem takes it too (its first QP answers).
         self.nonlinear: bool = sparse or LINEAR_QUADRATIC.refusal(self.name, ocp.features) is not None
         self.qp_workspace = QPWorkspace(opts, self.name, self._count_build, self.nonlinear)
-        self.qp_solver: str = "hpipm" if sparse else self.qp_workspace.qp_solver
+        self.qp_solver: str = opts.qp_solver if sparse else self.qp_workspace.qp_solver
         self.soft_qp_solver: str = self.qp_workspace.soft_qp_solver
         self.interface: str = opts.interface
         self.takes_guess: bool = self.qp_workspace.takes_guess
